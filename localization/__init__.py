@@ -7,6 +7,7 @@ synthetic swarms in :mod:`localization.synthetic`.
 
 from __future__ import annotations
 
+from .options import LocalizeOptions
 from .pipeline import LocalizationResult, localize
 
-__all__ = ["LocalizationResult", "localize"]
+__all__ = ["LocalizationResult", "LocalizeOptions", "localize"]

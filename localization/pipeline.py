@@ -31,19 +31,18 @@ from swarmloc.errors import ConfigError, describe
 
 from .baselines import mds_map, mds_map_p
 from .clustering import complement_membership, gaussian_similarity, merge_tree, spectral_clusters
-from .completion import COMPLETIONS, DEFAULT_MAX_ITER, complete_many, complete_ranges
+from .completion import complete_many, complete_ranges
 from .mds import classical_mds
 from .merge import merge_cluster_maps
+from .options import METHODS, LocalizeOptions
 from .ranges import as_range_matrix, edge_list, measured_mask, symmetrized_sigma
-from .refine import LOSSES, RefineInfo, refine_positions, refine_robust, scaled_residuals
+from .refine import RefineInfo, refine_positions, refine_robust, scaled_residuals
 from .rigidity import rigid_components
 
-__all__ = ["DEFAULT_COMPLETION", "METHODS", "LocalizationResult", "localize"]
+__all__ = ["METHODS", "LocalizationResult", "LocalizeOptions", "localize"]
 
 log = logging.getLogger(__name__)
 
-METHODS = ("proposed", "proposed-fix", "mds-map", "mds-map-p")
-DEFAULT_COMPLETION = "edm"
 FIX_K = 6
 # A start whose RMS residual is within this many σ is refined first, as is.
 GOOD_START_RMS = 10.0
@@ -136,21 +135,6 @@ class _Clock:
                 self._stack[-1][1] += spent
 
 
-def _check_options(
-    method: str, clusters: int | str, min_cluster_size: int, completion: str, loss: str
-) -> None:
-    if method not in METHODS:
-        raise ConfigError(f"method must be one of {METHODS}; got {method!r}")
-    if not (clusters == "auto" or (isinstance(clusters, int | np.integer) and clusters >= 1)):
-        raise ConfigError(f"clusters must be 'auto' or an int >= 1; got {clusters!r}")
-    if not isinstance(min_cluster_size, int | np.integer) or min_cluster_size < 4:
-        raise ConfigError(f"min_cluster_size must be an int >= 4 (a 3-D map needs 4); got {min_cluster_size!r}")
-    if completion not in COMPLETIONS:
-        raise ConfigError(f"completion must be one of {COMPLETIONS}; got {completion!r}")
-    if loss not in LOSSES:
-        raise ConfigError(f"loss must be one of {LOSSES}; got {loss!r}")
-
-
 def _refine_component(
     sub: NDArray[np.float64],
     local: NDArray[np.float64],
@@ -229,24 +213,11 @@ def _refine_component(
 
 def localize(
     ranges: ArrayLike,
+    options: LocalizeOptions | None = None,
     *,
-    method: str = "proposed",
-    clusters: int | str = "auto",
-    min_cluster_size: int = 4,
-    refine: bool = True,
-    random_state: int | np.random.Generator | None = 0,
-    completion: str = DEFAULT_COMPLETION,
-    completion_rank: int | None = None,
-    completion_lam: float = 1e-2,
-    completion_max_iter: int = DEFAULT_MAX_ITER,
-    public_per_side: int = 2,
-    planarity_tol: float = 0.05,
-    allow_reflection: bool = True,
-    sigma: float | None = None,
     range_sigma: float | ArrayLike = 1.0,
-    loss: str = "linear",
-    huber_scale: float = 1.345,
-    blas_threads: int | None = 1,
+    random_state: int | np.random.Generator | None = 0,
+    **overrides: object,
 ) -> LocalizationResult:
     """Relative 3-D map of a swarm from its (partial, noisy) range matrix.
 
@@ -255,40 +226,17 @@ def localize(
     ranges : array_like, shape (L, L)
         Metres; ``ranges[i, j]`` = range receiver i measured of transmitter j;
         ``np.inf`` = not measured; zero diagonal; may be asymmetric (averaged).
-    method : {"proposed", "proposed-fix", "mds-map", "mds-map-p"}
-    clusters : "auto" or int
-        k for the clustered methods: "auto" = eigengap ("proposed-fix": 6).
-    min_cluster_size : int
-        b, the membership-complement threshold (>= 4).
-    refine : bool
-        Global weighted least-squares refinement on all measured ranges.
+    options : LocalizeOptions, optional
+        The algorithm's choices (:class:`~localization.options.LocalizeOptions`);
+        default ``LocalizeOptions()``.
+    range_sigma : float or array_like
+        Std of one directed range measurement in metres (scalar or (L, L)): the
+        refinement's weights 1/σ².
     random_state : int, Generator or None
         Seeds k-means, MDS-MAP(P)'s start node and the rigidity test.
-    completion : {"edm", "als-d"}
-        Cluster completion (:mod:`localization.completion`); default "edm", chosen by
-        measurement (see the package README table).
-    completion_rank, completion_lam, completion_max_iter
-        ALS rank (default 5), ridge λ (on the unit-RMS matrix), K_max.
-    public_per_side : int
-        Public nodes per side of a merged cluster pair (the paper: 2).
-    planarity_tol : float
-        Shared-node sets thinner than this are degenerate for the merge.
-    allow_reflection : bool
-        Procrustes merge over O(3) (default, erratum DESIGN.md §6.5); False = the
-        paper's SO(3), which cannot undo the mirror ambiguity of per-cluster MDS.
-    sigma : float, optional
-        Gaussian-kernel width in metres (default: median measured range).
-    range_sigma : float or array_like
-        Range-noise std in metres for the refinement's weights 1/σ² (scalar or (L, L)).
-    loss : {"linear", "huber"}
-        Refinement loss; "huber" for NLoS outliers.
-    huber_scale : float
-        Huber threshold in units of ``range_sigma``.
-    blas_threads : int or None
-        BLAS/OpenMP threads during the call (threadpoolctl), restored afterwards;
-        None leaves the process setting. Default 1: on a shared 2-core machine, spin-
-        waiting threads made L=200 cost 850 ms CPU instead of 80 ms, and L=1000 6-13 s
-        wall instead of 1.5-2.4 s (measured); the matrices gain little from threads.
+    **overrides
+        Fields of :class:`LocalizeOptions` to change for this call, e.g.
+        ``localize(d, method="mds-map", refine=False)``.
 
     Returns
     -------
@@ -304,7 +252,10 @@ def localize(
     t_start = time.perf_counter()
     clock = _Clock()
     with clock("check"):
-        _check_options(method, clusters, min_cluster_size, completion, loss)
+        if options is not None and not isinstance(options, LocalizeOptions):
+            raise ConfigError(f"options must be a LocalizeOptions; got {describe(options)}")
+        opts = (options or LocalizeOptions()).updated(**overrides)
+        method = opts.method
         d = as_range_matrix(ranges)
         if isinstance(random_state, np.random.Generator):
             seed = int(random_state.integers(2**31 - 1))
@@ -313,8 +264,6 @@ def localize(
         else:
             raise ConfigError(f"random_state must be an int, a Generator or None; got {random_state!r}")
         rng = np.random.default_rng(seed)
-        if blas_threads is not None and (not isinstance(blas_threads, int) or blas_threads < 1):
-            raise ConfigError(f"blas_threads must be None or an int >= 1; got {blas_threads!r}")
         sig = np.asarray(range_sigma, dtype=np.float64)
         if sig.ndim == 2 and sig.shape != d.shape:
             raise ConfigError(f"range_sigma must be a float or an {d.shape} array; got shape {sig.shape}")
@@ -326,16 +275,16 @@ def localize(
     positions = np.full((n, 3), np.nan)
     out_clusters: list[NDArray[np.intp]] = []
     out_public: list[NDArray[np.intp]] = []
-    info: dict[str, object] = {"k": [], "refine": [], "degenerate_merges": 0, "completion": completion}
+    info: dict[str, object] = {"k": [], "refine": [], "degenerate_merges": 0, "completion": opts.completion}
 
     def cluster_maps(sub: NDArray[np.float64], sets: list[NDArray[np.intp]]) -> list[NDArray[np.float64]]:
         with clock("completion"):
             full = complete_many(
                 [sub[np.ix_(nodes, nodes)] for nodes in sets],
-                method=completion,
-                rank=completion_rank,
-                lam=completion_lam,
-                max_iter=completion_max_iter,
+                method=opts.completion,
+                rank=opts.completion_rank,
+                lam=opts.completion_lam,
+                max_iter=opts.completion_max_iter,
             )
         with clock("mds"):
             return [classical_mds(f) for f in full]
@@ -352,13 +301,13 @@ def localize(
             out_clusters.extend(comp[p] for p in patches)
             out_public.extend(comp[c] for c in common)
             return local
-        k = FIX_K if (method == "proposed-fix" and clusters == "auto") else clusters
+        k = FIX_K if (method == "proposed-fix" and opts.clusters == "auto") else opts.clusters
         with clock("clustering"):
-            w = gaussian_similarity(sub, sigma=sigma)
+            w = gaussian_similarity(sub, sigma=opts.kernel_sigma)
             labels, cinfo = spectral_clusters(
-                sub, similarity=w, k=k, min_cluster_size=min_cluster_size, random_state=seed
+                sub, similarity=w, k=k, min_cluster_size=opts.min_cluster_size, random_state=seed
             )
-            labels = complement_membership(labels, sub, min_cluster_size=min_cluster_size)
+            labels = complement_membership(labels, sub, min_cluster_size=opts.min_cluster_size)
             tree = merge_tree(labels, w)
         info["k"].append(int(cinfo["k"]))
         with clock("merge"):
@@ -367,30 +316,30 @@ def localize(
                 labels,
                 tree,
                 lambda sets: cluster_maps(sub, sets),
-                per_side=public_per_side,
-                planarity_tol=planarity_tol,
-                reflection=allow_reflection,
+                per_side=opts.public_per_side,
+                planarity_tol=opts.planarity_tol,
+                reflection=opts.allow_reflection,
             )
         info["degenerate_merges"] = int(info["degenerate_merges"]) + outcome.degenerate
         out_clusters.extend(comp[labels == c] for c in range(int(labels.max()) + 1))
         out_public.extend(comp[s] for s in outcome.public_nodes)
         return outcome.positions.copy()
 
-    threads = nullcontext() if blas_threads is None else _threadpools().limit(limits=blas_threads)
+    threads = nullcontext() if opts.blas_threads is None else _threadpools().limit(limits=opts.blas_threads)
     with threads:
         with clock("components"):
             comps, _ = rigid_components(measured_mask(d), rng=rng)
         for comp in comps:
             sub = d[np.ix_(comp, comp)]
             local = method_map(sub, comp)
-            if refine:
+            if opts.refine:
                 with clock("refine"):
                     local, rinfo = _refine_component(
                         sub,
                         local,
                         sigma=sig if sig.ndim == 0 else sig[np.ix_(comp, comp)],
-                        loss=loss,
-                        huber_scale=huber_scale,
+                        loss=opts.loss,
+                        huber_scale=opts.huber_scale,
                         clock=clock,
                         method=method,
                     )

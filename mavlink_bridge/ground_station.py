@@ -207,6 +207,7 @@ class RoundProcessor:
         from localization.tracking import SwarmTracker
 
         self.options = scenario.localization.options()
+        self.range_sigma = scenario.localization.range_sigma_m
         self.range_sigma = float(scenario.localization.range_sigma_m)
         self.period_s = float(scenario.rounds.period_s)
         self._time_ref: tuple[int, float] | None = None  # (round, sim time) last known
@@ -286,7 +287,9 @@ class RoundProcessor:
         try:
             if rnd.num_uavs < 4:
                 raise ConfigError(f"round {rnd.round}: num_uavs must be >= 4 to localize; got {rnd.num_uavs}")
-            res = localize(rnd.ranges, random_state=rnd.round, **self.options)
+            res = localize(
+                rnd.ranges, self.options, range_sigma=self.range_sigma, random_state=rnd.round
+            )
             if not len(res.components):
                 raise GeometryError(
                     f"round {rnd.round}: no rigid group of >= 4 UAVs in {rnd.links_received} links"

@@ -48,6 +48,10 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
+from localization.completion import COMPLETIONS
+from localization.options import METHODS as LOCALIZATION_METHODS
+from localization.options import LocalizeOptions
+from localization.refine import LOSSES
 from swarmloc.errors import ScenarioError, SwarmlocError, describe
 
 if TYPE_CHECKING:
@@ -78,10 +82,6 @@ __all__ = [
 FORMATIONS = ("uniform", "grid", "two-layers", "blobs")
 MOTIONS = ("static", "constant-velocity", "random-waypoints", "formation-flight")
 RANGING_MODELS = ("otfs", "gaussian")
-LOCALIZATION_METHODS = ("proposed", "proposed-fix", "mds-map", "mds-map-p")
-# Refinement losses localization.localize accepts ("huber" caps NLoS outliers).
-LOSSES = ("linear", "huber")
-COMPLETIONS = ("edm", "als-d")
 # Independent random streams drawn from the one scenario seed (Scenario.rng).
 RNG_PURPOSES = ("formation", "motion", "air", "network", "localization")
 
@@ -559,17 +559,16 @@ class LocalizationSpec(_Section):
     completion: str = _one_of("edm", COMPLETIONS)
     range_sigma_m: float = _real(0.5, lo=0, lo_open=True)
 
-    def options(self) -> dict[str, object]:
-        """Keyword arguments for ``localization.localize`` (add ``random_state``)."""
-        return {
-            "method": self.method,
-            "clusters": self.clusters,
-            "min_cluster_size": self.min_cluster_size,
-            "refine": self.refine,
-            "completion": self.completion,
-            "loss": self.loss,
-            "range_sigma": self.range_sigma_m,
-        }
+    def options(self) -> LocalizeOptions:
+        """The options handed to ``localization.localize`` (σ and seed are per call)."""
+        return LocalizeOptions(
+            method=self.method,
+            clusters=self.clusters,
+            min_cluster_size=self.min_cluster_size,
+            refine=self.refine,
+            completion=self.completion,
+            loss=self.loss,
+        )
 
 
 @dataclass(frozen=True)

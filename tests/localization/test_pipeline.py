@@ -219,3 +219,21 @@ def test_paper_so3_merge_is_selectable_and_worse(rng):
             errs[allow].append(gauge_free_rmse(res.positions, p))
     assert max(errs[True]) < 1e-6
     assert max(errs[False]) > 10.0
+
+
+def test_options_object_and_overrides_agree() -> None:
+    from localization import LocalizeOptions
+
+    p = np.random.default_rng(4).uniform(0, 500, size=(12, 3))
+    d = true_ranges(p)
+    opts = LocalizeOptions(method="mds-map", refine=False)
+    a = localize(d, opts)
+    b = localize(d, method="mds-map", refine=False)
+    np.testing.assert_array_equal(a.positions, b.positions)
+    assert a.method == "mds-map"
+    # an override on top of an options object wins, and is validated like the object
+    assert localize(d, opts, method="proposed").method == "proposed"
+    with pytest.raises(ConfigError, match=r"unknown option\(s\) \['sigmaa'\]"):
+        localize(d, opts, sigmaa=3.0)
+    with pytest.raises(ConfigError, match="options must be a LocalizeOptions"):
+        localize(d, {"method": "mds-map"})

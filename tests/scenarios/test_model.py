@@ -290,20 +290,20 @@ def test_otfs_config_is_built_from_the_section(tmp_path: Path) -> None:
     assert load_scenario(None).otfs.config().link_budget is None
 
 
-def test_localization_options_are_localize_keywords(rng: np.random.Generator) -> None:
+def test_localization_options_are_localize_options(rng: np.random.Generator) -> None:
     from localization import localize
 
     s = load_scenario("tiny")
     truth = rng.uniform(0, 300, size=(s.size, 3))
     ranges = np.linalg.norm(truth[:, None] - truth[None], axis=-1)
-    res = localize(ranges, **s.localization.options(), random_state=0)
+    res = localize(ranges, s.localization.options(), range_sigma=s.localization.range_sigma_m, random_state=0)
     assert res.positions.shape == (s.size, 3)
 
 
 def test_localization_and_tracking_options() -> None:
     s = load_scenario(None)
     opts = s.localization.options()
-    assert opts["method"] == "proposed" and opts["clusters"] == "auto" and opts["refine"] is True
+    assert opts.method == "proposed" and opts.clusters == "auto" and opts.refine is True
     topts = s.tracking.tracker_options()
     assert topts["accel_std_mps2"] == s.tracking.accel_std_mps2
     assert set(topts) >= {"accel_std_mps2", "meas_std_m", "gate_sigma", "max_coast_rounds"}

@@ -1,0 +1,124 @@
+"""``LocalizeOptions``: every algorithmic choice of :func:`localization.localize`, validated once.
+
+One frozen object carries the options from a scenario's ``[localization]`` section, the
+ground station and the studies to :func:`localize`, so the names and their checks live
+here only. Data that belong to a call — the ranges, their σ, the seed — stay arguments
+of :func:`localize`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+
+from swarmloc.errors import ConfigError
+
+from .completion import COMPLETIONS, DEFAULT_MAX_ITER
+from .refine import LOSSES
+
+__all__ = ["METHODS", "LocalizeOptions"]
+
+METHODS = ("proposed", "proposed-fix", "mds-map", "mds-map-p")
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, int | np.integer) and not isinstance(value, bool)
+
+
+@dataclass(frozen=True)
+class LocalizeOptions:
+    """Options of :func:`localization.localize` (DESIGN.md §3).
+
+    Attributes
+    ----------
+    method : {"proposed", "proposed-fix", "mds-map", "mds-map-p"}
+    clusters : "auto" or int
+        k for the clustered methods: "auto" = eigengap ("proposed-fix": 6).
+    min_cluster_size : int
+        b, the membership-complement threshold (>= 4).
+    refine : bool
+        Global weighted least-squares refinement on all measured ranges.
+    completion : {"edm", "als-d"}
+        Cluster completion (:mod:`localization.completion`).
+    completion_rank, completion_lam, completion_max_iter
+        ALS rank (None = 5), ridge λ (on the unit-RMS matrix), K_max.
+    public_per_side : int
+        Public nodes per side of a merged cluster pair (the paper: 2).
+    planarity_tol : float
+        Shared-node sets thinner than this are degenerate for the merge.
+    allow_reflection : bool
+        Procrustes merge over O(3) (erratum DESIGN.md §6.5); False = SO(3) only.
+    kernel_sigma : float or None
+        Gaussian-kernel width of the similarity, metres (None: median measured range).
+    loss : {"linear", "huber"}
+        Refinement loss; "huber" for NLoS outliers.
+    huber_scale : float
+        Huber threshold in units of the range σ.
+    blas_threads : int or None
+        BLAS/OpenMP threads during the call, restored afterwards; None leaves the
+        process setting (on this 2-core machine one thread is fastest: spin-waiting
+        BLAS threads cost more than they gain on these matrix sizes).
+    """
+
+    method: str = "proposed"
+    clusters: int | str = "auto"
+    min_cluster_size: int = 4
+    refine: bool = True
+    completion: str = "edm"
+    completion_rank: int | None = None
+    completion_lam: float = 1e-2
+    completion_max_iter: int = DEFAULT_MAX_ITER
+    public_per_side: int = 2
+    planarity_tol: float = 0.05
+    allow_reflection: bool = True
+    kernel_sigma: float | None = None
+    loss: str = "linear"
+    huber_scale: float = 1.345
+    blas_threads: int | None = 1
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ConfigError(f"method must be one of {METHODS}; got {self.method!r}")
+        k = self.clusters
+        if not (k == "auto" or (_is_int(k) and k >= 1)):
+            raise ConfigError(f"clusters must be 'auto' or an int >= 1; got {k!r}")
+        if not _is_int(self.min_cluster_size) or self.min_cluster_size < 4:
+            raise ConfigError(
+                "min_cluster_size must be an int >= 4 (a 3-D map needs 4); "
+                f"got {self.min_cluster_size!r}"
+            )
+        if not isinstance(self.refine, bool | np.bool_):
+            raise ConfigError(f"refine must be True or False; got {self.refine!r}")
+        if self.completion not in COMPLETIONS:
+            raise ConfigError(f"completion must be one of {COMPLETIONS}; got {self.completion!r}")
+        if self.completion_rank is not None and not (
+            _is_int(self.completion_rank) and self.completion_rank >= 1
+        ):
+            raise ConfigError(f"completion_rank must be None or an int >= 1; got {self.completion_rank!r}")
+        if not (isinstance(self.completion_lam, float | int) and self.completion_lam >= 0):
+            raise ConfigError(f"completion_lam must be a float >= 0; got {self.completion_lam!r}")
+        if not _is_int(self.completion_max_iter) or self.completion_max_iter < 1:
+            raise ConfigError(f"completion_max_iter must be an int >= 1; got {self.completion_max_iter!r}")
+        if not _is_int(self.public_per_side) or self.public_per_side < 1:
+            raise ConfigError(f"public_per_side must be an int >= 1; got {self.public_per_side!r}")
+        if not (isinstance(self.planarity_tol, float | int) and 0 <= self.planarity_tol < 1):
+            raise ConfigError(f"planarity_tol must be a float in [0, 1); got {self.planarity_tol!r}")
+        if self.kernel_sigma is not None and not (
+            isinstance(self.kernel_sigma, float | int) and np.isfinite(self.kernel_sigma) and self.kernel_sigma > 0
+        ):
+            raise ConfigError(f"kernel_sigma must be None or finite metres > 0; got {self.kernel_sigma!r}")
+        if self.loss not in LOSSES:
+            raise ConfigError(f"loss must be one of {LOSSES}; got {self.loss!r}")
+        if not (isinstance(self.huber_scale, float | int) and np.isfinite(self.huber_scale) and self.huber_scale > 0):
+            raise ConfigError(f"huber_scale must be > 0 (units of σ); got {self.huber_scale!r}")
+        if self.blas_threads is not None and not (_is_int(self.blas_threads) and self.blas_threads >= 1):
+            raise ConfigError(f"blas_threads must be None or an int >= 1; got {self.blas_threads!r}")
+
+    def updated(self, **changes: object) -> LocalizeOptions:
+        """A copy with some options changed (validated); unknown names are an error."""
+        known = {f.name for f in fields(self)}
+        unknown = sorted(set(changes) - known)
+        if unknown:
+            raise ConfigError(f"localize got unknown option(s) {unknown}; allowed: {sorted(known)}")
+        return replace(self, **changes) if changes else self
