@@ -17,7 +17,7 @@ from swarmloc.errors import GeometryError
 
 from .procrustes import rigid_fit
 
-__all__ = ["align", "anchor_rmse", "gauge_free_rmse", "rmse"]
+__all__ = ["align", "anchor_rmse", "gauge_free_rmse", "localized_errors", "rmse", "silent_errors"]
 
 
 def _pair(estimate: ArrayLike, truth: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -108,3 +108,26 @@ def anchor_rmse(estimate: ArrayLike, truth: ArrayLike, anchors: ArrayLike) -> fl
     """The paper's figure: align on the known ``anchors`` (e.g. 4 UAVs), RMSE on all nodes."""
     est, tru = _pair(estimate, truth)
     return rmse(align(est, tru, anchors=anchors), tru)
+
+
+def localized_errors(
+    positions: ArrayLike, truth: ArrayLike, localized: ArrayLike
+) -> NDArray[np.float64]:
+    """Per-node 3-D error after the best rigid fit on the localized nodes (NaN elsewhere).
+
+    What ``LocalizationResult.position_std_m`` predicts; needs >= 4 localized nodes.
+    """
+    est, tru = _pair(positions, truth)
+    loc = np.asarray(localized, dtype=bool)
+    if loc.sum() < 4:
+        return np.full(len(est), np.nan)
+    fitted = align(np.where(loc[:, None], est, np.nan), tru)
+    return np.where(loc, np.linalg.norm(fitted - tru, axis=1), np.nan)
+
+
+def silent_errors(errors: ArrayLike, std: ArrayLike, *, floor_m: float = 3.0, k: float = 5.0) -> int:
+    """Localized nodes whose error exceeds max(floor_m, k × predicted std): claims that lie."""
+    e = np.asarray(errors, dtype=np.float64)
+    s = np.asarray(std, dtype=np.float64)
+    ok = np.isfinite(e)
+    return int((e[ok] > np.maximum(floor_m, k * np.nan_to_num(s[ok], nan=0.0))).sum())
