@@ -21,7 +21,7 @@ from swarmloc.errors import ConfigError, GeometryError
 
 from .ranges import link_sigma
 
-__all__ = ["fisher_information", "gauge_basis", "relative_rmse_bound"]
+__all__ = ["fisher_information", "gauge_basis", "position_covariance", "relative_rmse_bound"]
 
 log = logging.getLogger(__name__)
 
@@ -142,3 +142,64 @@ def relative_rmse_bound(
 def _flexible(n: int) -> float:
     log.info("Fisher information of %d nodes has more than %d null directions: bound is inf", n, GAUGE_DIM)
     return float("inf")
+
+
+def position_covariance(
+    positions: ArrayLike,
+    measured: ArrayLike,
+    sigma: float | ArrayLike,
+    *,
+    gauge: ArrayLike | None = None,
+) -> NDArray[np.float64]:
+    """Each node's 3 × 3 position covariance predicted by the Fisher information.
+
+    The error measured after the best rigid fit on the ``gauge`` nodes (linearized:
+    e ↦ Q e with Q = I − N (N_gᵀ N_g)⁻¹ N_gᵀ S_g, which removes the rigid motion that
+    best explains the error on those nodes) has covariance Q J⁺ Qᵀ. With ``gauge`` =
+    all nodes this is J⁺ itself, whose blocks' traces sum to the CRLB's tr(J⁺).
+
+    Parameters
+    ----------
+    positions : array_like, shape (L, 3)
+        Where to evaluate J (the estimate, or the truth for a bound).
+    measured, sigma
+        As for :func:`fisher_information`.
+    gauge : array_like of bool, shape (L,), optional
+        Nodes the rigid fit uses (default: all).
+
+    Returns
+    -------
+    ndarray, shape (L, 3, 3)
+        ``inf`` everywhere when J has more than the 6 gauge null directions.
+    """
+    jm = fisher_information(positions, measured, sigma)
+    p = np.asarray(positions, dtype=np.float64)
+    n = p.shape[0]
+    basis = gauge_basis(p)
+    scale = float(np.trace(jm)) / jm.shape[0] or 1.0
+    a = jm / scale + basis @ basis.T
+    try:
+        u = scipy.linalg.cholesky(a, lower=False, check_finite=False)
+    except np.linalg.LinAlgError:
+        return np.full((n, 3, 3), np.inf)
+    piv = np.diag(u) ** 2
+    if piv.min() <= FLEX_TOL * piv.max():
+        return np.full((n, 3, 3), np.inf)
+    uinv, info = scipy.linalg.lapack.dtrtri(u, lower=0)
+    if info != 0:
+        return np.full((n, 3, 3), np.inf)
+    # (J/s + N Nᵀ)⁻¹ = s J⁺ + N Nᵀ, and (J/s + N Nᵀ)⁻¹ = U⁻¹ U⁻ᵀ
+    rows = uinv.reshape(n, 3, 3 * n)
+    nb = basis.reshape(n, 3, GAUGE_DIM)
+    blocks = (np.einsum("iak,ibk->iab", rows, rows) - np.einsum("iak,ibk->iab", nb, nb)) / scale
+    g = np.ones(n, dtype=bool) if gauge is None else np.asarray(gauge, dtype=bool)
+    if g.all():
+        return blocks
+    # K = (N_gᵀ N_g)⁻¹ N_gᵀ S_g (6 × 3L); Q M Qᵀ = M − N K M − (N K M)ᵀ + N (K M Kᵀ) Nᵀ
+    ng = np.where(np.repeat(g, 3)[:, None], basis, 0.0)
+    k = np.linalg.solve(ng.T @ ng, ng.T)
+    km = ((k @ uinv) @ uinv.T - (k @ basis) @ basis.T) / scale  # K J⁺, (6, 3L)
+    kmk = km @ k.T
+    kmb = km.reshape(GAUGE_DIM, n, 3).transpose(1, 0, 2)  # (L, 6, 3): K M restricted to node i
+    cross = np.einsum("iak,ikb->iab", nb, kmb)
+    return blocks - cross - np.transpose(cross, (0, 2, 1)) + np.einsum("iak,kl,ibl->iab", nb, kmk, nb)

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse
+import scipy.sparse.linalg
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
@@ -164,6 +165,94 @@ def refine_positions(
         plausible=fit_is_plausible(float(res.cost), m, n),
     )
     return res.x.reshape(n, 3), info
+
+
+def lm_direct(
+    x0: NDArray[np.float64],
+    i: NDArray[np.intp],
+    j: NDArray[np.intp],
+    d: NDArray[np.float64],
+    inv: NDArray[np.float64],
+    *,
+    max_iter: int = 50,
+    ftol: float = 1e-8,
+    free: NDArray[np.bool_] | None = None,
+) -> tuple[NDArray[np.float64], float, int, int]:
+    """Levenberg–Marquardt with a sparse direct solve of the damped normal equations.
+
+    (JᵀJ + λ·diag(JᵀJ)) δ = −Jᵀr, JᵀJ assembled from its 3 × 3 link blocks and factored
+    by SuperLU. Unlike an iterative (LSMR) step, its cost does not grow with the
+    conditioning — which is what a swarm much wider than it is thick has. The damping
+    also keeps the 6 gauge directions (JᵀJ's null space) finite.
+    With ``free`` (bool, (n,)) only those nodes move; the others are held fixed.
+    Returns positions, final cost ½Σr², evaluations, and a scipy-like status
+    (1 = converged on ``ftol``, 0 = iteration budget, 2 = no step decreased the cost).
+    """
+    n = x0.shape[0]
+    x = np.asarray(x0, dtype=np.float64).copy()
+    mov = np.ones(n, dtype=bool) if free is None else np.asarray(free, dtype=bool)
+    var = np.full(n, -1)
+    var[mov] = np.arange(int(mov.sum()))
+    nv = int(mov.sum())
+    fi, fj = mov[i], mov[j]
+    a3 = 3 * var[i][:, None] + np.arange(3)
+    b3 = 3 * var[j][:, None] + np.arange(3)
+
+    def blk(r: NDArray, c: NDArray, use: NDArray) -> tuple[NDArray, NDArray]:
+        r, c = r[use], c[use]
+        return np.broadcast_to(r[:, :, None], (r.shape[0], 3, 3)).ravel(), np.broadcast_to(
+            c[:, None, :], (r.shape[0], 3, 3)
+        ).ravel()
+
+    both = fi & fj
+    parts = (blk(a3, a3, fi), blk(b3, b3, fj), blk(a3, b3, both), blk(b3, a3, both))
+    rows = np.concatenate([p[0] for p in parts])
+    cols = np.concatenate([p[1] for p in parts])
+    w = inv**2
+
+    def evaluate(xx: NDArray) -> tuple[NDArray, NDArray, float]:
+        diff = xx[i] - xx[j]
+        dist = np.sqrt((diff**2).sum(axis=1))
+        r = (dist - d) * inv
+        return r, diff / np.maximum(dist, 1e-12)[:, None], float(0.5 * (r**2).sum())
+
+    r, u, cost = evaluate(x)
+    nfev, lam, status = 1, 1e-4, 0
+    for _ in range(max_iter):
+        uu = (w[:, None, None] * u[:, :, None] * u[:, None, :]).reshape(-1, 9)
+        vals = np.concatenate([uu[fi].ravel(), uu[fj].ravel(), -uu[both].ravel(), -uu[both].ravel()])
+        h = scipy.sparse.csc_matrix((vals, (rows, cols)), shape=(3 * nv, 3 * nv))
+        ge = (r * inv)[:, None] * u
+        g = np.zeros((nv, 3))
+        np.add.at(g, var[i[fi]], ge[fi])
+        np.add.at(g, var[j[fj]], -ge[fj])
+        diag = h.diagonal()
+        floor = 1e-9 * max(float(diag.mean()), 1e-300)
+        while True:
+            damped = h + scipy.sparse.diags(lam * diag + floor)
+            try:
+                step = scipy.sparse.linalg.splu(
+                    damped.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True}
+                ).solve(-g.ravel())
+            except RuntimeError:  # exactly singular: more damping
+                lam *= 10.0
+                continue
+            trial = x.copy()
+            trial[mov] += step.reshape(nv, 3)
+            r_t, u_t, cost_t = evaluate(trial)
+            nfev += 1
+            if cost_t < cost:
+                break
+            lam *= 10.0
+            if lam > 1e12:
+                return x, cost, nfev, 2
+        converged = cost - cost_t <= ftol * cost
+        x, r, u, cost = trial, r_t, u_t, cost_t
+        lam = max(lam / 10.0, 1e-12)
+        if converged:
+            status = 1
+            break
+    return x, cost, nfev, status
 
 
 OUTLIER_Z = 5.0

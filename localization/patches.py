@@ -1,0 +1,449 @@
+"""Local maps of small, well-connected patches of the range graph.
+
+A cold start for sparse, wide and nearly flat swarms (the patch-stitching idea of
+MDS-MAP(P), ARAP and ASAP): small patches are easy to map, the hard part — putting
+them together — is :mod:`localization.sync`. A patch is a centre and its nearest
+measured neighbours (2-hop neighbours when the 1-hop set is small); members with
+fewer than 4 links inside are peeled; the rest must be *globally rigid* on its own
+links (a patch that is not can fit every range and still be folded), certified by
+trilateration order or else by the stress test of :mod:`localization.uniqueness`.
+Each patch is mapped by classical MDS of its shortest-path distances and refined
+on its measured links by a batched Levenberg–Marquardt over all patches at once;
+it is kept only if the fit passes a χ² test and no residual exceeds ``MAX_Z`` σ.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.sparse.csgraph import shortest_path
+
+from .completion import complete_many
+from .mds import classical_mds
+from .refine import fit_is_plausible
+from .uniqueness import globally_rigid_bodies
+
+__all__ = ["MAX_Z", "PatchMaps", "choose_patches", "map_patches"]
+
+MAX_Z = 4.5
+"""Largest scaled residual a patch fit may keep (the largest of ~100 Gaussian residuals
+is ≈ 3σ; a folded patch has tens of σ)."""
+MIN_PATCH = 6
+MAX_STD_SIGMAS = float(__import__('os').environ.get('MAXSTD', 3.0))
+"""Members whose predicted error inside their patch exceeds this many σ are dropped."""
+MIN_INNER_DEGREE = 4
+
+
+@dataclass(frozen=True)
+class PatchMaps:
+    """Accepted local maps.
+
+    Attributes
+    ----------
+    members : list of ndarray of int
+        Node indices of each accepted patch.
+    coords : list of ndarray, shape (m, 3)
+        Local coordinates of the members, each patch in its own arbitrary frame.
+    std : list of ndarray, shape (m,)
+        Each member's RMS error predicted by its patch's own Fisher information, metres.
+    rms : ndarray, shape (P,)
+        RMS scaled residual of each accepted fit (≈ 1 at the bound).
+    tried : int
+        Patches built (before the rigidity and fit checks).
+    rejected_rigidity, rejected_fit, rejected_weak : int
+        Patches not globally rigid on their own links; whose fit failed from every
+        start; with too few firmly held members.
+    """
+
+    members: list[NDArray[np.intp]]
+    coords: list[NDArray[np.float64]]
+    std: list[NDArray[np.float64]]
+    rms: NDArray[np.float64]
+    tried: int
+    rejected_rigidity: int
+    rejected_fit: int
+    rejected_weak: int
+
+
+def _peel(adj: NDArray[np.bool_], nodes: NDArray[np.intp]) -> NDArray[np.intp]:
+    """Drop members with fewer than MIN_INNER_DEGREE links inside, repeatedly."""
+    while nodes.size:
+        bad = adj[np.ix_(nodes, nodes)].sum(axis=1) < MIN_INNER_DEGREE
+        if not bad.any():
+            break
+        nodes = nodes[~bad]
+    return nodes
+
+
+def _grown_patch(
+    adj: NDArray[np.bool_], order_d: NDArray[np.float64], region: NDArray[np.bool_], c: int, max_size: int
+) -> NDArray[np.intp]:
+    """A trilateration patch: a 4-clique at ``c`` grown by the region's nodes with the most
+    (>= 4) links into it, nearest to ``c`` first among equals."""
+    k4 = _k4_with(adj, c)
+    if k4 is None:
+        return np.arange(0)
+    inside = np.zeros(adj.shape[0], dtype=bool)
+    inside[k4] = True
+    order = list(k4)
+    cand = np.flatnonzero(region)
+    links = adj[np.ix_(cand, k4)].sum(axis=1)
+    while len(order) < max_size:
+        score = np.where(inside[cand] | (links < 4), -1, links)
+        if score.max() < 4:
+            break
+        top = np.flatnonzero(score == score.max())
+        v = int(cand[top[np.argmin(order_d[c, cand[top]])]])
+        inside[v] = True
+        order.append(v)
+        links += adj[cand, v]
+    return np.asarray(order, dtype=np.intp)
+
+
+def choose_patches(
+    d: NDArray[np.float64], *, cover: int = 2, max_size: int = 20, min_size: int = 12, grow: bool = False
+) -> list[NDArray[np.intp]]:
+    """Patches covering every node ``cover`` times where the graph allows.
+
+    Centres are taken greedily: the under-covered node of highest degree, or the
+    neighbour of it whose patch covers the most under-covered nodes. A patch is the
+    centre and its ``max_size − 1`` nearest measured neighbours; below ``min_size``
+    members, the 2-hop neighbours with the most links into it are added. Members with
+    fewer than 4 links inside are then peeled.
+
+    Parameters
+    ----------
+    d : ndarray, shape (n, n)
+        Symmetric ranges, ``np.inf`` = not measured.
+
+    Returns
+    -------
+    list of ndarray of int
+        Member indices, the centre first.
+    """
+    n = d.shape[0]
+    adj = np.isfinite(d)
+    np.fill_diagonal(adj, False)
+    deg = adj.sum(axis=1)
+    order_d = np.where(adj, d, np.inf)
+
+    two_hop = (adj.astype(np.int32) @ adj.astype(np.int32)) > 0 if grow else None
+
+    def patch_of(c: int) -> NDArray[np.intp]:
+        if grow:
+            return _grown_patch(adj, order_d, two_hop[c] | adj[c], c, max_size)
+        nb = np.flatnonzero(adj[c])
+        nb = nb[np.argsort(order_d[c, nb], kind="stable")][: max_size - 1]
+        nodes = np.concatenate([[c], nb])
+        if nodes.size < min_size:
+            inside = np.zeros(n, dtype=bool)
+            inside[nodes] = True
+            links = adj[:, inside].sum(axis=1)
+            links[inside] = -1
+            extra = np.flatnonzero(links >= 3)
+            extra = extra[np.argsort(-links[extra], kind="stable")][: max_size - nodes.size]
+            nodes = np.concatenate([nodes, extra])
+        return _peel(adj, nodes.astype(np.intp))
+
+    coverage = np.zeros(n, dtype=np.intp)
+    is_centre = np.zeros(n, dtype=bool)
+    hopeless = np.zeros(n, dtype=bool)
+    cache: dict[int, NDArray[np.intp]] = {}
+    patches: list[NDArray[np.intp]] = []
+    while True:
+        need = np.flatnonzero((coverage < cover) & ~hopeless)
+        if need.size == 0:
+            break
+        v = int(need[np.argmax(deg[need])])
+        cands = np.concatenate([[v], np.flatnonzero(adj[v])])
+        cands = cands[~is_centre[cands]]
+        best, gain = -1, 0
+        for c in cands:
+            if int(c) not in cache:
+                cache[int(c)] = patch_of(int(c))
+            p = cache[int(c)]
+            if v not in p:
+                continue
+            g = int((coverage[p] < cover).sum())
+            if g > gain:
+                best, gain = int(c), g
+        if best < 0:
+            hopeless[v] = True
+            continue
+        is_centre[best] = True
+        p = cache[best]
+        patches.append(p)
+        coverage[p] += 1
+    return [p for p in patches if p.size >= MIN_PATCH]
+
+
+def _k4_with(adj: NDArray[np.bool_], v: int) -> list[int] | None:
+    nv = np.flatnonzero(adj[v])
+    for a in nv:
+        nva = nv[adj[a, nv]]
+        for b in nva:
+            nvab = nva[adj[b, nva]]
+            if nvab.size:
+                return [v, int(a), int(b), int(nvab[0])]
+    return None
+
+
+def _trilaterable(adj: NDArray[np.bool_], seeds: int = 3) -> bool:
+    """Sufficient test of global rigidity: a 4-clique grown by nodes with >= 4 links in.
+
+    A 4-clique is globally rigid, and a node on 4 links into a globally rigid body has
+    one position (4 generic spheres meet once).
+    """
+    deg = adj.sum(axis=1)
+    for v in np.argsort(-deg, kind="stable")[:seeds]:
+        k4 = _k4_with(adj, int(v))
+        if k4 is None:
+            continue
+        body = np.zeros(adj.shape[0], dtype=bool)
+        body[k4] = True
+        while True:
+            add = ~body & (adj[:, body].sum(axis=1) >= 4)
+            if not add.any():
+                break
+            body |= add
+        if body.all():
+            return True
+    return False
+
+
+def _rigid_part(
+    adj: NDArray[np.bool_], nodes: NDArray[np.intp], rng: np.random.Generator
+) -> NDArray[np.intp]:
+    """The patch's largest globally rigid body (all of it when trilateration covers it)."""
+    sub = adj[np.ix_(nodes, nodes)]
+    if _trilaterable(sub):
+        return nodes
+    bodies = globally_rigid_bodies(sub, rng=rng)
+    if not bodies:
+        return nodes[:0]
+    return nodes[np.sort(bodies[0])]
+
+
+def _batched_lm(
+    x: NDArray[np.float64],
+    ei: NDArray[np.intp],
+    ej: NDArray[np.intp],
+    dist: NDArray[np.float64],
+    w: NDArray[np.float64],
+    iters: int = 40,
+    ftol: float = 1e-5,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Levenberg–Marquardt on many small range problems at once.
+
+    ``x`` (P, M, 3) padded coordinates; ``ei, ej, dist, w`` (P, E) padded links
+    (w = 1/σ², 0 on padding). Each problem keeps its own damping and stops on its own
+    (relative cost change below ``ftol``); only the running ones are computed.
+    Returns the coordinates and each problem's scaled residuals (P, E).
+    """
+    p_, m, _ = x.shape
+    e = ei.shape[1]
+    sw = np.sqrt(w)
+    dim = 3 * m
+    # per-problem flat (3M, 3M) indices of the four 3×3 blocks each link adds to JᵀJ
+    a3 = 3 * ei[..., None] + np.arange(3)
+    b3 = 3 * ej[..., None] + np.arange(3)
+
+    def blocks(r: NDArray, c: NDArray) -> NDArray:
+        return (r[..., :, None] * dim + c[..., None, :]).reshape(p_, -1)
+
+    loc_h = np.concatenate([blocks(a3, a3), blocks(b3, b3), blocks(a3, b3), blocks(b3, a3)], axis=1)
+    loc_g = np.concatenate([a3.reshape(p_, -1), b3.reshape(p_, -1)], axis=1)
+
+    def resid(xx: NDArray, sel: NDArray) -> tuple[NDArray, NDArray]:
+        b = np.arange(sel.size)[:, None]
+        diff = xx[b, ei[sel]] - xx[b, ej[sel]]
+        dd = np.sqrt((diff**2).sum(axis=-1))
+        return (dd - dist[sel]) * sw[sel], diff / np.maximum(dd, 1e-9)[..., None]
+
+    everyone = np.arange(p_)
+    r, u = resid(x, everyone)
+    cost = (r**2).sum(axis=1)
+    lam = np.full(p_, 1e-3)
+    running = np.ones(p_, dtype=bool)
+    eye = np.eye(dim)
+    for _ in range(iters):
+        act = np.flatnonzero(running)
+        if act.size == 0:
+            break
+        k = act.size
+        ra, ua, wa = r[act], u[act], w[act]
+        uu = (wa[..., None, None] * ua[..., :, None] * ua[..., None, :]).reshape(k, e * 9)
+        vals = np.concatenate([uu, uu, -uu, -uu], axis=1)
+        off = (np.arange(k) * dim * dim)[:, None]
+        h = np.bincount((loc_h[act] + off).ravel(), weights=vals.ravel(), minlength=k * dim * dim)
+        h = h.reshape(k, dim, dim)
+        g_e = ((ra * sw[act])[..., None] * ua).reshape(k, -1)  # ∂(½r²)/∂x_i = r·(u/σ)
+        g = np.bincount(
+            (loc_g[act] + (np.arange(k) * dim)[:, None]).ravel(),
+            weights=np.concatenate([g_e, -g_e], axis=1).ravel(),
+            minlength=k * dim,
+        ).reshape(k, dim)
+        diag = np.einsum("pii->pi", h)
+        # padded nodes have no links: a unit diagonal keeps their (zero) step defined
+        damp = lam[act, None] * (diag + 1e-6 * diag.mean(axis=1, keepdims=True)) + (diag == 0)
+        step = np.linalg.solve(h + damp[..., None] * eye, -g[..., None])[..., 0]
+        trial = x[act] + step.reshape(k, m, 3)
+        r_t, u_t = resid(trial, act)
+        cost_t = (r_t**2).sum(axis=1)
+        better = cost_t < cost[act]
+        win = act[better]
+        x[win], r[win], u[win] = trial[better], r_t[better], u_t[better]
+        settled = better & (cost[act] - cost_t <= ftol * cost[act])
+        cost[win] = cost_t[better]
+        lam[act] = np.where(better, lam[act] / 3.0, lam[act] * 4.0)
+        running[act[settled | (lam[act] > 1e8)]] = False
+    return x, r
+
+
+def map_patches(
+    d: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    patches: list[NDArray[np.intp]],
+    *,
+    rng: np.random.Generator,
+) -> PatchMaps:
+    """Local map of every patch; rigidity- and fit-checked (see the module docstring).
+
+    Parameters
+    ----------
+    d : ndarray, shape (n, n)
+        Symmetric ranges, ``np.inf`` = missing.
+    sigma : ndarray, shape (n, n)
+        Range std of each entry (metres).
+    patches : list of ndarray of int
+        From :func:`choose_patches`.
+    rng : numpy.random.Generator
+        For the rigidity test's random placements.
+    """
+    adj = np.isfinite(d)
+    np.fill_diagonal(adj, False)
+    nodes_ok: list[NDArray[np.intp]] = []
+    rejected_rigidity = 0
+    for p in patches:
+        q = _rigid_part(adj, p, rng)
+        if q.size >= MIN_PATCH:
+            nodes_ok.append(q)
+        else:
+            rejected_rigidity += 1
+    members: list[NDArray[np.intp]] = []
+    coords: list[NDArray[np.float64]] = []
+    rms: list[float] = []
+    pending = nodes_ok
+    weak = 0
+    stds: list[NDArray[np.float64]] = []
+    for start in ("shortest-path", "edm"):
+        if not pending:
+            break
+        xs = _starts(d, pending, start)
+        ok, fitted, z, std = _fit_all(d, sigma, pending, xs)
+        nxt = []
+        for p, good, x, zz, s in zip(pending, ok, fitted, z, std, strict=True):
+            if not good:
+                nxt.append(p)
+                continue
+            # a member the patch's own links hold only weakly (e.g. near the plane of
+            # its neighbours, where a flip costs little) is left to other patches
+            firm = s <= MAX_STD_SIGMAS * float(np.median(sigma[np.ix_(p, p)][np.isfinite(d[np.ix_(p, p)])]))
+            if firm.sum() >= MIN_PATCH:
+                members.append(p[firm])
+                coords.append(x[firm])
+                stds.append(s[firm])
+                rms.append(zz)
+            else:
+                weak += 1
+        pending = nxt
+    return PatchMaps(
+        members=members,
+        coords=coords,
+        std=stds,
+        rms=np.asarray(rms, dtype=np.float64),
+        tried=len(patches),
+        rejected_rigidity=rejected_rigidity,
+        rejected_fit=len(pending),
+        rejected_weak=weak,
+    )
+
+
+def _starts(
+    d: NDArray[np.float64], patches: list[NDArray[np.intp]], kind: str
+) -> list[NDArray[np.float64]]:
+    subs = [d[np.ix_(p, p)] for p in patches]
+    if kind == "edm":
+        return [classical_mds(f) for f in complete_many(subs, method="edm")]
+    out = []
+    for s in subs:
+        sp = shortest_path(np.where(np.isfinite(s), s, 0.0), method="D", directed=False)
+        out.append(classical_mds(np.where(np.isfinite(sp), sp, np.nanmax(sp[np.isfinite(sp)]))))
+    return out
+
+
+def _node_std(
+    x: NDArray[np.float64],
+    ei: NDArray[np.intp],
+    ej: NDArray[np.intp],
+    w: NDArray[np.float64],
+    sizes: list[int],
+) -> list[NDArray[np.float64]]:
+    """Each member's RMS position error predicted by its patch's Fisher information (gauge-free)."""
+    p_, m, _ = x.shape
+    base = np.arange(p_)[:, None]
+    diff = x[base, ei] - x[base, ej]
+    u = diff / np.maximum(np.linalg.norm(diff, axis=-1), 1e-9)[..., None]
+    g = np.zeros((p_, ei.shape[1], m, 3))
+    rows = np.arange(ei.shape[1])[None, :]
+    g[base, rows, ei] = u * np.sqrt(w)[..., None]
+    g[base, rows, ej] = -u * np.sqrt(w)[..., None]
+    g = g.reshape(p_, ei.shape[1], 3 * m)
+    jm = np.swapaxes(g, 1, 2) @ g
+    out = []
+    for k, s in enumerate(sizes):
+        lam, vec = np.linalg.eigh(jm[k, : 3 * s, : 3 * s])
+        keep = lam > 1e-9 * lam[-1]
+        keep[:6] = False  # the gauge: 3 translations, 3 rotations
+        cov = (vec[:, keep] / lam[keep]) @ vec[:, keep].T
+        out.append(np.sqrt(np.einsum("ii->i", cov).reshape(s, 3).sum(axis=1)))
+    return out
+
+
+def _fit_all(
+    d: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    patches: list[NDArray[np.intp]],
+    starts: list[NDArray[np.float64]],
+) -> tuple[list[bool], list[NDArray[np.float64]], list[float], list[NDArray[np.float64]]]:
+    """Batched LM fit of every patch from its start; accept by χ² and largest residual."""
+    pn = len(patches)
+    m = max(p.size for p in patches)
+    links = [np.nonzero(np.triu(np.isfinite(d[np.ix_(p, p)]), k=1)) for p in patches]
+    e = max(li[0].size for li in links)
+    x = np.zeros((pn, m, 3))
+    ei = np.zeros((pn, e), dtype=np.intp)
+    ej = np.zeros((pn, e), dtype=np.intp)
+    ej[:] = 1
+    dist = np.zeros((pn, e))
+    w = np.zeros((pn, e))
+    for k, (p, (a, b), x0) in enumerate(zip(patches, links, starts, strict=True)):
+        x[k, : p.size] = x0
+        # padding nodes sit apart so their (zero-weight) links have a direction
+        x[k, p.size :] = x0.mean(axis=0) + 1.0 + np.arange(m - p.size)[:, None]
+        ei[k, : a.size], ej[k, : a.size] = a, b
+        dist[k, : a.size] = d[p[a], p[b]]
+        w[k, : a.size] = 1.0 / sigma[p[a], p[b]] ** 2
+    x, r = _batched_lm(x, ei, ej, dist, w)
+    std = _node_std(x, ei, ej, w, [p.size for p in patches])
+    ok, fitted, zs = [], [], []
+    for k, (p, (a, _b)) in enumerate(zip(patches, links, strict=True)):
+        z = r[k, : a.size]
+        cost = 0.5 * float((z**2).sum())
+        good = fit_is_plausible(cost, a.size, p.size) and float(np.abs(z).max()) <= MAX_Z
+        ok.append(good)
+        fitted.append(x[k, : p.size].copy())
+        zs.append(float(np.sqrt(np.mean(z**2))))
+    return ok, fitted, zs, std

@@ -1,0 +1,436 @@
+"""Stitching patch maps into one: orientations synchronized at once, then translations.
+
+Each pair of patches sharing >= ``MIN_OVERLAP`` well-spread nodes gives a relative
+orthogonal transform R_ab (reflection allowed: MDS maps have no handedness) with
+y_a ≈ R_ab y_b + t_ab. The global orientations O_a (x = O_a y_a + t_a) must satisfy
+R_ab = O_aᵀ O_b for every pair; all pairs are reconciled together by the eigenvector
+method of O(d) synchronization (Singer 2011; 3D-ASAP, Cucuringu, Lipman & Singer
+2012) instead of along a spanning tree, where one bad edge corrupts a whole branch:
+with H the block matrix of w_ab R_ab and D its block degrees, V = [O_1ᵀ; …; O_Pᵀ]
+solves H V = D V, so the top three eigenvectors of D^{-1/2} H D^{-1/2}, each 3 × 3
+block projected onto O(3), estimate it, polished by projected power iterations.
+Translations and node positions then follow from one sparse linear least-squares
+problem, x_i − t_a = O_a y_ai over every (patch, member). Pairs that disagree with
+the consensus and patches that do not fit it are dropped and the steps repeated.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
+from numpy.typing import NDArray
+from scipy.sparse.csgraph import connected_components
+
+from swarmloc.errors import GeometryError
+
+from .patches import MAX_Z, PatchMaps
+from .procrustes import rigid_fit
+
+__all__ = ["MIN_OVERLAP", "StitchInfo", "merge_maps", "place_leftovers", "polar", "stitch", "synchronize"]
+
+MIN_OVERLAP = 5
+MIN_THICKNESS_SIGMAS = 5.0
+"""A shared set thinner (RMS distance from its best plane) than this many σ cannot tell
+a transform from its mirror image."""
+PAIR_MISFIT = 3.0
+"""A pair's misfit on its shared nodes may be this many times what the two patches'
+predicted errors explain (plus one σ)."""
+ROTATION_TOL = 0.1
+"""Frobenius distance between a pair's own transform and the synchronized one above
+which the pair is an outlier (a local map is good to ~σ over hundreds of metres:
+rotation errors of ~0.01)."""
+_ROUNDS = 4
+
+
+def polar(m: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Nearest orthogonal matrix (reflections allowed) to each 3 × 3 block, shape (..., 3, 3)."""
+    u, _, vt = np.linalg.svd(m)
+    return u @ vt
+
+
+@dataclass
+class StitchInfo:
+    """What :func:`stitch` did (for ``LocalizationResult.info``)."""
+
+    patches: int = 0
+    pairs: int = 0
+    pairs_dropped: int = 0
+    patches_dropped: int = 0
+    patch_components: int = 0
+    placed: int = 0
+    notes: list[str] = field(default_factory=list)
+
+
+def _pairs(
+    maps: PatchMaps, n: int, sigma_m: float
+) -> list[tuple[int, int, NDArray[np.float64], float]]:
+    """(a, b, R_ab, weight) for every usable overlapping pair.
+
+    A pair is usable when its shared nodes are thick enough to fix a reflection and
+    the two local maps agree on them as well as their own predicted errors allow.
+    """
+    pn = len(maps.members)
+    rows = np.concatenate([np.full(p.size, k) for k, p in enumerate(maps.members)])
+    cols = np.concatenate(maps.members)
+    inc = scipy.sparse.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(pn, n))
+    overlap = (inc @ inc.T).tocoo()
+    out = []
+    for a, b, k in zip(overlap.row, overlap.col, overlap.data, strict=True):
+        if a >= b or k < MIN_OVERLAP:
+            continue
+        shared, ia, ib = np.intersect1d(
+            maps.members[a], maps.members[b], assume_unique=True, return_indices=True
+        )
+        ya, yb = maps.coords[a][ia], maps.coords[b][ib]
+        thick = np.linalg.svd(ya - ya.mean(axis=0), compute_uv=False)[2] / np.sqrt(shared.size)
+        if thick < MIN_THICKNESS_SIGMAS * sigma_m:
+            continue
+        try:
+            tf = rigid_fit(yb, ya)
+        except GeometryError:
+            continue
+        rms = float(np.sqrt(((tf.apply(yb) - ya) ** 2).sum(axis=1).mean()))
+        expected = float(np.sqrt(np.mean(maps.std[a][ia] ** 2 + maps.std[b][ib] ** 2)))
+        if rms > PAIR_MISFIT * expected + sigma_m:
+            continue
+        out.append((int(a), int(b), tf.rotation, float(shared.size)))
+    return out
+
+
+def synchronize(
+    n_patches: int, pairs: list[tuple[int, int, NDArray[np.float64], float]], *, iters: int = 10
+) -> NDArray[np.float64]:
+    """Orientations O_a, shape (P, 3, 3), with R_ab ≈ O_aᵀ O_b (one connected patch graph)."""
+    rows, cols, vals = [], [], []
+    deg = np.zeros(n_patches)
+    for a, b, r, w in pairs:
+        for (x, y, m) in ((a, b, r), (b, a, r.T)):
+            rr, cc = np.meshgrid(3 * x + np.arange(3), 3 * y + np.arange(3), indexing="ij")
+            rows.append(rr.ravel())
+            cols.append(cc.ravel())
+            vals.append((w * m).ravel())
+        deg[a] += w
+        deg[b] += w
+    h = scipy.sparse.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+        shape=(3 * n_patches, 3 * n_patches),
+    )
+    dm = np.repeat(deg, 3)
+    s = scipy.sparse.diags(1.0 / np.sqrt(dm))
+    a_norm = s @ h @ s
+    if 3 * n_patches <= 60:
+        lam, vec = np.linalg.eigh(a_norm.toarray())
+        z = vec[:, -3:]
+    else:
+        v0 = np.random.default_rng(0).standard_normal(3 * n_patches)
+        _lam, z = scipy.sparse.linalg.eigsh(a_norm, k=3, which="LA", v0=v0)
+    v = polar((z / np.sqrt(dm)[:, None]).reshape(n_patches, 3, 3))
+    for _ in range(iters):  # projected power iterations: V ← polar(D⁻¹ H V)
+        v = polar((h @ v.reshape(3 * n_patches, 3)).reshape(n_patches, 3, 3))
+    # blocks hold O_aᵀ; fix the global gauge so that patch 0 keeps its own frame
+    o = np.transpose(v, (0, 2, 1))
+    return np.einsum("ij,pjk->pik", o[0].T, o)
+
+
+def _translations(
+    maps: PatchMaps, use: NDArray[np.intp], o: NDArray[np.float64], n: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Least-squares x_i − t_a = O_a y_ai; returns positions (n, 3; NaN = uncovered)
+    and the RMS misfit of each used patch."""
+    rows_a = np.concatenate([np.full(maps.members[a].size, k) for k, a in enumerate(use)])
+    nodes = np.concatenate([maps.members[a] for a in use])
+    target = np.concatenate([maps.coords[a] @ o[k].T for k, a in enumerate(use)])
+    covered, node_col = np.unique(nodes, return_inverse=True)
+    m, nc, pn = nodes.size, covered.size, use.size
+    # unknowns: x of covered nodes, then t_1..t_{P-1} (t_0 = 0 fixes the translation)
+    eq = np.arange(m)
+    t_col = nc + rows_a - 1
+    has_t = rows_a > 0
+    a = scipy.sparse.csr_matrix(
+        (
+            np.concatenate([np.ones(m), -np.ones(int(has_t.sum()))]),
+            (np.concatenate([eq, eq[has_t]]), np.concatenate([node_col, t_col[has_t]])),
+        ),
+        shape=(m, nc + pn - 1),
+    )
+    ata = (a.T @ a).tocsc()
+    sol = scipy.sparse.linalg.splu(ata).solve(np.asarray(a.T @ target))
+    x = sol[:nc]
+    t = np.vstack([np.zeros((1, 3)), sol[nc:]])
+    miss = x[node_col] - t[rows_a] - target
+    err = np.sqrt(np.bincount(rows_a, weights=(miss**2).sum(axis=1), minlength=pn) / np.bincount(rows_a, minlength=pn))
+    pos = np.full((n, 3), np.nan)
+    pos[covered] = x
+    return pos, err
+
+
+def stitch(
+    maps: PatchMaps, n: int, *, sigma_m: float
+) -> tuple[list[NDArray[np.float64]], StitchInfo]:
+    """One map per connected group of overlapping patches, largest first.
+
+    Parameters
+    ----------
+    maps : PatchMaps
+    n : int
+        Number of nodes.
+    sigma_m : float
+        A typical range σ in metres (thresholds scale with it).
+
+    Returns
+    -------
+    maps : list of ndarray, shape (n, 3)
+        Positions in each group's own frame, NaN rows for nodes outside it.
+    info : StitchInfo
+    """
+    info = StitchInfo(patches=len(maps.members))
+    pn = len(maps.members)
+    alive = np.ones(pn, dtype=bool)
+    all_pairs = _pairs(maps, n, sigma_m)
+    info.pairs = len(all_pairs)
+    bad_pairs: set[tuple[int, int]] = set()
+    out: list[NDArray[np.float64]] = []
+    for _ in range(_ROUNDS):
+        pairs = [p for p in all_pairs if alive[p[0]] and alive[p[1]] and (p[0], p[1]) not in bad_pairs]
+        g = scipy.sparse.coo_matrix(
+            (np.ones(len(pairs)), ([p[0] for p in pairs], [p[1] for p in pairs])), shape=(pn, pn)
+        )
+        _, lab = connected_components(g, directed=False)
+        out, changed = [], False
+        for comp in np.unique(lab[alive]):
+            use = np.flatnonzero((lab == comp) & alive)
+            if use.size == 1:
+                pos = np.full((n, 3), np.nan)
+                pos[maps.members[use[0]]] = maps.coords[use[0]]
+                out.append(pos)
+                continue
+            remap = {int(a): k for k, a in enumerate(use)}
+            sub = [(remap[a], remap[b], r, w) for a, b, r, w in pairs if a in remap and b in remap]
+            o = synchronize(use.size, sub)
+            wrong = [
+                (int(use[a]), int(use[b]))
+                for a, b, r, _ in sub
+                if np.linalg.norm(r - o[a].T @ o[b]) > ROTATION_TOL
+            ]
+            pos, err = _translations(maps, use, o, n)
+            expected = np.array([np.sqrt(np.mean(maps.std[a] ** 2)) for a in use])
+            bad = use[err > PAIR_MISFIT * expected + sigma_m]
+            if wrong or bad.size:
+                changed = True
+                bad_pairs.update(wrong)
+                info.pairs_dropped += len(wrong)
+                alive[bad] = False
+                info.patches_dropped += int(bad.size)
+            out.append(pos)
+        if not changed:
+            break
+    out.sort(key=lambda p: -int(np.isfinite(p[:, 0]).sum()))
+    info.patch_components = len(out)
+    info.placed = int(np.isfinite(out[0][:, 0]).sum()) if out else 0
+    return out, info
+
+
+def place_leftovers(
+    pos: NDArray[np.float64],
+    d: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    *,
+    min_links: int = 4,
+    decisive: bool = True,
+) -> NDArray[np.float64]:
+    """One pass of trilateration: every unplaced node with >= ``min_links`` links to the
+    nodes placed *before the pass* (so that no error is built on a fresh guess).
+
+    Each node is fitted on those links by Gauss–Newton from the linear multilateration
+    solution and from its mirror image through the neighbours' best plane. With
+    ``decisive`` a node is placed only when exactly one of the two passes the
+    largest-residual test or one fits clearly better (Δχ² >= ``DECISIVE_CHI2``): with
+    nearly coplanar neighbours both fit, and a wrong pick is a fold that refinement
+    cannot undo — such nodes wait for more placed neighbours.
+    """
+    adj = np.isfinite(d)
+    np.fill_diagonal(adj, False)
+    placed = np.isfinite(pos[:, 0])
+    links = (adj & placed[None, :]).sum(axis=1)
+    out = pos.copy()
+    for v in np.flatnonzero(~placed & (links >= min_links)):
+        nb = np.flatnonzero(adj[v] & placed)
+        fits = _trilaterate(pos[nb], d[v, nb], sigma[v, nb])
+        if not fits:
+            continue
+        fits.sort(key=lambda f: f[1])
+        if decisive and len(fits) > 1 and fits[1][1] - fits[0][1] < DECISIVE_CHI2:
+            continue
+        out[v] = fits[0][0]
+    return out
+
+
+DECISIVE_CHI2 = 25.0
+
+
+def _trilaterate(
+    p: NDArray[np.float64], r: NDArray[np.float64], s: NDArray[np.float64]
+) -> list[tuple[NDArray[np.float64], float]]:
+    """Acceptable (position, χ²) fits of one node from the linear solution and its mirror."""
+    c = p.mean(axis=0)
+    q = p - c
+    # |x − q_k|² = r_k², differenced against the mean equation: linear in x
+    rhs = (q**2).sum(axis=1) - r**2
+    x_lin, *_ = np.linalg.lstsq(2.0 * (q - q.mean(axis=0)), rhs - rhs.mean(), rcond=None)
+    normal = np.linalg.svd(q, full_matrices=False)[2][2]
+    mirror = x_lin - 2.0 * (x_lin @ normal) * normal
+    fits = []
+    for x0 in (x_lin, mirror):
+        x = x0.copy()
+        for _ in range(20):
+            diff = x - q
+            dist = np.maximum(np.linalg.norm(diff, axis=1), 1e-9)
+            res = (dist - r) / s
+            jac = diff / dist[:, None] / s[:, None]
+            step, *_ = np.linalg.lstsq(jac, -res, rcond=None)
+            x += step
+            if np.linalg.norm(step) < 1e-6:
+                break
+        z = (np.linalg.norm(x - q, axis=1) - r) / s
+        if np.abs(z).max() <= MAX_Z:
+            if not any(np.linalg.norm(x + c - f[0]) < 1e-3 * (1 + np.linalg.norm(x)) for f in fits):
+                fits.append((x + c, float((z**2).sum())))
+    return fits
+
+
+def _kabsch(src: NDArray[np.float64], dst: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Proper rotation R and t with dst ≈ src Rᵀ + t (works from 3 points)."""
+    ms, md = src.mean(axis=0), dst.mean(axis=0)
+    u, _, vt = np.linalg.svd((dst - md).T @ (src - ms))
+    fix = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0])
+    rot = u @ fix @ vt
+    return rot, md - ms @ rot.T
+
+
+def _cube_rotations() -> NDArray[np.float64]:
+    """The 24 proper rotations of the cube: evenly spread starts over SO(3)."""
+    import itertools
+
+    mats = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            m = np.zeros((3, 3))
+            m[np.arange(3), perm] = signs
+            if np.linalg.det(m) > 0:
+                mats.append(m)
+    return np.array(mats)
+
+
+_CUBE = _cube_rotations()
+
+
+def _rodrigues(w: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rotation matrices (..., 3, 3) of rotation vectors (..., 3)."""
+    th = np.linalg.norm(w, axis=-1)[..., None, None]
+    k = np.zeros((*w.shape[:-1], 3, 3))
+    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    k = k - np.swapaxes(k, -1, -2)
+    safe = np.where(th > 1e-12, th, 1.0)
+    return np.eye(3) + np.sin(safe) / safe * k + (1 - np.cos(safe)) / safe**2 * (k @ k)
+
+
+def merge_maps(
+    base: NDArray[np.float64],
+    other: NDArray[np.float64],
+    d: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    *,
+    tol_m: float,
+) -> NDArray[np.float64] | None:
+    """``other`` moved rigidly onto ``base`` and merged; None when that is not decided.
+
+    The rigid motion (either handedness) is fitted to the shared nodes and to the
+    measured links between ``base``'s nodes and ``other``'s new ones, from many starts
+    at once (Kabsch on the shared nodes, and the 24 cube rotations), by a batched
+    Gauss–Newton on the 6 motion parameters. The best fit must agree within ``tol_m``
+    RMS and be decisively better (Δχ² >= ``DECISIVE_CHI2`` in units of ``tol_m``) than
+    every distinct alternative. Nodes of ``base`` keep their positions.
+    """
+    in_b = np.isfinite(base[:, 0])
+    in_o = np.isfinite(other[:, 0])
+    shared = np.flatnonzero(in_b & in_o)
+    new = in_o & ~in_b
+    ib, io = np.nonzero(np.isfinite(d) & in_b[:, None] & new[None, :])
+    # a rigid motion has 6 parameters: ask for redundancy, and >= 3 moving nodes
+    if 3 * shared.size + ib.size < 9 or np.unique(np.concatenate([shared, io])).size < 3 or not new.any():
+        return None
+    yo = np.where(in_o[:, None], other, 0.0)
+    centre = yo[np.concatenate([shared, io])].mean(axis=0)
+    target = base[np.concatenate([shared, ib])].mean(axis=0)
+    starts_r, starts_f = [], []
+    for flip in (1.0, -1.0):
+        f = np.diag([1.0, 1.0, flip])
+        if shared.size >= 3:
+            rot, _ = _kabsch((yo[shared] - centre) @ f.T, base[shared] - target)
+            starts_r.append(rot)
+            starts_f.append(flip)
+        for rot in _CUBE:
+            starts_r.append(rot)
+            starts_f.append(flip)
+    rot0 = np.array(starts_r)  # (S, 3, 3)
+    flips = np.array(starts_f)
+    fm = np.zeros((flips.size, 3, 3))
+    fm[:, 0, 0] = fm[:, 1, 1] = 1.0
+    fm[:, 2, 2] = flips
+    ys = np.einsum("sab,nb->sna", fm, yo - centre)  # (S, n, 3) other, handedness applied
+    np.zeros((flips.size, 3))
+    t = np.zeros((flips.size, 3))
+    t[:] = target
+    # shared nodes pull with weight 1/tol², links with 1/σ²
+    s_link = sigma[ib, io]
+    n_res = 3 * shared.size + ib.size
+
+    def residuals(rot: NDArray[np.float64], tt: NDArray[np.float64]) -> NDArray[np.float64]:
+        ps = np.einsum("sab,snb->sna", rot, ys[:, shared]) + tt[:, None, :] - base[shared]
+        pl = np.einsum("sab,snb->sna", rot, ys[:, io]) + tt[:, None, :]
+        dl = np.linalg.norm(pl - base[ib], axis=2)
+        return np.concatenate([(ps / tol_m).reshape(flips.size, -1), (dl - d[ib, io]) / s_link], axis=1)
+
+    rot = rot0.copy()
+    res = residuals(rot, t)
+    cost = (res**2).sum(axis=1)
+    lam = np.full(flips.size, 1e-2)
+    eps = 1e-6
+    for _ in range(30):
+        # numerical Jacobian in (δω, δt): 6 extra evaluations of a cheap residual
+        jac = np.empty((flips.size, n_res, 6))
+        for k in range(6):
+            dw = np.zeros((flips.size, 3))
+            dt = np.zeros((flips.size, 3))
+            (dw if k < 3 else dt)[:, k % 3] = eps
+            jac[:, :, k] = (residuals(_rodrigues(dw) @ rot, t + dt) - res) / eps
+        h = np.einsum("sek,sel->skl", jac, jac)
+        g = np.einsum("sek,se->sk", jac, res)
+        step = -np.linalg.solve(h + lam[:, None, None] * (np.eye(6) * (np.einsum("skk->sk", h)[:, :, None] + 1e-9)), g[..., None])[..., 0]
+        rot_t = _rodrigues(step[:, :3]) @ rot
+        t_t = t + step[:, 3:]
+        res_t = residuals(rot_t, t_t)
+        cost_t = (res_t**2).sum(axis=1)
+        better = cost_t < cost
+        rot[better], t[better], res[better], cost[better] = rot_t[better], t_t[better], res_t[better], cost_t[better]
+        lam = np.where(better, lam / 3.0, lam * 4.0)
+    order = np.argsort(cost)
+    moved = np.einsum("sab,snb->sna", rot, ys) + t[:, None, :]
+    best = int(order[0])
+    link_rms = float(np.sqrt(np.mean((res[best, 3 * shared.size :] * s_link) ** 2))) if ib.size else 0.0
+    share_rms = float(np.sqrt(np.mean(res[best, : 3 * shared.size] ** 2)) * tol_m * np.sqrt(3)) if shared.size else 0.0
+    if link_rms > tol_m or share_rms > tol_m:
+        return None
+    scale_tol = (tol_m / s_link.mean()) ** 2 if ib.size else 1.0
+    for k in order[1:]:
+        distinct = np.sqrt(((moved[k][new] - moved[best][new]) ** 2).sum(axis=1).mean()) > tol_m
+        if distinct:
+            if (cost[k] - cost[best]) / scale_tol < DECISIVE_CHI2:
+                return None
+            break
+    out = base.copy()
+    out[new] = moved[best][new]
+    return out
