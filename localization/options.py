@@ -19,7 +19,7 @@ from .refine import LOSSES
 
 __all__ = ["METHODS", "LocalizeOptions"]
 
-METHODS = ("proposed", "proposed-fix", "mds-map", "mds-map-p")
+METHODS = ("proposed", "proposed-fix", "mds-map", "mds-map-p", "patch-sync")
 
 
 def _is_int(value: object) -> bool:
@@ -32,7 +32,10 @@ class LocalizeOptions:
 
     Attributes
     ----------
-    method : {"proposed", "proposed-fix", "mds-map", "mds-map-p"}
+    method : {"proposed", "proposed-fix", "mds-map", "mds-map-p", "patch-sync"}
+        "patch-sync": local maps of small globally rigid patches, orientations
+        synchronized at once, grown by trilateration (:mod:`localization.coldstart`);
+        the cold start for flat, wide, radio-limited swarms.
     clusters : "auto" or int
         k for the clustered methods: "auto" = eigengap ("proposed-fix": 6).
     min_cluster_size : int

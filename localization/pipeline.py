@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 
@@ -31,6 +31,7 @@ from swarmloc.errors import ConfigError, describe
 
 from .baselines import mds_map, mds_map_p
 from .clustering import complement_membership, gaussian_similarity, merge_tree, spectral_clusters
+from .coldstart import patch_sync_map
 from .completion import complete_many, complete_ranges
 from .mds import classical_mds
 from .merge import merge_cluster_maps
@@ -38,6 +39,9 @@ from .options import METHODS, LocalizeOptions
 from .ranges import as_range_matrix, edge_list, measured_mask, symmetrized_sigma
 from .refine import RefineInfo, refine_positions, refine_robust, scaled_residuals
 from .rigidity import rigid_components
+from .sync import place_leftovers
+from .uniqueness import STATUSES
+from .verify import better_mirrors, check_solution
 
 __all__ = ["METHODS", "LocalizationResult", "LocalizeOptions", "localize"]
 
@@ -46,6 +50,7 @@ log = logging.getLogger(__name__)
 FIX_K = 6
 # A start whose RMS residual is within this many σ is refined first, as is.
 GOOD_START_RMS = 10.0
+ENOUGH_PLACED = 0.95
 
 
 @dataclass(frozen=True)
@@ -70,7 +75,18 @@ class LocalizationResult:
         Seconds per stage (summed over components), and ``"total"``.
     method : str
     info : dict
-        ``k`` per component (clustered methods), ``refine`` outcomes, merge counts.
+        ``k`` per component (clustered methods), ``refine`` outcomes (``start``: the
+        initialization the refinement kept), merge counts, ``status_reason`` (L,).
+    status : ndarray of str, shape (L,)
+        "unique" | "ambiguous" | "flexible" | "unplaced" (:mod:`localization.verify`).
+    position_cov : ndarray, shape (L, 3, 3)
+        Predicted covariance of each localized UAV's position (Fisher information at the
+        estimate, error after the best rigid fit on the localized UAVs); NaN elsewhere.
+    localized : ndarray of bool, shape (L,)
+        Placed and uniquely determined (status "unique"); only these may be used as
+        positions downstream.
+    position_std_m : ndarray, shape (L,)
+        sqrt(trace(position_cov)): each localized UAV's predicted RMS error; NaN elsewhere.
     """
 
     positions: NDArray[np.float64]
@@ -81,9 +97,19 @@ class LocalizationResult:
     timings: dict[str, float]
     method: str
     info: dict[str, object] = field(default_factory=dict)
+    status: NDArray[np.str_] | None = None
+    position_cov: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         p = self.positions
+        n = p.shape[0] if p.ndim == 2 else 0
+        if self.status is None:
+            object.__setattr__(self, "status", np.where(np.isnan(p).any(axis=1), "unplaced", "ambiguous"))
+        if self.position_cov is None:
+            object.__setattr__(self, "position_cov", np.full((n, 3, 3), np.nan))
+        bad = sorted(set(np.asarray(self.status).tolist()) - set(STATUSES))
+        if np.shape(self.status) != (n,) or bad:
+            raise ConfigError(f"LocalizationResult.status must be (L,) of {STATUSES}; got {bad or np.shape(self.status)}")
         if p.ndim != 2 or p.shape[1] != 3:
             raise ConfigError(f"LocalizationResult.positions must be (L, 3); got {p.shape}")
         if self.method not in METHODS:
@@ -94,6 +120,17 @@ class LocalizationResult:
                 "LocalizationResult.unplaced must list exactly the NaN rows of positions; "
                 f"got {self.unplaced.tolist()} for NaN rows {nan_rows.tolist()}"
             )
+
+    @property
+    def localized(self) -> NDArray[np.bool_]:
+        """(L,) bool: placed and uniquely determined."""
+        return np.asarray(self.status) == "unique"
+
+    @property
+    def position_std_m(self) -> NDArray[np.float64]:
+        """(L,) predicted RMS position error of each localized UAV (NaN elsewhere)."""
+        std = np.sqrt(np.trace(self.position_cov, axis1=1, axis2=2))
+        return np.where(self.localized, std, np.nan)
 
 
 _CONTROLLER: dict[int, ThreadpoolController] = {}
@@ -135,6 +172,43 @@ class _Clock:
                 self._stack[-1][1] += spent
 
 
+def _complete(
+    x: NDArray[np.float64],
+    sub: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    loss: str,
+    huber_scale: float,
+    xs: NDArray[np.float64],
+    idx: NDArray[np.intp],
+    rinfo: RefineInfo,
+    outliers: int,
+    rr: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.intp], RefineInfo, int, NDArray[np.float64]]:
+    """Trilaterate the nodes a start left unplaced (>= 3 links to the refined map; a UAV
+    on 3 links gets its better mirror, the checks call it ambiguous) and refit."""
+    sig = np.broadcast_to(sigma, sub.shape)
+    grown = x.copy()
+    for _ in range(sub.shape[0]):
+        nxt = place_leftovers(grown, sub, sig, min_links=3, decisive=False)
+        if np.isfinite(nxt[:, 0]).sum() == np.isfinite(grown[:, 0]).sum():
+            break
+        grown = nxt
+    idx2 = np.flatnonzero(np.isfinite(grown[:, 0]))
+    if idx2.size == idx.size:
+        return x, xs, idx, rinfo, outliers, rr
+    s2 = sub[np.ix_(idx2, idx2)]
+    i2, j2, r2 = edge_list(s2)
+    ss = sig[np.ix_(idx2, idx2)][i2, j2]
+    if loss == "huber":
+        xs2, rinfo2, inl = refine_robust(grown[idx2], i2, j2, r2, sigma=ss, huber_scale=huber_scale)
+        outliers = int((~inl).sum())
+    else:
+        xs2, rinfo2 = refine_positions(grown[idx2], i2, j2, r2, sigma=ss)
+    out = np.full_like(x, np.nan)
+    out[idx2] = xs2
+    return out, xs2, idx2, rinfo2, outliers, r2
+
+
 def _refine_component(
     sub: NDArray[np.float64],
     local: NDArray[np.float64],
@@ -144,20 +218,29 @@ def _refine_component(
     huber_scale: float,
     clock: _Clock,
     method: str,
+    rng: np.random.Generator,
 ) -> tuple[NDArray[np.float64], dict[str, object]]:
     """Refine one rigid component, restarting from other maps when the fit folds.
 
     Range-only least squares has local minima (folded maps) when started far from
-    the truth, which the paper's merged map often is at low retention. Starting maps,
-    in order: the method's own map when its residuals are small; then the lower-stress
-    of it and a whole-component rank-5 EDM completion + MDS; then MDS-MAP. The first
-    fit that passes :func:`fit_is_plausible` is kept, else the lowest cost.
+    the truth. Starting maps, in order: the method's own map when it places every
+    node and its residuals are small; the patch-synchronization cold start
+    (:mod:`localization.coldstart`, the one that survives flat, wide, sparse graphs);
+    then the lower-stress of the method's map and a whole-component rank-5 EDM
+    completion + MDS; then MDS-MAP. A start may leave nodes unplaced (NaN): it is then
+    refined on the nodes it placed. The first fit that places every node and passes
+    :func:`fit_is_plausible` is kept; else the plausible one that places most, else
+    the lowest cost per link.
     """
+    n = sub.shape[0]
     i, j, r = edge_list(sub)
-    link_sigma = sigma if sigma.ndim == 0 else sigma[i, j]
+    link_sigma = np.broadcast_to(sigma, sub.shape)[i, j]
 
     def rms(x: NDArray[np.float64]) -> float:
-        return float(np.sqrt(np.mean(scaled_residuals(x, i, j, r, link_sigma) ** 2)))
+        ok = np.isfinite(x[i, 0]) & np.isfinite(x[j, 0])
+        if not ok.any():
+            return float("inf")
+        return float(np.sqrt(np.mean(scaled_residuals(x, i[ok], j[ok], r[ok], link_sigma[ok]) ** 2)))
 
     def edm_map() -> NDArray[np.float64]:
         with clock("completion"):
@@ -170,45 +253,110 @@ def _refine_component(
         with clock("mds"):
             return mds_map(sub)
 
-    starts: list[tuple[str, NDArray[np.float64]]] = []
-    if np.isfinite(local).all():
-        starts.append(("method", local))
-    if not starts or rms(local) > GOOD_START_RMS:
-        starts.append(("edm", edm_map()))
-        starts.sort(key=lambda s: rms(s[1]))
-    lazy = [] if method == "mds-map" else [("mds-map", sp_map)]
-    def huber_cost(x: NDArray[np.float64]) -> float:
+    def sync_map() -> NDArray[np.float64]:
+        with clock("coldstart"):
+            return patch_sync_map(sub, np.broadcast_to(sigma, sub.shape), rng=rng)[0]
+
+    def edm_or_method() -> list[tuple[str, NDArray[np.float64]]]:
+        cands = [("edm", edm_map())]
+        if np.isfinite(local).all() and method != "patch-sync":
+            cands.append(("method", local))
+        return sorted(cands, key=lambda s: rms(s[1]))
+
+    good = np.isfinite(local).all() and rms(local) <= GOOD_START_RMS
+    plan: list[tuple[str, Callable[[], list[tuple[str, NDArray[np.float64]]]]]] = []
+    if good:
+        plan.append(("method", lambda: [("method", local)]))
+    if method == "patch-sync" and not good:
+        plan.append(("method", lambda: [("method", local)]))
+    elif method != "patch-sync":
+        plan.append(("sync", lambda: [("sync", sync_map())]))
+    plan.append(("edm", edm_or_method))
+    if method != "mds-map":
+        plan.append(("mds-map", lambda: [("mds-map", sp_map())]))
+
+    def huber_cost(x: NDArray[np.float64], ii: NDArray, jj: NDArray, rr: NDArray, ss: NDArray) -> float:
         # Robust fits drop different links per start, so their own costs do not
         # compare; score every start's map on all links alike.
-        z = np.abs(scaled_residuals(x, i, j, r, link_sigma))
+        z = np.abs(scaled_residuals(x, ii, jj, rr, ss))
         c = huber_scale
         return float(np.where(z <= c, 0.5 * z**2, c * z - 0.5 * c**2).sum())
 
-    tried: list[tuple[float, str, NDArray[np.float64], RefineInfo, int]] = []
-    while True:
-        if not starts:
-            if not lazy:
+    tried: list[tuple[tuple[bool, int, float], str, NDArray[np.float64], RefineInfo, int]] = []
+    seen: set[str] = set()
+    done = False
+    for _, make in plan:
+        for name, x0 in make():
+            if name in seen:
+                continue
+            seen.add(name)
+            ok = np.isfinite(x0[:, 0])
+            if ok.sum() < 4:
+                continue
+            keep = ok[i] & ok[j]
+            idx = np.flatnonzero(ok)
+            remap = np.full(n, -1)
+            remap[idx] = np.arange(idx.size)
+            ii, jj, rr, ss = remap[i[keep]], remap[j[keep]], r[keep], link_sigma[keep]
+            if loss == "huber":
+                xs, rinfo, inliers = refine_robust(x0[idx], ii, jj, rr, sigma=ss, huber_scale=huber_scale)
+                outliers = int((~inliers).sum())
+                cost = huber_cost(xs, ii, jj, rr, ss)
+            else:
+                xs, rinfo = refine_positions(x0[idx], ii, jj, rr, sigma=ss, loss=loss)
+                outliers, cost = 0, rinfo.cost
+            x = np.full((n, 3), np.nan)
+            x[idx] = xs
+            if idx.size < n:  # what the start left out, placed from the refined map
+                x, xs, idx, rinfo, outliers, rr = _complete(x, sub, sigma, loss, huber_scale, xs, idx, rinfo, outliers, rr)
+                cost = rinfo.cost
+            tried.append(((rinfo.plausible, idx.size, -cost / max(rr.size, 1)), name, x, rinfo, outliers))
+            # a plausible fit of (nearly) every node ends the search: later starts are
+            # slower and, on the graphs where this one fails, fold
+            if rinfo.plausible and idx.size >= ENOUGH_PLACED * n:
+                done = True
                 break
-            name, make = lazy.pop(0)
-            starts.append((name, make()))
-        name, x0 = starts.pop(0)
-        if loss == "huber":
-            x, rinfo, inliers = refine_robust(x0, i, j, r, sigma=link_sigma, huber_scale=huber_scale)
-            outliers = int((~inliers).sum())
-        else:
-            x, rinfo = refine_positions(x0, i, j, r, sigma=link_sigma, loss=loss)
-            outliers = 0
-        tried.append((huber_cost(x) if loss == "huber" else rinfo.cost, name, x, rinfo, outliers))
-        if rinfo.plausible:
+        if done:
             break
-    cost, name, x, rinfo, outliers = min(tried, key=lambda t: t[0])
-    log.debug("refinement from %s start (cost %.3g, %d starts tried)", name, cost, len(tried))
+    score, name, x, rinfo, outliers = max(tried, key=lambda t: t[0])
+    log.debug("refinement from %s start (score %s, %d starts tried)", name, score, len(tried))
     return x, {
         "start": name,
         "starts_tried": [t[1] for t in tried],
         "result": rinfo,
         "outlier_links": outliers,
+        "placed": int(score[1]),
     }
+
+
+def _repair_mirrors(
+    positions: NDArray[np.float64],
+    d: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    comps: list[NDArray[np.intp]],
+    opts: LocalizeOptions,
+    passes: int = 3,
+) -> int:
+    """Take the mirror of every UAV whose mirror fits its links clearly better, and refit
+    the components it belongs to; repeat while that finds any. Returns how many."""
+    total = 0
+    for _ in range(passes):
+        moved = better_mirrors(positions, d, sigma)
+        if not moved.size:
+            break
+        total += int(moved.size)
+        for comp in comps:
+            if not np.isin(moved, comp).any():
+                continue
+            ok = comp[np.isfinite(positions[comp, 0])]
+            i, j, r = edge_list(d[np.ix_(ok, ok)])
+            s = sigma[np.ix_(ok, ok)][i, j]
+            if opts.loss == "huber":
+                x, _, _ = refine_robust(positions[ok], i, j, r, sigma=s, huber_scale=opts.huber_scale)
+            else:
+                x, _ = refine_positions(positions[ok], i, j, r, sigma=s)
+            positions[ok] = x
+    return total
 
 
 def localize(
@@ -295,6 +443,12 @@ def localize(
                 local = mds_map(sub)
             out_clusters.append(comp)
             return local
+        if method == "patch-sync":
+            with clock("coldstart"):
+                local, cs = patch_sync_map(sub, np.broadcast_to(sig, d.shape)[np.ix_(comp, comp)], rng=rng)
+            info.setdefault("coldstart", []).append(cs)
+            out_clusters.append(comp)
+            return local
         if method == "mds-map-p":
             with clock("patches"):
                 local, patches, common = mds_map_p(sub, rng=rng, sigma=float(np.mean(sig)))
@@ -342,9 +496,18 @@ def localize(
                         huber_scale=opts.huber_scale,
                         clock=clock,
                         method=method,
+                        rng=rng,
                     )
                     info["refine"].append(rinfo)
             positions[comp] = local
+        sig_full = np.broadcast_to(sig, d.shape)
+        if opts.refine:
+            with clock("checks"):
+                repaired = _repair_mirrors(positions, d, sig_full, comps, opts)
+            info["mirror_repairs"] = repaired
+        verdict = check_solution(d, sig_full, positions, robust=opts.loss == "huber", rng=rng)
+        for stage, spent in verdict.timings.items():
+            clock.t[stage] = clock.t.get(stage, 0.0) + spent
     unplaced = np.flatnonzero(np.isnan(positions).any(axis=1))
     clock.t["total"] = time.perf_counter() - t_start
     return LocalizationResult(
@@ -355,5 +518,8 @@ def localize(
         unplaced=unplaced,
         timings=dict(clock.t),
         method=method,
-        info=info,
+        info={**info, "status_reason": verdict.reason, "mirror_ambiguous": verdict.mirror_ambiguous,
+              "misfit_nodes": verdict.misfit},
+        status=verdict.status,
+        position_cov=verdict.position_cov,
     )

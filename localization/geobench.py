@@ -1,0 +1,166 @@
+"""``swarmloc bench geometry``: flat, wide, radio-limited swarms — accuracy, honesty, latency.
+
+For each swarm of :data:`localization.synthetic.GEOMETRY_CASES` (σ = 1 m) and for the
+paper's L = 50 cube at low retention, several seeded trials of the product default
+``localize(ranges)``; per case, medians (and worst trial) of:
+
+- RMSE over the localized UAVs (after the best rigid fit on them) against the CRLB of
+  the same UAVs on the links used (truth, same gauge) — target ≤ 1.2 (≤ 2 worst);
+- coverage, the fraction of UAVs localized, on graphs that are globally rigid — ≥ 0.9;
+- silent errors: localized UAVs wrong by more than max(3 m, 5 × ``position_std_m``) — 0;
+- mean (error / predicted std)² over localized UAVs — honest std gives ≈ 1 (0.5 … 2);
+- wall-clock and CPU latency of one call, and the rigidity analysis' share of it.
+
+Prints a Markdown table. Speed is measured here, never in tests.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import zlib
+from dataclasses import dataclass
+from typing import TextIO
+
+import numpy as np
+
+from .crlb import position_covariance
+from .metrics import localized_errors, silent_errors
+from .pipeline import localize
+from .rigidity import rigid_components
+from .synthetic import geometry_case, noisy_ranges, random_swarm
+from .uniqueness import uniqueness
+
+__all__ = ["CASES", "Trial", "run", "trial"]
+
+log = logging.getLogger(__name__)
+
+SIGMA_M = 1.0
+CASES = (
+    "flat-radio-200",
+    "flat-knn-200",
+    "corridor-radio-200",
+    "cube-radio-300",
+    "flat-radio-500",
+    "flat-radio-1000",
+    "flat-knn-1000",
+    "cube-50-r0.15",
+    "cube-50-r0.2",
+    "cube-50-r0.3",
+)
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One seeded call of ``localize`` on one case, scored against the truth."""
+
+    case: str
+    seed: int
+    L: int
+    links_per_uav: float
+    globally_rigid: bool
+    coverage: float
+    rmse_m: float
+    crlb_m: float
+    silent: int
+    nees: float
+    wall_s: float
+    cpu_s: float
+    rigidity_s: float
+    start: str
+
+    @property
+    def ratio(self) -> float:
+        return self.rmse_m / self.crlb_m if self.crlb_m > 0 else float("nan")
+
+
+def _case(name: str, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng([zlib.crc32(name.encode()), seed])
+    if name.startswith("cube-50-r"):
+        truth = random_swarm(50, side_m=1000.0, rng=rng)
+        return truth, noisy_ranges(truth, sigma_m=SIGMA_M, retention=float(name.split("-r")[1]), rng=rng)
+    return geometry_case(name, sigma_m=SIGMA_M, rng=rng)
+
+
+def trial(name: str, seed: int) -> Trial:
+    """Run and score one trial."""
+    truth, ranges = _case(name, seed)
+    t0, c0 = time.perf_counter(), time.process_time()
+    res = localize(ranges, range_sigma=SIGMA_M, random_state=seed)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    n = len(truth)
+    loc = res.localized
+    err = localized_errors(res.positions, truth, loc)
+    std = res.position_std_m
+    measured = np.isfinite(ranges) & ~np.eye(n, dtype=bool)
+    if loc.sum() >= 4:
+        placed = np.isfinite(res.positions[:, 0])
+        used = measured & placed[:, None] & placed[None, :]
+        main = np.flatnonzero(placed)
+        cov = position_covariance(truth[main], used[np.ix_(main, main)], SIGMA_M, gauge=loc[main])
+        bound = float(np.sqrt(np.mean(np.trace(cov[loc[main]], axis1=1, axis2=2))))
+        rmse = float(np.sqrt(np.nanmean(err[loc] ** 2)))
+        nees = float(np.nanmean((err[loc] / std[loc]) ** 2))
+    else:
+        bound = rmse = nees = float("nan")
+    comps, _ = rigid_components(measured)
+    verdict = uniqueness(measured, comps)
+    return Trial(
+        case=name,
+        seed=seed,
+        L=n,
+        links_per_uav=float(measured.sum() / n),
+        globally_rigid=bool((verdict.status == "unique").all()),
+        coverage=float(loc.mean()),
+        rmse_m=rmse,
+        crlb_m=bound,
+        silent=silent_errors(err, std),
+        nees=nees,
+        wall_s=wall,
+        cpu_s=cpu,
+        rigidity_s=float(res.timings.get("rigidity", 0.0)),
+        start=",".join(str(r["start"]) for r in res.info.get("refine", [])),
+    )
+
+
+def _table(trials: list[Trial]) -> str:
+    head = (
+        "| case | trials | links/UAV | RMSE/CRLB median (worst) | coverage min (rigid graphs) "
+        "| silent errors | mean (err/std)² | latency ms median (max) | CPU ms | rigidity share |\n"
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
+    )
+    lines = [head]
+    for name in dict.fromkeys(t.case for t in trials):
+        ts = [t for t in trials if t.case == name]
+        ratio = np.array([t.ratio for t in ts])
+        rigid_cov = [t.coverage for t in ts if t.globally_rigid]
+        wall = np.array([t.wall_s for t in ts])
+        lines.append(
+            f"| {name} | {len(ts)} | {np.median([t.links_per_uav for t in ts]):.1f} | "
+            f"{np.nanmedian(ratio):.2f} ({np.nanmax(ratio):.2f}) | "
+            f"{(min(rigid_cov) if rigid_cov else float('nan')):.2f} ({len(rigid_cov)}) | "
+            f"{sum(t.silent for t in ts)} | {np.nanmean([t.nees for t in ts]):.2f} | "
+            f"{1e3 * np.median(wall):.0f} ({1e3 * wall.max():.0f}) | "
+            f"{1e3 * np.median([t.cpu_s for t in ts]):.0f} | "
+            f"{np.median([t.rigidity_s / t.wall_s for t in ts]):.0%} |"
+        )
+    return "\n".join(lines)
+
+
+def run(*, quick: bool, out: TextIO, seeds: int | None = None) -> list[Trial]:
+    """Measure and print the table (``quick``: the L <= 300 cases, 2 seeds each)."""
+    cases = [c for c in CASES if quick is False or not any(s in c for s in ("500", "1000"))]
+    n_seeds = seeds if seeds is not None else (2 if quick else 10)
+    t0 = time.perf_counter()
+    trials = []
+    for name in cases:
+        for seed in range(n_seeds):
+            trials.append(trial(name, seed))
+        log.info("geometry bench %s done after %.1f s", name, time.perf_counter() - t0)
+    out.write(
+        f"geometry bench: sigma = {SIGMA_M:g} m, {n_seeds} seeds per case; RMSE over localized "
+        "UAVs against the CRLB of the same UAVs on the links used\n\n"
+    )
+    out.write(_table(trials) + "\n\n")
+    out.write(f"total bench time {time.perf_counter() - t0:.1f} s\n")
+    return trials

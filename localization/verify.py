@@ -1,0 +1,237 @@
+"""Checks at the solution: is the realization found the one the ranges determine?
+
+After the refinement, three things decide what a UAV's position is worth:
+
+1. *The graph* (:mod:`localization.uniqueness`): only the main globally rigid body of
+   the links actually used can be unique; a UAV on 3 links or beyond a 3-UAV hinge is
+   ambiguous whatever the data say.
+2. *Its own links at the estimate*: a UAV whose mirror image through the plane of its
+   neighbours fits its links about as well (nearly coplanar neighbours) is ambiguous in
+   practice — the data cannot tell the two apart; if the mirror fits clearly *better*,
+   the refinement sat in a local minimum and the mirror is taken (:func:`mirror_test`).
+   A UAV with a link that misfits by more than ``OUTLIER_Z`` robust σ sits in a fold
+   or on an outlier: not localized.
+3. *The Fisher information at the estimate*: each localized UAV's predicted RMS error
+   (:func:`localization.crlb.position_covariance`, gauge = the localized UAVs).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .crlb import position_covariance
+from .refine import OUTLIER_Z, fit_is_plausible
+from .rigidity import rigid_components
+from .uniqueness import uniqueness
+
+__all__ = ["DECISIVE_CHI2", "Verdict", "better_mirrors", "check_solution", "mirror_test"]
+
+DECISIVE_CHI2 = 25.0
+"""Δχ² by which a UAV's position must fit its links better than its mirror image to be
+called determined by the data (a 5σ difference)."""
+MAX_OUTLIER_FRACTION = 0.1
+"""With a robust loss, more misfitting links than this are not NLoS outliers but a fold."""
+COV_MAX_NODES = 1500
+"""Above this many localized UAVs the dense Fisher inverse (3L × 3L) is not formed and
+``position_std_m`` is NaN."""
+
+
+def _neighbour_table(
+    n: int, i: NDArray[np.intp], j: NDArray[np.intp], nodes: NDArray[np.intp]
+) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.bool_]]:
+    """Padded (nodes × kmax) tables of each node's link indices and neighbours."""
+    ends = np.concatenate([i, j])
+    other = np.concatenate([j, i])
+    link = np.concatenate([np.arange(i.size), np.arange(i.size)])
+    order = np.argsort(ends, kind="stable")
+    ends, other, link = ends[order], other[order], link[order]
+    start = np.searchsorted(ends, nodes)
+    stop = np.searchsorted(ends, nodes, side="right")
+    kmax = int((stop - start).max()) if nodes.size else 0
+    slot = np.arange(kmax)[None, :]
+    valid = slot < (stop - start)[:, None]
+    pick = np.where(valid, start[:, None] + slot, 0)
+    return link[pick], other[pick], valid
+
+
+def mirror_test(
+    pos: NDArray[np.float64],
+    i: NDArray[np.intp],
+    j: NDArray[np.intp],
+    r: NDArray[np.float64],
+    s: NDArray[np.float64],
+    nodes: NDArray[np.intp],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Each node's χ² on its links at its position and at its best mirror position.
+
+    The mirror start is the position reflected through the least-squares plane of the
+    node's neighbours, refined by Gauss–Newton with the neighbours held fixed.
+
+    Returns
+    -------
+    chi2_here, chi2_mirror : ndarray, shape (m,)
+        ``chi2_mirror`` is ``inf`` where the mirror start converged back to the node's
+        own position (within 5 × its own-links std): then there is no second fit.
+    mirror : ndarray, shape (m, 3)
+        The refined mirror positions.
+    """
+    if nodes.size == 0:
+        return np.zeros(0), np.zeros(0), np.zeros((0, 3))
+    link, nb, valid = _neighbour_table(pos.shape[0], i, j, nodes)
+    w = valid / np.where(valid, s[link], 1.0)
+    q = pos[nb]  # (m, k, 3)
+    rr = r[link]
+    cnt = valid.sum(axis=1)[:, None]
+    c = (q * valid[..., None]).sum(axis=1) / cnt
+    dq = (q - c[:, None, :]) * valid[..., None]
+    normal = np.linalg.eigh(np.einsum("mka,mkb->mab", dq, dq))[1][:, :, 0]
+
+    def chi2(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        dist = np.linalg.norm(x[:, None, :] - q, axis=2)
+        return (((dist - rr) * w) ** 2).sum(axis=1)
+
+    x = pos[nodes]
+    here = chi2(x)
+    y = x - 2.0 * ((x - c) * normal).sum(axis=1)[:, None] * normal
+    for _ in range(15):  # Gauss–Newton on each mirror position, neighbours fixed
+        diff = y[:, None, :] - q
+        dist = np.maximum(np.linalg.norm(diff, axis=2), 1e-9)
+        jac = diff / dist[..., None] * w[..., None]
+        res = (dist - rr) * w
+        h = np.einsum("mka,mkb->mab", jac, jac) + 1e-9 * np.eye(3)
+        step = np.linalg.solve(h, -np.einsum("mka,mk->ma", jac, res)[..., None])[..., 0]
+        y = y + step
+        if np.abs(step).max() < 1e-6:
+            break
+    diff = x[:, None, :] - q
+    jac = diff / np.maximum(np.linalg.norm(diff, axis=2), 1e-9)[..., None] * w[..., None]
+    h = np.einsum("mka,mkb->mab", jac, jac) + 1e-12 * np.eye(3)
+    own_std = np.sqrt(np.trace(np.linalg.inv(h), axis1=1, axis2=2))
+    there = np.where(np.linalg.norm(y - x, axis=1) > 5.0 * own_std, chi2(y), np.inf)
+    return here, there, y
+
+
+def better_mirrors(
+    positions: NDArray[np.float64], d: NDArray[np.float64], sigma: NDArray[np.float64]
+) -> NDArray[np.intp]:
+    """Placed nodes (>= 4 links to placed nodes) whose mirror position fits their links
+    better by at least ``DECISIVE_CHI2``: the refinement stopped in a local minimum there.
+    ``positions`` is updated in place with those mirrors; their indices are returned."""
+    placed = np.isfinite(positions[:, 0])
+    adj = np.isfinite(d) & placed[:, None] & placed[None, :]
+    np.fill_diagonal(adj, False)
+    i, j = np.nonzero(np.triu(adj, k=1))
+    nodes = np.flatnonzero(adj.sum(axis=1) >= 4)
+    if not nodes.size:
+        return nodes
+    here, there, mirror = mirror_test(positions, i, j, d[i, j], sigma[i, j], nodes)
+    better = there < here - DECISIVE_CHI2
+    positions[nodes[better]] = mirror[better]
+    return nodes[better]
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """What :func:`check_solution` decided, per node (shape (L,) each)."""
+
+    status: NDArray[np.str_]
+    reason: NDArray[np.str_]
+    position_cov: NDArray[np.float64]
+    main: NDArray[np.intp]
+    mirror_ambiguous: int
+    misfit: int
+    timings: dict[str, float]
+
+
+def check_solution(
+    d: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    positions: NDArray[np.float64],
+    *,
+    robust: bool,
+    rng: np.random.Generator,
+) -> Verdict:
+    """Status, reason and predicted covariance of every node of a refined map.
+
+    Parameters
+    ----------
+    d : ndarray, shape (L, L)
+        Symmetric ranges, ``np.inf`` = missing.
+    sigma : ndarray, shape (L, L)
+        Their std, metres.
+    positions : ndarray, shape (L, 3)
+        The refined map (NaN = unplaced); each rigid component in its own frame.
+    robust : bool
+        The map was fitted with a robust loss: isolated misfitting links are NLoS
+        outliers the fit discounted, so a UAV is flagged only when more than a quarter
+        of its links misfit.
+    rng : numpy.random.Generator
+    """
+    n = d.shape[0]
+    t0 = time.perf_counter()
+    placed = np.isfinite(positions[:, 0])
+    adj = np.isfinite(d) & placed[:, None] & placed[None, :]
+    np.fill_diagonal(adj, False)
+    comps, _ = rigid_components(adj, rng=rng)
+    u = uniqueness(adj, comps, rng=rng)
+    t1 = t2 = time.perf_counter()
+    status, reason = u.status.copy(), u.reason.astype("<U80")
+    status[~placed] = "unplaced"
+    reason[~placed] = "no start placed it"
+    cov = np.full((n, 3, 3), np.nan)
+    main = u.main
+    mirror_amb = misfit = 0
+    if main.size:
+        sub = adj[np.ix_(main, main)]
+        i, j = np.nonzero(np.triu(sub, k=1))
+        x = positions[main]
+        r = d[main[i], main[j]]
+        s = sigma[main[i], main[j]]
+        z = (np.linalg.norm(x[i] - x[j], axis=1) - r) / s
+        # σ may be set a little optimistic: judge misfits on the robust residual scale
+        scale = max(1.0, 1.4826 * float(np.median(np.abs(z))))
+        bad = np.abs(z) > OUTLIER_Z * scale
+        nbad = np.bincount(i[bad], minlength=main.size) + np.bincount(j[bad], minlength=main.size)
+        deg = sub.sum(axis=1)
+        flagged = nbad > 0.25 * deg if robust else nbad > 0
+        # the whole map must fit: a folded map can fit most links and still be wrong
+        # everywhere, so a failed χ² test (on the robust scale, the discounted
+        # outliers aside) leaves nothing of the main part localized
+        kept = ~bad if robust else np.ones(z.size, dtype=bool)
+        fits = fit_is_plausible(0.5 * float(((z[kept] / scale) ** 2).sum()), int(kept.sum()), main.size)
+        too_many = robust and bad.sum() > MAX_OUTLIER_FRACTION * bad.size
+        here, there, _ = mirror_test(x, i, j, r, s, np.arange(main.size))
+        twin = (there - here < DECISIVE_CHI2 * scale**2) & (deg >= 4)
+        for mask, text in (
+            (twin, "its mirror through its neighbours' plane fits its links as well"),
+            (flagged, "its links misfit (a fold or an outlier)"),
+        ):
+            status[main[mask]] = "ambiguous"
+            reason[main[mask]] = text
+        if not fits or too_many:
+            status[main] = "ambiguous"
+            reason[main] = (
+                "the map does not fit its ranges (chi-square test failed): a fold"
+                if not fits
+                else "too many links misfit for outliers alone: a fold"
+            )
+        mirror_amb, misfit = int(twin.sum()), int(flagged.sum())
+        loc = status[main] == "unique"
+        t2 = time.perf_counter()
+        if 4 <= loc.sum() <= COV_MAX_NODES:
+            c = position_covariance(x, sub, sigma[np.ix_(main, main)], gauge=loc)
+            cov[main[loc]] = c[loc]
+    t3 = time.perf_counter()
+    return Verdict(
+        status=status,
+        reason=reason,
+        position_cov=cov,
+        main=main,
+        mirror_ambiguous=mirror_amb,
+        misfit=misfit,
+        timings={"rigidity": t1 - t0, "checks": t2 - t1, "covariance": t3 - t2},
+    )
