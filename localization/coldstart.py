@@ -22,13 +22,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .patches import choose_patches, map_patches
-from .refine import lm_direct
-from .sync import merge_maps, place_leftovers, stitch
+from .patches import MAX_Z, choose_patches, map_patches
+from .refine import fit_is_plausible, lm_direct
+from .sync import DECISIVE_CHI2, merge_maps, place_leftovers, stitch
 
 __all__ = ["patch_sync_map"]
 
 _GROW_ROUNDS = 30
+_MAX_BRIDGES = 3
 
 
 def _refine_placed(
@@ -54,6 +55,103 @@ def _refine_placed(
         np.where(ok[:, None], pos, 0.0), i, j, d[i, j], 1.0 / sigma[i, j], max_iter=max_iter, ftol=1e-4, free=mov
     )
     out[mov] = x[mov]
+    return out
+
+
+def _settle(
+    pos: NDArray[np.float64],
+    before: NDArray[np.bool_],
+    d: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    adj: NDArray[np.bool_],
+) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
+    """Let the nodes just added, and the placed nodes they link to, settle; return the
+    settled map and the new nodes on a link that then misfits (|z| > MAX_Z), or all of
+    them when the links they touch fail the χ² test.
+
+    The caller undoes a growth step that does not fit: errors built on a wrong step
+    cannot be refined away later.
+    """
+    new = np.isfinite(pos[:, 0]) & ~before
+    free = new | (adj[new].any(axis=0) & before)
+    pos = _refine_placed(pos, d, sigma, free=free)
+    ok = np.isfinite(pos[:, 0])
+    i, j = np.nonzero(np.triu(adj & ok[:, None] & ok[None, :], k=1))
+    touch = free[i] | free[j]
+    i, j = i[touch], j[touch]
+    z = (np.linalg.norm(pos[i] - pos[j], axis=1) - d[i, j]) / sigma[i, j]
+    wrong = np.abs(z) > MAX_Z
+    bad = np.zeros(len(pos), dtype=bool)
+    bad[i[wrong]] = bad[j[wrong]] = True
+    bad &= new
+    if not wrong.any() and not fit_is_plausible(0.5 * float((z**2).sum()), i.size, int(free.sum())):
+        bad = new
+    elif wrong.any() and not bad.any():
+        bad = new  # the misfit is between old nodes the new ones pulled: undo them all
+    return pos, np.flatnonzero(bad)
+
+
+def _bridge(
+    pos: NDArray[np.float64],
+    d: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    adj: NDArray[np.bool_],
+    rng: np.random.Generator,
+    starts: int = 12,
+) -> NDArray[np.float64] | None:
+    """Place together the unplaced nodes that hang on the map by 1–3 links each.
+
+    No one of them can be trilaterated, but jointly (their links to the map and to
+    each other) they may be determined. Their positions are fitted together, the map
+    held fixed, from ``starts`` random starts spread around their placed neighbours;
+    the best fit is kept if every link it touches fits and no distinct fit is within
+    ``DECISIVE_CHI2`` of it. Returns the map with them added, or None.
+    """
+    placed = np.isfinite(pos[:, 0])
+    loose = ~placed & (adj & placed[None, :]).any(axis=1)
+    # the unplaced nodes linked to the map, and the unplaced nodes linked to those
+    group = loose | (~placed & (adj & loose[None, :]).any(axis=1))
+    u = np.flatnonzero(group)
+    if u.size < 2:
+        return None
+    # the map near them may need to give a little: their placed neighbours within two
+    # hops move with them (a map that fits its own links can still be bent by metres)
+    ring = placed & (adj & group[None, :]).any(axis=1)
+    ring |= placed & (adj & ring[None, :]).any(axis=1)
+    free = group | ring
+    i, j = np.nonzero(np.triu(adj & (placed | group)[:, None] & (placed | group)[None, :], k=1))
+    touch = free[i] | free[j]
+    i, j = i[touch], j[touch]
+    if (group[i] | group[j]).sum() < 3 * u.size + 3:  # fewer links than unknowns: not determined
+        return None
+    scale = float(np.median(d[i, j]))
+    fits = []
+    for _ in range(starts):
+        x = np.where(placed[:, None], pos, np.nan)
+        todo = list(u)
+        while todo:  # breadth-first: each start near the mean of its placed/started neighbours
+            progress = False
+            for v in list(todo):
+                nb = np.flatnonzero(adj[v] & np.isfinite(x[:, 0]))
+                if nb.size:
+                    x[v] = x[nb].mean(axis=0) + rng.normal(0.0, scale / 2.0, 3)
+                    todo.remove(v)
+                    progress = True
+            if not progress:
+                return None
+        y, cost, _, _ = lm_direct(np.nan_to_num(x), i, j, d[i, j], 1.0 / sigma[i, j], max_iter=40, ftol=1e-8, free=free)
+        z = (np.linalg.norm(y[i] - y[j], axis=1) - d[i, j]) / sigma[i, j]
+        if np.abs(z).max() <= MAX_Z and fit_is_plausible(cost, i.size, int(free.sum())):
+            fits.append((2.0 * cost, y[free]))
+    if not fits:
+        return None
+    fits.sort(key=lambda f: f[0])
+    best = fits[0]
+    for chi2, y in fits[1:]:
+        if np.sqrt(((y - best[1]) ** 2).sum(axis=1).mean()) > 3.0 * float(np.median(sigma[i, j])) and chi2 - best[0] < DECISIVE_CHI2:
+            return None  # two different placements fit: not decided
+    out = pos.copy()
+    out[free] = best[1]
     return out
 
 
@@ -88,9 +186,7 @@ def patch_sync_map(
     """
     n = d.shape[0]
     sigma_m = float(np.median(sigma[np.isfinite(d) & ~np.eye(n, dtype=bool)]))
-    import os
-    cover = int(os.environ.get("COVER", cover)); max_size = int(os.environ.get("MAXS", max_size))
-    patches = choose_patches(d, cover=cover, max_size=max_size, grow=bool(int(os.environ.get("GROW", 0))))
+    patches = choose_patches(d, cover=cover, max_size=max_size)
     maps = map_patches(d, sigma, patches, rng=rng)
     info: dict[str, Any] = {
         "patches": len(patches),
@@ -106,33 +202,56 @@ def patch_sync_map(
         return np.full((n, 3), np.nan), info
     groups, sinfo = stitch(maps, n, sigma_m=sigma_m)
     info.update(pairs=sinfo.pairs, pairs_dropped=sinfo.pairs_dropped, patches_dropped=sinfo.patches_dropped, groups=len(groups))
-    pos, pending = groups[0], groups[1:]
+    pos = groups[0]
+    pending = [(g, -1) for g in groups[1:]]
     adj = np.isfinite(d)
     np.fill_diagonal(adj, False)
     pos = _refine_placed(pos, d, sigma)
-    rounds = 0
-    decisive = True
+    rounds = rejected = 0
+    bridges = 0
     for rounds in range(1, _GROW_ROUNDS + 1):  # noqa: B007
         before = np.isfinite(pos[:, 0])
         still = []
-        for other in pending:
+        for other, tried_at in pending:
+            # retry a group only when the map around it has grown since it last failed
+            placed = np.isfinite(pos[:, 0])
+            inside = np.isfinite(other[:, 0])
+            context = int((adj[inside] & placed).sum()) + int((inside & placed).sum())
+            if context == tried_at:
+                still.append((other, tried_at))
+                continue
             merged = merge_maps(pos, other, d, sigma, tol_m=10.0 * sigma_m)
-            if merged is None:
-                still.append(other)
-            else:
-                pos = merged
+            if merged is not None:
+                merged, bad = _settle(merged, placed, d, sigma, adj)
+                if not bad.size:
+                    pos = merged
+                    continue
+                rejected += 1
+            still.append((other, context))
         pending = still
-        pos = place_leftovers(pos, d, sigma, decisive=decisive)
-        new = np.isfinite(pos[:, 0]) & ~before
-        if not new.any():
-            if not decisive:
+        grown = place_leftovers(pos, d, sigma)
+        placed = np.isfinite(pos[:, 0])
+        for _ in range(3):  # drop the new nodes whose links do not fit, and try again
+            if not (np.isfinite(grown[:, 0]) & ~placed).any():
                 break
-            # stuck: the rest have only mirror-ambiguous fits; take the better one and
-            # leave it to the refinement and the final checks
-            decisive = False
-            continue
-        # the new nodes and the placed nodes they link to settle; the rest hold still
-        pos = _refine_placed(pos, d, sigma, free=new | (adj[new].any(axis=0) & before))
+            settled, bad = _settle(grown, placed, d, sigma, adj)
+            if not bad.size:
+                pos = settled
+                break
+            rejected += int(bad.size)
+            grown[bad] = np.nan
+        if np.isfinite(pos[:, 0]).sum() == before.sum():
+            if bridges >= _MAX_BRIDGES:
+                break
+            bridges += 1
+            # stuck: the rest hang on by 1-3 links per UAV. Map the unplaced UAVs
+            # together with their placed neighbours and merge that map as one group.
+            bridge = _bridge(pos, d, sigma, adj, rng)
+            if bridge is None:
+                break
+            pos = bridge
+            info["bridges"] = info.get("bridges", 0) + 1
+    info["steps_rejected"] = rejected
     info["grow_rounds"] = rounds
     info["placed"] = int(np.isfinite(pos[:, 0]).sum())
     return pos, info

@@ -31,7 +31,7 @@ MAX_Z = 4.5
 """Largest scaled residual a patch fit may keep (the largest of ~100 Gaussian residuals
 is ≈ 3σ; a folded patch has tens of σ)."""
 MIN_PATCH = 6
-MAX_STD_SIGMAS = float(__import__('os').environ.get('MAXSTD', 3.0))
+MAX_STD_SIGMAS = 3.0
 """Members whose predicted error inside their patch exceeds this many σ are dropped."""
 MIN_INNER_DEGREE = 4
 
@@ -77,33 +77,8 @@ def _peel(adj: NDArray[np.bool_], nodes: NDArray[np.intp]) -> NDArray[np.intp]:
     return nodes
 
 
-def _grown_patch(
-    adj: NDArray[np.bool_], order_d: NDArray[np.float64], region: NDArray[np.bool_], c: int, max_size: int
-) -> NDArray[np.intp]:
-    """A trilateration patch: a 4-clique at ``c`` grown by the region's nodes with the most
-    (>= 4) links into it, nearest to ``c`` first among equals."""
-    k4 = _k4_with(adj, c)
-    if k4 is None:
-        return np.arange(0)
-    inside = np.zeros(adj.shape[0], dtype=bool)
-    inside[k4] = True
-    order = list(k4)
-    cand = np.flatnonzero(region)
-    links = adj[np.ix_(cand, k4)].sum(axis=1)
-    while len(order) < max_size:
-        score = np.where(inside[cand] | (links < 4), -1, links)
-        if score.max() < 4:
-            break
-        top = np.flatnonzero(score == score.max())
-        v = int(cand[top[np.argmin(order_d[c, cand[top]])]])
-        inside[v] = True
-        order.append(v)
-        links += adj[cand, v]
-    return np.asarray(order, dtype=np.intp)
-
-
 def choose_patches(
-    d: NDArray[np.float64], *, cover: int = 2, max_size: int = 20, min_size: int = 12, grow: bool = False
+    d: NDArray[np.float64], *, cover: int = 2, max_size: int = 20, min_size: int = 12
 ) -> list[NDArray[np.intp]]:
     """Patches covering every node ``cover`` times where the graph allows.
 
@@ -129,11 +104,7 @@ def choose_patches(
     deg = adj.sum(axis=1)
     order_d = np.where(adj, d, np.inf)
 
-    two_hop = (adj.astype(np.int32) @ adj.astype(np.int32)) > 0 if grow else None
-
     def patch_of(c: int) -> NDArray[np.intp]:
-        if grow:
-            return _grown_patch(adj, order_d, two_hop[c] | adj[c], c, max_size)
         nb = np.flatnonzero(adj[c])
         nb = nb[np.argsort(order_d[c, nb], kind="stable")][: max_size - 1]
         nodes = np.concatenate([[c], nb])

@@ -184,18 +184,41 @@ def _complete(
     outliers: int,
     rr: NDArray[np.float64],
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.intp], RefineInfo, int, NDArray[np.float64]]:
-    """Trilaterate the nodes a start left unplaced (>= 3 links to the refined map; a UAV
-    on 3 links gets its better mirror, the checks call it ambiguous) and refit."""
+    """Trilaterate the nodes a start left unplaced where the mirror is decisively worse
+    (>= 4 links to the refined map; a UAV on only 3 links in all gets its better mirror,
+    which the checks call ambiguous) and refit."""
     sig = np.broadcast_to(sigma, sub.shape)
-    grown = x.copy()
-    for _ in range(sub.shape[0]):
-        nxt = place_leftovers(grown, sub, sig, min_links=3, decisive=False)
-        if np.isfinite(nxt[:, 0]).sum() == np.isfinite(grown[:, 0]).sum():
+    for _ in range(5):  # place, refit, and again while the refit lets more be placed
+        out = _complete_once(x, sub, sig, loss, huber_scale, idx)
+        if out is None:
             break
+        x, xs, idx, rinfo, outliers, rr = out
+    return x, xs, idx, rinfo, outliers, rr
+
+
+def _complete_once(
+    x: NDArray[np.float64],
+    sub: NDArray[np.float64],
+    sig: NDArray[np.float64],
+    loss: str,
+    huber_scale: float,
+    idx: NDArray[np.intp],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.intp], RefineInfo, int, NDArray[np.float64]] | None:
+    grown = x.copy()
+    outliers = 0
+    degree = np.isfinite(sub).sum(axis=1) - 1
+    for _ in range(sub.shape[0]):
+        nxt = place_leftovers(grown, sub, sig)
+        if np.isfinite(nxt[:, 0]).sum() == np.isfinite(grown[:, 0]).sum():
+            # only UAVs on exactly 3 links in all get a mirror guess; a UAV with more
+            # links but 3 placed neighbours waits: a wrong guess would fold around it
+            nxt = place_leftovers(grown, np.where((degree <= 3)[:, None] | (degree <= 3)[None, :], sub, np.inf), sig, min_links=3, decisive=False)
+            if np.isfinite(nxt[:, 0]).sum() == np.isfinite(grown[:, 0]).sum():
+                break
         grown = nxt
     idx2 = np.flatnonzero(np.isfinite(grown[:, 0]))
     if idx2.size == idx.size:
-        return x, xs, idx, rinfo, outliers, rr
+        return None
     s2 = sub[np.ix_(idx2, idx2)]
     i2, j2, r2 = edge_list(s2)
     ss = sig[np.ix_(idx2, idx2)][i2, j2]

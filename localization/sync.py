@@ -122,7 +122,7 @@ def synchronize(
     s = scipy.sparse.diags(1.0 / np.sqrt(dm))
     a_norm = s @ h @ s
     if 3 * n_patches <= 60:
-        lam, vec = np.linalg.eigh(a_norm.toarray())
+        _, vec = np.linalg.eigh(a_norm.toarray())
         z = vec[:, -3:]
     else:
         v0 = np.random.default_rng(0).standard_normal(3 * n_patches)
@@ -296,7 +296,12 @@ def _trilaterate(
                 break
         z = (np.linalg.norm(x - q, axis=1) - r) / s
         if np.abs(z).max() <= MAX_Z:
-            if not any(np.linalg.norm(x + c - f[0]) < 1e-3 * (1 + np.linalg.norm(x)) for f in fits):
+            diff = x - q
+            jac = diff / np.maximum(np.linalg.norm(diff, axis=1), 1e-9)[:, None] / s[:, None]
+            own_std = float(np.sqrt(np.trace(np.linalg.pinv(jac.T @ jac))))
+            # two fits closer than a few of the node's own std are one poorly conditioned
+            # solution, not a mirror pair
+            if not any(np.linalg.norm(x + c - f[0]) < 3.0 * own_std for f in fits):
                 fits.append((x + c, float((z**2).sum())))
     return fits
 
@@ -337,6 +342,24 @@ def _rodrigues(w: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.eye(3) + np.sin(safe) / safe * k + (1 - np.cos(safe)) / safe**2 * (k @ k)
 
 
+def _local_cost(
+    pos: NDArray[np.float64], d: NDArray[np.float64], sigma: NDArray[np.float64], moving: NDArray[np.bool_]
+) -> float:
+    """χ² (σ units) on the links touching ``moving`` nodes after refitting them and their
+    placed neighbours, everything else held fixed."""
+    from .refine import lm_direct
+
+    ok = np.isfinite(pos[:, 0])
+    adj = np.isfinite(d) & ok[:, None] & ok[None, :]
+    np.fill_diagonal(adj, False)
+    free = moving | (adj[moving].any(axis=0) & ok)
+    i, j = np.nonzero(np.triu(adj, k=1) & (free[:, None] | free[None, :]))
+    _, cost, _, _ = lm_direct(
+        np.where(ok[:, None], pos, 0.0), i, j, d[i, j], 1.0 / sigma[i, j], max_iter=15, ftol=1e-6, free=free
+    )
+    return 2.0 * cost
+
+
 def merge_maps(
     base: NDArray[np.float64],
     other: NDArray[np.float64],
@@ -362,75 +385,122 @@ def merge_maps(
     # a rigid motion has 6 parameters: ask for redundancy, and >= 3 moving nodes
     if 3 * shared.size + ib.size < 9 or np.unique(np.concatenate([shared, io])).size < 3 or not new.any():
         return None
-    yo = np.where(in_o[:, None], other, 0.0)
-    centre = yo[np.concatenate([shared, io])].mean(axis=0)
+    # only the nodes that enter a residual move during the fit
+    use = np.unique(np.concatenate([shared, io]))
+    k_sh = np.searchsorted(use, shared)
+    k_io = np.searchsorted(use, io)
+    yo = other[use]
+    centre = yo.mean(axis=0)
     target = base[np.concatenate([shared, ib])].mean(axis=0)
-    starts_r, starts_f = [], []
-    for flip in (1.0, -1.0):
-        f = np.diag([1.0, 1.0, flip])
-        if shared.size >= 3:
-            rot, _ = _kabsch((yo[shared] - centre) @ f.T, base[shared] - target)
-            starts_r.append(rot)
-            starts_f.append(flip)
-        for rot in _CUBE:
-            starts_r.append(rot)
-            starts_f.append(flip)
-    rot0 = np.array(starts_r)  # (S, 3, 3)
-    flips = np.array(starts_f)
-    fm = np.zeros((flips.size, 3, 3))
-    fm[:, 0, 0] = fm[:, 1, 1] = 1.0
-    fm[:, 2, 2] = flips
-    ys = np.einsum("sab,nb->sna", fm, yo - centre)  # (S, n, 3) other, handedness applied
-    np.zeros((flips.size, 3))
-    t = np.zeros((flips.size, 3))
-    t[:] = target
-    # shared nodes pull with weight 1/tol², links with 1/σ²
-    s_link = sigma[ib, io]
-    n_res = 3 * shared.size + ib.size
+    def attempt(with_cube: bool) -> NDArray[np.float64] | None:
+        """Positions of other's new nodes under the best motion; None if not decided."""
+        starts_r, starts_f = [], []
+        for flip in (1.0, -1.0):
+            f = np.diag([1.0, 1.0, flip])
+            if shared.size >= 3:
+                rot, _ = _kabsch((yo[k_sh] - centre) @ f.T, base[shared] - target)
+                starts_r.append(rot)
+                starts_f.append(flip)
+            for rot in _CUBE if with_cube else ():
+                starts_r.append(rot)
+                starts_f.append(flip)
+        rot = np.array(starts_r)  # (S, 3, 3)
+        flips = np.array(starts_f)
+        ns = flips.size
+        ys = (yo - centre)[None, :, :] * np.stack([np.ones(ns), np.ones(ns), flips], axis=1)[:, None, :]
+        t = np.repeat(target[None, :], ns, axis=0)
+        s_link = sigma[ib, io]
+        d_link = d[ib, io]
+        n_sh = 3 * shared.size
 
-    def residuals(rot: NDArray[np.float64], tt: NDArray[np.float64]) -> NDArray[np.float64]:
-        ps = np.einsum("sab,snb->sna", rot, ys[:, shared]) + tt[:, None, :] - base[shared]
-        pl = np.einsum("sab,snb->sna", rot, ys[:, io]) + tt[:, None, :]
-        dl = np.linalg.norm(pl - base[ib], axis=2)
-        return np.concatenate([(ps / tol_m).reshape(flips.size, -1), (dl - d[ib, io]) / s_link], axis=1)
+        def evaluate(
+            rr: NDArray[np.float64], tt: NDArray[np.float64], jacobian: bool
+        ) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+            """Residuals (shared nodes: weight 1/tol², links: 1/σ²) and their Jacobian in
+            (δω, δt), for a motion updated as R ← exp([δω]×) R, t ← t + δt."""
+            ry = ys @ np.swapaxes(rr, 1, 2)  # (S, m, 3): R y
+            moved_ = ry + tt[:, None, :]
+            ps = (moved_[:, k_sh] - base[shared]) / tol_m
+            diff = moved_[:, k_io] - base[ib]
+            dl = np.linalg.norm(diff, axis=2)
+            res_ = np.concatenate([ps.reshape(ns, -1), (dl - d_link) / s_link], axis=1)
+            if not jacobian:
+                return res_, None
+            jac_ = np.zeros((*res_.shape, 6))
+            # shared: ∂(R y + t)/∂δω = −[R y]×, ∂/∂δt = I
+            rs = ry[:, k_sh]
+            cross = np.zeros((ns, shared.size, 3, 3))
+            cross[..., 0, 1], cross[..., 0, 2], cross[..., 1, 2] = rs[..., 2], -rs[..., 1], rs[..., 0]
+            cross = cross - np.swapaxes(cross, -1, -2)
+            jac_[:, :n_sh, :3] = cross.reshape(ns, n_sh, 3) / tol_m
+            jac_[:, :n_sh, 3:] = np.tile(np.eye(3), (shared.size, 1))[None] / tol_m
+            # links: ∂|p − x|/∂δω = (R y × u), ∂/∂δt = u
+            u = diff / np.maximum(dl, 1e-9)[..., None]
+            jac_[:, n_sh:, :3] = np.cross(ry[:, k_io], u) / s_link[None, :, None]
+            jac_[:, n_sh:, 3:] = u / s_link[None, :, None]
+            return res_, jac_
 
-    rot = rot0.copy()
-    res = residuals(rot, t)
-    cost = (res**2).sum(axis=1)
-    lam = np.full(flips.size, 1e-2)
-    eps = 1e-6
-    for _ in range(30):
-        # numerical Jacobian in (δω, δt): 6 extra evaluations of a cheap residual
-        jac = np.empty((flips.size, n_res, 6))
-        for k in range(6):
-            dw = np.zeros((flips.size, 3))
-            dt = np.zeros((flips.size, 3))
-            (dw if k < 3 else dt)[:, k % 3] = eps
-            jac[:, :, k] = (residuals(_rodrigues(dw) @ rot, t + dt) - res) / eps
-        h = np.einsum("sek,sel->skl", jac, jac)
-        g = np.einsum("sek,se->sk", jac, res)
-        step = -np.linalg.solve(h + lam[:, None, None] * (np.eye(6) * (np.einsum("skk->sk", h)[:, :, None] + 1e-9)), g[..., None])[..., 0]
-        rot_t = _rodrigues(step[:, :3]) @ rot
-        t_t = t + step[:, 3:]
-        res_t = residuals(rot_t, t_t)
-        cost_t = (res_t**2).sum(axis=1)
-        better = cost_t < cost
-        rot[better], t[better], res[better], cost[better] = rot_t[better], t_t[better], res_t[better], cost_t[better]
-        lam = np.where(better, lam / 3.0, lam * 4.0)
-    order = np.argsort(cost)
-    moved = np.einsum("sab,snb->sna", rot, ys) + t[:, None, :]
-    best = int(order[0])
-    link_rms = float(np.sqrt(np.mean((res[best, 3 * shared.size :] * s_link) ** 2))) if ib.size else 0.0
-    share_rms = float(np.sqrt(np.mean(res[best, : 3 * shared.size] ** 2)) * tol_m * np.sqrt(3)) if shared.size else 0.0
-    if link_rms > tol_m or share_rms > tol_m:
+        res, jac = evaluate(rot, t, True)
+        cost = (res**2).sum(axis=1)
+        lam = np.full(ns, 1e-2)
+        running = np.ones(ns, dtype=bool)
+        for _ in range(30):
+            h = np.swapaxes(jac, 1, 2) @ jac
+            g = np.einsum("sek,se->sk", jac, res)
+            damp = lam[:, None] * (np.einsum("skk->sk", h) + 1e-9)
+            step = -np.linalg.solve(h + damp[:, :, None] * np.eye(6), g[..., None])[..., 0]
+            step[~running] = 0.0
+            rot_t = _rodrigues(step[:, :3]) @ rot
+            t_t = t + step[:, 3:]
+            res_t, jac_t = evaluate(rot_t, t_t, True)
+            cost_t = (res_t**2).sum(axis=1)
+            better = (cost_t < cost) & running
+            settled = better & (cost - cost_t <= 1e-6 * cost)
+            rot[better], t[better], res[better], cost[better] = rot_t[better], t_t[better], res_t[better], cost_t[better]
+            jac[better] = jac_t[better]
+            lam = np.where(better, lam / 3.0, lam * 4.0)
+            running &= ~(settled | (lam > 1e8))
+            if not running.any():
+                break
+        order = np.argsort(cost)
+        all_o = np.flatnonzero(new)
+        yall = other[all_o] - centre
+        cands: list[NDArray[np.float64]] = []
+        for k in order:
+            link_rms = float(np.sqrt(np.mean((res[k, n_sh:] * s_link) ** 2))) if ib.size else 0.0
+            share_rms = float(np.sqrt(np.mean(res[k, :n_sh] ** 2) * 3) * tol_m) if shared.size else 0.0
+            if link_rms > tol_m or share_rms > tol_m:
+                break  # sorted by cost: the rest fit worse
+            placed_k = (yall * np.array([1.0, 1.0, flips[k]])) @ rot[k].T + t[k]
+            if all(np.sqrt(((placed_k - c) ** 2).sum(axis=1).mean()) > tol_m for c in cands):
+                cands.append(placed_k)
+                if len(cands) == 3:
+                    break
+        return cands
+
+    # with >= 4 shared nodes the Kabsch starts (both handednesses) nearly always
+    # decide; the 48 spread starts are for links-only joins and close calls
+    cands = attempt(False) if shared.size >= 4 else []
+    if len(cands) != 1:
+        cands = attempt(True)
+    if not cands:
         return None
-    scale_tol = (tol_m / s_link.mean()) ** 2 if ib.size else 1.0
-    for k in order[1:]:
-        distinct = np.sqrt(((moved[k][new] - moved[best][new]) ** 2).sum(axis=1).mean()) > tol_m
-        if distinct:
-            if (cost[k] - cost[best]) / scale_tol < DECISIVE_CHI2:
-                return None
-            break
+    all_o = np.flatnonzero(new)
+    if len(cands) > 1:
+        # several motions fit the (coarse) maps: refit each union locally and ask the
+        # measured links which is right
+        costs = []
+        for c in cands:
+            trial = base.copy()
+            trial[all_o] = c
+            costs.append(_local_cost(trial, d, sigma, new))
+        order2 = np.argsort(costs)
+        if costs[order2[1]] - costs[order2[0]] < DECISIVE_CHI2:
+            return None
+        best_pos = cands[int(order2[0])]
+    else:
+        best_pos = cands[0]
+    all_o = np.flatnonzero(new)
     out = base.copy()
-    out[new] = moved[best][new]
+    out[all_o] = best_pos
     return out

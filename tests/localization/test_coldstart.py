@@ -1,0 +1,75 @@
+"""The patch-synchronization cold start on flat, wide, sparse swarms."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from localization import localize
+from localization.coldstart import patch_sync_map
+from localization.crlb import relative_rmse_bound
+from localization.metrics import gauge_free_rmse, localized_errors, silent_errors
+from localization.patches import choose_patches, map_patches
+from localization.sync import _rodrigues, merge_maps, polar, stitch, synchronize
+from localization.synthetic import geometry_case
+
+
+def test_synchronization_recovers_orientations_with_reflections(rng: np.random.Generator) -> None:
+    truth = polar(rng.standard_normal((7, 3, 3)))  # random O(3), some with det -1
+    assert (np.linalg.det(truth) < 0).any()
+    pairs = [(a, b, truth[a].T @ truth[b], 1.0) for a in range(7) for b in range(a + 1, 7) if (a + b) % 3]
+    o = synchronize(7, pairs)
+    # up to one global orthogonal transform, fixed so that patch 0 keeps its frame
+    g = truth[0] @ o[0].T
+    np.testing.assert_allclose(np.einsum("ij,pjk->pik", g, o), truth, atol=1e-9)
+
+
+def test_stitch_of_exact_patches_is_the_truth(rng: np.random.Generator) -> None:
+    truth, d = geometry_case("flat-radio-200", sigma_m=0.0, rng=rng)
+    sigma = np.ones_like(d)
+    maps = map_patches(d, sigma, choose_patches(d), rng=rng)
+    # (a patch whose LM stalls from both starts is rejected, not used)
+    assert len(maps.members) > 10 and maps.rejected_fit <= 2
+    groups, info = stitch(maps, len(truth), sigma_m=1.0)
+    assert info.pairs_dropped == 0 and info.patches_dropped == 0
+    assert gauge_free_rmse(groups[0], truth) < 1e-3
+
+
+def test_merge_by_cross_links_alone(rng: np.random.Generator) -> None:
+    truth = rng.uniform(0, 300, (30, 3))
+    d = np.linalg.norm(truth[:, None] - truth[None], axis=2)
+    d[d > 160] = np.inf
+    np.fill_diagonal(d, 0.0)
+    base = truth.copy()
+    base[15:] = np.nan
+    rot = _rodrigues(np.array([0.3, -0.2, 1.0])) @ np.diag([1.0, 1.0, -1.0])  # a mirrored frame
+    other = np.full_like(truth, np.nan)
+    other[15:] = (truth[15:] - 5.0) @ rot.T  # shares no node with base
+    out = merge_maps(base, other, d, np.ones_like(d), tol_m=10.0)
+    assert out is not None
+    np.testing.assert_allclose(out, truth, atol=1e-6)
+
+
+def test_patch_start_places_a_flat_swarm_that_whole_swarm_starts_fold(rng: np.random.Generator) -> None:
+    truth, d = geometry_case("flat-radio-200", sigma_m=1.0, rng=np.random.default_rng(3))
+    bound = relative_rmse_bound(truth, d, 1.0)
+    # the old way: a whole-swarm MDS start, refined — folded by tens of metres
+    old = localize(d, method="mds-map", range_sigma=1.0, refine=False)
+    assert gauge_free_rmse(old.positions, truth) > 20 * bound
+    pos, info = patch_sync_map(d, np.ones_like(d), rng=np.random.default_rng(0))
+    assert info["placed"] == 200 and gauge_free_rmse(pos, truth) < 3 * bound
+    res = localize(d, range_sigma=1.0)
+    assert res.localized.all()
+    assert gauge_free_rmse(res.positions, truth) < 1.3 * bound
+    assert res.info["refine"][0]["start"] in ("sync", "method")
+
+
+@pytest.mark.parametrize("case", ["flat-knn-200", "corridor-radio-200"])
+def test_flat_knn_and_corridor_swarms_localize_at_the_bound(case: str) -> None:
+    truth, d = geometry_case(case, sigma_m=1.0, rng=np.random.default_rng(11))
+    res = localize(d, method="patch-sync", range_sigma=1.0)
+    loc = res.localized
+    assert loc.mean() >= 0.9
+    err = localized_errors(res.positions, truth, loc)
+    assert silent_errors(err, res.position_std_m) == 0
+    assert np.sqrt(np.nanmean(err[loc] ** 2)) < 1.5 * relative_rmse_bound(truth, d, 1.0)

@@ -1,0 +1,96 @@
+"""What localize claims about each UAV: status, reasons, predicted error."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from localization import LocalizationResult, localize
+from localization.crlb import position_covariance, relative_rmse_bound
+from localization.metrics import localized_errors, silent_errors
+from localization.synthetic import noisy_ranges, random_swarm, true_ranges
+from localization.verify import mirror_test
+
+
+def test_complete_swarm_is_all_unique_with_small_std(rng: np.random.Generator) -> None:
+    p = random_swarm(20, rng=rng)
+    res = localize(noisy_ranges(p, sigma_m=1.0, retention=1.0, rng=rng), range_sigma=1.0)
+    assert res.localized.all() and (res.status == "unique").all()
+    assert np.all(np.isfinite(res.position_std_m)) and res.position_std_m.max() < 2.0
+    assert res.info["status_reason"][0] == "globally rigid"
+
+
+def test_uav_on_three_links_is_placed_but_not_localized(rng: np.random.Generator) -> None:
+    p = random_swarm(16, rng=rng)
+    d = noisy_ranges(p, sigma_m=0.5, retention=1.0, rng=rng)
+    d[15, 3:] = d[3:, 15] = np.inf
+    d[15, 15] = 0.0
+    res = localize(d, range_sigma=0.5)
+    assert res.status[15] == "ambiguous" and not res.localized[15]
+    assert np.isfinite(res.positions[15]).all()  # a best guess stays
+    assert np.isnan(res.position_std_m[15])
+    assert res.localized[:15].all()
+
+
+def test_mirror_test_tells_coplanar_neighbours_from_spread_ones() -> None:
+    ring = np.array([[100.0, 0, 0], [0, 100, 0], [-100, 0, 0], [0, -100, 0], [70, 70, 0.5]])
+    node = np.array([[10.0, 5.0, 60.0]])
+    pos = np.vstack([ring, node])
+    i = np.full(5, 5)
+    j = np.arange(5)
+    r = np.linalg.norm(pos[i] - pos[j], axis=1)
+    here, there, mirror = mirror_test(pos, i, j, r, np.ones(5), np.array([5]))
+    assert here[0] < 1e-12 and there[0] < 1.0  # its mirror (z ≈ −60) fits as well
+    assert mirror[0, 2] < -50
+    spread = pos.copy()
+    spread[:5, 2] = [0.0, 80.0, -40.0, 30.0, -90.0]
+    r2 = np.linalg.norm(spread[i] - spread[j], axis=1)
+    _, there2, _ = mirror_test(spread, i, j, r2, np.ones(5), np.array([5]))
+    assert there2[0] > 100.0
+
+
+def test_folded_map_localizes_nothing(rng: np.random.Generator) -> None:
+    # retention 0.15 at L = 50: no estimator finds the map; the result must say so
+    p = random_swarm(50, rng=np.random.default_rng(7))
+    d = noisy_ranges(p, sigma_m=1.0, retention=0.15, rng=np.random.default_rng(8))
+    res = localize(d, range_sigma=1.0)
+    err = localized_errors(res.positions, p, res.localized)
+    assert silent_errors(err, res.position_std_m) == 0
+
+
+def test_predicted_std_is_honest_over_trials() -> None:
+    ratios = []
+    for seed in range(12):
+        rng = np.random.default_rng(seed)
+        p = random_swarm(30, rng=rng)
+        d = noisy_ranges(p, sigma_m=1.0, retention=0.5, rng=rng)
+        res = localize(d, range_sigma=1.0, random_state=seed)
+        err = localized_errors(res.positions, p, res.localized)
+        ratios.append(np.nanmean((err / res.position_std_m) ** 2))
+    assert 0.6 < np.mean(ratios) < 1.6
+
+
+def test_position_covariance_sums_to_the_crlb(rng: np.random.Generator) -> None:
+    p = random_swarm(25, rng=rng)
+    d = noisy_ranges(p, sigma_m=1.0, retention=0.6, rng=rng)
+    cov = position_covariance(p, d, 1.0)
+    assert np.isclose(np.sqrt(np.trace(cov.sum(axis=0)) / 25), relative_rmse_bound(p, d, 1.0))
+    # a fit on fewer nodes moves the gauge: those nodes' errors shrink, the others grow
+    g = np.arange(25) < 12
+    sub = position_covariance(p, d, 1.0, gauge=g)
+    tr, tr_sub = np.trace(cov, axis1=1, axis2=2), np.trace(sub, axis1=1, axis2=2)
+    assert tr_sub[g].sum() < tr[g].sum() and tr_sub[~g].sum() > tr[~g].sum()
+
+
+def test_result_status_is_checked() -> None:
+    import pytest
+
+    from swarmloc.errors import ConfigError
+
+    p = np.zeros((4, 3))
+    with pytest.raises(ConfigError, match="status must be"):
+        LocalizationResult(
+            positions=p, clusters=[], public_nodes=[], components=[], unplaced=np.arange(0),
+            timings={}, method="proposed", status=np.array(["sure"] * 4),
+        )
+    ok = localize(true_ranges(np.random.default_rng(0).uniform(size=(6, 3)) * 100))
+    assert ok.localized.dtype == bool and ok.position_std_m.shape == (6,)
