@@ -97,7 +97,7 @@ def _bridge(
     sigma: NDArray[np.float64],
     adj: NDArray[np.bool_],
     rng: np.random.Generator,
-    starts: int = 12,
+    starts: int = 8,
 ) -> NDArray[np.float64] | None:
     """Place together the unplaced nodes that hang on the map by 1–3 links each.
 
@@ -125,7 +125,9 @@ def _bridge(
     if (group[i] | group[j]).sum() < 3 * u.size + 3:  # fewer links than unknowns: not determined
         return None
     scale = float(np.median(d[i, j]))
-    fits = []
+    tol = 3.0 * float(np.median(sigma[i, j]))
+    fits: list[tuple[float, NDArray[np.float64]]] = []
+    agree = 0
     for _ in range(starts):
         x = np.where(placed[:, None], pos, np.nan)
         todo = list(u)
@@ -139,17 +141,22 @@ def _bridge(
                     progress = True
             if not progress:
                 return None
-        y, cost, _, _ = lm_direct(np.nan_to_num(x), i, j, d[i, j], 1.0 / sigma[i, j], max_iter=40, ftol=1e-8, free=free)
+        y, cost, _, _ = lm_direct(np.nan_to_num(x), i, j, d[i, j], 1.0 / sigma[i, j], max_iter=25, ftol=1e-6, free=free)
         z = (np.linalg.norm(y[i] - y[j], axis=1) - d[i, j]) / sigma[i, j]
-        if np.abs(z).max() <= MAX_Z and fit_is_plausible(cost, i.size, int(free.sum())):
-            fits.append((2.0 * cost, y[free]))
+        if not (np.abs(z).max() <= MAX_Z and fit_is_plausible(cost, i.size, int(free.sum()))):
+            continue
+        fit = (2.0 * cost, y[free])
+        same = [f for f in fits if np.sqrt(((f[1] - fit[1]) ** 2).sum(axis=1).mean()) <= tol]
+        if fits and not same and abs(fit[0] - min(f[0] for f in fits)) < DECISIVE_CHI2:
+            return None  # two different placements fit as well: not decided
+        fits.append(fit)
+        agree += bool(same)
+        if agree >= 2:  # three starts found the same placement: enough
+            break
     if not fits:
         return None
     fits.sort(key=lambda f: f[0])
     best = fits[0]
-    for chi2, y in fits[1:]:
-        if np.sqrt(((y - best[1]) ** 2).sum(axis=1).mean()) > 3.0 * float(np.median(sigma[i, j])) and chi2 - best[0] < DECISIVE_CHI2:
-            return None  # two different placements fit: not decided
     out = pos.copy()
     out[free] = best[1]
     return out

@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.sparse.csgraph import shortest_path
 
 from .completion import complete_many
 from .mds import classical_mds
@@ -345,13 +344,20 @@ def map_patches(
 def _starts(
     d: NDArray[np.float64], patches: list[NDArray[np.intp]], kind: str
 ) -> list[NDArray[np.float64]]:
+    """Classical MDS of each patch's shortest-path (or EDM-completed) distances."""
     subs = [d[np.ix_(p, p)] for p in patches]
     if kind == "edm":
         return [classical_mds(f) for f in complete_many(subs, method="edm")]
+    m = max(s.shape[0] for s in subs)
+    sp = np.full((len(subs), m, m), np.inf)
+    for k, s in enumerate(subs):
+        sp[k, : s.shape[0], : s.shape[0]] = s
+    for v in range(m):  # Floyd–Warshall on every (padded) patch at once
+        np.minimum(sp, sp[:, :, v : v + 1] + sp[:, v : v + 1, :], out=sp)
     out = []
-    for s in subs:
-        sp = shortest_path(np.where(np.isfinite(s), s, 0.0), method="D", directed=False)
-        out.append(classical_mds(np.where(np.isfinite(sp), sp, np.nanmax(sp[np.isfinite(sp)]))))
+    for k, s in enumerate(subs):
+        q = sp[k, : s.shape[0], : s.shape[0]]
+        out.append(classical_mds(np.where(np.isfinite(q), q, q[np.isfinite(q)].max())))
     return out
 
 

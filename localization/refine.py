@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 import scipy.sparse
 import scipy.sparse.linalg
 from numpy.typing import ArrayLike, NDArray
@@ -167,6 +168,11 @@ def refine_positions(
     return res.x.reshape(n, 3), info
 
 
+DENSE_LM_VARS = 450
+"""Below this many unknowns the damped normal equations are solved dense (Cholesky):
+building a sparse matrix and its LU costs more than the solve."""
+
+
 def lm_direct(
     x0: NDArray[np.float64],
     i: NDArray[np.intp],
@@ -209,6 +215,7 @@ def lm_direct(
     rows = np.concatenate([p[0] for p in parts])
     cols = np.concatenate([p[1] for p in parts])
     w = inv**2
+    dense = 3 * nv <= DENSE_LM_VARS
 
     def evaluate(xx: NDArray) -> tuple[NDArray, NDArray, float]:
         diff = xx[i] - xx[j]
@@ -221,20 +228,27 @@ def lm_direct(
     for _ in range(max_iter):
         uu = (w[:, None, None] * u[:, :, None] * u[:, None, :]).reshape(-1, 9)
         vals = np.concatenate([uu[fi].ravel(), uu[fj].ravel(), -uu[both].ravel(), -uu[both].ravel()])
-        h = scipy.sparse.csc_matrix((vals, (rows, cols)), shape=(3 * nv, 3 * nv))
+        if dense:
+            h = np.bincount(rows * (3 * nv) + cols, weights=vals, minlength=(3 * nv) ** 2).reshape(3 * nv, 3 * nv)
+        else:
+            h = scipy.sparse.csc_matrix((vals, (rows, cols)), shape=(3 * nv, 3 * nv))
         ge = (r * inv)[:, None] * u
         g = np.zeros((nv, 3))
         np.add.at(g, var[i[fi]], ge[fi])
         np.add.at(g, var[j[fj]], -ge[fj])
-        diag = h.diagonal()
+        diag = h.diagonal().copy()
         floor = 1e-9 * max(float(diag.mean()), 1e-300)
         while True:
-            damped = h + scipy.sparse.diags(lam * diag + floor)
             try:
-                step = scipy.sparse.linalg.splu(
-                    damped.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True}
-                ).solve(-g.ravel())
-            except RuntimeError:  # exactly singular: more damping
+                if dense:
+                    damped = h + np.diag(lam * diag + floor)
+                    step = scipy.linalg.solve(damped, -g.ravel(), assume_a="pos", check_finite=False)
+                else:
+                    damped = h + scipy.sparse.diags(lam * diag + floor)
+                    step = scipy.sparse.linalg.splu(
+                        damped.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True}
+                    ).solve(-g.ravel())
+            except (RuntimeError, np.linalg.LinAlgError):  # singular: more damping
                 lam *= 10.0
                 continue
             trial = x.copy()

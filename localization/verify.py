@@ -97,7 +97,7 @@ def mirror_test(
     x = pos[nodes]
     here = chi2(x)
     y = x - 2.0 * ((x - c) * normal).sum(axis=1)[:, None] * normal
-    for _ in range(15):  # Gauss–Newton on each mirror position, neighbours fixed
+    for _ in range(10):  # Gauss–Newton on each mirror position, neighbours fixed
         diff = y[:, None, :] - q
         dist = np.maximum(np.linalg.norm(diff, axis=2), 1e-9)
         jac = diff / dist[..., None] * w[..., None]
