@@ -84,7 +84,8 @@ class LocalizationResult:
         estimate, error after the best rigid fit on the localized UAVs); NaN elsewhere.
     localized : ndarray of bool, shape (L,)
         Placed and uniquely determined (status "unique"); only these may be used as
-        positions downstream.
+        positions downstream. With ``refine=False`` none is: a method's own map is not
+        a least-squares fit, so its error is not bounded by ``position_std_m``.
     position_std_m : ndarray, shape (L,)
         sqrt(trace(position_cov)): each localized UAV's predicted RMS error; NaN elsewhere.
     """
@@ -528,7 +529,9 @@ def localize(
             with clock("checks"):
                 repaired = _repair_mirrors(positions, d, sig_full, comps, opts)
             info["mirror_repairs"] = repaired
-        verdict = check_solution(d, sig_full, positions, robust=opts.loss == "huber", rng=rng)
+        verdict = check_solution(
+            d, sig_full, positions, robust=opts.loss == "huber", rng=rng, refined=opts.refine
+        )
         for stage, spent in verdict.timings.items():
             clock.t[stage] = clock.t.get(stage, 0.0) + spent
     unplaced = np.flatnonzero(np.isnan(positions).any(axis=1))

@@ -85,7 +85,7 @@ def mirror_test(
     w = valid / np.where(valid, s[link], 1.0)
     q = pos[nb]  # (m, k, 3)
     rr = r[link]
-    cnt = valid.sum(axis=1)[:, None]
+    cnt = np.maximum(valid.sum(axis=1), 1)[:, None]
     c = (q * valid[..., None]).sum(axis=1) / cnt
     dq = (q - c[:, None, :]) * valid[..., None]
     normal = np.linalg.eigh(np.einsum("mka,mkb->mab", dq, dq))[1][:, :, 0]
@@ -111,7 +111,8 @@ def mirror_test(
     jac = diff / np.maximum(np.linalg.norm(diff, axis=2), 1e-9)[..., None] * w[..., None]
     h = np.einsum("mka,mkb->mab", jac, jac) + 1e-12 * np.eye(3)
     own_std = np.sqrt(np.trace(np.linalg.inv(h), axis1=1, axis2=2))
-    there = np.where(np.linalg.norm(y - x, axis=1) > 5.0 * own_std, chi2(y), np.inf)
+    # a node with fewer than 3 links has no mirror test (and no finite own std)
+    there = np.where((np.linalg.norm(y - x, axis=1) > 5.0 * own_std) & (valid.sum(axis=1) >= 3), chi2(y), np.inf)
     return here, there, y
 
 
@@ -154,6 +155,7 @@ def check_solution(
     *,
     robust: bool,
     rng: np.random.Generator,
+    refined: bool = True,
 ) -> Verdict:
     """Status, reason and predicted covariance of every node of a refined map.
 
@@ -165,6 +167,10 @@ def check_solution(
         Their std, metres.
     positions : ndarray, shape (L, 3)
         The refined map (NaN = unplaced); each rigid component in its own frame.
+    refined : bool
+        The map is a least-squares fit of the ranges. A method's own map is not: its
+        error is not what the Fisher information predicts, so nothing of it is
+        claimed localized (status "ambiguous", with that reason).
     robust : bool
         The map was fitted with a robust loss: isolated misfitting links are NLoS
         outliers the fit discounted, so a UAV is flagged only when more than a quarter
@@ -212,7 +218,10 @@ def check_solution(
         ):
             status[main[mask]] = "ambiguous"
             reason[main[mask]] = text
-        if not fits or too_many:
+        if not refined:
+            status[main] = "ambiguous"
+            reason[main] = "not refined: a method's own map is not a least-squares fit, no error bound is claimed"
+        elif not fits or too_many:
             status[main] = "ambiguous"
             reason[main] = (
                 "the map does not fit its ranges (chi-square test failed): a fold"

@@ -21,6 +21,7 @@ from viz import colors
 
 __all__ = [
     "plot_cluster_snapshot",
+    "plot_geometry",
     "plot_isac",
     "plot_rmse_heatmaps",
     "plot_rmse_vs_retention",
@@ -450,4 +451,71 @@ def plot_cluster_snapshot(
         )
     if title:
         fig.suptitle(title)
+    return _finish(fig, path)
+
+
+def plot_geometry(rows: Sequence[Mapping[str, object]], path: str | Path | None = None) -> Figure:
+    """The geometry study: each method against links per UAV, flat vs cube swarms.
+
+    Four rows of panels (one column per geometry), per method: the median gauge-free
+    RMSE of every placed UAV over the CRLB (what the paper reports), the median RMSE of
+    the localized UAVs over the CRLB, the mean coverage (fraction localized), and the
+    false-localization rate (localized UAVs outside max(3 m, 5 σ_pred)).
+
+    Parameters
+    ----------
+    rows : sequence of dict
+        The study's CSV rows: ``geometry``, ``method``, ``target_links_per_uav``,
+        ``crlb_m``, ``rmse_gauge_free_m``, ``rmse_localized_over_crlb``, ``coverage``,
+        ``false_rate``.
+    path : str or Path, optional
+        Save the PNG here.
+    """
+    from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+    if not rows:
+        raise SwarmlocError("rows must hold at least one trial; got none")
+    geometries = list(dict.fromkeys(str(r["geometry"]) for r in rows))
+    methods = list(dict.fromkeys(str(r["method"]) for r in rows))
+    palette = colors.cluster_colors(len(methods)) / 255.0
+    fig = Figure(figsize=(5.2 * len(geometries), 11.0), layout="constrained")
+    axes = fig.subplots(4, len(geometries), squeeze=False, sharex=True)
+
+    def placed_ratio(row: Mapping[str, object]) -> float:
+        return float(row["rmse_gauge_free_m"]) / float(row["crlb_m"])  # type: ignore[arg-type]
+
+    panels = (
+        (placed_ratio, np.nanmedian, "RMSE / CRLB, all placed UAVs", True),
+        (lambda row: float(row["rmse_localized_over_crlb"]), np.nanmedian, "RMSE / CRLB, localized UAVs", True),  # type: ignore[arg-type]
+        (lambda row: float(row["coverage"]), np.nanmean, "fraction localized", False),  # type: ignore[arg-type]
+        (lambda row: float(row["false_rate"]), np.nanmean, "false-localization rate", False),  # type: ignore[arg-type]
+    )
+    for c, geometry in enumerate(geometries):
+        for r, (value, reduce, label, log) in enumerate(panels):
+            ax = axes[r, c]
+            for m, method in enumerate(methods):
+                sel = [row for row in rows if row["geometry"] == geometry and row["method"] == method]
+                xs = sorted({float(row["target_links_per_uav"]) for row in sel})  # type: ignore[arg-type]
+                ys = []
+                for x in xs:
+                    vals = np.array([value(row) for row in sel if float(row["target_links_per_uav"]) == x])  # type: ignore[arg-type]
+                    ys.append(reduce(vals) if np.isfinite(vals).any() else np.nan)
+                y = np.asarray(ys, dtype=float)
+                ax.plot(xs, _positive(y) if log else y, marker=_MARKERS[m % len(_MARKERS)], color=palette[m], label=method)
+            if log:
+                ax.set_yscale("log")
+                ax.axhline(1.0, color="k", ls="--", lw=1)
+                ax.yaxis.set_major_formatter(ScalarFormatter())
+                ax.yaxis.set_minor_formatter(NullFormatter())
+            elif r == 2:
+                ax.set_ylim(-0.03, 1.03)
+            else:
+                ax.set_ylim(bottom=-0.002)
+            if r == 0:
+                ax.set_title(f"{geometry} swarm")
+            ax.set_ylabel(label)
+            ax.grid(True, which="both", alpha=0.3)
+            if r == len(panels) - 1:
+                ax.set_xlabel("links per UAV")
+    axes[0, -1].legend(fontsize="small", loc="upper right")
     return _finish(fig, path)
