@@ -19,6 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from swarmloc.errors import ConfigError, GeometryError
 
+from .banded import BANDED_ABOVE, node_covariance_banded
 from .ranges import link_sigma
 
 __all__ = ["fisher_information", "gauge_basis", "position_covariance", "relative_rmse_bound"]
@@ -172,10 +173,15 @@ def position_covariance(
     ndarray, shape (L, 3, 3)
         ``inf`` everywhere when J has more than the 6 gauge null directions.
     """
-    jm = fisher_information(positions, measured, sigma)
     p = np.asarray(positions, dtype=np.float64)
     n = p.shape[0]
     basis = gauge_basis(p)
+    g = np.ones(n, dtype=bool) if gauge is None else np.asarray(gauge, dtype=bool)
+    if n > BANDED_ABOVE:
+        _, i, j, w = _mask_and_weights(positions, measured, sigma)
+        out = node_covariance_banded(p, i, j, w, g, basis)
+        return np.full((n, 3, 3), np.inf) if out is None else out
+    jm = fisher_information(positions, measured, sigma)
     scale = float(np.trace(jm)) / jm.shape[0] or 1.0
     a = jm / scale + basis @ basis.T
     try:
@@ -192,7 +198,6 @@ def position_covariance(
     rows = uinv.reshape(n, 3, 3 * n)
     nb = basis.reshape(n, 3, GAUGE_DIM)
     blocks = (np.einsum("iak,ibk->iab", rows, rows) - np.einsum("iak,ibk->iab", nb, nb)) / scale
-    g = np.ones(n, dtype=bool) if gauge is None else np.asarray(gauge, dtype=bool)
     if g.all():
         return blocks
     # K = (N_gᵀ N_g)⁻¹ N_gᵀ S_g (6 × 3L); Q M Qᵀ = M − N K M − (N K M)ᵀ + N (K M Kᵀ) Nᵀ

@@ -94,3 +94,20 @@ def test_result_status_is_checked() -> None:
         )
     ok = localize(true_ranges(np.random.default_rng(0).uniform(size=(6, 3)) * 100))
     assert ok.localized.dtype == bool and ok.position_std_m.shape == (6,)
+
+
+def test_banded_covariance_equals_the_dense_one() -> None:
+    import localization.crlb as crlb
+    from localization.synthetic import geometry_case
+
+    p, d = geometry_case("flat-knn-200", sigma_m=1.0, rng=np.random.default_rng(5))
+    gauge = np.ones(len(p), dtype=bool)
+    gauge[:9] = False
+    dense = crlb.position_covariance(p, d, 1.0, gauge=gauge)
+    old = crlb.BANDED_ABOVE
+    try:
+        crlb.BANDED_ABOVE = 50  # force the banded route at L = 200
+        band = crlb.position_covariance(p, d, 1.0, gauge=gauge)
+    finally:
+        crlb.BANDED_ABOVE = old
+    np.testing.assert_allclose(band, dense, rtol=0, atol=1e-9 * np.abs(dense).max())
