@@ -17,6 +17,8 @@ coordinates of three well-spread nodes:
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import scipy.linalg
 import scipy.sparse
@@ -123,7 +125,7 @@ def node_covariance_banded(
         want = cuts[-1] + max(bw, 1)
         k = int(np.searchsorted(node_end, want, side="left"))
         cuts.append(int(node_end[min(k, n - 1)]) if want < m else m)
-    blocks = list(zip(cuts[:-1], cuts[1:], strict=True))
+    blocks = list(itertools.pairwise(cuts))
 
     def dense_l(r0: int, r1: int, c0: int, c1: int) -> NDArray[np.float64]:
         """L[r0:r1, c0:c1] from the band storage (zero outside the band)."""
