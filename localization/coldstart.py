@@ -30,6 +30,11 @@ __all__ = ["patch_sync_map"]
 
 _GROW_ROUNDS = 30
 _MAX_BRIDGES = 3
+GLOBAL_REFIT_GROWTH = 1.5
+"""The whole map is refitted each time it has grown by this factor."""
+BRIDGE_MAX = 24
+"""Up to this many stuck UAVs are placed jointly by multi-start fits; a larger stuck
+region gets a cold start of its own."""
 
 
 def _refine_placed(
@@ -162,6 +167,30 @@ def _bridge(
     return out
 
 
+def _region_map(
+    pos: NDArray[np.float64],
+    d: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    adj: NDArray[np.bool_],
+    rng: np.random.Generator,
+    *,
+    cover: int,
+    max_size: int,
+) -> NDArray[np.float64] | None:
+    """A map (n, 3; NaN elsewhere) of every unplaced node with the placed nodes within
+    two hops of them, from a cold start of that subgraph alone (its own patches)."""
+    placed = np.isfinite(pos[:, 0])
+    ring = placed & (adj & ~placed[None, :]).any(axis=1)
+    ring |= placed & (adj & ring[None, :]).any(axis=1)
+    nodes = np.flatnonzero(~placed | ring)
+    sub, _ = patch_sync_map(
+        d[np.ix_(nodes, nodes)], sigma[np.ix_(nodes, nodes)], rng=rng, cover=cover, max_size=max_size, _nested=True
+    )
+    out = np.full_like(pos, np.nan)
+    out[nodes] = sub
+    return out if (np.isfinite(out[:, 0]) & ~placed).any() else None
+
+
 def patch_sync_map(
     d: NDArray[np.float64],
     sigma: NDArray[np.float64],
@@ -169,6 +198,7 @@ def patch_sync_map(
     rng: np.random.Generator,
     cover: int = 2,
     max_size: int = 20,
+    _nested: bool = False,
 ) -> tuple[NDArray[np.float64], dict[str, Any]]:
     """Positions (n, 3) of a connected range graph from patches; NaN rows = not placed.
 
@@ -216,6 +246,7 @@ def patch_sync_map(
     pos = _refine_placed(pos, d, sigma)
     rounds = rejected = 0
     bridges = 0
+    refit_at = int(np.isfinite(pos[:, 0]).sum())
     for rounds in range(1, _GROW_ROUNDS + 1):  # noqa: B007
         before = np.isfinite(pos[:, 0])
         still = []
@@ -232,6 +263,11 @@ def patch_sync_map(
                 merged, bad = _settle(merged, placed, d, sigma, adj)
                 if not bad.size:
                     pos = merged
+                    if np.isfinite(pos[:, 0]).sum() >= GLOBAL_REFIT_GROWTH * refit_at:
+                        # local settles keep each join right but let a long chain of
+                        # joins bend; a global refit now and then straightens it
+                        pos = _refine_placed(pos, d, sigma)
+                        refit_at = int(np.isfinite(pos[:, 0]).sum())
                     continue
                 rejected += 1
             still.append((other, context))
@@ -251,13 +287,25 @@ def patch_sync_map(
             if bridges >= _MAX_BRIDGES:
                 break
             bridges += 1
-            # stuck: the rest hang on by 1-3 links per UAV. Map the unplaced UAVs
-            # together with their placed neighbours and merge that map as one group.
-            bridge = _bridge(pos, d, sigma, adj, rng)
-            if bridge is None:
+            # stuck: the rest hang on by 1-3 links per UAV. A few such UAVs are placed
+            # jointly; a whole region is mapped on its own, with the placed UAVs around
+            # it, and that map merged as one more group.
+            placed = np.isfinite(pos[:, 0])
+            loose = ~placed & (adj & placed[None, :]).any(axis=1)
+            if int((loose | (~placed & (adj & loose[None, :]).any(axis=1))).sum()) <= BRIDGE_MAX:
+                bridge = _bridge(pos, d, sigma, adj, rng)
+                if bridge is None:
+                    break
+                pos = bridge
+                info["bridges"] = info.get("bridges", 0) + 1
+            elif _nested:
                 break
-            pos = bridge
-            info["bridges"] = info.get("bridges", 0) + 1
+            else:
+                region = _region_map(pos, d, sigma, adj, rng, cover=cover, max_size=max_size)
+                if region is None:
+                    break
+                pending.append((region, -1))
+                info["regions"] = info.get("regions", 0) + 1
     info["steps_rejected"] = rejected
     info["grow_rounds"] = rounds
     info["placed"] = int(np.isfinite(pos[:, 0]).sum())
