@@ -3,9 +3,9 @@
 For one full round (every ordered pair measured, Doppler, SNR and quality set) at
 L = 50, 200 and 1000 it measures, signed:
 
-- **encode**: :func:`~mavlink_bridge.codec.encode_round` + :class:`~mavlink_bridge.link.PacketEncoder`
+- **encode**: :func:`~mavlink_bridge.codec.encode_round` + :class:`~mavlink_bridge.framing.PacketEncoder`
   (typed chunks -> signed packets);
-- **decode**: :class:`~mavlink_bridge.link.PacketDecoder` (framing, CRC, signature, replay
+- **decode**: :class:`~mavlink_bridge.framing.PacketDecoder` (framing, CRC, signature, replay
   window, validation, bulk payload decoding) + :func:`~mavlink_bridge.codec.assemble`
   (packets -> L x L matrices), the receive path of the ground station minus the socket;
 - **pymavlink**: pymavlink's own ``MAVLink.parse_buffer`` + :func:`~mavlink_bridge.codec.from_mavlink`
@@ -27,7 +27,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from mavlink_bridge import codec, dialect, fuzz, link
+from mavlink_bridge import codec, dialect, framing, fuzz
 
 __all__ = ["run"]
 
@@ -56,11 +56,11 @@ def _round(L: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
 
 def _encode(key: bytes, ranges: np.ndarray, doppler: np.ndarray, snr: np.ndarray, quality: np.ndarray) -> list[bytes]:
     reports = codec.encode_round(1, ranges, doppler, snr, quality)
-    return link.PacketEncoder(system_id=1, component_id=1, key=key).encode(reports)
+    return framing.PacketEncoder(system_id=1, component_id=1, key=key).encode(reports)
 
 
 def _decode(key: bytes, packets: list[bytes], L: int) -> np.ndarray:
-    msgs = link.PacketDecoder(key=key).feed_many(packets)
+    msgs = framing.PacketDecoder(key=key).feed_many(packets)
     return codec.assemble(msgs, L)[0]
 
 
@@ -74,10 +74,10 @@ def _signing_check(key: bytes, n: int) -> dict[str, tuple[int, int]]:
     rng = np.random.default_rng(5)
     ranges, doppler, snr, quality = _round(30, rng)
     reports = codec.encode_round(1, ranges, doppler, snr, quality)[:n]
-    valid = link.PacketEncoder(system_id=1, component_id=1, key=key).encode(reports)
-    unsigned = link.PacketEncoder(system_id=2, component_id=1).encode(reports)
-    forged = link.PacketEncoder(system_id=3, component_id=1, key=bytes(32)).encode(reports)
-    dec = link.PacketDecoder(key=key)
+    valid = framing.PacketEncoder(system_id=1, component_id=1, key=key).encode(reports)
+    unsigned = framing.PacketEncoder(system_id=2, component_id=1).encode(reports)
+    forged = framing.PacketEncoder(system_id=3, component_id=1, key=bytes(32)).encode(reports)
+    dec = framing.PacketDecoder(key=key)
     accepted = len(dec.feed_many(valid))
     dec.feed_many(unsigned)
     dec.feed_many(forged)

@@ -268,7 +268,7 @@ class Hostile:
     """
 
     def __init__(self, key: bytes, num_uavs: int, *, rng: np.random.Generator) -> None:
-        from mavlink_bridge.link import PacketEncoder
+        from mavlink_bridge.framing import PacketEncoder
 
         self.L = num_uavs
         self.rng = rng
@@ -386,7 +386,7 @@ class Hostile:
 
 def expected_link_counts(datagrams: Iterable[bytes], key: bytes) -> dict[str, int]:
     """What a fresh signed decoder counts for these datagrams (the live station must agree)."""
-    from mavlink_bridge.link import PacketDecoder
+    from mavlink_bridge.framing import PacketDecoder
 
     dec = PacketDecoder(key=key, require_signing=True)
     dec.feed_many(list(datagrams))
@@ -394,7 +394,7 @@ def expected_link_counts(datagrams: Iterable[bytes], key: bytes) -> dict[str, in
 
 
 def _nonzero_rejections(link: dict[str, Any]) -> dict[str, int]:
-    from mavlink_bridge.link import LinkStats
+    from mavlink_bridge.framing import LinkStats
 
     names = (*LinkStats._REJECTIONS, "datagrams_rejected")
     return {k: int(link.get(k, 0)) for k in names if link.get(k, 0)}
@@ -504,7 +504,7 @@ class Run:
     """The scenario file, key and processes of one case."""
 
     def __init__(self, root: Path, name: str, scenario: Any, *, silence_s: float) -> None:
-        from mavlink_bridge.link import write_key_file
+        from mavlink_bridge.signing import write_key_file
 
         self.dir = root / name
         shutil.rmtree(self.dir, ignore_errors=True)
@@ -932,7 +932,7 @@ def _inject(kind: str, run: Run, st: Station, family: _Family) -> dict[str, Any]
     if kind == "replayed":
         assert run.proxy is not None
         captured = list(run.proxy.captured)
-        from mavlink_bridge.link import PacketDecoder
+        from mavlink_bridge.framing import PacketDecoder
 
         packets = len(PacketDecoder(key=run.key).feed_many(captured))
         _send_all(captured, st.port)
@@ -1152,6 +1152,7 @@ def _run_unwritable_rrd(case: Case, family: _Family, root: Path) -> CaseResult:
 def _run_truncated_tlog(case: Case, family: _Family, root: Path) -> CaseResult:
     """Replay the clean run's .tlog cut in the middle of a record."""
     from mavlink_bridge.tlog import iter_tlog
+    from mavlink_bridge.wire import parse_header
 
     t0 = time.monotonic()
     res = CaseResult(case.name, case.injected)
@@ -1169,8 +1170,11 @@ def _run_truncated_tlog(case: Case, family: _Family, root: Path) -> CaseResult:
         offset += 8 + len(packet)
         if offset > cut:
             break
-        if packet[0] == 0xFD and int.from_bytes(packet[7:10], "little") == codec.ID_ROUND_END:
-            whole.append(int.from_bytes(packet[18:22], "little"))
+        header = parse_header(packet)
+        if header is not None and header.msgid == codec.ID_ROUND_END:
+            end = codec.decode_payloads(codec.ID_ROUND_END, [header.payload(packet)])[0]
+            if isinstance(end, codec.RoundEnd):
+                whole.append(end.round)
     summary = d / "replay.json"
     proc = _cli_once("replay", str(path), "--key-file", str(clean / "run.key"), "--scenario",
                      str(clean / "scenario.toml"), "--summary", str(summary))

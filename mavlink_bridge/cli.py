@@ -45,7 +45,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_keygen(args: argparse.Namespace) -> int:
-    from mavlink_bridge.link import write_key_file
+    from mavlink_bridge.signing import write_key_file
 
     write_key_file(args.file, overwrite=args.force)
     print(f"wrote a 32-byte signing key to {args.file} (mode 0600)")

@@ -48,7 +48,7 @@ Encoding and decoding
   rx == tx, duplicate ids, bad counts and absurd ranges raise ``ProtocolError`` naming the
   field.
 - :func:`pack_payloads` / :func:`decode_payloads` are the bulk (numpy) versions over raw
-  payload bytes that :mod:`mavlink_bridge.link` uses on the wire; they give exactly the
+  payload bytes that :mod:`mavlink_bridge.framing` uses on the wire; they give exactly the
   same results as :func:`to_mavlink` / :func:`from_mavlink`.
 - :func:`assemble` turns the reports of one round into the ``(L, L)`` matrices, indexed
   ``[rx, tx]``, that ``localization.localize`` expects (``np.inf`` = missing, diagonal 0).

@@ -9,7 +9,7 @@ kind, never delivering one intact:
 - a valid packet with a random header byte (length, flags, sequence, ids, message id);
 - two or three of the above spliced into one datagram;
 
-and feeds them to a :class:`~mavlink_bridge.link.PacketDecoder`. With signing on, every
+and feeds them to a :class:`~mavlink_bridge.framing.PacketDecoder`. With signing on, every
 datagram must be rejected and counted (``datagrams_rejected == datagrams``) and none may be
 accepted; without signing, CRC-16 lets an occasional multi-bit corruption through, which
 the content validation then mostly rejects — the counts are reported.
@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from mavlink_bridge import codec, link
+from mavlink_bridge import codec, framing
 
 __all__ = ["FuzzResult", "corpus", "run_fuzz", "run_payload_fuzz"]
 
@@ -56,7 +56,7 @@ class FuzzResult:
     seconds : float
         Wall time.
     stats : dict
-        The decoder's :meth:`~mavlink_bridge.link.LinkStats.as_dict`.
+        The decoder's :meth:`~mavlink_bridge.framing.LinkStats.as_dict`.
     """
 
     bytes_fuzzed: int
@@ -83,7 +83,7 @@ def corpus(*, key: bytes | None, rng: np.random.Generator, num_uavs: int = 40) -
         pilot_snr_db=25.0, data_to_pilot_db=-10.0,
     )
     msgs: list[Any] = [codec.Heartbeat(), poll, *reports, *truth, codec.round_end(3, L, reports, truth, sim_time_s=12.0)]
-    return link.PacketEncoder(system_id=1, component_id=1, key=key).encode(msgs)
+    return framing.PacketEncoder(system_id=1, component_id=1, key=key).encode(msgs)
 
 
 def _mutate(kind: str, base: list[bytes], rng: np.random.Generator) -> bytes:
@@ -133,7 +133,7 @@ def run_fuzz(
         Datagrams per ``feed_many`` call.
     """
     base = corpus(key=key, rng=rng)
-    decoder = link.PacketDecoder(key=key, require_signing=key is not None)
+    decoder = framing.PacketDecoder(key=key, require_signing=key is not None)
     return _drive(decoder, lambda: _mutate(str(rng.choice(_MUTATIONS)), base, rng), n_bytes, batch)
 
 
@@ -143,8 +143,8 @@ def run_payload_fuzz(*, n_packets: int, key: bytes | None, rng: np.random.Genera
     Every delivered message is re-validated by constructing its dataclass anew; a
     failure there counts as a crash.
     """
-    encoder = link.PacketEncoder(system_id=1, component_id=1, key=key)
-    decoder = link.PacketDecoder(key=key)
+    encoder = framing.PacketEncoder(system_id=1, component_id=1, key=key)
+    decoder = framing.PacketDecoder(key=key)
     ids = sorted(codec.CUSTOM_IDS)
     sizes = {i: codec.wire_dtype(i).itemsize for i in ids}
 
@@ -170,7 +170,7 @@ def _revalidate(msg: codec.Message) -> None:
 
 
 def _drive(
-    decoder: link.PacketDecoder,
+    decoder: framing.PacketDecoder,
     make: Callable[[], bytes],
     n_bytes: int,
     batch: int,

@@ -615,7 +615,7 @@ def _poll_factory(scenario: Any) -> Callable[[int], codec.Poll]:
 def _load_key(path: str | None) -> bytes | None:
     if not path:
         return None
-    from mavlink_bridge.link import read_key_file
+    from mavlink_bridge.signing import read_key_file
 
     return read_key_file(path)
 
@@ -630,7 +630,7 @@ def _install_stop_handlers(stop: threading.Event) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """``swarmloc ground-station``: run until stopped; exit 0 on a clean stop."""
-    from mavlink_bridge.link import MavlinkEndpoint
+    from mavlink_bridge.endpoint import MavlinkEndpoint
     from scenarios.model import load_scenario
 
     scenario = load_scenario(args.scenario)

@@ -270,7 +270,7 @@ def _serve_until_interrupted(gs: subprocess.Popen[str], paths: RunPaths, t0: flo
 
 def run(args: argparse.Namespace) -> int:
     """``swarmloc run [SCENARIO]``."""
-    from mavlink_bridge.link import write_key_file
+    from mavlink_bridge.signing import write_key_file
     from scenarios.model import load_scenario, packaged_scenarios
 
     scenario = load_scenario(args.scenario)  # validate here: one clear error before any process

@@ -257,7 +257,8 @@ def run_swarm(
 
 def main(args: argparse.Namespace) -> int:
     """``swarmloc swarm SCENARIO --connect ...``."""
-    from mavlink_bridge.link import MavlinkEndpoint, read_key_file
+    from mavlink_bridge.endpoint import MavlinkEndpoint
+    from mavlink_bridge.signing import read_key_file
     from scenarios.model import load_scenario
 
     scenario = load_scenario(args.scenario)

@@ -9,7 +9,7 @@ by one complete MAVLink packet (its length follows from its own header). No file
 - :func:`iter_tlog` yields ``(timestamp_us, packet)``; a truncated tail is counted in
   :class:`TlogStats` (``truncated_tail_bytes``), never raised, and a corrupt stretch in the
   middle is skipped by resynchronizing on the next plausible record (``corrupt_bytes``).
-- :class:`TlogReplay` feeds a file back through :class:`mavlink_bridge.link.PacketDecoder`,
+- :class:`TlogReplay` feeds a file back through :class:`mavlink_bridge.framing.PacketDecoder`,
   the same framing, signature, replay-protection and validation path as live reception,
   with only MAVLink's 60-s freshness rule for new streams switched off (recorded packets
   are old by nature). Packets rejected live (forged, replayed, ...) are in the file and
@@ -21,7 +21,7 @@ Reading our files with pymavlink's own tool (the dialect must be registered firs
     python -m mavlink_bridge.dialect mavlogdump.py --dialect swarm_ranging FILE.tlog
 
 Note that pymavlink's mmap ``.tlog`` reader reports bogus loss; count sequence numbers
-with :class:`~mavlink_bridge.link.LinkStats` instead.
+with :class:`~mavlink_bridge.framing.LinkStats` instead.
 """
 
 from __future__ import annotations
@@ -31,33 +31,19 @@ import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, BinaryIO
+from typing import Any, BinaryIO
 
+from mavlink_bridge.codec import Message
+from mavlink_bridge.framing import LinkStats, PacketDecoder
+from mavlink_bridge.wire import MAGIC_V1, MAGIC_V2, MAX_PACKET, packet_length
 from swarmloc.errors import ConfigError
 
-if TYPE_CHECKING:
-    from mavlink_bridge.codec import Message
-    from mavlink_bridge.link import LinkStats
-
-__all__ = ["TlogReplay", "TlogStats", "TlogWriter", "iter_tlog", "packet_length"]
+__all__ = ["TlogReplay", "TlogStats", "TlogWriter", "iter_tlog"]
 
 _TS_LEN = 8
-_MAX_RECORD = _TS_LEN + 12 + 255 + 13
+_MAX_RECORD = _TS_LEN + MAX_PACKET
 # A timestamp further than this from the previous record marks a false resync.
 _RESYNC_SPAN_US = 86_400 * 10**6
-
-
-def packet_length(head: bytes | memoryview) -> int | None:
-    """Length of the MAVLink packet whose first 3 bytes are ``head``; ``None`` if not one."""
-    if len(head) < 3:
-        return None
-    if head[0] == 0xFD:
-        if head[2] & ~0x01:
-            return None
-        return 12 + head[1] + (13 if head[2] & 0x01 else 0)
-    if head[0] == 0xFE:
-        return 8 + head[1]
-    return None
 
 
 class TlogWriter:
@@ -121,7 +107,7 @@ def _resync(buf: bytes | bytearray, start: int, last_ts: int | None) -> int | No
     """Offset of the next plausible record at or after ``start``, or ``None``."""
     pos = start
     while True:
-        candidates = [x for x in (buf.find(b"\xfd", pos + _TS_LEN), buf.find(b"\xfe", pos + _TS_LEN)) if x >= 0]
+        candidates = [x for x in (buf.find(MAGIC_V2, pos + _TS_LEN), buf.find(MAGIC_V1, pos + _TS_LEN)) if x >= 0]
         if not candidates:
             return None
         rec = min(candidates) - _TS_LEN
@@ -219,7 +205,7 @@ class TlogReplay:
     require_signing : bool, optional
         Reject unsigned packets; default ``True`` when a key is given.
     replay_window : int
-        As :class:`mavlink_bridge.link.PacketDecoder`.
+        As :class:`mavlink_bridge.framing.PacketDecoder`.
     batch : int
         Records decoded together (bulk payload decoding).
 
@@ -246,9 +232,6 @@ class TlogReplay:
         replay_window: int = 256,
         batch: int = 4096,
     ) -> None:
-        # Imported here: link imports this module for TlogWriter.
-        from mavlink_bridge.link import PacketDecoder
-
         self.path = Path(path)
         self.decoder = PacketDecoder(
             key=key, require_signing=require_signing, replay_window=replay_window, check_freshness=False

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mavlink_bridge import codec, link
+from mavlink_bridge import codec, framing, signing
 from swarmloc.errors import ProtocolError
 
 PROPERTY = settings(max_examples=150, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
@@ -61,11 +61,11 @@ round_ends = st.builds(
 
 def _wire_round_trip(msg: codec.Message, mavmod, key: bytes) -> tuple[codec.Message, codec.Message]:
     """Decode ``msg`` twice: pymavlink's parser + from_mavlink, and our PacketDecoder."""
-    enc = link.PacketEncoder(system_id=7, component_id=3, key=key)
+    enc = framing.PacketEncoder(system_id=7, component_id=3, key=key)
     packet = enc.encode([msg])[0]
     parser = mavmod.MAVLink(None)
     via_pymavlink = codec.from_mavlink(parser.parse_buffer(packet)[0])
-    via_ours = link.PacketDecoder(key=key).feed(packet)
+    via_ours = framing.PacketDecoder(key=key).feed(packet)
     assert len(via_ours) == 1
     return via_pymavlink, via_ours[0]
 
@@ -138,11 +138,11 @@ def test_heartbeat_round_trip(mavmod, key):
 @given(msgs=st.lists(st.one_of(range_reports(), truths(), polls, round_ends), min_size=1, max_size=8),
        signed=st.booleans())
 def test_our_packets_are_byte_identical_to_pymavlink(msgs, signed, mavmod, key):
-    enc = link.PacketEncoder(system_id=9, component_id=4, key=key if signed else None, clock=lambda: 1.8e9)
+    enc = framing.PacketEncoder(system_id=9, component_id=4, key=key if signed else None, clock=lambda: 1.8e9)
     mav = mavmod.MAVLink(None, srcSystem=9, srcComponent=4)
     if signed:
         mav.signing.secret_key, mav.signing.sign_outgoing = key, True
-        mav.signing.timestamp = link.signing_timestamp(1.8e9)
+        mav.signing.timestamp = signing.signing_timestamp(1.8e9)
     ours = enc.encode(msgs)
     for i, msg in enumerate(msgs):
         mav.seq = i
@@ -246,8 +246,8 @@ def test_encode_round_then_assemble_recovers_the_matrices(L, missing, seed):
     assert all(1 <= len(r.tx) <= codec.LINKS_PER_REPORT for r in reports)
     assert len({(r.rx, r.chunk) for r in reports}) == len(reports)
     # Through the wire (bulk path) and back.
-    packets = link.PacketEncoder(system_id=1, component_id=1).encode(reports)
-    got_r, got_d, got_s, got_q = codec.assemble(link.PacketDecoder().feed_many(packets), L)
+    packets = framing.PacketEncoder(system_id=1, component_id=1).encode(reports)
+    got_r, got_d, got_s, got_q = codec.assemble(framing.PacketDecoder().feed_many(packets), L)
     want = ranges.copy()
     np.fill_diagonal(want, 0.0)
     measured = np.isfinite(want)

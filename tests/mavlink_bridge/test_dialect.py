@@ -12,7 +12,7 @@ import numpy as np
 import pymavlink
 import pytest
 
-from mavlink_bridge import codec, dialect, link
+from mavlink_bridge import codec, dialect, framing
 from swarmloc.errors import ProtocolError
 
 PYMAVLINK_V20 = Path(pymavlink.__file__).parent / "dialects" / "v20"
@@ -139,7 +139,7 @@ def test_every_custom_message_fits_mavlink_limits(mavmod, key):
     for msgid in dialect.CUSTOM_MESSAGES.values():
         assert mavmod.mavlink_map[msgid].unpacker.size <= 255
     msgs = _largest_messages()
-    ours = link.PacketEncoder(system_id=255, component_id=255, key=key).encode(msgs)
+    ours = framing.PacketEncoder(system_id=255, component_id=255, key=key).encode(msgs)
     mav = mavmod.MAVLink(None, srcSystem=255, srcComponent=255)
     mav.signing.secret_key, mav.signing.sign_outgoing = key, True
     theirs = [bytes(codec.to_mavlink(m, mav).pack(mav)) for m in msgs]

@@ -14,6 +14,7 @@ import pytest
 from localization.synthetic import noisy_ranges, random_swarm
 from mavlink_bridge import codec
 from mavlink_bridge.assembler import AssembledRound, RoundAssembler
+from mavlink_bridge.framing import LinkStats, PacketEncoder
 from mavlink_bridge.ground_station import (
     RoundProcessor,
     ServeOptions,
@@ -23,7 +24,6 @@ from mavlink_bridge.ground_station import (
     replay_main,
     serve,
 )
-from mavlink_bridge.link import LinkStats, PacketEncoder
 from mavlink_bridge.tlog import TlogWriter
 from scenarios.model import load_scenario
 from swarmloc.errors import ConfigError

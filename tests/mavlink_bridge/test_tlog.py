@@ -10,7 +10,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from mavlink_bridge import codec, link, tlog
+from mavlink_bridge import codec, framing, tlog
 
 
 def _packets(rng: np.random.Generator, key: bytes | None, L: int = 15) -> tuple[list[codec.Message], list[bytes]]:
@@ -19,7 +19,7 @@ def _packets(rng: np.random.Generator, key: bytes | None, L: int = 15) -> tuple[
     reports = codec.encode_round(2, ranges, rng.normal(0, 200, (L, L)), rng.normal(18, 4, (L, L)))
     truth = codec.encode_truth(2, rng.normal(0, 50, (L, 3)), rng.normal(0, 2, (L, 3)), 7.25)
     msgs: list[codec.Message] = [codec.Heartbeat(), *reports, *truth, codec.round_end(2, L, reports, truth, sim_time_s=7.25)]
-    return msgs, link.PacketEncoder(system_id=3, component_id=1, key=key).encode(msgs)
+    return msgs, framing.PacketEncoder(system_id=3, component_id=1, key=key).encode(msgs)
 
 
 def _write(path, packets, t0=1_700_000_000_000_000):
@@ -87,11 +87,11 @@ def test_empty_and_random_files_never_raise(tmp_path, rng):
 def test_replay_goes_through_the_live_validation_path(tmp_path, rng, key):
     msgs, packets = _packets(rng, key)
     path = tmp_path / "r.tlog"
-    unsigned = link.PacketEncoder(system_id=3, component_id=1).encode(msgs[1:3])
-    forged = link.PacketEncoder(system_id=3, component_id=1, key=bytes(32)).encode(msgs[1:2])
+    unsigned = framing.PacketEncoder(system_id=3, component_id=1).encode(msgs[1:3])
+    forged = framing.PacketEncoder(system_id=3, component_id=1, key=bytes(32)).encode(msgs[1:2])
     stream = packets[:10] + unsigned + forged + packets[5:6] + packets[10:]  # one replay of packet 5
     stamps = _write(path, stream)
-    live = link.PacketDecoder(key=key).feed_many(stream)
+    live = framing.PacketDecoder(key=key).feed_many(stream)
     replay = tlog.TlogReplay(path, key=key, batch=7)
     got = list(replay)
     assert [type(m) for _, m in got] == [type(m) for m in live] == [type(m) for m in msgs]

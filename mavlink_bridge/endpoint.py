@@ -1,0 +1,253 @@
+"""The UDP endpoint: one socket speaking the signed swarm_ranging dialect.
+
+For example the ground station ``MavlinkEndpoint("udpin:127.0.0.1:14550", key=k,
+require_signing=True, system_id=255, tlog_path="gs.tlog")`` and the swarm relay
+``MavlinkEndpoint("udpout:127.0.0.1:14550", key=k, system_id=1)``. ``send`` / ``send_many``
+take typed messages or pymavlink message objects; ``recv`` / ``recv_many`` return validated
+typed messages; what is not accepted is counted in ``stats``, never raised.
+
+Addresses follow pymavlink: ``udpin:HOST:PORT`` binds and answers whoever last sent an
+authenticated packet; ``udpout:HOST:PORT`` sends there (from an ephemeral port bound at
+once) and receives the answers. Port 0 with ``udpin`` picks a free port
+(``endpoint.local_address`` tells which).
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import select
+import socket
+import time
+from collections.abc import Callable, Iterable
+from typing import Any
+
+from mavlink_bridge import codec
+from mavlink_bridge.framing import PacketDecoder, PacketEncoder
+from mavlink_bridge.tlog import TlogWriter
+from mavlink_bridge.wire import UDP_MAX
+from swarmloc.errors import ConfigError
+
+__all__ = ["MavlinkEndpoint", "parse_address"]
+
+
+def parse_address(address: str) -> tuple[str, str, int]:
+    """Split ``'udpin:HOST:PORT'`` / ``'udpout:HOST:PORT'`` into (mode, host, port)."""
+    mode, sep, rest = address.partition(":")
+    host, sep2, port_text = rest.rpartition(":")
+    if mode not in ("udpin", "udpout") or not sep or not sep2 or not host:
+        raise ConfigError(f"address must look like 'udpin:HOST:PORT' or 'udpout:HOST:PORT'; got {address!r}")
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise ConfigError(f"address port must be an integer; got {port_text!r} in {address!r}") from None
+    if not (0 if mode == "udpin" else 1) <= port <= 65535:
+        raise ConfigError(f"address port must be in [{0 if mode == 'udpin' else 1}, 65535]; got {port}")
+    return mode, host, port
+
+
+class MavlinkEndpoint:
+    """One UDP socket speaking the signed swarm_ranging dialect.
+
+    Parameters
+    ----------
+    address : str
+        ``'udpin:HOST:PORT'`` (bind; reply to the last authenticated sender) or
+        ``'udpout:HOST:PORT'`` (send there).
+    key : bytes of length 32, optional
+        Signing key: outgoing packets are signed, incoming signatures verified.
+    require_signing : bool, optional
+        Reject unsigned packets; default ``True`` when a key is given.
+    system_id, component_id : int
+        Our MAVLink source ids.
+    tlog_path : path-like, optional
+        Record every received packet that framed with a valid CRC (accepted or rejected,
+        so a replay reproduces the counts) to this ``.tlog``; flushed per datagram batch.
+    replay_window : int
+        See :class:`PacketDecoder`.
+    mav_type : int
+        ``MAV_TYPE`` announced by :meth:`heartbeat` (6 = GCS, 18 = onboard controller).
+    rcvbuf_bytes : int
+        Requested socket receive buffer (Linux caps it at ``net.core.rmem_max``).
+    send_rate_limit : float, optional
+        Pace sending to about this many bytes per second (``send_many`` sleeps), so that
+        a large round does not overflow the receiver's socket buffer.
+    clock : callable
+        Unix time in seconds (signing timestamps and ``.tlog`` stamps).
+
+    Attributes
+    ----------
+    stats : LinkStats
+        Receive and transmit counters.
+    local_address : (host, port)
+        Where our socket is bound.
+    peer : (host, port) or None
+        Where :meth:`send` goes.
+    """
+
+    def __init__(
+        self,
+        address: str,
+        *,
+        key: bytes | None = None,
+        require_signing: bool | None = None,
+        system_id: int = 1,
+        component_id: int = 1,
+        tlog_path: str | os.PathLike[str] | None = None,
+        replay_window: int = 256,
+        mav_type: int = 6,
+        rcvbuf_bytes: int = 4 << 20,
+        send_rate_limit: float | None = None,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        mode, host, port = parse_address(address)
+        if send_rate_limit is not None and not send_rate_limit > 0:
+            raise ConfigError(f"MavlinkEndpoint.send_rate_limit must be > 0 bytes/s or None; got {send_rate_limit!r}")
+        self.send_rate_limit = send_rate_limit
+        self._send_budget_t = time.monotonic()
+        self.address = address
+        self.mode = mode
+        self.mav_type = mav_type
+        self._clock = clock
+        self._tlog = TlogWriter(tlog_path) if tlog_path is not None else None
+        self._tlog_batch: list[bytes] = []
+        self.encoder = PacketEncoder(system_id=system_id, component_id=component_id, key=key, clock=clock)
+        self.decoder = PacketDecoder(
+            key=key, require_signing=require_signing, replay_window=replay_window, clock=clock,
+            on_packet=self._tlog_batch.append if self._tlog is not None else None,
+        )
+        self.stats = self.decoder.stats
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+        family, _, _, _, sockaddr = infos[0]
+        self._sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf_bytes)
+            if mode == "udpin":
+                self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                self._sock.bind(sockaddr)
+                self.peer: tuple[Any, ...] | None = None
+            else:
+                self._sock.bind(("::", 0) if family == socket.AF_INET6 else ("0.0.0.0", 0))
+                self.peer = sockaddr
+        except OSError as exc:
+            self._sock.close()
+            raise ConfigError(f"cannot open {address}: {exc.strerror}") from None
+        self._sock.setblocking(False)
+        self.rcvbuf_bytes = self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        self.local_address = self._sock.getsockname()[:2]
+        self._pending: collections.deque[codec.Message] = collections.deque()
+
+    # ---- sending
+
+    def send(self, obj: codec.Message | Any) -> bool:
+        """Send one typed message (or pymavlink message); ``False`` if there is no peer yet."""
+        return self.send_many((obj,), coalesce=False) == 1
+
+    def send_many(self, objs: Iterable[codec.Message | Any], *, coalesce: bool = True, max_datagram: int = 1472) -> int:
+        """Send messages in order; return how many packets left the socket.
+
+        With ``coalesce`` consecutive packets share datagrams of at most ``max_datagram``
+        bytes (fewer system calls and far less receive-buffer overhead; pymavlink and
+        MAVLink routers parse several packets per datagram).
+        """
+        packets = self.encoder.encode(objs)
+        if self.peer is None:
+            self.stats.send_no_peer += len(packets)
+            return 0
+        groups: list[list[bytes]] = []
+        size = max_datagram + 1
+        for p in packets:
+            if not coalesce or size + len(p) > max_datagram:
+                groups.append([])
+                size = 0
+            groups[-1].append(p)
+            size += len(p)
+        sent = 0
+        for g in groups:
+            data = b"".join(g)
+            if self.send_rate_limit is not None:
+                # Each datagram moves the earliest next send; sleep only once 5 ms ahead,
+                # since shorter sleeps overshoot by more than they last.
+                now = time.monotonic()
+                self._send_budget_t = max(now, self._send_budget_t) + len(data) / self.send_rate_limit
+                if self._send_budget_t - now > 0.005:
+                    time.sleep(self._send_budget_t - now)
+            try:
+                self._sock.sendto(data, self.peer)
+            except BlockingIOError:
+                select.select([], [self._sock], [], 1.0)
+                try:
+                    self._sock.sendto(data, self.peer)
+                except OSError:
+                    self.stats.send_errors += len(g)
+                    continue
+            except OSError:
+                self.stats.send_errors += len(g)
+                continue
+            sent += len(g)
+            self.stats.sent_datagrams += 1
+            self.stats.sent_bytes += len(data)
+        self.stats.sent_packets += sent
+        return sent
+
+    def heartbeat(self, *, system_status: int = codec.MAV_STATE_ACTIVE) -> bool:
+        """Send a standard HEARTBEAT (``MAV_AUTOPILOT_INVALID``, our ``mav_type``)."""
+        return self.send(codec.Heartbeat(mav_type=self.mav_type, autopilot=8, system_status=system_status))
+
+    # ---- receiving
+
+    def _drain(self, max_datagrams: int) -> None:
+        datagrams: list[bytes] = []
+        senders: list[Any] = []
+        while len(datagrams) < max_datagrams:
+            try:
+                data, addr = self._sock.recvfrom(UDP_MAX)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # e.g. ICMP port unreachable surfacing on a UDP socket
+                self.stats.send_errors += 1
+                break
+            datagrams.append(data)
+            senders.append(addr)
+        if not datagrams:
+            return
+        messages, owners = self.decoder.feed_indexed(datagrams)
+        if self.mode == "udpin" and owners:
+            self.peer = senders[owners[-1]]
+        self._pending.extend(messages)
+        if self._tlog is not None and self._tlog_batch:
+            self._tlog.write_many(self._tlog_batch, timestamp_us=int(self._clock() * 1e6))
+            self._tlog_batch.clear()
+
+    def recv_many(self, timeout_s: float, *, max_datagrams: int = 4096) -> list[codec.Message]:
+        """All typed messages available, waiting up to ``timeout_s`` for the first."""
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        while not self._pending:
+            remaining = deadline - time.monotonic()
+            readable, _, _ = select.select([self._sock], [], [], max(0.0, remaining))
+            if readable:
+                self._drain(max_datagrams)
+            if remaining <= 0:
+                break
+        out = list(self._pending)
+        self._pending.clear()
+        return out
+
+    def recv(self, timeout_s: float) -> codec.Message | None:
+        """The next typed message, or ``None`` if none arrives within ``timeout_s``."""
+        if not self._pending:
+            self._pending.extend(self.recv_many(timeout_s))
+        return self._pending.popleft() if self._pending else None
+
+    def close(self) -> None:
+        """Close the socket and the ``.tlog`` (idempotent)."""
+        self._sock.close()
+        if self._tlog is not None:
+            self._tlog.close()
+
+    def __enter__(self) -> MavlinkEndpoint:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
