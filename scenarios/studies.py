@@ -33,14 +33,15 @@ from typing import Any
 import numpy as np
 
 from swarmloc.errors import ConfigError
+from swarmloc.threads import limit_blas_threads
 
 __all__ = [
     "RETENTION_CURVES",
     "StudyOutput",
     "clusters_study",
     "isac_study",
-    "main",
     "retention_study",
+    "run_study",
     "size_study",
 ]
 
@@ -79,12 +80,10 @@ def _trial_rng(seed: int, point: int, trial: int) -> np.random.Generator:
 
 
 def _single_threaded(fn: Callable[..., list[dict[str, Any]]], *task: Any) -> list[dict[str, Any]]:
-    """One trial with one BLAS thread: trials are the parallel unit, and threads
-    spinning against the other workers slowed small dense solves ~100× (measured)."""
-    from threadpoolctl import threadpool_limits
-
-    with threadpool_limits(limits=1):
-        return fn(*task)
+    """One trial; its worker process gets one BLAS thread at its first trial (trials are
+    the parallel unit)."""
+    limit_blas_threads(1)
+    return fn(*task)
 
 
 def _run_parallel(
@@ -520,32 +519,41 @@ STUDIES: dict[str, Callable[..., StudyOutput]] = {
 }
 
 
-def main(args: Any) -> int:
-    """CLI entry (``swarmloc experiment NAME``); ``args`` is the argparse namespace."""
+def run_study(
+    name: str,
+    *,
+    out: str | Path = "out",
+    quick: bool = False,
+    trials: int | None = None,
+    seed: int = 0,
+    jobs: int = -1,
+    ranging: str = "gaussian",
+    backend: str | None = None,
+) -> int:
+    """``swarmloc experiment NAME``: run one study, print what it wrote."""
     import sys
 
-    study = STUDIES[args.name]
+    study = STUDIES[name]
     kwargs: dict[str, Any] = {
-        "quick": args.quick,
-        "trials": args.trials,
-        "seed": args.seed,
-        "n_jobs": args.jobs,
+        "quick": quick,
+        "trials": trials,
+        "seed": seed,
+        "n_jobs": jobs,
         "progress": sys.stderr.isatty(),
     }
-    if args.name != "isac":
-        kwargs["ranging"] = args.ranging
-    if args.trials is not None and args.trials < 1:
-        raise ConfigError(f"--trials must be an int >= 1; got {args.trials}")
+    if name != "isac":
+        kwargs["ranging"] = ranging
+    if trials is not None and trials < 1:
+        raise ConfigError(f"--trials must be an int >= 1; got {trials}")
     t0 = time.perf_counter()
-    backend = getattr(args, "backend", None)
     if backend:
         from joblib import parallel_config
 
         with parallel_config(backend=backend):
-            out = study(Path(args.out), **kwargs)
+            output = study(Path(out), **kwargs)
     else:
-        out = study(Path(args.out), **kwargs)
-    print(f"{args.name}: {len(out.rows)} rows in {time.perf_counter() - t0:.1f} s")
-    for path in (out.csv_path, out.png_path, *out.extra):
+        output = study(Path(out), **kwargs)
+    print(f"{name}: {len(output.rows)} rows in {time.perf_counter() - t0:.1f} s")
+    for path in (output.csv_path, output.png_path, *output.extra):
         print(f"  wrote {path}")
     return 0

@@ -9,9 +9,3 @@ from mavlink_bridge import dialect
 def mavmod():
     """The generated swarm_ranging pymavlink module."""
     return dialect.load()
-
-
-@pytest.fixture(scope="session")
-def key() -> bytes:
-    """A fixed 32-byte signing key."""
-    return bytes(range(1, 33))

@@ -10,7 +10,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from mavlink_bridge import codec, dialect, endpoint, framing, fuzz, signing
+from mavlink_bridge import codec, dialect, endpoint, framing, signing
 from mavlink_bridge.assembler import RoundAssembler
 from swarmloc.errors import ConfigError
 
@@ -154,24 +154,6 @@ def test_standard_messages_are_decoded_by_pymavlink_or_ignored(mavmod, key):
     dec = framing.PacketDecoder(key=key)
     assert dec.feed_many(packets) == [codec.Heartbeat(system_id=5, component_id=6, mav_type=18)]
     assert dec.stats.ignored == 1 and dec.stats.rejected == 0
-
-
-def test_fuzz_is_counted_never_raised_and_never_accepted_with_signing(key):
-    res = fuzz.run_fuzz(n_bytes=150_000, key=key, rng=np.random.default_rng(3))
-    assert res.crashes == 0 and res.accepted == 0
-    assert res.datagrams_rejected == res.datagrams > 400
-    s = res.stats
-    assert s["bad_crc"] > 0 and s["bad_prefix"] > 0 and s["truncated"] > 0
-    unsigned = fuzz.run_fuzz(n_bytes=150_000, key=None, rng=np.random.default_rng(4))
-    assert unsigned.crashes == 0
-    assert unsigned.datagrams_rejected + unsigned.accepted >= unsigned.datagrams
-
-
-def test_payload_fuzz_only_delivers_valid_messages(key):
-    res = fuzz.run_payload_fuzz(n_packets=3000, key=key, rng=np.random.default_rng(5))
-    assert res.crashes == 0
-    assert res.accepted + res.stats["invalid"] == res.datagrams == 3000
-    assert res.accepted > 100 and res.stats["invalid"] > 100
 
 
 def test_addresses_are_validated():

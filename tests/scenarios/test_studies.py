@@ -92,7 +92,7 @@ def test_clusters_snapshot_writes_png_csv_and_a_valid_rrd(tmp_path: Path) -> Non
 
 def test_cli_runs_an_experiment(tmp_path: Path) -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "mavlink_bridge.cli", "experiment", "isac", "--quick",
+        [sys.executable, "-m", "swarmapp", "experiment", "isac", "--quick",
          "--trials", "200", "--jobs", "1", "--out", str(tmp_path)],
         capture_output=True, text=True, timeout=300,
     )

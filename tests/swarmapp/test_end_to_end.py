@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mavlink_bridge.runner import RunPaths, start_processes
 from scenarios.model import packaged_scenarios
+from swarmapp.run.runner import RunPaths, start_processes
 from viz.rrd import summarize_rrd, verify_rrd
 
-CLI = [sys.executable, "-m", "mavlink_bridge.cli"]
+CLI = [sys.executable, "-m", "swarmapp"]
 TINY = str(packaged_scenarios()["tiny"])
 
 

@@ -19,7 +19,7 @@ signed, for each custom message, so the content validation of
 :func:`mavlink_bridge.codec.decode_payloads` sees every kind of nonsense; each packet is
 either accepted as a valid typed message or counted ``invalid``.
 
-``python -m mavlink_bridge.fuzz [N_BYTES]`` runs both and prints the counts.
+``python -m swarmapp.proving.fuzz [N_BYTES]`` runs both and prints the counts.
 """
 
 from __future__ import annotations

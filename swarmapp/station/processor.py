@@ -1,51 +1,25 @@
-"""The ground station: receive rounds, localize, track, score, record.
+"""The station's round processor: localize, track, score and record one assembled round.
 
-Data path (DESIGN.md §1)::
+Shared by the live loop (:mod:`swarmapp.station.live`) and the replay of a ``.tlog``
+(:mod:`swarmapp.station.replay`): both hand it the same
+:class:`~mavlink_bridge.assembler.AssembledRound` objects, so a replay reproduces the live
+estimates. Truth (``SWARM_TRUTH_SIM_ONLY``) is used for scoring only — it never reaches
+``localize`` or the tracker.
 
-    MavlinkEndpoint (UDP, signed, .tlog) ─► RoundAssembler ─► localize ─► SwarmTracker
-                                                                   └──► SwarmRecorder (.rrd)
-
-:class:`RoundProcessor` is the part after the assembler and is shared by the live
-loop (:func:`serve`) and the replay of a ``.tlog`` (:func:`replay`): both hand it
-the same :class:`~mavlink_bridge.assembler.AssembledRound` objects, so a replay
-reproduces the live estimates. Truth (``SWARM_TRUTH_SIM_ONLY``) is used for scoring
-only — it never reaches ``localize`` or the tracker.
-
-A round that cannot be localized (too few links, graph not rigid, ...) is logged,
-recorded as an event and skipped; the tracker coasts through it (its tracks are
-shown predicted, the tracker's clock is not moved by a round that brought no map).
-Nothing a peer sends can stop the station: bad packets are counted by the link
-layer, bad rounds by the assembler, failed rounds here. The tracker is kept
-consistent with its clock: a round that arrives after a later one was tracked is
-localized and reported but not tracked, and a round whose time goes backwards
-restarts the tracks (a restarted swarm, a bad timestamp). A round whose
-``SWARM_ROUND_END`` and truth were both lost gets its time from the last round
-with a known time and the scenario's round period. A round may announce at most
-``MAX_UAVS_FACTOR`` times the scenario's UAVs (its matrices are allocated from
-that number, which any key holder can send).
-
-Run control (live):
-
-- the station stops on SIGINT/SIGTERM, after ``--rounds`` rounds, when the swarm
-  announces the end of its run (a HEARTBEAT with ``MAV_STATE_POWEROFF``), or, with
-  ``exit_on_silence_s``, when a swarm that was heard goes silent that long
-  (it was killed, or the link died): it reports it and exits cleanly. A link busy
-  with rejected traffic is not silent — a flood must not make the station give up
-  its swarm, whose packets the flood crowds out of the socket — so silence counts
-  from the last datagram of any kind;
-- ``--poll`` makes it drive the swarm with ``SWARM_POLL`` (one round at a time,
-  re-polled after the assembly timeout); otherwise the swarm free-runs.
+Nothing a peer sends can stop it: a round that cannot be localized is logged, recorded
+as an event and skipped, and the tracker coasts through it. The tracker is kept
+consistent with its clock: a round arriving after a later one was tracked is localized
+but not tracked, and a round whose time goes backwards restarts the tracks. A round
+without its time (``SWARM_ROUND_END`` and truth lost) gets it from the last known round
+and the scenario's period. A round may announce at most ``MAX_UAVS_FACTOR`` times the
+scenario's UAVs (its matrices are allocated from that number).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
-import signal
-import sys
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -54,28 +28,14 @@ from typing import Any
 
 import numpy as np
 
-from mavlink_bridge import codec
-from mavlink_bridge.assembler import AssembledRound, RoundAssembler
-from mavlink_bridge.codec import MAV_STATE_ACTIVE, MAV_STATE_POWEROFF
+from mavlink_bridge.assembler import AssembledRound
 from swarmloc.errors import ConfigError, GeometryError, SwarmlocError
 
-__all__ = [
-    "MAV_STATE_POWEROFF",
-    "RoundOutcome",
-    "RoundProcessor",
-    "StationSummary",
-    "check_writable",
-    "main",
-    "max_uavs",
-    "replay",
-    "replay_main",
-    "serve",
-]
+__all__ = ["RoundOutcome", "RoundProcessor", "StationSummary", "max_uavs"]
 
 log = logging.getLogger(__name__)
 
 
-GROUND_STATION_SYSID = 255
 ANCHOR_IDS = np.arange(4)
 """The paper's 4-anchor RMSE uses four UAVs with known positions; here UAVs 0–3."""
 
@@ -207,7 +167,6 @@ class RoundProcessor:
         from localization.tracking import SwarmTracker
 
         self.options = scenario.localization.options()
-        self.range_sigma = scenario.localization.range_sigma_m
         self.range_sigma = float(scenario.localization.range_sigma_m)
         self.period_s = float(scenario.rounds.period_s)
         self._time_ref: tuple[int, float] | None = None  # (round, sim time) last known
@@ -445,355 +404,3 @@ def _ids(idx: np.ndarray, limit: int = 12) -> str:
     ids = [int(i) for i in np.asarray(idx).ravel()]
     text = ", ".join(map(str, ids[:limit]))
     return f"[{text}{', ...' if len(ids) > limit else ''}]"
-
-
-# ---------------------------------------------------------------------- live loop
-
-
-_RECV_WAIT_S = 0.05
-"""The live loop's longest wait for packets (heartbeats, polls and timeouts in between)."""
-
-
-@dataclass
-class ServeOptions:
-    """Run control of :func:`serve` (see the module docstring)."""
-
-    max_rounds: int | None = None
-    exit_on_silence_s: float | None = None
-    heartbeat_period_s: float = 1.0
-    poll_first_round: int = 0
-    poll_message: Callable[[int], codec.Poll] | None = None
-    ready: Callable[[tuple[str, int]], None] | None = None
-
-
-def serve(
-    endpoint: Any,
-    assembler: RoundAssembler,
-    processor: RoundProcessor,
-    *,
-    options: ServeOptions,
-    stop: threading.Event,
-) -> str:
-    """Receive and process rounds until told to stop; return why it stopped."""
-    if options.ready is not None:
-        options.ready(endpoint.local_address)
-    last_heartbeat = -math.inf
-    last_heard: float | None = None
-    next_poll_round = options.poll_first_round
-    poll_sent_at = -math.inf
-    done = 0
-    reason = "stopped"
-    now = time.monotonic()
-
-    def handle(rounds: list[AssembledRound]) -> None:
-        nonlocal done, next_poll_round, poll_sent_at
-        for rnd in rounds:
-            processor.process(rnd, link_stats=endpoint.stats.as_dict(), now_s=now)
-            done += 1
-            if rnd.round >= next_poll_round:
-                next_poll_round = rnd.round + 1
-                poll_sent_at = -math.inf
-
-    while not stop.is_set():
-        now = time.monotonic()
-        if now - last_heartbeat >= options.heartbeat_period_s:
-            endpoint.heartbeat(system_status=MAV_STATE_ACTIVE)
-            last_heartbeat = now
-        if (
-            options.poll_message is not None
-            and endpoint.peer is not None
-            and now - poll_sent_at >= assembler.timeout_s
-        ):
-            endpoint.send(options.poll_message(next_poll_round))
-            poll_sent_at = now
-        datagrams = endpoint.stats.datagrams
-        msgs = endpoint.recv_many(_RECV_WAIT_S)
-        now = time.monotonic()
-        if last_heard is not None and endpoint.stats.datagrams > datagrams:
-            last_heard = now
-        finished = False
-        for msg in msgs:
-            last_heard = now
-            if isinstance(msg, codec.Heartbeat):
-                if msg.system_status == MAV_STATE_POWEROFF:
-                    finished = True
-                continue
-            if isinstance(msg, codec.Poll):
-                continue
-            handle(assembler.add(msg, now))
-        # After the batch: what waited in the socket while we were busy is not silence.
-        handle(assembler.poll(now))
-        if finished:
-            reason = "the swarm ended its run"
-            break
-        if options.max_rounds is not None and done >= options.max_rounds:
-            reason = f"{done} rounds done"
-            break
-        if (
-            options.exit_on_silence_s is not None
-            and last_heard is not None
-            and now - last_heard > options.exit_on_silence_s
-        ):
-            reason = f"the swarm went silent (nothing for {options.exit_on_silence_s:g} s)"
-            processor.event(processor._last_round or 0, reason)
-            break
-    handle(assembler.flush())
-    return reason
-
-
-def _open_recorder(args: argparse.Namespace, num_uavs: int | None) -> Any:
-    if not (args.rrd or getattr(args, "spawn", False) or getattr(args, "serve", False)):
-        return None
-    from viz.recording import SwarmRecorder
-
-    rec = SwarmRecorder(
-        rrd_path=args.rrd,
-        spawn=getattr(args, "spawn", False),
-        serve=getattr(args, "serve", False),
-        num_uavs=num_uavs,
-    )
-    live = rec.live
-    if live.web_url:
-        print(f"web viewer: {live.web_url}", flush=True)
-    for problem in live.problems:
-        print(f"viewer: {problem}", file=sys.stderr, flush=True)
-    return rec
-
-
-def check_writable(path: str | Path, *, what: str) -> Path:
-    """Fail early, with one clear line, if an output file cannot be written.
-
-    Creates the parent directories (as the writers would) and opens the file for
-    appending; a file that did not exist is removed again. Called before anything
-    is received, so a bad path loses nothing.
-
-    Raises
-    ------
-    ConfigError
-        Naming the option ``what`` (e.g. ``"--rrd"``), the path and the reason.
-    """
-    p = Path(path)
-    if p.is_dir():
-        raise ConfigError(f"{what} must name a file, not a directory; got {str(p)!r}")
-    existed = p.exists()
-    try:
-        p.parent.mkdir(parents=True, exist_ok=True)
-        with open(p, "ab"):
-            pass
-    except (FileExistsError, NotADirectoryError):
-        raise ConfigError(f"{what} {str(p)!r} cannot be written: a parent is not a directory") from None
-    except OSError as exc:
-        raise ConfigError(f"{what} {str(p)!r} cannot be written: {exc.strerror or exc}") from None
-    if not existed:
-        p.unlink()
-    return p
-
-
-def _warm_up() -> None:
-    """Import and run the localizer once, so the first real round is not charged for it."""
-    from localization import localize
-    from localization.synthetic import noisy_ranges, random_swarm
-
-    rng = np.random.default_rng(0)
-    localize(noisy_ranges(random_swarm(12, rng=rng), sigma_m=1.0, retention=1.0, rng=rng))
-
-
-def _poll_factory(scenario: Any) -> Callable[[int], codec.Poll]:
-    """``SWARM_POLL`` for a round, carrying the OTFS parameters the scenario puts in force."""
-    o = scenario.otfs
-
-    def make(round_idx: int) -> codec.Poll:
-        return codec.Poll(
-            round=round_idx, num_uavs=scenario.size, schedule_seed=round_idx, M=o.M, N=o.N,
-            delta_f_hz=o.delta_f_hz, carrier_hz=o.carrier_hz, pilot_snr_db=o.pilot_snr_db,
-            data_to_pilot_db=o.data_to_pilot_db,
-        )
-
-    return make
-
-
-def _load_key(path: str | None) -> bytes | None:
-    if not path:
-        return None
-    from mavlink_bridge.signing import read_key_file
-
-    return read_key_file(path)
-
-
-def _install_stop_handlers(stop: threading.Event) -> None:
-    def on_signal(signum: int, _frame: Any) -> None:
-        stop.set()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, on_signal)
-
-
-def main(args: argparse.Namespace) -> int:
-    """``swarmloc ground-station``: run until stopped; exit 0 on a clean stop."""
-    from mavlink_bridge.endpoint import MavlinkEndpoint
-    from scenarios.model import load_scenario
-
-    scenario = load_scenario(args.scenario)
-    key = _load_key(args.key_file)
-    for option in ("rrd", "tlog", "summary"):
-        if getattr(args, option, None):
-            check_writable(getattr(args, option), what=f"--{option}")
-    _warm_up()
-    if args.rounds is not None and args.rounds < 1:
-        raise ConfigError(f"--rounds must be an int >= 1; got {args.rounds}")
-    stop = threading.Event()
-    _install_stop_handlers(stop)
-    endpoint = MavlinkEndpoint(
-        args.listen,
-        key=key,
-        require_signing=key is not None,
-        system_id=GROUND_STATION_SYSID,
-        component_id=190,  # MAV_COMP_ID_MISSIONPLANNER: a GCS
-        tlog_path=args.tlog,
-    )
-    recorder = None
-    processor: RoundProcessor | None = None
-    reason = "error"
-
-    def write_summary() -> None:
-        processor.summary.link = endpoint.stats.as_dict()
-        processor.summary.stop_reason = reason
-        if getattr(args, "summary", None):
-            processor.summary.write(args.summary)
-
-    try:
-        recorder = _open_recorder(args, scenario.size)
-        processor = RoundProcessor(
-            scenario,
-            recorder=recorder,
-            on_outcome=lambda o: print(o.progress_line(), flush=True),
-        )
-        processor.summary.rrd_path = args.rrd
-        processor.summary.tlog_path = args.tlog
-        assembler = RoundAssembler(timeout_s=scenario.network.assembly_timeout_s, max_uavs=max_uavs(scenario))
-        options = ServeOptions(
-            max_rounds=args.rounds,
-            exit_on_silence_s=getattr(args, "exit_on_silence", None),
-            poll_message=_poll_factory(scenario) if getattr(args, "poll", False) else None,
-            ready=lambda addr: print(f"listening udp {addr[0]}:{addr[1]}", flush=True),
-        )
-        reason = serve(endpoint, assembler, processor, options=options, stop=stop)
-        processor.summary.assembler = {
-            "rejected": dict(assembler.rejected),
-            "duplicates": assembler.duplicates,
-            "rounds_completed": assembler.rounds_completed,
-            "rounds_superseded": assembler.rounds_superseded,
-            "rounds_timed_out": assembler.rounds_timed_out,
-        }
-        if getattr(args, "serve", False) and not stop.is_set():
-            # The web viewer lives in this process: keep it up for whoever is watching.
-            write_summary()
-            print(f"{reason}; the web viewer keeps serving the recording (Ctrl-C to stop)", flush=True)
-            stop.wait()
-    finally:
-        endpoint.close()
-        if recorder is not None:
-            recorder.close()
-        if processor is not None:
-            write_summary()
-    stats = endpoint.stats
-    print(
-        f"stopped: {reason}; {len(processor.summary.rounds)} rounds; packets accepted "
-        f"{stats.accepted}, rejected {stats.rejected} (unsigned {stats.unsigned}, "
-        f"bad signature {stats.bad_signature}, replayed {stats.replayed}, invalid {stats.invalid})",
-        flush=True,
-    )
-    return 0
-
-
-# ---------------------------------------------------------------------- replay
-
-
-def replay(
-    tlog_path: str | Path,
-    scenario: Any,
-    *,
-    key: bytes | None = None,
-    recorder: Any | None = None,
-    on_outcome: Callable[[RoundOutcome], None] | None = None,
-) -> StationSummary:
-    """Re-run the station on a recorded ``.tlog``: same decoder, assembler and processor.
-
-    The assembler's clock is the record timestamps (one per received batch), and
-    the live loop is followed: a batch is added, then the assembler polled; before
-    each batch it is polled as the live loop did while waiting (up to
-    ``_RECV_WAIT_S`` earlier). Timeouts so replay as they happened live, to within
-    that wait.
-    """
-    from mavlink_bridge.tlog import TlogReplay
-
-    source = TlogReplay(tlog_path, key=key)
-    assembler = RoundAssembler(timeout_s=scenario.network.assembly_timeout_s, max_uavs=max_uavs(scenario))
-    processor = RoundProcessor(scenario, recorder=recorder, on_outcome=on_outcome)
-    processor.summary.tlog_path = str(tlog_path)
-
-    def handle(rounds: list[AssembledRound], now_s: float | None) -> None:
-        for rnd in rounds:
-            processor.process(rnd, link_stats=source.stats.as_dict(), now_s=now_s)
-
-    batch_ts = None
-    for ts_us, msg in source:
-        if ts_us != batch_ts:
-            if batch_ts is not None:
-                handle(assembler.poll(batch_ts / 1e6), batch_ts / 1e6)
-            handle(assembler.poll(ts_us / 1e6 - _RECV_WAIT_S), ts_us / 1e6 - _RECV_WAIT_S)
-            batch_ts = ts_us
-        if not isinstance(msg, codec.Heartbeat | codec.Poll):
-            handle(assembler.add(msg, ts_us / 1e6), ts_us / 1e6)
-    if batch_ts is not None:
-        handle(assembler.poll(batch_ts / 1e6), batch_ts / 1e6)
-    handle(assembler.flush(), None)
-    processor.summary.link = source.stats.as_dict()
-    processor.summary.stop_reason = "end of log"
-    ts = source.tlog_stats
-    if ts.truncated_tail_bytes or ts.corrupt_bytes:
-        processor.event(
-            processor._last_round or 0,
-            f"damaged .tlog: last record truncated ({ts.truncated_tail_bytes} bytes), "
-            f"{ts.corrupt_bytes} corrupt bytes skipped in {ts.resyncs} resync(s); "
-            f"{ts.records} records replayed",
-        )
-    return processor.summary
-
-
-def replay_main(args: argparse.Namespace) -> int:
-    """``swarmloc replay FILE.tlog``."""
-    from scenarios.model import load_scenario
-
-    path = Path(args.tlog)
-    if not path.is_file():
-        raise ConfigError(f"replay: FILE.tlog must be an existing file; got {str(path)!r}")
-    for option in ("rrd", "summary"):
-        if getattr(args, option, None):
-            check_writable(getattr(args, option), what=f"--{option}")
-    key_file = args.key_file
-    if key_file is None and path.with_suffix(".key").is_file():
-        key_file = str(path.with_suffix(".key"))
-        log.info("replay: using the run's signing key %s", key_file)
-    scenario_file = args.scenario
-    if scenario_file is None and path.with_suffix(".toml").is_file():
-        scenario_file = str(path.with_suffix(".toml"))
-        log.info("replay: using the run's scenario %s", scenario_file)
-    scenario = load_scenario(scenario_file)
-    recorder = _open_recorder(args, scenario.size)
-    try:
-        summary = replay(
-            path,
-            scenario,
-            key=_load_key(key_file),
-            recorder=recorder,
-            on_outcome=lambda o: print(o.progress_line(), flush=True),
-        )
-    finally:
-        if recorder is not None:
-            recorder.close()
-    summary.rrd_path = args.rrd
-    if getattr(args, "summary", None):
-        summary.write(args.summary)
-    print(f"replayed {len(summary.rounds)} rounds from {path}", flush=True)
-    return 0

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from mavlink_bridge.chaos import FLOOD_RSS_LIMIT_MB, FaultProxy, ProxyFaults, run_campaign
+from swarmapp.proving.chaos import FLOOD_RSS_LIMIT_MB, FaultProxy, ProxyFaults, run_campaign
 from swarmloc.errors import ConfigError
 
 

@@ -29,23 +29,24 @@ after a crash resumes (the motion is replayed to that round's time).
 
 from __future__ import annotations
 
-import argparse
 import logging
 import math
 import os
 import signal
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from mavlink_bridge import codec
 from mavlink_bridge.codec import MAV_STATE_ACTIVE, MAV_STATE_POWEROFF
+from swarmapp.lifecycle import stop_on_signals
 from swarmloc.errors import ConfigError
+from swarmloc.validate import check_int
 
-__all__ = ["SwarmFaults", "SwarmNode", "main", "run_swarm"]
+__all__ = ["SwarmFaults", "SwarmNode", "SwarmOptions", "run_node", "run_swarm"]
 
 log = logging.getLogger(__name__)
 
@@ -53,8 +54,8 @@ SWARM_SYSID = 1
 RELAY_COMPID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER: the relay
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 SEND_RATE_BPS = 8e6
-"""Pacing of a round's packets: an unpaced L = 1000 round (10.5 MB) overflowed the
-station's socket buffer on loopback (57 % arrived); at 8 MB/s all of it did."""
+"""Pacing of a round's packets, so that a large round does not overflow the station's
+socket buffer (docs/results.md)."""
 
 
 @dataclass(frozen=True)
@@ -255,31 +256,37 @@ def run_swarm(
     return reason
 
 
-def main(args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class SwarmOptions:
+    """``swarmloc swarm``: the scenario, where the station is, and the faults on purpose."""
+
+    scenario: str
+    connect: str = "udpout:127.0.0.1:14550"
+    key_file: str | None = None
+    rounds: int | None = None
+    poll: bool = False
+    peer_timeout_s: float = 5.0
+    start_round: int = 0
+    faults: SwarmFaults = field(default_factory=SwarmFaults)
+
+
+def run_node(opts: SwarmOptions) -> int:
     """``swarmloc swarm SCENARIO --connect ...``."""
     from mavlink_bridge.endpoint import MavlinkEndpoint
     from mavlink_bridge.signing import read_key_file
     from scenarios.model import load_scenario
 
-    scenario = load_scenario(args.scenario)
-    rounds = scenario.rounds.count if args.rounds is None else args.rounds
-    if rounds < 1:
-        raise ConfigError(f"--rounds must be an int >= 1; got {rounds}")
-    start_round = getattr(args, "start_round", 0) or 0
-    if not 0 <= start_round < rounds:
-        raise ConfigError(f"--start-round must be an int in [0, {rounds - 1}] (the rounds); got {start_round}")
-    faults = SwarmFaults(
-        silent=tuple(SwarmFaults.parse_silent(t) for t in getattr(args, "silent_uav", None) or ()),
-        die_mid_round=getattr(args, "die_mid_round", None),
-    )
-    key = read_key_file(args.key_file) if args.key_file else None
+    scenario = load_scenario(opts.scenario)
+    rounds = scenario.rounds.count if opts.rounds is None else opts.rounds
+    check_int("--rounds", rounds, lo=1)
+    start_round = check_int("--start-round", opts.start_round, lo=0, hi=rounds - 1)
+    key = read_key_file(opts.key_file) if opts.key_file else None
     if scenario.network.signing and key is None:
         log.warning("scenario %r asks for signing but no --key-file was given: sending unsigned", scenario.name)
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)
     with MavlinkEndpoint(
-        args.connect,
+        opts.connect,
         key=key,
         system_id=SWARM_SYSID,
         component_id=RELAY_COMPID,
@@ -290,11 +297,11 @@ def main(args: argparse.Namespace) -> int:
             scenario,
             endpoint,
             rounds=rounds,
-            poll=getattr(args, "poll", False),
+            poll=opts.poll,
             stop=stop,
-            peer_timeout_s=getattr(args, "peer_timeout", 5.0),
+            peer_timeout_s=opts.peer_timeout_s,
             start_round=start_round,
-            faults=faults,
+            faults=opts.faults,
             on_round=lambda s: log.info(
                 "round %d: %d packets sent, %d dropped by the network model, %d links",
                 s.round, len(s.packets), s.dropped, s.links,

@@ -15,7 +15,7 @@ L = 50, 200 and 1000 it measures, signed:
 Times are the best of ``repeats`` runs, wall clock and process CPU time (the CPU time
 is the steadier figure on a shared machine). Then the
 signing check (valid / unsigned / forged / replayed, 100 % each way expected) and the fuzz
-of :mod:`mavlink_bridge.fuzz` (1 MB quick, 4 MB full, of random and corrupted bytes).
+of :mod:`swarmapp.proving.fuzz` (1 MB quick, 4 MB full, of random and corrupted bytes).
 """
 
 from __future__ import annotations
@@ -27,7 +27,8 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from mavlink_bridge import codec, dialect, framing, fuzz
+from mavlink_bridge import codec, dialect, framing
+from swarmapp.proving import fuzz
 
 __all__ = ["run"]
 

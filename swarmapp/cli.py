@@ -1,8 +1,11 @@
-"""The ``swarmloc`` command line: a thin ``argparse`` layer over library functions.
+"""The ``swarmloc`` command line: a table from command to function (:data:`COMMANDS`).
 
-Every subcommand imports what it needs lazily, so ``swarmloc --help`` is fast.
-A :class:`swarmloc.errors.SwarmlocError` (bad input) becomes one line on stderr
-and exit status 1; anything else is a bug and keeps its traceback.
+Each function turns its ``argparse`` namespace into the typed options of a library
+function; nothing below this module sees the namespace. Imports are lazy, so
+``swarmloc --help`` is fast. This is every process's entry point: it restores the
+default SIGINT handling and sets the BLAS thread limit once. A
+:class:`swarmloc.errors.SwarmlocError` (bad input) becomes one line on stderr and exit
+status 1; anything else is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -10,41 +13,62 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
+from swarmapp.lifecycle import restore_default_sigint
+from swarmapp.station.outputs import ViewerOptions
 from swarmloc.errors import SwarmlocError
+from swarmloc.threads import limit_blas_threads
 
 log = logging.getLogger(__name__)
 
 
-def _single_threaded_blas() -> None:
-    """One BLAS thread for the station and the swarm.
-
-    Their numeric work is many small dense problems (per-round CRLB, per-cluster
-    completions); with OpenBLAS's default threads on this 2-core machine, shared with
-    the other process, a 150 × 150 Cholesky took 0.27 s instead of 3 ms (measured).
-    """
-    import numpy  # noqa: F401  (each wheel brings its own OpenBLAS: load them first,
-    import scipy.linalg  # noqa: F401  or the limit misses the one loaded later)
-    from threadpoolctl import threadpool_limits
-
-    threadpool_limits(limits=1)
+def _viewer(args: argparse.Namespace) -> ViewerOptions:
+    return ViewerOptions(rrd=args.rrd, spawn=args.spawn, serve=args.serve)
 
 
-def _cmd_bench(args: argparse.Namespace) -> int:
-    if args.target == "localization":
-        from localization import bench
-    elif args.target == "otfs":
-        from otfs import bench
-    elif args.target == "viz":
-        from viz import bench
-    else:
-        from mavlink_bridge import bench
-    bench.run(quick=args.quick, out=sys.stdout)
-    return 0
+def _run(args: argparse.Namespace) -> int:
+    from swarmapp.run.runner import RunOptions, run
+
+    return run(RunOptions(
+        scenario=args.scenario, rounds=args.rounds, tlog=args.tlog, summary=args.summary,
+        viewer=_viewer(args),
+    ))
 
 
-def _cmd_keygen(args: argparse.Namespace) -> int:
+def _ground_station(args: argparse.Namespace) -> int:
+    from swarmapp.station.live import StationOptions, run_station
+
+    return run_station(StationOptions(
+        listen=args.listen, key_file=args.key_file, scenario=args.scenario, rounds=args.rounds,
+        summary=args.summary, tlog=args.tlog, exit_on_silence_s=args.exit_on_silence,
+        poll=args.poll, viewer=_viewer(args),
+    ))
+
+
+def _swarm(args: argparse.Namespace) -> int:
+    from swarmapp.swarm.node import SwarmFaults, SwarmOptions, run_node
+
+    faults = SwarmFaults(
+        silent=tuple(SwarmFaults.parse_silent(t) for t in args.silent_uav or ()),
+        die_mid_round=args.die_mid_round,
+    )
+    return run_node(SwarmOptions(
+        scenario=args.scenario, connect=args.connect, key_file=args.key_file, rounds=args.rounds,
+        poll=args.poll, peer_timeout_s=args.peer_timeout, start_round=args.start_round, faults=faults,
+    ))
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from swarmapp.station.replay import ReplayOptions, run_replay
+
+    return run_replay(ReplayOptions(
+        tlog=args.tlog, scenario=args.scenario, key_file=args.key_file, summary=args.summary,
+        viewer=ViewerOptions(rrd=args.rrd, spawn=args.spawn),
+    ))
+
+
+def _keygen(args: argparse.Namespace) -> int:
     from mavlink_bridge.signing import write_key_file
 
     write_key_file(args.file, overwrite=args.force)
@@ -52,44 +76,45 @@ def _cmd_keygen(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_run(args: argparse.Namespace) -> int:
-    _single_threaded_blas()
-    from mavlink_bridge.runner import run
+def _chaos(args: argparse.Namespace) -> int:
+    from swarmapp.proving.chaos import run_chaos
 
-    return run(args)
-
-
-def _cmd_ground_station(args: argparse.Namespace) -> int:
-    _single_threaded_blas()
-    from mavlink_bridge.ground_station import main
-
-    return main(args)
+    return run_chaos(quick=args.quick, out=args.out, cases=args.case, jobs=args.jobs)
 
 
-def _cmd_swarm(args: argparse.Namespace) -> int:
-    _single_threaded_blas()
-    from mavlink_bridge.swarm_node import main
-
-    return main(args)
-
-
-def _cmd_replay(args: argparse.Namespace) -> int:
-    _single_threaded_blas()
-    from mavlink_bridge.ground_station import replay_main
-
-    return replay_main(args)
-
-
-def _cmd_chaos(args: argparse.Namespace) -> int:
-    from mavlink_bridge.chaos import main
-
-    return main(args)
+def _bench(args: argparse.Namespace) -> int:
+    if args.target == "localization":
+        from localization import bench
+    elif args.target == "otfs":
+        from otfs import bench
+    elif args.target == "viz":
+        from viz import bench
+    else:
+        from swarmapp.proving import bench
+    bench.run(quick=args.quick, out=sys.stdout)
+    return 0
 
 
-def _cmd_experiment(args: argparse.Namespace) -> int:
-    from scenarios.studies import main
+def _experiment(args: argparse.Namespace) -> int:
+    from scenarios.studies import run_study
 
-    return main(args)
+    return run_study(
+        args.name, out=args.out, quick=args.quick, trials=args.trials, seed=args.seed, jobs=args.jobs,
+        ranging=args.ranging, backend=args.backend,
+    )
+
+
+COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
+    "run": _run,
+    "ground-station": _ground_station,
+    "swarm": _swarm,
+    "replay": _replay,
+    "keygen": _keygen,
+    "chaos": _chaos,
+    "bench": _bench,
+    "experiment": _experiment,
+}
+"""Each command and the function that unpacks its arguments into typed options."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -112,7 +137,6 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--rounds", type=int, default=None, help="override the number of rounds")
     sp.add_argument("--summary", metavar="FILE.json", help="also keep the station's per-round JSON")
     live_options(sp)
-    sp.set_defaults(func=_cmd_run)
 
     sp = sub.add_parser("ground-station", help="receive, localize, track and record")
     sp.add_argument("--listen", default="udpin:127.0.0.1:14550", help="pymavlink address")
@@ -126,7 +150,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sp.add_argument("--poll", action="store_true", help="drive the swarm with SWARM_POLL")
     live_options(sp)
-    sp.set_defaults(func=_cmd_ground_station)
 
     sp = sub.add_parser("swarm", help="the simulated swarm and its relay")
     sp.add_argument("scenario", help="scenario TOML")
@@ -145,7 +168,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="this UAV's radio is off in rounds FIRST..LAST (repeatable)",
     )
     faults.add_argument("--die-mid-round", type=int, metavar="R", help="kill the relay half-way through round R")
-    sp.set_defaults(func=_cmd_swarm)
 
     sp = sub.add_parser("replay", help="re-run the ground station on a recorded .tlog")
     sp.add_argument("tlog", help="FILE.tlog")
@@ -154,24 +176,21 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--key-file", metavar="F", help="signing key (default: FILE.key if present)")
     sp.add_argument("--summary", metavar="FILE.json", help="write every round's outcome here")
     sp.add_argument("--spawn", action="store_true", help="open a native Rerun viewer")
-    sp.set_defaults(func=_cmd_replay, serve=False)
+    sp.set_defaults(serve=False)
 
     sp = sub.add_parser("keygen", help="write a 32-byte MAVLink signing key (64 hex chars)")
     sp.add_argument("file")
     sp.add_argument("--force", action="store_true", help="overwrite an existing file")
-    sp.set_defaults(func=_cmd_keygen)
 
     sp = sub.add_parser("chaos", help="fault campaign")
     sp.add_argument("--quick", action="store_true", help="a few cases on a small swarm")
     sp.add_argument("--out", default=None, metavar="DIR", help="working directory and results (chaos.json/.csv)")
     sp.add_argument("--case", action="append", metavar="NAME", help="run only this case (repeatable)")
     sp.add_argument("--jobs", type=int, default=1, help="cases run at once after the clean reference")
-    sp.set_defaults(func=_cmd_chaos)
 
     sp = sub.add_parser("bench", help="benchmarks (print tables)")
     sp.add_argument("target", choices=["localization", "otfs", "mavlink", "viz"])
     sp.add_argument("--quick", action="store_true", help="a small, fast version")
-    sp.set_defaults(func=_cmd_bench)
 
     sp = sub.add_parser("experiment", help="the paper's experiments: CSV + PNG")
     sp.add_argument("name", choices=["retention", "size", "isac", "clusters"])
@@ -186,17 +205,20 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="joblib backend: loky (default), threading or multiprocessing (Dask/Ray: from Python, see scenarios.studies)",
     )
-    sp.set_defaults(func=_cmd_experiment)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    restore_default_sigint()
     parser = build_parser()
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    # One BLAS thread for every command: the work is many small dense problems, run
+    # beside other processes (station and swarm, trials); see swarmloc.threads.
+    limit_blas_threads(1)
     try:
-        return int(args.func(args) or 0)
+        return int(COMMANDS[args.command](args) or 0)
     except SwarmlocError as exc:
         print(f"swarmloc {args.command}: error: {exc}", file=sys.stderr)
         return 1

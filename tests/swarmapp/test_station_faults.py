@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import math
 import threading
 import time
@@ -15,17 +14,12 @@ from localization.synthetic import noisy_ranges, random_swarm
 from mavlink_bridge import codec
 from mavlink_bridge.assembler import AssembledRound, RoundAssembler
 from mavlink_bridge.framing import LinkStats, PacketEncoder
-from mavlink_bridge.ground_station import (
-    RoundProcessor,
-    ServeOptions,
-    check_writable,
-    max_uavs,
-    replay,
-    replay_main,
-    serve,
-)
 from mavlink_bridge.tlog import TlogWriter
 from scenarios.model import load_scenario
+from swarmapp.station.live import ServeOptions, serve
+from swarmapp.station.outputs import ViewerOptions, check_writable
+from swarmapp.station.processor import RoundProcessor, max_uavs
+from swarmapp.station.replay import ReplayOptions, replay, run_replay
 from swarmloc.errors import ConfigError
 
 SCENARIO = load_scenario("tiny")  # 12 UAVs, period 0.2 s, tracking on
@@ -153,10 +147,9 @@ def test_replay_of_a_truncated_tlog_reports_the_damage(tmp_path, rng):
     summary = replay(path, SCENARIO)
     assert [r.round for r in summary.rounds] == [0]
     assert any("damaged .tlog: last record truncated" in e for e in summary.events)
-    args = argparse.Namespace(tlog=str(path), key_file=None, scenario="tiny", rrd="/proc/x/y.rrd",
-                              summary=None, spawn=False, serve=False)
+    opts = ReplayOptions(tlog=str(path), scenario="tiny", viewer=ViewerOptions(rrd="/proc/x/y.rrd"))
     with pytest.raises(ConfigError, match="--rrd"):
-        replay_main(args)
+        run_replay(opts)
 
 
 class _FloodedEndpoint:

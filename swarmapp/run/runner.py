@@ -1,0 +1,256 @@
+"""``swarmloc run``: both processes on loopback UDP, live progress, a summary table.
+
+The runner starts the ground station (``swarmloc ground-station``) on a free
+loopback port, then the swarm (``swarmloc swarm``) pointed at it, both as real
+child processes that talk only MAVLink over UDP. With signing on (the
+scenario's ``[network].signing``) a fresh key is written next to the ``.tlog``
+(``RUN.key``, mode 0600), and the scenario is copied there (``RUN.toml``), so
+that ``swarmloc replay RUN.tlog`` can verify and re-run the log with nothing else. The station's per-round lines are shown as they come; at the end
+the station's summary (a JSON file) becomes the table.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from swarmapp.report import fmt, median
+from swarmapp.run.processes import Children, RunStopped, start_station, start_swarm
+from swarmapp.station.outputs import ViewerOptions, check_writable
+from swarmloc.validate import check_int
+
+__all__ = ["RunOptions", "RunPaths", "print_summary", "run", "start_processes"]
+
+log = logging.getLogger(__name__)
+
+OUT_DIR = Path("swarmloc-out")
+
+
+class RunPaths:
+    """Where a run writes its outputs."""
+
+    def __init__(self, scenario_name: str, *, rrd: str | None, tlog: str | None, signing: bool) -> None:
+        stem = OUT_DIR / scenario_name
+        self.rrd = Path(rrd) if rrd else stem.with_suffix(".rrd")
+        self.tlog = Path(tlog) if tlog else stem.with_suffix(".tlog")
+        self.key = self.tlog.with_suffix(".key") if signing else None
+        self.scenario = self.tlog.with_suffix(".toml")
+        check_writable(self.rrd, what="--rrd")
+        check_writable(self.tlog, what="--tlog")
+        self._tmp = tempfile.TemporaryDirectory(prefix="swarmloc-run-")
+        self.summary = Path(self._tmp.name) / "summary.json"
+
+    def cleanup(self) -> None:
+        self._tmp.cleanup()
+
+
+def start_processes(
+    scenario_arg: str,
+    *,
+    paths: RunPaths,
+    rounds: int | None,
+    exit_on_silence_s: float,
+    spawn: bool = False,
+    serve: bool = False,
+    poll: bool = False,
+    ready_timeout_s: float = 120.0,
+    stdout: TextIO | None = None,
+    children: Children | None = None,
+) -> tuple[subprocess.Popen[str], subprocess.Popen[str], list[str]]:
+    """Start the station, wait for its port, start the swarm; return both and the station's lines.
+
+    The station's output lines are copied to ``stdout`` (if given) by a thread and
+    collected in the returned list as they arrive. Both are added to ``children``.
+    """
+    gs, port, lines = start_station(
+        scenario_arg, tlog=paths.tlog, summary=paths.summary, key=paths.key, rrd=paths.rrd,
+        exit_on_silence_s=exit_on_silence_s, ready_timeout_s=ready_timeout_s, stdout=stdout,
+        extra_args=[*(["--spawn"] if spawn else []), *(["--serve"] if serve else []), *(["--poll"] if poll else [])],
+    )
+    if children is not None:
+        children.add(gs)
+    swarm = start_swarm(
+        scenario_arg, port, key=paths.key, rounds=rounds, peer_timeout_s=exit_on_silence_s,
+        extra_args=["--poll"] if poll else [],
+    )
+    if children is not None:
+        children.add(swarm)
+    return gs, swarm, lines
+
+
+def print_summary(summary: dict[str, Any], *, paths: RunPaths | None, out: TextIO) -> dict[str, float]:
+    """Print the per-round table and the totals; return the headline numbers."""
+    from rich.console import Console
+    from rich.table import Table
+
+    rounds = summary["rounds"]
+    table = Table(title="swarmloc run — per round", show_lines=False)
+    for col in (
+        "round", "links", "loss", "raw RMSE", "tracked", "raw 4-anchor", "tracked 4-anchor",
+        "CRLB", "localize ms", "track ms", "total ms", "status",
+    ):
+        table.add_column(col, justify="right")
+    for r in rounds:
+        lat = r.get("latency_s", {})
+        table.add_row(
+            str(r["round"]),
+            f"{r['links_received']}/{r['links_expected'] if r['links_expected'] is not None else '?'}",
+            fmt(r["packet_loss"], 1, scale=100) + "%",
+            fmt(r["rmse_raw_m"]),
+            fmt(r["rmse_track_m"]),
+            fmt(r["rmse_raw_anchor4_m"]),
+            fmt(r["rmse_track_anchor4_m"]),
+            fmt(r["crlb_m"]),
+            fmt(lat.get("localize"), 1, scale=1e3),
+            fmt(lat.get("track"), 1, scale=1e3),
+            fmt(lat.get("total"), 1, scale=1e3),
+            r["status"] if r["status"] == "ok" else f"failed: {r['error'][:40]}",
+        )
+    console = Console(file=out, width=160)
+    console.print(table)
+    # The tracker needs a few rounds to settle; the steady state is what it is for.
+    steady = rounds[3:] if len(rounds) > 6 else rounds
+    head = {
+        "rounds": float(len(rounds)),
+        "rounds_ok": float(sum(r["status"] == "ok" for r in rounds)),
+        "raw_rmse_median_m": median([r["rmse_raw_m"] for r in rounds]),
+        "tracked_rmse_median_m": median([r["rmse_track_m"] for r in rounds]),
+        "raw_rmse_steady_m": median([r["rmse_raw_m"] for r in steady]),
+        "tracked_rmse_steady_m": median([r["rmse_track_m"] for r in steady]),
+        "crlb_median_m": median([r["crlb_m"] for r in rounds]),
+        "packet_loss_mean": float(np.nanmean([r["packet_loss"] for r in rounds])) if rounds else math.nan,
+    }
+    stages: dict[str, list[float]] = {}
+    for r in rounds:
+        for k, v in r.get("latency_s", {}).items():
+            stages.setdefault(k, []).append(v)
+    ratio = head["tracked_rmse_steady_m"] / head["raw_rmse_steady_m"] if head["raw_rmse_steady_m"] else math.nan
+    link = summary.get("link", {})
+    lines = [
+        f"rounds localized: {int(head['rounds_ok'])}/{int(head['rounds'])}"
+        f"   packet loss (reports): {fmt(head['packet_loss_mean'], 1, scale=100)}%"
+        f"   packets rejected: {link.get('rejected', '?')}",
+        f"median gauge-free RMSE: raw {fmt(head['raw_rmse_median_m'])} m, tracked "
+        f"{fmt(head['tracked_rmse_median_m'])} m, CRLB {fmt(head['crlb_median_m'])} m",
+        f"after round 3: raw {fmt(head['raw_rmse_steady_m'])} m, tracked "
+        f"{fmt(head['tracked_rmse_steady_m'])} m (tracked/raw = {fmt(ratio, 2)})",
+        "median latency per stage (ms): "
+        + ", ".join(f"{k} {1e3 * median(v):.1f}" for k, v in sorted(stages.items())),
+    ]
+    if paths is not None:
+        lines.append(f"recording: {paths.rrd}   (view: rerun {paths.rrd})")
+        lines.append(
+            f"raw stream: {paths.tlog}   (replay: swarmloc replay {paths.tlog})"
+            + (f"   signing key: {paths.key}" if paths.key else "")
+        )
+    for line in lines:
+        console.print(line, highlight=False)
+    head["tracked_over_raw"] = ratio
+    return head
+
+
+def _wait_for_summary(gs: subprocess.Popen[str], paths: RunPaths, t0: float) -> bool:
+    """With ``--serve``: print the summary once the station wrote it; the viewer stays up."""
+    while gs.poll() is None and not paths.summary.is_file():
+        time.sleep(0.1)
+    if gs.poll() is not None:
+        return False
+    print_summary(json.loads(paths.summary.read_text()), paths=paths, out=sys.stdout)
+    print(f"wall time {time.monotonic() - t0:.1f} s; viewer still up — Ctrl-C to stop", flush=True)
+    return True
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """``swarmloc run``: the scenario (a packaged name or a file), the outputs, the viewer."""
+
+    scenario: str | None = None
+    rounds: int | None = None
+    tlog: str | None = None
+    summary: str | None = None
+    viewer: ViewerOptions = field(default_factory=ViewerOptions)
+
+    def __post_init__(self) -> None:
+        if self.rounds is not None:
+            check_int("--rounds", self.rounds, lo=1)
+
+
+def run(opts: RunOptions) -> int:
+    """``swarmloc run [SCENARIO]``: both processes, their progress, the summary table.
+
+    SIGTERM or SIGINT stops the run: both are forwarded to the children, which are
+    reaped before this returns. With ``--serve`` a signal after the summary is the
+    normal end (the viewer was kept up until then).
+    """
+    from mavlink_bridge.signing import write_key_file
+    from scenarios.model import load_scenario, packaged_scenarios
+
+    scenario = load_scenario(opts.scenario)  # validate here: one clear error before any process
+    scenario_arg = opts.scenario or "default"
+    if not Path(scenario_arg).is_file():  # a packaged name: both processes get its path
+        scenario_arg = str(packaged_scenarios()[scenario_arg])
+    paths = RunPaths(scenario.name, rrd=opts.viewer.rrd, tlog=opts.tlog, signing=scenario.network.signing)
+    if paths.key is not None:
+        write_key_file(paths.key, overwrite=True)
+    # A copy of the scenario beside the log: `swarmloc replay RUN.tlog` then needs nothing else.
+    shutil.copyfile(scenario_arg, paths.scenario)
+    silence = max(5.0, 3.0 * scenario.rounds.period_s + 2.0)
+    t0 = time.monotonic()
+    print(
+        f"swarmloc run: scenario {scenario.name!r} — {scenario.description}\n"
+        f"  {scenario.size} UAVs, {opts.rounds or scenario.rounds.count} rounds every "
+        f"{scenario.rounds.period_s:g} s, signing {'on' if paths.key else 'off'}",
+        flush=True,
+    )
+    interrupted = served = False
+    swarm_out = ""
+    children = Children()
+    with children.forwarding():
+        try:
+            gs, swarm, _ = start_processes(
+                scenario_arg, paths=paths, rounds=opts.rounds, exit_on_silence_s=silence,
+                spawn=opts.viewer.spawn, serve=opts.viewer.serve, stdout=sys.stdout, children=children,
+            )
+            swarm_out, _ = swarm.communicate()
+            if opts.viewer.serve:  # the station keeps the web viewer up: show the summary meanwhile
+                served = _wait_for_summary(gs, paths, t0)
+            gs.wait()
+        except RunStopped:
+            interrupted = not served
+    if interrupted:
+        print(f"swarmloc run: {signal.Signals(children.signalled or signal.SIGTERM).name}: stopped", file=sys.stderr)
+        if not children.procs:
+            paths.cleanup()
+            return 1
+        gs, swarm = children.procs[0], children.procs[-1]
+        if swarm.stdout is not None and not swarm.stdout.closed:
+            with contextlib.suppress(OSError, ValueError):
+                swarm_out = swarm.stdout.read()
+    if swarm_out:
+        print(swarm_out.strip(), flush=True)
+    code = 0 if (gs.returncode == 0 and swarm.returncode == 0 and not interrupted) else 1
+    if not paths.summary.is_file():
+        print("swarmloc run: the ground station wrote no summary", file=sys.stderr)
+        paths.cleanup()
+        return 1
+    summary = json.loads(paths.summary.read_text())
+    if opts.summary:
+        shutil.copyfile(paths.summary, opts.summary)
+    if not served:  # with --serve it was printed while the viewer stayed up
+        print_summary(summary, paths=paths, out=sys.stdout)
+    print(f"wall time {time.monotonic() - t0:.1f} s; exit status {code}", flush=True)
+    paths.cleanup()
+    return code
