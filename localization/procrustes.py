@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from swarmloc.errors import GeometryError
+from swarmloc.errors import GeometryError, describe
 
 __all__ = ["RigidTransform", "planarity", "rigid_fit"]
 
@@ -41,11 +41,21 @@ class RigidTransform:
                 "RigidTransform needs rotation (3, 3) and translation (3,); "
                 f"got {np.shape(self.rotation)} and {np.shape(self.translation)}"
             )
+        r = np.asarray(self.rotation, dtype=np.float64)
+        if not np.allclose(r.T @ r, np.eye(3), atol=1e-6):
+            raise GeometryError(f"RigidTransform.rotation must be an orthogonal 3×3 matrix; got {describe(r)}")
         if not self.scale > 0:
             raise GeometryError(f"RigidTransform.scale must be > 0; got {self.scale!r}")
+        object.__setattr__(self, "rotation", r)
+        object.__setattr__(self, "translation", np.asarray(self.translation, dtype=np.float64))
+
+    @property
+    def reflection(self) -> bool:
+        """True when the transform mirrors (det(rotation) < 0)."""
+        return bool(np.linalg.det(self.rotation) < 0)
 
     def apply(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Transform points of shape (n, 3)."""
+        """Transform points of shape (n, 3) (NaN rows stay NaN)."""
         return self.scale * np.asarray(points) @ self.rotation.T + self.translation
 
 
@@ -68,8 +78,11 @@ def rigid_fit(
     reflection: bool = True,
     scale: bool = False,
     planarity_tol: float = 1e-6,
+    weights: NDArray[np.float64] | None = None,
 ) -> RigidTransform:
     """Least-squares transform mapping ``source`` rows onto ``target`` rows (Umeyama 1991).
+
+    Minimizes Σ w_i |s R x_i + t − y_i|² (w_i = 1 without ``weights``).
 
     Parameters
     ----------
@@ -82,6 +95,8 @@ def rigid_fit(
         Also fit a uniform scale (MDS-MAP(P)'s "best linear transformation").
     planarity_tol : float
         Sets thinner than this (:func:`planarity`) are degenerate.
+    weights : ndarray, shape (n,), optional
+        Weights w_i > 0 of the point pairs (e.g. inverse variances).
 
     Returns
     -------
@@ -108,8 +123,17 @@ def rigid_fit(
             f"rigid_fit points are coplanar or collinear: planarity {thick:.3g} <= "
             f"planarity_tol={planarity_tol:.3g} (n={n})"
         )
-    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
-    a, b = src - mu_s, dst - mu_d
+    if weights is None:
+        mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+        a, b = src - mu_s, dst - mu_d
+    else:
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape != (n,) or not np.all(np.isfinite(w)) or not np.all(w > 0):
+            raise GeometryError(f"rigid_fit weights must be {n} finite values > 0; got {describe(w)}")
+        wn = w / w.sum()
+        mu_s, mu_d = wn @ src, wn @ dst
+        sw = np.sqrt(wn)[:, None]
+        a, b = sw * (src - mu_s), sw * (dst - mu_d)
     # Umeyama eq. (38)-(41): Σ = Bᵀ A / n, R = U S Vᵀ with S fixing det only in SO(3).
     u, sv, vt = np.linalg.svd(b.T @ a)
     fix = np.ones(3)

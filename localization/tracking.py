@@ -49,11 +49,11 @@ from dataclasses import dataclass
 import numpy as np
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
-from scipy.linalg import orthogonal_procrustes
 
+from localization.procrustes import RigidTransform, planarity, rigid_fit
 from swarmloc.errors import ConfigError, GeometryError, describe
 
-__all__ = ["FrameTransform", "SwarmTracker", "TrackerUpdate", "robust_rigid_fit"]
+__all__ = ["SwarmTracker", "TrackerUpdate", "robust_rigid_fit"]
 
 log = logging.getLogger(__name__)
 
@@ -71,42 +71,6 @@ _CAUCHY_C = 3.0
 _INLIER_SIGMAS = 4.0
 # Time constant with which the tracks' rigid velocity field is bled to zero.
 _GAUGE_TIME_S = 10.0
-
-
-@dataclass(frozen=True, eq=False)
-class FrameTransform:
-    """A rigid map from a round's frame into the tracker's: ``y = x @ rotation + translation``.
-
-    Attributes
-    ----------
-    rotation : ndarray, shape (3, 3)
-        Orthogonal; ``det = -1`` when the round's map was mirrored.
-    translation : ndarray, shape (3,)
-    """
-
-    rotation: np.ndarray
-    translation: np.ndarray
-
-    def __post_init__(self) -> None:
-        r = np.asarray(self.rotation, dtype=float)
-        t = np.asarray(self.translation, dtype=float)
-        if r.shape != (3, 3) or not np.allclose(r.T @ r, np.eye(3), atol=1e-6):
-            raise GeometryError(
-                f"FrameTransform.rotation must be an orthogonal 3×3 matrix; got {describe(r)}"
-            )
-        if t.shape != (3,):
-            raise GeometryError(f"FrameTransform.translation must have shape (3,); got {t.shape}")
-        object.__setattr__(self, "rotation", r)
-        object.__setattr__(self, "translation", t)
-
-    @property
-    def reflection(self) -> bool:
-        """True when the transform mirrors (det(rotation) < 0)."""
-        return bool(np.linalg.det(self.rotation) < 0)
-
-    def apply(self, points: np.ndarray) -> np.ndarray:
-        """Map points, shape (n, 3), into the tracker's frame (NaN rows stay NaN)."""
-        return np.asarray(points, dtype=float) @ self.rotation + self.translation
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,7 +105,7 @@ class TrackerUpdate:
         Gated measurements farther from the prediction than any manoeuvre could
         take the UAV (``max_speed_mps``): a bad map node; ``positions`` keeps the
         track's prediction.
-    transform : FrameTransform or None
+    transform : RigidTransform or None
         Round frame → tracker frame; None when coasted.
     """
 
@@ -155,7 +119,7 @@ class TrackerUpdate:
     opened: np.ndarray
     gated: np.ndarray
     outliers: np.ndarray
-    transform: FrameTransform | None
+    transform: RigidTransform | None
 
 
 @dataclass
@@ -167,21 +131,12 @@ class _Track:
 
 
 def _centred_rank_ok(points: np.ndarray) -> bool:
-    if points.shape[0] < 4:
-        return False
-    s = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
-    return bool(s[0] > 0 and s[2] / s[0] > _PLANARITY_TOL)
+    return planarity(points) > _PLANARITY_TOL
 
 
-def _weighted_fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    wn = w / w.sum()
-    mu_s = wn @ src
-    mu_d = wn @ dst
-    sw = np.sqrt(wn)[:, None]
-    # Orthogonal Procrustes over O(3): reflections allowed, because MDS maps are
-    # defined only up to a reflection (DESIGN §6.5).
-    rotation, _ = orthogonal_procrustes(sw * (src - mu_s), sw * (dst - mu_d))
-    return rotation, mu_d - mu_s @ rotation
+def _weighted_fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> RigidTransform:
+    # Reflections allowed: MDS maps are defined only up to a reflection (DESIGN §6.5).
+    return rigid_fit(src, dst, weights=w, planarity_tol=0.0)
 
 
 def robust_rigid_fit(
@@ -191,7 +146,7 @@ def robust_rigid_fit(
     weights: np.ndarray | None = None,
     min_scale_m: float = 1e-6,
     max_iter: int = 20,
-) -> tuple[FrameTransform, np.ndarray]:
+) -> tuple[RigidTransform, np.ndarray]:
     """Rigid transform (reflection allowed) taking ``src`` onto ``dst``, robust to outliers.
 
     Iteratively reweighted least squares: weighted orthogonal Procrustes, then
@@ -213,7 +168,7 @@ def robust_rigid_fit(
 
     Returns
     -------
-    transform : FrameTransform
+    transform : RigidTransform
         ``dst ≈ transform.apply(src)``.
     residuals : ndarray, shape (n,)
         Residual norms ``|transform.apply(src) − dst|`` in metres.
@@ -235,31 +190,28 @@ def robust_rigid_fit(
             " (or a collinear/coplanar set)"
         )
     prior = np.ones(src.shape[0]) if weights is None else np.asarray(weights, dtype=float)
-    w = prior.copy()
-    rotation, translation = _weighted_fit(src, dst, w)
+    transform = _weighted_fit(src, dst, prior)
     for _ in range(max_iter):
-        r = np.linalg.norm(src @ rotation + translation - dst, axis=1)
+        r = np.linalg.norm(transform.apply(src) - dst, axis=1)
         sigma = max(float(np.median(r)) / _CHI3_MEDIAN, min_scale_m)
         w_new = prior / (1.0 + (r / (_CAUCHY_C * sigma)) ** 2)
-        if _centred_rank_ok(src[w_new > 1e-3 * w_new.max()]):
-            new_rotation, new_translation = _weighted_fit(src, dst, w_new)
-        else:
+        if not _centred_rank_ok(src[w_new > 1e-3 * w_new.max()]):
             break
-        converged = np.allclose(new_rotation, rotation, atol=1e-9) and np.allclose(
-            new_translation, translation, atol=1e-9
+        new = _weighted_fit(src, dst, w_new)
+        converged = np.allclose(new.rotation, transform.rotation, atol=1e-9) and np.allclose(
+            new.translation, transform.translation, atol=1e-9
         )
-        rotation, translation, w = new_rotation, new_translation, w_new
+        transform = new
         if converged:
             break
     # Final least-squares refit on the inliers with their prior weights only: the
     # residuals of the kept points then have zero weighted mean and zero moment,
     # so feeding them to the Kalman filters adds no common drift (see the gauge).
-    r = np.linalg.norm(src @ rotation + translation - dst, axis=1)
+    r = np.linalg.norm(transform.apply(src) - dst, axis=1)
     sigma = max(float(np.median(r)) / _CHI3_MEDIAN, min_scale_m)
     keep = r <= _INLIER_SIGMAS * sigma
     if _centred_rank_ok(src[keep]):
-        rotation, translation = _weighted_fit(src[keep], dst[keep], prior[keep])
-    transform = FrameTransform(rotation, translation)
+        transform = _weighted_fit(src[keep], dst[keep], prior[keep])
     return transform, np.linalg.norm(transform.apply(src) - dst, axis=1)
 
 
@@ -286,7 +238,7 @@ def _groups(components: Sequence[np.ndarray] | None, valid: np.ndarray) -> list[
     return sorted(groups, key=len, reverse=True)
 
 
-def _canonical_frame(points: np.ndarray) -> FrameTransform:
+def _canonical_frame(points: np.ndarray) -> RigidTransform:
     """The gauge: centroid at the origin, principal axes, positive third moments."""
     mean = points.mean(axis=0)
     centred = points - mean
@@ -300,7 +252,7 @@ def _canonical_frame(points: np.ndarray) -> FrameTransform:
             skew = float(coords[np.argmax(np.abs(coords[:, k])), k])
         if skew < 0:
             axes[:, k] = -axes[:, k]
-    return FrameTransform(axes, -mean @ axes)
+    return RigidTransform(rotation=axes.T, translation=-mean @ axes)
 
 
 class SwarmTracker:
@@ -472,7 +424,7 @@ class SwarmTracker:
         aligned: np.ndarray,
         inliers: np.ndarray,
         opened: np.ndarray,
-        transform: FrameTransform | None,
+        transform: RigidTransform | None,
         gated: np.ndarray | None = None,
         outliers: np.ndarray | None = None,
     ) -> TrackerUpdate:
@@ -588,7 +540,7 @@ class SwarmTracker:
         opened = np.zeros(n, dtype=bool)
         aligned = np.full((n, _DIM), np.nan)
 
-        fits: list[tuple[np.ndarray, FrameTransform]] = []
+        fits: list[tuple[np.ndarray, RigidTransform]] = []
         for group in groups if self._tracks else []:
             common = np.array([i for i in group if int(i) in self._tracks], dtype=int)
             if not _centred_rank_ok(z[common]):

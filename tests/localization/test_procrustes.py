@@ -65,3 +65,33 @@ def test_transform_validation():
         RigidTransform(rotation=np.eye(2), translation=np.zeros(3))
     with pytest.raises(GeometryError, match="scale"):
         RigidTransform(rotation=np.eye(3), translation=np.zeros(3), scale=0.0)
+
+
+def test_weighted_fit_matches_the_unweighted_one_on_exact_data_and_follows_weights(rng):
+    src = _cloud(rng, 12)
+    q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    dst = src @ q.T + np.array([3.0, -2.0, 7.0])
+    w = rng.uniform(0.1, 5.0, 12)
+    exact = rigid_fit(src, dst, weights=w)
+    np.testing.assert_allclose(exact.apply(src), dst, atol=1e-9)
+    # one corrupted pair: weighting it down takes it out of the fit
+    bad = dst.copy()
+    bad[0] += 50.0
+    w = np.ones(12)
+    w[0] = 1e-9
+    down = rigid_fit(src, bad, weights=w)
+    np.testing.assert_allclose(down.apply(src[1:]), dst[1:], atol=1e-5)
+    assert np.abs(rigid_fit(src, bad).apply(src[1:]) - dst[1:]).max() > 1.0
+    # integer weights are repeated points
+    twice = rigid_fit(np.vstack([src, src[:3]]), np.vstack([bad, bad[:3]]))
+    w = np.ones(12)
+    w[:3] = 2.0
+    np.testing.assert_allclose(rigid_fit(src, bad, weights=w).rotation, twice.rotation, atol=1e-12)
+
+
+def test_weights_must_be_positive_and_one_per_point(rng):
+    src = _cloud(rng, 6)
+    with pytest.raises(GeometryError, match="weights must be 6 finite values > 0"):
+        rigid_fit(src, src, weights=np.ones(5))
+    with pytest.raises(GeometryError, match="weights must be 6 finite values > 0"):
+        rigid_fit(src, src, weights=-np.ones(6))

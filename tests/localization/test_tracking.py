@@ -5,7 +5,8 @@ import pytest
 from scipy.linalg import orthogonal_procrustes
 from scipy.spatial.transform import Rotation
 
-from localization.tracking import FrameTransform, SwarmTracker, robust_rigid_fit
+from localization.procrustes import RigidTransform
+from localization.tracking import SwarmTracker, robust_rigid_fit
 from swarmloc.errors import ConfigError, GeometryError
 
 
@@ -60,7 +61,7 @@ def test_robust_rigid_fit_exact_with_reflection(rng: np.random.Generator) -> Non
     q = random_orthogonal(rng, reflect=True)
     t = np.array([5.0, -7.0, 11.0])
     transform, residuals = robust_rigid_fit(src, src @ q + t)
-    np.testing.assert_allclose(transform.rotation, q, atol=1e-9)
+    np.testing.assert_allclose(transform.rotation, q.T, atol=1e-9)  # x ↦ x @ rotation.T + t
     np.testing.assert_allclose(transform.translation, t, atol=1e-9)
     assert transform.reflection
     np.testing.assert_allclose(residuals, 0.0, atol=1e-9)
@@ -73,7 +74,8 @@ def test_robust_rigid_fit_ignores_a_few_bad_nodes(rng: np.random.Generator) -> N
     bad = rng.choice(50, size=8, replace=False)
     dst[bad] += rng.uniform(100, 300, size=(8, 3)) * rng.choice([-1, 1], size=(8, 3))
     robust, res = robust_rigid_fit(src, dst)
-    plain = FrameTransform(*_plain_fit(src, dst))
+    r, t = _plain_fit(src, dst)
+    plain = RigidTransform(rotation=r.T, translation=t)
     good = np.setdiff1d(np.arange(50), bad)
     robust_err = np.sqrt(np.mean(np.sum((robust.apply(src[good]) - src[good] @ q) ** 2, axis=1)))
     plain_err = np.sqrt(np.mean(np.sum((plain.apply(src[good]) - src[good] @ q) ** 2, axis=1)))
@@ -316,7 +318,7 @@ def test_tracker_input_validation() -> None:
     with pytest.raises(GeometryError, match="must not go backwards"):
         trk.update(0.5, np.zeros((6, 3)))
     with pytest.raises(GeometryError, match="orthogonal"):
-        FrameTransform(2 * np.eye(3), np.zeros(3))
+        RigidTransform(rotation=2 * np.eye(3), translation=np.zeros(3))
 
 
 def test_components_are_aligned_separately(rng: np.random.Generator) -> None:
