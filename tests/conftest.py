@@ -14,3 +14,44 @@ def rng() -> np.random.Generator:
 def key() -> bytes:
     """A fixed 32-byte signing key."""
     return bytes(range(1, 33))
+
+
+class LineReader:
+    """Reads a child's stdout on a thread, so that a test waits for a line with a timeout."""
+
+    def __init__(self, stream) -> None:
+        import queue
+        import threading
+
+        self.lines: list[str] = []
+        self._queue: queue.Queue[str | None] = queue.Queue()
+        threading.Thread(target=self._pump, args=(stream,), daemon=True).start()
+
+    def _pump(self, stream) -> None:
+        for line in stream:
+            self._queue.put(line)
+        self._queue.put(None)
+
+    def wait_for(self, predicate, timeout_s: float) -> str | None:
+        """The first line (from here on) for which ``predicate`` holds; ``None`` on timeout or EOF."""
+        import queue
+        import time
+
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                line = self._queue.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                return None
+            if line is None:
+                self._queue.put(None)  # EOF stays EOF
+                return None
+            self.lines.append(line)
+            if predicate(line):
+                return line
+
+
+@pytest.fixture
+def line_reader():
+    """``line_reader(proc.stdout)``: a :class:`LineReader` on a child's output."""
+    return LineReader

@@ -18,6 +18,7 @@ from __future__ import annotations
 import os
 import runpy
 import shutil
+import signal
 import sys
 from pathlib import Path
 
@@ -34,6 +35,8 @@ def _find_tool(name: str) -> str | None:
 
 
 def main(argv: list[str]) -> int:
+    # An entry point: Ctrl-C must work even when started with SIGINT ignored (a background job).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     if not argv or argv[0] in ("-h", "--help"):
         print(__doc__)
         return 0 if argv else 2

@@ -3,6 +3,7 @@ from __future__ import annotations
 import collections
 import json
 import os
+import select
 import subprocess
 import sys
 import textwrap
@@ -158,7 +159,8 @@ def test_a_killed_writer_loses_nothing_it_wrote(tmp_path, rng):
     )
     child = subprocess.Popen([sys.executable, "-c", script, str(path), str(blob)], stdout=subprocess.PIPE, text=True)
     try:
-        assert child.stdout.readline().strip() == "written"
+        ready, _, _ = select.select([child.stdout], [], [], 60)
+        assert ready and child.stdout.readline().strip() == "written"
     finally:
         child.kill()
         child.wait()

@@ -148,7 +148,7 @@ def test_run_rejects_a_bad_scenario_with_one_line(tmp_path: Path) -> None:
     assert len(err) == 1 and "[swarm].size" in err[0], proc.stderr
 
 
-def test_serve_keeps_the_web_viewer_up_after_the_run_until_ctrl_c(tmp_path: Path) -> None:
+def test_serve_keeps_the_web_viewer_up_after_the_run_until_ctrl_c(tmp_path: Path, line_reader) -> None:
     import urllib.request
 
     rrd = tmp_path / "s.rrd"
@@ -156,27 +156,21 @@ def test_serve_keeps_the_web_viewer_up_after_the_run_until_ctrl_c(tmp_path: Path
         [*CLI, "run", TINY, "--serve", "--rrd", str(rrd), "--tlog", str(tmp_path / "s.tlog")],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
-    url, lines = None, []
+    out = line_reader(proc.stdout)
     try:
-        deadline = time.monotonic() + 180
-        while time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            if line.startswith("web viewer: "):
-                url = line.split(": ", 1)[1].strip()
-            if "viewer still up" in line:
-                break
-        assert url and "viewer still up" in lines[-1], "".join(lines[-10:])
-        assert "rounds localized: 3/3" in "".join(lines)
+        url_line = out.wait_for(lambda s: s.startswith("web viewer: "), 180)
+        up = out.wait_for(lambda s: "viewer still up" in s, 180)
+        assert url_line and up, "".join(out.lines[-10:])
+        url = url_line.split(": ", 1)[1].strip()
+        assert "rounds localized: 3/3" in "".join(out.lines)
         with urllib.request.urlopen(url, timeout=10) as page:  # the run is over, the viewer is not
             assert page.status == 200
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
+        proc.wait(timeout=60)
+        err = proc.stderr.read()
     finally:
         if proc.poll() is None:
             proc.kill()
-            proc.communicate()
+            proc.wait()
     assert proc.returncode == 0, err
     verify_rrd(rrd)

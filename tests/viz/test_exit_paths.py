@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import select
 import signal
 import subprocess
 import sys
@@ -60,9 +61,14 @@ def _start(tmp_path: Path, mode: str) -> tuple[subprocess.Popen[str], Path]:
     return proc, path
 
 
-def _wait_ready(proc: subprocess.Popen[str]) -> None:
-    line = proc.stdout.readline()
-    assert line.strip() == "ready", proc.stderr.read()
+def _wait_ready(proc: subprocess.Popen[str], timeout_s: float = 60.0) -> None:
+    """Wait for the child's "ready" line, with a timeout (a hung child fails, never blocks)."""
+    ready, _, _ = select.select([proc.stdout], [], [], timeout_s)
+    line = proc.stdout.readline() if ready else ""
+    if line.strip() != "ready":
+        proc.kill()
+        _, err = proc.communicate()
+        pytest.fail(f"child not ready within {timeout_s:g} s: {line!r} {err}")
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
