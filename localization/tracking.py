@@ -284,9 +284,8 @@ class SwarmTracker:
     Notes
     -----
     See the module docstring for the round's steps and the frame's gauge.
-    :meth:`predict` is for a round that failed (no map); it advances the tracks
-    without counting a missed round against any of them. :meth:`predicted` only
-    looks ahead, and :meth:`restart` also forgets the clock.
+    :meth:`predicted` looks ahead without changing any state (a round that failed),
+    and :meth:`restart` also forgets the clock.
     """
 
     def __init__(
@@ -459,14 +458,6 @@ class SwarmTracker:
 
     # ------------------------------------------------------------------ public steps
 
-    def predict(self, t_s: float) -> TrackerUpdate:
-        """Advance every track to ``t_s`` with no measurement (a failed round)."""
-        self._advance(t_s)
-        n = self._size
-        return self._result(
-            "coasted", np.full((n, _DIM), np.nan), np.zeros(n, bool), np.zeros(n, bool), None
-        )
-
     def reset(self) -> None:
         """Drop every track; the next map defines the frame anew."""
         self._tracks.clear()
@@ -475,7 +466,7 @@ class SwarmTracker:
         """Drop every track and forget the clock: the next round starts afresh at any time.
 
         For a stream whose time went backwards (a restarted swarm, a bad timestamp),
-        which :meth:`update` and :meth:`predict` refuse.
+        which :meth:`update` refuses.
         """
         self._tracks.clear()
         self._t = None
@@ -484,8 +475,8 @@ class SwarmTracker:
     def predicted(self, t_s: float) -> np.ndarray:
         """Where the tracks will be at ``t_s``, without changing any state.
 
-        For a round without a map whose time may not be trusted: unlike
-        :meth:`predict` it does not advance the tracker's clock.
+        For a round without a map whose time may not be trusted: the tracker's clock
+        does not move.
 
         Returns
         -------

@@ -233,11 +233,6 @@ class RoundAssembler:
         self.rounds_timed_out = 0
         self.rounds_flushed = 0
 
-    @property
-    def open_rounds(self) -> list[int]:
-        """Round numbers being assembled."""
-        return sorted(self._open)
-
     def _reject(self, reason: str) -> list[AssembledRound]:
         self.rejected[reason] += 1
         return []

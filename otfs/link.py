@@ -28,7 +28,6 @@ from dataclasses import dataclass
 from functools import cache
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from otfs.budget import pilot_snr_db
 from otfs.channel import (
@@ -376,9 +375,8 @@ def simulate_links(
         for i in range(len(starts)):
             run(i)
     else:
-        # one BLAS thread per worker: the chunks are the parallelism
-        with threadpool_limits(limits=1, user_api="blas"):
-            list(_pool(workers).map(run, range(len(starts))))
+        # The chunks are the parallelism; the entry point limits BLAS to one thread.
+        list(_pool(workers).map(run, range(len(starts))))
     log.debug("simulated %d links, %d detected", n, int(detected.sum()))
     return LinkResults(
         range_m=range_m,

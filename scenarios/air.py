@@ -137,11 +137,6 @@ class RoundMeasurement:
         return int(self.ranges.shape[0])
 
     @property
-    def n_detected(self) -> int:
-        """Number of ordered links heard."""
-        return int(np.count_nonzero(self.detected))
-
-    @property
     def ber(self) -> float:
         """Bit error rate of the round's data (NaN if no bits were carried)."""
         return self.bit_errors / self.bits if self.bits else math.nan

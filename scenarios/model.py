@@ -274,11 +274,6 @@ class VolumeSpec(_Section):
         lambda box: all(b > 0 for b in box),
     )
 
-    @property
-    def diagonal_m(self) -> float:
-        """Length of the box's space diagonal (the longest possible link)."""
-        return float(np.linalg.norm(self.box_m))
-
 
 @dataclass(frozen=True)
 class FormationSpec(_Section):

@@ -3,6 +3,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from swarmloc.threads import limit_blas_threads
+
+# The test session is an entry point like the CLI: one BLAS thread (see swarmloc.threads).
+limit_blas_threads(1)
+
 
 @pytest.fixture
 def rng() -> np.random.Generator:

@@ -1,9 +1,7 @@
 """Rerun recordings of a swarm run, and matplotlib figures of the experiments.
 
 ``viz`` is the only package that imports ``rerun``. It takes plain numpy arrays
-(a ``LocalizationResult``-like object is accepted by
-:meth:`SwarmRecorder.log_result`) and imports nothing of ours but
-``swarmloc.errors``.
+and imports nothing of ours but ``swarmloc.errors``.
 
 - :class:`SwarmRecorder` (:mod:`viz.recording`): one ``log_round`` per polling
   round to an ``.rrd`` file and/or a live viewer.

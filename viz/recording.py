@@ -25,7 +25,7 @@ import logging
 import math
 import threading
 from collections import deque
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -720,40 +720,6 @@ class SwarmRecorder:
                 self._rec.log(entity, rr.Scalars(v))
 
     # ------------------------------------------------------------ conveniences
-    def log_result(
-        self,
-        round_idx: int,
-        sim_time_s: float,
-        result: Any,
-        *,
-        estimate: np.ndarray | None = None,
-        truth: np.ndarray | None = None,
-        tracks: np.ndarray | None = None,
-        ranges: np.ndarray | None = None,
-        metrics: Mapping[str, float] | None = None,
-    ) -> None:
-        """:meth:`log_round` from a ``LocalizationResult``-like object.
-
-        Takes ``result.clusters``, ``result.public_nodes`` and ``result.timings``
-        (each timing logged as ``metrics/latency/<stage>_s``); the estimate is
-        ``estimate`` if given (pass the truth-aligned one in simulation), else
-        ``result.positions`` (raw frame). Keys in ``metrics`` win over timings.
-        """
-        timings = getattr(result, "timings", None) or {}
-        merged = {f"latency/{stage}_s": float(t) for stage, t in timings.items()}
-        merged.update(metrics or {})
-        self.log_round(
-            round_idx,
-            sim_time_s,
-            estimate=result.positions if estimate is None else estimate,
-            clusters=getattr(result, "clusters", None),
-            public_nodes=getattr(result, "public_nodes", None),
-            truth=truth,
-            tracks=tracks,
-            ranges=ranges,
-            metrics=merged,
-        )
-
     def log_event(
         self,
         round_idx: int,
@@ -786,113 +752,6 @@ class SwarmRecorder:
             self._set_time(round_idx, sim_time_s)
             self._rec.log(paths.EVENTS, rr.TextLog(str(text), level=lvl))
 
-    def log_series(
-        self,
-        key: str,
-        *,
-        rounds: Iterable[int],
-        values: Iterable[float],
-        sim_time_s: Iterable[float] | None = None,
-    ) -> None:
-        """Log a whole metric series in one batch (``send_columns``).
-
-        For offline use (replays, experiments): one call instead of one
-        :meth:`log_round` per point. Same entity naming and styling as ``metrics``.
-
-        Parameters
-        ----------
-        key : str
-            Metric key, see :func:`viz.paths.metric_entity_path`.
-        rounds : (n,) int
-        values : (n,) float
-        sim_time_s : (n,) float or None
-        """
-        r = np.asarray(list(rounds) if not isinstance(rounds, np.ndarray) else rounds)
-        v = np.asarray(list(values) if not isinstance(values, np.ndarray) else values, dtype=float)
-        if r.ndim != 1 or v.shape != r.shape or not np.issubdtype(r.dtype, np.integer):
-            raise SwarmlocError(
-                f"log_series needs 1-D int rounds and values of the same length; got {r.shape} {r.dtype} and {v.shape}"
-            )
-        indexes = [rr.TimeColumn(paths.ROUND_TIMELINE, sequence=r.astype(np.int64))]
-        if sim_time_s is not None:
-            t = np.asarray(
-                list(sim_time_s) if not isinstance(sim_time_s, np.ndarray) else sim_time_s,
-                dtype=float,
-            )
-            if t.shape != r.shape:
-                raise SwarmlocError(
-                    f"log_series sim_time_s must have shape {r.shape}; got {t.shape}"
-                )
-            indexes.append(rr.TimeColumn(paths.SIM_TIME_TIMELINE, duration=t))
-        entity = paths.metric_entity_path(key)
-        with self._lock:
-            if self._closed:
-                return
-            self._style_metric(entity, key)
-            self._rec.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=v))
-
-    def log_cluster_maps(
-        self,
-        round_idx: int,
-        sim_time_s: float,
-        *,
-        cluster_maps: Sequence[np.ndarray],
-        clusters: Sequence[np.ndarray],
-        spacing_m: float | None = None,
-    ) -> None:
-        """Log each cluster's local map (Fig. 2/3 of the paper) side by side.
-
-        Each map is centred on its centroid and shifted along +x so the maps do
-        not overlap; the merged map is ``world/estimate`` of :meth:`log_round`.
-
-        Parameters
-        ----------
-        cluster_maps : list of (n_k, 3) float
-            Local coordinates of cluster k's members, each in its own frame.
-        clusters : list of int arrays
-            Member indices of cluster k, ``len(clusters[k]) == len(cluster_maps[k])``.
-        spacing_m : float or None
-            Distance between map centres; default 1.3 × the largest map extent.
-        """
-        if len(cluster_maps) != len(clusters):
-            raise SwarmlocError(
-                f"cluster_maps and clusters must have the same length; got {len(cluster_maps)} and {len(clusters)}"
-            )
-        maps = []
-        for k, (m, c) in enumerate(zip(cluster_maps, clusters, strict=True)):
-            arr = np.asarray(m, dtype=float)
-            idx = np.asarray(c).reshape(-1)
-            if arr.ndim != 2 or arr.shape[1] != 3 or arr.shape[0] != idx.size:
-                raise SwarmlocError(
-                    f"cluster_maps[{k}] must have shape ({idx.size}, 3) to match clusters[{k}]; got {arr.shape}"
-                )
-            maps.append((arr, idx))
-        with self._lock:
-            if self._closed:
-                return
-            self._set_time(round_idx, sim_time_s)
-            self._ensure_classes(len(maps))
-            centred = [a - np.nanmean(a, axis=0) if a.size else a for a, _ in maps]
-            extent = max((float(np.nanmax(np.abs(a))) for a in centred if a.size), default=1.0)
-            step = float(spacing_m) if spacing_m is not None else 2.6 * extent
-            labels_all = self._labels(max((int(i.max()) + 1 for _, i in maps if i.size), default=0))
-            for k, (a, (_, idx)) in enumerate(zip(centred, maps, strict=True)):
-                entity = paths.cluster_map_path(k)
-                self._rec.log(entity, rr.Transform3D(translation=(k * step, 0.0, 0.0)))
-                self._rec.log(
-                    entity,
-                    rr.Points3D(
-                        a,
-                        class_ids=np.full(len(a), k, dtype=np.uint16),
-                        labels=labels_all[idx],
-                        radii=_R_ESTIMATE,
-                    ),
-                )
-            for k in range(len(maps), self._num_cluster_maps):
-                self._rec.log(paths.cluster_map_path(k), rr.Clear(recursive=True))
-            self._num_cluster_maps = len(maps)
-
-    # ----------------------------------------------------------------- closing
     def flush(self) -> None:
         """Push buffered data to the sinks now (the file stays open)."""
         with self._lock:

@@ -279,19 +279,6 @@ def test_a_turn_reopens_the_track_with_the_new_velocity(rng: np.random.Generator
     assert np.dot(u.velocities[7] @ rotation, v[7]) > 0
 
 
-def test_predict_coasts_a_failed_round(rng: np.random.Generator) -> None:
-    truth, v = moving_swarm(rng, size=10)
-    trk = tracker(meas_std_m=0.1)
-    for k in range(10):
-        trk.update(0.5 * k, truth + v * 0.5 * k)
-    before, vel = trk.positions, trk.velocities
-    u = trk.predict(6.0)
-    assert u.status == "coasted" and u.transform is None and not u.inliers.any()
-    np.testing.assert_allclose(u.positions, before + vel * 1.5, atol=1e-9)
-    assert np.isnan(u.aligned_measurement).all()
-    assert trk.t_s == 6.0
-
-
 def test_a_map_too_small_to_align_coasts(rng: np.random.Generator) -> None:
     truth, _ = moving_swarm(rng, size=10)
     trk = tracker()

@@ -116,7 +116,7 @@ def test_rejections_are_counted_by_reason(rng):
     far = codec.RangeReport(round=101, rx=10, tx=[1], range_m=[1.0], doppler_hz=[0.0], snr_db=[0.0], quality=[0])
     assert asm.add(far, 0.1) == []
     assert asm.rejected["uav_id_out_of_range"] == 1
-    assert asm.open_rounds == []  # nothing rejected opened a round
+    assert asm.flush() == []  # nothing rejected opened a round
 
 
 def test_ids_beyond_the_announced_num_uavs_are_dropped_at_close():
@@ -147,7 +147,7 @@ def test_eviction_bounds_open_rounds():
     rep = lambda r: codec.RangeReport(round=r, rx=0, tx=[1], range_m=[1.0], doppler_hz=[0.0], snr_db=[0.0], quality=[0])  # noqa: E731
     assert asm.add(rep(1), 0.0) == [] and asm.add(rep(2), 0.0) == []
     (evicted,) = asm.add(rep(3), 0.0)
-    assert evicted.round == 1 and evicted.timed_out and asm.open_rounds == [2, 3]
+    assert evicted.round == 1 and evicted.timed_out and [r.round for r in asm.flush()] == [2, 3]
 
 
 def test_num_uavs_fallbacks():
@@ -177,7 +177,7 @@ def test_missing_truth_rows_are_nan(rng):
 
 def test_heartbeats_are_ignored_and_options_validated():
     asm = RoundAssembler(timeout_s=1.0)
-    assert asm.add(codec.Heartbeat(), 0.0) == [] and asm.open_rounds == []
+    assert asm.add(codec.Heartbeat(), 0.0) == [] and asm.flush() == []
     with pytest.raises(ConfigError, match="timeout_s"):
         RoundAssembler(timeout_s=0.0)
     with pytest.raises(ConfigError, match="max_uavs"):

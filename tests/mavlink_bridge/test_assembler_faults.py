@@ -98,8 +98,8 @@ def test_ids_beyond_a_known_round_end_are_rejected_on_arrival(rng):
 def test_a_round_end_announcing_65535_uavs_allocates_nothing():
     asm = RoundAssembler(timeout_s=1.0, max_uavs=100)
     huge = codec.RoundEnd(round=1, num_uavs=65535, reports_sent=1, links_sent=1, truth_sent=0, sim_time_s=1.0)
-    assert asm.add(huge, 0.0) == [] and asm.open_rounds == []
-    assert asm.rejected["uav_id_out_of_range"] == 1
+    assert asm.add(huge, 0.0) == [] and asm.rejected["uav_id_out_of_range"] == 1
+    assert asm.flush() == []
 
 
 def test_non_finite_truth_rows_become_nan():
@@ -118,8 +118,9 @@ def test_a_lone_message_of_a_newer_round_supersedes_nothing(rng):
     r0 = _round(0, 6, rng)
     asm.add(r0[0], 0.0)
     assert asm.add(_report(1, 0, [1]), 1.0) == []  # one message: round 1 has not started
-    assert asm.poll(1.0) == [] and asm.open_rounds == [0, 1]
+    assert asm.poll(1.0) == []
     assert asm.add(_report(1, 1, [0]), 1.0)[0].round == 0  # the second one starts it
+    assert [r.round for r in asm.flush()] == [1]
 
 
 def test_every_round_of_a_lossy_stream_waits_only_the_grace(rng):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -110,45 +109,6 @@ def test_entity_without_data_this_round_is_cleared_not_left_stale(tmp_path: Path
         assert "Clear:is_recursive" in summary.entities[entity], entity
         assert summary.rows[entity] == 2, entity  # data once, cleared once
     assert "world/tracks" not in summary.entities
-
-
-def test_log_result_takes_clusters_and_timings_from_a_result_object(tmp_path: Path, swarm) -> None:
-    result = SimpleNamespace(
-        positions=swarm.estimate,
-        clusters=swarm.clusters,
-        public_nodes=swarm.public_nodes,
-        timings={"cluster": 0.01, "merge": 0.002},
-    )
-    path = tmp_path / "result.rrd"
-    with SwarmRecorder(rrd_path=path) as rec:
-        rec.log_result(0, 0.0, result, metrics={"rmse_raw_m": 1.0})
-    entities = summarize_rrd(path).entities
-    assert {
-        "metrics/latency/cluster_s",
-        "metrics/latency/merge_s",
-        "metrics/accuracy/rmse_raw_m",
-    } <= set(entities)
-    assert "world/estimate/public" in entities
-
-
-def test_series_and_cluster_maps_are_recorded(tmp_path: Path, swarm) -> None:
-    path = tmp_path / "extras.rrd"
-    maps = [swarm.truth[c] - swarm.truth[c].mean(axis=0) for c in swarm.clusters]
-    with SwarmRecorder(rrd_path=path) as rec:
-        rec.log_series(
-            "crlb_m",
-            rounds=np.arange(5),
-            values=np.linspace(1, 0.5, 5),
-            sim_time_s=np.arange(5) * 0.5,
-        )
-        rec.log_cluster_maps(0, 0.0, cluster_maps=maps, clusters=swarm.clusters)
-        rec.log_cluster_maps(1, 0.5, cluster_maps=maps[:1], clusters=swarm.clusters[:1])
-    verify_rrd(path)
-    summary = summarize_rrd(path)
-    assert summary.rows["metrics/accuracy/crlb_m"] == 6  # style + 5 points in one batch
-    assert {"round", "sim_time"} <= entity_timelines(path, "metrics/accuracy/crlb_m")
-    assert "Transform3D:translation" in summary.entities["cluster_maps/c01"]
-    assert "Clear:is_recursive" in summary.entities["cluster_maps/c01"]
 
 
 def test_logging_after_close_is_ignored(tmp_path: Path, swarm) -> None:
