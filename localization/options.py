@@ -13,6 +13,7 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from swarmloc.errors import ConfigError
+from swarmloc.validate import check_bool, check_choice, check_int, invalid, is_int
 
 from .completion import COMPLETIONS, DEFAULT_MAX_ITER
 from .refine import LOSSES
@@ -20,10 +21,6 @@ from .refine import LOSSES
 __all__ = ["METHODS", "LocalizeOptions"]
 
 METHODS = ("proposed", "proposed-fix", "mds-map", "mds-map-p")
-
-
-def _is_int(value: object) -> bool:
-    return isinstance(value, int | np.integer) and not isinstance(value, bool)
 
 
 @dataclass(frozen=True)
@@ -78,42 +75,31 @@ class LocalizeOptions:
     blas_threads: int | None = 1
 
     def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise ConfigError(f"method must be one of {METHODS}; got {self.method!r}")
+        check_choice("method", self.method, METHODS)
         k = self.clusters
-        if not (k == "auto" or (_is_int(k) and k >= 1)):
-            raise ConfigError(f"clusters must be 'auto' or an int >= 1; got {k!r}")
-        if not _is_int(self.min_cluster_size) or self.min_cluster_size < 4:
-            raise ConfigError(
-                "min_cluster_size must be an int >= 4 (a 3-D map needs 4); "
-                f"got {self.min_cluster_size!r}"
-            )
-        if not isinstance(self.refine, bool | np.bool_):
-            raise ConfigError(f"refine must be True or False; got {self.refine!r}")
-        if self.completion not in COMPLETIONS:
-            raise ConfigError(f"completion must be one of {COMPLETIONS}; got {self.completion!r}")
-        if self.completion_rank is not None and not (
-            _is_int(self.completion_rank) and self.completion_rank >= 1
-        ):
-            raise ConfigError(f"completion_rank must be None or an int >= 1; got {self.completion_rank!r}")
+        if not (k == "auto" or (is_int(k) and k >= 1)):
+            raise invalid("clusters", "'auto' or an int >= 1", k)
+        if not is_int(self.min_cluster_size) or self.min_cluster_size < 4:
+            raise invalid("min_cluster_size", "an int >= 4 (a 3-D map needs 4)", self.min_cluster_size)
+        check_bool("refine", self.refine)
+        check_choice("completion", self.completion, COMPLETIONS)
+        if self.completion_rank is not None and not (is_int(self.completion_rank) and self.completion_rank >= 1):
+            raise invalid("completion_rank", "None or an int >= 1", self.completion_rank)
         if not (isinstance(self.completion_lam, float | int) and self.completion_lam >= 0):
-            raise ConfigError(f"completion_lam must be a float >= 0; got {self.completion_lam!r}")
-        if not _is_int(self.completion_max_iter) or self.completion_max_iter < 1:
-            raise ConfigError(f"completion_max_iter must be an int >= 1; got {self.completion_max_iter!r}")
-        if not _is_int(self.public_per_side) or self.public_per_side < 1:
-            raise ConfigError(f"public_per_side must be an int >= 1; got {self.public_per_side!r}")
+            raise invalid("completion_lam", "a float >= 0", self.completion_lam)
+        check_int("completion_max_iter", self.completion_max_iter, lo=1)
+        check_int("public_per_side", self.public_per_side, lo=1)
         if not (isinstance(self.planarity_tol, float | int) and 0 <= self.planarity_tol < 1):
-            raise ConfigError(f"planarity_tol must be a float in [0, 1); got {self.planarity_tol!r}")
+            raise invalid("planarity_tol", "a float in [0, 1)", self.planarity_tol)
         if self.kernel_sigma is not None and not (
             isinstance(self.kernel_sigma, float | int) and np.isfinite(self.kernel_sigma) and self.kernel_sigma > 0
         ):
-            raise ConfigError(f"kernel_sigma must be None or finite metres > 0; got {self.kernel_sigma!r}")
-        if self.loss not in LOSSES:
-            raise ConfigError(f"loss must be one of {LOSSES}; got {self.loss!r}")
+            raise invalid("kernel_sigma", "None or finite metres > 0", self.kernel_sigma)
+        check_choice("loss", self.loss, LOSSES)
         if not (isinstance(self.huber_scale, float | int) and np.isfinite(self.huber_scale) and self.huber_scale > 0):
-            raise ConfigError(f"huber_scale must be > 0 (units of σ); got {self.huber_scale!r}")
-        if self.blas_threads is not None and not (_is_int(self.blas_threads) and self.blas_threads >= 1):
-            raise ConfigError(f"blas_threads must be None or an int >= 1; got {self.blas_threads!r}")
+            raise invalid("huber_scale", "> 0 (units of σ)", self.huber_scale)
+        if self.blas_threads is not None and not (is_int(self.blas_threads) and self.blas_threads >= 1):
+            raise invalid("blas_threads", "None or an int >= 1", self.blas_threads)
 
     def updated(self, **changes: object) -> LocalizeOptions:
         """A copy with some options changed (validated); unknown names are an error."""

@@ -51,7 +51,8 @@ from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
 from localization.procrustes import RigidTransform, planarity, rigid_fit
-from swarmloc.errors import ConfigError, GeometryError, describe
+from swarmloc.errors import GeometryError, describe
+from swarmloc.validate import check_int, check_real
 
 __all__ = ["SwarmTracker", "TrackerUpdate", "robust_rigid_fit"]
 
@@ -306,22 +307,12 @@ class SwarmTracker:
             ("init_velocity_std_mps", init_velocity_std_mps),
             ("max_speed_mps", max_speed_mps),
         ):
-            if (
-                isinstance(value, bool)
-                or not isinstance(value, int | float)
-                or not (math.isfinite(value) and value > 0)
-            ):
-                raise ConfigError(
-                    f"SwarmTracker.{name} must be a finite number > 0; got {describe(value)}"
-                )
+            check_real(f"SwarmTracker.{name}", value, lo=0, lo_open=True)
         for name, value, lo in (
             ("max_coast_rounds", max_coast_rounds, 0),
             ("reopen_after_rounds", reopen_after_rounds, 1),
         ):
-            if isinstance(value, bool) or not isinstance(value, int) or value < lo:
-                raise ConfigError(
-                    f"SwarmTracker.{name} must be an int >= {lo}; got {describe(value)}"
-                )
+            check_int(f"SwarmTracker.{name}", value, lo=lo)
         self.accel_std_mps2 = float(accel_std_mps2)
         self.meas_std_m = float(meas_std_m)
         self.gate_sigma = float(gate_sigma)

@@ -57,7 +57,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mavlink_bridge import codec
-from swarmloc.errors import ConfigError
+from swarmloc.validate import check_int, check_real
 
 __all__ = ["AssembledRound", "RoundAssembler"]
 
@@ -198,22 +198,17 @@ class RoundAssembler:
         max_round_jump: int = 1000,
         superseded_after_s: float | None = None,
     ) -> None:
-        if not isinstance(timeout_s, int | float) or not timeout_s > 0:
-            raise ConfigError(f"RoundAssembler.timeout_s must be a number > 0; got {timeout_s!r}")
+        check_real("RoundAssembler.timeout_s", timeout_s, lo=0, lo_open=True, what="a number")
         if superseded_after_s is None:
             superseded_after_s = min(0.05, float(timeout_s))
-        if not isinstance(superseded_after_s, int | float) or not superseded_after_s > 0:
-            raise ConfigError(
-                f"RoundAssembler.superseded_after_s must be a number > 0; got {superseded_after_s!r}"
-            )
+        check_real("RoundAssembler.superseded_after_s", superseded_after_s, lo=0, lo_open=True, what="a number")
         for name, value, lo, hi in (
             ("max_uavs", max_uavs, 1, codec.NO_UAV),
             ("max_open_rounds", max_open_rounds, 1, 10**6),
             ("history", history, 1, 10**9),
             ("max_round_jump", max_round_jump, 1, 2**32),
         ):
-            if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-                raise ConfigError(f"RoundAssembler.{name} must be an int in [{lo}, {hi}]; got {value!r}")
+            check_int(f"RoundAssembler.{name}", value, lo=lo, hi=hi)
         self.timeout_s = float(timeout_s)
         self.superseded_after_s = float(superseded_after_s)
         self.max_uavs = max_uavs

@@ -66,6 +66,7 @@ import numpy as np
 
 from mavlink_bridge import dialect
 from swarmloc.errors import ProtocolError, describe
+from swarmloc.validate import check_int
 
 __all__ = [
     "CUSTOM_IDS",
@@ -174,12 +175,7 @@ def _wire_dtype(msgid: int) -> np.dtype:
 
 
 def _check_int(owner: str, name: str, value: Any, lo: int, hi: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise ProtocolError(f"{owner}.{name} must be an int in [{lo}, {hi}]; got {describe(value)}")
-    value = int(value)
-    if not lo <= value <= hi:
-        raise ProtocolError(f"{owner}.{name} must be an int in [{lo}, {hi}]; got {value}")
-    return value
+    return check_int(f"{owner}.{name}", value, lo=lo, hi=hi, error=ProtocolError)
 
 
 def _check_real(owner: str, name: str, value: Any, *, positive: bool = False, f32: bool = False) -> float:

@@ -40,6 +40,7 @@ from mavlink_bridge.wire import (
     pack_header_v2,
 )
 from swarmloc.errors import ConfigError, ProtocolError
+from swarmloc.validate import check_int
 
 __all__ = ["LinkStats", "PacketDecoder", "PacketEncoder"]
 
@@ -172,8 +173,7 @@ class PacketEncoder:
         clock: Callable[[], float] = time.time,
     ) -> None:
         for name, value, lo in (("system_id", system_id, 1), ("component_id", component_id, 0), ("link_id", link_id, 0)):
-            if not isinstance(value, int) or not lo <= value <= 255:
-                raise ConfigError(f"PacketEncoder.{name} must be an int in [{lo}, 255]; got {value!r}")
+            check_int(f"PacketEncoder.{name}", value, lo=lo, hi=255)
         self._mod = dialect.load()
         self._key = check_key(key)
         self.system_id = system_id
@@ -278,8 +278,7 @@ class PacketDecoder:
         self.require_signing = self._key is not None if require_signing is None else bool(require_signing)
         if self.require_signing and self._key is None:
             raise ConfigError("PacketDecoder.require_signing=True needs a signing key; got key=None")
-        if not isinstance(replay_window, int) or replay_window < 0:
-            raise ConfigError(f"PacketDecoder.replay_window must be an int >= 0; got {replay_window!r}")
+        check_int("PacketDecoder.replay_window", replay_window, lo=0)
         self.replay_window = replay_window
         self.check_freshness = check_freshness
         self._clock = clock

@@ -8,12 +8,12 @@ reads them from one place.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
 from swarmloc.errors import ConfigError
+from swarmloc.validate import check_int, check_real, invalid
 
 __all__ = ["SPEED_OF_LIGHT", "LinkBudget", "NlosPath", "OtfsConfig"]
 
@@ -25,24 +25,18 @@ PULSES = ("ideal", "rect")
 
 
 def _finite(owner: str, name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
-        raise ConfigError(f"{owner}.{name} must be a finite real number; got {value!r}")
-    if not math.isfinite(float(value)):
-        raise ConfigError(f"{owner}.{name} must be a finite real number; got {value!r}")
-    return float(value)
+    return check_real(f"{owner}.{name}", value, what="a finite real number")
 
 
 def _positive(owner: str, name: str, value: object) -> float:
     v = _finite(owner, name, value)
     if v <= 0.0:
-        raise ConfigError(f"{owner}.{name} must be > 0; got {value!r}")
+        raise invalid(f"{owner}.{name}", "> 0", value)
     return v
 
 
 def _int_at_least(owner: str, name: str, value: object, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or int(value) < low:
-        raise ConfigError(f"{owner}.{name} must be an int >= {low}; got {value!r}")
-    return int(value)
+    return check_int(f"{owner}.{name}", value, lo=low)
 
 
 @dataclass(frozen=True)

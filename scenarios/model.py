@@ -53,6 +53,7 @@ from localization.options import METHODS as LOCALIZATION_METHODS
 from localization.options import LocalizeOptions
 from localization.refine import LOSSES
 from swarmloc.errors import ScenarioError, SwarmlocError, describe
+from swarmloc.validate import invalid
 
 if TYPE_CHECKING:
     from otfs import LinkBudget
@@ -94,7 +95,7 @@ def _path(section: str, key: str) -> str:
 
 
 def _bad(section: str, key: str, requirement: str, got: object) -> ScenarioError:
-    return ScenarioError(f"{_path(section, key)} must be {requirement}; got {describe(got)}")
+    return invalid(_path(section, key), requirement, got, error=ScenarioError)
 
 
 def _is_number(value: object) -> bool:

@@ -42,7 +42,8 @@ def check_int(
 ) -> int:
     """``value`` as an ``int`` if it is one within ``[lo, hi]``."""
     if not is_int(value) or (lo is not None and value < lo) or (hi is not None and value > hi):
-        raise invalid(name, "an int" + _bounds(lo, hi, False, False), value, error=error)
+        shown = int(value) if is_int(value) else value  # 5, not np.int64(5)
+        raise invalid(name, "an int" + _bounds(lo, hi, False, False), shown, error=error)
     return int(value)
 
 

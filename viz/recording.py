@@ -36,6 +36,7 @@ import rerun as rr
 from scipy.spatial.distance import cdist
 
 from swarmloc.errors import ConfigError, RangeMatrixError, SwarmlocError, describe
+from swarmloc.validate import check_int, check_real
 from viz import colors, live, paths
 from viz.blueprint import default_blueprint
 
@@ -400,27 +401,11 @@ class SwarmRecorder:
             raise ConfigError(
                 f"SwarmRecorder.uav_labels must have num_uavs={num_uavs} entries; got {len(uav_labels)}"
             )
-        if not isinstance(track_history, int | np.integer) or track_history < 2:
-            raise ConfigError(
-                f"SwarmRecorder.track_history must be an int >= 2; got {describe(track_history)}"
-            )
-        if not isinstance(max_links, int | np.integer) or max_links < 1:
-            raise ConfigError(
-                f"SwarmRecorder.max_links must be an int >= 1; got {describe(max_links)}"
-            )
-        if not (
-            isinstance(residual_scale_m, int | float)
-            and math.isfinite(residual_scale_m)
-            and residual_scale_m > 0
-        ):
-            raise ConfigError(
-                f"SwarmRecorder.residual_scale_m must be a finite float > 0; got {describe(residual_scale_m)}"
-            )
+        check_int("SwarmRecorder.track_history", track_history, lo=2)
+        check_int("SwarmRecorder.max_links", max_links, lo=1)
+        check_real("SwarmRecorder.residual_scale_m", residual_scale_m, lo=0, lo_open=True, what="a finite float")
         for name, port in ports.items():
-            if not isinstance(port, int | np.integer) or not 1 <= port <= 65535:
-                raise ConfigError(
-                    f"SwarmRecorder.{name} must be an int in [1, 65535]; got {describe(port)}"
-                )
+            check_int(f"SwarmRecorder.{name}", port, lo=1, hi=65535)
         if not (isinstance(spawn_timeout_s, int | float) and spawn_timeout_s >= 0):
             raise ConfigError(
                 f"SwarmRecorder.spawn_timeout_s must be >= 0; got {describe(spawn_timeout_s)}"

@@ -55,7 +55,7 @@ class StationOptions:
         if self.rounds is not None:
             check_int("--rounds", self.rounds, lo=1)
         if self.exit_on_silence_s is not None:
-            check_real("--exit-on-silence", self.exit_on_silence_s, lo=0.0, lo_open=True)
+            check_real("--exit-on-silence", self.exit_on_silence_s, lo=0, lo_open=True)
 
 
 RECV_WAIT_S = 0.05

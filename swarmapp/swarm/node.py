@@ -84,10 +84,8 @@ class SwarmFaults:
                     f"SwarmFaults.silent entries must be (uav, first, last) ints >= 0 with "
                     f"first <= last; got {entry!r}"
                 )
-        if self.die_mid_round is not None and not (
-            isinstance(self.die_mid_round, int) and self.die_mid_round >= 0
-        ):
-            raise ConfigError(f"SwarmFaults.die_mid_round must be an int >= 0; got {self.die_mid_round!r}")
+        if self.die_mid_round is not None:
+            check_int("SwarmFaults.die_mid_round", self.die_mid_round, lo=0)
 
     @classmethod
     def parse_silent(cls, text: str) -> tuple[int, int, int]:

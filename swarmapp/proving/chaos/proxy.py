@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from swarmloc.errors import ConfigError
+from swarmloc.validate import check_int, check_real
 
 log = logging.getLogger(__name__)
 
@@ -46,11 +46,8 @@ class ProxyFaults:
 
     def __post_init__(self) -> None:
         for name in ("loss", "reorder", "duplicate"):
-            value = getattr(self, name)
-            if not 0.0 <= value < 1.0:
-                raise ConfigError(f"ProxyFaults.{name} must be in [0, 1); got {value!r}")
-        if not (isinstance(self.reorder_depth, int) and self.reorder_depth >= 1):
-            raise ConfigError(f"ProxyFaults.reorder_depth must be an int >= 1; got {self.reorder_depth!r}")
+            check_real(f"ProxyFaults.{name}", getattr(self, name), lo=0, hi=1, hi_open=True, what="a number")
+        check_int("ProxyFaults.reorder_depth", self.reorder_depth, lo=1)
 
     def describe(self) -> str:
         parts = []
