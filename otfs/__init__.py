@@ -55,19 +55,12 @@ frame (beyond the paper).
 Why the ISAC trade-off has a knee. With a fractional delay every data symbol
 leaks into the guard through the 1/d tails of the Dirichlet kernel; summed over
 all data columns the leakage is ≈ −15 dB relative to one data symbol and nearly
-flat across the guard (a narrower estimation window does not help: measured). It
-equals the noise floor (−25 dB relative to a 25 dB pilot) at data/pilot ≈ −10 dB.
-Below that the ranging RMSE is 1.1–1.3× the CRLB and the BER follows Q(√SNR_d)
-up to the pilot-only CSI loss (+4 % at −20 dB, +41 % at −15 dB); above it the
-interference on the pilot's delay, Doppler and gain estimates grows with the data
-power as fast as the data SNR does, so the ranging RMSE rises (1.48× CRLB at
-−9 dB, 1.95× at −5 dB, 3.1× at 0 dB) and the BER stops falling: a floor of
-3–11e-7 from −10 to −6 dB, then up again (1.1e-5 at −3 dB, 1.4e-4 at 0 dB). The
-knee is at −9…−6 dB (the paper: ≈ −7 dB). ``data_aided=True`` removes it: the
-data then carry channel information instead of interference; the BER is within
-4 % of theory wherever ≥ 100 errors are counted (−20…−12 dB), no errors are seen
-in 48.6 M bits per point from −10 to 0 dB, and ranging falls to 2.4–6 cm.
-(``swarmloc bench otfs``: 40 000 links per point, distances 10–1800 m.)
+flat across the guard. It equals the noise floor (−25 dB relative to a 25 dB
+pilot) at data/pilot ≈ −10 dB: below that ranging and BER follow theory, above it
+the interference on the pilot's estimates grows with the data power as fast as the
+data SNR does, so ranging degrades and the BER stops falling. ``data_aided=True``
+removes the knee: the data then carry channel information instead of interference.
+The measured curves are in docs/results.md (Fig. 6).
 
 Link budget (:mod:`otfs.budget`). Optional: transmit power, antenna gains, noise
 figure and bandwidth → free-space path loss → pilot SNR, so long links fail

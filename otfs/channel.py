@@ -68,7 +68,7 @@ def phasor(bins: np.ndarray, length: int, dtype: type = np.complex64) -> np.ndar
     """(n, L) ``e^{j2π θ i/L}`` for ``θ = bins (n,)`` and ``i < L``.
 
     Phases are computed in the precision of ``dtype`` (float32 for complex64: an
-    absolute phase error ~1e-6 rad, far below the complex64 data, and 15× faster).
+    absolute phase error ~1e-6 rad, far below the complex64 data, and much faster).
     """
     real = np.float64 if np.dtype(dtype) == np.complex128 else np.float32
     step = (np.arange(length) * (2.0 * np.pi / length)).astype(real)
@@ -193,7 +193,7 @@ def complex_awgn(shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray
     """Unit-variance circular complex Gaussian noise, complex64.
 
     Drawn as ``√E · e^{jθ}`` with ``E ~ Exp(1)`` (ziggurat, untruncated tail) and
-    ``θ ~ U[0, 2π)``: exactly complex Gaussian, and about 1.7× faster here than two
+    ``θ ~ U[0, 2π)``: exactly complex Gaussian, and cheaper than two
     ``standard_normal`` draws, which dominate the simulator's cost otherwise.
     """
     size = int(np.prod(shape))

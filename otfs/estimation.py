@@ -24,7 +24,7 @@ Vectorized over links:
 2. Start values from a grid of ``J`` over ±0.75 bin around the peak (step 1/4
    bin), delay first (Doppler at the peak row), then Doppler. A two-bin
    magnitude-ratio start picks the wrong side of a half-bin delay when noise
-   makes both neighbours equal (≈ 1e-3 of frames at 20 dB, measured), and two
+   makes both neighbours equal (rare, but it happens at 20 dB), and two
    Newton rounds do not recover from there; the grid start lies in the main lobe.
 3. ``newton_iterations`` alternating rounds of one Newton step on ``log J`` in ``τ``
    (Doppler-matched delay profile) and one in ``ν`` (delay-matched Doppler

@@ -1,8 +1,8 @@
 """Batched 2-D FFTs over the last two axes: FFTW plans when pyFFTW is installed, else scipy.fft.
 
-For the simulator's batches of 32 × 32 complex64 frames FFTW is 2.3× faster here
-than scipy's pocketfft (4.9 vs 11.4 µs per frame, measured), and the three 2-D
-transforms of a frame are a third of its cost. pyFFTW is optional: without it the
+For the simulator's batches of 32 × 32 complex64 frames FFTW is faster than scipy's
+pocketfft (docs/results.md), and the 2-D transforms are a large part of a frame's
+cost. pyFFTW is optional: without it the
 same unitary transforms come from ``scipy.fft`` (results agree to float32
 rounding, ~1e-6).
 

@@ -60,8 +60,8 @@ def isfft_of_reversed(x_rev: np.ndarray, *, workers: int = 1) -> np.ndarray:
     """ISFFT of a frame stored Doppler-reversed (``x_rev[..., (−k) mod N, :] = x[..., k, :]``).
 
     The ``e^{+j2πnk/N}`` sum over the Doppler index is a forward DFT of the
-    index-reversed frame, so one 2-D FFT call does it (1.7× faster here than an
-    inverse and a forward 1-D call); the simulator builds its frames reversed.
+    index-reversed frame, so one 2-D FFT call does it instead of an inverse and a
+    forward 1-D call; the simulator builds its frames reversed.
     FFTW does the transform when pyFFTW is installed (:mod:`otfs.fft`).
     """
     if workers != 1:
@@ -218,7 +218,7 @@ def build_frames(
 def random_symbols(n: int, cfg: OtfsConfig, rng: np.random.Generator) -> np.ndarray:
     """(n, cfg.data_symbols) uint8 uniformly random symbol indices (i.i.d. bits).
 
-    Drawn as raw bytes and unpacked: 7× cheaper here than ``rng.integers``.
+    Drawn as raw bytes and unpacked, which is cheaper than ``rng.integers``.
     """
     bps = cfg.bits_per_symbol
     n_bits = n * cfg.data_symbols * bps

@@ -183,7 +183,7 @@ def measured_links(estimate: np.ndarray, ranges: np.ndarray, *, max_links: int) 
     mask = np.triu(measured | measured.T, k=1)
     mask &= placed[:, None]
     mask &= placed[None, :]
-    # Flat indices and 1-D takes: several times faster than 2-D fancy indexing at L = 500.
+    # Flat indices and 1-D takes: cheaper than 2-D fancy indexing at large L.
     flat = np.flatnonzero(mask)
     i, j = np.divmod(flat, num)
     mirror = j * num + i
