@@ -1,7 +1,7 @@
 """Reassemble polling rounds from typed messages that arrive late, twice, or never.
 
-:class:`RoundAssembler` collects :class:`~mavlink_bridge.codec.RangeReport`,
-:class:`~mavlink_bridge.codec.Truth` and :class:`~mavlink_bridge.codec.RoundEnd` messages by
+:class:`RoundAssembler` collects :class:`~mavlink_bridge.messages.RangeReport`,
+:class:`~mavlink_bridge.messages.Truth` and :class:`~mavlink_bridge.messages.RoundEnd` messages by
 round and hands out an :class:`AssembledRound` when the round is
 
 - **complete**: its ``RoundEnd`` arrived and so did as many distinct reports (and truth
@@ -56,7 +56,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mavlink_bridge import codec
+from mavlink_bridge import messages
 from swarmloc.validate import check_int, check_real
 
 __all__ = ["AssembledRound", "RoundAssembler"]
@@ -143,9 +143,9 @@ class AssembledRound:
 class _OpenRound:
     first_seen_s: float
     last_seen_s: float
-    reports: dict[tuple[int, int], codec.RangeReport] = field(default_factory=dict)
-    truth: dict[int, codec.Truth] = field(default_factory=dict)
-    end: codec.RoundEnd | None = None
+    reports: dict[tuple[int, int], messages.RangeReport] = field(default_factory=dict)
+    truth: dict[int, messages.Truth] = field(default_factory=dict)
+    end: messages.RoundEnd | None = None
     poll_num_uavs: int | None = None
     duplicates: int = 0
     max_id: int = -1
@@ -192,7 +192,7 @@ class RoundAssembler:
         self,
         *,
         timeout_s: float,
-        max_uavs: int = codec.NO_UAV,
+        max_uavs: int = messages.NO_UAV,
         max_open_rounds: int = 8,
         history: int = 1024,
         max_round_jump: int = 1000,
@@ -203,7 +203,7 @@ class RoundAssembler:
             superseded_after_s = min(0.05, float(timeout_s))
         check_real("RoundAssembler.superseded_after_s", superseded_after_s, lo=0, lo_open=True, what="a number")
         for name, value, lo, hi in (
-            ("max_uavs", max_uavs, 1, codec.NO_UAV),
+            ("max_uavs", max_uavs, 1, messages.NO_UAV),
             ("max_open_rounds", max_open_rounds, 1, 10**6),
             ("history", history, 1, 10**9),
             ("max_round_jump", max_round_jump, 1, 2**32),
@@ -232,13 +232,13 @@ class RoundAssembler:
         self.rejected[reason] += 1
         return []
 
-    def add(self, msg: codec.Message, now_s: float) -> list[AssembledRound]:
+    def add(self, msg: messages.Message, now_s: float) -> list[AssembledRound]:
         """Take one typed message; return the rounds it made ready (usually none or one), in order.
 
-        Heartbeats are ignored; a :class:`~mavlink_bridge.codec.Poll` only records the
+        Heartbeats are ignored; a :class:`~mavlink_bridge.messages.Poll` only records the
         round's ``num_uavs``.
         """
-        if isinstance(msg, codec.Heartbeat):
+        if isinstance(msg, messages.Heartbeat):
             return []
         r = msg.round
         if r in self._done:
@@ -249,13 +249,13 @@ class RoundAssembler:
             if r > self._newest + self.max_round_jump:
                 return self._reject("round_too_far_ahead")
         top = -1
-        if isinstance(msg, codec.RangeReport):
+        if isinstance(msg, messages.RangeReport):
             top = max(msg.rx, int(msg.tx.max()))
-        elif isinstance(msg, codec.Truth):
+        elif isinstance(msg, messages.Truth):
             top = int(msg.ids.max())
         if top >= self.max_uavs:
             return self._reject("uav_id_out_of_range")
-        if isinstance(msg, codec.RoundEnd | codec.Poll):
+        if isinstance(msg, messages.RoundEnd | messages.Poll):
             if msg.num_uavs > self.max_uavs:
                 return self._reject("uav_id_out_of_range")
         st = self._open.get(r)
@@ -268,7 +268,7 @@ class RoundAssembler:
             st = self._open[r] = _OpenRound(first_seen_s=now_s, last_seen_s=now_s)
             self._newest = r if self._newest is None else max(self._newest, r)
         st.last_seen_s = max(st.last_seen_s, now_s)
-        if isinstance(msg, codec.RangeReport):
+        if isinstance(msg, messages.RangeReport):
             key = (msg.rx, msg.chunk)
             if key in st.reports:
                 st.duplicates += 1
@@ -276,14 +276,14 @@ class RoundAssembler:
             else:
                 st.reports[key] = msg
                 st.max_id = max(st.max_id, top)
-        elif isinstance(msg, codec.Truth):
+        elif isinstance(msg, messages.Truth):
             if msg.chunk in st.truth:
                 st.duplicates += 1
                 self.duplicates += 1
             else:
                 st.truth[msg.chunk] = msg
                 st.max_id = max(st.max_id, top)
-        elif isinstance(msg, codec.RoundEnd):
+        elif isinstance(msg, messages.RoundEnd):
             if st.end is None:
                 st.end = msg
             elif (st.end.num_uavs, st.end.reports_sent, st.end.truth_sent) != (
@@ -293,7 +293,7 @@ class RoundAssembler:
             else:
                 st.duplicates += 1
                 self.duplicates += 1
-        elif isinstance(msg, codec.Poll):
+        elif isinstance(msg, messages.Poll):
             st.poll_num_uavs = msg.num_uavs
         started = len(st.reports) + len(st.truth) + (st.end is not None) >= 2
         if started and (self._newest_started is None or r > self._newest_started):
@@ -360,7 +360,7 @@ class RoundAssembler:
             fits = [rep.rx < L and int(rep.tx.max()) < L for rep in reports]
             self.rejected["uav_id_out_of_range"] += fits.count(False)
             reports = [rep for rep, ok in zip(reports, fits, strict=True) if ok]
-        ranges, doppler, snr, quality = codec.assemble(reports, L)
+        ranges, doppler, snr, quality = messages.assemble(reports, L)
         truth_pos = truth_vel = None
         sim_time = end.sim_time_s if end is not None else None
         if st.truth:

@@ -22,7 +22,7 @@ import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from mavlink_bridge import codec
+from mavlink_bridge import messages
 from mavlink_bridge.framing import PacketDecoder, PacketEncoder
 from mavlink_bridge.tlog import TlogWriter
 from mavlink_bridge.wire import UDP_MAX
@@ -135,15 +135,15 @@ class MavlinkEndpoint:
         self._sock.setblocking(False)
         self.rcvbuf_bytes = self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
         self.local_address = self._sock.getsockname()[:2]
-        self._pending: collections.deque[codec.Message] = collections.deque()
+        self._pending: collections.deque[messages.Message] = collections.deque()
 
     # ---- sending
 
-    def send(self, obj: codec.Message | Any) -> bool:
+    def send(self, obj: messages.Message | Any) -> bool:
         """Send one typed message (or pymavlink message); ``False`` if there is no peer yet."""
         return self.send_many((obj,), coalesce=False) == 1
 
-    def send_many(self, objs: Iterable[codec.Message | Any], *, coalesce: bool = True, max_datagram: int = 1472) -> int:
+    def send_many(self, objs: Iterable[messages.Message | Any], *, coalesce: bool = True, max_datagram: int = 1472) -> int:
         """Send messages in order; return how many packets left the socket.
 
         With ``coalesce`` consecutive packets share datagrams of at most ``max_datagram``
@@ -190,9 +190,9 @@ class MavlinkEndpoint:
         self.stats.sent_packets += sent
         return sent
 
-    def heartbeat(self, *, system_status: int = codec.MAV_STATE_ACTIVE) -> bool:
+    def heartbeat(self, *, system_status: int = messages.MAV_STATE_ACTIVE) -> bool:
         """Send a standard HEARTBEAT (``MAV_AUTOPILOT_INVALID``, our ``mav_type``)."""
-        return self.send(codec.Heartbeat(mav_type=self.mav_type, autopilot=8, system_status=system_status))
+        return self.send(messages.Heartbeat(mav_type=self.mav_type, autopilot=8, system_status=system_status))
 
     # ---- receiving
 
@@ -219,7 +219,7 @@ class MavlinkEndpoint:
             self._tlog.write_many(self._tlog_batch, timestamp_us=int(self._clock() * 1e6))
             self._tlog_batch.clear()
 
-    def recv_many(self, timeout_s: float, *, max_datagrams: int = 4096) -> list[codec.Message]:
+    def recv_many(self, timeout_s: float, *, max_datagrams: int = 4096) -> list[messages.Message]:
         """All typed messages available, waiting up to ``timeout_s`` for the first."""
         deadline = time.monotonic() + max(0.0, timeout_s)
         while not self._pending:
@@ -233,7 +233,7 @@ class MavlinkEndpoint:
         self._pending.clear()
         return out
 
-    def recv(self, timeout_s: float) -> codec.Message | None:
+    def recv(self, timeout_s: float) -> messages.Message | None:
         """The next typed message, or ``None`` if none arrives within ``timeout_s``."""
         if not self._pending:
             self._pending.extend(self.recv_many(timeout_s))

@@ -1,6 +1,6 @@
 """MAVLink 2 framing: typed messages to signed packets and received bytes back.
 
-:class:`PacketEncoder` frames typed messages (:mod:`mavlink_bridge.codec`) or pymavlink
+:class:`PacketEncoder` frames typed messages (:mod:`mavlink_bridge.messages`) or pymavlink
 message objects; :class:`PacketDecoder` frames, authenticates (:mod:`mavlink_bridge.signing`)
 and validates received datagrams and counts every packet it does not accept in a
 :class:`LinkStats`, never raising. Both work without a socket (the endpoint, ``.tlog``
@@ -28,7 +28,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-from mavlink_bridge import codec, dialect
+from mavlink_bridge import codec, dialect, messages
 from mavlink_bridge.signing import SignatureVerifier, check_key, sign, signing_timestamp
 from mavlink_bridge.wire import (
     HEADER_V1,
@@ -225,17 +225,17 @@ class PacketEncoder:
             self._timestamp = self._mav.signing.timestamp - 1
         return bytes(packet)
 
-    def encode(self, objs: Iterable[codec.Message | Any]) -> list[bytes]:
+    def encode(self, objs: Iterable[messages.Message | Any]) -> list[bytes]:
         """Packets (bytes) for typed messages or pymavlink message objects, in order."""
         objs = list(objs)
-        custom = [o for o in objs if isinstance(o, codec.Poll | codec.RangeReport | codec.RoundEnd | codec.Truth)]
+        custom = [o for o in objs if isinstance(o, messages.Poll | messages.RangeReport | messages.RoundEnd | messages.Truth)]
         payloads = iter(codec.pack_payloads(custom)) if custom else iter(())
         out: list[bytes] = []
         for o in objs:
-            if isinstance(o, codec.Poll | codec.RangeReport | codec.RoundEnd | codec.Truth):
+            if isinstance(o, messages.Poll | messages.RangeReport | messages.RoundEnd | messages.Truth):
                 msgid, payload = next(payloads)
                 out.append(self.frame(msgid, payload))
-            elif isinstance(o, codec.Heartbeat):
+            elif isinstance(o, messages.Heartbeat):
                 out.append(self._pack_pymavlink(codec.to_mavlink(o, self._mav)))
             elif hasattr(o, "pack") and hasattr(o, "get_msgId"):
                 out.append(self._pack_pymavlink(o))
@@ -415,15 +415,15 @@ class PacketDecoder:
             rejected = True
         return rejected
 
-    def feed(self, data: bytes) -> list[codec.Message]:
+    def feed(self, data: bytes) -> list[messages.Message]:
         """Decode one datagram; return its accepted typed messages."""
         return self.feed_indexed((data,))[0]
 
-    def feed_many(self, datagrams: Iterable[bytes]) -> list[codec.Message]:
+    def feed_many(self, datagrams: Iterable[bytes]) -> list[messages.Message]:
         """Decode many datagrams at once (payloads are decoded in bulk); keep order."""
         return self.feed_indexed(datagrams)[0]
 
-    def feed_indexed(self, datagrams: Iterable[bytes]) -> tuple[list[codec.Message], list[int]]:
+    def feed_indexed(self, datagrams: Iterable[bytes]) -> tuple[list[messages.Message], list[int]]:
         """Messages of ``datagrams`` and, for each, the index of its datagram."""
         stats = self.stats
         framed: list[tuple[int, bytes, bytes | None]] = []
@@ -453,7 +453,7 @@ class PacketDecoder:
             decoded = codec.decode_payloads(msgid, [framed[i][2] for i in idx])  # type: ignore[misc]
             for i, d in zip(idx, decoded, strict=True):
                 results[i] = d
-        out: list[codec.Message] = []
+        out: list[messages.Message] = []
         out_owners: list[int] = []
         for i, r in enumerate(results):
             if r is None:

@@ -33,8 +33,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from mavlink_bridge.codec import Message
 from mavlink_bridge.framing import LinkStats, PacketDecoder
+from mavlink_bridge.messages import Message
 from mavlink_bridge.wire import MAGIC_V1, MAGIC_V2, MAX_PACKET, packet_length
 from swarmloc.errors import ConfigError
 

@@ -40,7 +40,7 @@ import dataclasses
 import math
 import tomllib
 import zlib
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from importlib import resources
 from pathlib import Path
@@ -52,8 +52,21 @@ from localization.completion import COMPLETIONS
 from localization.options import METHODS as LOCALIZATION_METHODS
 from localization.options import LocalizeOptions
 from localization.refine import LOSSES
+from scenarios.fields import (
+    Section,
+    bad,
+    checked,
+    flag,
+    int_field,
+    integer,
+    number,
+    one_of,
+    real,
+    reals,
+    set_field,
+    text,
+)
 from swarmloc.errors import ScenarioError, SwarmlocError, describe
-from swarmloc.validate import invalid
 
 if TYPE_CHECKING:
     from otfs import LinkBudget
@@ -87,163 +100,8 @@ RANGING_MODELS = ("otfs", "gaussian")
 RNG_PURPOSES = ("formation", "motion", "air", "network", "localization")
 
 
-# --------------------------------------------------------------------------- checks
-
-
-def _path(section: str, key: str) -> str:
-    return f"[{section}].{key}" if section else key
-
-
-def _bad(section: str, key: str, requirement: str, got: object) -> ScenarioError:
-    return invalid(_path(section, key), requirement, got, error=ScenarioError)
-
-
-def _is_number(value: object) -> bool:
-    return isinstance(value, int | float | np.integer | np.floating) and not isinstance(
-        value, bool | np.bool_
-    )
-
-
-def _requirement(
-    kind: str,
-    lo: float | None,
-    hi: float | None,
-    *,
-    lo_open: bool = False,
-    hi_open: bool = False,
-) -> str:
-    """E.g. "a finite number >= 0 and < 1"."""
-    parts = []
-    if lo is not None:
-        parts.append(f"{'>' if lo_open else '>='} {lo:g}")
-    if hi is not None:
-        parts.append(f"{'<' if hi_open else '<='} {hi:g}")
-    return kind + (" " + " and ".join(parts) if parts else "")
-
-
-def _number(
-    section: str,
-    key: str,
-    value: object,
-    *,
-    lo: float | None = None,
-    hi: float | None = None,
-    lo_open: bool = False,
-    hi_open: bool = False,
-    allow_inf: bool = False,
-) -> float:
-    """Check a real number in a range and return it as a float."""
-    kind = "a number" if allow_inf else "a finite number"
-    requirement = _requirement(kind, lo, hi, lo_open=lo_open, hi_open=hi_open)
-    if not _is_number(value):
-        raise _bad(section, key, requirement, value)
-    x = float(value)  # type: ignore[arg-type]
-    if math.isnan(x) or (math.isinf(x) and not allow_inf):
-        raise _bad(section, key, requirement, value)
-    if lo is not None and (x < lo or (lo_open and x == lo)):
-        raise _bad(section, key, requirement, value)
-    if hi is not None and (x > hi or (hi_open and x == hi)):
-        raise _bad(section, key, requirement, value)
-    return x
-
-
-def _integer(
-    section: str, key: str, value: object, *, lo: int | None = None, hi: int | None = None
-) -> int:
-    requirement = _requirement("an int", lo, hi)
-    if not isinstance(value, int | np.integer) or isinstance(value, bool):
-        raise _bad(section, key, requirement, value)
-    n = int(value)
-    if (lo is not None and n < lo) or (hi is not None and n > hi):
-        raise _bad(section, key, requirement, value)
-    return n
-
-
-def _choice(section: str, key: str, value: object, allowed: tuple[str, ...]) -> str:
-    if not isinstance(value, str) or value not in allowed:
-        raise _bad(section, key, "one of " + ", ".join(repr(a) for a in allowed), value)
-    return value
-
-
-def _boolean(section: str, key: str, value: object) -> bool:
-    if not isinstance(value, bool | np.bool_):
-        raise _bad(section, key, "true or false", value)
-    return bool(value)
-
-
-def _text(section: str, key: str, value: object) -> str:
-    if not isinstance(value, str):
-        raise _bad(section, key, "a string", value)
-    return value
-
-
-def _set(obj: object, name: str, value: object) -> None:
-    # Normalizes a field of a frozen dataclass inside __post_init__ (int → float etc.).
-    object.__setattr__(obj, name, value)
-
-
-# --------------------------------------------------------------------------- sections
-#
-# Each section field declares its check in its metadata; _Section.__post_init__
-# applies them in order (normalizing, e.g. int → float) and then the section's
-# own cross-field rules in _validate().
-
-Check = Callable[[str, str, object], object]
-
-
-def _checked(default: object, check: Check) -> Any:
-    return field(default=default, metadata={"check": check})
-
-
-def _real(default: float, **bounds: Any) -> Any:
-    return _checked(default, lambda s, k, v: _number(s, k, v, **bounds))
-
-
-def _int(default: int, *, lo: int | None = None, hi: int | None = None) -> Any:
-    return _checked(default, lambda s, k, v: _integer(s, k, v, lo=lo, hi=hi))
-
-
-def _one_of(default: str, allowed: tuple[str, ...]) -> Any:
-    return _checked(default, lambda s, k, v: _choice(s, k, v, allowed))
-
-
-def _flag(default: bool) -> Any:
-    return _checked(default, _boolean)
-
-
-def _reals(default: tuple[float, ...], requirement: str, ok: Callable[[list[float]], bool]) -> Any:
-    """A fixed-length list of finite numbers, stored as a tuple of floats."""
-
-    def check(section: str, key: str, value: object) -> tuple[float, ...]:
-        if not isinstance(value, list | tuple | np.ndarray) or len(value) != len(default):
-            raise _bad(section, key, requirement, value)
-        if not all(_is_number(v) and math.isfinite(float(v)) for v in value):
-            raise _bad(section, key, requirement, value)
-        out = [float(v) for v in value]
-        if not ok(out):
-            raise _bad(section, key, requirement, value)
-        return tuple(out)
-
-    return _checked(default, check)
-
-
 @dataclass(frozen=True)
-class _Section:
-    SECTION: ClassVar[str] = ""
-
-    def __post_init__(self) -> None:
-        for f in fields(self):
-            check = f.metadata.get("check")
-            if check is not None:
-                _set(self, f.name, check(self.SECTION, f.name, getattr(self, f.name)))
-        self._validate()
-
-    def _validate(self) -> None:
-        """Rules that involve several fields of the section."""
-
-
-@dataclass(frozen=True)
-class SwarmSpec(_Section):
+class SwarmSpec(Section):
     """``[swarm]``: the swarm itself.
 
     Attributes
@@ -253,11 +111,11 @@ class SwarmSpec(_Section):
     """
 
     SECTION: ClassVar[str] = "swarm"
-    size: int = _int(50, lo=4, hi=100_000)
+    size: int = int_field(50, lo=4, hi=100_000)
 
 
 @dataclass(frozen=True)
-class VolumeSpec(_Section):
+class VolumeSpec(Section):
     """``[volume]``: the box the swarm flies in, corner at the origin.
 
     In the file give either ``side_m`` (a cube) or ``box_m = [x, y, z]``.
@@ -269,7 +127,7 @@ class VolumeSpec(_Section):
     """
 
     SECTION: ClassVar[str] = "volume"
-    box_m: tuple[float, float, float] = _reals(
+    box_m: tuple[float, float, float] = reals(
         (1000.0, 1000.0, 1000.0),
         "a list of 3 numbers > 0 (metres)",
         lambda box: all(b > 0 for b in box),
@@ -277,7 +135,7 @@ class VolumeSpec(_Section):
 
 
 @dataclass(frozen=True)
-class FormationSpec(_Section):
+class FormationSpec(Section):
     """``[formation]``: how the UAVs are placed at t = 0.
 
     Attributes
@@ -299,15 +157,15 @@ class FormationSpec(_Section):
     """
 
     SECTION: ClassVar[str] = "formation"
-    kind: str = _one_of("uniform", FORMATIONS)
-    blobs: int = _int(5, lo=1)
-    blob_radius_m: float = _real(100.0, lo=0, lo_open=True)
-    layer_thickness_m: float = _real(50.0, lo=0)
-    fill: float = _real(1.0, lo=0, hi=1, lo_open=True)
+    kind: str = one_of("uniform", FORMATIONS)
+    blobs: int = int_field(5, lo=1)
+    blob_radius_m: float = real(100.0, lo=0, lo_open=True)
+    layer_thickness_m: float = real(50.0, lo=0)
+    fill: float = real(1.0, lo=0, hi=1, lo_open=True)
 
 
 @dataclass(frozen=True)
-class MotionSpec(_Section):
+class MotionSpec(Section):
     """``[motion]``: how the UAVs move between rounds.
 
     Attributes
@@ -328,14 +186,14 @@ class MotionSpec(_Section):
     """
 
     SECTION: ClassVar[str] = "motion"
-    kind: str = _one_of("random-waypoints", MOTIONS)
-    speed_mps: float = _real(10.0, lo=0, hi=343)
-    jitter_mps: float = _real(0.5, lo=0, hi=343)
-    jitter_time_s: float = _real(10.0, lo=0, lo_open=True)
+    kind: str = one_of("random-waypoints", MOTIONS)
+    speed_mps: float = real(10.0, lo=0, hi=343)
+    jitter_mps: float = real(0.5, lo=0, hi=343)
+    jitter_time_s: float = real(10.0, lo=0, lo_open=True)
 
 
 @dataclass(frozen=True)
-class RangingSpec(_Section):
+class RangingSpec(Section):
     """``[ranging]``: the air side's ranging physics (see :mod:`scenarios.air`).
 
     Attributes
@@ -360,12 +218,12 @@ class RangingSpec(_Section):
     """
 
     SECTION: ClassVar[str] = "ranging"
-    model: str = _one_of("otfs", RANGING_MODELS)
-    sigma_m: float = _real(0.5, lo=0)
-    retention: float = _real(0.8, lo=0, hi=1, lo_open=True)
-    max_range_m: float = _real(math.inf, lo=0, lo_open=True, allow_inf=True)
-    nlos_fraction: float = _real(0.0, lo=0, hi=1, hi_open=True)
-    nlos_bias_m: tuple[float, float] = _reals(
+    model: str = one_of("otfs", RANGING_MODELS)
+    sigma_m: float = real(0.5, lo=0)
+    retention: float = real(0.8, lo=0, hi=1, lo_open=True)
+    max_range_m: float = real(math.inf, lo=0, lo_open=True, allow_inf=True)
+    nlos_fraction: float = real(0.0, lo=0, hi=1, hi_open=True)
+    nlos_bias_m: tuple[float, float] = reals(
         (20.0, 200.0),
         "a list [low, high] of finite numbers with 0 <= low <= high (metres)",
         lambda b: 0 <= b[0] <= b[1],
@@ -395,7 +253,7 @@ def _link_budget(section: str, key: str, value: object) -> Any:
 
 
 @dataclass(frozen=True)
-class OtfsSpec(_Section):
+class OtfsSpec(Section):
     """``[otfs]``: the OTFS frame every UAV transmits (DESIGN §3, §5).
 
     Names follow :class:`otfs.OtfsConfig`; these checks are the scenario's own,
@@ -422,12 +280,12 @@ class OtfsSpec(_Section):
     """
 
     SECTION: ClassVar[str] = "otfs"
-    M: int = _int(32, lo=4, hi=4096)
-    N: int = _int(32, lo=4, hi=4096)
-    delta_f_hz: float = _real(552.3e3, lo=0, lo_open=True)
-    carrier_hz: float = _real(5.1e9, lo=0, lo_open=True)
-    pilot_snr_db: float = _real(25.0, lo=-50, hi=100)
-    data_to_pilot_db: float = _real(-10.0, lo=-100, hi=30)
+    M: int = int_field(32, lo=4, hi=4096)
+    N: int = int_field(32, lo=4, hi=4096)
+    delta_f_hz: float = real(552.3e3, lo=0, lo_open=True)
+    carrier_hz: float = real(5.1e9, lo=0, lo_open=True)
+    pilot_snr_db: float = real(25.0, lo=-50, hi=100)
+    data_to_pilot_db: float = real(-10.0, lo=-100, hi=30)
     link_budget: LinkBudget | None = field(default=None, metadata={"check": _link_budget})
 
     def config(self) -> Any:
@@ -455,7 +313,7 @@ class OtfsSpec(_Section):
 
 
 @dataclass(frozen=True)
-class NetworkSpec(_Section):
+class NetworkSpec(Section):
     """``[network]``: the relay → ground-station link (applied by the swarm node).
 
     Attributes
@@ -474,15 +332,15 @@ class NetworkSpec(_Section):
     """
 
     SECTION: ClassVar[str] = "network"
-    packet_loss: float = _real(0.0, lo=0, hi=1, hi_open=True)
-    burst_length: float = _real(1.0, lo=1)
-    signing: bool = _flag(True)
-    assembly_timeout_s: float = _real(1.0, lo=0, lo_open=True)
+    packet_loss: float = real(0.0, lo=0, hi=1, hi_open=True)
+    burst_length: float = real(1.0, lo=1)
+    signing: bool = flag(True)
+    assembly_timeout_s: float = real(1.0, lo=0, lo_open=True)
 
     def _validate(self) -> None:
         independent_run = 1.0 / (1.0 - self.packet_loss)
         if self.burst_length != 1.0 and self.burst_length < independent_run:
-            raise _bad(
+            raise bad(
                 self.SECTION,
                 "burst_length",
                 f"1 (independent) or >= 1/(1 - packet_loss) = {independent_run:.3g}",
@@ -491,7 +349,7 @@ class NetworkSpec(_Section):
 
 
 @dataclass(frozen=True)
-class RoundsSpec(_Section):
+class RoundsSpec(Section):
     """``[rounds]``: the polling schedule.
 
     Attributes
@@ -503,8 +361,8 @@ class RoundsSpec(_Section):
     """
 
     SECTION: ClassVar[str] = "rounds"
-    count: int = _int(20, lo=1)
-    period_s: float = _real(0.5, lo=0, lo_open=True)
+    count: int = int_field(20, lo=1)
+    period_s: float = real(0.5, lo=0, lo_open=True)
 
 
 def _clusters(section: str, key: str, value: object) -> str | int:
@@ -516,12 +374,12 @@ def _clusters(section: str, key: str, value: object) -> str | int:
         or isinstance(value, bool)
         or value < 1
     ):
-        raise _bad(section, key, "'auto' or an int >= 1", value)
+        raise bad(section, key, "'auto' or an int >= 1", value)
     return int(value)
 
 
 @dataclass(frozen=True)
-class LocalizationSpec(_Section):
+class LocalizationSpec(Section):
     """``[localization]``: options handed to ``localization.localize``.
 
     Attributes
@@ -547,13 +405,13 @@ class LocalizationSpec(_Section):
     """
 
     SECTION: ClassVar[str] = "localization"
-    method: str = _one_of("proposed", LOCALIZATION_METHODS)
-    refine: bool = _flag(True)
-    loss: str = _one_of("huber", LOSSES)
-    clusters: str | int = _checked("auto", _clusters)
-    min_cluster_size: int = _int(4, lo=4)
-    completion: str = _one_of("edm", COMPLETIONS)
-    range_sigma_m: float = _real(0.5, lo=0, lo_open=True)
+    method: str = one_of("proposed", LOCALIZATION_METHODS)
+    refine: bool = flag(True)
+    loss: str = one_of("huber", LOSSES)
+    clusters: str | int = checked("auto", _clusters)
+    min_cluster_size: int = int_field(4, lo=4)
+    completion: str = one_of("edm", COMPLETIONS)
+    range_sigma_m: float = real(0.5, lo=0, lo_open=True)
 
     def options(self) -> LocalizeOptions:
         """The options handed to ``localization.localize`` (σ and seed are per call)."""
@@ -568,7 +426,7 @@ class LocalizationSpec(_Section):
 
 
 @dataclass(frozen=True)
-class TrackingSpec(_Section):
+class TrackingSpec(Section):
     """``[tracking]``: the ground station's Kalman tracker (:mod:`localization.tracking`).
 
     Attributes
@@ -595,14 +453,14 @@ class TrackingSpec(_Section):
     """
 
     SECTION: ClassVar[str] = "tracking"
-    enabled: bool = _flag(True)
-    accel_std_mps2: float = _real(0.15, lo=0, lo_open=True)
-    meas_std_m: float = _real(0.2, lo=0, lo_open=True)
-    gate_sigma: float = _real(4.0, lo=0, lo_open=True)
-    max_coast_rounds: int = _int(5, lo=0)
-    reopen_after_rounds: int = _int(2, lo=1)
-    init_velocity_std_mps: float = _real(10.0, lo=0, lo_open=True)
-    max_speed_mps: float = _real(12.0, lo=0, lo_open=True)
+    enabled: bool = flag(True)
+    accel_std_mps2: float = real(0.15, lo=0, lo_open=True)
+    meas_std_m: float = real(0.2, lo=0, lo_open=True)
+    gate_sigma: float = real(4.0, lo=0, lo_open=True)
+    max_coast_rounds: int = int_field(5, lo=0)
+    reopen_after_rounds: int = int_field(2, lo=1)
+    init_velocity_std_mps: float = real(10.0, lo=0, lo_open=True)
+    max_speed_mps: float = real(12.0, lo=0, lo_open=True)
 
     def tracker_options(self) -> dict[str, object]:
         """Keyword arguments for :class:`localization.tracking.SwarmTracker`."""
@@ -665,22 +523,22 @@ class Scenario:
     source: str = field(default="<dict>", compare=False)
 
     def __post_init__(self) -> None:
-        _text("", "name", self.name)
-        _text("", "description", self.description)
-        _set(self, "seed", _integer("", "seed", self.seed, lo=0, hi=2**63 - 1))
+        text("", "name", self.name)
+        text("", "description", self.description)
+        set_field(self, "seed", integer("", "seed", self.seed, lo=0, hi=2**63 - 1))
         for name, cls in _SECTIONS.items():
             if not isinstance(getattr(self, name), cls):
-                raise _bad("", name, f"a {cls.__name__}", getattr(self, name))
+                raise bad("", name, f"a {cls.__name__}", getattr(self, name))
         self._check_cross_fields()
 
     def _check_cross_fields(self) -> None:
         size = self.swarm.size
         if self.formation.kind == "blobs":
             if self.formation.blobs > size:
-                raise _bad("formation", "blobs", f"<= [swarm].size = {size}", self.formation.blobs)
+                raise bad("formation", "blobs", f"<= [swarm].size = {size}", self.formation.blobs)
             limit = self.formation.fill * min(self.volume.box_m) / 2
             if self.formation.blob_radius_m > limit:
-                raise _bad(
+                raise bad(
                     "formation",
                     "blob_radius_m",
                     f"<= half the smallest formation edge, fill × box ({limit:g} m)",
@@ -688,7 +546,7 @@ class Scenario:
                 )
         height = self.formation.fill * self.volume.box_m[2]
         if self.formation.kind == "two-layers" and self.formation.layer_thickness_m > height / 2:
-            raise _bad(
+            raise bad(
                 "formation",
                 "layer_thickness_m",
                 f"<= half the formation height, fill × box height ({height / 2:g} m)",
@@ -696,9 +554,9 @@ class Scenario:
             )
         clusters = self.localization.clusters
         if isinstance(clusters, int) and clusters > size:
-            raise _bad("localization", "clusters", f"'auto' or an int in [1, {size}]", clusters)
+            raise bad("localization", "clusters", f"'auto' or an int in [1, {size}]", clusters)
         if self.localization.min_cluster_size > size:
-            raise _bad(
+            raise bad(
                 "localization",
                 "min_cluster_size",
                 f"an int in [4, {size}] ([swarm].size)",
@@ -787,7 +645,7 @@ def _build_section(name: str, table: object) -> object:
     if name == "volume" and isinstance(table, Mapping) and "side_m" in table:
         if "box_m" in table:
             raise ScenarioError("[volume] takes side_m or box_m, not both")
-        side = _number(name, "side_m", table["side_m"], lo=0, lo_open=True)
+        side = number(name, "side_m", table["side_m"], lo=0, lo_open=True)
         return _from_table(cls, {**table, "box_m": [side, side, side]}, extra=("side_m",))
     return _from_table(cls, table)
 

@@ -12,7 +12,7 @@ id      name                     direction                   max payload [B]
 61003   ``SWARM_TRUTH_SIM_ONLY`` relay -> ground station     249 (9 UAVs)
 ======  =======================  ==========================  ===============
 
-Units and quantization are in the XML descriptions; :mod:`mavlink_bridge.codec`
+Units and quantization are in the XML descriptions; :mod:`mavlink_bridge.messages`
 turns the messages into SI-unit dataclasses.
 
 Generation

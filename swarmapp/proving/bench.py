@@ -3,10 +3,10 @@
 For one full round (every ordered pair measured, Doppler, SNR and quality set) at
 L = 50, 200 and 1000 it measures, signed:
 
-- **encode**: :func:`~mavlink_bridge.codec.encode_round` + :class:`~mavlink_bridge.framing.PacketEncoder`
+- **encode**: :func:`~mavlink_bridge.messages.encode_round` + :class:`~mavlink_bridge.framing.PacketEncoder`
   (typed chunks -> signed packets);
 - **decode**: :class:`~mavlink_bridge.framing.PacketDecoder` (framing, CRC, signature, replay
-  window, validation, bulk payload decoding) + :func:`~mavlink_bridge.codec.assemble`
+  window, validation, bulk payload decoding) + :func:`~mavlink_bridge.messages.assemble`
   (packets -> L x L matrices), the receive path of the ground station minus the socket;
 - **pymavlink**: pymavlink's own ``MAVLink.parse_buffer`` + :func:`~mavlink_bridge.codec.from_mavlink`
   on the same packets, for comparison (L <= 200 in quick mode);
@@ -27,7 +27,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from mavlink_bridge import codec, dialect, framing
+from mavlink_bridge import codec, dialect, framing, messages
 from swarmapp.proving import fuzz
 
 __all__ = ["run"]
@@ -56,13 +56,13 @@ def _round(L: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
 
 
 def _encode(key: bytes, ranges: np.ndarray, doppler: np.ndarray, snr: np.ndarray, quality: np.ndarray) -> list[bytes]:
-    reports = codec.encode_round(1, ranges, doppler, snr, quality)
+    reports = messages.encode_round(1, ranges, doppler, snr, quality)
     return framing.PacketEncoder(system_id=1, component_id=1, key=key).encode(reports)
 
 
 def _decode(key: bytes, packets: list[bytes], L: int) -> np.ndarray:
     msgs = framing.PacketDecoder(key=key).feed_many(packets)
-    return codec.assemble(msgs, L)[0]
+    return messages.assemble(msgs, L)[0]
 
 
 def _reference(packets: list[bytes]) -> int:
@@ -74,7 +74,7 @@ def _signing_check(key: bytes, n: int) -> dict[str, tuple[int, int]]:
     """(rejected or accepted, total) for each kind of packet."""
     rng = np.random.default_rng(5)
     ranges, doppler, snr, quality = _round(30, rng)
-    reports = codec.encode_round(1, ranges, doppler, snr, quality)[:n]
+    reports = messages.encode_round(1, ranges, doppler, snr, quality)[:n]
     valid = framing.PacketEncoder(system_id=1, component_id=1, key=key).encode(reports)
     unsigned = framing.PacketEncoder(system_id=2, component_id=1).encode(reports)
     forged = framing.PacketEncoder(system_id=3, component_id=1, key=bytes(32)).encode(reports)
@@ -99,7 +99,7 @@ def run(*, quick: bool, out: TextIO) -> None:
     rng = np.random.default_rng(0)
     repeats = 1 if quick else 3
     out.write("MAVLink bridge benchmark (signed MAVLink 2, swarm_ranging dialect)\n")
-    out.write(f"{codec.LINKS_PER_REPORT} links per SWARM_RANGE_REPORT, {codec.UAVS_PER_TRUTH} UAVs per truth message\n\n")
+    out.write(f"{messages.LINKS_PER_REPORT} links per SWARM_RANGE_REPORT, {messages.UAVS_PER_TRUTH} UAVs per truth message\n\n")
     header = (
         f"{'L':>5} {'ranges':>9} {'packets':>8} {'MB/round':>9} {'B/range':>8} "
         f"{'enc s':>7} {'enc cpu':>8} {'dec s':>7} {'dec cpu':>8} {'dec Mr/s':>9} {'pymav s':>8}\n"

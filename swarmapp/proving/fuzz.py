@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from mavlink_bridge import codec, framing
+from mavlink_bridge import codec, framing, messages
 
 __all__ = ["FuzzResult", "corpus", "run_fuzz", "run_payload_fuzz"]
 
@@ -76,13 +76,13 @@ def corpus(*, key: bytes | None, rng: np.random.Generator, num_uavs: int = 40) -
     doppler = rng.normal(0.0, 800.0, (L, L))
     snr = rng.normal(20.0, 8.0, (L, L))
     quality = rng.integers(0, 256, (L, L))
-    reports = codec.encode_round(3, ranges, doppler, snr, quality)
-    truth = codec.encode_truth(3, rng.normal(0.0, 300.0, (L, 3)), rng.normal(0.0, 10.0, (L, 3)), 12.0)
-    poll = codec.Poll(
+    reports = messages.encode_round(3, ranges, doppler, snr, quality)
+    truth = messages.encode_truth(3, rng.normal(0.0, 300.0, (L, 3)), rng.normal(0.0, 10.0, (L, 3)), 12.0)
+    poll = messages.Poll(
         round=4, num_uavs=L, schedule_seed=7, M=32, N=32, delta_f_hz=552.3e3, carrier_hz=5.1e9,
         pilot_snr_db=25.0, data_to_pilot_db=-10.0,
     )
-    msgs: list[Any] = [codec.Heartbeat(), poll, *reports, *truth, codec.round_end(3, L, reports, truth, sim_time_s=12.0)]
+    msgs: list[Any] = [messages.Heartbeat(), poll, *reports, *truth, messages.round_end(3, L, reports, truth, sim_time_s=12.0)]
     return framing.PacketEncoder(system_id=1, component_id=1, key=key).encode(msgs)
 
 
@@ -154,8 +154,8 @@ def run_payload_fuzz(*, n_packets: int, key: bytes | None, rng: np.random.Genera
         if msgid == codec.ID_RANGE_REPORT and rng.random() < 0.5:
             # Mostly plausible counts so that the later checks are reached too.
             rec = np.frombuffer(payload, dtype=codec.wire_dtype(msgid)).copy()
-            rec["count"] = rng.integers(1, codec.LINKS_PER_REPORT + 1)
-            rec["tx"] = rng.permutation(codec.LINKS_PER_REPORT * 3)[: codec.LINKS_PER_REPORT] + 100
+            rec["count"] = rng.integers(1, messages.LINKS_PER_REPORT + 1)
+            rec["tx"] = rng.permutation(messages.LINKS_PER_REPORT * 3)[: messages.LINKS_PER_REPORT] + 100
             payload = rec.tobytes()
         return encoder.frame(msgid, payload)
 
@@ -163,7 +163,7 @@ def run_payload_fuzz(*, n_packets: int, key: bytes | None, rng: np.random.Genera
     return result
 
 
-def _revalidate(msg: codec.Message) -> None:
+def _revalidate(msg: messages.Message) -> None:
     """Construct the message anew through its validating ``__post_init__``."""
     cls = type(msg)
     cls(**{name: getattr(msg, name) for name in cls.__dataclass_fields__})

@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from mavlink_bridge import codec
+from mavlink_bridge import messages
 from mavlink_bridge.assembler import AssembledRound, RoundAssembler
-from mavlink_bridge.codec import MAV_STATE_ACTIVE, MAV_STATE_POWEROFF
+from mavlink_bridge.messages import MAV_STATE_ACTIVE, MAV_STATE_POWEROFF
 from swarmapp.lifecycle import stop_on_signals
 from swarmapp.station.outputs import ViewerOptions, check_writable, load_key, open_recorder
 from swarmapp.station.processor import RoundProcessor, max_uavs
@@ -70,7 +70,7 @@ class ServeOptions:
     exit_on_silence_s: float | None = None
     heartbeat_period_s: float = 1.0
     poll_first_round: int = 0
-    poll_message: Callable[[int], codec.Poll] | None = None
+    poll_message: Callable[[int], messages.Poll] | None = None
     ready: Callable[[tuple[str, int]], None] | None = None
 
 
@@ -122,11 +122,11 @@ def serve(
         finished = False
         for msg in msgs:
             last_heard = now
-            if isinstance(msg, codec.Heartbeat):
+            if isinstance(msg, messages.Heartbeat):
                 if msg.system_status == MAV_STATE_POWEROFF:
                     finished = True
                 continue
-            if isinstance(msg, codec.Poll):
+            if isinstance(msg, messages.Poll):
                 continue
             handle(assembler.add(msg, now))
         # After the batch: what waited in the socket while we were busy is not silence.
@@ -158,12 +158,12 @@ def _warm_up() -> None:
     localize(noisy_ranges(random_swarm(12, rng=rng), sigma_m=1.0, retention=1.0, rng=rng))
 
 
-def _poll_factory(scenario: Any) -> Callable[[int], codec.Poll]:
+def _poll_factory(scenario: Any) -> Callable[[int], messages.Poll]:
     """``SWARM_POLL`` for a round, carrying the OTFS parameters the scenario puts in force."""
     o = scenario.otfs
 
-    def make(round_idx: int) -> codec.Poll:
-        return codec.Poll(
+    def make(round_idx: int) -> messages.Poll:
+        return messages.Poll(
             round=round_idx, num_uavs=scenario.size, schedule_seed=round_idx, M=o.M, N=o.N,
             delta_f_hz=o.delta_f_hz, carrier_hz=o.carrier_hz, pilot_snr_db=o.pilot_snr_db,
             data_to_pilot_db=o.data_to_pilot_db,

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mavlink_bridge import codec
+from mavlink_bridge import messages
 from mavlink_bridge.assembler import AssembledRound, RoundAssembler
 from mavlink_bridge.tlog import TlogReplay
 from swarmapp.station.live import RECV_WAIT_S
@@ -64,7 +64,7 @@ def replay(
                 handle(assembler.poll(batch_ts / 1e6), batch_ts / 1e6)
             handle(assembler.poll(ts_us / 1e6 - RECV_WAIT_S), ts_us / 1e6 - RECV_WAIT_S)
             batch_ts = ts_us
-        if not isinstance(msg, codec.Heartbeat | codec.Poll):
+        if not isinstance(msg, messages.Heartbeat | messages.Poll):
             handle(assembler.add(msg, ts_us / 1e6), ts_us / 1e6)
     if batch_ts is not None:
         handle(assembler.poll(batch_ts / 1e6), batch_ts / 1e6)

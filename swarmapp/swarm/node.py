@@ -40,8 +40,8 @@ from typing import Any
 
 import numpy as np
 
-from mavlink_bridge import codec
-from mavlink_bridge.codec import MAV_STATE_ACTIVE, MAV_STATE_POWEROFF
+from mavlink_bridge import messages
+from mavlink_bridge.messages import MAV_STATE_ACTIVE, MAV_STATE_POWEROFF
 from swarmapp.lifecycle import stop_on_signals
 from swarmloc.errors import ConfigError
 from swarmloc.validate import check_int
@@ -157,11 +157,11 @@ class SwarmNode:
             silent=self.faults.silent_mask(round_idx, self.scenario.size),
         )
         ranging_s = time.perf_counter() - t0
-        reports = codec.encode_round(
+        reports = messages.encode_round(
             round_idx, meas.ranges, meas.doppler_hz, meas.snr_db, meas.quality.astype(np.uint8)
         )
-        truth = codec.encode_truth(round_idx, self.motion.positions, self.motion.velocities, t_round)
-        end = codec.round_end(round_idx, meas.size, reports, truth, sim_time_s=t_round)
+        truth = messages.encode_truth(round_idx, self.motion.positions, self.motion.velocities, t_round)
+        end = messages.round_end(round_idx, meas.size, reports, truth, sim_time_s=t_round)
         packets: list[Any] = [*reports, *truth, end]
         lost = self.loss.drops(len(packets))
         kept = [p for p, drop in zip(packets, lost, strict=True) if not drop]
@@ -176,7 +176,7 @@ def _wait_for_peer(endpoint: Any, stop: threading.Event, timeout_s: float) -> bo
     while not stop.is_set() and time.monotonic() < deadline:
         endpoint.heartbeat(system_status=MAV_STATE_ACTIVE)
         for msg in endpoint.recv_many(0.2):
-            if isinstance(msg, codec.Heartbeat | codec.Poll):
+            if isinstance(msg, messages.Heartbeat | messages.Poll):
                 return True
     if not stop.is_set():
         log.warning("no answer from the ground station after %.0f s; sending anyway", timeout_s)
@@ -213,7 +213,7 @@ def run_swarm(
         for msg in endpoint.recv_many(0.0):
             last_heard = time.monotonic()
             heard_station = True
-            if isinstance(msg, codec.Poll):
+            if isinstance(msg, messages.Poll):
                 requested.append(msg.round)
         if heard_station and time.monotonic() - last_heard > peer_timeout_s:
             reason = f"the ground station went silent (nothing for {peer_timeout_s:g} s)"

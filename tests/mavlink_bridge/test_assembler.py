@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mavlink_bridge import codec
+from mavlink_bridge import messages
 from mavlink_bridge.assembler import RoundAssembler
 from swarmloc.errors import ConfigError
 
@@ -14,11 +14,11 @@ def _round_messages(r: int, L: int, rng: np.random.Generator, *, missing: float 
     ranges = rng.uniform(0.0, 1800.0, (L, L))
     ranges[rng.random((L, L)) < missing] = np.inf
     doppler = rng.normal(0.0, 500.0, (L, L))
-    reports = codec.encode_round(r, ranges, doppler, None, None)
+    reports = messages.encode_round(r, ranges, doppler, None, None)
     pos = rng.normal(0.0, 100.0, (L, 3))
     vel = rng.normal(0.0, 5.0, (L, 3))
-    tr = codec.encode_truth(r, pos, vel, 0.5 * r) if truth else []
-    end = codec.round_end(r, L, reports, tr, sim_time_s=0.5 * r)
+    tr = messages.encode_truth(r, pos, vel, 0.5 * r) if truth else []
+    end = messages.round_end(r, L, reports, tr, sim_time_s=0.5 * r)
     return ranges, doppler, pos, vel, reports, tr, end
 
 
@@ -109,11 +109,11 @@ def test_rejections_are_counted_by_reason(rng):
     assert asm.rounds_completed == 1
     assert asm.add(reports[0], 0.1) == []
     assert asm.rejected["round_already_done"] == 1
-    assert asm.add(codec.RoundEnd(round=94, num_uavs=10, reports_sent=1, links_sent=1, truth_sent=0, sim_time_s=0), 0.1) == []
+    assert asm.add(messages.RoundEnd(round=94, num_uavs=10, reports_sent=1, links_sent=1, truth_sent=0, sim_time_s=0), 0.1) == []
     assert asm.rejected["round_too_old"] == 1
-    assert asm.add(codec.RoundEnd(round=151, num_uavs=10, reports_sent=1, links_sent=1, truth_sent=0, sim_time_s=0), 0.1) == []
+    assert asm.add(messages.RoundEnd(round=151, num_uavs=10, reports_sent=1, links_sent=1, truth_sent=0, sim_time_s=0), 0.1) == []
     assert asm.rejected["round_too_far_ahead"] == 1
-    far = codec.RangeReport(round=101, rx=10, tx=[1], range_m=[1.0], doppler_hz=[0.0], snr_db=[0.0], quality=[0])
+    far = messages.RangeReport(round=101, rx=10, tx=[1], range_m=[1.0], doppler_hz=[0.0], snr_db=[0.0], quality=[0])
     assert asm.add(far, 0.1) == []
     assert asm.rejected["uav_id_out_of_range"] == 1
     assert asm.flush() == []  # nothing rejected opened a round
@@ -121,11 +121,11 @@ def test_rejections_are_counted_by_reason(rng):
 
 def test_ids_beyond_the_announced_num_uavs_are_dropped_at_close():
     asm = RoundAssembler(timeout_s=1.0)
-    good = codec.RangeReport(round=1, rx=0, tx=[1], range_m=[5.0], doppler_hz=[0.0], snr_db=[0.0], quality=[0])
-    bad = codec.RangeReport(round=1, rx=1, tx=[7], range_m=[6.0], doppler_hz=[0.0], snr_db=[0.0], quality=[0])
+    good = messages.RangeReport(round=1, rx=0, tx=[1], range_m=[5.0], doppler_hz=[0.0], snr_db=[0.0], quality=[0])
+    bad = messages.RangeReport(round=1, rx=1, tx=[7], range_m=[6.0], doppler_hz=[0.0], snr_db=[0.0], quality=[0])
     asm.add(good, 0.0)
     asm.add(bad, 0.0)
-    (rnd,) = asm.add(codec.RoundEnd(round=1, num_uavs=3, reports_sent=2, links_sent=2, truth_sent=0, sim_time_s=1.0), 0.0)
+    (rnd,) = asm.add(messages.RoundEnd(round=1, num_uavs=3, reports_sent=2, links_sent=2, truth_sent=0, sim_time_s=1.0), 0.0)
     assert rnd.num_uavs == 3 and rnd.ranges[0, 1] == 5.0 and rnd.links_received == 1
     assert not rnd.complete  # one announced report was unusable
     assert asm.rejected["uav_id_out_of_range"] == 1
@@ -133,10 +133,10 @@ def test_ids_beyond_the_announced_num_uavs_are_dropped_at_close():
 
 def test_round_end_conflict_and_duplicate():
     asm = RoundAssembler(timeout_s=1.0)
-    end = codec.RoundEnd(round=1, num_uavs=3, reports_sent=5, links_sent=9, truth_sent=0, sim_time_s=1.0)
+    end = messages.RoundEnd(round=1, num_uavs=3, reports_sent=5, links_sent=9, truth_sent=0, sim_time_s=1.0)
     asm.add(end, 0.0)
     asm.add(end, 0.0)
-    asm.add(codec.RoundEnd(round=1, num_uavs=4, reports_sent=5, links_sent=9, truth_sent=0, sim_time_s=1.0), 0.0)
+    asm.add(messages.RoundEnd(round=1, num_uavs=4, reports_sent=5, links_sent=9, truth_sent=0, sim_time_s=1.0), 0.0)
     assert asm.duplicates == 1 and asm.rejected["round_end_conflict"] == 1
     (rnd,) = asm.flush()
     assert rnd.num_uavs == 3 and not rnd.complete and not rnd.timed_out and asm.rounds_flushed == 1
@@ -144,7 +144,7 @@ def test_round_end_conflict_and_duplicate():
 
 def test_eviction_bounds_open_rounds():
     asm = RoundAssembler(timeout_s=100.0, max_open_rounds=2)
-    rep = lambda r: codec.RangeReport(round=r, rx=0, tx=[1], range_m=[1.0], doppler_hz=[0.0], snr_db=[0.0], quality=[0])  # noqa: E731
+    rep = lambda r: messages.RangeReport(round=r, rx=0, tx=[1], range_m=[1.0], doppler_hz=[0.0], snr_db=[0.0], quality=[0])  # noqa: E731
     assert asm.add(rep(1), 0.0) == [] and asm.add(rep(2), 0.0) == []
     (evicted,) = asm.add(rep(3), 0.0)
     assert evicted.round == 1 and evicted.timed_out and [r.round for r in asm.flush()] == [2, 3]
@@ -152,8 +152,8 @@ def test_eviction_bounds_open_rounds():
 
 def test_num_uavs_fallbacks():
     asm = RoundAssembler(timeout_s=1.0)
-    rep = lambda r, rx, tx: codec.RangeReport(round=r, rx=rx, tx=[tx], range_m=[1.0], doppler_hz=[0.0], snr_db=[0.0], quality=[0])  # noqa: E731
-    poll = codec.Poll(round=1, num_uavs=12, schedule_seed=0, M=32, N=32, delta_f_hz=5e5, carrier_hz=5e9,
+    rep = lambda r, rx, tx: messages.RangeReport(round=r, rx=rx, tx=[tx], range_m=[1.0], doppler_hz=[0.0], snr_db=[0.0], quality=[0])  # noqa: E731
+    poll = messages.Poll(round=1, num_uavs=12, schedule_seed=0, M=32, N=32, delta_f_hz=5e5, carrier_hz=5e9,
                       pilot_snr_db=25.0, data_to_pilot_db=-10.0)
     asm.add(poll, 0.0)
     asm.add(rep(1, 0, 1), 0.0)
@@ -177,7 +177,7 @@ def test_missing_truth_rows_are_nan(rng):
 
 def test_heartbeats_are_ignored_and_options_validated():
     asm = RoundAssembler(timeout_s=1.0)
-    assert asm.add(codec.Heartbeat(), 0.0) == [] and asm.flush() == []
+    assert asm.add(messages.Heartbeat(), 0.0) == [] and asm.flush() == []
     with pytest.raises(ConfigError, match="timeout_s"):
         RoundAssembler(timeout_s=0.0)
     with pytest.raises(ConfigError, match="max_uavs"):

@@ -4,20 +4,20 @@ from __future__ import annotations
 
 import numpy as np
 
-from mavlink_bridge import codec
+from mavlink_bridge import messages
 from mavlink_bridge.assembler import RoundAssembler
 
 
 def _round(r: int, L: int, rng: np.random.Generator) -> list:
     ranges = rng.uniform(10.0, 900.0, (L, L))
-    reports = codec.encode_round(r, ranges, None, None, None)
-    truth = codec.encode_truth(r, rng.normal(0.0, 100.0, (L, 3)), np.zeros((L, 3)), 0.5 * r)
-    return [*reports, *truth, codec.round_end(r, L, reports, truth, sim_time_s=0.5 * r)]
+    reports = messages.encode_round(r, ranges, None, None, None)
+    truth = messages.encode_truth(r, rng.normal(0.0, 100.0, (L, 3)), np.zeros((L, 3)), 0.5 * r)
+    return [*reports, *truth, messages.round_end(r, L, reports, truth, sim_time_s=0.5 * r)]
 
 
-def _report(r: int, rx: int, tx: list[int]) -> codec.RangeReport:
+def _report(r: int, rx: int, tx: list[int]) -> messages.RangeReport:
     n = len(tx)
-    return codec.RangeReport(round=r, rx=rx, tx=tx, range_m=[5.0] * n, doppler_hz=[0.0] * n,
+    return messages.RangeReport(round=r, rx=rx, tx=tx, range_m=[5.0] * n, doppler_hz=[0.0] * n,
                              snr_db=[0.0] * n, quality=[1] * n)
 
 
@@ -86,7 +86,7 @@ def test_a_lone_round_far_ahead_does_not_block_the_genuine_ones(rng):
 
 def test_ids_beyond_a_known_round_end_are_rejected_on_arrival(rng):
     asm = RoundAssembler(timeout_s=1.0)
-    end = codec.RoundEnd(round=4, num_uavs=5, reports_sent=2, links_sent=2, truth_sent=0, sim_time_s=2.0)
+    end = messages.RoundEnd(round=4, num_uavs=5, reports_sent=2, links_sent=2, truth_sent=0, sim_time_s=2.0)
     assert asm.add(end, 0.0) == []
     assert asm.add(_report(4, 7, [1]), 0.0) == []  # rx >= 5: would count towards completion
     assert asm.rejected["uav_id_out_of_range"] == 1
@@ -97,7 +97,7 @@ def test_ids_beyond_a_known_round_end_are_rejected_on_arrival(rng):
 
 def test_a_round_end_announcing_65535_uavs_allocates_nothing():
     asm = RoundAssembler(timeout_s=1.0, max_uavs=100)
-    huge = codec.RoundEnd(round=1, num_uavs=65535, reports_sent=1, links_sent=1, truth_sent=0, sim_time_s=1.0)
+    huge = messages.RoundEnd(round=1, num_uavs=65535, reports_sent=1, links_sent=1, truth_sent=0, sim_time_s=1.0)
     assert asm.add(huge, 0.0) == [] and asm.rejected["uav_id_out_of_range"] == 1
     assert asm.flush() == []
 
@@ -105,7 +105,7 @@ def test_a_round_end_announcing_65535_uavs_allocates_nothing():
 def test_non_finite_truth_rows_become_nan():
     asm = RoundAssembler(timeout_s=1.0)
     pos = np.array([[1.0, 2.0, 3.0], [np.inf, 0.0, 0.0], [np.nan, 1.0, 1.0], [4.0, 5.0, 6.0]])
-    truth = codec.Truth(round=2, ids=[0, 1, 2, 3], positions=pos, velocities=np.zeros((4, 3)), sim_time_s=1.0)
+    truth = messages.Truth(round=2, ids=[0, 1, 2, 3], positions=pos, velocities=np.zeros((4, 3)), sim_time_s=1.0)
     asm.add(truth, 0.0)
     asm.add(_report(2, 0, [1, 2, 3]), 0.0)
     (rnd,) = asm.flush()

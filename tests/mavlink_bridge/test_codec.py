@@ -5,23 +5,23 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mavlink_bridge import codec, framing, signing
+from mavlink_bridge import codec, framing, messages, signing
 from swarmloc.errors import ProtocolError
 
 PROPERTY = settings(max_examples=150, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 F32_MAX = float(np.finfo(np.float32).max)
 
-uav_ids = st.integers(0, codec.MAX_UAV_ID)
+uav_ids = st.integers(0, messages.MAX_UAV_ID)
 any_float = st.floats(allow_nan=True, allow_infinity=True)
-ranges = st.one_of(st.floats(0.0, codec.MAX_RANGE_M), st.just(np.inf), st.sampled_from([0.0, 1e-4, 5e-4, codec.MAX_RANGE_M]))
+ranges = st.one_of(st.floats(0.0, messages.MAX_RANGE_M), st.just(np.inf), st.sampled_from([0.0, 1e-4, 5e-4, messages.MAX_RANGE_M]))
 
 
 @st.composite
-def range_reports(draw: st.DrawFn) -> codec.RangeReport:
-    n = draw(st.integers(1, codec.LINKS_PER_REPORT))
+def range_reports(draw: st.DrawFn) -> messages.RangeReport:
+    n = draw(st.integers(1, messages.LINKS_PER_REPORT))
     rx = draw(uav_ids)
     tx = draw(st.lists(uav_ids.filter(lambda t: t != rx), min_size=n, max_size=n, unique=True))
-    return codec.RangeReport(
+    return messages.RangeReport(
         round=draw(st.integers(0, 2**32 - 1)), rx=rx, tx=np.array(tx),
         range_m=np.array(draw(st.lists(ranges, min_size=n, max_size=n))),
         doppler_hz=np.array(draw(st.lists(any_float, min_size=n, max_size=n))),
@@ -35,10 +35,10 @@ f32_or_special = st.one_of(st.floats(-F32_MAX, F32_MAX), st.sampled_from([np.nan
 
 
 @st.composite
-def truths(draw: st.DrawFn) -> codec.Truth:
-    n = draw(st.integers(1, codec.UAVS_PER_TRUTH))
+def truths(draw: st.DrawFn) -> messages.Truth:
+    n = draw(st.integers(1, messages.UAVS_PER_TRUTH))
     ids = draw(st.lists(uav_ids, min_size=n, max_size=n, unique=True))
-    return codec.Truth(
+    return messages.Truth(
         round=draw(st.integers(0, 2**32 - 1)), ids=np.array(ids),
         positions=np.array(draw(st.lists(f32_or_special, min_size=3 * n, max_size=3 * n))).reshape(n, 3),
         velocities=np.array(draw(st.lists(f32_or_special, min_size=3 * n, max_size=3 * n))).reshape(n, 3),
@@ -47,19 +47,19 @@ def truths(draw: st.DrawFn) -> codec.Truth:
 
 
 polls = st.builds(
-    codec.Poll, round=st.integers(0, 2**32 - 1), num_uavs=st.integers(1, 65535),
+    messages.Poll, round=st.integers(0, 2**32 - 1), num_uavs=st.integers(1, 65535),
     schedule_seed=st.integers(0, 2**32 - 1), M=st.integers(1, 65535), N=st.integers(1, 65535),
     delta_f_hz=st.floats(1e-30, F32_MAX), carrier_hz=st.floats(1e-300, 1e300),
     pilot_snr_db=st.floats(-F32_MAX, F32_MAX), data_to_pilot_db=st.floats(-F32_MAX, F32_MAX),
 )
 round_ends = st.builds(
-    codec.RoundEnd, round=st.integers(0, 2**32 - 1), num_uavs=st.integers(1, 65535),
+    messages.RoundEnd, round=st.integers(0, 2**32 - 1), num_uavs=st.integers(1, 65535),
     reports_sent=st.integers(0, 2**32 - 1), links_sent=st.integers(0, 2**32 - 1),
     truth_sent=st.integers(0, 65535), sim_time_s=st.floats(0.0, 1.8e13),
 )
 
 
-def _wire_round_trip(msg: codec.Message, mavmod, key: bytes) -> tuple[codec.Message, codec.Message]:
+def _wire_round_trip(msg: messages.Message, mavmod, key: bytes) -> tuple[messages.Message, messages.Message]:
     """Decode ``msg`` twice: pymavlink's parser + from_mavlink, and our PacketDecoder."""
     enc = framing.PacketEncoder(system_id=7, component_id=3, key=key)
     packet = enc.encode([msg])[0]
@@ -83,7 +83,7 @@ def _check_saturating(decoded: np.ndarray, original: np.ndarray, step: float, li
 @given(report=range_reports())
 def test_range_report_round_trip(report, mavmod, key):
     for back in _wire_round_trip(report, mavmod, key):
-        assert isinstance(back, codec.RangeReport)
+        assert isinstance(back, messages.RangeReport)
         assert (back.round, back.rx, back.chunk) == (report.round, report.rx, report.chunk)
         assert np.array_equal(back.tx, report.tx) and back.tx.dtype == np.uint16
         assert np.array_equal(back.quality, report.quality)
@@ -98,7 +98,7 @@ def test_range_report_round_trip(report, mavmod, key):
 @given(truth=truths())
 def test_truth_round_trip_is_exact_in_float32(truth, mavmod, key):
     for back in _wire_round_trip(truth, mavmod, key):
-        assert isinstance(back, codec.Truth)
+        assert isinstance(back, messages.Truth)
         assert (back.round, back.chunk) == (truth.round, truth.chunk)
         assert np.array_equal(back.ids, truth.ids)
         with np.errstate(over="ignore"):
@@ -130,8 +130,8 @@ def test_round_end_round_trip(end, mavmod, key):
 
 
 def test_heartbeat_round_trip(mavmod, key):
-    for back in _wire_round_trip(codec.Heartbeat(mav_type=18, autopilot=8, system_status=3), mavmod, key):
-        assert back == codec.Heartbeat(system_id=7, component_id=3, mav_type=18, autopilot=8, system_status=3)
+    for back in _wire_round_trip(messages.Heartbeat(mav_type=18, autopilot=8, system_status=3), mavmod, key):
+        assert back == messages.Heartbeat(system_id=7, component_id=3, mav_type=18, autopilot=8, system_status=3)
 
 
 @PROPERTY
@@ -218,19 +218,19 @@ def test_range_report_constructor_validates(changes, match):
     fields = dict(round=0, rx=5, tx=[1], range_m=[10.0], doppler_hz=[0.0], snr_db=[0.0], quality=[0])
     fields.update(changes)
     with pytest.raises(ProtocolError, match=match):
-        codec.RangeReport(**fields)
+        messages.RangeReport(**fields)
 
 
 def test_other_constructors_validate():
     with pytest.raises(ProtocolError, match=r"Poll\.delta_f_hz"):
-        codec.Poll(round=0, num_uavs=5, schedule_seed=0, M=32, N=32, delta_f_hz=0.0, carrier_hz=5e9,
+        messages.Poll(round=0, num_uavs=5, schedule_seed=0, M=32, N=32, delta_f_hz=0.0, carrier_hz=5e9,
                    pilot_snr_db=25.0, data_to_pilot_db=-10.0)
     with pytest.raises(ProtocolError, match=r"RoundEnd\.num_uavs"):
-        codec.RoundEnd(round=0, num_uavs=0, reports_sent=0, links_sent=0, truth_sent=0, sim_time_s=0.0)
+        messages.RoundEnd(round=0, num_uavs=0, reports_sent=0, links_sent=0, truth_sent=0, sim_time_s=0.0)
     with pytest.raises(ProtocolError, match=r"Truth\.positions"):
-        codec.Truth(round=0, ids=[1], positions=[[1e39, 0.0, 0.0]], velocities=[[0.0, 0.0, 0.0]], sim_time_s=0.0)
+        messages.Truth(round=0, ids=[1], positions=[[1e39, 0.0, 0.0]], velocities=[[0.0, 0.0, 0.0]], sim_time_s=0.0)
     with pytest.raises(ProtocolError, match=r"RoundEnd\.sim_time_s"):
-        codec.RoundEnd(round=0, num_uavs=1, reports_sent=0, links_sent=0, truth_sent=0, sim_time_s=-1.0)
+        messages.RoundEnd(round=0, num_uavs=1, reports_sent=0, links_sent=0, truth_sent=0, sim_time_s=-1.0)
 
 
 @settings(max_examples=40, deadline=None, derandomize=True)
@@ -242,12 +242,12 @@ def test_encode_round_then_assemble_recovers_the_matrices(L, missing, seed):
     doppler = rng.normal(0.0, 1000.0, (L, L))
     snr = rng.normal(15.0, 10.0, (L, L))
     quality = rng.integers(0, 256, (L, L))
-    reports = codec.encode_round(5, ranges, doppler, snr, quality)
-    assert all(1 <= len(r.tx) <= codec.LINKS_PER_REPORT for r in reports)
+    reports = messages.encode_round(5, ranges, doppler, snr, quality)
+    assert all(1 <= len(r.tx) <= messages.LINKS_PER_REPORT for r in reports)
     assert len({(r.rx, r.chunk) for r in reports}) == len(reports)
     # Through the wire (bulk path) and back.
     packets = framing.PacketEncoder(system_id=1, component_id=1).encode(reports)
-    got_r, got_d, got_s, got_q = codec.assemble(framing.PacketDecoder().feed_many(packets), L)
+    got_r, got_d, got_s, got_q = messages.assemble(framing.PacketDecoder().feed_many(packets), L)
     want = ranges.copy()
     np.fill_diagonal(want, 0.0)
     measured = np.isfinite(want)
@@ -262,26 +262,26 @@ def test_encode_round_then_assemble_recovers_the_matrices(L, missing, seed):
 
 def test_encode_round_rejects_bad_matrices():
     with pytest.raises(ProtocolError, match=r"ranges\[0, 1\]"):
-        codec.encode_round(0, np.array([[0.0, np.nan], [1.0, 0.0]]))
+        messages.encode_round(0, np.array([[0.0, np.nan], [1.0, 0.0]]))
     with pytest.raises(ProtocolError, match="square"):
-        codec.encode_round(0, np.zeros((2, 3)))
+        messages.encode_round(0, np.zeros((2, 3)))
     with pytest.raises(ProtocolError, match="doppler_hz"):
-        codec.encode_round(0, np.zeros((2, 2)), np.zeros((3, 3)))
+        messages.encode_round(0, np.zeros((2, 2)), np.zeros((3, 3)))
     # The diagonal is ignored whatever it holds.
-    assert codec.encode_round(0, np.array([[np.nan, np.inf], [np.inf, -1.0]])) == []
+    assert messages.encode_round(0, np.array([[np.nan, np.inf], [np.inf, -1.0]])) == []
 
 
 def test_assemble_rejects_ids_beyond_num_uavs():
-    rep = codec.RangeReport(round=0, rx=0, tx=[7], range_m=[1.0], doppler_hz=[0.0], snr_db=[0.0], quality=[0])
+    rep = messages.RangeReport(round=0, rx=0, tx=[7], range_m=[1.0], doppler_hz=[0.0], snr_db=[0.0], quality=[0])
     with pytest.raises(ProtocolError, match="num_uavs=5"):
-        codec.assemble([rep], 5)
+        messages.assemble([rep], 5)
 
 
 def test_encode_truth_chunks_and_round_end_counts(rng):
     pos, vel = rng.normal(size=(20, 3)), rng.normal(size=(20, 3))
-    truth = codec.encode_truth(2, pos, vel, 3.5)
+    truth = messages.encode_truth(2, pos, vel, 3.5)
     assert [len(t.ids) for t in truth] == [9, 9, 2] and [t.chunk for t in truth] == [0, 1, 2]
     np.testing.assert_array_equal(np.concatenate([t.positions for t in truth]), pos)
-    reports = codec.encode_round(2, rng.uniform(1, 10, (20, 20)))
-    end = codec.round_end(2, 20, reports, truth, sim_time_s=3.5)
+    reports = messages.encode_round(2, rng.uniform(1, 10, (20, 20)))
+    end = messages.round_end(2, 20, reports, truth, sim_time_s=3.5)
     assert (end.reports_sent, end.links_sent, end.truth_sent) == (len(reports), 380, 3)

@@ -12,7 +12,7 @@ import numpy as np
 import pymavlink
 import pytest
 
-from mavlink_bridge import codec, dialect, framing
+from mavlink_bridge import codec, dialect, framing, messages
 from swarmloc.errors import ProtocolError
 
 PYMAVLINK_V20 = Path(pymavlink.__file__).parent / "dialects" / "v20"
@@ -113,22 +113,22 @@ def test_oversized_payload_is_rejected():
         dialect._check_sizes(fake)
 
 
-def _largest_messages() -> list[codec.Message]:
+def _largest_messages() -> list[messages.Message]:
     """The biggest instance of each custom message, with no trailing zero bytes to trim."""
-    n, m = codec.LINKS_PER_REPORT, codec.UAVS_PER_TRUTH
-    report = codec.RangeReport(
+    n, m = messages.LINKS_PER_REPORT, messages.UAVS_PER_TRUTH
+    report = messages.RangeReport(
         round=2**32 - 1, rx=65534, tx=np.arange(n), range_m=np.full(n, 1e6), doppler_hz=np.full(n, -1e5),
         snr_db=np.full(n, 99.0), quality=np.full(n, 255), chunk=65535,
     )
-    truth = codec.Truth(
+    truth = messages.Truth(
         round=2**32 - 1, ids=np.arange(65534 - m, 65534), positions=np.full((m, 3), -1e30),
         velocities=np.full((m, 3), 1e30), sim_time_s=1.8e13, chunk=65535,
     )
-    poll = codec.Poll(
+    poll = messages.Poll(
         round=2**32 - 1, num_uavs=65535, schedule_seed=2**32 - 1, M=65535, N=65535, delta_f_hz=3e38,
         carrier_hz=1e300, pilot_snr_db=-3e38, data_to_pilot_db=3e38,
     )
-    end = codec.RoundEnd(
+    end = messages.RoundEnd(
         round=2**32 - 1, num_uavs=65535, reports_sent=2**32 - 1, links_sent=2**32 - 1, truth_sent=65535,
         sim_time_s=1.8e13,
     )
@@ -150,14 +150,14 @@ def test_every_custom_message_fits_mavlink_limits(mavmod, key):
 
 def test_links_per_report_is_the_most_that_fits():
     dt = codec.wire_dtype(codec.ID_RANGE_REPORT)
-    per_link = sum(dt.fields[f][0].itemsize for f in ("tx", "range", "doppler", "snr", "quality")) // codec.LINKS_PER_REPORT
-    fixed = dt.itemsize - per_link * codec.LINKS_PER_REPORT
-    assert dt.fields["tx"][0].shape == (codec.LINKS_PER_REPORT,)
-    assert fixed + codec.LINKS_PER_REPORT * per_link <= 255 < fixed + (codec.LINKS_PER_REPORT + 1) * per_link
+    per_link = sum(dt.fields[f][0].itemsize for f in ("tx", "range", "doppler", "snr", "quality")) // messages.LINKS_PER_REPORT
+    fixed = dt.itemsize - per_link * messages.LINKS_PER_REPORT
+    assert dt.fields["tx"][0].shape == (messages.LINKS_PER_REPORT,)
+    assert fixed + messages.LINKS_PER_REPORT * per_link <= 255 < fixed + (messages.LINKS_PER_REPORT + 1) * per_link
     tdt = codec.wire_dtype(codec.ID_TRUTH)
     per_uav = 2 + 12 + 12
-    tfixed = tdt.itemsize - per_uav * codec.UAVS_PER_TRUTH
-    assert tfixed + codec.UAVS_PER_TRUTH * per_uav <= 255 < tfixed + (codec.UAVS_PER_TRUTH + 1) * per_uav
+    tfixed = tdt.itemsize - per_uav * messages.UAVS_PER_TRUTH
+    assert tfixed + messages.UAVS_PER_TRUTH * per_uav <= 255 < tfixed + (messages.UAVS_PER_TRUTH + 1) * per_uav
 
 
 def test_unwritable_cache_falls_back_to_tmp(tmp_path):

@@ -10,7 +10,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from mavlink_bridge import codec, dialect, endpoint, framing, signing
+from mavlink_bridge import dialect, endpoint, framing, messages, signing
 from mavlink_bridge.assembler import RoundAssembler
 from swarmloc.errors import ConfigError
 
@@ -69,8 +69,8 @@ def test_keys_must_be_32_bytes():
 # ----------------------------------------------------------------------------- signing
 
 
-def _reports(rng: np.random.Generator, n_uavs: int = 12) -> list[codec.RangeReport]:
-    return codec.encode_round(1, rng.uniform(1.0, 900.0, (n_uavs, n_uavs)))
+def _reports(rng: np.random.Generator, n_uavs: int = 12) -> list[messages.RangeReport]:
+    return messages.encode_round(1, rng.uniform(1.0, 900.0, (n_uavs, n_uavs)))
 
 
 def test_signing_accepts_all_valid_and_rejects_each_bad_kind(rng, key):
@@ -150,9 +150,9 @@ def test_invalid_content_is_counted_by_field(mavmod, key):
 
 def test_standard_messages_are_decoded_by_pymavlink_or_ignored(mavmod, key):
     enc = framing.PacketEncoder(system_id=5, component_id=6, key=key)
-    packets = enc.encode([codec.Heartbeat(mav_type=18), mavmod.MAVLink_system_time_message(1, 2)])
+    packets = enc.encode([messages.Heartbeat(mav_type=18), mavmod.MAVLink_system_time_message(1, 2)])
     dec = framing.PacketDecoder(key=key)
-    assert dec.feed_many(packets) == [codec.Heartbeat(system_id=5, component_id=6, mav_type=18)]
+    assert dec.feed_many(packets) == [messages.Heartbeat(system_id=5, component_id=6, mav_type=18)]
     assert dec.stats.ignored == 1 and dec.stats.rejected == 0
 
 
@@ -170,7 +170,7 @@ _SWARM_SCRIPT = textwrap.dedent(
     """
     import json, sys
     import numpy as np
-    from mavlink_bridge import codec, dialect, endpoint, framing, signing
+    from mavlink_bridge import codec, dialect, endpoint, framing, messages, signing
     port, key_file = int(sys.argv[1]), sys.argv[2]
     key = signing.read_key_file(key_file)
     rng = np.random.default_rng(7)
@@ -178,9 +178,9 @@ _SWARM_SCRIPT = textwrap.dedent(
     ranges = rng.uniform(1.0, 1500.0, (L, L))
     ranges[rng.random((L, L)) < 0.3] = np.inf
     np.save(sys.argv[3], ranges)
-    reports = codec.encode_round(0, ranges, rng.normal(0, 300, (L, L)), rng.normal(20, 3, (L, L)))
-    truth = codec.encode_truth(0, rng.normal(0, 100, (L, 3)), np.zeros((L, 3)), 1.0)
-    end = codec.round_end(0, L, reports, truth, sim_time_s=1.0)
+    reports = messages.encode_round(0, ranges, rng.normal(0, 300, (L, L)), rng.normal(20, 3, (L, L)))
+    truth = messages.encode_truth(0, rng.normal(0, 100, (L, 3)), np.zeros((L, 3)), 1.0)
+    end = messages.round_end(0, L, reports, truth, sim_time_s=1.0)
     with endpoint.MavlinkEndpoint(f"udpout:127.0.0.1:{port}", key=key, system_id=1, mav_type=18) as ep:
         ep.heartbeat()
         ep.send_many([*reports, *truth, end])
@@ -216,12 +216,12 @@ def test_real_udp_exchange_between_two_processes(tmp_path, key):
             while not rounds:
                 msg = gs.recv(30.0)
                 assert msg is not None, child.stderr.read() if child.poll() is not None else "timeout"
-                if isinstance(msg, codec.Heartbeat):
+                if isinstance(msg, messages.Heartbeat):
                     heartbeats.append(msg)
                 rounds += asm.add(msg, now_s=0.0)
             # Let the attack packets arrive, then answer the swarm with a poll.
             gs.recv_many(0.5)
-            poll = codec.Poll(round=1, num_uavs=40, schedule_seed=3, M=32, N=32, delta_f_hz=552.3e3,
+            poll = messages.Poll(round=1, num_uavs=40, schedule_seed=3, M=32, N=32, delta_f_hz=552.3e3,
                               carrier_hz=5.1e9, pilot_snr_db=25.0, data_to_pilot_db=-10.0)
             assert gs.send(poll)
             out, err = child.communicate(timeout=60)
@@ -232,7 +232,7 @@ def test_real_udp_exchange_between_two_processes(tmp_path, key):
         reply = json.loads(out)
         stats = gs.stats
     assert reply["poll_round"] == 1
-    assert heartbeats == [codec.Heartbeat(system_id=1, component_id=1, mav_type=18, autopilot=8, system_status=4)]
+    assert heartbeats == [messages.Heartbeat(system_id=1, component_id=1, mav_type=18, autopilot=8, system_status=4)]
     (rnd,) = rounds
     assert rnd.complete and rnd.num_uavs == 40
     ranges = np.load(tmp_path / "ranges.npy")

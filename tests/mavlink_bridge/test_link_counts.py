@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from mavlink_bridge import codec, framing
+from mavlink_bridge import framing, messages
 
 
 def _packets(key: bytes, n: int) -> list[bytes]:
     ranges = np.random.default_rng(0).uniform(10.0, 900.0, (n + 1, n + 1))
-    reports = codec.encode_round(2, ranges, None, None, None)[:n]
+    reports = messages.encode_round(2, ranges, None, None, None)[:n]
     return framing.PacketEncoder(system_id=1, component_id=1, key=key).encode(reports)
 
 

@@ -11,15 +11,15 @@ import textwrap
 import numpy as np
 import pytest
 
-from mavlink_bridge import codec, framing, tlog
+from mavlink_bridge import framing, messages, tlog
 
 
-def _packets(rng: np.random.Generator, key: bytes | None, L: int = 15) -> tuple[list[codec.Message], list[bytes]]:
+def _packets(rng: np.random.Generator, key: bytes | None, L: int = 15) -> tuple[list[messages.Message], list[bytes]]:
     ranges = rng.uniform(1.0, 1200.0, (L, L))
     ranges[rng.random((L, L)) < 0.2] = np.inf
-    reports = codec.encode_round(2, ranges, rng.normal(0, 200, (L, L)), rng.normal(18, 4, (L, L)))
-    truth = codec.encode_truth(2, rng.normal(0, 50, (L, 3)), rng.normal(0, 2, (L, 3)), 7.25)
-    msgs: list[codec.Message] = [codec.Heartbeat(), *reports, *truth, codec.round_end(2, L, reports, truth, sim_time_s=7.25)]
+    reports = messages.encode_round(2, ranges, rng.normal(0, 200, (L, L)), rng.normal(18, 4, (L, L)))
+    truth = messages.encode_truth(2, rng.normal(0, 50, (L, 3)), rng.normal(0, 2, (L, 3)), 7.25)
+    msgs: list[messages.Message] = [messages.Heartbeat(), *reports, *truth, messages.round_end(2, L, reports, truth, sim_time_s=7.25)]
     return msgs, framing.PacketEncoder(system_id=3, component_id=1, key=key).encode(msgs)
 
 
@@ -99,8 +99,8 @@ def test_replay_goes_through_the_live_validation_path(tmp_path, rng, key):
     assert (replay.stats.unsigned, replay.stats.bad_signature, replay.stats.replayed) == (2, 1, 1)
     kept = [i for i in range(len(stream)) if i not in (10, 11, 12, 13)]
     assert [t for t, _ in got] == [stamps[i] for i in kept]
-    reports = [m for _, m in got if isinstance(m, codec.RangeReport)]
-    originals = [m for m in msgs if isinstance(m, codec.RangeReport)]
+    reports = [m for _, m in got if isinstance(m, messages.RangeReport)]
+    originals = [m for m in msgs if isinstance(m, messages.RangeReport)]
     for a, b in zip(reports, originals, strict=True):
         assert np.array_equal(a.tx, b.tx) and np.allclose(a.range_m, b.range_m, atol=5e-4, rtol=0)
 
@@ -122,14 +122,14 @@ def test_pymavlink_mavlogdump_reads_our_signed_tlog(tmp_path, rng, key):
     types = collections.Counter(r["meta"]["type"] for r in records)
     assert types == {
         "HEARTBEAT": 1,
-        "SWARM_RANGE_REPORT": sum(isinstance(m, codec.RangeReport) for m in msgs),
-        "SWARM_TRUTH_SIM_ONLY": sum(isinstance(m, codec.Truth) for m in msgs),
+        "SWARM_RANGE_REPORT": sum(isinstance(m, messages.RangeReport) for m in msgs),
+        "SWARM_TRUTH_SIM_ONLY": sum(isinstance(m, messages.Truth) for m in msgs),
         "SWARM_ROUND_END": 1,
     }
     assert [round(r["meta"]["timestamp"] * 1e6) for r in records] == stamps
     first = msgs[1]
     dumped = records[1]["data"]
-    assert isinstance(first, codec.RangeReport)
+    assert isinstance(first, messages.RangeReport)
     assert dumped["rx"] == first.rx and dumped["tx"][: dumped["count"]] == first.tx.tolist()
     want_mm = np.where(np.isinf(first.range_m), 2**32 - 1, np.rint(first.range_m * 1000)).astype(np.int64)
     assert dumped["range"][: dumped["count"]] == want_mm.tolist()

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from localization.synthetic import noisy_ranges, random_swarm
-from mavlink_bridge import codec
+from mavlink_bridge import messages
 from mavlink_bridge.assembler import AssembledRound, RoundAssembler
 from mavlink_bridge.framing import LinkStats, PacketEncoder
 from mavlink_bridge.tlog import TlogWriter
@@ -110,7 +110,7 @@ def test_hostile_truth_cannot_stop_scoring(rng):
 def test_station_caps_the_swarm_size_a_peer_can_announce():
     assert max_uavs(SCENARIO) == 24 and max_uavs(load_scenario("default")) == 100
     asm = RoundAssembler(timeout_s=1.0, max_uavs=max_uavs(SCENARIO))
-    end = codec.RoundEnd(round=0, num_uavs=65535, reports_sent=1, links_sent=1, truth_sent=0, sim_time_s=0.0)
+    end = messages.RoundEnd(round=0, num_uavs=65535, reports_sent=1, links_sent=1, truth_sent=0, sim_time_s=0.0)
     assert asm.add(end, 0.0) == [] and asm.rejected["uav_id_out_of_range"] == 1
 
 
@@ -138,8 +138,8 @@ def test_check_writable_leaves_no_file_behind(tmp_path):
 def test_replay_of_a_truncated_tlog_reports_the_damage(tmp_path, rng):
     enc = PacketEncoder(system_id=1, component_id=1)
     ranges = rng.uniform(10.0, 300.0, (12, 12))
-    reports = codec.encode_round(0, ranges, None, None, None)
-    packets = enc.encode([*reports, codec.round_end(0, 12, reports, [], sim_time_s=0.0)])
+    reports = messages.encode_round(0, ranges, None, None, None)
+    packets = enc.encode([*reports, messages.round_end(0, 12, reports, [], sim_time_s=0.0)])
     path = tmp_path / "cut.tlog"
     with TlogWriter(path) as w:
         w.write_many(packets, timestamp_us=1_700_000_000_000_000)
@@ -169,7 +169,7 @@ class _FloodedEndpoint:
         self.calls += 1
         if self.calls == 1:
             self.stats.datagrams += 1
-            return [codec.Heartbeat(system_id=1, component_id=191)]
+            return [messages.Heartbeat(system_id=1, component_id=191)]
         time.sleep(0.01)
         if self.garbage_left > 0:  # 4096 datagrams, all rejected
             self.garbage_left -= 1

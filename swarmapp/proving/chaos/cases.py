@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from mavlink_bridge import codec
+from mavlink_bridge import codec, messages
 from swarmapp.proving.chaos.harness import (
     CASE_SLACK_S,
     Run,
@@ -427,7 +427,7 @@ def _run_truncated_tlog(case: Case, family: Family, root: Path) -> CaseResult:
         header = parse_header(packet)
         if header is not None and header.msgid == codec.ID_ROUND_END:
             end = codec.decode_payloads(codec.ID_ROUND_END, [header.payload(packet)])[0]
-            if isinstance(end, codec.RoundEnd):
+            if isinstance(end, messages.RoundEnd):
                 whole.append(end.round)
     summary = d / "replay.json"
     proc = cli_once("replay", str(path), "--key-file", str(clean / "run.key"), "--scenario",

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from mavlink_bridge import codec
+from mavlink_bridge import messages
 from swarmapp.proving.chaos.harness import Run
 from swarmapp.proving.chaos.hostile import nonzero_rejections
 from swarmapp.report import median
@@ -113,7 +113,7 @@ def rounds_heard(tlog: Path, key: bytes) -> set[int]:
     heard = set()
     with contextlib.suppress(OSError):
         for _, msg in TlogReplay(tlog, key=key):
-            if isinstance(msg, codec.RangeReport | codec.RoundEnd | codec.Truth):
+            if isinstance(msg, messages.RangeReport | messages.RoundEnd | messages.Truth):
                 heard.add(msg.round)
     return heard
 
@@ -123,7 +123,7 @@ def first_round_after(tlog: Path, key: bytes, unix_s: float) -> int | None:
     from mavlink_bridge.tlog import TlogReplay
 
     for ts_us, msg in TlogReplay(tlog, key=key):
-        if isinstance(msg, codec.RangeReport) and ts_us / 1e6 > unix_s:
+        if isinstance(msg, messages.RangeReport) and ts_us / 1e6 > unix_s:
             return msg.round
     return None
 

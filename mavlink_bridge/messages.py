@@ -1,0 +1,538 @@
+"""Typed SI-unit swarm messages, and a round's matrices split into them and put back.
+
+========================  ========================  ==========================================
+class                     MAVLink message           fields
+========================  ========================  ==========================================
+:class:`Poll`             ``SWARM_POLL``            round, num_uavs, schedule_seed, M, N,
+                                                    delta_f_hz, carrier_hz, pilot_snr_db,
+                                                    data_to_pilot_db
+:class:`RangeReport`      ``SWARM_RANGE_REPORT``    round, rx, tx (n,), range_m (n,),
+                                                    doppler_hz (n,), snr_db (n,), quality (n,),
+                                                    chunk; 1 <= n <= 24
+:class:`RoundEnd`         ``SWARM_ROUND_END``       round, num_uavs, reports_sent, links_sent,
+                                                    truth_sent, sim_time_s
+:class:`Truth`            ``SWARM_TRUTH_SIM_ONLY``  round, ids (n,), positions (n, 3),
+                                                    velocities (n, 3), sim_time_s, chunk; n <= 9
+:class:`Heartbeat`        ``HEARTBEAT``             system_id, component_id, mav_type,
+                                                    autopilot, system_status
+========================  ========================  ==========================================
+
+Frozen dataclasses validated in ``__post_init__`` (a bad field raises
+:class:`~swarmloc.errors.ProtocolError` naming it). UAV ids are ints in ``0 .. 65534``
+(``NO_UAV`` = 65535 is reserved); round numbers are uint32. :func:`encode_round` /
+:func:`encode_truth` split a round's ``(L, L)`` matrices into messages; :func:`assemble`
+puts reports back into the matrices, indexed ``[rx, tx]``, that ``localize`` expects.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any, TypeAlias
+
+import numpy as np
+
+from swarmloc.errors import ProtocolError, describe
+from swarmloc.validate import check_int
+
+__all__ = [
+    "LINKS_PER_REPORT",
+    "MAV_STATE_ACTIVE",
+    "MAV_STATE_POWEROFF",
+    "MAX_RANGE_M",
+    "MAX_ROUND",
+    "MAX_UAV_ID",
+    "NO_UAV",
+    "UAVS_PER_TRUTH",
+    "Heartbeat",
+    "Message",
+    "Poll",
+    "RangeReport",
+    "RoundEnd",
+    "Truth",
+    "assemble",
+    "encode_round",
+    "encode_truth",
+    "round_end",
+]
+
+_F32_MAX = float(np.finfo(np.float32).max)
+
+#: Links carried by one SWARM_RANGE_REPORT (the largest that fits 255 payload bytes).
+LINKS_PER_REPORT = 24
+#: UAVs carried by one SWARM_TRUTH_SIM_ONLY.
+UAVS_PER_TRUTH = 9
+#: Largest valid UAV id; ``NO_UAV`` is reserved.
+MAX_UAV_ID = 65534
+NO_UAV = 65535
+MAX_ROUND = 2**32 - 1
+#: Largest range accepted on either side of the wire (anything above is a bug upstream).
+MAX_RANGE_M = 1.0e6
+
+MAV_STATE_ACTIVE = 4
+MAV_STATE_POWEROFF = 7
+"""``MAV_STATE`` (common.xml) of a HEARTBEAT: running, and — from the swarm — its run is over."""
+
+
+# --------------------------------------------------------------------------- typed messages
+
+
+def _check_int(owner: str, name: str, value: Any, lo: int, hi: int) -> int:
+    return check_int(f"{owner}.{name}", value, lo=lo, hi=hi, error=ProtocolError)
+
+
+def _check_real(owner: str, name: str, value: Any, *, positive: bool = False, f32: bool = False) -> float:
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        raise ProtocolError(f"{owner}.{name} must be a finite number; got {describe(value)}") from None
+    if not math.isfinite(out) or (positive and out <= 0.0) or (f32 and abs(out) > _F32_MAX):
+        what = "a finite number > 0" if positive else "a finite number"
+        if f32:
+            what += f" of magnitude <= {_F32_MAX:.4g} (float32)"
+        raise ProtocolError(f"{owner}.{name} must be {what}; got {describe(value)}")
+    return out
+
+
+def _check_time(owner: str, value: Any) -> float:
+    t = _check_real(owner, "sim_time_s", value)
+    if t < 0.0 or t * 1e6 >= 2.0**64:
+        raise ProtocolError(f"{owner}.sim_time_s must be >= 0 and < 1.8e13 s; got {describe(value)}")
+    return t
+
+
+def _check_ids(owner: str, name: str, value: Any, *, max_n: int) -> np.ndarray:
+    arr = np.asarray(value)
+    if arr.ndim != 1 or not 1 <= arr.shape[0] <= max_n:
+        raise ProtocolError(
+            f"{owner}.{name} must be a 1-D array of 1..{max_n} UAV ids; got shape {arr.shape}"
+        )
+    if arr.dtype.kind not in "iu":
+        raise ProtocolError(f"{owner}.{name} must hold integer UAV ids; got dtype {arr.dtype}")
+    if arr.min() < 0 or arr.max() > MAX_UAV_ID:
+        raise ProtocolError(f"{owner}.{name} must hold ids in [0, {MAX_UAV_ID}]; got {describe(arr)}")
+    arr = arr.astype(np.uint16)
+    if np.unique(arr).shape[0] != arr.shape[0]:
+        raise ProtocolError(f"{owner}.{name} must not repeat an id; got {describe(arr)}")
+    return arr
+
+
+def _check_float_array(owner: str, name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.shape != shape:
+        raise ProtocolError(f"{owner}.{name} must have shape {shape}; got {arr.shape}")
+    return arr
+
+
+def make_unchecked(cls: type, **values: Any) -> Any:
+    """Build a frozen dataclass from already-validated values, skipping ``__post_init__``."""
+    obj = object.__new__(cls)
+    object.__setattr__(obj, "__dict__", values)
+    return obj
+
+
+@dataclass(frozen=True, eq=False)
+class Poll:
+    """Ground station -> swarm: start polling round ``round`` (``SWARM_POLL``).
+
+    Attributes
+    ----------
+    round : int
+        Round number (uint32).
+    num_uavs : int
+        Number of UAVs L in the round (ids ``0 .. L-1``), 1..65535.
+    schedule_seed : int
+        Seed of the round's transmit order (uint32).
+    M, N : int
+        OTFS delay and Doppler bins, 1..65535.
+    delta_f_hz, carrier_hz : float
+        Subcarrier spacing and carrier [Hz], > 0 (sent as float32 / float64).
+    pilot_snr_db, data_to_pilot_db : float
+        Pilot SNR and data-to-pilot power ratio [dB] (float32 on the wire).
+    """
+
+    round: int
+    num_uavs: int
+    schedule_seed: int
+    M: int
+    N: int
+    delta_f_hz: float
+    carrier_hz: float
+    pilot_snr_db: float
+    data_to_pilot_db: float
+
+    def __post_init__(self) -> None:
+        o = "Poll"
+        set_ = object.__setattr__
+        set_(self, "round", _check_int(o, "round", self.round, 0, MAX_ROUND))
+        set_(self, "num_uavs", _check_int(o, "num_uavs", self.num_uavs, 1, NO_UAV))
+        set_(self, "schedule_seed", _check_int(o, "schedule_seed", self.schedule_seed, 0, 2**32 - 1))
+        set_(self, "M", _check_int(o, "M", self.M, 1, 65535))
+        set_(self, "N", _check_int(o, "N", self.N, 1, 65535))
+        set_(self, "delta_f_hz", _check_real(o, "delta_f_hz", self.delta_f_hz, positive=True, f32=True))
+        set_(self, "carrier_hz", _check_real(o, "carrier_hz", self.carrier_hz, positive=True))
+        set_(self, "pilot_snr_db", _check_real(o, "pilot_snr_db", self.pilot_snr_db, f32=True))
+        set_(self, "data_to_pilot_db", _check_real(o, "data_to_pilot_db", self.data_to_pilot_db, f32=True))
+
+
+@dataclass(frozen=True, eq=False)
+class RangeReport:
+    """Links measured by one receiver in one round (``SWARM_RANGE_REPORT``).
+
+    Attributes
+    ----------
+    round : int
+        Round number (uint32).
+    rx : int
+        Receiving UAV id, 0..65534.
+    tx : ndarray of uint16, shape (n,)
+        Transmitting UAV ids, unique, none equal to ``rx``; 1 <= n <= 24.
+    range_m : ndarray of float64, shape (n,)
+        One-way ranges [m]; ``np.inf`` = link heard without a valid range. Finite values
+        must lie in ``[0, MAX_RANGE_M]``; NaN is rejected.
+    doppler_hz : ndarray of float64, shape (n,)
+        Doppler shift [Hz]; NaN = unknown, +-inf = beyond +-32766.5 Hz.
+    snr_db : ndarray of float64, shape (n,)
+        Post-detection SNR [dB]; NaN = unknown, +-inf = beyond +-63.25 dB.
+    quality : ndarray of uint8, shape (n,)
+        Producer-defined quality flags (0 = none).
+    chunk : int
+        Index of this report among receiver ``rx``'s reports of the round (uint16).
+    """
+
+    round: int
+    rx: int
+    tx: np.ndarray
+    range_m: np.ndarray
+    doppler_hz: np.ndarray
+    snr_db: np.ndarray
+    quality: np.ndarray
+    chunk: int = 0
+
+    def __post_init__(self) -> None:
+        o = "RangeReport"
+        set_ = object.__setattr__
+        set_(self, "round", _check_int(o, "round", self.round, 0, MAX_ROUND))
+        set_(self, "rx", _check_int(o, "rx", self.rx, 0, MAX_UAV_ID))
+        set_(self, "chunk", _check_int(o, "chunk", self.chunk, 0, 65535))
+        tx = _check_ids(o, "tx", self.tx, max_n=LINKS_PER_REPORT)
+        if np.any(tx == self.rx):
+            raise ProtocolError(f"{o}.tx must not contain rx={self.rx}; got {describe(tx)}")
+        n = tx.shape[0]
+        rng = _check_float_array(o, "range_m", self.range_m, (n,))
+        if np.any(np.isnan(rng)) or np.any(rng < 0.0) or np.any(np.isfinite(rng) & (rng > MAX_RANGE_M)):
+            raise ProtocolError(
+                f"{o}.range_m must hold ranges in [0, {MAX_RANGE_M:g}] m or inf (missing); "
+                f"got {describe(rng)}"
+            )
+        quality = np.asarray(self.quality)
+        if quality.shape != (n,) or quality.dtype.kind not in "iu" or (
+            n and (quality.min() < 0 or quality.max() > 255)
+        ):
+            raise ProtocolError(
+                f"{o}.quality must be {n} integers in [0, 255]; got {describe(quality)}"
+            )
+        set_(self, "tx", tx)
+        set_(self, "range_m", rng)
+        set_(self, "doppler_hz", _check_float_array(o, "doppler_hz", self.doppler_hz, (n,)))
+        set_(self, "snr_db", _check_float_array(o, "snr_db", self.snr_db, (n,)))
+        set_(self, "quality", quality.astype(np.uint8))
+
+
+@dataclass(frozen=True, eq=False)
+class RoundEnd:
+    """All reports of a round have been sent (``SWARM_ROUND_END``).
+
+    Attributes
+    ----------
+    round : int
+        Round number (uint32).
+    num_uavs : int
+        Number of UAVs L in the round, 1..65535.
+    reports_sent, links_sent : int
+        Number of :class:`RangeReport` messages, and links in them, sent (uint32).
+    truth_sent : int
+        Number of :class:`Truth` messages sent (uint16; 0 outside simulation).
+    sim_time_s : float
+        Simulation time of the round [s], >= 0 (microseconds on the wire).
+    """
+
+    round: int
+    num_uavs: int
+    reports_sent: int
+    links_sent: int
+    truth_sent: int
+    sim_time_s: float
+
+    def __post_init__(self) -> None:
+        o = "RoundEnd"
+        set_ = object.__setattr__
+        set_(self, "round", _check_int(o, "round", self.round, 0, MAX_ROUND))
+        set_(self, "num_uavs", _check_int(o, "num_uavs", self.num_uavs, 1, NO_UAV))
+        set_(self, "reports_sent", _check_int(o, "reports_sent", self.reports_sent, 0, 2**32 - 1))
+        set_(self, "links_sent", _check_int(o, "links_sent", self.links_sent, 0, 2**32 - 1))
+        set_(self, "truth_sent", _check_int(o, "truth_sent", self.truth_sent, 0, 65535))
+        set_(self, "sim_time_s", _check_time(o, self.sim_time_s))
+
+
+@dataclass(frozen=True, eq=False)
+class Truth:
+    """SIMULATION ONLY: ground truth of up to 9 UAVs (``SWARM_TRUTH_SIM_ONLY``).
+
+    Used for scoring, never for estimation.
+
+    Attributes
+    ----------
+    round : int
+        Round number (uint32).
+    ids : ndarray of uint16, shape (n,)
+        UAV ids, unique; 1 <= n <= 9.
+    positions : ndarray of float64, shape (n, 3)
+        Positions [m] in the simulation frame (float32 on the wire; NaN/inf pass through).
+    velocities : ndarray of float64, shape (n, 3)
+        Velocities [m/s] in the simulation frame.
+    sim_time_s : float
+        Simulation time of the sample [s], >= 0.
+    chunk : int
+        Index of this message among the round's truth messages (uint16).
+    """
+
+    round: int
+    ids: np.ndarray
+    positions: np.ndarray
+    velocities: np.ndarray
+    sim_time_s: float
+    chunk: int = 0
+
+    def __post_init__(self) -> None:
+        o = "Truth"
+        set_ = object.__setattr__
+        set_(self, "round", _check_int(o, "round", self.round, 0, MAX_ROUND))
+        set_(self, "chunk", _check_int(o, "chunk", self.chunk, 0, 65535))
+        ids = _check_ids(o, "ids", self.ids, max_n=UAVS_PER_TRUTH)
+        n = ids.shape[0]
+        set_(self, "ids", ids)
+        for name in ("positions", "velocities"):
+            arr = _check_float_array(o, name, getattr(self, name), (n, 3))
+            if np.any(np.isfinite(arr) & (np.abs(arr) > _F32_MAX)):
+                raise ProtocolError(
+                    f"{o}.{name} must have finite values of magnitude <= {_F32_MAX:.4g} (float32); "
+                    f"got {describe(arr)}"
+                )
+            set_(self, name, arr)
+        set_(self, "sim_time_s", _check_time(o, self.sim_time_s))
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    """A standard MAVLink ``HEARTBEAT`` (so ordinary MAVLink tools see our processes).
+
+    Attributes
+    ----------
+    system_id, component_id : int
+        Sender's MAVLink ids (from the packet header; ignored when sending — the endpoint's
+        own ids are used).
+    mav_type, autopilot, system_status : int
+        ``MAV_TYPE``, ``MAV_AUTOPILOT`` and ``MAV_STATE`` enum values.
+    """
+
+    system_id: int = 0
+    component_id: int = 0
+    mav_type: int = 6  # MAV_TYPE_GCS
+    autopilot: int = 8  # MAV_AUTOPILOT_INVALID
+    system_status: int = MAV_STATE_ACTIVE
+
+    def __post_init__(self) -> None:
+        o = "Heartbeat"
+        _check_int(o, "system_id", self.system_id, 0, 255)
+        _check_int(o, "component_id", self.component_id, 0, 255)
+        _check_int(o, "mav_type", self.mav_type, 0, 255)
+        _check_int(o, "autopilot", self.autopilot, 0, 255)
+        _check_int(o, "system_status", self.system_status, 0, 255)
+
+
+Message: TypeAlias = Poll | RangeReport | RoundEnd | Truth | Heartbeat
+
+
+# --------------------------------------------------------------------------- rounds <-> chunks
+
+
+def _check_matrix(name: str, value: Any, shape: tuple[int, int] | None) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[0] != arr.shape[1] or (shape is not None and arr.shape != shape):
+        want = f"shape {shape}" if shape is not None else "a square (L, L) shape"
+        raise ProtocolError(f"encode_round: {name} must have {want}; got {arr.shape}")
+    return arr
+
+
+def encode_round(
+    round: int,
+    ranges: np.ndarray,
+    doppler_hz: np.ndarray | None = None,
+    snr_db: np.ndarray | None = None,
+    quality: np.ndarray | None = None,
+) -> list[RangeReport]:
+    """Split one round's measurements into :class:`RangeReport` chunks.
+
+    Parameters
+    ----------
+    round : int
+        Round number.
+    ranges : ndarray, shape (L, L)
+        ``ranges[rx, tx]`` in metres; ``np.inf`` = not measured (not sent). The diagonal
+        is ignored. NaN, negative values and values above ``MAX_RANGE_M`` are rejected.
+    doppler_hz, snr_db : ndarray, shape (L, L), optional
+        Per-link Doppler [Hz] and SNR [dB]; NaN (or ``None`` for all) = unknown.
+    quality : ndarray of ints in [0, 255], shape (L, L), optional
+        Per-link quality flags; ``None`` = 0.
+
+    Returns
+    -------
+    list of RangeReport
+        Receiver by receiver in increasing id, each receiver's measured links in
+        increasing transmitter id, 24 per report, ``chunk`` counting from 0 per receiver.
+        Receivers that measured nothing get no report.
+    """
+    r = _check_int("encode_round", "round", round, 0, MAX_ROUND)
+    rng = _check_matrix("ranges", ranges, None)
+    L = rng.shape[0]
+    if L - 1 > MAX_UAV_ID:
+        raise ProtocolError(f"encode_round: at most {MAX_UAV_ID + 1} UAVs; got L={L}")
+    dop = np.full((L, L), np.nan) if doppler_hz is None else _check_matrix("doppler_hz", doppler_hz, (L, L))
+    snr = np.full((L, L), np.nan) if snr_db is None else _check_matrix("snr_db", snr_db, (L, L))
+    if quality is None:
+        qual = np.zeros((L, L), dtype=np.uint8)
+    else:
+        q = np.asarray(quality)
+        if q.shape != (L, L) or q.dtype.kind not in "iu" or (q.size and (q.min() < 0 or q.max() > 255)):
+            raise ProtocolError(f"encode_round: quality must be (L, L) ints in [0, 255]; got {describe(q)}")
+        qual = q.astype(np.uint8)
+    offdiag = ~np.eye(L, dtype=bool)
+    bad = offdiag & (np.isnan(rng) | (rng < 0.0) | (np.isfinite(rng) & (rng > MAX_RANGE_M)))
+    if np.any(bad):
+        i, j = np.argwhere(bad)[0]
+        raise ProtocolError(
+            f"encode_round: ranges[{i}, {j}] must be in [0, {MAX_RANGE_M:g}] m or inf; got {rng[i, j]!r}"
+        )
+    measured = offdiag & np.isfinite(rng)
+    rx_idx, tx_idx = np.nonzero(measured)  # row-major: receivers in order, tx sorted
+    counts = np.bincount(rx_idx, minlength=L)
+    tx_all = tx_idx.astype(np.uint16)
+    rng_all, dop_all = rng[rx_idx, tx_idx], dop[rx_idx, tx_idx]
+    snr_all, q_all = snr[rx_idx, tx_idx], qual[rx_idx, tx_idx]
+    reports: list[RangeReport] = []
+    start = 0
+    for rx, n in enumerate(counts.tolist()):
+        for chunk, lo in enumerate(range(start, start + n, LINKS_PER_REPORT)):
+            hi = min(lo + LINKS_PER_REPORT, start + n)
+            reports.append(
+                make_unchecked(
+                    RangeReport, round=r, rx=rx, chunk=chunk, tx=tx_all[lo:hi], range_m=rng_all[lo:hi],
+                    doppler_hz=dop_all[lo:hi], snr_db=snr_all[lo:hi], quality=q_all[lo:hi],
+                )
+            )
+        start += n
+    return reports
+
+
+def encode_truth(
+    round: int,
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    sim_time_s: float,
+    *,
+    ids: np.ndarray | None = None,
+) -> list[Truth]:
+    """Split a round's ground truth into :class:`Truth` chunks of 9 UAVs.
+
+    Parameters
+    ----------
+    round : int
+        Round number.
+    positions, velocities : ndarray, shape (L, 3)
+        Truth in metres and m/s.
+    sim_time_s : float
+        Simulation time [s].
+    ids : ndarray of int, shape (L,), optional
+        UAV id of each row; default ``0 .. L-1``.
+
+    Returns
+    -------
+    list of Truth
+        Chunks in row order, ``chunk`` counting from 0.
+    """
+    pos = np.asarray(positions, dtype=np.float64)
+    vel = np.asarray(velocities, dtype=np.float64)
+    if pos.ndim != 2 or pos.shape[1] != 3 or vel.shape != pos.shape:
+        raise ProtocolError(
+            f"encode_truth: positions and velocities must both be (L, 3); got {pos.shape}, {vel.shape}"
+        )
+    L = pos.shape[0]
+    id_arr = np.arange(L) if ids is None else np.asarray(ids)
+    if id_arr.shape != (L,):
+        raise ProtocolError(f"encode_truth: ids must have shape ({L},); got {id_arr.shape}")
+    return [
+        Truth(
+            round=round, ids=id_arr[lo : lo + UAVS_PER_TRUTH], positions=pos[lo : lo + UAVS_PER_TRUTH],
+            velocities=vel[lo : lo + UAVS_PER_TRUTH], sim_time_s=sim_time_s, chunk=k,
+        )
+        for k, lo in enumerate(range(0, L, UAVS_PER_TRUTH))
+    ]
+
+
+def round_end(
+    round: int,
+    num_uavs: int,
+    reports: Sequence[RangeReport],
+    truth: Sequence[Truth] = (),
+    *,
+    sim_time_s: float = 0.0,
+) -> RoundEnd:
+    """The :class:`RoundEnd` that closes a round made of ``reports`` and ``truth``."""
+    return RoundEnd(
+        round=round, num_uavs=num_uavs, reports_sent=len(reports),
+        links_sent=sum(len(r.tx) for r in reports), truth_sent=len(truth), sim_time_s=sim_time_s,
+    )
+
+
+def assemble(
+    reports: Iterable[RangeReport], num_uavs: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Turn the reports of one round into ``[rx, tx]`` matrices.
+
+    Parameters
+    ----------
+    reports : iterable of RangeReport
+        Any order; a link listed twice keeps its last value (never counted twice).
+    num_uavs : int
+        L; every id must be < L.
+
+    Returns
+    -------
+    ranges : ndarray of float64, shape (L, L)
+        Metres; ``np.inf`` = missing; diagonal 0 (what ``localization.localize`` expects).
+    doppler_hz, snr_db : ndarray of float64, shape (L, L)
+        NaN where not reported.
+    quality : ndarray of uint8, shape (L, L)
+        0 where not reported.
+    """
+    L = _check_int("assemble", "num_uavs", num_uavs, 1, NO_UAV)
+    reports = list(reports)
+    ranges = np.full((L, L), np.inf)
+    doppler = np.full((L, L), np.nan)
+    snr = np.full((L, L), np.nan)
+    quality = np.zeros((L, L), dtype=np.uint8)
+    if reports:
+        counts = np.fromiter((r.tx.shape[0] for r in reports), dtype=np.int64, count=len(reports))
+        rx = np.repeat(np.fromiter((r.rx for r in reports), dtype=np.int64, count=len(reports)), counts)
+        tx = np.concatenate([r.tx for r in reports]).astype(np.int64)
+        if rx.max() >= L or tx.max() >= L:
+            bad = int(max(rx.max(), tx.max()))
+            raise ProtocolError(f"assemble: UAV ids must be < num_uavs={L}; got id {bad}")
+        ranges[rx, tx] = np.concatenate([r.range_m for r in reports])
+        doppler[rx, tx] = np.concatenate([r.doppler_hz for r in reports])
+        snr[rx, tx] = np.concatenate([r.snr_db for r in reports])
+        quality[rx, tx] = np.concatenate([r.quality for r in reports])
+    np.fill_diagonal(ranges, 0.0)
+    return ranges, doppler, snr, quality
