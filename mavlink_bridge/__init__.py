@@ -1,1 +1,1 @@
-"""mavlink_bridge package (see DESIGN.md §2)."""
+"""The wire protocol: dialect, typed messages, codec, signing, framing, UDP endpoint, .tlog, round assembler."""

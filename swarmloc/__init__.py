@@ -1,9 +1,10 @@
 """swarmloc: relative localization of a UAV swarm without GNSS.
 
-The product is split into the top-level packages ``otfs``, ``localization``,
-``viz``, ``scenarios`` and ``mavlink_bridge`` (see DESIGN.md §2). This small
-package sits below all of them and holds only what every layer shares: the
-version and the root exception.
+The product is split into the top-level packages ``otfs``, ``localization``, ``viz``,
+``scenarios``, ``mavlink_bridge`` and ``swarmapp`` (docs/architecture.md). This small
+package sits below all of them and holds only what every layer shares: the version,
+the exceptions (:mod:`swarmloc.errors`), the validators (:mod:`swarmloc.validate`) and
+the BLAS thread limit (:mod:`swarmloc.threads`).
 """
 
 from __future__ import annotations

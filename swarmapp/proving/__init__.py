@@ -1,0 +1,1 @@
+"""What proves the product: the fault campaign, the fuzzer, the MAVLink benchmark."""

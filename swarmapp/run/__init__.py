@@ -1,0 +1,1 @@
+"""``swarmloc run``: both processes as children, their signals and their summary."""
