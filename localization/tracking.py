@@ -17,23 +17,14 @@ state ``[x, y, z, vx, vy, vz]``) and, every round:
    is lost, not the map), and drops tracks unseen for more than
    ``max_coast_rounds`` rounds.
 
-Gauge (how the frame is fixed, once)
-------------------------------------
-The first map that places at least four non-coplanar UAVs defines the frame: it is
-centred on its centroid and rotated onto its principal axes (largest variance
-first), each axis' sign chosen so that the coordinates' third moment is positive.
-That canonical frame does not depend on the frame ``localize`` happened to return.
-Later maps are aligned to the tracks, so the frame never flips or jumps.
-
-Relative ranging cannot observe the swarm's common translation or rotation, so
-neither can the tracks' velocities. After every update the rigid part (common
-velocity + rotation rate about the centroid) of the update's velocity increments
-is removed, and the rigid part of the velocities themselves is bled off with a
-10 s time constant. The frame therefore moves and turns with the swarm (zero mean
-linear and angular velocity of the tracks, a Tisserand frame): the tracked
-centroid stays near the origin, tracked velocities are the UAVs' motion relative
-to the swarm's rigid mean motion, and the frame does not drift. If every track is
-dropped, the next map defines the frame anew.
+Gauge. The first map placing at least four non-coplanar UAVs defines the frame:
+centred, on its principal axes, each axis' sign making the third moment positive (so
+it does not depend on the frame ``localize`` returned); later maps are aligned to the
+tracks, so the frame never flips or jumps. Ranging cannot observe the swarm's common
+translation or rotation, so after every update the rigid part of the velocity
+increments is removed and the rigid part of the velocities bled off (10 s time
+constant): the frame moves and turns with the swarm (a Tisserand frame) and does not
+drift. If every track is dropped, the next map defines the frame anew.
 
 Every array is indexed by UAV id in rows, shape ``(L, 3)``; a row of NaN in a map
 means "not placed this round".

@@ -1,51 +1,26 @@
 """Reassemble polling rounds from typed messages that arrive late, twice, or never.
 
-:class:`RoundAssembler` collects :class:`~mavlink_bridge.messages.RangeReport`,
-:class:`~mavlink_bridge.messages.Truth` and :class:`~mavlink_bridge.messages.RoundEnd` messages by
-round and hands out an :class:`AssembledRound` when the round is
+:class:`RoundAssembler` collects ``RangeReport``, ``Truth`` and ``RoundEnd`` messages by
+round and hands out an :class:`AssembledRound` once the round is
 
-- **complete**: its ``RoundEnd`` arrived and so did as many distinct reports (and truth
-  chunks) as it announced — returned by the :meth:`~RoundAssembler.add` call that
-  completed it; or
-- **superseded**: a newer round has started (two of its messages arrived) and
-  nothing arrived for this one for ``superseded_after_s`` — the relay sends rounds
-  in order, so what is still missing (its ``RoundEnd`` included) was lost; closed
-  by :meth:`~RoundAssembler.add` or :meth:`~RoundAssembler.poll` with whatever
-  arrived (``superseded=True``). This is what keeps a lossy link from waiting
-  ``timeout_s`` for every round that lost a packet (at 30 % datagram loss every
-  50-UAV round does); a lone message of a far round does not start it; or
-- **timed out**: nothing arrived for it for ``timeout_s`` — closed by
-  :meth:`~RoundAssembler.poll`, with whatever arrived (``complete=False``); or
-- **evicted**: more than ``max_open_rounds`` rounds are open, so the oldest is closed
-  (by :meth:`~RoundAssembler.add`, ``timed_out=True``); or
+- **complete**: its ``RoundEnd`` and as many distinct reports and truth chunks as it
+  announced have arrived (returned by the :meth:`~RoundAssembler.add` that completed it);
+- **superseded**: a newer round has started (two of its messages arrived) and nothing
+  came for this one for ``superseded_after_s``: the relay sends rounds in order, so the
+  rest was lost. This keeps a lossy link from waiting ``timeout_s`` for every round;
+- **timed out**: nothing arrived for ``timeout_s`` (:meth:`~RoundAssembler.poll`);
+- **evicted**: more than ``max_open_rounds`` are open (the oldest closes, ``timed_out``);
 - **flushed**: :meth:`~RoundAssembler.flush` at the end of a stream or replay.
 
-Rounds are handed out in increasing round order: a round closed while an older one
-is still being assembled waits until that one is closed too (at most
-``superseded_after_s`` of the older round's silence, once it has started). Only a
-message for a round older than every open round, and never seen before, can still
-produce an older round later.
-
-A report is identified by ``(rx, chunk)`` and a truth message by ``chunk``: a second copy
-is counted in ``duplicates`` and never double counts a range, whatever the order of
-arrival. The assembler never reads a clock: the caller passes ``now_s`` (monotonic time
-live, the ``.tlog`` timestamp in a replay).
-
-Rejected messages are counted in ``rejected`` (a dict by reason):
-
-- ``round_already_done``: the round was already handed out (late copies, replays);
-- ``round_too_old``: more than ``history`` rounds behind the newest round seen;
-- ``round_too_far_ahead``: more than ``max_round_jump`` rounds ahead of the newest round
-  seen (the first message ever seen sets the reference);
-- ``uav_id_out_of_range``: an id >= ``max_uavs`` (or a ``RoundEnd``/``Poll`` announcing
-  more than ``max_uavs`` UAVs: the round's matrices would be allocated from it), an id
-  >= the round's ``num_uavs`` once its ``RoundEnd`` is known, or found so when the
-  round is closed (those reports are dropped from the round);
-- ``round_end_conflict``: a second ``RoundEnd`` for a round that disagrees with the first.
-
-``num_uavs`` of a round is taken from its ``RoundEnd``, else from a :class:`Poll` for it
-(the ground station may ``add`` its own polls), else from the previous round, else from
-the largest id seen + 1.
+Rounds leave in increasing order. A report is identified by ``(rx, chunk)``, a truth
+message by ``chunk``: copies count in ``duplicates``, never twice in a range. The
+assembler reads no clock: the caller passes ``now_s`` (monotonic live, the ``.tlog``
+stamp in a replay). Rejections are counted by reason in ``rejected``:
+``round_already_done``, ``round_too_old`` (beyond ``history``), ``round_too_far_ahead``
+(beyond ``max_round_jump``), ``uav_id_out_of_range`` (ids or announced sizes beyond
+``max_uavs``, or ids beyond the round's ``num_uavs``) and ``round_end_conflict``.
+A round's ``num_uavs`` comes from its ``RoundEnd``, else a ``Poll`` for it, else the
+previous round, else the largest id seen + 1.
 """
 
 from __future__ import annotations

@@ -15,33 +15,17 @@ id      name                     direction                   max payload [B]
 Units and quantization are in the XML descriptions; :mod:`mavlink_bridge.messages`
 turns the messages into SI-unit dataclasses.
 
-Generation
-----------
-:func:`load` runs pymavlink's ``mavgen`` (MAVLink 2, Python 3) on first use and caches
-the generated module as ``<cache>/dialects/swarm_ranging_<key>.py``, where ``key`` hashes
-the XML, the included XML files and the pymavlink version, so an edited XML or a new
-pymavlink regenerates by itself. ``<cache>`` is ``$SWARMLOC_CACHE_DIR`` if set, else
-``$XDG_CACHE_HOME/swarmloc``, else ``~/.cache/swarmloc`` (and ``$TMPDIR/swarmloc-<uid>`` if
-that cannot be written). Generation writes into a
-private temporary directory and publishes with an atomic :func:`os.replace`, so two
-processes importing for the first time at once both end up with the same, complete file.
-Nothing is written into site-packages and no environment variable is read by pymavlink
-or changed: the generated module is the MAVLink 2 code whatever ``MAVLINK20`` says.
-
-The module is registered in :data:`sys.modules` as ``pymavlink.dialects.v20.swarm_ranging``
-(and as that package's attribute), so ``pickle``, ``mavutil.set_dialect("swarm_ranging")``
-(with ``MAVLINK20`` set) and pymavlink's tools find it.
-
-pymavlink's command-line tools
-------------------------------
-``python -m mavlink_bridge.dialect TOOL [ARGS...]`` runs one of pymavlink's tools
-(``mavlogdump.py``, ``mavloss.py``, ...) with the dialect registered first, e.g.::
-
-    python -m mavlink_bridge.dialect mavlogdump.py --dialect swarm_ranging run.tlog
-
-A bare ``mavlogdump.py --dialect swarm_ranging`` cannot work: pymavlink would try to
-generate the dialect from its own XML directory and write into site-packages.
-``python -m mavlink_bridge.dialect --path`` prints the cached module's path.
+Generation: :func:`load` runs pymavlink's ``mavgen`` (MAVLink 2) on first use and caches
+the module as ``<cache>/dialects/swarm_ranging_<key>.py``; ``key`` hashes the XML files and
+the pymavlink version, so an edit regenerates by itself. ``<cache>`` is
+``$SWARMLOC_CACHE_DIR``, else ``$XDG_CACHE_HOME/swarmloc``, else ``~/.cache/swarmloc``
+(``$TMPDIR/swarmloc-<uid>`` if unwritable). It is written to a private temporary file and
+published with :func:`os.replace` (two first imports at once agree); nothing goes into
+site-packages and no environment variable is read or changed. The module is registered
+as ``pymavlink.dialects.v20.swarm_ranging``, so ``pickle``, ``mavutil.set_dialect`` and
+pymavlink's tools find it: ``python -m mavlink_bridge.dialect mavlogdump.py --dialect
+swarm_ranging run.tlog`` runs a tool with it registered (a bare ``mavlogdump.py`` would
+try to generate it into site-packages); ``--path`` prints the cached module's path.
 """
 
 from __future__ import annotations
