@@ -13,7 +13,6 @@ import time
 from pathlib import Path
 
 import psutil
-import pytest
 
 from scenarios.model import packaged_scenarios
 
@@ -74,17 +73,19 @@ def test_sigterm_to_run_serve_leaves_no_process_of_the_run(tmp_path: Path, line_
             proc.wait()
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_a_signal_mid_run_stops_both_children(tmp_path: Path, line_reader, sig: int) -> None:
+def test_ctrl_c_mid_run_stops_both_children_even_if_started_with_sigint_ignored(
+    tmp_path: Path, line_reader
+) -> None:
     # Started with SIGINT ignored, as a background job of a non-interactive shell is:
-    # the entry point must restore it, or the run would never stop on Ctrl-C.
+    # the entry point must restore it, or the run would never stop on Ctrl-C. (SIGTERM
+    # takes the same path through the runner; the --serve test above sends it.)
     proc = _start([_long_tiny(tmp_path)], tmp_path, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     out = line_reader(proc.stdout)
     try:
         assert out.wait_for(lambda s: s.startswith("round    1 "), 180), "".join(out.lines[-10:])
         kids = _children(proc.pid, 2, 30)
         assert {k.cmdline()[3] for k in kids} == {"ground-station", "swarm"}
-        proc.send_signal(sig)
+        proc.send_signal(signal.SIGINT)
         assert _survivors(proc, kids, within_s=15.0) == []
         assert proc.returncode == 1  # an interrupted run is not a success
         assert out.wait_for(lambda s: s.startswith("rounds localized:"), 5)  # the summary, still
