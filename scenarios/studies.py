@@ -32,8 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from swarmloc.entry import limit_blas_threads
 from swarmloc.errors import ConfigError
-from swarmloc.threads import limit_blas_threads
 
 __all__ = [
     "RETENTION_CURVES",

@@ -15,10 +15,9 @@ import logging
 import sys
 from collections.abc import Callable, Sequence
 
-from swarmapp.lifecycle import restore_default_sigint
 from swarmapp.station.outputs import ViewerOptions
+from swarmloc.entry import limit_blas_threads, restore_default_sigint
 from swarmloc.errors import SwarmlocError
-from swarmloc.threads import limit_blas_threads
 
 log = logging.getLogger(__name__)
 
@@ -215,7 +214,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     # One BLAS thread for every command: the work is many small dense problems, run
-    # beside other processes (station and swarm, trials); see swarmloc.threads.
+    # beside other processes (station and swarm, trials); see swarmloc.entry.
     limit_blas_threads(1)
     try:
         return int(COMMANDS[args.command](args) or 0)

@@ -1,20 +1,11 @@
-"""Process lifecycle at the entry points: signal handling, set once per process."""
+"""How the application's processes stop: SIGINT and SIGTERM end their loops cleanly."""
 
 from __future__ import annotations
 
 import signal
 import threading
 
-__all__ = ["restore_default_sigint", "stop_on_signals"]
-
-
-def restore_default_sigint() -> None:
-    """Make Ctrl-C raise ``KeyboardInterrupt`` again.
-
-    A background job of a non-interactive shell starts with SIGINT ignored, and Python
-    keeps it so: such a process would never stop on Ctrl-C or on a forwarded SIGINT.
-    """
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+__all__ = ["stop_on_signals"]
 
 
 def stop_on_signals(stop: threading.Event) -> None:

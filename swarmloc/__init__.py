@@ -4,7 +4,7 @@ The product is split into the top-level packages ``otfs``, ``localization``, ``v
 ``scenarios``, ``mavlink_bridge`` and ``swarmapp`` (docs/architecture.md). This small
 package sits below all of them and holds only what every layer shares: the version,
 the exceptions (:mod:`swarmloc.errors`), the validators (:mod:`swarmloc.validate`) and
-the BLAS thread limit (:mod:`swarmloc.threads`).
+what an entry point sets once: one BLAS thread, default SIGINT (:mod:`swarmloc.entry`).
 """
 
 from __future__ import annotations

@@ -3,9 +3,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from swarmloc.threads import limit_blas_threads
+from swarmloc.entry import limit_blas_threads
 
-# The test session is an entry point like the CLI: one BLAS thread (see swarmloc.threads).
+# The test session is an entry point like the CLI: one BLAS thread (see swarmloc.entry).
 limit_blas_threads(1)
 
 

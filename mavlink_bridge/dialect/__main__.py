@@ -18,11 +18,11 @@ from __future__ import annotations
 import os
 import runpy
 import shutil
-import signal
 import sys
 from pathlib import Path
 
 from mavlink_bridge import dialect
+from swarmloc.entry import restore_default_sigint
 
 
 def _find_tool(name: str) -> str | None:
@@ -35,8 +35,7 @@ def _find_tool(name: str) -> str | None:
 
 
 def main(argv: list[str]) -> int:
-    # An entry point: Ctrl-C must work even when started with SIGINT ignored (a background job).
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    restore_default_sigint()  # an entry point: Ctrl-C works even if started with SIGINT ignored
     if not argv or argv[0] in ("-h", "--help"):
         print(__doc__)
         return 0 if argv else 2

@@ -1,8 +1,10 @@
-"""BLAS thread limits, set once per process at its entry point."""
+"""Process-wide settings an entry point makes once: the BLAS thread limit, default SIGINT."""
 
 from __future__ import annotations
 
-__all__ = ["limit_blas_threads"]
+import signal
+
+__all__ = ["limit_blas_threads", "restore_default_sigint"]
 
 _applied: int | None = None
 
@@ -24,3 +26,12 @@ def limit_blas_threads(limits: int = 1) -> None:
 
     threadpool_limits(limits=limits)
     _applied = limits
+
+
+def restore_default_sigint() -> None:
+    """Make Ctrl-C raise ``KeyboardInterrupt`` again.
+
+    A background job of a non-interactive shell starts with SIGINT ignored, and Python
+    keeps it so: such a process would never stop on Ctrl-C or on a forwarded SIGINT.
+    """
+    signal.signal(signal.SIGINT, signal.default_int_handler)
