@@ -11,6 +11,8 @@ from collections.abc import Collection
 from numbers import Integral, Real
 from typing import Any
 
+import numpy as np
+
 from swarmloc.errors import ConfigError, SwarmlocError, describe
 
 __all__ = ["check_bool", "check_choice", "check_int", "check_real", "invalid", "is_int"]
@@ -76,6 +78,6 @@ def check_choice(
 
 def check_bool(name: str, value: Any, *, error: type[SwarmlocError] = ConfigError) -> bool:
     """``value`` as a ``bool`` if it is one (numpy booleans included)."""
-    if not isinstance(value, bool) and type(value).__name__ != "bool_":
+    if not isinstance(value, bool | np.bool_):
         raise invalid(name, "True or False", value, error=error)
     return bool(value)
