@@ -507,6 +507,11 @@ def campaign_cases(quick: bool, family: Family) -> list[Case]:
         targets=("all-rounds", "flood", "counts"),
     )
     if quick:
+        # The run must outlast the flood: 8 rounds of 0.25 s ended before 100 000 datagrams
+        # were sent on a loaded machine, and the datagrams after the station's exit were
+        # neither counted nor dropped (the case then failed). 20 rounds leave ~4 s for it.
+        flood = Case(flood.name, flood.injected, _run_plain, changes={"rounds.count": 20}, kind="flood",
+                     targets=flood.targets)
         # 12 UAVs fill 3 datagrams a round: one lost datagram is a third of the round,
         # so the loss and NLoS targets (stated for default.toml) are the full campaign's;
         # here the invariants are checked and the numbers reported.
