@@ -17,23 +17,14 @@ state ``[x, y, z, vx, vy, vz]``) and, every round:
    is lost, not the map), and drops tracks unseen for more than
    ``max_coast_rounds`` rounds.
 
-Gauge (how the frame is fixed, once)
-------------------------------------
-The first map that places at least four non-coplanar UAVs defines the frame: it is
-centred on its centroid and rotated onto its principal axes (largest variance
-first), each axis' sign chosen so that the coordinates' third moment is positive.
-That canonical frame does not depend on the frame ``localize`` happened to return.
-Later maps are aligned to the tracks, so the frame never flips or jumps.
-
-Relative ranging cannot observe the swarm's common translation or rotation, so
-neither can the tracks' velocities. After every update the rigid part (common
-velocity + rotation rate about the centroid) of the update's velocity increments
-is removed, and the rigid part of the velocities themselves is bled off with a
-10 s time constant. The frame therefore moves and turns with the swarm (zero mean
-linear and angular velocity of the tracks, a Tisserand frame): the tracked
-centroid stays near the origin, tracked velocities are the UAVs' motion relative
-to the swarm's rigid mean motion, and the frame does not drift. If every track is
-dropped, the next map defines the frame anew.
+Gauge. The first map placing at least four non-coplanar UAVs defines the frame:
+centred, on its principal axes, each axis' sign making the third moment positive (so
+it does not depend on the frame ``localize`` returned); later maps are aligned to the
+tracks, so the frame never flips or jumps. Ranging cannot observe the swarm's common
+translation or rotation, so after every update the rigid part of the velocity
+increments is removed and the rigid part of the velocities bled off (10 s time
+constant): the frame moves and turns with the swarm (a Tisserand frame) and does not
+drift. If every track is dropped, the next map defines the frame anew.
 
 Every array is indexed by UAV id in rows, shape ``(L, 3)``; a row of NaN in a map
 means "not placed this round".
@@ -49,11 +40,12 @@ from dataclasses import dataclass
 import numpy as np
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
-from scipy.linalg import orthogonal_procrustes
 
-from swarmloc.errors import ConfigError, GeometryError, describe
+from localization.procrustes import RigidTransform, planarity, rigid_fit
+from swarmloc.errors import GeometryError, describe
+from swarmloc.validate import check_int, check_real
 
-__all__ = ["FrameTransform", "SwarmTracker", "TrackerUpdate", "robust_rigid_fit"]
+__all__ = ["SwarmTracker", "TrackerUpdate", "robust_rigid_fit"]
 
 log = logging.getLogger(__name__)
 
@@ -71,42 +63,6 @@ _CAUCHY_C = 3.0
 _INLIER_SIGMAS = 4.0
 # Time constant with which the tracks' rigid velocity field is bled to zero.
 _GAUGE_TIME_S = 10.0
-
-
-@dataclass(frozen=True, eq=False)
-class FrameTransform:
-    """A rigid map from a round's frame into the tracker's: ``y = x @ rotation + translation``.
-
-    Attributes
-    ----------
-    rotation : ndarray, shape (3, 3)
-        Orthogonal; ``det = -1`` when the round's map was mirrored.
-    translation : ndarray, shape (3,)
-    """
-
-    rotation: np.ndarray
-    translation: np.ndarray
-
-    def __post_init__(self) -> None:
-        r = np.asarray(self.rotation, dtype=float)
-        t = np.asarray(self.translation, dtype=float)
-        if r.shape != (3, 3) or not np.allclose(r.T @ r, np.eye(3), atol=1e-6):
-            raise GeometryError(
-                f"FrameTransform.rotation must be an orthogonal 3×3 matrix; got {describe(r)}"
-            )
-        if t.shape != (3,):
-            raise GeometryError(f"FrameTransform.translation must have shape (3,); got {t.shape}")
-        object.__setattr__(self, "rotation", r)
-        object.__setattr__(self, "translation", t)
-
-    @property
-    def reflection(self) -> bool:
-        """True when the transform mirrors (det(rotation) < 0)."""
-        return bool(np.linalg.det(self.rotation) < 0)
-
-    def apply(self, points: np.ndarray) -> np.ndarray:
-        """Map points, shape (n, 3), into the tracker's frame (NaN rows stay NaN)."""
-        return np.asarray(points, dtype=float) @ self.rotation + self.translation
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,7 +97,7 @@ class TrackerUpdate:
         Gated measurements farther from the prediction than any manoeuvre could
         take the UAV (``max_speed_mps``): a bad map node; ``positions`` keeps the
         track's prediction.
-    transform : FrameTransform or None
+    transform : RigidTransform or None
         Round frame → tracker frame; None when coasted.
     """
 
@@ -155,7 +111,7 @@ class TrackerUpdate:
     opened: np.ndarray
     gated: np.ndarray
     outliers: np.ndarray
-    transform: FrameTransform | None
+    transform: RigidTransform | None
 
 
 @dataclass
@@ -167,21 +123,12 @@ class _Track:
 
 
 def _centred_rank_ok(points: np.ndarray) -> bool:
-    if points.shape[0] < 4:
-        return False
-    s = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
-    return bool(s[0] > 0 and s[2] / s[0] > _PLANARITY_TOL)
+    return planarity(points) > _PLANARITY_TOL
 
 
-def _weighted_fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    wn = w / w.sum()
-    mu_s = wn @ src
-    mu_d = wn @ dst
-    sw = np.sqrt(wn)[:, None]
-    # Orthogonal Procrustes over O(3): reflections allowed, because MDS maps are
-    # defined only up to a reflection (DESIGN §6.5).
-    rotation, _ = orthogonal_procrustes(sw * (src - mu_s), sw * (dst - mu_d))
-    return rotation, mu_d - mu_s @ rotation
+def _weighted_fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> RigidTransform:
+    # Reflections allowed: MDS maps are defined only up to a reflection (DESIGN §6.5).
+    return rigid_fit(src, dst, weights=w, planarity_tol=0.0)
 
 
 def robust_rigid_fit(
@@ -191,7 +138,7 @@ def robust_rigid_fit(
     weights: np.ndarray | None = None,
     min_scale_m: float = 1e-6,
     max_iter: int = 20,
-) -> tuple[FrameTransform, np.ndarray]:
+) -> tuple[RigidTransform, np.ndarray]:
     """Rigid transform (reflection allowed) taking ``src`` onto ``dst``, robust to outliers.
 
     Iteratively reweighted least squares: weighted orthogonal Procrustes, then
@@ -213,7 +160,7 @@ def robust_rigid_fit(
 
     Returns
     -------
-    transform : FrameTransform
+    transform : RigidTransform
         ``dst ≈ transform.apply(src)``.
     residuals : ndarray, shape (n,)
         Residual norms ``|transform.apply(src) − dst|`` in metres.
@@ -235,31 +182,28 @@ def robust_rigid_fit(
             " (or a collinear/coplanar set)"
         )
     prior = np.ones(src.shape[0]) if weights is None else np.asarray(weights, dtype=float)
-    w = prior.copy()
-    rotation, translation = _weighted_fit(src, dst, w)
+    transform = _weighted_fit(src, dst, prior)
     for _ in range(max_iter):
-        r = np.linalg.norm(src @ rotation + translation - dst, axis=1)
+        r = np.linalg.norm(transform.apply(src) - dst, axis=1)
         sigma = max(float(np.median(r)) / _CHI3_MEDIAN, min_scale_m)
         w_new = prior / (1.0 + (r / (_CAUCHY_C * sigma)) ** 2)
-        if _centred_rank_ok(src[w_new > 1e-3 * w_new.max()]):
-            new_rotation, new_translation = _weighted_fit(src, dst, w_new)
-        else:
+        if not _centred_rank_ok(src[w_new > 1e-3 * w_new.max()]):
             break
-        converged = np.allclose(new_rotation, rotation, atol=1e-9) and np.allclose(
-            new_translation, translation, atol=1e-9
+        new = _weighted_fit(src, dst, w_new)
+        converged = np.allclose(new.rotation, transform.rotation, atol=1e-9) and np.allclose(
+            new.translation, transform.translation, atol=1e-9
         )
-        rotation, translation, w = new_rotation, new_translation, w_new
+        transform = new
         if converged:
             break
     # Final least-squares refit on the inliers with their prior weights only: the
     # residuals of the kept points then have zero weighted mean and zero moment,
     # so feeding them to the Kalman filters adds no common drift (see the gauge).
-    r = np.linalg.norm(src @ rotation + translation - dst, axis=1)
+    r = np.linalg.norm(transform.apply(src) - dst, axis=1)
     sigma = max(float(np.median(r)) / _CHI3_MEDIAN, min_scale_m)
     keep = r <= _INLIER_SIGMAS * sigma
     if _centred_rank_ok(src[keep]):
-        rotation, translation = _weighted_fit(src[keep], dst[keep], prior[keep])
-    transform = FrameTransform(rotation, translation)
+        transform = _weighted_fit(src[keep], dst[keep], prior[keep])
     return transform, np.linalg.norm(transform.apply(src) - dst, axis=1)
 
 
@@ -286,7 +230,7 @@ def _groups(components: Sequence[np.ndarray] | None, valid: np.ndarray) -> list[
     return sorted(groups, key=len, reverse=True)
 
 
-def _canonical_frame(points: np.ndarray) -> FrameTransform:
+def _canonical_frame(points: np.ndarray) -> RigidTransform:
     """The gauge: centroid at the origin, principal axes, positive third moments."""
     mean = points.mean(axis=0)
     centred = points - mean
@@ -300,7 +244,7 @@ def _canonical_frame(points: np.ndarray) -> FrameTransform:
             skew = float(coords[np.argmax(np.abs(coords[:, k])), k])
         if skew < 0:
             axes[:, k] = -axes[:, k]
-    return FrameTransform(axes, -mean @ axes)
+    return RigidTransform(rotation=axes.T, translation=-mean @ axes)
 
 
 class SwarmTracker:
@@ -332,9 +276,8 @@ class SwarmTracker:
     Notes
     -----
     See the module docstring for the round's steps and the frame's gauge.
-    :meth:`predict` is for a round that failed (no map); it advances the tracks
-    without counting a missed round against any of them. :meth:`predicted` only
-    looks ahead, and :meth:`restart` also forgets the clock.
+    :meth:`predicted` looks ahead without changing any state (a round that failed),
+    and :meth:`restart` also forgets the clock.
     """
 
     def __init__(
@@ -355,22 +298,12 @@ class SwarmTracker:
             ("init_velocity_std_mps", init_velocity_std_mps),
             ("max_speed_mps", max_speed_mps),
         ):
-            if (
-                isinstance(value, bool)
-                or not isinstance(value, int | float)
-                or not (math.isfinite(value) and value > 0)
-            ):
-                raise ConfigError(
-                    f"SwarmTracker.{name} must be a finite number > 0; got {describe(value)}"
-                )
+            check_real(f"SwarmTracker.{name}", value, lo=0, lo_open=True)
         for name, value, lo in (
             ("max_coast_rounds", max_coast_rounds, 0),
             ("reopen_after_rounds", reopen_after_rounds, 1),
         ):
-            if isinstance(value, bool) or not isinstance(value, int) or value < lo:
-                raise ConfigError(
-                    f"SwarmTracker.{name} must be an int >= {lo}; got {describe(value)}"
-                )
+            check_int(f"SwarmTracker.{name}", value, lo=lo)
         self.accel_std_mps2 = float(accel_std_mps2)
         self.meas_std_m = float(meas_std_m)
         self.gate_sigma = float(gate_sigma)
@@ -472,7 +405,7 @@ class SwarmTracker:
         aligned: np.ndarray,
         inliers: np.ndarray,
         opened: np.ndarray,
-        transform: FrameTransform | None,
+        transform: RigidTransform | None,
         gated: np.ndarray | None = None,
         outliers: np.ndarray | None = None,
     ) -> TrackerUpdate:
@@ -507,14 +440,6 @@ class SwarmTracker:
 
     # ------------------------------------------------------------------ public steps
 
-    def predict(self, t_s: float) -> TrackerUpdate:
-        """Advance every track to ``t_s`` with no measurement (a failed round)."""
-        self._advance(t_s)
-        n = self._size
-        return self._result(
-            "coasted", np.full((n, _DIM), np.nan), np.zeros(n, bool), np.zeros(n, bool), None
-        )
-
     def reset(self) -> None:
         """Drop every track; the next map defines the frame anew."""
         self._tracks.clear()
@@ -523,7 +448,7 @@ class SwarmTracker:
         """Drop every track and forget the clock: the next round starts afresh at any time.
 
         For a stream whose time went backwards (a restarted swarm, a bad timestamp),
-        which :meth:`update` and :meth:`predict` refuse.
+        which :meth:`update` refuses.
         """
         self._tracks.clear()
         self._t = None
@@ -532,8 +457,8 @@ class SwarmTracker:
     def predicted(self, t_s: float) -> np.ndarray:
         """Where the tracks will be at ``t_s``, without changing any state.
 
-        For a round without a map whose time may not be trusted: unlike
-        :meth:`predict` it does not advance the tracker's clock.
+        For a round without a map whose time may not be trusted: the tracker's clock
+        does not move.
 
         Returns
         -------
@@ -588,7 +513,7 @@ class SwarmTracker:
         opened = np.zeros(n, dtype=bool)
         aligned = np.full((n, _DIM), np.nan)
 
-        fits: list[tuple[np.ndarray, FrameTransform]] = []
+        fits: list[tuple[np.ndarray, RigidTransform]] = []
         for group in groups if self._tracks else []:
             common = np.array([i for i in group if int(i) in self._tracks], dtype=int)
             if not _centred_rank_ok(z[common]):

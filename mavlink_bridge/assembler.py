@@ -1,51 +1,26 @@
 """Reassemble polling rounds from typed messages that arrive late, twice, or never.
 
-:class:`RoundAssembler` collects :class:`~mavlink_bridge.codec.RangeReport`,
-:class:`~mavlink_bridge.codec.Truth` and :class:`~mavlink_bridge.codec.RoundEnd` messages by
-round and hands out an :class:`AssembledRound` when the round is
+:class:`RoundAssembler` collects ``RangeReport``, ``Truth`` and ``RoundEnd`` messages by
+round and hands out an :class:`AssembledRound` once the round is
 
-- **complete**: its ``RoundEnd`` arrived and so did as many distinct reports (and truth
-  chunks) as it announced — returned by the :meth:`~RoundAssembler.add` call that
-  completed it; or
-- **superseded**: a newer round has started (two of its messages arrived) and
-  nothing arrived for this one for ``superseded_after_s`` — the relay sends rounds
-  in order, so what is still missing (its ``RoundEnd`` included) was lost; closed
-  by :meth:`~RoundAssembler.add` or :meth:`~RoundAssembler.poll` with whatever
-  arrived (``superseded=True``). This is what keeps a lossy link from waiting
-  ``timeout_s`` for every round that lost a packet (at 30 % datagram loss every
-  50-UAV round does); a lone message of a far round does not start it; or
-- **timed out**: nothing arrived for it for ``timeout_s`` — closed by
-  :meth:`~RoundAssembler.poll`, with whatever arrived (``complete=False``); or
-- **evicted**: more than ``max_open_rounds`` rounds are open, so the oldest is closed
-  (by :meth:`~RoundAssembler.add`, ``timed_out=True``); or
+- **complete**: its ``RoundEnd`` and as many distinct reports and truth chunks as it
+  announced have arrived (returned by the :meth:`~RoundAssembler.add` that completed it);
+- **superseded**: a newer round has started (two of its messages arrived) and nothing
+  came for this one for ``superseded_after_s``: the relay sends rounds in order, so the
+  rest was lost. This keeps a lossy link from waiting ``timeout_s`` for every round;
+- **timed out**: nothing arrived for ``timeout_s`` (:meth:`~RoundAssembler.poll`);
+- **evicted**: more than ``max_open_rounds`` are open (the oldest closes, ``timed_out``);
 - **flushed**: :meth:`~RoundAssembler.flush` at the end of a stream or replay.
 
-Rounds are handed out in increasing round order: a round closed while an older one
-is still being assembled waits until that one is closed too (at most
-``superseded_after_s`` of the older round's silence, once it has started). Only a
-message for a round older than every open round, and never seen before, can still
-produce an older round later.
-
-A report is identified by ``(rx, chunk)`` and a truth message by ``chunk``: a second copy
-is counted in ``duplicates`` and never double counts a range, whatever the order of
-arrival. The assembler never reads a clock: the caller passes ``now_s`` (monotonic time
-live, the ``.tlog`` timestamp in a replay).
-
-Rejected messages are counted in ``rejected`` (a dict by reason):
-
-- ``round_already_done``: the round was already handed out (late copies, replays);
-- ``round_too_old``: more than ``history`` rounds behind the newest round seen;
-- ``round_too_far_ahead``: more than ``max_round_jump`` rounds ahead of the newest round
-  seen (the first message ever seen sets the reference);
-- ``uav_id_out_of_range``: an id >= ``max_uavs`` (or a ``RoundEnd``/``Poll`` announcing
-  more than ``max_uavs`` UAVs: the round's matrices would be allocated from it), an id
-  >= the round's ``num_uavs`` once its ``RoundEnd`` is known, or found so when the
-  round is closed (those reports are dropped from the round);
-- ``round_end_conflict``: a second ``RoundEnd`` for a round that disagrees with the first.
-
-``num_uavs`` of a round is taken from its ``RoundEnd``, else from a :class:`Poll` for it
-(the ground station may ``add`` its own polls), else from the previous round, else from
-the largest id seen + 1.
+Rounds leave in increasing order. A report is identified by ``(rx, chunk)``, a truth
+message by ``chunk``: copies count in ``duplicates``, never twice in a range. The
+assembler reads no clock: the caller passes ``now_s`` (monotonic live, the ``.tlog``
+stamp in a replay). Rejections are counted by reason in ``rejected``:
+``round_already_done``, ``round_too_old`` (beyond ``history``), ``round_too_far_ahead``
+(beyond ``max_round_jump``), ``uav_id_out_of_range`` (ids or announced sizes beyond
+``max_uavs``, or ids beyond the round's ``num_uavs``) and ``round_end_conflict``.
+A round's ``num_uavs`` comes from its ``RoundEnd``, else a ``Poll`` for it, else the
+previous round, else the largest id seen + 1.
 """
 
 from __future__ import annotations
@@ -56,8 +31,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mavlink_bridge import codec
-from swarmloc.errors import ConfigError
+from mavlink_bridge import messages
+from swarmloc.validate import check_int, check_real
 
 __all__ = ["AssembledRound", "RoundAssembler"]
 
@@ -143,9 +118,9 @@ class AssembledRound:
 class _OpenRound:
     first_seen_s: float
     last_seen_s: float
-    reports: dict[tuple[int, int], codec.RangeReport] = field(default_factory=dict)
-    truth: dict[int, codec.Truth] = field(default_factory=dict)
-    end: codec.RoundEnd | None = None
+    reports: dict[tuple[int, int], messages.RangeReport] = field(default_factory=dict)
+    truth: dict[int, messages.Truth] = field(default_factory=dict)
+    end: messages.RoundEnd | None = None
     poll_num_uavs: int | None = None
     duplicates: int = 0
     max_id: int = -1
@@ -192,28 +167,23 @@ class RoundAssembler:
         self,
         *,
         timeout_s: float,
-        max_uavs: int = codec.NO_UAV,
+        max_uavs: int = messages.NO_UAV,
         max_open_rounds: int = 8,
         history: int = 1024,
         max_round_jump: int = 1000,
         superseded_after_s: float | None = None,
     ) -> None:
-        if not isinstance(timeout_s, int | float) or not timeout_s > 0:
-            raise ConfigError(f"RoundAssembler.timeout_s must be a number > 0; got {timeout_s!r}")
+        check_real("RoundAssembler.timeout_s", timeout_s, lo=0, lo_open=True, what="a number")
         if superseded_after_s is None:
             superseded_after_s = min(0.05, float(timeout_s))
-        if not isinstance(superseded_after_s, int | float) or not superseded_after_s > 0:
-            raise ConfigError(
-                f"RoundAssembler.superseded_after_s must be a number > 0; got {superseded_after_s!r}"
-            )
+        check_real("RoundAssembler.superseded_after_s", superseded_after_s, lo=0, lo_open=True, what="a number")
         for name, value, lo, hi in (
-            ("max_uavs", max_uavs, 1, codec.NO_UAV),
+            ("max_uavs", max_uavs, 1, messages.NO_UAV),
             ("max_open_rounds", max_open_rounds, 1, 10**6),
             ("history", history, 1, 10**9),
             ("max_round_jump", max_round_jump, 1, 2**32),
         ):
-            if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-                raise ConfigError(f"RoundAssembler.{name} must be an int in [{lo}, {hi}]; got {value!r}")
+            check_int(f"RoundAssembler.{name}", value, lo=lo, hi=hi)
         self.timeout_s = float(timeout_s)
         self.superseded_after_s = float(superseded_after_s)
         self.max_uavs = max_uavs
@@ -233,22 +203,17 @@ class RoundAssembler:
         self.rounds_timed_out = 0
         self.rounds_flushed = 0
 
-    @property
-    def open_rounds(self) -> list[int]:
-        """Round numbers being assembled."""
-        return sorted(self._open)
-
     def _reject(self, reason: str) -> list[AssembledRound]:
         self.rejected[reason] += 1
         return []
 
-    def add(self, msg: codec.Message, now_s: float) -> list[AssembledRound]:
+    def add(self, msg: messages.Message, now_s: float) -> list[AssembledRound]:
         """Take one typed message; return the rounds it made ready (usually none or one), in order.
 
-        Heartbeats are ignored; a :class:`~mavlink_bridge.codec.Poll` only records the
+        Heartbeats are ignored; a :class:`~mavlink_bridge.messages.Poll` only records the
         round's ``num_uavs``.
         """
-        if isinstance(msg, codec.Heartbeat):
+        if isinstance(msg, messages.Heartbeat):
             return []
         r = msg.round
         if r in self._done:
@@ -259,13 +224,13 @@ class RoundAssembler:
             if r > self._newest + self.max_round_jump:
                 return self._reject("round_too_far_ahead")
         top = -1
-        if isinstance(msg, codec.RangeReport):
+        if isinstance(msg, messages.RangeReport):
             top = max(msg.rx, int(msg.tx.max()))
-        elif isinstance(msg, codec.Truth):
+        elif isinstance(msg, messages.Truth):
             top = int(msg.ids.max())
         if top >= self.max_uavs:
             return self._reject("uav_id_out_of_range")
-        if isinstance(msg, codec.RoundEnd | codec.Poll):
+        if isinstance(msg, messages.RoundEnd | messages.Poll):
             if msg.num_uavs > self.max_uavs:
                 return self._reject("uav_id_out_of_range")
         st = self._open.get(r)
@@ -278,7 +243,7 @@ class RoundAssembler:
             st = self._open[r] = _OpenRound(first_seen_s=now_s, last_seen_s=now_s)
             self._newest = r if self._newest is None else max(self._newest, r)
         st.last_seen_s = max(st.last_seen_s, now_s)
-        if isinstance(msg, codec.RangeReport):
+        if isinstance(msg, messages.RangeReport):
             key = (msg.rx, msg.chunk)
             if key in st.reports:
                 st.duplicates += 1
@@ -286,14 +251,14 @@ class RoundAssembler:
             else:
                 st.reports[key] = msg
                 st.max_id = max(st.max_id, top)
-        elif isinstance(msg, codec.Truth):
+        elif isinstance(msg, messages.Truth):
             if msg.chunk in st.truth:
                 st.duplicates += 1
                 self.duplicates += 1
             else:
                 st.truth[msg.chunk] = msg
                 st.max_id = max(st.max_id, top)
-        elif isinstance(msg, codec.RoundEnd):
+        elif isinstance(msg, messages.RoundEnd):
             if st.end is None:
                 st.end = msg
             elif (st.end.num_uavs, st.end.reports_sent, st.end.truth_sent) != (
@@ -303,7 +268,7 @@ class RoundAssembler:
             else:
                 st.duplicates += 1
                 self.duplicates += 1
-        elif isinstance(msg, codec.Poll):
+        elif isinstance(msg, messages.Poll):
             st.poll_num_uavs = msg.num_uavs
         started = len(st.reports) + len(st.truth) + (st.end is not None) >= 2
         if started and (self._newest_started is None or r > self._newest_started):
@@ -370,7 +335,7 @@ class RoundAssembler:
             fits = [rep.rx < L and int(rep.tx.max()) < L for rep in reports]
             self.rejected["uav_id_out_of_range"] += fits.count(False)
             reports = [rep for rep, ok in zip(reports, fits, strict=True) if ok]
-        ranges, doppler, snr, quality = codec.assemble(reports, L)
+        ranges, doppler, snr, quality = messages.assemble(reports, L)
         truth_pos = truth_vel = None
         sim_time = end.sim_time_s if end is not None else None
         if st.truth:

@@ -22,6 +22,7 @@ import sys
 from pathlib import Path
 
 from mavlink_bridge import dialect
+from swarmloc.entry import restore_default_sigint
 
 
 def _find_tool(name: str) -> str | None:
@@ -34,6 +35,7 @@ def _find_tool(name: str) -> str | None:
 
 
 def main(argv: list[str]) -> int:
+    restore_default_sigint()  # an entry point: Ctrl-C works even if started with SIGINT ignored
     if not argv or argv[0] in ("-h", "--help"):
         print(__doc__)
         return 0 if argv else 2

@@ -3,6 +3,7 @@ from __future__ import annotations
 import collections
 import json
 import os
+import select
 import subprocess
 import sys
 import textwrap
@@ -10,16 +11,16 @@ import textwrap
 import numpy as np
 import pytest
 
-from mavlink_bridge import codec, link, tlog
+from mavlink_bridge import framing, messages, tlog
 
 
-def _packets(rng: np.random.Generator, key: bytes | None, L: int = 15) -> tuple[list[codec.Message], list[bytes]]:
+def _packets(rng: np.random.Generator, key: bytes | None, L: int = 15) -> tuple[list[messages.Message], list[bytes]]:
     ranges = rng.uniform(1.0, 1200.0, (L, L))
     ranges[rng.random((L, L)) < 0.2] = np.inf
-    reports = codec.encode_round(2, ranges, rng.normal(0, 200, (L, L)), rng.normal(18, 4, (L, L)))
-    truth = codec.encode_truth(2, rng.normal(0, 50, (L, 3)), rng.normal(0, 2, (L, 3)), 7.25)
-    msgs: list[codec.Message] = [codec.Heartbeat(), *reports, *truth, codec.round_end(2, L, reports, truth, sim_time_s=7.25)]
-    return msgs, link.PacketEncoder(system_id=3, component_id=1, key=key).encode(msgs)
+    reports = messages.encode_round(2, ranges, rng.normal(0, 200, (L, L)), rng.normal(18, 4, (L, L)))
+    truth = messages.encode_truth(2, rng.normal(0, 50, (L, 3)), rng.normal(0, 2, (L, 3)), 7.25)
+    msgs: list[messages.Message] = [messages.Heartbeat(), *reports, *truth, messages.round_end(2, L, reports, truth, sim_time_s=7.25)]
+    return msgs, framing.PacketEncoder(system_id=3, component_id=1, key=key).encode(msgs)
 
 
 def _write(path, packets, t0=1_700_000_000_000_000):
@@ -87,19 +88,19 @@ def test_empty_and_random_files_never_raise(tmp_path, rng):
 def test_replay_goes_through_the_live_validation_path(tmp_path, rng, key):
     msgs, packets = _packets(rng, key)
     path = tmp_path / "r.tlog"
-    unsigned = link.PacketEncoder(system_id=3, component_id=1).encode(msgs[1:3])
-    forged = link.PacketEncoder(system_id=3, component_id=1, key=bytes(32)).encode(msgs[1:2])
+    unsigned = framing.PacketEncoder(system_id=3, component_id=1).encode(msgs[1:3])
+    forged = framing.PacketEncoder(system_id=3, component_id=1, key=bytes(32)).encode(msgs[1:2])
     stream = packets[:10] + unsigned + forged + packets[5:6] + packets[10:]  # one replay of packet 5
     stamps = _write(path, stream)
-    live = link.PacketDecoder(key=key).feed_many(stream)
+    live = framing.PacketDecoder(key=key).feed_many(stream)
     replay = tlog.TlogReplay(path, key=key, batch=7)
     got = list(replay)
     assert [type(m) for _, m in got] == [type(m) for m in live] == [type(m) for m in msgs]
     assert (replay.stats.unsigned, replay.stats.bad_signature, replay.stats.replayed) == (2, 1, 1)
     kept = [i for i in range(len(stream)) if i not in (10, 11, 12, 13)]
     assert [t for t, _ in got] == [stamps[i] for i in kept]
-    reports = [m for _, m in got if isinstance(m, codec.RangeReport)]
-    originals = [m for m in msgs if isinstance(m, codec.RangeReport)]
+    reports = [m for _, m in got if isinstance(m, messages.RangeReport)]
+    originals = [m for m in msgs if isinstance(m, messages.RangeReport)]
     for a, b in zip(reports, originals, strict=True):
         assert np.array_equal(a.tx, b.tx) and np.allclose(a.range_m, b.range_m, atol=5e-4, rtol=0)
 
@@ -121,14 +122,14 @@ def test_pymavlink_mavlogdump_reads_our_signed_tlog(tmp_path, rng, key):
     types = collections.Counter(r["meta"]["type"] for r in records)
     assert types == {
         "HEARTBEAT": 1,
-        "SWARM_RANGE_REPORT": sum(isinstance(m, codec.RangeReport) for m in msgs),
-        "SWARM_TRUTH_SIM_ONLY": sum(isinstance(m, codec.Truth) for m in msgs),
+        "SWARM_RANGE_REPORT": sum(isinstance(m, messages.RangeReport) for m in msgs),
+        "SWARM_TRUTH_SIM_ONLY": sum(isinstance(m, messages.Truth) for m in msgs),
         "SWARM_ROUND_END": 1,
     }
     assert [round(r["meta"]["timestamp"] * 1e6) for r in records] == stamps
     first = msgs[1]
     dumped = records[1]["data"]
-    assert isinstance(first, codec.RangeReport)
+    assert isinstance(first, messages.RangeReport)
     assert dumped["rx"] == first.rx and dumped["tx"][: dumped["count"]] == first.tx.tolist()
     want_mm = np.where(np.isinf(first.range_m), 2**32 - 1, np.rint(first.range_m * 1000)).astype(np.int64)
     assert dumped["range"][: dumped["count"]] == want_mm.tolist()
@@ -158,7 +159,8 @@ def test_a_killed_writer_loses_nothing_it_wrote(tmp_path, rng):
     )
     child = subprocess.Popen([sys.executable, "-c", script, str(path), str(blob)], stdout=subprocess.PIPE, text=True)
     try:
-        assert child.stdout.readline().strip() == "written"
+        ready, _, _ = select.select([child.stdout], [], [], 60)
+        assert ready and child.stdout.readline().strip() == "written"
     finally:
         child.kill()
         child.wait()

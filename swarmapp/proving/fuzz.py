@@ -9,7 +9,7 @@ kind, never delivering one intact:
 - a valid packet with a random header byte (length, flags, sequence, ids, message id);
 - two or three of the above spliced into one datagram;
 
-and feeds them to a :class:`~mavlink_bridge.link.PacketDecoder`. With signing on, every
+and feeds them to a :class:`~mavlink_bridge.framing.PacketDecoder`. With signing on, every
 datagram must be rejected and counted (``datagrams_rejected == datagrams``) and none may be
 accepted; without signing, CRC-16 lets an occasional multi-bit corruption through, which
 the content validation then mostly rejects — the counts are reported.
@@ -19,7 +19,7 @@ signed, for each custom message, so the content validation of
 :func:`mavlink_bridge.codec.decode_payloads` sees every kind of nonsense; each packet is
 either accepted as a valid typed message or counted ``invalid``.
 
-``python -m mavlink_bridge.fuzz [N_BYTES]`` runs both and prints the counts.
+``python -m swarmapp.proving.fuzz [N_BYTES]`` runs both and prints the counts.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from mavlink_bridge import codec, link
+from mavlink_bridge import codec, framing, messages
 
 __all__ = ["FuzzResult", "corpus", "run_fuzz", "run_payload_fuzz"]
 
@@ -56,7 +56,7 @@ class FuzzResult:
     seconds : float
         Wall time.
     stats : dict
-        The decoder's :meth:`~mavlink_bridge.link.LinkStats.as_dict`.
+        The decoder's :meth:`~mavlink_bridge.framing.LinkStats.as_dict`.
     """
 
     bytes_fuzzed: int
@@ -76,14 +76,14 @@ def corpus(*, key: bytes | None, rng: np.random.Generator, num_uavs: int = 40) -
     doppler = rng.normal(0.0, 800.0, (L, L))
     snr = rng.normal(20.0, 8.0, (L, L))
     quality = rng.integers(0, 256, (L, L))
-    reports = codec.encode_round(3, ranges, doppler, snr, quality)
-    truth = codec.encode_truth(3, rng.normal(0.0, 300.0, (L, 3)), rng.normal(0.0, 10.0, (L, 3)), 12.0)
-    poll = codec.Poll(
+    reports = messages.encode_round(3, ranges, doppler, snr, quality)
+    truth = messages.encode_truth(3, rng.normal(0.0, 300.0, (L, 3)), rng.normal(0.0, 10.0, (L, 3)), 12.0)
+    poll = messages.Poll(
         round=4, num_uavs=L, schedule_seed=7, M=32, N=32, delta_f_hz=552.3e3, carrier_hz=5.1e9,
         pilot_snr_db=25.0, data_to_pilot_db=-10.0,
     )
-    msgs: list[Any] = [codec.Heartbeat(), poll, *reports, *truth, codec.round_end(3, L, reports, truth, sim_time_s=12.0)]
-    return link.PacketEncoder(system_id=1, component_id=1, key=key).encode(msgs)
+    msgs: list[Any] = [messages.Heartbeat(), poll, *reports, *truth, messages.round_end(3, L, reports, truth, sim_time_s=12.0)]
+    return framing.PacketEncoder(system_id=1, component_id=1, key=key).encode(msgs)
 
 
 def _mutate(kind: str, base: list[bytes], rng: np.random.Generator) -> bytes:
@@ -133,7 +133,7 @@ def run_fuzz(
         Datagrams per ``feed_many`` call.
     """
     base = corpus(key=key, rng=rng)
-    decoder = link.PacketDecoder(key=key, require_signing=key is not None)
+    decoder = framing.PacketDecoder(key=key, require_signing=key is not None)
     return _drive(decoder, lambda: _mutate(str(rng.choice(_MUTATIONS)), base, rng), n_bytes, batch)
 
 
@@ -143,8 +143,8 @@ def run_payload_fuzz(*, n_packets: int, key: bytes | None, rng: np.random.Genera
     Every delivered message is re-validated by constructing its dataclass anew; a
     failure there counts as a crash.
     """
-    encoder = link.PacketEncoder(system_id=1, component_id=1, key=key)
-    decoder = link.PacketDecoder(key=key)
+    encoder = framing.PacketEncoder(system_id=1, component_id=1, key=key)
+    decoder = framing.PacketDecoder(key=key)
     ids = sorted(codec.CUSTOM_IDS)
     sizes = {i: codec.wire_dtype(i).itemsize for i in ids}
 
@@ -154,8 +154,8 @@ def run_payload_fuzz(*, n_packets: int, key: bytes | None, rng: np.random.Genera
         if msgid == codec.ID_RANGE_REPORT and rng.random() < 0.5:
             # Mostly plausible counts so that the later checks are reached too.
             rec = np.frombuffer(payload, dtype=codec.wire_dtype(msgid)).copy()
-            rec["count"] = rng.integers(1, codec.LINKS_PER_REPORT + 1)
-            rec["tx"] = rng.permutation(codec.LINKS_PER_REPORT * 3)[: codec.LINKS_PER_REPORT] + 100
+            rec["count"] = rng.integers(1, messages.LINKS_PER_REPORT + 1)
+            rec["tx"] = rng.permutation(messages.LINKS_PER_REPORT * 3)[: messages.LINKS_PER_REPORT] + 100
             payload = rec.tobytes()
         return encoder.frame(msgid, payload)
 
@@ -163,14 +163,14 @@ def run_payload_fuzz(*, n_packets: int, key: bytes | None, rng: np.random.Genera
     return result
 
 
-def _revalidate(msg: codec.Message) -> None:
+def _revalidate(msg: messages.Message) -> None:
     """Construct the message anew through its validating ``__post_init__``."""
     cls = type(msg)
     cls(**{name: getattr(msg, name) for name in cls.__dataclass_fields__})
 
 
 def _drive(
-    decoder: link.PacketDecoder,
+    decoder: framing.PacketDecoder,
     make: Callable[[], bytes],
     n_bytes: int,
     batch: int,
