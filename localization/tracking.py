@@ -340,6 +340,11 @@ class SwarmTracker:
         """Tracked velocities, shape (L, 3); NaN rows without a track."""
         return self._collect(_DIM)
 
+    @property
+    def position_std_m(self) -> np.ndarray:
+        """Per-axis RMS std of each tracked position, shape (L,); NaN without a track."""
+        return self._position_std()
+
     def _collect(self, offset: int) -> np.ndarray:
         out = np.full((self._size, _DIM), np.nan)
         for i, track in self._tracks.items():

@@ -28,7 +28,7 @@ from .refine import OUTLIER_Z, fit_is_plausible
 from .rigidity import rigid_components
 from .uniqueness import uniqueness
 
-__all__ = ["DECISIVE_CHI2", "Verdict", "better_mirrors", "check_solution", "mirror_test"]
+__all__ = ["DECISIVE_CHI2", "Verdict", "better_mirrors", "check_solution", "mirror_test", "mirror_twins", "resolve_with_prior"]
 
 DECISIVE_CHI2 = 25.0
 """Δχ² by which a UAV's position must fit its links better than its mirror image to be
@@ -244,3 +244,68 @@ def check_solution(
         misfit=misfit,
         timings={"rigidity": t1 - t0, "checks": t2 - t1, "covariance": t3 - t2},
     )
+
+
+def resolve_with_prior(
+    positions: NDArray[np.float64],
+    twins: NDArray[np.bool_],
+    d: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    prior: NDArray[np.float64],
+    prior_std_m: NDArray[np.float64],
+    *,
+    gate_sigmas: float = 4.0,
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Settle mirror ambiguities with a prior (e.g. the tracks' prediction).
+
+    A UAV that is ambiguous because its mirror through its neighbours' plane fits its
+    links as well (on 3 links, or with nearly coplanar neighbours) has two candidate
+    positions. With a prior in the map's
+    frame (the predicted tracks, aligned on the localized UAVs), the candidate within
+    ``gate_sigmas`` of the prior wins when the other lies outside it; the data and the
+    prior together then determine the UAV.
+
+    Parameters
+    ----------
+    positions : ndarray, shape (L, 3)
+        The map (NaN = unplaced).
+    twins : ndarray of bool, shape (L,)
+        The mirror-ambiguous UAVs (see :func:`mirror_twins`).
+    d, sigma : ndarray, shape (L, L)
+        Symmetric ranges (``inf`` = missing) and their std.
+    prior : ndarray, shape (L, 3)
+        Prior positions in the map's frame, NaN where none.
+    prior_std_m : ndarray, shape (L,)
+        Per-axis std of the prior (the prediction's and the map's, combined).
+
+    Returns
+    -------
+    positions : ndarray, shape (L, 3)
+        The map with resolved UAVs moved to their winning candidate.
+    resolved : ndarray of bool, shape (L,)
+    """
+    out = np.asarray(positions, dtype=np.float64).copy()
+    resolved = np.zeros(len(out), dtype=bool)
+    placed = np.isfinite(out[:, 0])
+    cand = np.flatnonzero(np.asarray(twins, dtype=bool) & placed & np.isfinite(prior[:, 0]))
+    if not cand.size:
+        return out, resolved
+    adj = np.isfinite(d) & placed[:, None] & placed[None, :]
+    np.fill_diagonal(adj, False)
+    cand = cand[adj[cand].sum(axis=1) >= 3]
+    i, j = np.nonzero(np.triu(adj, k=1))
+    _, _, mirror = mirror_test(out, i, j, d[i, j], sigma[i, j], cand)
+    gate = gate_sigmas * np.sqrt(3.0) * prior_std_m[cand]
+    near_here = np.linalg.norm(out[cand] - prior[cand], axis=1)
+    near_mirror = np.linalg.norm(mirror - prior[cand], axis=1)
+    take_mirror = (near_mirror <= gate) & (near_here > gate)
+    keep_here = (near_here <= gate) & (near_mirror > gate)
+    out[cand[take_mirror]] = mirror[take_mirror]
+    resolved[cand[take_mirror | keep_here]] = True
+    return out, resolved
+
+
+def mirror_twins(status: NDArray[np.str_], reason: NDArray[np.str_]) -> NDArray[np.bool_]:
+    """The ambiguous UAVs whose alternative is their own mirror image (not a fold of a
+    whole part): those a prior position can settle."""
+    return (np.asarray(status) == "ambiguous") & (np.char.find(np.asarray(reason, dtype=str), "mirror") >= 0)

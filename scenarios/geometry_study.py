@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from .studies import StudyOutput, _run_parallel, _trial_rng, _write_csv
+from .trials import StudyOutput, run_parallel, trial_rng, write_csv
 
 __all__ = ["GEOMETRIES", "GEOMETRY_CURVES", "geometry_study"]
 
@@ -64,7 +64,7 @@ def _geometry_trial(
     from localization.synthetic import box_swarm, measured_ranges
     from localization.uniqueness import uniqueness
 
-    rng = _trial_rng(seed, point, trial)
+    rng = trial_rng(seed, point, trial)
     truth = box_swarm(n_uavs, size_m=GEOMETRIES[geometry], rng=rng)
     mask = _radio_graph_with_degree(truth, links_per_uav)
     ranges = measured_ranges(truth, mask, sigma_m=SIGMA_M, rng=rng)
@@ -147,8 +147,8 @@ def geometry_study(
             for t in range(reps):
                 tasks.append((point, t, seed, geometry, n, float(k), curves))
             point += 1
-    rows = _run_parallel(_geometry_trial, tasks, n_jobs=n_jobs, description="geometry", progress=progress)
-    csv_path = _write_csv(out_dir / "geometry.csv", rows)
+    rows = run_parallel(_geometry_trial, tasks, n_jobs=n_jobs, description="geometry", progress=progress)
+    csv_path = write_csv(out_dir / "geometry.csv", rows)
     png_path = out_dir / "geometry.png"
     plot_geometry(rows, png_path)
     return StudyOutput(csv_path=csv_path, png_path=png_path, rows=rows)

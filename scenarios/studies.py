@@ -22,18 +22,18 @@ Every study writes ``<name>.csv`` (one row per trial and curve) and
 
 from __future__ import annotations
 
-import csv
 import logging
 import time
-from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from swarmloc.entry import limit_blas_threads
 from swarmloc.errors import ConfigError
+
+from .geometry_study import geometry_study
+from .trials import StudyOutput, run_parallel, trial_rng, write_csv
 
 __all__ = [
     "RETENTION_CURVES",
@@ -60,75 +60,6 @@ RETENTION_CURVES: dict[str, dict[str, Any]] = {
 }
 """The curves of Fig. 4/5: the paper's method, its fixed-k variant, the two
 baselines, all paper-faithful (no refinement), and our refined pipeline."""
-
-
-@dataclass(frozen=True)
-class StudyOutput:
-    """What a study wrote: the CSV of every trial and the figure."""
-
-    csv_path: Path
-    png_path: Path
-    rows: list[dict[str, Any]]
-    extra: tuple[Path, ...] = ()
-
-
-# ---------------------------------------------------------------- trial running
-
-
-def _trial_rng(seed: int, point: int, trial: int) -> np.random.Generator:
-    return np.random.default_rng(np.random.SeedSequence([seed, point, trial]))
-
-
-def _single_threaded(fn: Callable[..., list[dict[str, Any]]], *task: Any) -> list[dict[str, Any]]:
-    """One trial; its worker process gets one BLAS thread at its first trial (trials are
-    the parallel unit)."""
-    limit_blas_threads(1)
-    return fn(*task)
-
-
-def _run_parallel(
-    fn: Callable[..., list[dict[str, Any]]],
-    tasks: Sequence[tuple[Any, ...]],
-    *,
-    n_jobs: int,
-    description: str,
-    progress: bool,
-) -> list[dict[str, Any]]:
-    """Run ``fn(*task)`` for every task on joblib workers, in task order, with a progress bar."""
-    from joblib import Parallel, delayed
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
-
-    rows: list[dict[str, Any]] = []
-    results: Iterable[list[dict[str, Any]]] = Parallel(n_jobs=n_jobs, return_as="generator")(
-        delayed(_single_threaded)(fn, *task) for task in tasks
-    )
-    with Progress(
-        "[progress.description]{task.description}",
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        disable=not progress,
-        transient=False,
-    ) as bar:
-        job = bar.add_task(description, total=len(tasks))
-        for chunk in results:
-            rows.extend(chunk)
-            bar.advance(job)
-    return rows
-
-
-def _write_csv(path: Path, rows: list[dict[str, Any]]) -> Path:
-    if not rows:
-        raise ConfigError(f"no rows to write to {path}")
-    fields: list[str] = []
-    for row in rows:
-        fields.extend(k for k in row if k not in fields)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=fields)
-        writer.writeheader()
-        writer.writerows(rows)
-    return path
 
 
 def _median_by(rows: list[dict[str, Any]], keys: Sequence[str], value: str) -> dict[tuple, float]:
@@ -224,7 +155,7 @@ def _localization_trial(
     from localization.rigidity import rigid_components
     from localization.synthetic import random_swarm
 
-    rng = _trial_rng(seed, point, trial)
+    rng = trial_rng(seed, point, trial)
     truth = random_swarm(n_uavs, side_m=SIDE_M, rng=rng)
     ranges, sigma = _ranges_for(truth, ranging=ranging, sigma_m=sigma_m, retention=retention, rng=rng)
     anchors = _anchors(truth, rng)
@@ -292,7 +223,7 @@ def _localization_sweep(
             for t in range(trials):
                 tasks.append((point, t, seed, int(n), float(r), ranging, sigma_m, tuple(curves)))
             point += 1
-    return _run_parallel(
+    return run_parallel(
         _localization_trial, tasks, n_jobs=n_jobs, description=name, progress=progress
     )
 
@@ -318,7 +249,7 @@ def retention_study(
         ranging=ranging, sigma_m=sigma_m, curves=list(RETENTION_CURVES), n_jobs=n_jobs,
         progress=progress,
     )
-    csv_path = _write_csv(out_dir / "retention.csv", rows)
+    csv_path = write_csv(out_dir / "retention.csv", rows)
     png_path = out_dir / "retention.png"
     gf = _median_by(rows, ["method", "retention"], "rmse_gauge_free_m")
     a4 = _median_by(rows, ["method", "retention"], "rmse_anchor4_m")
@@ -358,7 +289,7 @@ def size_study(
         ranging=ranging, sigma_m=sigma_m, curves=list(RETENTION_CURVES), n_jobs=n_jobs,
         progress=progress,
     )
-    csv_path = _write_csv(out_dir / "size.csv", rows)
+    csv_path = write_csv(out_dir / "size.csv", rows)
     png_path = out_dir / "size.png"
     gf = _median_by(rows, ["method", "L", "retention"], "rmse_gauge_free_m")
     crlb = _median_by(rows, ["L", "retention"], "crlb_m")
@@ -388,7 +319,7 @@ def _isac_trial(point: int, seed: int, ratio_db: float, n_links: int, receiver: 
 
     cfg = OtfsConfig(data_aided=ISAC_RECEIVERS[receiver])
     # the paper's Fig. 6 swarm: links 10 … 1800 m, UAV-like radial speeds
-    rows = sweep_data_to_pilot([ratio_db], n_links, cfg, _trial_rng(seed, point, 0), workers=1)
+    rows = sweep_data_to_pilot([ratio_db], n_links, cfg, trial_rng(seed, point, 0), workers=1)
     return [{"receiver": receiver} | row for row in rows]
 
 
@@ -411,8 +342,8 @@ def isac_study(
     ratios = [-20.0, -10.0, -5.0, 0.0] if quick else [float(x) for x in range(-20, 1)]
     n_links = trials or (2000 if quick else 20000)
     tasks = [(p, seed, r, n_links, rx) for rx in ISAC_RECEIVERS for p, r in enumerate(ratios)]
-    rows = _run_parallel(_isac_trial, tasks, n_jobs=n_jobs, description="isac", progress=progress)
-    csv_path = _write_csv(out_dir / "isac.csv", rows)
+    rows = run_parallel(_isac_trial, tasks, n_jobs=n_jobs, description="isac", progress=progress)
+    csv_path = write_csv(out_dir / "isac.csv", rows)
     png_path = out_dir / "isac.png"
     by = {rx: [r for r in rows if r["receiver"] == rx] for rx in ISAC_RECEIVERS}
     paper, aided = by["pilot-only (paper)"], by["data-aided"]
@@ -455,7 +386,7 @@ def clusters_study(
     from viz.recording import SwarmRecorder
 
     del trials, n_jobs, progress  # one swarm, one figure
-    rng = _trial_rng(seed, 0, 0)
+    rng = trial_rng(seed, 0, 0)
     n = 50
     retention = 0.5
     truth = random_swarm(n, side_m=SIDE_M, rng=rng)
@@ -507,7 +438,7 @@ def clusters_study(
         }
         for label, r in (("merged", res), ("refined", refined))
     ]
-    csv_path = _write_csv(out_dir / "clusters.csv", rows)
+    csv_path = write_csv(out_dir / "clusters.csv", rows)
     return StudyOutput(csv_path, png_path, rows, extra=(rrd_path,))
 
 
@@ -516,6 +447,7 @@ STUDIES: dict[str, Callable[..., StudyOutput]] = {
     "size": size_study,
     "isac": isac_study,
     "clusters": clusters_study,
+    "geometry": geometry_study,
 }
 
 

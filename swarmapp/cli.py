@@ -84,6 +84,8 @@ def _chaos(args: argparse.Namespace) -> int:
 def _bench(args: argparse.Namespace) -> int:
     if args.target == "localization":
         from localization import bench
+    elif args.target == "geometry":
+        from localization import geobench as bench
     elif args.target == "otfs":
         from otfs import bench
     elif args.target == "viz":
@@ -188,11 +190,11 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--jobs", type=int, default=1, help="cases run at once after the clean reference")
 
     sp = sub.add_parser("bench", help="benchmarks (print tables)")
-    sp.add_argument("target", choices=["localization", "otfs", "mavlink", "viz"])
+    sp.add_argument("target", choices=["localization", "geometry", "otfs", "mavlink", "viz"])
     sp.add_argument("--quick", action="store_true", help="a small, fast version")
 
     sp = sub.add_parser("experiment", help="the paper's experiments: CSV + PNG")
-    sp.add_argument("name", choices=["retention", "size", "isac", "clusters"])
+    sp.add_argument("name", choices=["retention", "size", "isac", "clusters", "geometry"])
     sp.add_argument("--quick", action="store_true", help="CI-sized run")
     sp.add_argument("--out", default="out", help="output directory")
     sp.add_argument("--trials", type=int, default=None, help="trials per point")

@@ -39,8 +39,8 @@ log = logging.getLogger(__name__)
 ANCHOR_IDS = np.arange(4)
 """The paper's 4-anchor RMSE uses four UAVs with known positions; here UAVs 0–3."""
 
-CRLB_MAX_UAVS = 600
-"""Above this swarm size the per-round CRLB (a dense pseudo-inverse) is skipped."""
+CRLB_MAX_UAVS = 1500
+"""Above this swarm size the per-round CRLB (per-UAV Fisher blocks) is skipped."""
 
 MAX_UAVS_FACTOR = 2
 """A round may hold up to this many times the scenario's swarm size (a swarm that grew)."""
@@ -55,7 +55,10 @@ def max_uavs(scenario: Any) -> int:
 class RoundOutcome:
     """What the station made of one round (one row of the summary).
 
-    RMSEs are NaN without truth; ``status`` is ``"ok"`` or ``"failed"``.
+    RMSEs are NaN without truth; ``status`` is ``"ok"`` or ``"failed"``. The raw
+    RMSE and the CRLB are over the *localized* UAVs (placed and uniquely determined);
+    ``localized``/``ambiguous``/``flexible``/``unplaced`` count the UAVs by their status,
+    ``resolved_by_track`` the ambiguous ones the tracks' prediction settled.
     """
 
     round: int
@@ -72,6 +75,11 @@ class RoundOutcome:
     superseded: bool = False
     placed: int = 0
     components: int = 0
+    localized: int = 0
+    ambiguous: int = 0
+    flexible: int = 0
+    unplaced: int = 0
+    resolved_by_track: int = 0
     error: str = ""
     rmse_raw_m: float = math.nan
     rmse_track_m: float = math.nan
@@ -88,13 +96,14 @@ class RoundOutcome:
         head = f"round {self.round:4d}  links {links:>11}"
         if self.status != "ok":
             return f"{head}  FAILED: {self.error}"
+        counts = f"  loc {self.localized:4d} amb {self.ambiguous:3d} unpl {self.unplaced + self.flexible:3d}"
         rmse = ""
         if math.isfinite(self.rmse_raw_m):
             rmse = f"  rmse {self.rmse_raw_m:7.3f} m"
             if math.isfinite(self.rmse_track_m):
                 rmse += f"  tracked {self.rmse_track_m:7.3f} m"
         late = "" if self.complete else ("  (timed out)" if self.timed_out else "  (incomplete)")
-        return f"{head}{rmse}  latency {1e3 * self.latency_s.get('total', math.nan):7.1f} ms{late}"
+        return f"{head}{counts}{rmse}  latency {1e3 * self.latency_s.get('total', math.nan):7.1f} ms{late}"
 
     def to_json(self, *, with_positions: bool) -> dict[str, Any]:
         out = asdict(self)
@@ -270,6 +279,11 @@ class RoundProcessor:
             out.placed = rnd.num_uavs - len(res.unplaced)
             out.components = len(res.components)
             out.positions = res.positions
+            for name in ("localized", "ambiguous", "flexible", "unplaced"):
+                setattr(out, name, int((res.status == ("unique" if name == "localized" else name)).sum()))
+            if out.ambiguous:
+                reasons = sorted(set(res.info["status_reason"][res.status == "ambiguous"].tolist()))
+                self.event(rnd.round, f"{out.ambiguous} UAV(s) not uniquely determined: {'; '.join(reasons)}")
             if len(res.components) > 1 or len(res.unplaced):
                 self.event(
                     rnd.round,
@@ -315,13 +329,57 @@ class RoundProcessor:
             if res is None:
                 out.tracks = tracker.predicted(t)
                 return None
-            update = tracker.update(t, res.positions, components=res.components)
+            # Only localized UAVs update their tracks; a mirror-ambiguous one does when
+            # the prediction tells its two candidates apart.
+            measured = np.where(res.localized[:, None], res.positions, np.nan)
+            resolved = self._resolve(res, rnd, t)
+            if resolved is not None:
+                measured = np.where(resolved[1][:, None], resolved[0], measured)
+                out.resolved_by_track = int(resolved[1].sum())
+                if out.resolved_by_track:
+                    self.event(
+                        rnd.round,
+                        f"{out.resolved_by_track} mirror-ambiguous UAV(s) settled by the tracks' prediction: "
+                        f"{_ids(np.flatnonzero(resolved[1]))}",
+                        level="info",
+                    )
+            update = tracker.update(t, measured, components=res.components)
         except SwarmlocError as exc:
             self.event(rnd.round, f"tracker: {exc}")
             return None
         self._tracked_round = rnd.round
         out.tracks = update.positions
         return update
+
+    def _resolve(self, res: Any, rnd: AssembledRound, t: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """The map with mirror-ambiguous UAVs settled by the predicted tracks, and which."""
+        from localization.metrics import align
+        from localization.ranges import as_range_matrix, symmetrized_sigma
+        from localization.verify import mirror_twins, resolve_with_prior
+
+        tracker = self.tracker
+        twins = mirror_twins(res.status, res.info["status_reason"])
+        if not twins.any() or tracker.t_s is None:
+            return None
+        n = len(res.positions)
+        prediction = np.full((n, 3), np.nan)
+        pred = tracker.predicted(t)
+        prediction[: min(n, len(pred))] = pred[:n]
+        std = np.full(n, np.nan)
+        tstd = tracker.position_std_m
+        std[: min(n, len(tstd))] = tstd[:n]
+        anchor = res.localized & np.isfinite(prediction[:, 0])
+        if anchor.sum() < 4:
+            return None
+        # the prediction in the map's frame: the rigid fit on the localized UAVs
+        try:
+            prior = align(prediction, np.where(anchor[:, None], res.positions, np.nan))
+        except SwarmlocError:
+            return None
+        spread = np.sqrt(std**2 + float(np.nanmedian(res.position_std_m[res.localized])) ** 2)
+        d = as_range_matrix(rnd.ranges)
+        sigma = symmetrized_sigma(rnd.ranges, self.range_sigma)
+        return resolve_with_prior(res.positions, twins, d, sigma, prior, spread)
 
     @staticmethod
     def _silent_nodes(rnd: AssembledRound) -> np.ndarray:
@@ -331,8 +389,8 @@ class RoundProcessor:
 
     def _score(self, out: RoundOutcome, rnd: AssembledRound, res: Any) -> None:
         """Scores against the simulation-only truth, if it arrived."""
-        from localization.crlb import relative_rmse_bound
-        from localization.metrics import anchor_rmse, gauge_free_rmse
+        from localization.crlb import position_covariance
+        from localization.metrics import anchor_rmse, gauge_free_rmse, localized_errors
         from localization.ranges import symmetrized_sigma
 
         truth = rnd.truth_positions
@@ -341,7 +399,10 @@ class RoundProcessor:
         t0 = time.perf_counter()
         known = ~np.isnan(truth).any(axis=1)
         single = len(res.components) == 1
-        out.rmse_raw_m = gauge_free_rmse(res.positions, truth, components=res.components)
+        loc = res.localized & known
+        if loc.sum() >= 4:
+            err = localized_errors(res.positions, truth, loc)
+            out.rmse_raw_m = float(np.sqrt(np.nanmean(err[loc] ** 2)))
         if out.tracks is not None:
             out.rmse_track_m = gauge_free_rmse(out.tracks, truth)
         if single and known[ANCHOR_IDS].all():
@@ -351,10 +412,15 @@ class RoundProcessor:
                     out.rmse_track_anchor4_m = anchor_rmse(out.tracks, truth, ANCHOR_IDS)
             except SwarmlocError:  # anchors unplaced or coplanar this round
                 pass
-        if rnd.num_uavs <= CRLB_MAX_UAVS and known.all():
+        if rnd.num_uavs <= CRLB_MAX_UAVS and known.all() and loc.sum() >= 4:
             sigma = symmetrized_sigma(rnd.ranges, self.range_sigma)  # two-way pairs: σ/√2
-            try:  # the bound takes the range matrix itself: a link is measured either way
-                out.crlb_m = float(relative_rmse_bound(truth, rnd.ranges, sigma))
+            # the bound of the same UAVs, on the links the map used, same gauge
+            placed = ~np.isnan(res.positions).any(axis=1)
+            used = np.isfinite(rnd.ranges) & placed[:, None] & placed[None, :]
+            idx = np.flatnonzero(placed)
+            try:
+                cov = position_covariance(truth[idx], used[np.ix_(idx, idx)], sigma[np.ix_(idx, idx)], gauge=loc[idx])
+                out.crlb_m = float(np.sqrt(np.mean(np.trace(cov[loc[idx]], axis1=1, axis2=2))))
             except SwarmlocError:
                 out.crlb_m = math.inf
         out.latency_s["score"] = time.perf_counter() - t0
@@ -369,9 +435,11 @@ class RoundProcessor:
         truth = rnd.truth_positions
         estimate = tracks = None
         if res is not None:
-            estimate = res.positions
-            if truth is not None and len(res.components) == 1 and out.placed >= 4:
-                estimate = align(res.positions, truth)
+            # what the station claims: the localized UAVs (ambiguous ones are not shown
+            # as estimates)
+            estimate = np.where(res.localized[:, None], res.positions, np.nan)
+            if truth is not None and out.localized >= 4:
+                estimate = align(estimate, truth)
         if out.tracks is not None:
             tracks = out.tracks
             if truth is not None and np.isfinite(tracks).all(axis=1).sum() >= 4:
@@ -382,6 +450,8 @@ class RoundProcessor:
             "rmse_raw_anchor4_m": out.rmse_raw_anchor4_m,
             "crlb_m": out.crlb_m,
             "links_received": float(out.links_received),
+            "localized_fraction": out.localized / max(rnd.num_uavs, 1),
+            "ambiguous_fraction": out.ambiguous / max(rnd.num_uavs, 1),
             "packet_loss": out.packet_loss,
             "rejected_packets": float(link_stats.get("rejected", math.nan)),
         }
