@@ -12,7 +12,9 @@ Order of the effects, and why:
    kept with probability ``retention``, both directions together, because the
    paper removes entries of the symmetric range matrix. A removed pair is not
    simulated at all.
-2. **Range limit** ``max_range_m``: longer links fail (a hard link-budget cutoff).
+2. **Range limit** ``max_range_m``: longer links fail (a hard link-budget cutoff);
+   with ``nearest_k`` only the pairs where one UAV is among the other's k nearest
+   are measured.
 3. **NLoS**: a fraction of the *unordered* pairs range on a reflected first
    path: both directions see the same excess path length, uniform in
    ``nlos_bias_m``. In the OTFS model that longer path is what the receiver's
@@ -172,6 +174,17 @@ def _symmetric_mask(size: int, p: float, rng: np.random.Generator) -> np.ndarray
     return upper | upper.T
 
 
+def _nearest(distances: np.ndarray, k: int) -> np.ndarray:
+    """Pairs where either UAV is among the other's k nearest (symmetric, zero diagonal)."""
+    n = distances.shape[0]
+    d = distances + np.diag(np.full(n, np.inf))
+    k = min(k, n - 1)
+    nearest = np.argpartition(d, k - 1, axis=1)[:, :k]
+    mask = np.zeros((n, n), dtype=bool)
+    mask[np.repeat(np.arange(n), k), nearest.ravel()] = True
+    return mask | mask.T
+
+
 def _check_state(positions: object, velocities: object) -> tuple[np.ndarray, np.ndarray]:
     p = np.asarray(positions, dtype=float)
     v = np.asarray(velocities, dtype=float)
@@ -244,6 +257,8 @@ def poll_round(
         else ~np.eye(size, dtype=bool)
     )
     attempted &= distances <= spec.max_range_m
+    if spec.nearest_k:
+        attempted &= _nearest(distances, spec.nearest_k)
     nlos = np.zeros((size, size), dtype=bool)
     bias = np.zeros((size, size))
     if spec.nlos_fraction > 0:

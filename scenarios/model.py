@@ -215,6 +215,10 @@ class RangingSpec(Section):
         reflection: both directions get the same positive bias.
     nlos_bias_m : tuple of 2 floats
         [low, high] of the uniform NLoS excess path length in metres (0 <= low <= high).
+    nearest_k : int
+        0 (default): every link in range is measured. k >= 1: a pair is measured only
+        when one of the two UAVs is among the other's k nearest (each UAV ranges its
+        k nearest neighbours), the k-nearest graphs of large swarms.
     """
 
     SECTION: ClassVar[str] = "ranging"
@@ -228,6 +232,7 @@ class RangingSpec(Section):
         "a list [low, high] of finite numbers with 0 <= low <= high (metres)",
         lambda b: 0 <= b[0] <= b[1],
     )
+    nearest_k: int = int_field(0, lo=0)
 
 
 def _link_budget(section: str, key: str, value: object) -> Any:

@@ -99,7 +99,7 @@ def print_summary(summary: dict[str, Any], *, paths: RunPaths | None, out: TextI
     rounds = summary["rounds"]
     table = Table(title="swarmloc run — per round", show_lines=False)
     for col in (
-        "round", "links", "loss", "raw RMSE", "tracked", "raw 4-anchor", "tracked 4-anchor",
+        "round", "links", "loss", "localized", "raw RMSE", "tracked", "raw 4-anchor", "tracked 4-anchor",
         "CRLB", "localize ms", "track ms", "total ms", "status",
     ):
         table.add_column(col, justify="right")
@@ -109,6 +109,7 @@ def print_summary(summary: dict[str, Any], *, paths: RunPaths | None, out: TextI
             str(r["round"]),
             f"{r['links_received']}/{r['links_expected'] if r['links_expected'] is not None else '?'}",
             fmt(r["packet_loss"], 1, scale=100) + "%",
+            f"{r.get('localized', 0)}/{r['num_uavs']}" + (f" ({r['ambiguous']} amb)" if r.get("ambiguous") else ""),
             fmt(r["rmse_raw_m"]),
             fmt(r["rmse_track_m"]),
             fmt(r["rmse_raw_anchor4_m"]),
@@ -143,7 +144,10 @@ def print_summary(summary: dict[str, Any], *, paths: RunPaths | None, out: TextI
         f"rounds localized: {int(head['rounds_ok'])}/{int(head['rounds'])}"
         f"   packet loss (reports): {fmt(head['packet_loss_mean'], 1, scale=100)}%"
         f"   packets rejected: {link.get('rejected', '?')}",
-        f"median gauge-free RMSE: raw {fmt(head['raw_rmse_median_m'])} m, tracked "
+        f"UAVs localized per round (median): {median([r.get('localized', 0) for r in rounds]):.0f} of "
+        f"{median([r['num_uavs'] for r in rounds]):.0f}; ambiguous {median([r.get('ambiguous', 0) for r in rounds]):.0f}, "
+        f"unplaced {median([r.get('unplaced', 0) + r.get('flexible', 0) for r in rounds]):.0f}",
+        f"median gauge-free RMSE over localized UAVs: raw {fmt(head['raw_rmse_median_m'])} m, tracked "
         f"{fmt(head['tracked_rmse_median_m'])} m, CRLB {fmt(head['crlb_median_m'])} m",
         f"after round 3: raw {fmt(head['raw_rmse_steady_m'])} m, tracked "
         f"{fmt(head['tracked_rmse_steady_m'])} m (tracked/raw = {fmt(ratio, 2)})",
