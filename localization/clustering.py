@@ -19,8 +19,10 @@ from swarmloc.errors import ConfigError
 from .mds import fix_signs
 
 __all__ = [
+    "cluster_gaps",
     "complement_membership",
     "gaussian_similarity",
+    "greedy_merge_order",
     "merge_tree",
     "normalized_laplacian",
     "public_nodes",
@@ -31,7 +33,9 @@ __all__ = [
 K_MAX_DEFAULT = 20
 
 
-def gaussian_similarity(d: NDArray[np.float64], *, sigma: float | None = None) -> NDArray[np.float64]:
+def gaussian_similarity(
+    d: NDArray[np.float64], *, sigma: float | None = None, zero_diagonal: bool = True
+) -> NDArray[np.float64]:
     """W_ij = exp(-d_ij² / (2σ²)) on measured links, 0 elsewhere and on the diagonal.
 
     Parameters
@@ -40,6 +44,9 @@ def gaussian_similarity(d: NDArray[np.float64], *, sigma: float | None = None) -
         Symmetric ranges, ``np.inf`` = missing.
     sigma : float, optional
         Kernel width in metres; default the median measured range.
+    zero_diagonal : bool
+        W_ii = 0 (ours, the usual affinity); False keeps the printed formula's
+        W_ii = exp(0) = 1 (``method="paper"``).
 
     Returns
     -------
@@ -51,7 +58,8 @@ def gaussian_similarity(d: NDArray[np.float64], *, sigma: float | None = None) -
     if not np.isfinite(sigma) or sigma <= 0:
         raise ConfigError(f"sigma (kernel width) must be a finite float > 0 metres; got {sigma!r}")
     w = np.exp(d**2 / (-2.0 * sigma**2))  # exp(-inf) = 0 on unmeasured links
-    np.fill_diagonal(w, 0.0)
+    if zero_diagonal:
+        np.fill_diagonal(w, 0.0)
     return w
 
 
@@ -78,6 +86,8 @@ def spectral_clusters(
     min_cluster_size: int = 4,
     k_max: int | None = None,
     random_state: int = 0,
+    normalize_rows: bool = True,
+    n_init: int = 1,
 ) -> tuple[NDArray[np.intp], dict[str, object]]:
     """Spectral clustering (Ng–Jordan–Weiss on L_sym) of a range graph.
 
@@ -99,6 +109,11 @@ def spectral_clusters(
         none; 20 keeps the partial eigendecomposition cheap at L = 1000).
     random_state : int
         Seed of scikit-learn's KMeans.
+    normalize_rows : bool
+        Scale each row of U_k to unit length before k-means (Ng–Jordan–Weiss, ours);
+        False clusters the rows as they are, as the paper prints it.
+    n_init : int
+        k-means restarts (the best inertia is kept).
 
     Returns
     -------
@@ -129,11 +144,12 @@ def spectral_clusters(
     if kk == 1:
         return np.zeros(n, dtype=np.intp), info
     emb = fix_signs(vec[:, :kk])
-    norms = np.linalg.norm(emb, axis=1, keepdims=True)
-    emb = emb / np.where(norms > 0, norms, 1.0)
+    if normalize_rows:
+        norms = np.linalg.norm(emb, axis=1, keepdims=True)
+        emb = emb / np.where(norms > 0, norms, 1.0)
     from sklearn.cluster import KMeans  # lazy: keeps `import localization` light
 
-    km = KMeans(n_clusters=kk, n_init=1, random_state=random_state).fit(emb)
+    km = KMeans(n_clusters=kk, n_init=n_init, random_state=random_state).fit(emb)
     return _relabel(km.labels_), info
 
 
@@ -207,6 +223,42 @@ def merge_tree(
     tree = tree + tree.T
     order, pred = breadth_first_order(tree, 0, directed=False, return_predecessors=True)
     return [(int(pred[c]), int(c)) for c in order[1:]]
+
+
+def cluster_gaps(labels: NDArray[np.intp], d: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(k, k) smallest measured range between the members of every two clusters (inf: no link)."""
+    k = int(labels.max()) + 1
+    rows = np.stack([d[labels == a].min(axis=0) for a in range(k)])  # (k, n)
+    gaps = np.stack([rows[:, labels == b].min(axis=1) for b in range(k)], axis=1)
+    np.fill_diagonal(gaps, np.inf)
+    return gaps
+
+
+def greedy_merge_order(labels: NDArray[np.intp], d: NDArray[np.float64]) -> list[tuple[int, int]]:
+    """The paper's merge order: from the largest cluster C_r, the adjacent cluster with
+    the smallest range next (§III-D), as (parent, child) pairs in merge order.
+
+    At each step every not-yet-merged cluster with a measured link to the merged
+    ones is a candidate (Adj(C_r)); the one holding the smallest such range is
+    merged next, and its parent is the merged cluster at the other end of that
+    link (its public nodes are shared with that cluster). Ties go to the lower
+    cluster index. Clusters never linked to the merged ones are left out.
+    """
+    gaps = cluster_gaps(labels, d)
+    k = gaps.shape[0]
+    merged = [0]
+    order: list[tuple[int, int]] = []
+    while len(merged) < k:
+        rest = np.setdiff1d(np.arange(k), merged)
+        sub = gaps[np.ix_(merged, rest)]
+        if not np.isfinite(sub).any():
+            break
+        # smallest range first; among equal ranges the lowest child, then parent, index
+        flat = np.lexsort((np.repeat(merged, rest.size), np.tile(rest, len(merged)), sub.ravel()))[0]
+        p, c = merged[flat // rest.size], int(rest[flat % rest.size])
+        order.append((int(p), c))
+        merged.append(c)
+    return order
 
 
 def public_nodes(

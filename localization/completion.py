@@ -24,7 +24,15 @@ from scipy.sparse.csgraph import csgraph_from_dense, shortest_path
 
 from swarmloc.errors import ConfigError
 
-__all__ = ["COMPLETIONS", "als", "complete_many", "complete_ranges", "shortest_path_ranges"]
+__all__ = [
+    "COMPLETIONS",
+    "als",
+    "als_random_start",
+    "complete_as_printed",
+    "complete_many",
+    "complete_ranges",
+    "shortest_path_ranges",
+]
 
 COMPLETIONS = ("edm", "als-d")
 DEFAULT_RANK = {"edm": 5, "als-d": 5}
@@ -92,13 +100,8 @@ def als(
     if single:
         m, observed = m[None], observed[None]
         start = None if start is None else start[None]
-    w = observed.astype(np.float64)
-    vals = np.where(observed, m, 0.0)
-    cnt = np.maximum(w.sum(axis=(1, 2)), 1.0)
-    scale = np.sqrt((vals**2).sum(axis=(1, 2)) / cnt)
-    scale[scale == 0] = 1.0
-    x = vals / scale[:, None, None]
-    b, n, _ = x.shape
+    w, x, scale, cnt = _unit_rms(m, observed)
+    n = x.shape[1]
     r = min(rank, n)
     # Deterministic start: truncated SVD of the zero-filled matrix rescaled by 1/p.
     if start is None:
@@ -119,6 +122,35 @@ def als(
     root = np.sqrt(s0[:, :r])[:, None, :]
     u = u0[:, :, :r] * root
     v = np.swapaxes(vt0[:, :r, :], 1, 2) * root
+    u, v, it = _sweeps(x, w, u, v, lam=lam, max_iter=max_iter, tol=tol)
+    est = scale[:, None, None] * (u @ np.swapaxes(v, 1, 2))
+    return (est[0] if single else est), it
+
+
+def _unit_rms(
+    m: NDArray[np.float64], observed: NDArray[np.bool_]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """(weights, M / scale zero off Ω, scale, |Ω|) of a batch, scale = RMS over Ω."""
+    w = observed.astype(np.float64)
+    vals = np.where(observed, m, 0.0)
+    cnt = np.maximum(w.sum(axis=(1, 2)), 1.0)
+    scale = np.sqrt((vals**2).sum(axis=(1, 2)) / cnt)
+    scale[scale == 0] = 1.0
+    return w, vals / scale[:, None, None], scale, cnt
+
+
+def _sweeps(
+    x: NDArray[np.float64],
+    w: NDArray[np.float64],
+    u: NDArray[np.float64],
+    v: NDArray[np.float64],
+    *,
+    lam: float,
+    max_iter: int,
+    tol: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], int]:
+    """ALS sweeps U ← argmin, V ← argmin on a (b, n, n) batch until converged or K_max."""
+    b = x.shape[0]
     wt, xt = np.swapaxes(w, 1, 2), np.swapaxes(x, 1, 2)
     prev = np.full(b, np.inf)
     active = np.arange(b)
@@ -134,8 +166,7 @@ def als(
         done = (np.abs(prev[sel] - fit) <= tol * np.maximum(fit, 1e-30)) | (fit < 1e-28)
         prev[sel] = fit
         active = active[~done]
-    est = scale[:, None, None] * (u @ np.swapaxes(v, 1, 2))
-    return (est[0] if single else est), it
+    return u, v, it
 
 
 def shortest_path_ranges(d: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -230,3 +261,93 @@ def complete_ranges(
     See :func:`complete_many`; a complete matrix is returned unchanged.
     """
     return complete_many([d], method=method, rank=rank, lam=lam, max_iter=max_iter)[0]
+
+
+def als_random_start(
+    m: NDArray[np.float64],
+    observed: NDArray[np.bool_],
+    *,
+    rank: int,
+    lam: float,
+    max_iter: int,
+    rng: np.random.Generator,
+    tol: float = 1e-3,
+) -> tuple[NDArray[np.float64], int]:
+    """:func:`als` on one (n, n) matrix from a random start, as the paper prints it.
+
+    V₀ has i.i.d. N(0, 1) entries on the unit-RMS matrix (the first sweep solves U
+    from it, so U₀ does not matter); the sweeps, λ and K_max are those of :func:`als`.
+
+    Returns
+    -------
+    estimate : ndarray, shape (n, n)
+        U Vᵀ in the units of ``m`` (not symmetric).
+    iterations : int
+    """
+    w, x, scale, _ = _unit_rms(m[None], observed[None])
+    n = x.shape[1]
+    r = min(rank, n)
+    v = rng.standard_normal((1, n, r))
+    u = np.zeros_like(v)
+    u, v, it = _sweeps(x, w, u, v, lam=lam, max_iter=max_iter, tol=tol)
+    return scale[0] * (u[0] @ v[0].T), it
+
+
+def complete_as_printed(
+    d: NDArray[np.float64],
+    *,
+    rank: int,
+    lam: float,
+    max_iter: int,
+    rng: np.random.Generator,
+    squared: bool = False,
+    shortest_path_start: bool = False,
+    keep_measured: bool = False,
+) -> NDArray[np.float64]:
+    """The paper's completion of one cluster's range matrix, D̂ = U Vᵀ (§III-B).
+
+    As printed: ALS on D itself from a random start, and the estimate D̂ = U Vᵀ
+    replaces the whole matrix — measured entries and the diagonal included, and not
+    symmetric. The three keywords switch on, one at a time, the deviations that
+    :func:`complete_many` makes (erratum DESIGN.md §6.3), for the ablation study.
+
+    Parameters
+    ----------
+    d : ndarray, shape (n, n)
+        Symmetric ranges in metres, ``np.inf`` = missing, zero diagonal (observed).
+    rank, lam, max_iter
+        ALS rank r, ridge λ (on the unit-RMS matrix) and K_max: the paper gives none.
+    rng : numpy.random.Generator
+        Draws the random start.
+    squared : bool
+        Complete D∘D instead of D (then D̂ = √max(U Vᵀ, 0)).
+    shortest_path_start : bool
+        Start from the SVD of the shortest-path-filled matrix (:func:`complete_many`'s start).
+    keep_measured : bool
+        Keep measured entries, fill only the missing ones with the symmetric part of
+        U Vᵀ, zero diagonal (:func:`complete_many`'s output).
+
+    Returns
+    -------
+    ndarray, shape (n, n)
+        Finite; symmetric only with ``keep_measured``.
+    """
+    r = _check("als-d", rank, lam, max_iter)
+    power = 2 if squared else 1
+    fin = np.isfinite(d)
+    m = np.where(fin, d, 0.0) ** power
+    if shortest_path_start:
+        sp = shortest_path_ranges(d)
+        far = sp[np.isfinite(sp)].max()
+        guess = np.where(np.isfinite(sp), sp, far) ** power
+        est, _ = als(m, fin, rank=r, lam=lam, max_iter=max_iter, start=guess)
+    else:
+        est, _ = als_random_start(m, fin, rank=r, lam=lam, max_iter=max_iter, rng=rng)
+    if keep_measured:
+        est = 0.5 * (est + est.T)
+    if squared:
+        est = np.sqrt(np.clip(est, 0.0, None))
+    if keep_measured:
+        est = np.where(fin, d, np.clip(est, 0.0, None))
+        np.fill_diagonal(est, 0.0)
+    return est

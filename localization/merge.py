@@ -26,7 +26,7 @@ from swarmloc.errors import GeometryError
 from .clustering import public_nodes
 from .procrustes import RigidTransform, planarity, rigid_fit
 
-__all__ = ["MergeOutcome", "merge_cluster_maps"]
+__all__ = ["MergeOutcome", "merge_cluster_maps", "merge_in_order"]
 
 log = logging.getLogger(__name__)
 
@@ -122,7 +122,8 @@ def merge_cluster_maps(
     max_borrow : int
         Extra parent nodes a child may borrow before it is given up.
     reflection : bool
-        Allow det(R) = -1 in the fits (erratum §6.5); False = the paper's SO(3).
+        Allow det(R) = -1 in the fits (DESIGN.md §6.5; the paper's printed R = U Vᵀ
+        admits it too); False = SO(3) only, in neither the paper nor ours.
     """
     n = labels.size
     k = int(labels.max()) + 1
@@ -181,6 +182,108 @@ def merge_cluster_maps(
             members[c] = set(nodes.tolist())
             shared_sets.append(nodes[shared])
             alive.add(c)
+    return MergeOutcome(
+        positions=pos,
+        public_nodes=shared_sets,
+        members=[np.array(sorted(m), dtype=np.intp) for m in members],
+        degenerate=int(degenerate),
+        failed=failed,
+    )
+
+
+def merge_in_order(
+    d: NDArray[np.float64],
+    labels: NDArray[np.intp],
+    order: list[tuple[int, int]],
+    maps_fn: Callable[[list[NDArray[np.intp]]], list[NDArray[np.float64]]],
+    *,
+    per_side: int = 2,
+    average_shared: bool = True,
+    reflection: bool = True,
+    borrow: bool = False,
+    planarity_tol: float = 0.05,
+    max_borrow: int = 8,
+) -> MergeOutcome:
+    """The paper's merge (§III-D): clusters joined one at a time, in ``order``.
+
+    Every cluster's map is built on its own nodes plus the public nodes of each
+    pair it is in (as in :func:`merge_cluster_maps`). The child's map is fitted onto
+    the placed coordinates of the nodes it shares with them, x ↦ R x + t with
+    R = U Vᵀ from the SVD of the cross-covariance (a reflection is admitted, as
+    printed); its other nodes are placed at R p + t and every shared node moves to
+    the mean ½(R p + t + p_q) of its two estimates.
+
+    Parameters
+    ----------
+    d, labels, maps_fn, per_side
+        As in :func:`merge_cluster_maps`.
+    order : list of (parent, child)
+        Merge order (:func:`localization.clustering.greedy_merge_order`, or any
+        parent-before-child order such as :func:`~localization.clustering.merge_tree`'s).
+    average_shared : bool
+        Shared nodes at ½(R p + t + p_q) (printed); False keeps p_q (the parent's).
+    reflection : bool
+        R over O(3) (printed: R = U Vᵀ has no determinant fix); False = SO(3).
+    borrow : bool
+        Detect a coplanar shared set (``planarity_tol``) and enlarge it with placed
+        parent nodes, as :func:`merge_cluster_maps` does (ours, DESIGN.md §6.5); False
+        fits whatever the set is, failing only where no transform exists.
+    """
+    n = labels.size
+    k = int(labels.max()) + 1
+    own = [np.flatnonzero(labels == c) for c in range(k)]
+    members = [set(o.tolist()) for o in own]
+    for p, c in order:
+        pub = public_nodes(own[p], own[c], d, per_side=per_side).tolist()
+        members[p].update(pub)
+        members[c].update(pub)
+    sets = [np.array(sorted(m), dtype=np.intp) for m in members]
+    maps = maps_fn(sets)
+    pos = np.full((n, 3), np.nan)
+    pos[sets[0]] = maps[0]
+    placed = np.zeros(n, dtype=bool)
+    placed[sets[0]] = True
+    alive = {0}
+    shared_sets: list[NDArray[np.intp]] = []
+    degenerate = 0
+    failed: list[int] = []
+    tol = planarity_tol if borrow else 0.0
+    for p, c in order:
+        if p not in alive:
+            failed.append(c)
+            continue
+        nodes, coords = sets[c], maps[c]
+        spare = np.zeros(0, dtype=np.intp)
+        if borrow:
+            spare = own[p][~np.isin(own[p], nodes) & placed[own[p]]]
+            spare = spare[np.argsort(d[np.ix_(spare, own[c])].min(axis=1), kind="stable")][:max_borrow]
+            used = 0
+            while planarity(pos[nodes[placed[nodes]]]) <= planarity_tol and used < spare.size:
+                nodes = np.sort(np.append(nodes, spare[used]))
+                used += 1
+            if used:
+                degenerate += 1
+                coords = maps_fn([nodes])[0]
+            spare = spare[used:]
+        tf = _fit(coords, pos, nodes, placed, reflection, tol)
+        if isinstance(tf, GeometryError) and spare.size:
+            # as merge_cluster_maps: one retry with every parent node it may borrow
+            nodes = np.sort(np.concatenate([nodes, spare]))
+            coords = maps_fn([nodes])[0]
+            tf = _fit(coords, pos, nodes, placed, reflection, tol)
+        if isinstance(tf, GeometryError):
+            log.info("cluster %d not merged: %s", c, tf)
+            failed.append(c)
+            continue
+        shared = placed[nodes]
+        moved = tf.apply(coords)
+        if average_shared:
+            pos[nodes[shared]] = 0.5 * (moved[shared] + pos[nodes[shared]])
+        pos[nodes[~shared]] = moved[~shared]
+        placed[nodes] = True
+        members[c] = set(nodes.tolist())
+        shared_sets.append(nodes[shared])
+        alive.add(c)
     return MergeOutcome(
         positions=pos,
         public_nodes=shared_sets,

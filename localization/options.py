@@ -15,11 +15,21 @@ import numpy as np
 from swarmloc.errors import ConfigError
 
 from .completion import COMPLETIONS, DEFAULT_MAX_ITER
+from .paper import DEVIATIONS
 from .refine import LOSSES
 
-__all__ = ["METHODS", "LocalizeOptions"]
+__all__ = ["METHODS", "METHOD_LABELS", "LocalizeOptions"]
 
-METHODS = ("proposed", "proposed-fix", "mds-map", "mds-map-p")
+METHODS = ("paper", "proposed", "proposed-fix", "mds-map", "mds-map-p")
+
+METHOD_LABELS: dict[str, str] = {
+    "paper": "paper (as printed)",
+    "proposed": "proposed (errata fixed)",
+    "proposed-fix": "proposed-Fix k=6 (errata fixed)",
+    "mds-map": "MDS-MAP",
+    "mds-map-p": "MDS-MAP(P)",
+}
+"""What each method is, for every place a user reads it (CSV, figures, docs, CLI)."""
 
 
 def _is_int(value: object) -> bool:
@@ -32,7 +42,9 @@ class LocalizeOptions:
 
     Attributes
     ----------
-    method : {"proposed", "proposed-fix", "mds-map", "mds-map-p"}
+    method : {"paper", "proposed", "proposed-fix", "mds-map", "mds-map-p"}
+        "paper": the algorithm as printed (:mod:`localization.paper`); "proposed":
+        the same pipeline with the errata of DESIGN.md §6 fixed ("-fix": k = 6).
     clusters : "auto" or int
         k for the clustered methods: "auto" = eigengap ("proposed-fix": 6).
     min_cluster_size : int
@@ -40,15 +52,23 @@ class LocalizeOptions:
     refine : bool
         Global weighted least-squares refinement on all measured ranges.
     completion : {"edm", "als-d"}
-        Cluster completion (:mod:`localization.completion`).
+        Cluster completion of "proposed" (:mod:`localization.completion`); "paper"
+        always runs ALS on D as printed.
     completion_rank, completion_lam, completion_max_iter
-        ALS rank (None = 5), ridge λ (on the unit-RMS matrix), K_max.
+        ALS rank (None = 5; "paper": :data:`localization.paper.PAPER_RANK`), ridge λ
+        (on the unit-RMS matrix), K_max — none of them given by the paper.
+    kmeans_n_init : int
+        k-means restarts of "paper" (ours: the paper gives none; "proposed" uses 1).
+    paper_deviations : tuple of str
+        Deviations from the printed algorithm switched on in "paper", from
+        :data:`localization.paper.DEVIATIONS` (the ablation study); empty = as printed.
     public_per_side : int
         Public nodes per side of a merged cluster pair (the paper: 2).
     planarity_tol : float
         Shared-node sets thinner than this are degenerate for the merge.
     allow_reflection : bool
-        Procrustes merge over O(3) (erratum DESIGN.md §6.5); False = SO(3) only.
+        Procrustes merge over O(3) (DESIGN.md §6.5, as the printed R = U Vᵀ); False =
+        SO(3) only, which neither the paper as printed nor ours does.
     kernel_sigma : float or None
         Gaussian-kernel width of the similarity, metres (None: median measured range).
     loss : {"linear", "huber"}
@@ -69,6 +89,8 @@ class LocalizeOptions:
     completion_rank: int | None = None
     completion_lam: float = 1e-2
     completion_max_iter: int = DEFAULT_MAX_ITER
+    kmeans_n_init: int = 10
+    paper_deviations: tuple[str, ...] = ()
     public_per_side: int = 2
     planarity_tol: float = 0.05
     allow_reflection: bool = True
@@ -100,6 +122,18 @@ class LocalizeOptions:
             raise ConfigError(f"completion_lam must be a float >= 0; got {self.completion_lam!r}")
         if not _is_int(self.completion_max_iter) or self.completion_max_iter < 1:
             raise ConfigError(f"completion_max_iter must be an int >= 1; got {self.completion_max_iter!r}")
+        if not _is_int(self.kmeans_n_init) or self.kmeans_n_init < 1:
+            raise ConfigError(f"kmeans_n_init must be an int >= 1; got {self.kmeans_n_init!r}")
+        if not isinstance(self.paper_deviations, tuple) or not set(self.paper_deviations) <= set(DEVIATIONS):
+            raise ConfigError(
+                f"paper_deviations must be a tuple of names from {sorted(DEVIATIONS)}; "
+                f"got {self.paper_deviations!r}"
+            )
+        if self.paper_deviations and self.method != "paper":
+            raise ConfigError(
+                f"paper_deviations apply to method 'paper' only; got {self.paper_deviations!r} "
+                f"with method {self.method!r}"
+            )
         if not _is_int(self.public_per_side) or self.public_per_side < 1:
             raise ConfigError(f"public_per_side must be an int >= 1; got {self.public_per_side!r}")
         if not (isinstance(self.planarity_tol, float | int) and 0 <= self.planarity_tol < 1):

@@ -2,17 +2,20 @@
 
 Methods
 -------
+``"paper"``
+    The paper's clustered pipeline as printed (:mod:`localization.paper`).
 ``"proposed"`` / ``"proposed-fix"``
-    The paper's clustered pipeline: spectral clustering (k by eigengap, or k fixed —
-    default 6 for "-fix"), membership complement, public nodes, per-cluster matrix
-    completion and classical MDS, Procrustes merge from the largest cluster.
+    The same pipeline with the errata of DESIGN.md §6 fixed: spectral clustering
+    (k by eigengap, or k fixed — default 6 for "-fix"), membership complement, public
+    nodes, per-cluster matrix completion and classical MDS, Procrustes merge from the
+    largest cluster.
 ``"mds-map"``, ``"mds-map-p"``
     The baselines (:mod:`localization.baselines`).
 
 Every method runs on each rigid component of the measurement graph separately
 (:mod:`localization.rigidity`). With ``refine=True`` (the default) the map is then
 refined by weighted least squares on all measured ranges (:mod:`localization.refine`);
-``refine=False`` returns the method's own map (paper-faithful for "proposed").
+``refine=False`` returns the method's own map (the paper's as printed only for "paper").
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from .completion import complete_many, complete_ranges
 from .mds import classical_mds
 from .merge import merge_cluster_maps
 from .options import METHODS, LocalizeOptions
+from .paper import paper_map
 from .ranges import as_range_matrix, edge_list, measured_mask, symmetrized_sigma
 from .refine import RefineInfo, refine_positions, refine_robust, scaled_residuals
 from .rigidity import rigid_components
@@ -301,6 +305,14 @@ def localize(
             out_clusters.extend(comp[p] for p in patches)
             out_public.extend(comp[c] for c in common)
             return local
+        if method == "paper":
+            with clock("paper"):
+                pm = paper_map(sub, opts, random_state=seed)
+            info["k"].append(pm.info["k"])
+            info.setdefault("paper", []).append(pm.info)
+            out_clusters.extend(comp[pm.labels == c] for c in range(int(pm.labels.max()) + 1))
+            out_public.extend(comp[s] for s in pm.public_nodes)
+            return pm.positions.copy()
         k = FIX_K if (method == "proposed-fix" and opts.clusters == "auto") else opts.clusters
         with clock("clustering"):
             w = gaussian_similarity(sub, sigma=opts.kernel_sigma)

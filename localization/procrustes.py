@@ -1,10 +1,12 @@
 """Rigid (orthogonal Procrustes / Umeyama) alignment of two point sets.
 
-The paper aligns cluster maps with a rotation in SO(3). Classical MDS returns a map
-only up to an *orthogonal* transform, reflections included, so the alignment must
-allow det(R) = -1 (erratum DESIGN.md §6.5); ``reflection=False`` keeps the paper's
-SO(3) variant for reproduction. With reflections allowed a fit needs at least four
-points that are not coplanar; degenerate sets raise :class:`GeometryError`.
+The paper's text speaks of a rotation, but its printed R = U Vᵀ has no determinant
+fix, so it admits reflections — as it must: classical MDS returns a map only up to
+an *orthogonal* transform, so the alignment must allow det(R) = -1 (DESIGN.md §6.5).
+``reflection=False`` restricts to SO(3), which neither the paper as printed nor our
+pipeline does (kept to measure what the restriction costs). With reflections
+allowed a fit needs at least four points that are not coplanar; degenerate sets
+raise :class:`GeometryError`.
 """
 
 from __future__ import annotations
@@ -76,8 +78,8 @@ def rigid_fit(
     source, target : ndarray, shape (n, 3)
         Corresponding points, ``n >= 4``.
     reflection : bool
-        Allow det(R) = -1 (the default, erratum §6.5); False restricts to SO(3) as
-        printed in the paper.
+        Allow det(R) = -1 (the default, §6.5, as the paper's printed R = U Vᵀ);
+        False restricts to SO(3).
     scale : bool
         Also fit a uniform scale (MDS-MAP(P)'s "best linear transformation").
     planarity_tol : float

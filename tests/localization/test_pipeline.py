@@ -172,7 +172,7 @@ def test_per_link_sigma_weights(rng):
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"method": "sdp"}, r"method must be one of \('proposed', 'proposed-fix', 'mds-map', 'mds-map-p'\); got 'sdp'"),
+        ({"method": "sdp"}, r"method must be one of \('paper', 'proposed', 'proposed-fix', 'mds-map', 'mds-map-p'\); got 'sdp'"),
         ({"clusters": 0}, r"clusters must be 'auto' or an int >= 1; got 0"),
         ({"clusters": "many"}, r"clusters must be 'auto' or an int >= 1; got 'many'"),
         ({"min_cluster_size": 3}, r"min_cluster_size must be an int >= 4"),
@@ -208,7 +208,7 @@ def test_generator_random_state_accepted(rng):
     assert gauge_free_rmse(res.positions, p) < 1e-6
 
 
-def test_paper_so3_merge_is_selectable_and_worse(rng):
+def test_so3_only_merge_is_selectable_and_worse(rng):
     # §6.5: per-cluster MDS maps are mirrored at random; an SO(3)-only merge cannot undo it.
     errs = {True: [], False: []}
     for _ in range(3):
