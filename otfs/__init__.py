@@ -30,14 +30,18 @@ convolution, and a time-domain simulation with the prefix for integer delays).
 
 Ranging (:mod:`otfs.estimation`, :mod:`otfs.timing`). The DD delay axis wraps at
 1/Δf = 543 m and a guard holding the whole swarm span would leave no data, so a
-coarse timing acquisition (a statistical model: Gaussian error of
-``timing_std_samples``, whole samples, window opened ``timing_backoff_samples``
-early) places the receive window, and the pilot measures only the residual delay
-(≤ ``residual_span_bins`` = 4 bins) with an off-grid ML refinement (Newton on the
-Dirichlet matched-filter cost). Range = c·Ts·(n_c + τ̂). A pilot below
-``detection_threshold_db``, an estimate outside the guard span, or a residual the
-guard cannot hold (lost acquisition) is a missed detection: range ``inf``, Doppler
-NaN — never a short or aliased range. One-way ranging (d = c·τ) assumes the
+coarse timing acquisition places the receive window: a 127-sample Zadoff–Chu
+preamble before the frame, correlated in the time domain with the link's
+fractional delay, Doppler and noise (``timing="waveform"``; ``"fast"`` draws the
+same correlator's statistics directly), locked when the normalized peak passes a
+threshold set for a 1e-9 false-alarm probability per search; the window opens
+``timing_backoff_samples`` before the peak, and the pilot measures only the
+residual delay (≤ ``residual_span_bins`` = 4 bins) with an off-grid ML refinement
+(Newton on the Dirichlet matched-filter cost). Range = c·Ts·(n_c + τ̂). No lock, a
+pilot below ``detection_threshold_db``, an estimate outside the guard span, or a
+pilot residual that disagrees with the correlator's arrival is a missed
+detection: range ``inf``, Doppler NaN — never a short or aliased range. Nothing
+of this reads the true delay except the channel itself. One-way ranging (d = c·τ) assumes the
 transmitter's frame start is known on a common time base: synchronized clocks
 (DESIGN §6.8); a clock offset δ adds c·δ to every range of that receiver.
 

@@ -22,6 +22,7 @@ SPEED_OF_LIGHT = 299_792_458.0
 
 MODULATIONS: dict[str, int] = {"qpsk": 2, "16qam": 4}
 PULSES = ("ideal", "rect")
+TIMINGS = ("waveform", "fast")
 
 
 def _finite(owner: str, name: str, value: object) -> float:
@@ -144,8 +145,21 @@ class OtfsConfig:
         covers the whole Doppler axis (fractional Doppler leaks along all of it).
     detection_threshold_db : float
         Minimum matched-filter pilot SNR estimate ``|ĥ|²‖model‖²/σ²`` for a detection.
-    timing_std_samples : float
-        Standard deviation of the coarse timing acquisition error (samples, >= 0).
+    timing : {"waveform", "fast"}
+        Coarse acquisition (:mod:`otfs.timing`): the preamble correlator run on the
+        simulated time-domain waveform, or its fast statistical model (the correlator's
+        two lags around the arrival drawn directly; checked against the waveform).
+    preamble_length : int
+        Samples of the Zadoff–Chu acquisition preamble sent before each frame (odd,
+        >= 15; 127 = 7.2 µs, 12 % of the frame's air time at the defaults).
+    preamble_power_db : float
+        Preamble sample power relative to the frame's mean sample power.
+    acquisition_window_samples : int
+        Lags searched after the transmitter's frame start (128: arrivals up to
+        ``acquisition_range_m`` = 2155 m; a longer link is a miss).
+    acquisition_false_alarm : float
+        Probability, per search of noise alone, that any lag crosses the lock
+        threshold (0 < p < 1); sets the threshold.
     timing_backoff_samples : int
         Samples by which the receive window is opened early so residuals are >= 0.
     newton_iterations : int
@@ -176,7 +190,11 @@ class OtfsConfig:
     estimation_half_width: int = 3
     doppler_window_bins: int = 2
     detection_threshold_db: float = 13.0
-    timing_std_samples: float = 0.25
+    timing: str = "waveform"
+    preamble_length: int = 127
+    preamble_power_db: float = 0.0
+    acquisition_window_samples: int = 128
+    acquisition_false_alarm: float = 1e-9
     timing_backoff_samples: int = 2
     newton_iterations: int = 2
     data_aided: bool = False
@@ -205,9 +223,19 @@ class OtfsConfig:
         _int_at_least(o, "estimation_half_width", self.estimation_half_width, 1)
         _int_at_least(o, "timing_backoff_samples", self.timing_backoff_samples, 0)
         _int_at_least(o, "newton_iterations", self.newton_iterations, 1)
-        if _finite(o, "timing_std_samples", self.timing_std_samples) < 0.0:
+        if self.timing not in TIMINGS:
+            raise ConfigError(f"{o}.timing must be one of {list(TIMINGS)}; got {self.timing!r}")
+        _int_at_least(o, "preamble_length", self.preamble_length, 15)
+        if self.preamble_length % 2 == 0:
             raise ConfigError(
-                f"{o}.timing_std_samples must be >= 0; got {self.timing_std_samples!r}"
+                f"{o}.preamble_length must be odd (a Zadoff–Chu sequence); got {self.preamble_length}"
+            )
+        _finite(o, "preamble_power_db", self.preamble_power_db)
+        _int_at_least(o, "acquisition_window_samples", self.acquisition_window_samples, 1)
+        pfa = _finite(o, "acquisition_false_alarm", self.acquisition_false_alarm)
+        if not 0.0 < pfa < 1.0:
+            raise ConfigError(
+                f"{o}.acquisition_false_alarm must be in (0, 1); got {self.acquisition_false_alarm!r}"
             )
         if self.timing_backoff_samples > self.residual_span_bins:
             raise ConfigError(
@@ -275,6 +303,11 @@ class OtfsConfig:
     def wrap_m(self) -> float:
         """Unambiguous one-way distance of the DD delay axis, c/Δf (543 m)."""
         return SPEED_OF_LIGHT / self.delta_f_hz
+
+    @property
+    def acquisition_range_m(self) -> float:
+        """Longest one-way distance the coarse acquisition searches, (W − 1)·c·Ts (2155 m)."""
+        return (self.acquisition_window_samples - 1) * self.delay_bin_m
 
     @property
     def doppler_bin_hz(self) -> float:

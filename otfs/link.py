@@ -358,12 +358,17 @@ def simulate_links(
     def run(i: int) -> None:
         sl = slice(starts[i], min(starts[i] + chunk_size, n))
         child = children[i]
-        timing = acquire(delays[sl], cfg, child)
+        timing = acquire(
+            delays[sl], cfg, child, snr_db=snr[sl], doppler_hz=doppler_bins[sl] * cfg.doppler_bin_hz
+        )
         est, errors = _frames_chunk(
             timing.residual_bins, doppler_bins[sl], snr[sl], cfg, child, noiseless=False
         )
         fr = _frame_results(est, errors, cfg)
-        det = fr.detected & timing.locked
+        # the receiver's own checks only: lock, the pilot's detection, and agreement of the
+        # two arrival estimates (a window opened at a wrong lag shows the pilot a wrapped
+        # residual, or data, never to be reported as a range)
+        det = fr.detected & timing.consistent(fr.delay_bins)
         range_m[sl] = np.where(
             det, (timing.offset_samples + fr.delay_bins) * cfg.delay_bin_m, np.inf
         )

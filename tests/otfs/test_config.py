@@ -40,7 +40,12 @@ def test_design_numbers() -> None:
         ({"guard_margin_bins": 0}, r"guard_margin_bins must be an int >= 1"),
         ({"doppler_window_bins": 16}, r"doppler_window_bins must satisfy 2·w \+ 1 <= N = 32"),
         ({"estimation_half_width": 7}, r"estimation_half_width must be <= .* = 6"),
-        ({"timing_std_samples": -0.1}, r"timing_std_samples must be >= 0"),
+        ({"timing": "oracle"}, r"OtfsConfig\.timing must be one of \['waveform', 'fast'\]; got 'oracle'"),
+        ({"preamble_length": 64}, r"preamble_length must be odd .*; got 64"),
+        ({"preamble_length": 7}, r"preamble_length must be an int >= 15; got 7"),
+        ({"acquisition_window_samples": 0}, r"acquisition_window_samples must be an int >= 1"),
+        ({"acquisition_false_alarm": 1.0}, r"acquisition_false_alarm must be in \(0, 1\); got 1\.0"),
+        ({"preamble_power_db": float("nan")}, r"preamble_power_db must be a finite"),
         (
             {"timing_backoff_samples": 5},
             r"timing_backoff_samples must be <= residual_span_bins \(4\)",

@@ -149,16 +149,22 @@ def test_doppler_sign_receding_is_negative(rng: np.random.Generator) -> None:
 
 
 def test_lost_acquisition_is_a_miss_never_an_aliased_range(rng: np.random.Generator) -> None:
-    """A coarse timing error of many samples puts the residual outside the guard: missed."""
-    cfg = CFG.replace(timing_std_samples=4.0)
+    """Near the lock threshold some frames lock and some do not: a miss is ∞, never short."""
+    cfg = CFG.replace(pilot_snr_db=14.0)
     n = 4000
-    d = rng.uniform(10.0, 1800.0, n)
+    d = rng.uniform(10.0, 2000.0, n)
     links = simulate_links(d, np.zeros(n), cfg, rng=rng)
-    assert 0.3 < links.detected.mean() < 0.8
+    assert 0.3 < links.detected.mean() < 0.98
     err = links.range_m[links.detected] - d[links.detected]
-    assert np.max(np.abs(err)) < cfg.delay_bin_m / 2
+    assert np.max(np.abs(err)) < cfg.delay_bin_m
     assert np.all(np.isinf(links.range_m[~links.detected]))
     assert np.all(np.isnan(links.doppler_hz[~links.detected]))
+
+
+def test_links_beyond_the_acquisition_window_are_misses(rng: np.random.Generator) -> None:
+    d = rng.uniform(CFG.acquisition_range_m + 30.0, 3000.0, 1000)
+    links = simulate_links(d, np.zeros(d.size), CFG, rng=rng)
+    assert not links.detected.any() and np.all(np.isinf(links.range_m))
 
 
 def test_link_budget_makes_far_links_fail(rng: np.random.Generator) -> None:
