@@ -173,8 +173,12 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--quick", action="store_true", help="a small, fast version")
     sp.set_defaults(func=_cmd_bench)
 
-    sp = sub.add_parser("experiment", help="the paper's experiments: CSV + PNG")
-    sp.add_argument("name", choices=["retention", "size", "isac", "clusters"])
+    sp = sub.add_parser(
+        "experiment",
+        help="the paper's experiments: CSV + PNG; curves 'paper (as printed)', "
+        "'proposed (errata fixed)', MDS-MAP, MDS-MAP(P), 'ours: proposed + refinement'",
+    )
+    sp.add_argument("name", choices=["retention", "size", "isac", "clusters", "ablation", "timing"])
     sp.add_argument("--quick", action="store_true", help="CI-sized run")
     sp.add_argument("--out", default="out", help="output directory")
     sp.add_argument("--trials", type=int, default=None, help="trials per point")
@@ -184,7 +188,14 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument(
         "--backend",
         default=None,
-        help="joblib backend: loky (default), threading or multiprocessing (Dask/Ray: from Python, see scenarios.studies)",
+        help="joblib backend: loky (default), threading or multiprocessing",
+    )
+    sp.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="tcp://HOST:PORT | local:N",
+        help="run the trials on a Dask cluster: a running scheduler, or N local worker "
+        "processes (pip install -e '.[dask]'); same CSV as without it",
     )
     sp.set_defaults(func=_cmd_experiment)
     return p

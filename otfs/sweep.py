@@ -7,6 +7,7 @@ speeds, and returns one row per ratio with the measured values next to theory.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -16,7 +17,10 @@ from otfs.config import SPEED_OF_LIGHT, OtfsConfig
 from otfs.link import simulate_links
 from swarmloc.errors import ConfigError
 
-__all__ = ["sweep_data_to_pilot"]
+__all__ = ["achieved_range_sigma_m", "sweep_data_to_pilot"]
+
+SIGMA_LINKS = 20_000
+"""Links behind :func:`achieved_range_sigma_m` (its own σ has a relative std ≈ 1/√(2n) = 0.5 %)."""
 
 
 def sweep_data_to_pilot(
@@ -95,3 +99,33 @@ def sweep_data_to_pilot(
             }
         )
     return rows
+
+
+@functools.cache
+def achieved_range_sigma_m(
+    cfg: OtfsConfig,
+    snr_db: float | None = None,
+    *,
+    n_links: int = SIGMA_LINKS,
+    distance_range_m: tuple[float, float] = (10.0, 1800.0),
+    seed: int = 0,
+) -> float:
+    """The ranging σ the link model achieves at this SNR and data/pilot ratio (m).
+
+    RMS error of :func:`otfs.simulate_links` over ``n_links`` detected static links
+    with uniform distances (so uniform fractional delays) at pilot SNR ``snr_db``
+    (default ``cfg.pilot_snr_db``), from a fixed seed: what a localization study with
+    OTFS ranging should put beside its CRLB, rather than the delay CRLB, which the
+    receiver does not reach (1.40× at 25 dB and −10 dB data/pilot, docs/results.md).
+    Cached per process.
+    """
+    c = cfg if snr_db is None else cfg.replace(pilot_snr_db=float(snr_db), link_budget=None)
+    rng = np.random.default_rng(seed)
+    d = rng.uniform(*distance_range_m, n_links)
+    links = simulate_links(d, np.zeros(n_links), c, rng=rng)
+    det = links.detected
+    if not det.any():
+        raise ConfigError(
+            f"achieved_range_sigma_m: no link of {n_links} was detected at {c.pilot_snr_db} dB"
+        )
+    return float(np.sqrt(np.mean((links.range_m[det] - d[det]) ** 2)))

@@ -20,10 +20,12 @@ from swarmloc.errors import SwarmlocError, describe
 from viz import colors
 
 __all__ = [
+    "plot_ablation",
     "plot_cluster_snapshot",
     "plot_isac",
     "plot_rmse_heatmaps",
     "plot_rmse_vs_retention",
+    "plot_timing",
     "save_figure",
 ]
 
@@ -448,6 +450,107 @@ def plot_cluster_snapshot(
             ha="right",
             fontsize="small",
         )
+    if title:
+        fig.suptitle(title)
+    return _finish(fig, path)
+
+
+def plot_ablation(
+    rmse: Mapping[str, Sequence[float]],
+    retention: Sequence[float],
+    *,
+    title: str | None = None,
+    path: str | Path | None = None,
+) -> Figure:
+    """Ablation bars: one row per variant, one bar per retention, log RMSE axis.
+
+    Parameters
+    ----------
+    rmse : dict of label to (R,) float
+        Median RMSE of each variant at each retention (NaN: no bar).
+    retention : (R,) float
+    title : str, optional
+    path : str or Path, optional
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    x = _vector(retention, "retention")
+    if not rmse:
+        raise SwarmlocError("rmse must hold at least one variant; got none")
+    labels = list(rmse)
+    fig = Figure(figsize=(8.0, 0.42 * len(labels) + 1.4), layout="constrained")
+    ax = fig.add_subplot()
+    height = 0.8 / len(x)
+    for j, r in enumerate(x):
+        vals = _positive(np.array([_vector(rmse[m], f"rmse[{m!r}]", len(x))[j] for m in labels]))
+        pos = np.arange(len(labels)) + (j - (len(x) - 1) / 2) * height
+        ax.barh(pos, vals, height=height, color=f"C{j}", label=f"retention {r:g}")
+        for p_, v in zip(pos, vals, strict=True):
+            if np.isfinite(v):
+                ax.text(v * 1.05, p_, f"{v:.3g}", va="center", fontsize="x-small")
+    ax.set_yticks(range(len(labels)), labels, fontsize="small")
+    ax.invert_yaxis()
+    ax.set_xscale("log")
+    ax.set_xlabel("median gauge-free RMSE (m)")
+    ax.grid(True, axis="x", which="both", alpha=0.3)
+    ax.legend(fontsize="small", loc="lower right")
+    if title:
+        ax.set_title(title)
+    return _finish(fig, path)
+
+
+def plot_timing(
+    rows: Sequence[Mapping[str, object]],
+    *,
+    title: str | None = None,
+    path: str | Path | None = None,
+) -> Figure:
+    """Coarse acquisition per pilot SNR: lock probability and integer-error rate (left),
+    ranging of the links beyond the delay wrap against the CRLB (right).
+
+    Parameters
+    ----------
+    rows : list of dict
+        :func:`scenarios.studies.timing_study` rows (keys ``timing``, ``pilot_snr_db``,
+        ``lock_probability``, ``integer_error_rate``, ``far_range_rmse_m``,
+        ``range_crlb_m``).
+    title : str, optional
+    path : str or Path, optional
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        Axes 0 = acquisition, axes 1 = ranging.
+    """
+    models = sorted({str(r["timing"]) for r in rows}, reverse=True)
+    if not models:
+        raise SwarmlocError("rows must hold at least one timing model; got none")
+    fig = Figure(figsize=(10.0, 4.0), layout="constrained")
+    ax_l, ax_r = fig.subplots(1, 2)
+    for k, model in enumerate(models):
+        sel = sorted((r for r in rows if r["timing"] == model), key=lambda r: float(r["pilot_snr_db"]))
+        snr = np.array([float(r["pilot_snr_db"]) for r in sel])
+        style = "-" if k == 0 else "--"
+        ax_l.plot(snr, [float(r["lock_probability"]) for r in sel], "o" + style, color="C0",
+                  label=f"lock probability ({model})")
+        ax_l.plot(snr, _positive(np.array([float(r["integer_error_rate"]) for r in sel])), "s" + style,
+                  color="C1", label=f"P(integer error ≠ 0 | lock) ({model})")
+        ax_r.plot(snr, _positive(np.array([float(r["far_range_rmse_m"]) for r in sel])), "o" + style,
+                  color="C0", label=f"range RMSE, links 543–2000 m ({model})")
+        if k == 0:
+            ax_r.plot(snr, [float(r["range_crlb_m"]) for r in sel], "k--", label="delay CRLB")
+            ax_r.plot(snr, [1.5 * float(r["range_crlb_m"]) for r in sel], "k:", label="1.5 × CRLB")
+    ax_l.set_yscale("log")
+    ax_l.set_ylim(1e-4, 1.5)
+    ax_l.set_ylabel("probability")
+    ax_r.set_yscale("log")
+    ax_r.set_ylabel("ranging RMSE where detected (m)")
+    for ax in (ax_l, ax_r):
+        ax.set_xlabel("pilot SNR (dB)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize="x-small")
     if title:
         fig.suptitle(title)
     return _finish(fig, path)

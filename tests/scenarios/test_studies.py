@@ -11,12 +11,19 @@ import numpy as np
 import pytest
 
 from scenarios.studies import (
+    ABLATION_CURVES,
     ISAC_RECEIVERS,
+    OURS,
+    PAPER,
+    PROPOSED,
     RETENTION_CURVES,
+    ablation_study,
     clusters_study,
     isac_study,
     retention_study,
     size_study,
+    start_counts,
+    timing_study,
 )
 from viz.rrd import summarize_rrd, verify_rrd
 
@@ -36,8 +43,21 @@ def test_retention_quick_has_every_curve_and_is_deterministic(tmp_path: Path) ->
     rows = _rows(a.csv_path)
     assert {r["method"] for r in rows} == set(RETENTION_CURVES)
     assert {float(r["retention"]) for r in rows} == {0.2, 0.5, 1.0}
-    for col in ("rmse_gauge_free_m", "rmse_anchor4_m", "crlb_m", "rmse_over_crlb", "latency_s"):
+    for col in ("rmse_gauge_free_m", "rmse_anchor4_m", "crlb_m", "rmse_over_crlb", "latency_s",
+                "localize_method", "refine", "refine_start", "range_sigma_m"):
         assert col in rows[0]
+    # every label says what it is; the code names stay in their own column
+    by_label = {r["method"]: r["localize_method"] for r in rows}
+    assert by_label[PAPER] == "paper" and by_label[PROPOSED] == "proposed" and by_label[OURS] == "proposed"
+    assert not any("faithful" in label for label in by_label)
+    # attribution: the refined curves name the start the refinement kept, the others none
+    for r in rows:
+        assert (r["refine_start"] != "") == (r["refine"] == "True"), r["method"]
+    (starts,) = a.extra
+    counts = _rows(starts)
+    n_refined = sum(1 for r in rows if r["refine"] == "True")
+    assert sum(int(c["trials"]) for c in counts) >= n_refined
+    assert {c["method"] for c in counts} == {"paper + refinement", OURS}
     _png_ok(a.png_path)
     # the same numbers whatever the number of workers (latency aside)
     other = _rows(b.csv_path)
@@ -51,7 +71,7 @@ def test_retention_quick_has_every_curve_and_is_deterministic(tmp_path: Path) ->
             except ValueError:
                 assert x[k] == y[k], k
     # complete ranges: the refined map sits at the bound, as the CRLB says it can
-    full = [r for r in rows if r["method"] == "proposed+refine" and float(r["retention"]) == 1.0]
+    full = [r for r in rows if r["method"] == OURS and float(r["retention"]) == 1.0]
     assert all(0.7 < float(r["rmse_over_crlb"]) < 1.5 for r in full)
 
 
@@ -77,13 +97,48 @@ def test_isac_quick_compares_both_receivers_with_theory(tmp_path: Path) -> None:
     _png_ok(out.png_path)
 
 
+def test_start_counts_count_each_component_once() -> None:
+    rows = [
+        {"method": "a", "retention": 0.3, "refine_start": "edm"},
+        {"method": "a", "retention": 0.3, "refine_start": "method;mds-map"},
+        {"method": "a", "retention": 0.3, "refine_start": "edm"},
+        {"method": "b", "retention": 0.3, "refine_start": ""},
+    ]
+    got = {(c["method"], c["start"]): c["trials"] for c in start_counts(rows, ["retention"])}
+    assert got == {("a", "edm"): 2, ("a", "method"): 1, ("a", "mds-map"): 1}
+
+
+def test_ablation_quick_has_one_row_per_deviation(tmp_path: Path) -> None:
+    out = ablation_study(tmp_path, quick=True, trials=1, n_jobs=1, progress=False)
+    rows = _rows(out.csv_path)
+    assert {r["method"] for r in rows} == set(ABLATION_CURVES)
+    assert {float(r["retention"]) for r in rows} == {0.5, 0.8}
+    assert {r["localize_method"] for r in rows} == {"paper", "proposed"}
+    _png_ok(out.png_path)
+
+
+def test_timing_quick_measures_lock_and_long_links(tmp_path: Path) -> None:
+    out = timing_study(tmp_path, quick=True, trials=300, n_jobs=1, progress=False)
+    rows = _rows(out.csv_path)
+    assert {r["timing"] for r in rows} == {"waveform", "fast"}
+    by = {(r["timing"], float(r["pilot_snr_db"])): r for r in rows}
+    for model in ("waveform", "fast"):
+        assert float(by[(model, 0.0)]["lock_probability"]) < 0.01
+        assert float(by[(model, 25.0)]["lock_probability"]) == 1.0
+        assert all(int(r["far_aliased"]) == 0 for r in rows)
+    assert float(by[("waveform", 25.0)]["far_rmse_over_crlb"]) < 1.5
+    _png_ok(out.png_path)
+
+
 def test_clusters_snapshot_writes_png_csv_and_a_valid_rrd(tmp_path: Path) -> None:
     out = clusters_study(tmp_path, quick=True, progress=False)
     rows = _rows(out.csv_path)
-    sizes = [int(r["size"]) for r in rows if r["cluster"] not in ("merged", "refined")]
-    assert sum(sizes) == 50 and min(sizes) >= 4
+    for pipeline in (PAPER, PROPOSED):
+        sizes = [int(r["size"]) for r in rows if r["pipeline"] == pipeline and r["cluster"] != "merged"]
+        assert sum(sizes) == 50 and min(sizes) >= 4
     _png_ok(out.png_path)
-    (rrd,) = out.extra
+    proposed_png, rrd = out.extra
+    _png_ok(proposed_png)
     verify_rrd(rrd)
     assert {"world/estimate", "world/truth"} <= set(summarize_rrd(rrd).entities)
     refined = next(float(r["local_map_rmse_m"]) for r in rows if r["cluster"] == "refined")
