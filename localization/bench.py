@@ -5,8 +5,9 @@ links kept at random, :mod:`localization.synthetic`), several seeded trials; per
 method: median gauge-free RMSE, median RMSE / CRLB, median wall-clock latency of one
 ``localize`` call (and its process CPU time, which is less disturbed by other jobs on a
 shared machine) and the latency's ratio to the polling round's air time L × 57.9 µs
-(one OTFS frame per UAV, DESIGN.md §5). The faithful rows are ``refine=False``; the last row
-is the product default, ``localize(ranges)`` (``method="proposed"``, refined).
+(one OTFS frame per UAV, DESIGN.md §5). The unrefined rows are each method's own map
+(``refine=False``; only "paper" is the paper's algorithm as printed); the last row is the
+product default, ``localize(ranges)`` (``method="proposed"``, refined).
 Prints a Markdown table.
 """
 
@@ -22,6 +23,7 @@ from threadpoolctl import threadpool_limits
 
 from .crlb import relative_rmse_bound
 from .metrics import gauge_free_rmse
+from .options import METHOD_LABELS
 from .pipeline import localize
 from .synthetic import noisy_ranges, random_swarm
 
@@ -35,6 +37,7 @@ SIDE_M = 1000.0
 RETENTIONS = (0.3, 0.5, 0.8, 1.0)
 # (method, refine) rows, in table order.
 ROWS = (
+    ("paper", False),
     ("proposed", False),
     ("proposed-fix", False),
     ("mds-map", False),
@@ -95,7 +98,7 @@ def _table(rows: list[BenchRow]) -> str:
     lines = [head]
     for r in rows:
         lines.append(
-            f"| {r.L} | {r.retention:.1f} | {r.method} | {'yes' if r.refine else 'no'} | "
+            f"| {r.L} | {r.retention:.1f} | {METHOD_LABELS[r.method]} | {'yes' if r.refine else 'no'} | "
             f"{r.rmse_m:.3g} | {r.rmse_over_crlb:.3g} | {1e3 * r.latency_s:.1f} | "
             f"{1e3 * r.cpu_s:.1f} | {r.air_ratio:.2f} | {r.unplaced:g} |"
         )

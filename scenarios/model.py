@@ -531,9 +531,12 @@ class LocalizationSpec(_Section):
     Attributes
     ----------
     method : str
-        ``"proposed"``, ``"proposed-fix"``, ``"mds-map"`` or ``"mds-map-p"`` (DESIGN §3).
+        ``"paper"`` (the paper's algorithm as printed), ``"proposed"`` (the same with
+        its errata fixed), ``"proposed-fix"`` (k = 6), ``"mds-map"`` or ``"mds-map-p"``
+        (DESIGN §3).
     refine : bool
-        Global least-squares refinement on all measured ranges (False = paper-faithful).
+        Global least-squares refinement on all measured ranges (ours; False = the
+        method's own map, which is the paper's only for ``"paper"``).
     loss : str
         Loss of the refinement: ``"huber"`` (default: robust to NLoS outliers and
         to a single absurd range; on clean rounds the same map as ``"linear"``) or
@@ -543,7 +546,8 @@ class LocalizationSpec(_Section):
     min_cluster_size : int
         b in the paper (>= 4).
     completion : str
-        ``"edm"`` (rank 5 on squared ranges) or ``"als-d"`` (the paper's ALS on D).
+        ``"edm"`` (rank 5 on squared ranges) or ``"als-d"`` (ALS on D with our start and
+        measured entries kept) for ``"proposed"``; ``"paper"`` always runs ALS on D as printed.
     range_sigma_m : float
         The ranging accuracy the ground station assumes (> 0), for the
         refinement's weights: a property of the radio (~0.4 m for the paper's OTFS

@@ -14,7 +14,9 @@ def test_quick_bench_prints_every_row_with_finite_numbers():
     for line in rows:
         cells = [c.strip() for c in line.strip("|").split("|")]
         assert all(c not in ("nan", "inf") for c in cells[4:])
-    refined = [line for line in rows if "| proposed | yes |" in line]
+    refined = [line for line in rows if "| proposed (errata fixed) | yes |" in line]
+    assert len(refined) == len(bench.RETENTIONS)
+    assert sum("| paper (as printed) | no |" in line for line in rows) == len(bench.RETENTIONS)
     for line in refined:
         ratio = float(line.strip("|").split("|")[5])
         assert ratio < 1.3, line

@@ -52,6 +52,7 @@ def test_packaged_scenarios_have_the_issue_parameters() -> None:
     fig4 = load_scenario("paper-fig4")
     assert fig4.size == 50 and fig4.motion.kind == "static"
     assert fig4.volume.box_m == (1000.0, 1000.0, 1000.0)
+    assert fig4.localization.method == "paper" and fig4.localization.refine is False
     assert load_scenario("large").size == 500
     lossy = load_scenario("lossy")
     assert lossy.network.packet_loss == pytest.approx(0.3)

@@ -102,3 +102,28 @@ def test_figures_reject_mismatched_shapes() -> None:
         figures.plot_rmse_heatmaps([0.2, 0.5, 1.0], [20, 50], {"a": np.ones((3, 2))})
     with pytest.raises(SwarmlocError, match="cluster_maps must have one map per cluster"):
         figures.plot_cluster_snapshot(np.zeros((4, 3)), [np.arange(4)], cluster_maps=[])
+
+
+def test_ablation_one_bar_per_variant_and_retention(tmp_path: Path) -> None:
+    table = {"printed": [400.0, 180.0], "printed + edm": [300.0, np.nan], "proposed": [30.0, 2.5]}
+    path = tmp_path / "ablation.png"
+    fig = figures.plot_ablation(table, [0.5, 0.8], path=path)
+    _assert_png(path)
+    (ax,) = fig.axes
+    assert [t.get_text() for t in ax.get_yticklabels()] == list(table)
+    assert sum(np.isfinite(p.get_width()) for p in ax.patches) == 5  # the NaN is no bar
+    with pytest.raises(SwarmlocError, match=r"rmse\['printed'\] must have shape \(2,\)"):
+        figures.plot_ablation({"printed": [1.0]}, [0.5, 0.8])
+
+
+def test_timing_panels_per_model(tmp_path: Path) -> None:
+    rows = [
+        {"timing": t, "pilot_snr_db": s, "lock_probability": min(1.0, s / 20), "integer_error_rate": 0.01,
+         "far_range_rmse_m": 3.0 / (1 + s), "range_crlb_m": 2.0 / (1 + s)}
+        for t in ("waveform", "fast") for s in (0.0, 10.0, 20.0)
+    ]
+    path = tmp_path / "timing.png"
+    fig = figures.plot_timing(rows, path=path)
+    _assert_png(path)
+    left, right = fig.axes
+    assert len(left.get_lines()) == 4 and len(right.get_lines()) == 4  # 2 models + CRLB, 1.5 × CRLB
