@@ -96,7 +96,9 @@ def plot_rmse_vs_retention(
     x = _vector(retention, "retention")
     if not curves:
         raise SwarmlocError("curves must hold at least one method; got none")
-    fig = Figure(figsize=(6.4, 4.4), layout="constrained")
+    # many curves: the legend goes beside the axes, where it hides none of them
+    outside = len(curves) > 6
+    fig = Figure(figsize=(9.6 if outside else 6.4, 4.8 if outside else 4.4), layout="constrained")
     ax = fig.add_subplot()
     palette = colors.cluster_colors(len(curves)) / 255.0
     for k, (label, values) in enumerate(curves.items()):
@@ -117,7 +119,10 @@ def plot_rmse_vs_retention(
     ax.set_xlabel("retention ratio")
     ax.set_ylabel(ylabel)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize="small")
+    if outside:
+        ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    else:
+        ax.legend(fontsize="small")
     if title:
         ax.set_title(title)
     return _finish(fig, path)
@@ -543,7 +548,7 @@ def plot_timing(
             ax_r.plot(snr, [float(r["range_crlb_m"]) for r in sel], "k--", label="delay CRLB")
             ax_r.plot(snr, [1.5 * float(r["range_crlb_m"]) for r in sel], "k:", label="1.5 × CRLB")
     ax_l.set_yscale("log")
-    ax_l.set_ylim(1e-4, 1.5)
+    ax_l.set_ylim(1e-5, 1.5)
     ax_l.set_ylabel("probability")
     ax_r.set_yscale("log")
     ax_r.set_ylabel("ranging RMSE where detected (m)")
