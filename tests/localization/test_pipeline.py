@@ -118,30 +118,30 @@ def test_flexible_graph_leaves_nodes_unplaced(rng):
 def test_four_methods_on_one_seeded_input(rng):
     p = random_swarm(50, rng=rng)
     d = noisy_ranges(p, sigma_m=1.0, retention=0.8, rng=rng)
-    faithful = {m: localize(d, method=m, refine=False, random_state=3) for m in METHODS}
+    unrefined = {m: localize(d, method=m, refine=False, random_state=3) for m in METHODS}
     refined = {m: localize(d, method=m, refine=True, random_state=3) for m in METHODS}
     for m in METHODS:
-        assert np.isfinite(faithful[m].positions).all()
-        assert gauge_free_rmse(refined[m].positions, p) <= gauge_free_rmse(faithful[m].positions, p)
+        assert np.isfinite(unrefined[m].positions).all()
+        assert gauge_free_rmse(refined[m].positions, p) <= gauge_free_rmse(unrefined[m].positions, p)
     # every start converges to the same maximum-likelihood map
     ref = refined["proposed"].positions
     for m in METHODS[1:]:
         np.testing.assert_allclose(align(refined[m].positions, ref), ref, atol=1e-3)
     assert refined["proposed"].info["refine"][0]["result"].plausible
     # cluster bookkeeping
-    assert len(faithful["mds-map"].clusters) == 1 and faithful["mds-map"].clusters[0].size == 50
-    own = np.concatenate(faithful["proposed-fix"].clusters)
+    assert len(unrefined["mds-map"].clusters) == 1 and unrefined["mds-map"].clusters[0].size == 50
+    own = np.concatenate(unrefined["proposed-fix"].clusters)
     assert sorted(own.tolist()) == list(range(50)), "clusters partition the nodes"
-    assert all(len(c) >= 4 for c in faithful["proposed-fix"].clusters)
-    assert faithful["proposed-fix"].info["k"] == [6]
-    assert len(faithful["proposed-fix"].public_nodes) == len(faithful["proposed-fix"].clusters) - 1
-    assert all(len(s) >= 4 for s in faithful["proposed-fix"].public_nodes)
+    assert all(len(c) >= 4 for c in unrefined["proposed-fix"].clusters)
+    assert unrefined["proposed-fix"].info["k"] == [6]
+    assert len(unrefined["proposed-fix"].public_nodes) == len(unrefined["proposed-fix"].clusters) - 1
+    assert all(len(s) >= 4 for s in unrefined["proposed-fix"].public_nodes)
     assert {"check", "clustering", "completion", "mds", "merge", "refine", "total"} <= set(
         refined["proposed"].timings
     )
     # same seed, same answer
     again = localize(d, method="proposed", refine=False, random_state=3)
-    np.testing.assert_array_equal(again.positions, faithful["proposed"].positions)
+    np.testing.assert_array_equal(again.positions, unrefined["proposed"].positions)
 
 
 def test_huber_resists_nlos_outliers(rng):
