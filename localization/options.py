@@ -16,11 +16,22 @@ from swarmloc.errors import ConfigError
 from swarmloc.validate import check_bool, check_choice, check_int, invalid, is_int
 
 from .completion import COMPLETIONS, DEFAULT_MAX_ITER
+from .deviations import DEVIATIONS
 from .refine import LOSSES
 
-__all__ = ["METHODS", "LocalizeOptions"]
+__all__ = ["METHODS", "METHOD_LABELS", "LocalizeOptions"]
 
-METHODS = ("proposed", "proposed-fix", "mds-map", "mds-map-p", "patch-sync")
+METHODS = ("paper", "proposed", "proposed-fix", "mds-map", "mds-map-p", "patch-sync")
+
+METHOD_LABELS: dict[str, str] = {
+    "paper": "paper (as printed)",
+    "proposed": "proposed (errata fixed)",
+    "proposed-fix": "proposed-Fix k=6 (errata fixed)",
+    "mds-map": "MDS-MAP",
+    "mds-map-p": "MDS-MAP(P)",
+    "patch-sync": "patch synchronization (ours)",
+}
+"""What each method is, for every place a user reads it (CSV, figures, docs, CLI)."""
 
 
 @dataclass(frozen=True)
@@ -29,10 +40,12 @@ class LocalizeOptions:
 
     Attributes
     ----------
-    method : {"proposed", "proposed-fix", "mds-map", "mds-map-p", "patch-sync"}
-        "patch-sync": local maps of small globally rigid patches, orientations
-        synchronized at once, grown by trilateration (:mod:`localization.coldstart`);
-        the cold start for flat, wide, radio-limited swarms.
+    method : {"paper", "proposed", "proposed-fix", "mds-map", "mds-map-p", "patch-sync"}
+        "paper": the algorithm as printed (:mod:`localization.paper`); "proposed":
+        the same pipeline with the errata of DESIGN.md §6 fixed ("-fix": k = 6);
+        "patch-sync" (ours): local maps of small globally rigid patches, orientations
+        synchronized at once, grown by merges and trilateration
+        (:mod:`localization.coldstart`), the cold start for flat, wide swarms.
     clusters : "auto" or int
         k for the clustered methods: "auto" = eigengap ("proposed-fix": 6).
     min_cluster_size : int
@@ -40,15 +53,23 @@ class LocalizeOptions:
     refine : bool
         Global weighted least-squares refinement on all measured ranges.
     completion : {"edm", "als-d"}
-        Cluster completion (:mod:`localization.completion`).
+        Cluster completion of "proposed" (:mod:`localization.completion`); "paper"
+        always runs ALS on D as printed.
     completion_rank, completion_lam, completion_max_iter
-        ALS rank (None = 5), ridge λ (on the unit-RMS matrix), K_max.
+        ALS rank (None = 5; "paper": :data:`localization.paper.PAPER_RANK`), ridge λ
+        (on the unit-RMS matrix), K_max — none of them given by the paper.
+    kmeans_n_init : int
+        k-means restarts of "paper" (ours: the paper gives none; "proposed" uses 1).
+    paper_deviations : tuple of str
+        Deviations from the printed algorithm switched on in "paper", from
+        :data:`localization.paper.DEVIATIONS` (the ablation study); empty = as printed.
     public_per_side : int
         Public nodes per side of a merged cluster pair (the paper: 2).
     planarity_tol : float
         Shared-node sets thinner than this are degenerate for the merge.
     allow_reflection : bool
-        Procrustes merge over O(3) (erratum DESIGN.md §6.5); False = SO(3) only.
+        Procrustes merge over O(3) (DESIGN.md §6.5, as the printed R = U Vᵀ); False =
+        SO(3) only, which neither the paper as printed nor ours does.
     kernel_sigma : float or None
         Gaussian-kernel width of the similarity, metres (None: median measured range).
     loss : {"linear", "huber"}
@@ -69,6 +90,8 @@ class LocalizeOptions:
     completion_rank: int | None = None
     completion_lam: float = 1e-2
     completion_max_iter: int = DEFAULT_MAX_ITER
+    kmeans_n_init: int = 10
+    paper_deviations: tuple[str, ...] = ()
     public_per_side: int = 2
     planarity_tol: float = 0.05
     allow_reflection: bool = True
@@ -91,6 +114,14 @@ class LocalizeOptions:
         if not (isinstance(self.completion_lam, float | int) and self.completion_lam >= 0):
             raise invalid("completion_lam", "a float >= 0", self.completion_lam)
         check_int("completion_max_iter", self.completion_max_iter, lo=1)
+        check_int("kmeans_n_init", self.kmeans_n_init, lo=1)
+        if not isinstance(self.paper_deviations, tuple) or not set(self.paper_deviations) <= set(DEVIATIONS):
+            raise invalid("paper_deviations", f"a tuple of names from {sorted(DEVIATIONS)}", self.paper_deviations)
+        if self.paper_deviations and self.method != "paper":
+            raise ConfigError(
+                f"paper_deviations apply to method 'paper' only; got {self.paper_deviations!r} "
+                f"with method {self.method!r}"
+            )
         check_int("public_per_side", self.public_per_side, lo=1)
         if not (isinstance(self.planarity_tol, float | int) and 0 <= self.planarity_tol < 1):
             raise invalid("planarity_tol", "a float in [0, 1)", self.planarity_tol)

@@ -101,7 +101,7 @@ def _experiment(args: argparse.Namespace) -> int:
 
     return run_study(
         args.name, out=args.out, quick=args.quick, trials=args.trials, seed=args.seed, jobs=args.jobs,
-        ranging=args.ranging, backend=args.backend,
+        ranging=args.ranging, backend=args.backend, scheduler=args.scheduler,
     )
 
 
@@ -193,8 +193,12 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("target", choices=["localization", "geometry", "otfs", "mavlink", "viz"])
     sp.add_argument("--quick", action="store_true", help="a small, fast version")
 
-    sp = sub.add_parser("experiment", help="the paper's experiments: CSV + PNG")
-    sp.add_argument("name", choices=["retention", "size", "isac", "clusters", "geometry"])
+    sp = sub.add_parser(
+        "experiment",
+        help="the paper's experiments and ours: CSV + PNG; curves 'paper (as printed)', "
+        "'proposed (errata fixed)', MDS-MAP, MDS-MAP(P), 'ours: proposed + refinement'",
+    )
+    sp.add_argument("name", choices=["retention", "size", "isac", "clusters", "ablation", "timing", "geometry"])
     sp.add_argument("--quick", action="store_true", help="CI-sized run")
     sp.add_argument("--out", default="out", help="output directory")
     sp.add_argument("--trials", type=int, default=None, help="trials per point")
@@ -204,7 +208,14 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument(
         "--backend",
         default=None,
-        help="joblib backend: loky (default), threading or multiprocessing (Dask/Ray: from Python, see scenarios.studies)",
+        help="joblib backend: loky (default), threading or multiprocessing",
+    )
+    sp.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="tcp://HOST:PORT | local:N",
+        help="run the trials on a Dask cluster: a running scheduler, or N local worker "
+        "processes (pip install -e '.[dask]'); same CSV as without it",
     )
     return p
 
