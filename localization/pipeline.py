@@ -43,7 +43,7 @@ from .paper import paper_map
 from .ranges import as_range_matrix, edge_list, measured_mask, symmetrized_sigma
 from .refine import RefineInfo, refine_positions, refine_robust, scaled_residuals
 from .rigidity import rigid_components
-from .sync import place_leftovers
+from .sync import contradicted, place_leftovers
 from .uniqueness import STATUSES
 from .verify import better_mirrors, check_solution
 
@@ -193,8 +193,9 @@ def _complete(
     (>= 4 links to the refined map; a UAV on only 3 links in all gets its better mirror,
     which the checks call ambiguous) and refit."""
     sig = np.broadcast_to(sigma, sub.shape)
+    taken_out = np.zeros(sub.shape[0], dtype=bool)  # each UAV is taken out at most once
     for _ in range(5):  # place, refit, and again while the refit lets more be placed
-        out = _complete_once(x, sub, sig, loss, huber_scale, idx)
+        out = _complete_once(x, sub, sig, loss, huber_scale, idx, taken_out)
         if out is None:
             break
         x, xs, idx, rinfo, outliers, rr = out
@@ -208,10 +209,23 @@ def _complete_once(
     loss: str,
     huber_scale: float,
     idx: NDArray[np.intp],
+    taken_out: NDArray[np.bool_],
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.intp], RefineInfo, int, NDArray[np.float64]] | None:
     grown = x.copy()
     outliers = 0
     degree = np.isfinite(sub).sum(axis=1) - 1
+    # Unplaced UAVs whose many links no position fits point at a wrong UAV of the map:
+    # the one most of them link to is taken out and placed again with them.
+    bad = contradicted(grown, sub, sig)
+    adj = np.isfinite(sub) & ~np.eye(sub.shape[0], dtype=bool)
+    removed = False
+    if bad.size >= 2:
+        votes = adj[bad].sum(axis=0) * np.isfinite(grown[:, 0]) * ~taken_out
+        if votes.max() >= 2:
+            suspects = np.flatnonzero(votes == votes.max())
+            grown[suspects] = np.nan
+            taken_out[suspects] = True
+            removed = True
     for _ in range(sub.shape[0]):
         nxt = place_leftovers(grown, sub, sig)
         if np.isfinite(nxt[:, 0]).sum() == np.isfinite(grown[:, 0]).sum():
@@ -222,7 +236,7 @@ def _complete_once(
                 break
         grown = nxt
     idx2 = np.flatnonzero(np.isfinite(grown[:, 0]))
-    if idx2.size == idx.size:
+    if idx2.size == idx.size and not removed:
         return None
     s2 = sub[np.ix_(idx2, idx2)]
     i2, j2, r2 = edge_list(s2)
@@ -335,7 +349,7 @@ def _refine_component(
                 outliers, cost = 0, rinfo.cost
             x = np.full((n, 3), np.nan)
             x[idx] = xs
-            if idx.size < n:  # what the start left out, placed from the refined map
+            if idx.size < n and rinfo.plausible:  # what the start left out, placed from the refined map
                 x, xs, idx, rinfo, outliers, rr = _complete(x, sub, sigma, loss, huber_scale, xs, idx, rinfo, outliers, rr)
                 cost = rinfo.cost
             tried.append(((rinfo.plausible, idx.size, -cost / max(rr.size, 1)), name, x, rinfo, outliers))

@@ -143,6 +143,20 @@ def refine_positions(
         return scipy.sparse.csr_matrix((data, cols, indptr), shape=(m, 3 * n))
 
     budget = max_nfev if max_nfev is not None else int(50 + 5 * np.sqrt(n))
+    if loss == "linear" and (n <= DIRECT_MAX_NODES or 2 * m <= DIRECT_MAX_DEGREE * n):
+        # small or sparse: a direct solve of each step; its cost does not grow with
+        # the conditioning, which folded starts and flat swarms make poor (LSMR took
+        # hundreds of iterations per step on an L = 50 map at retention 0.15)
+        x, cost, nfev, status = lm_direct(np.asarray(x0, dtype=np.float64), i, j, d, inv, max_iter=budget, ftol=ftol)
+        r0 = fun(np.asarray(x0, dtype=np.float64).ravel())
+        info = RefineInfo(
+            cost_initial=float(0.5 * (r0**2).sum()),
+            cost=cost,
+            nfev=nfev,
+            status=status,
+            plausible=fit_is_plausible(cost, m, n),
+        )
+        return x, info
     res = least_squares(
         fun,
         np.asarray(x0, dtype=np.float64).ravel(),
@@ -168,6 +182,10 @@ def refine_positions(
     return res.x.reshape(n, 3), info
 
 
+DIRECT_MAX_NODES = 150
+DIRECT_MAX_DEGREE = 16
+"""The Gaussian fit uses :func:`lm_direct` up to this many nodes, or up to this mean
+number of links per node (dense graphs factor slowly; LSMR is cheap on them)."""
 DENSE_LM_VARS = 450
 """Below this many unknowns the damped normal equations are solved dense (Cholesky):
 building a sparse matrix and its LU costs more than the solve."""

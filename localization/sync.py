@@ -29,7 +29,7 @@ from swarmloc.errors import GeometryError
 from .patches import MAX_Z, PatchMaps
 from .procrustes import rigid_fit
 
-__all__ = ["MIN_OVERLAP", "StitchInfo", "merge_maps", "place_leftovers", "polar", "stitch", "synchronize"]
+__all__ = ["MIN_OVERLAP", "StitchInfo", "contradicted", "merge_maps", "place_leftovers", "polar", "stitch", "synchronize"]
 
 MIN_OVERLAP = 5
 MIN_THICKNESS_SIGMAS = 5.0
@@ -271,10 +271,28 @@ def place_leftovers(
 DECISIVE_CHI2 = 25.0
 
 
+def contradicted(
+    pos: NDArray[np.float64], d: NDArray[np.float64], sigma: NDArray[np.float64], *, min_links: int = 4
+) -> NDArray[np.intp]:
+    """Unplaced nodes with >= ``min_links`` links to the map for which no position fits
+    them (largest residual > MAX_Z): evidence that the map is wrong around them."""
+    adj = np.isfinite(d)
+    np.fill_diagonal(adj, False)
+    placed = np.isfinite(pos[:, 0])
+    out = []
+    for v in np.flatnonzero(~placed & ((adj & placed[None, :]).sum(axis=1) >= min_links)):
+        nb = np.flatnonzero(adj[v] & placed)
+        if not _trilaterate(pos[nb], d[v, nb], sigma[v, nb]):
+            out.append(v)
+    return np.asarray(out, dtype=np.intp)
+
+
 def _trilaterate(
     p: NDArray[np.float64], r: NDArray[np.float64], s: NDArray[np.float64]
 ) -> list[tuple[NDArray[np.float64], float]]:
     """Acceptable (position, χ²) fits of one node from the linear solution and its mirror."""
+    if len(p) < 3:
+        return []
     c = p.mean(axis=0)
     q = p - c
     # |x − q_k|² = r_k², differenced against the mean equation: linear in x

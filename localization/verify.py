@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 from .crlb import position_covariance
 from .refine import OUTLIER_Z, fit_is_plausible
 from .rigidity import rigid_components
+from .sync import contradicted
 from .uniqueness import uniqueness
 
 __all__ = ["DECISIVE_CHI2", "Verdict", "better_mirrors", "check_solution", "mirror_test", "mirror_twins", "resolve_with_prior"]
@@ -228,6 +229,13 @@ def check_solution(
                 if not fits
                 else "too many links misfit for outliers alone: a fold"
             )
+        # an unplaced UAV whose many links no position fits contradicts the map around it
+        against = contradicted(positions, d, sigma)
+        if against.size:
+            near = (np.isfinite(d[np.ix_(against, main)])).any(axis=0)
+            near &= status[main] == "unique"
+            status[main[near]] = "ambiguous"
+            reason[main[near]] = "links of a UAV that could not be placed contradict its neighbourhood"
         mirror_amb, misfit = int(twin.sum()), int(flagged.sum())
         loc = status[main] == "unique"
         t2 = time.perf_counter()
