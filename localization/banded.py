@@ -25,10 +25,12 @@ import scipy.sparse
 from numpy.typing import NDArray
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
-__all__ = ["BANDED_ABOVE", "node_covariance_banded"]
+__all__ = ["BANDED_ABOVE", "BANDED_MAX_DEGREE", "node_covariance_banded"]
 
 BANDED_ABOVE = 250
 """Nodes above which the banded route is taken (below it the dense one is as fast)."""
+BANDED_MAX_DEGREE = 60
+"""Mean links per node above which the band is too wide to gain (a dense graph)."""
 
 
 def _pins(p: NDArray[np.float64]) -> tuple[list[int], list[int]]:

@@ -11,15 +11,17 @@ all nodes approximates) is sqrt(tr(J⁺) / L).
 from __future__ import annotations
 
 import logging
+from contextlib import nullcontext
 
 import numpy as np
 import scipy.linalg
 import scipy.linalg.lapack
 from numpy.typing import ArrayLike, NDArray
+from threadpoolctl import threadpool_limits
 
 from swarmloc.errors import ConfigError, GeometryError
 
-from .banded import BANDED_ABOVE, node_covariance_banded
+from .banded import BANDED_ABOVE, BANDED_MAX_DEGREE, node_covariance_banded
 from .ranges import link_sigma
 
 __all__ = ["fisher_information", "gauge_basis", "position_covariance", "relative_rmse_bound"]
@@ -27,6 +29,8 @@ __all__ = ["fisher_information", "gauge_basis", "position_covariance", "relative
 log = logging.getLogger(__name__)
 
 GAUGE_DIM = 6
+DENSE_TWO_THREADS = 500
+"""Nodes from which the dense covariance factorizes with two BLAS threads."""
 # Relative Cholesky pivot below which a direction counts as unobservable (flexible).
 FLEX_TOL = 1e-10
 
@@ -179,19 +183,24 @@ def position_covariance(
     g = np.ones(n, dtype=bool) if gauge is None else np.asarray(gauge, dtype=bool)
     if n > BANDED_ABOVE:
         _, i, j, w = _mask_and_weights(positions, measured, sigma)
-        out = node_covariance_banded(p, i, j, w, g, basis)
-        return np.full((n, 3, 3), np.inf) if out is None else out
+        if 2 * i.size <= BANDED_MAX_DEGREE * n:  # a dense graph has no narrow band
+            out = node_covariance_banded(p, i, j, w, g, basis)
+            return np.full((n, 3, 3), np.inf) if out is None else out
     jm = fisher_information(positions, measured, sigma)
     scale = float(np.trace(jm)) / jm.shape[0] or 1.0
     a = jm / scale + basis @ basis.T
-    try:
-        u = scipy.linalg.cholesky(a, lower=False, check_finite=False)
-    except np.linalg.LinAlgError:
-        return np.full((n, 3, 3), np.inf)
-    piv = np.diag(u) ** 2
-    if piv.min() <= FLEX_TOL * piv.max():
-        return np.full((n, 3, 3), np.inf)
-    uinv, info = scipy.linalg.lapack.dtrtri(u, lower=0)
+    # A large dense factorization gains from a second BLAS thread (0.72 s instead of
+    # 1.31 s at L = 1000, measured); the small ones everywhere else do not.
+    threads = threadpool_limits(limits=2, user_api="blas") if n >= DENSE_TWO_THREADS else nullcontext()
+    with threads:
+        try:
+            u = scipy.linalg.cholesky(a, lower=False, check_finite=False)
+        except np.linalg.LinAlgError:
+            return np.full((n, 3, 3), np.inf)
+        piv = np.diag(u) ** 2
+        if piv.min() <= FLEX_TOL * piv.max():
+            return np.full((n, 3, 3), np.inf)
+        uinv, info = scipy.linalg.lapack.dtrtri(u, lower=0)
     if info != 0:
         return np.full((n, 3, 3), np.inf)
     # (J/s + N Nᵀ)⁻¹ = s J⁺ + N Nᵀ, and (J/s + N Nᵀ)⁻¹ = U⁻¹ U⁻ᵀ

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from .completion import complete_many
 from .mds import classical_mds
 from .refine import fit_is_plausible
-from .uniqueness import globally_rigid_bodies
+from .uniqueness import globally_rigid_bodies, trilaterable
 
 __all__ = ["MAX_Z", "PatchMaps", "choose_patches", "map_patches"]
 
@@ -149,46 +149,12 @@ def choose_patches(
     return [p for p in patches if p.size >= MIN_PATCH]
 
 
-def _k4_with(adj: NDArray[np.bool_], v: int) -> list[int] | None:
-    nv = np.flatnonzero(adj[v])
-    for a in nv:
-        nva = nv[adj[a, nv]]
-        for b in nva:
-            nvab = nva[adj[b, nva]]
-            if nvab.size:
-                return [v, int(a), int(b), int(nvab[0])]
-    return None
-
-
-def _trilaterable(adj: NDArray[np.bool_], seeds: int = 3) -> bool:
-    """Sufficient test of global rigidity: a 4-clique grown by nodes with >= 4 links in.
-
-    A 4-clique is globally rigid, and a node on 4 links into a globally rigid body has
-    one position (4 generic spheres meet once).
-    """
-    deg = adj.sum(axis=1)
-    for v in np.argsort(-deg, kind="stable")[:seeds]:
-        k4 = _k4_with(adj, int(v))
-        if k4 is None:
-            continue
-        body = np.zeros(adj.shape[0], dtype=bool)
-        body[k4] = True
-        while True:
-            add = ~body & (adj[:, body].sum(axis=1) >= 4)
-            if not add.any():
-                break
-            body |= add
-        if body.all():
-            return True
-    return False
-
-
 def _rigid_part(
     adj: NDArray[np.bool_], nodes: NDArray[np.intp], rng: np.random.Generator
 ) -> NDArray[np.intp]:
     """The patch's largest globally rigid body (all of it when trilateration covers it)."""
     sub = adj[np.ix_(nodes, nodes)]
-    if _trilaterable(sub):
+    if trilaterable(sub):
         return nodes
     bodies = globally_rigid_bodies(sub, rng=rng)
     if not bodies:
@@ -256,9 +222,15 @@ def _batched_lm(
             minlength=k * dim,
         ).reshape(k, dim)
         diag = np.einsum("pii->pi", h)
-        # padded nodes have no links: a unit diagonal keeps their (zero) step defined
-        damp = lam[act, None] * (diag + 1e-6 * diag.mean(axis=1, keepdims=True)) + (diag == 0)
-        step = np.linalg.solve(h + damp[..., None] * eye, -g[..., None])[..., 0]
+        # padded nodes have no links: a unit diagonal keeps their (zero) step defined;
+        # the absolute floor keeps the gauge directions (JᵀJ's null space) invertible
+        # however small the damping has become
+        floor = 1e-9 * diag.mean(axis=1, keepdims=True)
+        damp = lam[act, None] * diag + np.maximum(lam[act, None], 1e-3) * floor + (diag == 0)
+        try:
+            step = np.linalg.solve(h + damp[..., None] * eye, -g[..., None])[..., 0]
+        except np.linalg.LinAlgError:  # one problem still singular: least squares for all
+            step = np.stack([np.linalg.lstsq(a, -b, rcond=None)[0] for a, b in zip(h + damp[..., None] * eye, g, strict=True)])
         trial = x[act] + step.reshape(k, m, 3)
         r_t, u_t = resid(trial, act)
         cost_t = (r_t**2).sum(axis=1)
@@ -267,7 +239,7 @@ def _batched_lm(
         x[win], r[win], u[win] = trial[better], r_t[better], u_t[better]
         settled = better & (cost[act] - cost_t <= ftol * cost[act])
         cost[win] = cost_t[better]
-        lam[act] = np.where(better, lam[act] / 3.0, lam[act] * 4.0)
+        lam[act] = np.where(better, np.maximum(lam[act] / 3.0, 1e-12), lam[act] * 4.0)
         running[act[settled | (lam[act] > 1e8)]] = False
     return x, r
 

@@ -41,6 +41,7 @@ __all__ = [
     "generically_globally_rigid",
     "globally_rigid_bodies",
     "stress_kernel",
+    "trilaterable",
     "uniqueness",
 ]
 
@@ -152,6 +153,39 @@ def generically_globally_rigid(adjacency: NDArray[np.bool_], *, rng: np.random.G
         return False
     out = stress_kernel(adj, rng=np.random.default_rng(0) if rng is None else rng)
     return out is not None and out[0].shape[1] == 4
+
+
+def _k4_with(adj: NDArray[np.bool_], v: int) -> list[int] | None:
+    nv = np.flatnonzero(adj[v])
+    for a in nv:
+        nva = nv[adj[a, nv]]
+        for b in nva:
+            nvab = nva[adj[b, nva]]
+            if nvab.size:
+                return [v, int(a), int(b), int(nvab[0])]
+    return None
+
+
+def trilaterable(adjacency: NDArray[np.bool_], seeds: int = 3) -> bool:
+    """Sufficient test of generic global rigidity: a 4-clique grown by nodes with >= 4
+    links into it covers the graph (a 4-clique is globally rigid, and a node on 4 links
+    into a globally rigid body has one position: 4 generic spheres meet once)."""
+    adj = np.asarray(adjacency, dtype=bool)
+    deg = adj.sum(axis=1)
+    for v in np.argsort(-deg, kind="stable")[:seeds]:
+        k4 = _k4_with(adj, int(v))
+        if k4 is None:
+            continue
+        body = np.zeros(adj.shape[0], dtype=bool)
+        body[k4] = True
+        while True:
+            add = ~body & (adj[:, body].sum(axis=1) >= 4)
+            if not add.any():
+                break
+            body |= add
+        if body.all():
+            return True
+    return False
 
 
 def _affine_fit(
@@ -278,7 +312,9 @@ def uniqueness(
         if c > 0:
             continue
         sub = adj[np.ix_(comp, comp)]
-        bodies = globally_rigid_bodies(sub, rng=rng)
+        # a 4-clique grown by UAVs with >= 4 links into it is globally rigid: the dense
+        # graphs of compact swarms pass this at once and need no stress matrix
+        bodies = [np.arange(comp.size)] if trilaterable(sub) else globally_rigid_bodies(sub, rng=rng)
         if bodies is None:
             # The test could not run (too large): only trilateration-grown certainty is
             # claimed — nodes on >= 4 links into the rest are not mirror-free in general,

@@ -36,6 +36,9 @@ DECISIVE_CHI2 = 25.0
 called determined by the data (a 5σ difference)."""
 MAX_OUTLIER_FRACTION = 0.1
 """With a robust loss, more misfitting links than this are not NLoS outliers but a fold."""
+MIRROR_LINKS = 32
+"""At most this many of a UAV's links enter its mirror test (a dense swarm's UAV has
+hundreds; a mirror that fits 32 spread neighbours as well is already decided)."""
 COV_MAX_NODES = 1500
 """Above this many localized UAVs the dense Fisher inverse (3L × 3L) is not formed and
 ``position_std_m`` is NaN."""
@@ -52,6 +55,8 @@ def _neighbour_table(
     ends, other, link = ends[order], other[order], link[order]
     start = np.searchsorted(ends, nodes)
     stop = np.searchsorted(ends, nodes, side="right")
+    # a mirror needs nearly coplanar neighbours: MIRROR_LINKS of them tell as well as all
+    stop = np.minimum(stop, start + MIRROR_LINKS)
     kmax = int((stop - start).max()) if nodes.size else 0
     slot = np.arange(kmax)[None, :]
     valid = slot < (stop - start)[:, None]
@@ -192,7 +197,10 @@ def check_solution(
     cov = np.full((n, 3, 3), np.nan)
     main = u.main
     mirror_amb = misfit = 0
-    if main.size:
+    if main.size and not refined:
+        status[main] = "ambiguous"
+        reason[main] = "not refined: a method's own map is not a least-squares fit, no error bound is claimed"
+    elif main.size:
         sub = adj[np.ix_(main, main)]
         i, j = np.nonzero(np.triu(sub, k=1))
         x = positions[main]
@@ -219,10 +227,7 @@ def check_solution(
         ):
             status[main[mask]] = "ambiguous"
             reason[main[mask]] = text
-        if not refined:
-            status[main] = "ambiguous"
-            reason[main] = "not refined: a method's own map is not a least-squares fit, no error bound is claimed"
-        elif not fits or too_many:
+        if not fits or too_many:
             status[main] = "ambiguous"
             reason[main] = (
                 "the map does not fit its ranges (chi-square test failed): a fold"
