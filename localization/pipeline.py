@@ -55,6 +55,8 @@ FIX_K = 6
 # A start whose RMS residual is within this many σ is refined first, as is.
 GOOD_START_RMS = 10.0
 ENOUGH_PLACED = 0.95
+SMALL_SWARM = 100
+"""Up to this many UAVs the EDM start is tried before the patch start (it is cheaper)."""
 
 
 @dataclass(frozen=True)
@@ -311,9 +313,13 @@ def _refine_component(
         plan.append(("method", lambda: [("method", local)]))
     if method == "patch-sync" and not good:
         plan.append(("method", lambda: [("method", local)]))
-    elif method != "patch-sync":
-        plan.append(("sync", lambda: [("sync", sync_map())]))
-    plan.append(("edm", edm_or_method))
+    sync = [] if method == "patch-sync" else [("sync", lambda: [("sync", sync_map())])]
+    # cheapest first: on a small swarm the whole-swarm EDM start costs a few ms and is
+    # right for a compact one; on a large one it is slow and folds a flat one
+    if n <= SMALL_SWARM:
+        plan += [("edm", edm_or_method), *sync]
+    else:
+        plan += [*sync, ("edm", edm_or_method)]
     if method != "mds-map":
         plan.append(("mds-map", lambda: [("mds-map", sp_map())]))
 
