@@ -127,9 +127,11 @@ def geometry_study(
     progress: bool = False,
     ranging: str = "gaussian",
     n_uavs: int | None = None,
+    scheduler: str | None = None,
 ) -> StudyOutput:
     """Sweep links per UAV for the flat and the cube geometry; CSV + figure.
 
+    ``scheduler``: a Dask cluster for the trials (:func:`scenarios.trials.run_parallel`).
     ``ranging`` is accepted for the CLI's uniformity; the study's ranges are Gaussian
     (σ = 1 m) so that the geometry, not the radio, is what varies.
     """
@@ -147,7 +149,9 @@ def geometry_study(
             for t in range(reps):
                 tasks.append((point, t, seed, geometry, n, float(k), curves))
             point += 1
-    rows = run_parallel(_geometry_trial, tasks, n_jobs=n_jobs, description="geometry", progress=progress)
+    rows = run_parallel(
+        _geometry_trial, tasks, n_jobs=n_jobs, description="geometry", progress=progress, scheduler=scheduler
+    )
     csv_path = write_csv(out_dir / "geometry.csv", rows)
     png_path = out_dir / "geometry.png"
     plot_geometry(rows, png_path)

@@ -44,3 +44,14 @@ def test_figure_from_rows(tmp_path: Path) -> None:
     fig = plot_geometry(rows, tmp_path / "g.png")
     assert (tmp_path / "g.png").stat().st_size > 10_000
     assert len(fig.axes) == 8
+
+
+def test_cli_runs_the_geometry_study(tmp_path: Path) -> None:
+    from scenarios.studies import STUDIES
+
+    assert "geometry" in STUDIES
+    import inspect
+
+    # every keyword run_study passes is accepted
+    params = inspect.signature(STUDIES["geometry"]).parameters
+    assert {"quick", "trials", "seed", "n_jobs", "progress", "ranging", "scheduler"} <= set(params)
