@@ -255,7 +255,9 @@ def lm_direct(
         np.add.at(g, var[i[fi]], ge[fi])
         np.add.at(g, var[j[fj]], -ge[fj])
         diag = h.diagonal().copy()
-        floor = 1e-9 * max(float(diag.mean()), 1e-300)
+        # the gauge (rigid motions) has no curvature: a floor of 1e-6 of the mean
+        # curvature keeps the damped system well conditioned (rcond ~1e-20 with 1e-9)
+        floor = 1e-6 * max(float(diag.mean()), 1e-300)
         while True:
             try:
                 if dense:
@@ -280,7 +282,7 @@ def lm_direct(
                 return x, cost, nfev, 2
         converged = cost - cost_t <= ftol * cost
         x, r, u, cost = trial, r_t, u_t, cost_t
-        lam = max(lam / 10.0, 1e-12)
+        lam = max(lam / 10.0, 1e-7)
         if converged:
             status = 1
             break
