@@ -32,6 +32,9 @@ _GROW_ROUNDS = 30
 _MAX_BRIDGES = 3
 GLOBAL_REFIT_GROWTH = 1.5
 """The whole map is refitted each time it has grown by this factor."""
+WEAK_JOIN_SHARED = 4
+"""A group joined on fewer shared UAVs than this hangs on cross links: its mirror
+placement is tried at the solution (:func:`localization.pipeline._mirror_alternative`)."""
 BRIDGE_MAX = 24
 """Up to this many stuck UAVs are placed jointly by multi-start fits; a larger stuck
 region gets a cold start of its own."""
@@ -246,6 +249,7 @@ def patch_sync_map(
     pos = _refine_placed(pos, d, sigma)
     rounds = rejected = 0
     bridges = 0
+    weak: list[NDArray[np.intp]] = []
     refit_at = int(np.isfinite(pos[:, 0]).sum())
     for rounds in range(1, _GROW_ROUNDS + 1):  # noqa: B007
         before = np.isfinite(pos[:, 0])
@@ -262,6 +266,9 @@ def patch_sync_map(
             if merged is not None:
                 merged, bad = _settle(merged, placed, d, sigma, adj)
                 if not bad.size:
+                    if (inside & placed).sum() < WEAK_JOIN_SHARED:
+                        # joined mostly by cross links: the checks will try its mirror
+                        weak.append(np.flatnonzero(np.isfinite(merged[:, 0]) & ~placed))
                     pos = merged
                     if np.isfinite(pos[:, 0]).sum() >= GLOBAL_REFIT_GROWTH * refit_at:
                         # local settles keep each join right but let a long chain of
@@ -307,6 +314,7 @@ def patch_sync_map(
                 pending.append((region, -1))
                 info["regions"] = info.get("regions", 0) + 1
     info["steps_rejected"] = rejected
+    info["weak_joins"] = weak
     info["grow_rounds"] = rounds
     info["placed"] = int(np.isfinite(pos[:, 0]).sum())
     return pos, info

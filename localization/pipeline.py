@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from threadpoolctl import ThreadpoolController
 
-from swarmloc.errors import ConfigError, describe
+from swarmloc.errors import ConfigError, GeometryError, describe
 
 from .baselines import mds_map, mds_map_p
 from .clustering import complement_membership, gaussian_similarity, merge_tree, spectral_clusters
@@ -40,12 +40,14 @@ from .mds import classical_mds
 from .merge import merge_cluster_maps
 from .options import METHODS, LocalizeOptions
 from .paper import paper_map
+from .procrustes import rigid_fit
 from .ranges import as_range_matrix, edge_list, measured_mask, symmetrized_sigma
 from .refine import RefineInfo, refine_positions, refine_robust, scaled_residuals
 from .rigidity import rigid_components
 from .sync import contradicted, place_leftovers
+from .tracking import robust_rigid_fit
 from .uniqueness import STATUSES
-from .verify import better_mirrors, check_solution
+from .verify import DECISIVE_CHI2, better_mirrors, check_solution, mirror_twins_at
 
 __all__ = ["METHODS", "LocalizationResult", "LocalizeOptions", "localize"]
 
@@ -263,6 +265,8 @@ def _refine_component(
     clock: _Clock,
     method: str,
     rng: np.random.Generator,
+    weak_joins: list[NDArray[np.intp]] = (),  # type: ignore[assignment]
+    hard_method: bool = False,
 ) -> tuple[NDArray[np.float64], dict[str, object]]:
     """Refine one rigid component, restarting from other maps when the fit folds.
 
@@ -279,6 +283,8 @@ def _refine_component(
     n = sub.shape[0]
     i, j, r = edge_list(sub)
     link_sigma = np.broadcast_to(sigma, sub.shape)[i, j]
+    weak: dict[str, list[NDArray[np.intp]]] = {"method": list(weak_joins)}
+    hard: set[str] = set()
 
     def rms(x: NDArray[np.float64]) -> float:
         ok = np.isfinite(x[i, 0]) & np.isfinite(x[j, 0])
@@ -299,7 +305,11 @@ def _refine_component(
 
     def sync_map() -> NDArray[np.float64]:
         with clock("coldstart"):
-            return patch_sync_map(sub, np.broadcast_to(sigma, sub.shape), rng=rng)[0]
+            pos, cs = patch_sync_map(sub, np.broadcast_to(sigma, sub.shape), rng=rng)
+        weak["sync"] = cs.get("weak_joins", [])
+        if cs.get("regions") or cs.get("bridges") or cs.get("placed", n) < n:
+            hard.add("sync")
+        return pos
 
     def edm_or_method() -> list[tuple[str, NDArray[np.float64]]]:
         cands = [("edm", edm_map())]
@@ -368,12 +378,40 @@ def _refine_component(
             break
     score, name, x, rinfo, outliers = max(tried, key=lambda t: t[0])
     log.debug("refinement from %s start (score %s, %d starts tried)", name, score, len(tried))
+    dependent = np.zeros(0, dtype=np.intp)
+    grown_hard = name in hard or (method == "patch-sync" and name == "method" and hard_method)
+    if rinfo.plausible and (score[1] < n or grown_hard):
+        # The start grew with difficulty (UAVs left out, stuck regions): a map that
+        # fits every range can still be folded where the graph is weak. A second cold
+        # start from other patches, refined the same way, must agree; where the two
+        # plausible maps differ beyond the noise, the ranges do not decide.
+        with clock("coldstart"):
+            x2, _ = patch_sync_map(sub, np.broadcast_to(sigma, sub.shape), rng=np.random.default_rng(n + 1), cover=3, max_size=16)
+        ok2 = np.isfinite(x2[:, 0])
+        if ok2.sum() >= 4:
+            keep = ok2[i] & ok2[j]
+            idx2 = np.flatnonzero(ok2)
+            remap = np.full(n, -1)
+            remap[idx2] = np.arange(idx2.size)
+            xs2, rinfo2 = refine_positions(x2[idx2], remap[i[keep]], remap[j[keep]], r[keep], sigma=link_sigma[keep])
+            both = np.isfinite(x[:, 0]) & ok2
+            if rinfo2.plausible and both.sum() >= 4:
+                y = np.full((n, 3), np.nan)
+                y[idx2] = xs2
+                try:
+                    tf, _ = robust_rigid_fit(y[both], x[both])
+                    moved = np.linalg.norm(tf.apply(y[both]) - x[both], axis=1)
+                    dependent = np.flatnonzero(both)[moved > 4.0 * float(np.median(link_sigma))]
+                except GeometryError:
+                    dependent = np.flatnonzero(both)
     return x, {
         "start": name,
         "starts_tried": [t[1] for t in tried],
         "result": rinfo,
         "outlier_links": outliers,
         "placed": int(score[1]),
+        "weak_joins": weak.get(name, []),
+        "second_opinion_differs": dependent,
     }
 
 
@@ -405,6 +443,106 @@ def _repair_mirrors(
                 x, _ = refine_positions(positions[ok], i, j, r, sigma=s)
             positions[ok] = x
     return total
+
+
+def _refit(
+    positions: NDArray[np.float64], d: NDArray[np.float64], sigma: NDArray[np.float64], ok: NDArray[np.intp],
+    opts: LocalizeOptions,
+) -> tuple[NDArray[np.float64], float]:
+    """The maximum-likelihood fit of nodes ``ok`` from their positions; and its χ² (the
+    Huber cost for the robust loss, on all their links alike)."""
+    i, j, r = edge_list(d[np.ix_(ok, ok)])
+    s = sigma[np.ix_(ok, ok)][i, j]
+    if opts.loss == "huber":
+        x, _, _ = refine_robust(positions[ok], i, j, r, sigma=s, huber_scale=opts.huber_scale)
+    else:
+        x, _ = refine_positions(positions[ok], i, j, r, sigma=s)
+    z = np.abs(scaled_residuals(x, i, j, r, s))
+    c = opts.huber_scale
+    cost = np.where(z <= c, z**2, 2 * c * z - c**2).sum() if opts.loss == "huber" else (z**2).sum()
+    return x, float(cost)
+
+
+def _mirror_alternative(
+    positions: NDArray[np.float64],
+    d: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    comps: list[NDArray[np.intp]],
+    opts: LocalizeOptions,
+    weak_groups: list[NDArray[np.intp]],
+) -> tuple[NDArray[np.bool_] | None, int]:
+    """The other realization, when UAVs or groups have a second placement that fits.
+
+    All mirror twins take their other position at once, and each group the cold start
+    joined mostly by cross links (``weak_groups``) is mirrored through its interface,
+    one alternative at a time; each affected component is refitted. If that fits decisively better, it is kept (and counted); if about as
+    well, the UAVs that moved more than twice their links' σ between the two fits
+    depend on a choice the ranges cannot make: returned as ``dependent``.
+    """
+    twins, mirror = mirror_twins_at(positions, d, sigma)
+    alternatives: list[tuple[NDArray[np.intp], NDArray[np.float64]]] = []
+    if twins.size:
+        alternatives.append((twins, mirror))
+    for group in weak_groups:  # a weakly joined group mirrored through its interface
+        flipped = _group_mirror(positions, d, group)
+        if flipped is not None:
+            alternatives.append((group, flipped))
+    if not alternatives:
+        return None, 0
+    dependent = np.zeros(len(positions), dtype=bool)
+    kept = 0
+    for nodes, other in alternatives:
+        alt = positions.copy()
+        alt[nodes] = other
+        for comp in comps:
+            if not np.isin(nodes, comp).any():
+                continue
+            ok = comp[np.isfinite(positions[comp, 0])]
+            _, cost_a = _refit(positions, d, sigma, ok, opts)
+            xb, cost_b = _refit(alt, d, sigma, ok, opts)
+            if cost_b < cost_a - DECISIVE_CHI2:
+                positions[ok] = xb
+                kept += int(np.isin(nodes, ok).sum())
+                continue
+            if cost_b > cost_a + DECISIVE_CHI2:
+                continue  # the ranges reject the alternative
+            # two equally good fits: put them in one frame on the UAVs that were not
+            # flipped (the larger side), and see who moved
+            rest = ~np.isin(ok, nodes)
+            side = rest if rest.sum() >= max(4, (~rest).sum()) else ~rest
+            try:
+                xb = rigid_fit(xb[side], positions[ok][side]).apply(xb)
+            except GeometryError:
+                dependent[ok] = True
+                continue
+            moved = np.linalg.norm(xb - positions[ok], axis=1)
+            typical = float(np.median(sigma[np.ix_(ok, ok)][np.isfinite(d[np.ix_(ok, ok)])]))
+            dependent[ok] |= moved > 2.0 * typical
+    return (dependent if dependent.any() else None), kept
+
+
+def _group_mirror(
+    positions: NDArray[np.float64], d: NDArray[np.float64], group: NDArray[np.intp]
+) -> NDArray[np.float64] | None:
+    """The group's positions reflected through the best plane of its interface: the
+    group's UAVs linked to the rest and the UAVs of the rest they link to."""
+    placed = np.isfinite(positions[:, 0])
+    inside = np.zeros(len(positions), dtype=bool)
+    inside[group] = True
+    inside &= placed
+    links = np.isfinite(d) & ~np.eye(len(d), dtype=bool)
+    cross = links & inside[:, None] & (~inside & placed)[None, :]
+    face = np.flatnonzero(cross.any(axis=1) | cross.any(axis=0))
+    if face.size < 3 or not inside.any():
+        return None
+    q = positions[face]
+    c = q.mean(axis=0)
+    normal = np.linalg.svd(q - c, full_matrices=False)[2][2]
+    g = np.flatnonzero(inside)
+    x = positions[g]
+    out = positions[group].copy()
+    out[np.isin(group, g)] = x - 2.0 * ((x - c) @ normal)[:, None] * normal
+    return out
 
 
 def localize(
@@ -494,7 +632,9 @@ def localize(
         if method == "patch-sync":
             with clock("coldstart"):
                 local, cs = patch_sync_map(sub, np.broadcast_to(sig, d.shape)[np.ix_(comp, comp)], rng=rng)
-            info.setdefault("coldstart", []).append(cs)
+            info.setdefault("coldstart", []).append({k: v for k, v in cs.items() if k != "weak_joins"})
+            method_weak[:] = cs.get("weak_joins", [])
+            method_hard[0] = bool(cs.get("regions") or cs.get("bridges") or cs.get("placed", len(comp)) < len(comp))
             out_clusters.append(comp)
             return local
         if method == "mds-map-p":
@@ -535,12 +675,18 @@ def localize(
         out_public.extend(comp[s] for s in outcome.public_nodes)
         return outcome.positions.copy()
 
+    method_weak: list[NDArray[np.intp]] = []  # groups the patch-sync method joined weakly
+    method_hard = [False]  # its growth needed bridges or regions, or left UAVs out
+    second: list[int] = []  # UAVs a second cold start placed elsewhere
+    weak_groups: list[NDArray[np.intp]] = []  # the same, of the kept starts, in L-indices
     threads = nullcontext() if opts.blas_threads is None else _threadpools().limit(limits=opts.blas_threads)
     with threads:
         with clock("components"):
             comps, _ = rigid_components(measured_mask(d), rng=rng)
         for comp in comps:
             sub = d[np.ix_(comp, comp)]
+            method_weak.clear()
+            method_hard[0] = False
             local = method_map(sub, comp)
             if opts.refine:
                 with clock("refine"):
@@ -553,16 +699,26 @@ def localize(
                         clock=clock,
                         method=method,
                         rng=rng,
+                        weak_joins=list(method_weak),
+                        hard_method=method_hard[0],
                     )
+                    weak_groups.extend(comp[g] for g in rinfo.pop("weak_joins", []))
+                    second.extend(comp[rinfo.pop("second_opinion_differs")])
                     info["refine"].append(rinfo)
             positions[comp] = local
         sig_full = np.broadcast_to(sig, d.shape)
+        dependent = None
         if opts.refine:
             with clock("checks"):
                 repaired = _repair_mirrors(positions, d, sig_full, comps, opts)
-            info["mirror_repairs"] = repaired
+                dependent, flips = _mirror_alternative(positions, d, sig_full, comps, opts, weak_groups)
+                if second:
+                    dependent = np.zeros(n, dtype=bool) if dependent is None else dependent
+                    dependent[np.asarray(second, dtype=np.intp)] = True
+            info["mirror_repairs"] = repaired + flips
         verdict = check_solution(
-            d, sig_full, positions, robust=opts.loss == "huber", rng=rng, refined=opts.refine
+            d, sig_full, positions, robust=opts.loss == "huber", rng=rng, refined=opts.refine,
+            dependent=dependent,
         )
         for stage, spent in verdict.timings.items():
             clock.t[stage] = clock.t.get(stage, 0.0) + spent

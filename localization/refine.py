@@ -262,7 +262,7 @@ def lm_direct(
             try:
                 if dense:
                     damped = h + np.diag(lam * diag + floor)
-                    step = scipy.linalg.solve(damped, -g.ravel(), assume_a="pos", check_finite=False)
+                    step = scipy.linalg.cho_solve(scipy.linalg.cho_factor(damped, check_finite=False), -g.ravel())
                 else:
                     damped = h + scipy.sparse.diags(lam * diag + floor)
                     step = scipy.sparse.linalg.splu(

@@ -29,7 +29,16 @@ from .rigidity import rigid_components
 from .sync import contradicted
 from .uniqueness import uniqueness
 
-__all__ = ["DECISIVE_CHI2", "Verdict", "better_mirrors", "check_solution", "mirror_test", "mirror_twins", "resolve_with_prior"]
+__all__ = [
+    "DECISIVE_CHI2",
+    "Verdict",
+    "better_mirrors",
+    "check_solution",
+    "mirror_test",
+    "mirror_twins",
+    "mirror_twins_at",
+    "resolve_with_prior",
+]
 
 DECISIVE_CHI2 = 25.0
 """Δχ² by which a UAV's position must fit its links better than its mirror image to be
@@ -81,7 +90,7 @@ def mirror_test(
     -------
     chi2_here, chi2_mirror : ndarray, shape (m,)
         ``chi2_mirror`` is ``inf`` where the mirror start converged back to the node's
-        own position (within 5 × its own-links std): then there is no second fit.
+        own position (within 3 σ of its links): then there is no second fit.
     mirror : ndarray, shape (m, 3)
         The refined mirror positions.
     """
@@ -118,8 +127,30 @@ def mirror_test(
     h = np.einsum("mka,mkb->mab", jac, jac) + 1e-12 * np.eye(3)
     own_std = np.sqrt(np.trace(np.linalg.inv(h), axis1=1, axis2=2))
     # a node with fewer than 3 links has no mirror test (and no finite own std)
-    there = np.where((np.linalg.norm(y - x, axis=1) > 5.0 * own_std) & (valid.sum(axis=1) >= 3), chi2(y), np.inf)
+    # a second fit exists when the mirror start did not run back to where it came from
+    # (whatever the node's own-links std: a node held only weakly along its neighbours'
+    # normal is exactly the one whose two positions both fit)
+    typical = np.where(valid, np.where(valid, s[link], 0.0), np.nan)
+    apart = np.linalg.norm(y - x, axis=1) > np.maximum(3.0 * np.nanmedian(typical, axis=1), 0.3 * own_std)
+    there = np.where(apart & (valid.sum(axis=1) >= 3), chi2(y), np.inf)
     return here, there, y
+
+
+def mirror_twins_at(
+    positions: NDArray[np.float64], d: NDArray[np.float64], sigma: NDArray[np.float64]
+) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
+    """Placed nodes (>= 4 links) with a second position that fits their links about as
+    well (Δχ² < ``DECISIVE_CHI2``), and those positions."""
+    placed = np.isfinite(positions[:, 0])
+    adj = np.isfinite(d) & placed[:, None] & placed[None, :]
+    np.fill_diagonal(adj, False)
+    i, j = np.nonzero(np.triu(adj, k=1))
+    nodes = np.flatnonzero(adj.sum(axis=1) >= 4)
+    if not nodes.size:
+        return nodes, np.zeros((0, 3))
+    here, there, mirror = mirror_test(positions, i, j, d[i, j], sigma[i, j], nodes)
+    twin = np.abs(there - here) < DECISIVE_CHI2
+    return nodes[twin], mirror[twin]
 
 
 def better_mirrors(
@@ -162,6 +193,7 @@ def check_solution(
     robust: bool,
     rng: np.random.Generator,
     refined: bool = True,
+    dependent: NDArray[np.bool_] | None = None,
 ) -> Verdict:
     """Status, reason and predicted covariance of every node of a refined map.
 
@@ -173,6 +205,10 @@ def check_solution(
         Their std, metres.
     positions : ndarray, shape (L, 3)
         The refined map (NaN = unplaced); each rigid component in its own frame.
+    dependent : ndarray of bool, shape (L,), optional
+        UAVs that another, equally good fit of the ranges places elsewhere (a mirror
+        twin's or a weakly joined group's other placement, or a second cold start):
+        not localized.
     refined : bool
         The map is a least-squares fit of the ranges. A method's own map is not: its
         error is not what the Fisher information predicts, so nothing of it is
@@ -241,6 +277,10 @@ def check_solution(
             near &= status[main] == "unique"
             status[main[near]] = "ambiguous"
             reason[main[near]] = "links of a UAV that could not be placed contradict its neighbourhood"
+        if dependent is not None:
+            dep = dependent[main] & (status[main] == "unique")
+            status[main[dep]] = "ambiguous"
+            reason[main[dep]] = "another fit of the ranges, as good, places it elsewhere (a mirror or a fold)"
         mirror_amb, misfit = int(twin.sum()), int(flagged.sum())
         loc = status[main] == "unique"
         t2 = time.perf_counter()
