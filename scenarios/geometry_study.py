@@ -3,10 +3,11 @@
 Swarms of L UAVs uniform in a flat box (an altitude band of 300 m over kilometres) or in
 a cube, each pair measured when closer than a radio range chosen per trial so that the
 swarm has the asked mean number of links per UAV (6 … 40), σ = 1 m. Per trial and
-method: the RMSE over the UAVs the method claims (``localized``) against the CRLB of the
-swarm, the coverage (fraction localized), the false-localization rate (localized UAVs
-wrong by more than max(3 m, 5 × their predicted std)) and, as the paper reports it,
-the gauge-free RMSE over every placed UAV. With distance-limited links, spectral
+method: the RMSE over the UAVs the method claims (``localized``) against the CRLB of
+the same UAVs on the links the map used, the coverage (fraction localized), the
+false-localization rate (localized UAVs wrong by more than max(3 m, 5 × their
+predicted std)) and, as the paper reports it, the gauge-free RMSE over every placed
+UAV against the CRLB of the largest rigid part. With distance-limited links, spectral
 clustering finds spatial clusters — the setting the paper's pipeline was made for.
 """
 
@@ -54,6 +55,17 @@ def _radio_graph_with_degree(truth: np.ndarray, links_per_uav: float) -> np.ndar
     return mask
 
 
+def _bound_of(truth: np.ndarray, mask: np.ndarray, positions: np.ndarray, loc: np.ndarray) -> float:
+    """CRLB of the localized UAVs on the links the map used (truth, gauge = those UAVs)."""
+    from localization.crlb import position_covariance
+
+    if loc.sum() < 4:
+        return float("nan")
+    placed = np.flatnonzero(np.isfinite(positions[:, 0]))
+    cov = position_covariance(truth[placed], mask[np.ix_(placed, placed)], SIGMA_M, gauge=loc[placed])
+    return float(np.sqrt(np.mean(np.trace(cov[loc[placed]], axis1=1, axis2=2))))
+
+
 def _geometry_trial(
     point: int, trial: int, seed: int, geometry: str, n_uavs: int, links_per_uav: float, curves: tuple[str, ...]
 ) -> list[dict[str, Any]]:
@@ -91,13 +103,14 @@ def _geometry_trial(
             loc = res.localized
             err = localized_errors(res.positions, truth, loc)
             rmse_loc = float(np.sqrt(np.nanmean(err[loc] ** 2))) if loc.sum() >= 4 else float("nan")
+            bound_loc = _bound_of(truth, mask, res.positions, loc)
             false = silent_errors(err, res.position_std_m)
             placed = np.isfinite(res.positions[:, 0])
             gf = gauge_free_rmse(res.positions, truth, components=res.components) if placed.sum() >= 4 else float("nan")
             coverage = float(loc.mean())
             start = ",".join(str(r["start"]) for r in res.info.get("refine", []))
         except ValueError as exc:  # a SwarmlocError: this trial failed for this method
-            rmse_loc = gf = float("nan")
+            rmse_loc = gf = bound_loc = float("nan")
             false, coverage, start, error = 0, 0.0, "", str(exc)
         rows.append(
             base
@@ -107,7 +120,8 @@ def _geometry_trial(
                 "false_localized": false,
                 "false_rate": false / n_uavs,
                 "rmse_localized_m": rmse_loc,
-                "rmse_localized_over_crlb": rmse_loc / bound if np.isfinite(bound) and bound > 0 else float("nan"),
+                "crlb_localized_m": bound_loc,
+                "rmse_localized_over_crlb": rmse_loc / bound_loc if np.isfinite(bound_loc) and bound_loc > 0 else float("nan"),
                 "rmse_gauge_free_m": gf,
                 "start_kept": start,
                 "latency_s": time.perf_counter() - t0,
