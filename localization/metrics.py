@@ -130,4 +130,5 @@ def silent_errors(errors: ArrayLike, std: ArrayLike, *, floor_m: float = 3.0, k:
     e = np.asarray(errors, dtype=np.float64)
     s = np.asarray(std, dtype=np.float64)
     ok = np.isfinite(e)
-    return int((e[ok] > np.maximum(floor_m, k * np.nan_to_num(s[ok], nan=0.0))).sum())
+    limit = np.where(np.isfinite(s[ok]), k * np.where(np.isfinite(s[ok]), s[ok], 0.0), np.inf)
+    return int((e[ok] > np.maximum(floor_m, limit)).sum())

@@ -287,6 +287,11 @@ def check_solution(
         if 4 <= loc.sum() <= COV_MAX_NODES:
             c = position_covariance(x, sub, sigma[np.ix_(main, main)], gauge=loc)
             cov[main[loc]] = c[loc]
+            # flexible at the estimate (a degenerate geometry the generic test cannot see)
+            soft = loc & ~np.isfinite(c).all(axis=(1, 2))
+            status[main[soft]] = "ambiguous"
+            reason[main[soft]] = "the Fisher information at the estimate does not determine it"
+            cov[main[soft]] = np.nan
     t3 = time.perf_counter()
     return Verdict(
         status=status,
