@@ -28,16 +28,18 @@ GEOMETRIES: dict[str, tuple[float, float, float]] = {
     "cube": (1000.0, 1000.0, 1000.0),
 }
 GEOMETRY_CURVES: dict[str, dict[str, Any]] = {
-    # label: localize() options
-    "proposed": {"method": "proposed", "refine": False},
-    "mds-map": {"method": "mds-map", "refine": False},
-    "mds-map-p": {"method": "mds-map-p", "refine": False},
-    "proposed+refine": {"method": "proposed", "refine": True},
-    "patch-sync+refine": {"method": "patch-sync", "refine": True},
+    # label (what a reader sees: CSV, legend, docs): localize() options
+    "paper (as printed)": {"method": "paper", "refine": False},
+    "proposed (errata fixed)": {"method": "proposed", "refine": False},
+    "MDS-MAP": {"method": "mds-map", "refine": False},
+    "MDS-MAP(P)": {"method": "mds-map-p", "refine": False},
+    "paper + refinement": {"method": "paper", "refine": True},
+    "ours: proposed + refinement": {"method": "proposed", "refine": True},
+    "ours: patch-sync + refinement": {"method": "patch-sync", "refine": True},
 }
-"""The clustered pipeline (errata fixed) and both baselines as their own maps, the
-clustered pipeline refined, and the patch-synchronization start refined (the default
-cold start the refinement falls back to)."""
+"""The paper's pipeline as printed and with its errata fixed, and both baselines, as
+their own maps; the refinement (ours) from the printed map, from the errata-fixed one
+(the product default) and from the patch-synchronization start."""
 DENSITIES = (6, 8, 10, 14, 20, 30, 40)
 QUICK_DENSITIES = (8, 14, 30)
 SIGMA_M = 1.0

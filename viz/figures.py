@@ -517,14 +517,16 @@ def plot_geometry(rows: Sequence[Mapping[str, object]], path: str | Path | None 
             elif r == 2:
                 ax.set_ylim(-0.03, 1.03)
             else:
-                ax.set_ylim(bottom=-0.002)
+                top = max(ax.get_ylim()[1], 1e-3)
+                ax.set_ylim(-0.03 * top, top)
             if r == 0:
                 ax.set_title(f"{geometry} swarm")
             ax.set_ylabel(label)
             ax.grid(True, which="both", alpha=0.3)
             if r == len(panels) - 1:
                 ax.set_xlabel("links per UAV")
-    axes[0, -1].legend(fontsize="small", loc="upper right")
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside upper center", ncols=len(methods), fontsize="small")
     return _finish(fig, path)
 
 

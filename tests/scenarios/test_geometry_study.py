@@ -25,9 +25,9 @@ def test_trial_scores_every_method_and_the_refined_ones_are_honest() -> None:
         assert r["error"] == "" and r["false_localized"] == 0
         assert np.isfinite(r["crlb_m"]) and r["globally_rigid"] in (True, False)
     # a method's own map claims nothing; the refined product localizes near the bound
-    assert by["mds-map"]["coverage"] == 0.0
-    assert by["patch-sync+refine"]["coverage"] > 0.9
-    assert by["patch-sync+refine"]["rmse_localized_over_crlb"] < 1.5
+    assert by["MDS-MAP"]["coverage"] == 0.0
+    assert by["ours: patch-sync + refinement"]["coverage"] > 0.9
+    assert by["ours: patch-sync + refinement"]["rmse_localized_over_crlb"] < 1.5
 
 
 def test_figure_from_rows(tmp_path: Path) -> None:
