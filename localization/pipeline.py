@@ -181,6 +181,24 @@ class _Clock:
                 self._stack[-1][1] += spent
 
 
+def _fit(
+    x0: NDArray[np.float64],
+    i: NDArray[np.intp],
+    j: NDArray[np.intp],
+    r: NDArray[np.float64],
+    s: NDArray[np.float64],
+    loss: str,
+    huber_scale: float,
+) -> tuple[NDArray[np.float64], RefineInfo, int]:
+    """The refinement of one start: robust (Huber, outliers trimmed) or Gaussian ML;
+    returns the positions, the fit's outcome and how many links were trimmed."""
+    if loss == "huber":
+        x, rinfo, inliers = refine_robust(x0, i, j, r, sigma=s, huber_scale=huber_scale)
+        return x, rinfo, int((~inliers).sum())
+    x, rinfo = refine_positions(x0, i, j, r, sigma=s, loss=loss)
+    return x, rinfo, 0
+
+
 def _complete(
     x: NDArray[np.float64],
     sub: NDArray[np.float64],
@@ -245,11 +263,7 @@ def _complete_once(
     s2 = sub[np.ix_(idx2, idx2)]
     i2, j2, r2 = edge_list(s2)
     ss = sig[np.ix_(idx2, idx2)][i2, j2]
-    if loss == "huber":
-        xs2, rinfo2, inl = refine_robust(grown[idx2], i2, j2, r2, sigma=ss, huber_scale=huber_scale)
-        outliers = int((~inl).sum())
-    else:
-        xs2, rinfo2 = refine_positions(grown[idx2], i2, j2, r2, sigma=ss)
+    xs2, rinfo2, outliers = _fit(grown[idx2], i2, j2, r2, ss, loss, huber_scale)
     out = np.full_like(x, np.nan)
     out[idx2] = xs2
     return out, xs2, idx2, rinfo2, outliers, r2
@@ -356,13 +370,8 @@ def _refine_component(
             remap = np.full(n, -1)
             remap[idx] = np.arange(idx.size)
             ii, jj, rr, ss = remap[i[keep]], remap[j[keep]], r[keep], link_sigma[keep]
-            if loss == "huber":
-                xs, rinfo, inliers = refine_robust(x0[idx], ii, jj, rr, sigma=ss, huber_scale=huber_scale)
-                outliers = int((~inliers).sum())
-                cost = huber_cost(xs, ii, jj, rr, ss)
-            else:
-                xs, rinfo = refine_positions(x0[idx], ii, jj, rr, sigma=ss, loss=loss)
-                outliers, cost = 0, rinfo.cost
+            xs, rinfo, outliers = _fit(x0[idx], ii, jj, rr, ss, loss, huber_scale)
+            cost = huber_cost(xs, ii, jj, rr, ss) if loss == "huber" else rinfo.cost
             x = np.full((n, 3), np.nan)
             x[idx] = xs
             if idx.size < n and rinfo.plausible:  # what the start left out, placed from the refined map
@@ -435,12 +444,7 @@ def _repair_mirrors(
             if not np.isin(moved, comp).any():
                 continue
             ok = comp[np.isfinite(positions[comp, 0])]
-            i, j, r = edge_list(d[np.ix_(ok, ok)])
-            s = sigma[np.ix_(ok, ok)][i, j]
-            if opts.loss == "huber":
-                x, _, _ = refine_robust(positions[ok], i, j, r, sigma=s, huber_scale=opts.huber_scale)
-            else:
-                x, _ = refine_positions(positions[ok], i, j, r, sigma=s)
+            x, _ = _refit(positions, d, sigma, ok, opts)
             positions[ok] = x
     return total
 
@@ -453,10 +457,7 @@ def _refit(
     Huber cost for the robust loss, on all their links alike)."""
     i, j, r = edge_list(d[np.ix_(ok, ok)])
     s = sigma[np.ix_(ok, ok)][i, j]
-    if opts.loss == "huber":
-        x, _, _ = refine_robust(positions[ok], i, j, r, sigma=s, huber_scale=opts.huber_scale)
-    else:
-        x, _ = refine_positions(positions[ok], i, j, r, sigma=s)
+    x, _, _ = _fit(positions[ok], i, j, r, s, opts.loss, opts.huber_scale)
     z = np.abs(scaled_residuals(x, i, j, r, s))
     c = opts.huber_scale
     cost = np.where(z <= c, z**2, 2 * c * z - c**2).sum() if opts.loss == "huber" else (z**2).sum()
