@@ -12,7 +12,10 @@ After the refinement, three things decide what a UAV's position is worth:
    A UAV with a link that misfits by more than ``OUTLIER_Z`` robust σ sits in a fold
    or on an outlier: not localized.
 3. *The Fisher information at the estimate*: each localized UAV's predicted RMS error
-   (:func:`localization.crlb.position_covariance`, gauge = the localized UAVs).
+   (:func:`localization.crlb.position_covariance`, gauge = the localized UAVs). Where
+   that std exceeds ``WEAK_STD_FRACTION`` of the UAV's link lengths the linear model
+   behind it fails (on sparse flat swarms such UAVs sat 6–100 std from the truth), so
+   the UAV is not localized.
 """
 
 from __future__ import annotations
@@ -48,6 +51,10 @@ MAX_OUTLIER_FRACTION = 0.1
 MIRROR_LINKS = 32
 """At most this many of a UAV's links enter its mirror test (a dense swarm's UAV has
 hundreds; a mirror that fits 32 spread neighbours as well is already decided)."""
+WEAK_STD_FRACTION = 0.05
+"""A UAV whose predicted std exceeds this fraction of its links' mean length is not
+localized: there the Fisher information's linear error model no longer holds (the
+ranges' curvature and near-mirror positions matter), and its errors outgrow the bound."""
 COV_MAX_NODES = 1500
 """Above this many localized UAVs the dense Fisher inverse (3L × 3L) is not formed and
 ``position_std_m`` is NaN."""
@@ -284,14 +291,29 @@ def check_solution(
         mirror_amb, misfit = int(twin.sum()), int(flagged.sum())
         loc = status[main] == "unique"
         t2 = time.perf_counter()
-        if 4 <= loc.sum() <= COV_MAX_NODES:
+        length = np.linalg.norm(x[i] - x[j], axis=1)
+        typical_len = (np.bincount(i, length, main.size) + np.bincount(j, length, main.size)) / np.maximum(deg, 1)
+        weak = np.zeros(main.size, dtype=bool)
+        for first in (True, False):  # once more when weak UAVs left: the gauge is the localized set
+            if not 4 <= loc.sum() <= COV_MAX_NODES:
+                break
             c = position_covariance(x, sub, sigma[np.ix_(main, main)], gauge=loc)
+            cov[main] = np.nan
             cov[main[loc]] = c[loc]
             # flexible at the estimate (a degenerate geometry the generic test cannot see)
             soft = loc & ~np.isfinite(c).all(axis=(1, 2))
             status[main[soft]] = "ambiguous"
             reason[main[soft]] = "the Fisher information at the estimate does not determine it"
             cov[main[soft]] = np.nan
+            if first:
+                std = np.sqrt(np.trace(np.where(np.isfinite(c), c, 0.0), axis1=1, axis2=2))
+                weak = loc & ~soft & (std > WEAK_STD_FRACTION * typical_len)
+                status[main[weak]] = "ambiguous"
+                reason[main[weak]] = "std over 5 % of its link lengths: the linear error bound does not hold"
+                cov[main[weak]] = np.nan
+                loc = status[main] == "unique"
+            if not weak.any():
+                break
     t3 = time.perf_counter()
     return Verdict(
         status=status,

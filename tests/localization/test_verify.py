@@ -111,3 +111,22 @@ def test_banded_covariance_equals_the_dense_one() -> None:
     finally:
         crlb.BANDED_ABOVE = old
     np.testing.assert_allclose(band, dense, rtol=0, atol=1e-9 * np.abs(dense).max())
+
+
+def test_sparse_flat_swarm_claims_no_badly_conditioned_uav() -> None:
+    # A seeded flat swarm (200 UAVs over 2 km x 2 km x 300 m, 10 links per UAV) whose
+    # refined map passes every range test yet put 85 "localized" UAVs 90–400 m from the
+    # truth: the UAVs at its wing had predicted stds beyond 5 % of their link lengths.
+    from localization.synthetic import box_swarm, measured_ranges
+    from scenarios.geometry_study import _radio_graph_with_degree
+    from scenarios.trials import trial_rng
+
+    rng = trial_rng(0, 2, 2)
+    truth = box_swarm(200, size_m=(2000.0, 2000.0, 300.0), rng=rng)
+    mask = _radio_graph_with_degree(truth, 10.0)
+    res = localize(measured_ranges(truth, mask, sigma_m=1.0, rng=rng), range_sigma=1.0, random_state=2)
+    loc = res.localized
+    assert loc.sum() >= 50
+    assert silent_errors(localized_errors(res.positions, truth, loc), res.position_std_m) == 0
+    weak = res.info["status_reason"] == "std over 5 % of its link lengths: the linear error bound does not hold"
+    assert weak.any() and not loc[weak].any()
