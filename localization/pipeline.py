@@ -40,9 +40,8 @@ from .mds import classical_mds
 from .merge import merge_cluster_maps
 from .options import METHODS, LocalizeOptions
 from .paper import paper_map
-from .procrustes import rigid_fit
 from .ranges import as_range_matrix, edge_list, measured_mask, symmetrized_sigma
-from .refine import RefineInfo, refine_positions, refine_robust, scaled_residuals
+from .refine import RefineInfo, lm_direct, refine_positions, refine_robust, scaled_residuals
 from .rigidity import rigid_components
 from .sync import contradicted, place_leftovers
 from .tracking import robust_rigid_fit
@@ -464,6 +463,37 @@ def _refit(
     return x, float(cost)
 
 
+def _local_refit(
+    positions: NDArray[np.float64], d: NDArray[np.float64], sigma: NDArray[np.float64], ok: NDArray[np.intp],
+    nodes: NDArray[np.intp], opts: LocalizeOptions, hops: int = 2,
+) -> tuple[NDArray[np.intp], NDArray[np.float64], float]:
+    """Refit the neighbourhood of ``nodes`` (within ``hops`` links, inside ``ok``) with
+    the ring of UAVs around it held fixed: what an alternative placement of ``nodes``
+    changes, at the cost of a small fit instead of the whole component's.
+
+    Returns the freed UAVs, their refitted positions and the χ² of every link touching
+    them (the Huber cost, for the robust loss).
+    """
+    links = np.isfinite(d[np.ix_(ok, ok)])
+    np.fill_diagonal(links, False)
+    region = np.isin(ok, nodes)
+    for _ in range(hops):
+        region |= links[region].any(axis=0)
+    ring = links[region].any(axis=0) & ~region
+    sub = region | ring
+    idx = ok[sub]
+    free = region[sub]
+    i, j, r = edge_list(d[np.ix_(idx, idx)])
+    touch = free[i] | free[j]
+    i, j, r = i[touch], j[touch], r[touch]
+    s = sigma[np.ix_(idx, idx)][i, j]
+    x, _, _, _ = lm_direct(positions[idx], i, j, r, 1.0 / s, free=free)
+    z = np.abs(scaled_residuals(x, i, j, r, s))
+    c = opts.huber_scale
+    cost = np.where(z <= c, z**2, 2 * c * z - c**2).sum() if opts.loss == "huber" else (z**2).sum()
+    return idx[free], x[free], float(cost)
+
+
 def _mirror_alternative(
     positions: NDArray[np.float64],
     d: NDArray[np.float64],
@@ -476,9 +506,12 @@ def _mirror_alternative(
 
     All mirror twins take their other position at once, and each group the cold start
     joined mostly by cross links (``weak_groups``) is mirrored through its interface,
-    one alternative at a time; each affected component is refitted. If that fits decisively better, it is kept (and counted); if about as
-    well, the UAVs that moved more than twice their links' σ between the two fits
-    depend on a choice the ranges cannot make: returned as ``dependent``.
+    one alternative at a time. Both placements are refitted over the alternative's
+    neighbourhood (:func:`_local_refit`; the rest of the component held fixed, which
+    pins the frame). If the alternative fits decisively better, it is kept (and
+    counted); if about as well, the UAVs that moved more than twice their links' σ
+    between the two fits depend on a choice the ranges cannot make: returned as
+    ``dependent``.
     """
     twins, mirror = mirror_twins_at(positions, d, sigma)
     alternatives: list[tuple[NDArray[np.intp], NDArray[np.float64]]] = []
@@ -499,26 +532,18 @@ def _mirror_alternative(
             if not np.isin(nodes, comp).any():
                 continue
             ok = comp[np.isfinite(positions[comp, 0])]
-            _, cost_a = _refit(positions, d, sigma, ok, opts)
-            xb, cost_b = _refit(alt, d, sigma, ok, opts)
+            freed, xa, cost_a = _local_refit(positions, d, sigma, ok, nodes, opts)
+            _, xb, cost_b = _local_refit(alt, d, sigma, ok, nodes, opts)
             if cost_b < cost_a - DECISIVE_CHI2:
-                positions[ok] = xb
+                positions[freed] = xb
                 kept += int(np.isin(nodes, ok).sum())
                 continue
             if cost_b > cost_a + DECISIVE_CHI2:
                 continue  # the ranges reject the alternative
-            # two equally good fits: put them in one frame on the UAVs that were not
-            # flipped (the larger side), and see who moved
-            rest = ~np.isin(ok, nodes)
-            side = rest if rest.sum() >= max(4, (~rest).sum()) else ~rest
-            try:
-                xb = rigid_fit(xb[side], positions[ok][side]).apply(xb)
-            except GeometryError:
-                dependent[ok] = True
-                continue
-            moved = np.linalg.norm(xb - positions[ok], axis=1)
+            # two equally good fits, in one frame (the fixed ring): see who moved
+            moved = np.linalg.norm(xb - xa, axis=1)
             typical = float(np.median(sigma[np.ix_(ok, ok)][np.isfinite(d[np.ix_(ok, ok)])]))
-            dependent[ok] |= moved > 2.0 * typical
+            dependent[freed] |= moved > 2.0 * typical
     return (dependent if dependent.any() else None), kept
 
 
