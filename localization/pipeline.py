@@ -386,13 +386,14 @@ def _refine_component(
             break
     score, name, x, rinfo, outliers = max(tried, key=lambda t: t[0])
     log.debug("refinement from %s start (score %s, %d starts tried)", name, score, len(tried))
-    dependent = np.zeros(0, dtype=np.intp)
+    second_map = np.full((n, 3), np.nan)
     grown_hard = name in hard or (method == "patch-sync" and name == "method" and hard_method)
     if rinfo.plausible and (score[1] < n or grown_hard):
         # The start grew with difficulty (UAVs left out, stuck regions): a map that
         # fits every range can still be folded where the graph is weak. A second cold
-        # start from other patches, refined the same way, must agree; where the two
-        # plausible maps differ beyond the noise, the ranges do not decide.
+        # start from other patches, refined the same way, must agree: it is returned in
+        # this map's frame, and the checks at the solution compare it with each UAV's
+        # predicted error.
         with clock("coldstart"):
             x2, _ = patch_sync_map(sub, np.broadcast_to(sigma, sub.shape), rng=np.random.default_rng(n + 1), cover=3, max_size=16)
         ok2 = np.isfinite(x2[:, 0])
@@ -403,15 +404,23 @@ def _refine_component(
             remap[idx2] = np.arange(idx2.size)
             xs2, rinfo2 = refine_positions(x2[idx2], remap[i[keep]], remap[j[keep]], r[keep], sigma=link_sigma[keep])
             both = np.isfinite(x[:, 0]) & ok2
-            if rinfo2.plausible and both.sum() >= 4:
-                y = np.full((n, 3), np.nan)
-                y[idx2] = xs2
+            y = np.full((n, 3), np.nan)
+            y[idx2] = xs2
+            kb = both[i] & both[j]
+
+            def chi2_on_both(p: NDArray[np.float64]) -> float:
+                args = (p, i[kb], j[kb], r[kb], link_sigma[kb])
+                return 2.0 * huber_cost(*args) if loss == "huber" else float((scaled_residuals(*args) ** 2).sum())
+
+            # a second map that fits the same links clearly worse is a local minimum of
+            # its own, not another realization: it says nothing about this one
+            worse = kb.any() and chi2_on_both(y) > chi2_on_both(x) + DECISIVE_CHI2
+            if rinfo2.plausible and both.sum() >= 4 and not worse:
                 try:
                     tf, _ = robust_rigid_fit(y[both], x[both])
-                    moved = np.linalg.norm(tf.apply(y[both]) - x[both], axis=1)
-                    dependent = np.flatnonzero(both)[moved > 4.0 * float(np.median(link_sigma))]
+                    second_map[both] = tf.apply(y[both])
                 except GeometryError:
-                    dependent = np.flatnonzero(both)
+                    second_map[both] = np.inf  # no common frame: nothing of it agrees
     return x, {
         "start": name,
         "starts_tried": [t[1] for t in tried],
@@ -419,7 +428,7 @@ def _refine_component(
         "outlier_links": outliers,
         "placed": int(score[1]),
         "weak_joins": weak.get(name, []),
-        "second_opinion_differs": dependent,
+        "second_map": second_map,
     }
 
 
@@ -703,7 +712,7 @@ def localize(
 
     method_weak: list[NDArray[np.intp]] = []  # groups the patch-sync method joined weakly
     method_hard = [False]  # its growth needed bridges or regions, or left UAVs out
-    second: list[int] = []  # UAVs a second cold start placed elsewhere
+    second = np.full((n, 3), np.nan)  # a second cold start's refined map, in the map's frame
     weak_groups: list[NDArray[np.intp]] = []  # the same, of the kept starts, in L-indices
     threads = nullcontext() if opts.blas_threads is None else _threadpools().limit(limits=opts.blas_threads)
     with threads:
@@ -729,7 +738,7 @@ def localize(
                         hard_method=method_hard[0],
                     )
                     weak_groups.extend(comp[g] for g in rinfo.pop("weak_joins", []))
-                    second.extend(comp[rinfo.pop("second_opinion_differs")])
+                    second[comp] = rinfo.pop("second_map")
                     info["refine"].append(rinfo)
             positions[comp] = local
         sig_full = np.broadcast_to(sig, d.shape)
@@ -738,13 +747,10 @@ def localize(
             with clock("checks"):
                 repaired = _repair_mirrors(positions, d, sig_full, comps, opts)
                 dependent, flips = _mirror_alternative(positions, d, sig_full, comps, opts, weak_groups)
-                if second:
-                    dependent = np.zeros(n, dtype=bool) if dependent is None else dependent
-                    dependent[np.asarray(second, dtype=np.intp)] = True
             info["mirror_repairs"] = repaired + flips
         verdict = check_solution(
             d, sig_full, positions, robust=opts.loss == "huber", rng=rng, refined=opts.refine,
-            dependent=dependent,
+            dependent=dependent, alternative=second if np.isfinite(second).any() or np.isinf(second).any() else None,
         )
         for stage, spent in verdict.timings.items():
             clock.t[stage] = clock.t.get(stage, 0.0) + spent

@@ -179,6 +179,21 @@ def better_mirrors(
     return nodes[better]
 
 
+def _covariance(
+    x: NDArray[np.float64], sub: NDArray[np.bool_], sigma: NDArray[np.float64], loc: NDArray[np.bool_],
+    status: NDArray[np.str_], reason: NDArray[np.str_], main: NDArray[np.intp],
+) -> NDArray[np.float64]:
+    """Fisher covariance of the main part in the gauge of ``loc``; a localized UAV it
+    leaves undetermined (a degenerate geometry the generic test cannot see) is marked
+    ambiguous in ``status``/``reason`` and gets NaN."""
+    c = position_covariance(x, sub, sigma, gauge=loc)
+    soft = loc & ~np.isfinite(c).all(axis=(1, 2))
+    status[main[soft]] = "ambiguous"
+    reason[main[soft]] = "the Fisher information at the estimate does not determine it"
+    c[soft | ~loc] = np.nan
+    return c
+
+
 @dataclass(frozen=True)
 class Verdict:
     """What :func:`check_solution` decided, per node (shape (L,) each)."""
@@ -201,6 +216,7 @@ def check_solution(
     rng: np.random.Generator,
     refined: bool = True,
     dependent: NDArray[np.bool_] | None = None,
+    alternative: NDArray[np.float64] | None = None,
 ) -> Verdict:
     """Status, reason and predicted covariance of every node of a refined map.
 
@@ -216,6 +232,12 @@ def check_solution(
         UAVs that another, equally good fit of the ranges places elsewhere (a mirror
         twin's or a weakly joined group's other placement, or a second cold start):
         not localized.
+    alternative : ndarray, shape (L, 3), optional
+        Another plausible fit of the ranges (a second cold start, refined), in the
+        map's frame; NaN where it did not place a UAV, inf where it could not be put
+        in the map's frame. A UAV it places farther away than max(4 σ of its links,
+        5 × its predicted std) is not localized: the ranges do not decide between the
+        two beyond the error the result would claim.
     refined : bool
         The map is a least-squares fit of the ranges. A method's own map is not: its
         error is not what the Fisher information predicts, so nothing of it is
@@ -293,27 +315,26 @@ def check_solution(
         t2 = time.perf_counter()
         length = np.linalg.norm(x[i] - x[j], axis=1)
         typical_len = (np.bincount(i, length, main.size) + np.bincount(j, length, main.size)) / np.maximum(deg, 1)
-        weak = np.zeros(main.size, dtype=bool)
-        for first in (True, False):  # once more when weak UAVs left: the gauge is the localized set
-            if not 4 <= loc.sum() <= COV_MAX_NODES:
-                break
-            c = position_covariance(x, sub, sigma[np.ix_(main, main)], gauge=loc)
-            cov[main] = np.nan
-            cov[main[loc]] = c[loc]
-            # flexible at the estimate (a degenerate geometry the generic test cannot see)
-            soft = loc & ~np.isfinite(c).all(axis=(1, 2))
-            status[main[soft]] = "ambiguous"
-            reason[main[soft]] = "the Fisher information at the estimate does not determine it"
-            cov[main[soft]] = np.nan
-            if first:
-                std = np.sqrt(np.trace(np.where(np.isfinite(c), c, 0.0), axis1=1, axis2=2))
-                weak = loc & ~soft & (std > WEAK_STD_FRACTION * typical_len)
-                status[main[weak]] = "ambiguous"
-                reason[main[weak]] = "std over 5 % of its link lengths: the linear error bound does not hold"
-                cov[main[weak]] = np.nan
-                loc = status[main] == "unique"
-            if not weak.any():
-                break
+        link_s = (np.bincount(i, s, main.size) + np.bincount(j, s, main.size)) / np.maximum(deg, 1)
+        std = np.zeros(main.size)  # predicted errors: none known until the covariance is
+        if 4 <= loc.sum() <= COV_MAX_NODES:
+            c = _covariance(x, sub, sigma[np.ix_(main, main)], loc, status, reason, main)
+            std = np.sqrt(np.trace(np.where(np.isfinite(c), c, 0.0), axis1=1, axis2=2))
+            weak = (status[main] == "unique") & (std > WEAK_STD_FRACTION * typical_len)
+            status[main[weak]] = "ambiguous"
+            reason[main[weak]] = "std over 5 % of its link lengths: the linear error bound does not hold"
+        if alternative is not None:
+            with np.errstate(invalid="ignore"):
+                moved = np.linalg.norm(alternative[main] - x, axis=1)
+            other = (status[main] == "unique") & ~np.isnan(moved) & (moved > np.maximum(4.0 * link_s, 5.0 * std))
+            status[main[other]] = "ambiguous"
+            reason[main[other]] = "another fit of the ranges, as good, places it elsewhere (a mirror or a fold)"
+        kept_loc = status[main] == "unique"
+        if 4 <= kept_loc.sum() <= COV_MAX_NODES:
+            # the gauge is the localized set: once more if UAVs left it
+            c = c if (kept_loc == loc).all() else _covariance(x, sub, sigma[np.ix_(main, main)], kept_loc, status, reason, main)
+            cov[main[kept_loc]] = c[kept_loc]
+            cov[main[status[main] != "unique"]] = np.nan
     t3 = time.perf_counter()
     return Verdict(
         status=status,
