@@ -24,7 +24,7 @@ from swarmloc.errors import ConfigError, GeometryError
 from .banded import BANDED_ABOVE, BANDED_MAX_DEGREE, node_covariance_banded
 from .ranges import link_sigma
 
-__all__ = ["fisher_information", "gauge_basis", "position_covariance", "relative_rmse_bound"]
+__all__ = ["anchored_covariance", "fisher_information", "gauge_basis", "position_covariance", "relative_rmse_bound"]
 
 log = logging.getLogger(__name__)
 
@@ -217,3 +217,93 @@ def position_covariance(
     kmb = km.reshape(GAUGE_DIM, n, 3).transpose(1, 0, 2)  # (L, 6, 3): K M restricted to node i
     cross = np.einsum("iak,ikb->iab", nb, kmb)
     return blocks - cross - np.transpose(cross, (0, 2, 1)) + np.einsum("iak,kl,ibl->iab", nb, kmk, nb)
+
+
+def anchored_covariance(
+    positions: ArrayLike,
+    measured: ArrayLike,
+    sigma: float | ArrayLike,
+    *,
+    fixed: ArrayLike,
+    altitude_sigma: float | ArrayLike | None = None,
+    has_altitude: ArrayLike | None = None,
+    offset: bool = True,
+) -> NDArray[np.float64]:
+    """Each node's 3 × 3 covariance when some nodes' positions are known (anchors).
+
+    The Fisher information of the free nodes' coordinates from the ranges (anchors'
+    coordinates fixed, so their links still inform) and, with ``altitude_sigma``, from
+    barometric altitudes h_i = −z_i + b + n_i (NED: z down), b an unknown offset common
+    to all UAVs (``offset=True``, marginalized) or known (``offset=False``). With enough
+    anchors there is no gauge: the covariance is the plain inverse J⁻¹ (no fit afterwards).
+
+    Parameters
+    ----------
+    positions : array_like, shape (L, 3)
+        NED metres, where J is evaluated (the truth for the bound, the estimate for the
+        predicted error).
+    measured, sigma
+        As for :func:`fisher_information`.
+    fixed : array_like of bool, shape (L,)
+        Nodes with known positions; their rows of the result are zero.
+    altitude_sigma : float or array_like (L,), optional
+        Std of each node's baro altitude, metres; None = no altitudes.
+    has_altitude : array_like of bool, shape (L,), optional
+        Nodes whose altitude was measured (default: every free node).
+    offset : bool
+        The baro offset b is unknown (estimated jointly).
+
+    Returns
+    -------
+    ndarray, shape (L, 3, 3)
+        ``inf`` on the free nodes when J is singular (too few anchors or links).
+    """
+    p, i, j, w = _mask_and_weights(positions, measured, sigma)
+    n = p.shape[0]
+    fix = np.asarray(fixed, dtype=bool)
+    if fix.shape != (n,):
+        raise GeometryError(f"fixed must be a bool array of shape ({n},); got {fix.shape}")
+    free = np.flatnonzero(~fix)
+    col = np.full(n, -1)
+    col[free] = np.arange(free.size)
+    m = 3 * free.size
+    alt = altitude_sigma is not None
+    extra = int(alt and offset)
+    info = np.zeros((m + extra, m + extra))
+    diff = p[i] - p[j]
+    u = diff / np.linalg.norm(diff, axis=1, keepdims=True)
+    # g = ±u in the blocks of the free endpoints (an anchor's block is not a parameter)
+    ci, cj = col[i], col[j]
+    blocks = w[:, None, None] * u[:, :, None] * u[:, None, :]
+    jj = np.zeros((free.size, 3, free.size, 3))
+    for a, b_ in ((ci, cj), (cj, ci)):
+        k = a >= 0
+        np.add.at(jj, (a[k], slice(None), a[k], slice(None)), blocks[k])
+        k &= b_ >= 0
+        np.add.at(jj, (a[k], slice(None), b_[k], slice(None)), -blocks[k])
+    info[:m, :m] = jj.reshape(m, m)
+    if alt:
+        s_alt = np.broadcast_to(np.asarray(altitude_sigma, dtype=np.float64), (n,))
+        has = ~fix if has_altitude is None else np.asarray(has_altitude, dtype=bool)
+        wa = np.where(has, 1.0 / s_alt**2, 0.0)
+        # residual −z_i + b − h_i: ∂/∂z_i = −1 (free nodes), ∂/∂b = +1
+        zc = 3 * col[free] + 2
+        info[zc, zc] += wa[free]
+        if offset:
+            info[m, m] += wa.sum()
+            info[zc, m] -= wa[free]
+            info[m, zc] -= wa[free]
+    out = np.zeros((n, 3, 3))
+    try:
+        c = scipy.linalg.cho_factor(info, check_finite=False)
+        inv = scipy.linalg.cho_solve(c, np.eye(info.shape[0]), check_finite=False)
+    except (np.linalg.LinAlgError, ValueError):
+        out[free] = np.inf
+        return out
+    d = np.diag(info)
+    if d.size and np.min(np.abs(np.diag(c[0])) ** 2) <= FLEX_TOL * max(float(d.max()), 1e-300):
+        out[free] = np.inf
+        return out
+    blk = inv[:m, :m].reshape(free.size, 3, free.size, 3)
+    out[free] = blk[np.arange(free.size), :, np.arange(free.size), :]
+    return out

@@ -17,7 +17,7 @@ from swarmloc.errors import GeometryError
 
 from .procrustes import rigid_fit
 
-__all__ = ["align", "anchor_rmse", "gauge_free_rmse", "localized_errors", "rmse", "silent_errors"]
+__all__ = ["align", "anchor_rmse", "gauge_free_rmse", "localized_errors", "nees", "rmse", "silent_errors"]
 
 
 def _pair(estimate: ArrayLike, truth: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -132,3 +132,22 @@ def silent_errors(errors: ArrayLike, std: ArrayLike, *, floor_m: float = 3.0, k:
     ok = np.isfinite(e)
     limit = np.where(np.isfinite(s[ok]), k * np.where(np.isfinite(s[ok]), s[ok], 0.0), np.inf)
     return int((e[ok] > np.maximum(floor_m, limit)).sum())
+
+
+def nees(errors: ArrayLike, covariances: ArrayLike) -> NDArray[np.float64]:
+    """Normalized estimation error squared eᵀ P⁻¹ e per row (3 on average if P is honest).
+
+    Parameters
+    ----------
+    errors : array_like, shape (n, 3)
+        Estimate − truth, in the frame of the covariance (no fit: the anchored case).
+    covariances : array_like, shape (n, 3, 3)
+        Each estimate's predicted covariance.
+    """
+    e = np.asarray(errors, dtype=np.float64)
+    p = np.asarray(covariances, dtype=np.float64)
+    if e.ndim != 2 or e.shape[1] != 3 or p.shape != (e.shape[0], 3, 3):
+        raise GeometryError(f"nees needs errors (n, 3) and covariances (n, 3, 3); got {e.shape} and {p.shape}")
+    if not e.shape[0]:
+        return np.zeros(0)
+    return np.einsum("ia,ia->i", e, np.linalg.solve(p, e[:, :, None])[:, :, 0])

@@ -32,6 +32,7 @@ from threadpoolctl import ThreadpoolController
 
 from swarmloc.errors import ConfigError, GeometryError, describe
 
+from .anchored import Anchors, with_anchors
 from .baselines import mds_map, mds_map_p
 from .clustering import complement_membership, gaussian_similarity, merge_tree, spectral_clusters
 from .coldstart import patch_sync_map
@@ -96,6 +97,9 @@ class LocalizationResult:
         a least-squares fit, so its error is not bounded by ``position_std_m``.
     position_std_m : ndarray, shape (L,)
         sqrt(trace(position_cov)): each localized UAV's predicted RMS error; NaN elsewhere.
+    frame : str
+        "relative" (an arbitrary rigid frame per component) or "ned" (anchored: the
+        anchors' local NED frame, covariances without any fit; :mod:`localization.anchored`).
     """
 
     positions: NDArray[np.float64]
@@ -108,6 +112,7 @@ class LocalizationResult:
     info: dict[str, object] = field(default_factory=dict)
     status: NDArray[np.str_] | None = None
     position_cov: NDArray[np.float64] | None = None
+    frame: str = "relative"
 
     def __post_init__(self) -> None:
         p = self.positions
@@ -121,6 +126,8 @@ class LocalizationResult:
             raise ConfigError(f"LocalizationResult.status must be (L,) of {STATUSES}; got {bad or np.shape(self.status)}")
         if p.ndim != 2 or p.shape[1] != 3:
             raise ConfigError(f"LocalizationResult.positions must be (L, 3); got {p.shape}")
+        if self.frame not in ("relative", "ned"):
+            raise ConfigError(f"LocalizationResult.frame must be 'relative' or 'ned'; got {self.frame!r}")
         if self.method not in METHODS:
             raise ConfigError(f"LocalizationResult.method must be one of {METHODS}; got {self.method!r}")
         nan_rows = np.flatnonzero(np.isnan(p).any(axis=1))
@@ -552,6 +559,9 @@ def localize(
     *,
     range_sigma: float | ArrayLike = 1.0,
     random_state: int | np.random.Generator | None = 0,
+    anchors: Anchors | None = None,
+    altitudes: ArrayLike | None = None,
+    altitude_sigma: float | ArrayLike = 1.0,
     **overrides: object,
 ) -> LocalizationResult:
     """Relative 3-D map of a swarm from its (partial, noisy) range matrix.
@@ -569,6 +579,15 @@ def localize(
         refinement's weights 1/σ².
     random_state : int, Generator or None
         Seeds k-means, MDS-MAP(P)'s start node and the rigidity test.
+    anchors : Anchors, optional
+        Nodes with known NED positions (:class:`localization.anchored.Anchors`): when
+        enough of them are placed the result is in NED (``frame = "ned"``), solved with
+        their coordinates fixed.
+    altitudes : array_like, shape (L,), optional
+        Baro altitudes (metres, up; a common unknown offset; NaN = none), measurements
+        beside the ranges.
+    altitude_sigma : float or array_like (L,)
+        Std of one baro altitude, metres.
     **overrides
         Fields of :class:`LocalizeOptions` to change for this call, e.g.
         ``localize(d, method="mds-map", refine=False)``.
@@ -724,8 +743,7 @@ def localize(
         for stage, spent in verdict.timings.items():
             clock.t[stage] = clock.t.get(stage, 0.0) + spent
     unplaced = np.flatnonzero(np.isnan(positions).any(axis=1))
-    clock.t["total"] = time.perf_counter() - t_start
-    return LocalizationResult(
+    result = LocalizationResult(
         positions=positions,
         clusters=out_clusters,
         public_nodes=out_public,
@@ -738,3 +756,10 @@ def localize(
         status=verdict.status,
         position_cov=verdict.position_cov,
     )
+    if opts.refine and (anchors is not None or altitudes is not None):
+        with clock("anchored"):
+            result = with_anchors(result, d, sig_full, anchors=anchors, altitudes=altitudes,
+                                  altitude_sigma=altitude_sigma, loss=opts.loss, huber_scale=opts.huber_scale)
+    clock.t["total"] = time.perf_counter() - t_start
+    result.timings.update(clock.t)
+    return result

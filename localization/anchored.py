@@ -1,0 +1,449 @@
+"""The anchored problem: the swarm in a local NED frame from ranges, anchors and baro.
+
+The relative pipeline (:func:`localization.localize`) is the cold start: anchors are just
+more nodes in its range matrix. Its map is then put in NED by a rigid fit on the anchors
+(only to initialize) and refined jointly:
+
+    min Σ_links ((|p_i − p_j| − r_ij) / σ_ij)² + Σ_i ((−z_i + b − h_i) / σ_h)²
+
+over the free nodes' positions p_i (NED, z down) and the baro offset b, with the anchors'
+coordinates fixed — they enter the estimation as known, not through a Procrustes fit of
+the result. Baro altitudes h_i = altitude + b + noise share one unknown offset b (the
+baro's drift), so they carry altitude *differences*; with anchors b is observable too.
+Without anchors the altitudes still fix "up" (no vertical mirror, no fold of a flat
+swarm about a horizontal plane); the map is then relative: NED axes up to a horizontal
+translation and a rotation about the vertical (and a horizontal mirror), ``frame =
+"relative"``.
+
+Anchors suffice when >= 4 of them are not coplanar, or >= 3 (not collinear) with the
+ground rule ``above = True``: every UAV is above the anchors' plane, which picks one of
+the two mirror images a plane of anchors leaves (:func:`check_anchors`).
+
+Each free node's covariance is the inverse Fisher information of what was measured at
+the estimate (:func:`localization.crlb.anchored_covariance`): no gauge with anchors.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse
+from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import least_squares
+
+from swarmloc.errors import ConfigError
+from swarmloc.validate import invalid
+
+from .crlb import anchored_covariance, fisher_information
+from .procrustes import planarity, rigid_fit
+from .ranges import edge_list
+from .verify import DECISIVE_CHI2, mirror_test
+
+__all__ = ["ANCHOR_PLANARITY", "MIN_ANCHOR_SEPARATION_M", "Anchors", "check_anchors", "solve_anchored", "with_anchors"]
+
+log = logging.getLogger(__name__)
+
+ANCHOR_PLANARITY = 0.02
+"""Anchor sets thinner than this (third over first singular value) count as coplanar."""
+MIN_ANCHOR_SEPARATION_M = 1.0
+"""Two anchors closer than this are "at the same place"."""
+TRIM_SIGMAS = 4.0
+"""After a robust (Huber) fit, links off by more than this many σ are dropped."""
+
+
+@dataclass(frozen=True, eq=False)
+class Anchors:
+    """Nodes whose NED positions are known: surveyed ground beacons, UAVs with a fix.
+
+    Attributes
+    ----------
+    ids : ndarray of int, shape (m,)
+        Rows of the range matrix.
+    positions : ndarray, shape (m, 3)
+        NED metres (x north, y east, z down).
+    above : bool
+        The ground rule: every other node is above the anchors' plane (smaller z),
+        which is what makes 3 (or coplanar) anchors enough.
+    """
+
+    ids: NDArray[np.intp]
+    positions: NDArray[np.float64]
+    above: bool = False
+
+    def __post_init__(self) -> None:
+        ids = np.asarray(self.ids)
+        pos = np.asarray(self.positions, dtype=np.float64)
+        if ids.ndim != 1 or (ids.size and ids.dtype.kind not in "iu") or len(set(ids.tolist())) != ids.size:
+            raise invalid("anchors.ids", "distinct ints", self.ids)
+        if pos.shape != (ids.size, 3) or not np.isfinite(pos).all():
+            raise invalid("anchors.positions", f"a finite ({ids.size}, 3) array of NED metres", pos.shape)
+        object.__setattr__(self, "ids", ids.astype(np.intp))
+        object.__setattr__(self, "positions", pos)
+        check_anchors(pos, above=self.above)
+
+
+def _bad(name: str, allowed: str, got: str) -> ConfigError:
+    return ConfigError(f"{name} must be {allowed}; got {got}")
+
+
+def check_anchors(positions: ArrayLike, *, above: bool, name: str = "anchors") -> None:
+    """Raise :class:`ConfigError` unless these anchors fix a NED frame.
+
+    Enough: >= 4 not coplanar, or >= 3 not collinear with ``above``; no two closer than
+    :data:`MIN_ANCHOR_SEPARATION_M`.
+    """
+    p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    m = p.shape[0]
+    need = "3 (not collinear, with the ground rule above = true)" if above else "4 (not coplanar)"
+    if m < (3 if above else 4):
+        raise _bad(name, f">= {need} anchors", f"{m} anchor(s)")
+    gap = np.linalg.norm(p[:, None] - p[None, :], axis=2) + np.diag(np.full(m, np.inf))
+    if gap.min() < MIN_ANCHOR_SEPARATION_M:
+        a, b = np.unravel_index(np.argmin(gap), gap.shape)
+        raise _bad(
+            name, f"anchors at least {MIN_ANCHOR_SEPARATION_M:g} m apart",
+            f"anchors {a} and {b} {gap[a, b]:.3g} m apart",
+        )
+    s = np.linalg.svd(p - p.mean(axis=0), compute_uv=False)
+    if s[1] < ANCHOR_PLANARITY * s[0]:
+        raise _bad(name, f">= {need} anchors", "collinear anchors")
+    if not above and s[2] < ANCHOR_PLANARITY * s[0]:
+        raise _bad(
+            name, "4 or more anchors not coplanar (or the ground rule above = true)",
+            f"coplanar anchors (thickness {s[2] / s[0]:.3g} < {ANCHOR_PLANARITY})",
+        )
+
+
+def _plane(points: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Centre and unit normal of the best plane, the normal pointing up (−z in NED)."""
+    c = points.mean(axis=0)
+    normal = np.linalg.svd(points - c, full_matrices=False)[2][2]
+    return c, (normal if normal[2] < 0 else -normal)
+
+
+def _initial_ned(
+    rel: NDArray[np.float64], anchors: Anchors, placed: NDArray[np.bool_]
+) -> NDArray[np.float64] | None:
+    """The relative map in NED by a rigid fit on the placed anchors (an initial guess)."""
+    ids = anchors.ids[placed[anchors.ids]]
+    if ids.size < 3:
+        return None
+    src, dst = rel[ids], anchors.positions[placed[anchors.ids]]
+    others = placed.copy()
+    others[anchors.ids] = False
+    thick = planarity(dst) > ANCHOR_PLANARITY if ids.size >= 4 else False
+    if thick:
+        return rigid_fit(src, dst, planarity_tol=0.0).apply(rel)
+    if not anchors.above:
+        return None
+    # Coplanar anchors: the proper fit and its mirror through their plane both fit them;
+    # the ground rule keeps the one with the UAVs above it.
+    x = rigid_fit(src, dst, reflection=False, planarity_tol=0.0).apply(rel)
+    c, up = _plane(dst)
+    h = (x[others] - c) @ up
+    if np.sum(h > 0) < np.sum(h < 0):
+        x = x - 2.0 * ((x - c) @ up)[:, None] * up
+    return x
+
+
+def _initial_vertical(
+    rel: NDArray[np.float64], nodes: NDArray[np.intp], altitudes: NDArray[np.float64]
+) -> NDArray[np.float64] | None:
+    """The relative map rotated so that −z follows the baro altitudes (no anchors).
+
+    h ≈ a·p + c by least squares over the nodes with an altitude: a is "up" in the map's
+    frame. x then points along the map's largest horizontal spread (deterministic).
+    """
+    ok = nodes[np.isfinite(altitudes[nodes])]
+    if ok.size < 4:
+        return None
+    a_mat = np.column_stack([rel[ok], np.ones(ok.size)])
+    coef, *_ = np.linalg.lstsq(a_mat, altitudes[ok], rcond=None)
+    up = coef[:3]
+    if not 0.5 < np.linalg.norm(up) < 2.0:  # altitudes that do not fit the map's scale
+        return None
+    down = -up / np.linalg.norm(up)
+    c = rel[nodes].mean(axis=0)
+    flat = (rel[nodes] - c) - np.outer((rel[nodes] - c) @ down, down)
+    e1 = np.linalg.svd(flat, full_matrices=False)[2][0]
+    e1 = e1 - (e1 @ down) * down
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(down, e1)
+    rot = np.vstack([e1, e2, down])
+    x = (rel - c) @ rot.T
+    x[:, 2] += -np.nanmean(altitudes[ok]) - np.mean(x[ok, 2])
+    return x
+
+
+@dataclass
+class _Problem:
+    """The joint least-squares problem: free nodes' coordinates (+ the baro offset)."""
+
+    x_fixed: NDArray[np.float64]  # (L, 3) all positions; free rows are overwritten
+    free: NDArray[np.intp]
+    i: NDArray[np.intp]
+    j: NDArray[np.intp]
+    r: NDArray[np.float64]
+    s: NDArray[np.float64]
+    alt_nodes: NDArray[np.intp]
+    alt_h: NDArray[np.float64]
+    alt_s: NDArray[np.float64]
+    offset: bool
+
+    def __post_init__(self) -> None:
+        n = self.x_fixed.shape[0]
+        self.col = np.full(n, -1)
+        self.col[self.free] = np.arange(self.free.size)
+        self.m = 3 * self.free.size + int(self.offset)
+
+    def unpack(self, theta: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+        x = self.x_fixed.copy()
+        x[self.free] = theta[: 3 * self.free.size].reshape(-1, 3)
+        return x, float(theta[-1]) if self.offset else 0.0
+
+    def residuals(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
+        x, b = self.unpack(theta)
+        dist = np.linalg.norm(x[self.i] - x[self.j], axis=1)
+        alt = (-x[self.alt_nodes, 2] + b - self.alt_h) / self.alt_s
+        return np.concatenate([(dist - self.r) / self.s, alt])
+
+    def jacobian(self, theta: NDArray[np.float64]) -> scipy.sparse.csr_matrix:
+        x, _ = self.unpack(theta)
+        diff = x[self.i] - x[self.j]
+        u = diff / np.maximum(np.linalg.norm(diff, axis=1), 1e-9)[:, None] / self.s[:, None]
+        e = self.i.size
+        rows, cols, vals = [], [], []
+        for node, sign in ((self.i, 1.0), (self.j, -1.0)):
+            c = self.col[node]
+            k = np.flatnonzero(c >= 0)
+            rows.append(np.repeat(k, 3))
+            cols.append((3 * c[k][:, None] + np.arange(3)).ravel())
+            vals.append((sign * u[k]).ravel())
+        c = self.col[self.alt_nodes]
+        k = np.flatnonzero(c >= 0)
+        rows.append(e + k)
+        cols.append(3 * c[k] + 2)
+        vals.append(-1.0 / self.alt_s[k])
+        if self.offset:
+            rows.append(e + np.arange(self.alt_nodes.size))
+            cols.append(np.full(self.alt_nodes.size, self.m - 1))
+            vals.append(1.0 / self.alt_s)
+        return scipy.sparse.csr_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+            shape=(e + self.alt_nodes.size, self.m),
+        )
+
+    def solve(self, x0: NDArray[np.float64], b0: float, loss: str, f_scale: float) -> tuple[NDArray[np.float64], float]:
+        theta0 = np.concatenate([x0[self.free].ravel(), [b0] if self.offset else []])
+        sol = least_squares(
+            self.residuals, theta0, jac=self.jacobian, method="trf", tr_solver="lsmr",
+            loss=loss, f_scale=f_scale, x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=200,
+        )
+        return self.unpack(sol.x)
+
+
+def solve_anchored(
+    d: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    positions: NDArray[np.float64],
+    status: NDArray[np.str_],
+    reason: NDArray[np.str_],
+    components: list[NDArray[np.intp]],
+    *,
+    anchors: Anchors | None,
+    altitudes: NDArray[np.float64] | None,
+    altitude_sigma: float | NDArray[np.float64],
+    loss: str = "linear",
+    huber_scale: float = 1.345,
+) -> dict[str, object]:
+    """Refine a relative map into NED with anchors fixed and baro altitudes as measurements.
+
+    Parameters
+    ----------
+    d, sigma : ndarray, shape (L, L)
+        The symmetric range matrix (inf = missing) and each link's σ.
+    positions, status, reason, components
+        The relative pipeline's result (its map is the start).
+    anchors : Anchors or None
+    altitudes : ndarray, shape (L,), or None
+        Baro altitudes in metres (up), NaN where none came; a common unknown offset.
+    altitude_sigma : float or ndarray (L,)
+        Std of one baro altitude, metres.
+    loss, huber_scale
+        As the refinement's; a Huber fit is followed by a Gaussian fit on the links
+        within :data:`TRIM_SIGMAS`.
+
+    Returns
+    -------
+    dict
+        ``positions`` (L, 3), ``status``, ``reason``, ``position_cov`` (L, 3, 3), ``frame``
+        ("ned" or "relative"), ``baro_offset_m``, ``mirrors_resolved``, ``trimmed_links``;
+        or ``frame = "relative"`` and ``positions = None`` when nothing could be done
+        (too few anchors placed and no altitudes): the relative result stands.
+    """
+    n = d.shape[0]
+    if anchors is not None and anchors.ids.size and anchors.ids.max() >= n:
+        raise ConfigError(f"anchors.ids must be < the range matrix size {n}; got {anchors.ids.max()}")
+    h = None if altitudes is None else np.asarray(altitudes, dtype=np.float64)
+    if h is not None and h.shape != (n,):
+        raise ConfigError(f"altitudes must have shape ({n},); got {h.shape}")
+    s_alt = np.broadcast_to(np.asarray(altitude_sigma, dtype=np.float64), (n,))
+    if h is not None and not np.all(np.isfinite(s_alt) & (s_alt > 0)):
+        raise ConfigError(f"altitude_sigma must be finite metres > 0; got {altitude_sigma!r}")
+    placed = np.isfinite(positions[:, 0])
+    fixed = np.zeros(n, dtype=bool)
+    if anchors is not None:
+        fixed[anchors.ids] = True
+    # the rigid component holding most placed anchors (or the largest) is the one solved
+    def anchors_in(c: NDArray[np.intp]) -> int:
+        return int((fixed[c] & placed[c]).sum())
+
+    comp = max(components, key=lambda c: (anchors_in(c), len(c))) if components else np.zeros(0, np.intp)
+    x0 = None
+    frame = "relative"
+    if anchors is not None and comp.size:
+        inside = np.zeros(n, dtype=bool)
+        inside[comp] = True
+        x0 = _initial_ned(positions, anchors, placed & inside)
+        frame = "ned" if x0 is not None else "relative"
+    if x0 is None and h is not None and comp.size:
+        x0 = _initial_vertical(positions, comp[placed[comp]], h)
+    if x0 is None:
+        return {"positions": None, "frame": "relative"}
+    free_mask = np.zeros(n, dtype=bool)
+    free_mask[comp] = True
+    free_mask &= placed & ~fixed
+    if frame == "ned":
+        x0[anchors.ids] = anchors.positions
+        use = free_mask | fixed
+    else:  # no anchors in NED: every placed node of the component is free
+        free_mask[comp] = placed[comp]
+        use = free_mask.copy()
+    free = np.flatnonzero(free_mask)
+    i, j, r = edge_list(np.where(use[:, None] & use[None, :], d, np.inf))
+    keep = free_mask[i] | free_mask[j]
+    i, j, r = i[keep], j[keep], r[keep]
+    s = sigma[i, j]
+    alt_nodes = np.flatnonzero(use & np.isfinite(h)) if h is not None else np.zeros(0, np.intp)
+    offset = frame == "ned" and alt_nodes.size > 0
+    b0 = float(np.median(h[alt_nodes] + x0[alt_nodes, 2])) if offset else 0.0
+
+    def problem(ii: NDArray[np.intp], jj: NDArray[np.intp], rr: NDArray[np.float64], ss: NDArray[np.float64]) -> _Problem:
+        return _Problem(x0, free, ii, jj, rr, ss, alt_nodes, h[alt_nodes] if h is not None else np.zeros(0),
+                        s_alt[alt_nodes], offset)
+
+    x, b = problem(i, j, r, s).solve(x0, b0, "linear" if loss == "linear" else "huber", huber_scale)
+    trimmed = 0
+    if loss != "linear":
+        z = np.abs(np.linalg.norm(x[i] - x[j], axis=1) - r) / s
+        ok = z <= TRIM_SIGMAS
+        trimmed = int((~ok).sum())
+        i, j, r, s = i[ok], j[ok], r[ok], s[ok]
+        x, b = problem(i, j, r, s).solve(x, b, "linear", 1.0)
+
+    status = np.asarray(status).copy()
+    reason = np.asarray(reason, dtype=object).copy()
+    # mirror twins of the relative map: the altitudes (and anchors' links) may choose
+    resolved = 0
+    twins = np.flatnonzero(free_mask & (status == "ambiguous")
+                           & (np.char.find(np.asarray(reason, dtype=str), "mirror") >= 0))
+    if twins.size:
+        here, there, mirror = mirror_test(x, i, j, r, s, twins)
+        if h is not None:
+            dz_here = np.where(np.isfinite(h[twins]), ((-x[twins, 2] + b - h[twins]) / s_alt[twins]) ** 2, 0.0)
+            dz_there = np.where(np.isfinite(h[twins]), ((-mirror[:, 2] + b - h[twins]) / s_alt[twins]) ** 2, 0.0)
+            here, there = here + dz_here, there + dz_there
+        better_there = there < here - DECISIVE_CHI2
+        settled = np.abs(there - here) >= DECISIVE_CHI2
+        if better_there.any():
+            x[twins[better_there]] = mirror[better_there]
+        status[twins[settled]] = "unique"
+        reason[twins[settled]] = "mirror twin settled by " + ("baro and anchors" if frame == "ned" else "baro")
+        resolved = int(settled.sum())
+        if better_there.any():
+            x, b = problem(i, j, r, s).solve(x, b, "linear", 1.0)
+
+    measured = np.zeros((n, n), dtype=bool)
+    measured[i, j] = measured[j, i] = True
+    ss = np.ones((n, n))
+    ss[i, j] = ss[j, i] = s
+    sub = np.flatnonzero(use)
+    xs = x[sub]
+    if frame == "ned":
+        cov_sub = anchored_covariance(
+            xs, measured[np.ix_(sub, sub)], ss[np.ix_(sub, sub)], fixed=fixed[sub],
+            altitude_sigma=None if h is None else s_alt[sub],
+            has_altitude=None if h is None else np.isfinite(h[sub]), offset=offset,
+        )
+    else:
+        cov_sub = _relative_vertical_covariance(xs, measured[np.ix_(sub, sub)], ss[np.ix_(sub, sub)],
+                                                s_alt[sub], np.isfinite(h[sub]))
+    cov = np.full((n, 3, 3), np.nan)
+    cov[sub] = cov_sub
+    out_pos = np.full((n, 3), np.nan)
+    out_pos[sub] = xs
+    # what is not tied to the solved component has no position in this frame
+    lost = placed & ~use
+    if frame == "ned" and anchors is not None:
+        out_pos[anchors.ids] = anchors.positions
+        cov[anchors.ids] = 0.0
+        status[anchors.ids] = "unique"
+        reason[anchors.ids] = "anchor: position known"
+        lost[anchors.ids] = False
+    status[lost] = "unplaced"
+    reason[lost] = "not in the anchored component"
+    singular = ~np.isfinite(cov).all(axis=(1, 2)) & (status == "unique")
+    status[singular] = "flexible"
+    reason[singular] = "Fisher information singular at the anchored estimate"
+    status[np.isnan(out_pos[:, 0])] = "unplaced"
+    log.debug("anchored: frame %s, %d free, %d mirrors settled, baro offset %.2f m", frame, free.size, resolved, b)
+    return {
+        "positions": out_pos, "status": status, "reason": reason.astype(str), "position_cov": cov,
+        "frame": frame, "baro_offset_m": b if offset else float("nan"), "mirrors_resolved": resolved,
+        "trimmed_links": trimmed,
+    }
+
+
+def _relative_vertical_covariance(
+    x: NDArray[np.float64], measured: NDArray[np.bool_], sigma: NDArray[np.float64],
+    alt_sigma: NDArray[np.float64], has: NDArray[np.bool_],
+) -> NDArray[np.float64]:
+    """Covariance with altitudes but no anchors: the 3-dim gauge (horizontal translation,
+    rotation about the vertical) in the minimum-norm gauge, J⁺ = (J + N Nᵀ)⁻¹ − N Nᵀ."""
+    n = x.shape[0]
+    info = fisher_information(x, measured, sigma)
+    zc = 3 * np.arange(n) + 2
+    info[zc, zc] += np.where(has, 1.0 / alt_sigma**2, 0.0)
+    c = x - x.mean(axis=0)
+    g = np.zeros((n, 3, 3))
+    g[:, 0, 0] = g[:, 1, 1] = 1.0
+    g[:, :, 2] = np.cross(np.array([0.0, 0.0, 1.0]), c)
+    basis, _ = np.linalg.qr(g.reshape(3 * n, 3))
+    scale = float(np.trace(info)) / info.shape[0] or 1.0
+    try:
+        inv = np.linalg.inv(info / scale + basis @ basis.T)
+    except np.linalg.LinAlgError:
+        return np.full((n, 3, 3), np.inf)
+    pinv = (inv - basis @ basis.T) / scale
+    blk = pinv.reshape(n, 3, n, 3)
+    return blk[np.arange(n), :, np.arange(n), :]
+
+
+def with_anchors(result: object, d: NDArray[np.float64], sigma: NDArray[np.float64], **kwargs: object) -> object:
+    """The :class:`~localization.pipeline.LocalizationResult` ``result`` solved anchored
+    (:func:`solve_anchored`), with ``frame`` and ``info["anchored"]`` set."""
+    res = result
+    out = solve_anchored(
+        d, sigma, res.positions, res.status, res.info["status_reason"], res.components, **kwargs  # type: ignore[attr-defined]
+    )
+    if out["positions"] is None:
+        return res
+    pos = out.pop("positions")
+    info = {**res.info, "status_reason": out.pop("reason"), "anchored": out}  # type: ignore[attr-defined]
+    return dataclasses.replace(
+        res, positions=pos, unplaced=np.flatnonzero(np.isnan(pos).any(axis=1)),
+        status=out.pop("status"), position_cov=out.pop("position_cov"), frame=out["frame"], info=info,
+    )

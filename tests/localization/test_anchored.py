@@ -1,0 +1,151 @@
+"""The anchored problem: NED from ranges with fixed anchors and baro altitudes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from localization import localize
+from localization.anchored import Anchors, check_anchors
+from localization.crlb import anchored_covariance, fisher_information
+from localization.metrics import nees
+from localization.synthetic import noisy_ranges, random_swarm, true_ranges
+from swarmloc.errors import ConfigError
+
+BEACONS = np.array([[0.0, 0.0, 0.0], [800.0, 0.0, 2.0], [0.0, 800.0, -1.0], [800.0, 800.0, 3.0]])
+
+
+def _swarm(rng: np.random.Generator, n: int = 30) -> np.ndarray:
+    """UAVs in NED above the beacons (z down: negative), beacons appended last."""
+    uav = random_swarm(n, side_m=800.0, rng=rng)
+    uav[:, 2] = -uav[:, 2] - 50.0
+    return np.vstack([uav, BEACONS])
+
+
+def _anchors(n_uav: int, above: bool = True) -> Anchors:
+    return Anchors(ids=np.arange(n_uav, n_uav + len(BEACONS)), positions=BEACONS, above=above)
+
+
+def test_noiseless_anchored_map_is_the_truth_in_ned(rng):
+    truth = _swarm(rng)
+    res = localize(true_ranges(truth), range_sigma=0.1, anchors=_anchors(30))
+    assert res.frame == "ned"
+    assert res.localized.all()
+    # no alignment: the estimate is compared with the truth directly
+    np.testing.assert_allclose(res.positions, truth, atol=1e-4)
+    np.testing.assert_array_equal(res.position_cov[30:], 0.0)
+
+
+def test_ground_rule_picks_the_image_above_the_anchors(rng):
+    truth = _swarm(rng)
+    d = true_ranges(truth)
+    # the beacons are nearly coplanar: without the ground rule the frame has a mirror twin
+    res = localize(d, range_sigma=0.1, anchors=_anchors(30, above=True))
+    assert (res.positions[:30, 2] < 0).all()
+    np.testing.assert_allclose(res.positions, truth, atol=1e-4)
+
+
+def test_without_anchors_the_result_says_relative(rng):
+    truth = _swarm(rng)
+    res = localize(true_ranges(truth), range_sigma=0.1)
+    assert res.frame == "relative"
+
+
+@pytest.mark.parametrize(
+    ("positions", "above", "match"),
+    [
+        (BEACONS[:3], False, r"anchors must be >= 4 \(not coplanar\) anchors; got 3 anchor\(s\)"),
+        (BEACONS[:2], True, r">= 3 \(not collinear.*got 2 anchor"),
+        (BEACONS, False, r"not coplanar.*got coplanar anchors"),
+        (np.vstack([BEACONS, BEACONS[:1] + 0.1]), True, r"at least 1 m apart; got anchors 0 and 4"),
+        (np.array([[0.0, 0, 0], [100, 0, 0], [200, 0, 0], [300, 0, 0]]), True, "collinear anchors"),
+    ],
+)
+def test_degenerate_anchors_are_one_precise_error(positions, above, match):
+    with pytest.raises(ConfigError, match=match):
+        check_anchors(positions, above=above)
+
+
+def test_four_anchors_off_a_plane_need_no_ground_rule():
+    tilted = BEACONS.copy()
+    tilted[3, 2] = -300.0
+    check_anchors(tilted, above=False)
+
+
+def test_anchored_covariance_without_altitudes_is_the_inverse_of_the_free_block(rng):
+    truth = _swarm(rng, n=12)
+    measured = np.isfinite(noisy_ranges(truth, sigma_m=0.0, retention=0.7, rng=rng))
+    fixed = np.zeros(len(truth), dtype=bool)
+    fixed[12:] = True
+    cov = anchored_covariance(truth, measured, 0.5, fixed=fixed)
+    j = fisher_information(truth, measured, 0.5)
+    free = np.repeat(~fixed, 3)
+    inv = np.linalg.inv(j[np.ix_(free, free)]).reshape(12, 3, 12, 3)
+    np.testing.assert_allclose(cov[:12], inv[np.arange(12), :, np.arange(12), :], rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(cov[12:], 0.0)
+
+
+def test_altitudes_add_information_only_vertically(rng):
+    truth = _swarm(rng, n=12)
+    measured = np.isfinite(true_ranges(truth))
+    fixed = np.zeros(len(truth), dtype=bool)
+    fixed[12:] = True
+    plain = anchored_covariance(truth, measured, 0.5, fixed=fixed)
+    baro = anchored_covariance(truth, measured, 0.5, fixed=fixed, altitude_sigma=0.5)
+    assert (baro[:12, 2, 2] < plain[:12, 2, 2]).all()
+    assert np.trace(baro[:12], axis1=1, axis2=2).sum() < np.trace(plain[:12], axis1=1, axis2=2).sum()
+
+
+def test_anchored_errors_match_their_covariance(rng):
+    """NEES of the anchored maps: mean of e^T P^-1 e over UAVs and trials, 3 if honest."""
+    values = []
+    for trial in range(8):
+        truth = _swarm(rng)
+        d = noisy_ranges(truth, sigma_m=0.5, retention=0.8, rng=rng)
+        h = -truth[:, 2] + 12.0 + 0.7 * rng.standard_normal(len(truth))
+        h[30:] = np.nan
+        res = localize(d, range_sigma=0.5, anchors=_anchors(30), altitudes=h, altitude_sigma=0.7,
+                       random_state=trial)
+        loc = res.localized[:30]
+        values.append(nees(res.positions[:30][loc] - truth[:30][loc], res.position_cov[:30][loc]))
+        assert abs(res.info["anchored"]["baro_offset_m"] - 12.0) < 1.0
+    assert 2.0 <= float(np.mean(np.concatenate(values))) <= 4.5
+
+
+def test_altitudes_alone_fix_the_vertical(rng):
+    truth = _swarm(rng)[:30]
+    d = noisy_ranges(truth, sigma_m=0.3, retention=0.8, rng=rng)
+    h = -truth[:, 2] + 40.0 + 0.5 * rng.standard_normal(30)
+    res = localize(d, range_sigma=0.3, altitudes=h, altitude_sigma=0.5)
+    assert res.frame == "relative"
+    z = res.positions[:, 2]
+    # z is down: the estimate's altitudes follow the baro up to its offset
+    np.testing.assert_allclose((-z - h) - np.mean(-z - h), 0.0, atol=3.0)
+    assert np.corrcoef(z, truth[:, 2])[0, 1] > 0.999
+
+
+def test_a_mirror_twin_is_settled_by_baro(rng):
+    """A UAV hanging on three links has a mirror image through their plane; its baro
+    altitude tells the two apart."""
+    truth = _swarm(rng, n=20)
+    d = true_ranges(truth)
+    d = d + np.triu(0.05 * rng.standard_normal(d.shape), 1)
+    d = np.triu(d, 1) + np.triu(d, 1).T
+    lone = 0
+    keep = np.argsort(np.linalg.norm(truth - truth[lone], axis=1))[1:4]
+    d[lone, :] = d[:, lone] = np.inf
+    d[lone, lone] = 0.0
+    d[lone, keep] = d[keep, lone] = np.linalg.norm(truth[keep] - truth[lone], axis=1)
+    plain = localize(d, range_sigma=0.05, anchors=_anchors(20))
+    assert plain.status[lone] == "ambiguous"
+    h = -truth[:, 2] + 0.3 * rng.standard_normal(len(truth))
+    h[20:] = np.nan
+    res = localize(d, range_sigma=0.05, anchors=_anchors(20), altitudes=h, altitude_sigma=0.3)
+    assert res.status[lone] == "unique", res.info["status_reason"][lone]
+    np.testing.assert_allclose(res.positions[lone], truth[lone], atol=2.0)
+
+
+def test_bad_altitudes_are_one_precise_error(rng):
+    truth = _swarm(rng, n=10)
+    with pytest.raises(ConfigError, match=r"altitudes must have shape \(14,\); got \(3,\)"):
+        localize(true_ranges(truth), anchors=_anchors(10), altitudes=np.zeros(3))
