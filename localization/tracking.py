@@ -98,7 +98,10 @@ class TrackerUpdate:
         take the UAV (``max_speed_mps``): a bad map node; ``positions`` keeps the
         track's prediction.
     transform : RigidTransform or None
-        Round frame → tracker frame; None when coasted.
+        Round frame → tracker frame; None when coasted (identity for a map already in
+        the tracker's frame).
+    position_cov : ndarray, shape (L, 3, 3) or None
+        Each track's position covariance (NaN without a track).
     """
 
     t_s: float
@@ -112,6 +115,7 @@ class TrackerUpdate:
     gated: np.ndarray
     outliers: np.ndarray
     transform: RigidTransform | None
+    position_cov: np.ndarray | None = None
 
 
 @dataclass
@@ -317,6 +321,8 @@ class SwarmTracker:
         self._size = 0
         self._H = np.hstack([np.eye(_DIM), np.zeros((_DIM, _DIM))])
         self._R = self.meas_std_m**2 * np.eye(_DIM)
+        self._fixed_frame = False  # the tracks are in a world frame (anchored maps)
+        self._Rs: np.ndarray | None = None  # this round's per-UAV measurement covariances
 
     # ------------------------------------------------------------------ state
 
@@ -351,6 +357,25 @@ class SwarmTracker:
             out[i] = track.kf.x[offset : offset + _DIM, 0]
         return out
 
+    @property
+    def fixed_frame(self) -> bool:
+        """The tracks are in a world frame fixed by anchored maps (``in_frame=True``)."""
+        return self._fixed_frame
+
+    @property
+    def position_cov(self) -> np.ndarray:
+        """Each track's position covariance, shape (L, 3, 3); NaN without a track."""
+        out = np.full((self._size, _DIM, _DIM), np.nan)
+        for i, track in self._tracks.items():
+            out[i] = track.kf.P[:_DIM, :_DIM]
+        return out
+
+    def _meas_cov(self, i: int) -> np.ndarray:
+        """Node i's measurement covariance this round: its map's, else ``meas_std_m``²."""
+        if self._Rs is not None and i < len(self._Rs) and np.isfinite(self._Rs[i]).all():
+            return self._Rs[i]
+        return self._R
+
     def _position_std(self) -> np.ndarray:
         out = np.full(self._size, np.nan)
         for i, track in self._tracks.items():
@@ -359,7 +384,7 @@ class SwarmTracker:
 
     # ------------------------------------------------------------------ filter pieces
 
-    def _new_filter(self, z: np.ndarray, previous: np.ndarray | None = None) -> KalmanFilter:
+    def _new_filter(self, z: np.ndarray, previous: np.ndarray | None = None, node: int | None = None) -> KalmanFilter:
         """A filter at z: one-point (zero velocity, wide) or two-point from ``previous``.
 
         Two-point initiation uses the measurement one round period earlier:
@@ -367,16 +392,15 @@ class SwarmTracker:
         """
         kf = KalmanFilter(dim_x=2 * _DIM, dim_z=_DIM)
         kf.H = self._H.copy()
-        kf.R = self._R.copy()
-        r = self.meas_std_m**2
+        r = self._R.copy() if node is None else self._meas_cov(node).copy()
+        kf.R = r
         dt = self._last_dt
         if previous is None or dt <= 0:
             kf.x = np.concatenate([z, np.zeros(_DIM)])[:, None]
-            kf.P = np.diag([r] * _DIM + [self.init_velocity_std_mps**2] * _DIM)
+            kf.P = np.block([[r, np.zeros((_DIM, _DIM))], [np.zeros((_DIM, _DIM)), self.init_velocity_std_mps**2 * np.eye(_DIM)]])
         else:
             kf.x = np.concatenate([z, (z - previous) / dt])[:, None]
-            eye = np.eye(_DIM)
-            kf.P = np.block([[r * eye, r / dt * eye], [r / dt * eye, 2 * r / dt**2 * eye]])
+            kf.P = np.block([[r, r / dt], [r / dt, 2 * r / dt**2]])
         return kf
 
     def _dt(self, t_s: float) -> float:
@@ -441,6 +465,7 @@ class SwarmTracker:
             gated=gated,
             outliers=outliers,
             transform=transform,
+            position_cov=self.position_cov,
         )
 
     # ------------------------------------------------------------------ public steps
@@ -448,6 +473,7 @@ class SwarmTracker:
     def reset(self) -> None:
         """Drop every track; the next map defines the frame anew."""
         self._tracks.clear()
+        self._fixed_frame = False
 
     def restart(self) -> None:
         """Drop every track and forget the clock: the next round starts afresh at any time.
@@ -456,6 +482,7 @@ class SwarmTracker:
         which :meth:`update` refuses.
         """
         self._tracks.clear()
+        self._fixed_frame = False
         self._t = None
         self._last_dt = 0.0
 
@@ -483,6 +510,8 @@ class SwarmTracker:
         positions: np.ndarray,
         *,
         components: Sequence[np.ndarray] | None = None,
+        covariances: np.ndarray | None = None,
+        in_frame: bool = False,
     ) -> TrackerUpdate:
         """Fold one round's map into the tracks.
 
@@ -497,6 +526,14 @@ class SwarmTracker:
             Disjoint groups of rows that each have their own frame (e.g.
             ``LocalizationResult.components``, the rigid components). Each is aligned
             separately; rows in no group are ignored. Default: one group, all rows.
+        covariances : ndarray, shape (L, 3, 3), optional
+            Each node's position covariance in the round's map (e.g.
+            ``LocalizationResult.position_cov``): its measurement noise R, rotated into
+            the tracker's frame; rows that are not finite use ``meas_std_m``.
+        in_frame : bool
+            The map is already in the tracker's (world) frame — an anchored map in NED:
+            it is not aligned, and from then on the tracks' frame is fixed (their common
+            motion is observed, so the relative frame's velocity gauge is not applied).
 
         Returns
         -------
@@ -511,15 +548,30 @@ class SwarmTracker:
         if np.any(np.isinf(z)):
             raise GeometryError("SwarmTracker.update positions must be finite or NaN rows; got inf")
         n = z.shape[0]
+        if covariances is not None and np.shape(covariances) != (n, _DIM, _DIM):
+            raise GeometryError(
+                f"SwarmTracker.update covariances must be ({n}, 3, 3); got {np.shape(covariances)}"
+            )
         groups = _groups(components, ~np.any(np.isnan(z), axis=1))
+        if in_frame:
+            groups = [np.flatnonzero(~np.any(np.isnan(z), axis=1))]
         self._advance(t_s)
+        cov = None if covariances is None else np.asarray(covariances, dtype=float)
+        self._Rs = cov
         self._size = max(self._size, n)
         inliers = np.zeros(n, dtype=bool)
         opened = np.zeros(n, dtype=bool)
         aligned = np.full((n, _DIM), np.nan)
 
         fits: list[tuple[np.ndarray, RigidTransform]] = []
-        for group in groups if self._tracks else []:
+        if in_frame and groups[0].size:
+            if not self._fixed_frame:
+                self.reset()  # a world frame replaces the relative one
+            self._fixed_frame = True
+            identity = RigidTransform(rotation=np.eye(_DIM), translation=np.zeros(_DIM))
+            aligned[groups[0]] = z[groups[0]]
+            fits.append((groups[0], identity))
+        for group in groups if self._tracks and not in_frame else []:
             common = np.array([i for i in group if int(i) in self._tracks], dtype=int)
             if not _centred_rank_ok(z[common]):
                 continue
@@ -531,7 +583,16 @@ class SwarmTracker:
             )
             aligned[group] = transform.apply(z[group])
             fits.append((group, transform))
+            if cov is not None:
+                rot = transform.rotation
+                self._Rs = cov.copy() if self._Rs is cov else self._Rs
+                self._Rs[group] = rot @ cov[group] @ rot.T
 
+        if in_frame and fits and not self._tracks:
+            for i in map(int, fits[0][0]):
+                self._tracks[i] = _Track(self._new_filter(aligned[i], node=i))
+            inliers[fits[0][0]] = opened[fits[0][0]] = True
+            return self._result("initialized", aligned, inliers, opened, fits[0][1])
         if not fits:
             usable = [g for g in groups if _centred_rank_ok(z[g])]
             if not usable:
@@ -544,8 +605,12 @@ class SwarmTracker:
             group = usable[0]
             transform = _canonical_frame(z[group])
             aligned[group] = transform.apply(z[group])
+            if cov is not None:
+                rot = transform.rotation
+                self._Rs = cov.copy()
+                self._Rs[group] = rot @ cov[group] @ rot.T
             for i in group:
-                self._tracks[int(i)] = _Track(self._new_filter(aligned[i]))
+                self._tracks[int(i)] = _Track(self._new_filter(aligned[i], node=int(i)))
             inliers[group] = opened[group] = True
             return self._result("initialized", aligned, inliers, opened, transform)
 
@@ -558,7 +623,8 @@ class SwarmTracker:
                 seen.add(i)
                 self._update_track(i, aligned[i], inliers, opened, gated, outliers)
         self._count_misses(seen)
-        self._fix_velocity_gauge(inliers & ~opened, before)
+        if not self._fixed_frame:
+            self._fix_velocity_gauge(inliers & ~opened, before)
         return self._result("aligned", aligned, inliers, opened, fits[0][1], gated, outliers)
 
     def _update_track(
@@ -583,15 +649,16 @@ class SwarmTracker:
         """
         track = self._tracks.get(i)
         if track is None:
-            self._tracks[i] = _Track(self._new_filter(z))
+            self._tracks[i] = _Track(self._new_filter(z, node=i))
             inliers[i] = opened[i] = True
             return
         kf = track.kf
+        r = self._meas_cov(i)
         y = z - kf.x[:_DIM, 0]
-        S = kf.P[:_DIM, :_DIM] + self._R
+        S = kf.P[:_DIM, :_DIM] + r
         d2 = float(y @ np.linalg.solve(S, y))  # squared Mahalanobis distance of the innovation
         if d2 <= self.gate_sigma**2:
-            kf.update(z[:, None])
+            kf.update(z[:, None], R=r)
             track.rejected = 0
             track.missed = 0
             track.last_rejected = None
@@ -600,7 +667,7 @@ class SwarmTracker:
         track.rejected += 1
         if track.rejected >= self.reopen_after_rounds:
             log.debug("tracker: re-opening track %d after %d gated rounds", i, track.rejected)
-            self._tracks[i] = _Track(self._new_filter(z, track.last_rejected))
+            self._tracks[i] = _Track(self._new_filter(z, track.last_rejected, node=i))
             inliers[i] = opened[i] = True
             return
         track.last_rejected = z.copy()

@@ -328,3 +328,38 @@ def test_components_are_aligned_separately(rng: np.random.Generator) -> None:
         trk.update(1.0, m, components=[a, a])
     with pytest.raises(GeometryError, match=r"int index arrays in \[0, 40\)"):
         trk.update(1.0, m, components=[np.array([0, 40])])
+
+
+def test_tracks_in_a_world_frame_take_each_rounds_covariance(rng):
+    """Anchored maps (``in_frame``): no alignment, the map's covariance is R, and the
+    tracks' covariance is honest (mean NEES ≈ 3)."""
+    from localization.metrics import nees
+
+    n, dt = 30, 0.5
+    p0 = rng.uniform(-500, 500, (n, 3))
+    v = rng.normal(0.0, 5.0, (n, 3))
+    a = rng.normal(size=(n, 3, 3))
+    cov = 0.05 * (np.einsum("nij,nkj->nik", a, a) + 0.2 * np.eye(3))  # anisotropic, per UAV
+    chol = np.linalg.cholesky(cov)
+    trk = SwarmTracker(accel_std_mps2=0.05, meas_std_m=5.0)
+    values = []
+    for k in range(40):
+        truth = p0 + v * k * dt
+        z = truth + np.einsum("nij,nj->ni", chol, rng.standard_normal((n, 3)))
+        up = trk.update(k * dt, z, covariances=cov, in_frame=True)
+        assert up.transform is not None and np.allclose(up.transform.rotation, np.eye(3))
+        if k >= 10:
+            values.append(nees(up.positions - truth, up.position_cov))
+    assert trk.fixed_frame
+    assert 2.0 <= float(np.mean(values)) <= 4.5
+    # R was the map's covariance, not meas_std_m = 5 m: the tracks are far better than 5 m
+    assert float(np.sqrt(np.mean(np.trace(up.position_cov, axis1=1, axis2=2)))) < 0.5
+
+
+def test_a_world_frame_map_is_not_moved():
+    trk = SwarmTracker(accel_std_mps2=0.1, meas_std_m=0.5)
+    z = np.array([[0.0, 0, 0], [100, 0, 0], [0, 100, 0], [0, 0, 100], [50, 50, 50]]) + 1000.0
+    up = trk.update(0.0, z, in_frame=True)
+    np.testing.assert_allclose(up.positions, z)
+    up = trk.update(0.5, z + 1.0, in_frame=True)
+    assert (np.abs(up.positions - z) > 0.1).all()
