@@ -82,6 +82,10 @@ class AssembledRound:
         ``now_s`` of the round's first and last message.
     superseded : bool
         Closed incomplete because a newer round had started (module docstring).
+    baro_altitude_m : ndarray of float64, shape (L,), or None
+        Each UAV's barometric altitude (``SWARM_BARO``), NaN where none arrived; ``None``
+        if the round carried no baro at all. Baro chunks are not announced by
+        ``RoundEnd``: a lost one leaves NaN, it does not hold the round open.
     """
 
     round: int
@@ -105,6 +109,7 @@ class AssembledRound:
     first_seen_s: float
     last_seen_s: float
     superseded: bool = False
+    baro_altitude_m: np.ndarray | None = None
 
     @property
     def reports_lost(self) -> int | None:
@@ -120,6 +125,7 @@ class _OpenRound:
     last_seen_s: float
     reports: dict[tuple[int, int], messages.RangeReport] = field(default_factory=dict)
     truth: dict[int, messages.Truth] = field(default_factory=dict)
+    baro: dict[int, messages.Baro] = field(default_factory=dict)
     end: messages.RoundEnd | None = None
     poll_num_uavs: int | None = None
     duplicates: int = 0
@@ -226,7 +232,7 @@ class RoundAssembler:
         top = -1
         if isinstance(msg, messages.RangeReport):
             top = max(msg.rx, int(msg.tx.max()))
-        elif isinstance(msg, messages.Truth):
+        elif isinstance(msg, messages.Truth | messages.Baro):
             top = int(msg.ids.max())
         if top >= self.max_uavs:
             return self._reject("uav_id_out_of_range")
@@ -257,6 +263,13 @@ class RoundAssembler:
                 self.duplicates += 1
             else:
                 st.truth[msg.chunk] = msg
+                st.max_id = max(st.max_id, top)
+        elif isinstance(msg, messages.Baro):
+            if msg.chunk in st.baro:
+                st.duplicates += 1
+                self.duplicates += 1
+            else:
+                st.baro[msg.chunk] = msg
                 st.max_id = max(st.max_id, top)
         elif isinstance(msg, messages.RoundEnd):
             if st.end is None:
@@ -352,6 +365,12 @@ class RoundAssembler:
             # Scoring treats a NaN row as "no truth": so is a row with inf in it.
             bad = ~(np.isfinite(truth_pos).all(axis=1) & np.isfinite(truth_vel).all(axis=1))
             truth_pos[bad] = truth_vel[bad] = np.nan
+        baro = None
+        if st.baro:
+            baro = np.full(L, np.nan)
+            for b in st.baro.values():
+                keep = b.ids < L
+                baro[b.ids[keep]] = np.where(np.isfinite(b.altitude_m[keep]), b.altitude_m[keep], np.nan)
         complete = st.is_complete() and len(reports) == len(st.reports)
         if not complete:
             log.info(
@@ -370,5 +389,5 @@ class RoundAssembler:
             truth_expected=end.truth_sent if end is not None else None,
             truth_received=len(st.truth), sim_time_s=sim_time,
             first_seen_s=st.first_seen_s, last_seen_s=st.last_seen_s,
-            superseded=superseded and not complete,
+            superseded=superseded and not complete, baro_altitude_m=baro,
         )

@@ -27,7 +27,9 @@ from mavlink_bridge import dialect
 from mavlink_bridge.messages import (
     LINKS_PER_REPORT,
     MAX_UAV_ID,
+    UAVS_PER_BARO,
     UAVS_PER_TRUTH,
+    Baro,
     Heartbeat,
     Message,
     Poll,
@@ -40,6 +42,7 @@ from swarmloc.errors import ProtocolError, describe
 
 __all__ = [
     "CUSTOM_IDS",
+    "ID_BARO",
     "ID_HEARTBEAT",
     "ID_POLL",
     "ID_RANGE_REPORT",
@@ -56,6 +59,7 @@ ID_POLL = 61000
 ID_RANGE_REPORT = 61001
 ID_ROUND_END = 61002
 ID_TRUTH = 61003
+ID_BARO = 61004
 ID_HEARTBEAT = 0
 
 _RANGE_MISSING = 2**32 - 1
@@ -174,6 +178,16 @@ def _fill_truth(rec: np.ndarray, objs: Sequence[Truth]) -> None:
         rec["velocity"][i, : 3 * n] = o.velocities.ravel()
 
 
+def _fill_baro(rec: np.ndarray, objs: Sequence[Baro]) -> None:
+    for i, o in enumerate(objs):
+        n = o.ids.shape[0]
+        rec["round"][i] = o.round
+        rec["chunk"][i] = o.chunk
+        rec["count"][i] = n
+        rec["ids"][i, :n] = o.ids
+        rec["altitude"][i, :n] = o.altitude_m
+
+
 # Wire field -> typed attribute for the messages without arrays; times travel in us.
 _SCALAR_FIELDS: dict[type, tuple[str, dict[str, str]]] = {
     Poll: ("SWARM_POLL", {
@@ -198,6 +212,7 @@ def _fill_scalars(rec: np.ndarray, objs: Sequence[Poll | RoundEnd]) -> None:
 _FILLERS = {
     RangeReport: (ID_RANGE_REPORT, _fill_reports),
     Truth: (ID_TRUTH, _fill_truth),
+    Baro: (ID_BARO, _fill_baro),
     Poll: (ID_POLL, _fill_scalars),
     RoundEnd: (ID_ROUND_END, _fill_scalars),
 }
@@ -336,6 +351,28 @@ def _decode_truth(rec: np.ndarray) -> list[Truth | ProtocolError]:
     return out
 
 
+def _decode_baro(rec: np.ndarray) -> list[Baro | ProtocolError]:
+    name = "SWARM_BARO"
+    out: list[Baro | ProtocolError] = []
+    with np.errstate(invalid="ignore"):
+        altitude = rec["altitude"].astype(np.float64)
+    for i in range(rec.shape[0]):
+        c = int(rec["count"][i])
+        if not 1 <= c <= UAVS_PER_BARO:
+            out.append(_error(name, "count", f"must be in [1, {UAVS_PER_BARO}]; got {c}"))
+            continue
+        ids = rec["ids"][i, :c].copy()
+        if ids.max() > MAX_UAV_ID:
+            out.append(_error(name, "ids", f"must hold UAV ids in [0, {MAX_UAV_ID}]; got {describe(ids.tolist())}"))
+            continue
+        if np.unique(ids).shape[0] != c:
+            out.append(_error(name, "ids", f"must not repeat an id; got {describe(ids.tolist())}"))
+            continue
+        out.append(make_unchecked(Baro, round=int(rec["round"][i]), chunk=int(rec["chunk"][i]), ids=ids,
+                                  altitude_m=altitude[i, :c]))
+    return out
+
+
 def _decode_scalars(cls: type, rec: np.ndarray) -> list[Any]:
     msgname, fields = _SCALAR_FIELDS[cls]
     out: list[Any] = []
@@ -352,6 +389,7 @@ def _decode_scalars(cls: type, rec: np.ndarray) -> list[Any]:
 _DECODERS = {
     ID_RANGE_REPORT: _decode_reports,
     ID_TRUTH: _decode_truth,
+    ID_BARO: _decode_baro,
     ID_POLL: functools.partial(_decode_scalars, Poll),
     ID_ROUND_END: functools.partial(_decode_scalars, RoundEnd),
 }

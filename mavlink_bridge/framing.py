@@ -228,11 +228,11 @@ class PacketEncoder:
     def encode(self, objs: Iterable[messages.Message | Any]) -> list[bytes]:
         """Packets (bytes) for typed messages or pymavlink message objects, in order."""
         objs = list(objs)
-        custom = [o for o in objs if isinstance(o, messages.Poll | messages.RangeReport | messages.RoundEnd | messages.Truth)]
+        custom = [o for o in objs if isinstance(o, messages.CUSTOM_TYPES)]
         payloads = iter(codec.pack_payloads(custom)) if custom else iter(())
         out: list[bytes] = []
         for o in objs:
-            if isinstance(o, messages.Poll | messages.RangeReport | messages.RoundEnd | messages.Truth):
+            if isinstance(o, messages.CUSTOM_TYPES):
                 msgid, payload = next(payloads)
                 out.append(self.frame(msgid, payload))
             elif isinstance(o, messages.Heartbeat):

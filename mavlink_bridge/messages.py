@@ -13,6 +13,7 @@ class                     MAVLink message           fields
                                                     truth_sent, sim_time_s
 :class:`Truth`            ``SWARM_TRUTH_SIM_ONLY``  round, ids (n,), positions (n, 3),
                                                     velocities (n, 3), sim_time_s, chunk; n <= 9
+:class:`Baro`             ``SWARM_BARO``            round, ids (n,), altitude_m (n,), chunk; n <= 40
 :class:`Heartbeat`        ``HEARTBEAT``             system_id, component_id, mav_type,
                                                     autopilot, system_status
 ========================  ========================  ==========================================
@@ -37,6 +38,7 @@ from swarmloc.errors import ProtocolError, describe
 from swarmloc.validate import check_int
 
 __all__ = [
+    "CUSTOM_TYPES",
     "LINKS_PER_REPORT",
     "MAV_STATE_ACTIVE",
     "MAV_STATE_POWEROFF",
@@ -44,7 +46,9 @@ __all__ = [
     "MAX_ROUND",
     "MAX_UAV_ID",
     "NO_UAV",
+    "UAVS_PER_BARO",
     "UAVS_PER_TRUTH",
+    "Baro",
     "Heartbeat",
     "Message",
     "Poll",
@@ -52,6 +56,7 @@ __all__ = [
     "RoundEnd",
     "Truth",
     "assemble",
+    "encode_baro",
     "encode_round",
     "encode_truth",
     "round_end",
@@ -63,6 +68,8 @@ _F32_MAX = float(np.finfo(np.float32).max)
 LINKS_PER_REPORT = 24
 #: UAVs carried by one SWARM_TRUTH_SIM_ONLY.
 UAVS_PER_TRUTH = 9
+#: UAVs carried by one SWARM_BARO.
+UAVS_PER_BARO = 40
 #: Largest valid UAV id; ``NO_UAV`` is reserved.
 MAX_UAV_ID = 65534
 NO_UAV = 65535
@@ -324,6 +331,40 @@ class Truth:
         set_(self, "sim_time_s", _check_time(o, self.sim_time_s))
 
 
+@dataclass(frozen=True, eq=False)
+class Baro:
+    """Barometric altitudes of up to 40 UAVs (``SWARM_BARO``).
+
+    Attributes
+    ----------
+    round : int
+        Round number (uint32).
+    ids : ndarray of uint16, shape (n,)
+        UAV ids, unique; 1 <= n <= 40.
+    altitude_m : ndarray of float64, shape (n,)
+        Baro altitude [m], up, with the offset all UAVs share (float32 on the wire).
+    chunk : int
+        Index of this message among the round's baro messages (uint16).
+    """
+
+    round: int
+    ids: np.ndarray
+    altitude_m: np.ndarray
+    chunk: int = 0
+
+    def __post_init__(self) -> None:
+        o = "Baro"
+        set_ = object.__setattr__
+        set_(self, "round", _check_int(o, "round", self.round, 0, MAX_ROUND))
+        set_(self, "chunk", _check_int(o, "chunk", self.chunk, 0, 65535))
+        ids = _check_ids(o, "ids", self.ids, max_n=UAVS_PER_BARO)
+        set_(self, "ids", ids)
+        alt = _check_float_array(o, "altitude_m", self.altitude_m, (ids.shape[0],))
+        if np.any(np.isfinite(alt) & (np.abs(alt) > _F32_MAX)):
+            raise ProtocolError(f"{o}.altitude_m must have magnitude <= {_F32_MAX:.4g} (float32); got {describe(alt)}")
+        set_(self, "altitude_m", alt)
+
+
 @dataclass(frozen=True)
 class Heartbeat:
     """A standard MAVLink ``HEARTBEAT`` (so ordinary MAVLink tools see our processes).
@@ -352,7 +393,9 @@ class Heartbeat:
         _check_int(o, "system_status", self.system_status, 0, 255)
 
 
-Message: TypeAlias = Poll | RangeReport | RoundEnd | Truth | Heartbeat
+Message: TypeAlias = Poll | RangeReport | RoundEnd | Truth | Baro | Heartbeat
+#: The typed messages of our dialect (packed in bulk by :mod:`mavlink_bridge.codec`).
+CUSTOM_TYPES = (Poll, RangeReport, RoundEnd, Truth, Baro)
 
 
 # --------------------------------------------------------------------------- rounds <-> chunks
@@ -478,6 +521,21 @@ def encode_truth(
             velocities=vel[lo : lo + UAVS_PER_TRUTH], sim_time_s=sim_time_s, chunk=k,
         )
         for k, lo in enumerate(range(0, L, UAVS_PER_TRUTH))
+    ]
+
+
+def encode_baro(round: int, altitude_m: np.ndarray, *, ids: np.ndarray | None = None) -> list[Baro]:
+    """Split a round's baro altitudes (shape (n,), metres) into :class:`Baro` chunks of 40;
+    ``ids`` default ``0 .. n-1``; NaN readings are left out."""
+    alt = np.asarray(altitude_m, dtype=np.float64)
+    id_arr = np.arange(alt.shape[0]) if ids is None else np.asarray(ids)
+    if alt.ndim != 1 or id_arr.shape != alt.shape:
+        raise ProtocolError(f"encode_baro: altitude_m and ids must be (n,); got {alt.shape}, {id_arr.shape}")
+    ok = ~np.isnan(alt)
+    alt, id_arr = alt[ok], id_arr[ok]
+    return [
+        Baro(round=round, ids=id_arr[lo : lo + UAVS_PER_BARO], altitude_m=alt[lo : lo + UAVS_PER_BARO], chunk=k)
+        for k, lo in enumerate(range(0, alt.shape[0], UAVS_PER_BARO))
     ]
 
 

@@ -68,6 +68,7 @@ CUSTOM_MESSAGES = {
     "SWARM_RANGE_REPORT": 61001,
     "SWARM_ROUND_END": 61002,
     "SWARM_TRUTH_SIM_ONLY": 61003,
+    "SWARM_BARO": 61004,
 }
 #: MAVLink's payload limit; mavgen itself does not enforce it.
 MAX_PAYLOAD_LEN = 255

@@ -3,7 +3,7 @@
   swarm_ranging: the MAVLink 2 dialect between the simulated UAV swarm (its relay)
   and the swarmloc ground station.
 
-  Message ids 61000-61003: no public dialect shipped with pymavlink uses 61000-61999
+  Message ids 61000-61004: no public dialect shipped with pymavlink uses 61000-61999
   (the highest ones in use are 60000-60047, storm32; 52000 is csAirLink).
 
   UAV ids are uint16 payload fields, independent of the MAVLink system id, so a swarm
@@ -61,6 +61,14 @@
       <field type="uint16_t[9]" name="ids">UAV ids (unique within the message).</field>
       <field type="float[27]" name="position" units="m">Positions, x y z per UAV in the simulation frame (float32, about 0.1 mm at 1 km).</field>
       <field type="float[27]" name="velocity" units="m/s">Velocities, x y z per UAV in the simulation frame.</field>
+    </message>
+    <message id="61004" name="SWARM_BARO">
+      <description>Relay to ground station: barometric altitudes of up to 40 UAVs in round "round", measured at the round's time. Each reading is the altitude above the datum plus an offset common to all UAVs (weather, drift) plus the UAV's own noise; the ground station uses altitude differences. A round's readings are split over chunks 0, 1, ...</description>
+      <field type="uint32_t" name="round">Polling round number.</field>
+      <field type="uint16_t" name="chunk">Index of this message among the baro messages of this round (0-based).</field>
+      <field type="uint8_t" name="count">Number of valid UAVs in the arrays below (1 .. 40).</field>
+      <field type="uint16_t[40]" name="ids">UAV ids (unique within the message).</field>
+      <field type="float[40]" name="altitude" units="m">Barometric altitude, up (float32, about 0.1 mm at 1 km).</field>
     </message>
   </messages>
 </mavlink>

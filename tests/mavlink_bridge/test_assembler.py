@@ -182,3 +182,29 @@ def test_heartbeats_are_ignored_and_options_validated():
         RoundAssembler(timeout_s=0.0)
     with pytest.raises(ConfigError, match="max_uavs"):
         RoundAssembler(timeout_s=1.0, max_uavs=0)
+
+
+def test_baro_altitudes_join_their_round_and_a_lost_chunk_leaves_nan(rng):
+    L = 90
+    *_, reports, tr, end = _round_messages(5, L, rng)
+    alt = rng.uniform(100.0, 400.0, L)
+    baro = messages.encode_baro(5, alt)
+    asm = RoundAssembler(timeout_s=1.0, max_uavs=128)
+    out = []
+    # the middle chunk is lost; the round end comes last, as the relay sends it
+    for m in [*reports, *tr, baro[0], baro[2], end]:
+        out += asm.add(m, 0.0)
+    assert len(out) == 1 and out[0].complete
+    got = out[0].baro_altitude_m
+    np.testing.assert_array_equal(got[:40], alt[:40])
+    assert np.isnan(got[40:80]).all()
+    np.testing.assert_array_equal(got[80:], alt[80:])
+
+
+def test_a_round_without_baro_has_none(rng):
+    asm = RoundAssembler(timeout_s=1.0, max_uavs=64)
+    out = []
+    *_, reports, tr, end = _round_messages(1, 20, rng)
+    for m in [*reports, *tr, end]:
+        out += asm.add(m, 0.0)
+    assert out[0].baro_altitude_m is None

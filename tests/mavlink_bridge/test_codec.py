@@ -46,6 +46,16 @@ def truths(draw: st.DrawFn) -> messages.Truth:
     )
 
 
+@st.composite
+def baros(draw: st.DrawFn) -> messages.Baro:
+    n = draw(st.integers(1, messages.UAVS_PER_BARO))
+    ids = draw(st.lists(uav_ids, min_size=n, max_size=n, unique=True))
+    return messages.Baro(
+        round=draw(st.integers(0, 2**32 - 1)), ids=np.array(ids),
+        altitude_m=np.array(draw(st.lists(f32_or_special, min_size=n, max_size=n))), chunk=draw(st.integers(0, 65535)),
+    )
+
+
 polls = st.builds(
     messages.Poll, round=st.integers(0, 2**32 - 1), num_uavs=st.integers(1, 65535),
     schedule_seed=st.integers(0, 2**32 - 1), M=st.integers(1, 65535), N=st.integers(1, 65535),
@@ -105,6 +115,27 @@ def test_truth_round_trip_is_exact_in_float32(truth, mavmod, key):
             np.testing.assert_array_equal(back.positions, truth.positions.astype(np.float32))
             np.testing.assert_array_equal(back.velocities, truth.velocities.astype(np.float32))
         assert back.sim_time_s == pytest.approx(truth.sim_time_s, abs=5e-7, rel=1e-15)
+
+
+@PROPERTY
+@given(baro=baros())
+def test_baro_round_trip_is_exact_in_float32(baro, mavmod, key):
+    for back in _wire_round_trip(baro, mavmod, key):
+        assert isinstance(back, messages.Baro)
+        assert (back.round, back.chunk) == (baro.round, baro.chunk)
+        assert np.array_equal(back.ids, baro.ids)
+        with np.errstate(over="ignore"):
+            np.testing.assert_array_equal(back.altitude_m, baro.altitude_m.astype(np.float32))
+
+
+def test_encode_baro_chunks_and_skips_missing():
+    alt = np.arange(100.0)
+    alt[7] = np.nan
+    chunks = messages.encode_baro(3, alt)
+    assert [len(c.ids) for c in chunks] == [40, 40, 19] and [c.chunk for c in chunks] == [0, 1, 2]
+    assert 7 not in np.concatenate([c.ids for c in chunks])
+    with pytest.raises(ProtocolError, match=r"Baro.ids must"):
+        messages.Baro(round=0, ids=np.arange(41), altitude_m=np.zeros(41))
 
 
 @PROPERTY

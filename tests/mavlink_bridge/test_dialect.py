@@ -132,7 +132,9 @@ def _largest_messages() -> list[messages.Message]:
         round=2**32 - 1, num_uavs=65535, reports_sent=2**32 - 1, links_sent=2**32 - 1, truth_sent=65535,
         sim_time_s=1.8e13,
     )
-    return [report, truth, poll, end]
+    b = messages.UAVS_PER_BARO
+    baro = messages.Baro(round=2**32 - 1, ids=np.arange(65534 - b, 65534), altitude_m=np.full(b, -1e30), chunk=65535)
+    return [report, truth, poll, end, baro]
 
 
 def test_every_custom_message_fits_mavlink_limits(mavmod, key):
@@ -158,6 +160,11 @@ def test_links_per_report_is_the_most_that_fits():
     per_uav = 2 + 12 + 12
     tfixed = tdt.itemsize - per_uav * messages.UAVS_PER_TRUTH
     assert tfixed + messages.UAVS_PER_TRUTH * per_uav <= 255 < tfixed + (messages.UAVS_PER_TRUTH + 1) * per_uav
+    bdt = codec.wire_dtype(codec.ID_BARO)
+    per_uav = 2 + 4
+    bfixed = bdt.itemsize - per_uav * messages.UAVS_PER_BARO
+    assert bdt.itemsize <= 249  # a signed packet stays <= 274 bytes, as the XML promises
+    assert bfixed + messages.UAVS_PER_BARO * per_uav <= 249 < bfixed + (messages.UAVS_PER_BARO + 1) * per_uav
 
 
 def test_unwritable_cache_falls_back_to_tmp(tmp_path):
