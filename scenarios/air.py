@@ -30,6 +30,11 @@ the simulation, like the paper, makes that assumption.
 
 :class:`PacketLossModel` is the relay → ground-station network's packet loss,
 which the swarm node applies to the MAVLink packets it sends.
+
+The world (:func:`world_state`): the truth is in the scenario's NED frame, and the
+``[anchors]`` beacons are nodes L .. L + B − 1 of every round after the UAVs, at rest at
+their surveyed positions, ranging and ranged through the same link model.
+:class:`BaroModel` is each UAV's barometer (``[baro]``).
 """
 
 from __future__ import annotations
@@ -46,11 +51,13 @@ from scenarios.model import OtfsSpec, Scenario
 from swarmloc.errors import ScenarioError, describe
 
 __all__ = [
+    "BaroModel",
     "LinkQuality",
     "PacketLossModel",
     "RoundMeasurement",
     "link_geometry",
     "poll_round",
+    "world_state",
 ]
 
 log = logging.getLogger(__name__)
@@ -325,6 +332,71 @@ def poll_round(
         attempted=attempted,
         nlos=nlos,
     )
+
+
+def world_state(scenario: Scenario, positions: np.ndarray, velocities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every node of a round in NED: the UAVs (from the motion's box coordinates), then the beacons.
+
+    Parameters
+    ----------
+    positions, velocities : ndarray, shape (L, 3)
+        The motion model's state, box coordinates (x, y, height).
+
+    Returns
+    -------
+    positions_ned, velocities_ned : ndarray, shape (L + B, 3)
+        NED metres and m/s; beacons at rest. A reflection of the box coordinates, so
+        every distance, and so every range, is the same as before.
+    """
+    frame = scenario.frame
+    p = frame.to_ned(positions)
+    v = frame.velocity_to_ned(velocities)
+    if scenario.anchors.count:
+        beacons = np.array(scenario.anchors.beacons_ned_m, dtype=float)
+        p = np.vstack([p, beacons])
+        v = np.vstack([v, np.zeros_like(beacons)])
+    return p, v
+
+
+class BaroModel:
+    """Each UAV's barometric altitude: the truth + a common drifting offset + its own noise.
+
+    h_i(t) = −z_i(t) + b(t) + n_i, b(0) = ``offset_m``, b a random walk with increments
+    N(0, drift² Δt); n_i ~ N(0, ``noise_m``²) independent per UAV and reading.
+
+    Parameters
+    ----------
+    noise_m, offset_m, drift_m_per_sqrt_s : float
+        As ``[baro]``.
+    rng : numpy.random.Generator
+        E.g. ``scenario.rng("baro")`` (its own stream: baro on or off changes nothing else).
+    """
+
+    def __init__(self, *, noise_m: float, offset_m: float, drift_m_per_sqrt_s: float, rng: np.random.Generator) -> None:
+        self.noise_m = float(noise_m)
+        self.drift = float(drift_m_per_sqrt_s)
+        self.offset_m = float(offset_m)
+        self._t: float | None = None
+        self._rng = rng
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario) -> BaroModel | None:
+        """The scenario's ``[baro]``, or None when it is off."""
+        b = scenario.baro
+        if not b.enabled:
+            return None
+        return cls(noise_m=b.noise_m, offset_m=b.offset_m, drift_m_per_sqrt_s=b.drift_m_per_sqrt_s,
+                   rng=scenario.rng("baro"))
+
+    def read(self, t_s: float, positions_ned: np.ndarray) -> np.ndarray:
+        """The readings at ``t_s`` (not before the last), shape (L,), metres up."""
+        if self._t is not None:
+            if t_s < self._t:
+                raise ScenarioError(f"BaroModel.read t_s must not go backwards: last {self._t}, got {t_s}")
+            self.offset_m += self.drift * math.sqrt(t_s - self._t) * float(self._rng.standard_normal())
+        self._t = float(t_s)
+        p = np.asarray(positions_ned, dtype=float)
+        return -p[:, 2] + self.offset_m + self.noise_m * self._rng.standard_normal(p.shape[0])
 
 
 class PacketLossModel:

@@ -27,6 +27,14 @@ Schema (section → keys; see the section classes for units, ranges and defaults
     [tracking]      enabled, accel_std_mps2, meas_std_m, gate_sigma,
                     max_coast_rounds, reopen_after_rounds, init_velocity_std_mps,
                     max_speed_mps
+    [frame]         datum_lat_deg, datum_lon_deg, datum_alt_m, floor_alt_m
+    [anchors]       beacons_ned_m = [[x, y, z], ...], above_ground
+    [baro]          enabled, noise_m, offset_m, drift_m_per_sqrt_s
+
+The world frame: truth lives in a local NED frame (x north, y east, z down, metres)
+whose origin is the geodetic datum; the flight volume's box (x, y, height) sits with
+its floor ``floor_alt_m`` above the datum, so a UAV at height h in the box is at
+z = −(h + floor_alt_m).
 
 Unknown keys, wrong types and out-of-range values raise
 :class:`swarmloc.errors.ScenarioError` whose message names the file, the field's
@@ -59,6 +67,7 @@ from scenarios.fields import (
     flag,
     int_field,
     integer,
+    is_number,
     number,
     one_of,
     real,
@@ -77,7 +86,10 @@ __all__ = [
     "MOTIONS",
     "RANGING_MODELS",
     "RNG_PURPOSES",
+    "AnchorsSpec",
+    "BaroSpec",
     "FormationSpec",
+    "FrameSpec",
     "LocalizationSpec",
     "MotionSpec",
     "NetworkSpec",
@@ -97,7 +109,7 @@ FORMATIONS = ("uniform", "grid", "two-layers", "blobs")
 MOTIONS = ("static", "constant-velocity", "random-waypoints", "formation-flight")
 RANGING_MODELS = ("otfs", "gaussian")
 # Independent random streams drawn from the one scenario seed (Scenario.rng).
-RNG_PURPOSES = ("formation", "motion", "air", "network", "localization")
+RNG_PURPOSES = ("formation", "motion", "air", "network", "localization", "baro")
 
 
 @dataclass(frozen=True)
@@ -476,6 +488,116 @@ class TrackingSpec(Section):
         return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "enabled"}
 
 
+@dataclass(frozen=True)
+class FrameSpec(Section):
+    """``[frame]``: the local NED frame the truth lives in, and its geodetic datum.
+
+    Attributes
+    ----------
+    datum_lat_deg, datum_lon_deg : float
+        WGS-84 latitude in [−90, 90] and longitude in [−180, 180] of the NED origin.
+    datum_alt_m : float
+        Its altitude (WGS-84 ellipsoid), in [−500, 10000] m.
+    floor_alt_m : float
+        Height of the flight volume's floor above the datum, metres (finite): the box's
+        height h is NED z = −(h + floor_alt_m).
+    """
+
+    SECTION: ClassVar[str] = "frame"
+    datum_lat_deg: float = real(0.0, lo=-90, hi=90)
+    datum_lon_deg: float = real(0.0, lo=-180, hi=180)
+    datum_alt_m: float = real(0.0, lo=-500, hi=10_000)
+    floor_alt_m: float = real(0.0, lo=-10_000, hi=100_000)
+
+    def to_ned(self, box_positions: np.ndarray) -> np.ndarray:
+        """Box coordinates (x, y, height) → NED (x north, y east, z down), shape (L, 3)."""
+        p = np.array(box_positions, dtype=float)
+        p[..., 2] = -(p[..., 2] + self.floor_alt_m)
+        return p
+
+    def velocity_to_ned(self, box_velocities: np.ndarray) -> np.ndarray:
+        """Box velocities → NED velocities (the vertical flips: z down)."""
+        v = np.array(box_velocities, dtype=float)
+        v[..., 2] = -v[..., 2]
+        return v
+
+
+def _beacons(section: str, key: str, value: object) -> tuple[tuple[float, float, float], ...]:
+    req = "a list of [x, y, z] NED positions (finite metres)"
+    if not isinstance(value, list | tuple):
+        raise bad(section, key, req, value)
+    out = []
+    for b in value:
+        if not (isinstance(b, list | tuple) and len(b) == 3 and all(is_number(v) and math.isfinite(v) for v in b)):
+            raise bad(section, key, req, value)
+        out.append(tuple(float(v) for v in b))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class AnchorsSpec(Section):
+    """``[anchors]``: ground beacons at surveyed NED positions.
+
+    Beacons range and are ranged like UAVs (the same link model); they are nodes
+    L .. L + B − 1 of every round, after the UAVs, and the station knows their
+    positions. Empty (the default) = no anchors: the station stays relative.
+
+    Attributes
+    ----------
+    beacons_ned_m : list of [x, y, z]
+        Surveyed positions, metres in the scenario's NED frame.
+    above_ground : bool
+        The ground rule: the UAVs fly above the beacons' plane, which makes 3 beacons
+        (or coplanar ones) enough: it picks one of the two mirror images.
+    """
+
+    SECTION: ClassVar[str] = "anchors"
+    beacons_ned_m: tuple[tuple[float, float, float], ...] = checked((), _beacons)
+    above_ground: bool = flag(True)
+
+    def _validate(self) -> None:
+        if self.beacons_ned_m:
+            from localization.anchored import check_anchors
+
+            try:
+                check_anchors(np.array(self.beacons_ned_m), above=self.above_ground, name="beacons_ned_m")
+            except SwarmlocError as exc:
+                raise ScenarioError(f"[{self.SECTION}].{exc}") from None
+
+    @property
+    def count(self) -> int:
+        """Number of beacons B."""
+        return len(self.beacons_ned_m)
+
+
+@dataclass(frozen=True)
+class BaroSpec(Section):
+    """``[baro]``: each UAV's barometric altitude, reported every round.
+
+    A reading is altitude above the datum + b(t) + n, with b a common offset (weather,
+    the same for every UAV) that starts at ``offset_m`` and drifts as a random walk,
+    and n independent per UAV and round.
+
+    Attributes
+    ----------
+    enabled : bool
+        The UAVs report a baro altitude (``SWARM_BARO``).
+    noise_m : float
+        Std of n, metres (> 0, <= 10); typical baro 0.5–1 m. The station assumes it.
+    offset_m : float
+        The common offset at t = 0, metres (finite).
+    drift_m_per_sqrt_s : float
+        Random-walk intensity of the common offset: its change over t seconds has std
+        drift × √t (>= 0).
+    """
+
+    SECTION: ClassVar[str] = "baro"
+    enabled: bool = flag(False)
+    noise_m: float = real(0.7, lo=0, hi=10, lo_open=True)
+    offset_m: float = real(0.0, lo=-10_000, hi=10_000)
+    drift_m_per_sqrt_s: float = real(0.05, lo=0, hi=100)
+
+
 _SECTIONS: dict[str, type] = {
     cls.SECTION: cls  # type: ignore[attr-defined]
     for cls in (
@@ -489,6 +611,9 @@ _SECTIONS: dict[str, type] = {
         RoundsSpec,
         LocalizationSpec,
         TrackingSpec,
+        FrameSpec,
+        AnchorsSpec,
+        BaroSpec,
     )
 }
 _TOP_LEVEL = ("name", "description", "seed")
@@ -509,7 +634,8 @@ class Scenario:
         One line on what the scenario shows.
     seed : int
         The one seed every random stream derives from (:meth:`rng`), >= 0.
-    swarm, volume, formation, motion, ranging, otfs, network, rounds, localization, tracking
+    swarm, volume, formation, motion, ranging, otfs, network, rounds, localization, tracking,
+    frame, anchors, baro
         The sections; see their classes.
     source : str
         Where it came from (the path given, a packaged file's name such as
@@ -529,6 +655,9 @@ class Scenario:
     rounds: RoundsSpec = field(default_factory=RoundsSpec)
     localization: LocalizationSpec = field(default_factory=LocalizationSpec)
     tracking: TrackingSpec = field(default_factory=TrackingSpec)
+    frame: FrameSpec = field(default_factory=FrameSpec)
+    anchors: AnchorsSpec = field(default_factory=AnchorsSpec)
+    baro: BaroSpec = field(default_factory=BaroSpec)
     source: str = field(default="<dict>", compare=False)
 
     def __post_init__(self) -> None:
@@ -561,6 +690,16 @@ class Scenario:
                 f"<= half the formation height, fill × box height ({height / 2:g} m)",
                 self.formation.layer_thickness_m,
             )
+        beacons = np.array(self.anchors.beacons_ned_m).reshape(-1, 3)
+        if beacons.shape[0] > size:
+            raise ScenarioError(f"[anchors].beacons_ned_m must be at most [swarm].size = {size} beacons; got {beacons.shape[0]}")
+        floor_z = -self.frame.floor_alt_m
+        if beacons.size and self.anchors.above_ground and (beacons[:, 2] < floor_z).any():
+            k = int(np.argmin(beacons[:, 2]))
+            raise ScenarioError(
+                "[anchors].above_ground must be false, or every beacon at or below the flight volume's floor "
+                f"(z >= -[frame].floor_alt_m = {floor_z:g}); got beacon {k} at z = {beacons[k, 2]:g}"
+            )
         clusters = self.localization.clusters
         if isinstance(clusters, int) and clusters > size:
             raise bad("localization", "clusters", f"'auto' or an int in [1, {size}]", clusters)
@@ -578,6 +717,22 @@ class Scenario:
     def size(self) -> int:
         """Swarm size L (shortcut for ``swarm.size``)."""
         return self.swarm.size
+
+    @property
+    def nodes(self) -> int:
+        """Nodes of every round: the L UAVs, then the B beacons."""
+        return self.swarm.size + self.anchors.count
+
+    def anchors_model(self) -> Any:
+        """The beacons as :class:`localization.anchored.Anchors` (ids L .. L + B − 1), or None."""
+        if not self.anchors.count:
+            return None
+        from localization.anchored import Anchors
+
+        return Anchors(
+            ids=np.arange(self.size, self.nodes), positions=np.array(self.anchors.beacons_ned_m),
+            above=self.anchors.above_ground,
+        )
 
     def rng(self, purpose: str) -> np.random.Generator:
         """An independent generator for one part of the simulation.
@@ -632,8 +787,10 @@ def _toml_shaped(table: dict[str, Any]) -> dict[str, Any]:
             continue
         if isinstance(value, dict):
             out[key] = _toml_shaped(value)
+        elif isinstance(value, tuple):
+            out[key] = [list(v) if isinstance(v, tuple) else v for v in value]
         else:
-            out[key] = list(value) if isinstance(value, tuple) else value
+            out[key] = value
     return out
 
 

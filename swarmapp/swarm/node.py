@@ -124,7 +124,7 @@ class SwarmNode:
     """
 
     def __init__(self, scenario: Any, *, faults: SwarmFaults | None = None) -> None:
-        from scenarios.air import PacketLossModel
+        from scenarios.air import BaroModel, PacketLossModel
         from scenarios.motion import SwarmMotion
 
         self.scenario = scenario
@@ -135,12 +135,13 @@ class SwarmNode:
         self.motion = SwarmMotion.from_scenario(scenario)
         self.air_rng = scenario.rng("air")
         self.loss = PacketLossModel.from_scenario(scenario)
+        self.baro = BaroModel.from_scenario(scenario)
         self.period_s = float(scenario.rounds.period_s)
         self._cache: dict[int, SentRound] = {}
 
     def make_round(self, round_idx: int) -> SentRound:
         """Move to the round's time, range, and build the packets that survive the network."""
-        from scenarios.air import poll_round
+        from scenarios.air import poll_round, world_state
 
         if round_idx in self._cache:  # a re-poll: the same round again, same loss draw
             return self._cache[round_idx]
@@ -152,17 +153,21 @@ class SwarmNode:
             )
         self.motion.advance(t_round - self.motion.t_s)
         t0 = time.perf_counter()
+        # NED truth; the beacons are nodes L .. L + B - 1 (scenarios.air.world_state)
+        pos, vel = world_state(self.scenario, self.motion.positions, self.motion.velocities)
         meas = poll_round(
-            self.scenario, self.motion.positions, self.motion.velocities, self.air_rng,
-            silent=self.faults.silent_mask(round_idx, self.scenario.size),
+            self.scenario, pos, vel, self.air_rng,
+            silent=self.faults.silent_mask(round_idx, self.scenario.nodes),
         )
         ranging_s = time.perf_counter() - t0
         reports = messages.encode_round(
             round_idx, meas.ranges, meas.doppler_hz, meas.snr_db, meas.quality.astype(np.uint8)
         )
-        truth = messages.encode_truth(round_idx, self.motion.positions, self.motion.velocities, t_round)
+        truth = messages.encode_truth(round_idx, pos, vel, t_round)
+        size = self.scenario.size
+        baro = [] if self.baro is None else messages.encode_baro(round_idx, self.baro.read(t_round, pos[:size]))
         end = messages.round_end(round_idx, meas.size, reports, truth, sim_time_s=t_round)
-        packets: list[Any] = [*reports, *truth, end]
+        packets: list[Any] = [*reports, *truth, *baro, end]
         lost = self.loss.drops(len(packets))
         kept = [p for p, drop in zip(packets, lost, strict=True) if not drop]
         out = SentRound(round_idx, kept, int(lost.sum()), sum(len(r.tx) for r in reports), ranging_s)

@@ -205,3 +205,40 @@ def test_otfs_link_budget_fades_long_links() -> None:
     assert r.detected[off & (d < 400.0)].mean() > 0.95
     assert r.detected[off & (d > 1000.0)].mean() < 0.2
     assert np.all(np.isinf(r.ranges[off & ~r.detected]))
+
+
+def test_world_state_is_ned_with_the_beacons_last_and_the_same_distances(tmp_path):
+    from scenarios.air import link_geometry, world_state
+    from scenarios.model import scenario_from_dict
+
+    s = scenario_from_dict({
+        "swarm": {"size": 6}, "frame": {"floor_alt_m": 50.0},
+        "anchors": {"beacons_ned_m": [[0, 0, 0], [500, 0, 1], [0, 500, 2], [500, 500, 0]]},
+    })
+    rng = np.random.default_rng(3)
+    box = rng.uniform(0, 1000, (6, 3))
+    vel = rng.normal(0, 5, (6, 3))
+    p, v = world_state(s, box, vel)
+    assert p.shape == (10, 3) and (p[:6, 2] <= -50).all()
+    np.testing.assert_array_equal(p[6:], s.anchors.beacons_ned_m)
+    np.testing.assert_array_equal(v[6:], 0.0)
+    d_box, r_box = link_geometry(box, vel)
+    d_ned, r_ned = link_geometry(p, v)
+    np.testing.assert_allclose(d_ned[:6, :6], d_box, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(r_ned[:6, :6], r_box, rtol=0, atol=1e-9)
+
+
+def test_baro_is_altitude_plus_a_common_drifting_offset_plus_own_noise():
+    from scenarios.air import BaroModel
+
+    baro = BaroModel(noise_m=0.7, offset_m=5.0, drift_m_per_sqrt_s=0.1, rng=np.random.default_rng(0))
+    p = np.zeros((4000, 3))
+    p[:, 2] = -np.linspace(100, 400, 4000)
+    h0 = baro.read(0.0, p)
+    err = h0 + p[:, 2]
+    assert abs(err.mean() - 5.0) < 0.05 and abs(err.std() - 0.7) < 0.03
+    h1 = baro.read(100.0, p)
+    drift = (h1 + p[:, 2]).mean() - 5.0
+    assert abs(drift) < 4 * 0.1 * 10 and abs(drift) > 1e-3  # it moved, by about 0.1 √100 m
+    with pytest.raises(ScenarioError, match="must not go backwards"):
+        baro.read(50.0, p)

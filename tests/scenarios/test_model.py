@@ -312,3 +312,48 @@ def test_localization_and_tracking_options() -> None:
 
     tracker = SwarmTracker(**topts)  # the options are exactly the tracker's keywords
     assert tracker.gate_sigma == s.tracking.gate_sigma
+
+
+BEACONS_TOML = "[anchors]\nbeacons_ned_m = [[0, 0, 0], [1000, 0, 1], [0, 1000, 2], [1000, 1000, 0]]\n"
+
+
+def test_anchors_and_baro_sections(tmp_path: Path) -> None:
+    s = load_scenario(write(tmp_path, BEACONS_TOML + "[baro]\nenabled = true\nnoise_m = 0.8\n"))
+    assert s.anchors.count == 4 and s.nodes == s.size + 4
+    anchors = s.anchors_model()
+    assert anchors.ids.tolist() == [50, 51, 52, 53] and anchors.above
+    assert s.baro.enabled and s.baro.noise_m == 0.8
+    assert scenario_from_dict(s.to_dict(), source="again") == s
+    assert load_scenario(None).anchors_model() is None
+
+
+def test_truth_is_ned_with_the_floor_above_the_datum(tmp_path: Path) -> None:
+    s = load_scenario(write(tmp_path, "[frame]\nfloor_alt_m = 100\n"))
+    ned = s.frame.to_ned(np.array([[1.0, 2.0, 30.0]]))
+    np.testing.assert_array_equal(ned, [[1.0, 2.0, -130.0]])
+    np.testing.assert_array_equal(s.frame.velocity_to_ned(np.array([[1.0, 2.0, 3.0]])), [[1.0, 2.0, -3.0]])
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("[frame]\ndatum_lat_deg = 91\n", r"\[frame\]\.datum_lat_deg must be a finite number >= -90 and <= 90; got 91"),
+        ("[frame]\ndatum_lon_deg = -181\n", r"\[frame\]\.datum_lon_deg must be .*>= -180.*; got -181"),
+        ("[frame]\ndatum_alt_m = 20000\n", r"\[frame\]\.datum_alt_m must be .*<= 10000; got 20000"),
+        ("[anchors]\nbeacons_ned_m = [[0, 0, 0], [100, 0, 0]]\n",
+         r"\[anchors\]\.beacons_ned_m must be >= 3 \(not collinear, with the ground rule above = true\) anchors; got 2"),
+        ("[anchors]\nabove_ground = false\nbeacons_ned_m = [[0, 0, 0], [100, 0, 0], [0, 100, 0], [100, 100, 0]]\n",
+         r"\[anchors\]\.beacons_ned_m must be 4 or more anchors not coplanar .*; got coplanar anchors"),
+        ("[anchors]\nbeacons_ned_m = [[0, 0, 0], [0, 0, 0.5], [0, 100, 0], [100, 100, 0]]\n",
+         r"\[anchors\]\.beacons_ned_m must be anchors at least 1 m apart; got anchors 0 and 1 0\.5 m apart"),
+        ("[anchors]\nbeacons_ned_m = [[0, 0, 0], [100, 0]]\n", r"\[anchors\]\.beacons_ned_m must be a list of \[x, y, z\]"),
+        ("[frame]\nfloor_alt_m = 10\n[anchors]\nbeacons_ned_m = [[0, 0, -20], [100, 0, 0], [0, 100, 0]]\n",
+         r"\[anchors\]\.above_ground must be false, or every beacon at or below the flight volume's floor "
+         r"\(z >= -\[frame\]\.floor_alt_m = -10\); got beacon 0 at z = -20"),
+        ("[baro]\nnoise_m = 0\n", r"\[baro\]\.noise_m must be a finite number > 0 and <= 10; got 0"),
+    ],
+)
+def test_bad_frame_anchors_and_baro_are_one_line_errors(tmp_path: Path, text: str, match: str) -> None:
+    with pytest.raises(ScenarioError, match=match) as info:
+        load_scenario(write(tmp_path, text))
+    assert "\n" not in str(info.value)
