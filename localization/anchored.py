@@ -32,7 +32,6 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import least_squares
 
 from swarmloc.errors import ConfigError
 from swarmloc.validate import invalid
@@ -52,6 +51,9 @@ MIN_ANCHOR_SEPARATION_M = 1.0
 """Two anchors closer than this are "at the same place"."""
 TRIM_SIGMAS = 4.0
 """After a robust (Huber) fit, links off by more than this many σ are dropped."""
+LM_MAX_ITER = 50
+DENSE_SOLVE_MAX = 1200
+"""Up to this many parameters the normal equations are solved dense."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -237,12 +239,58 @@ class _Problem:
         )
 
     def solve(self, x0: NDArray[np.float64], b0: float, loss: str, f_scale: float) -> tuple[NDArray[np.float64], float]:
-        theta0 = np.concatenate([x0[self.free].ravel(), [b0] if self.offset else []])
-        sol = least_squares(
-            self.residuals, theta0, jac=self.jacobian, method="trf", tr_solver="lsmr",
-            loss=loss, f_scale=f_scale, x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=200,
-        )
-        return self.unpack(sol.x)
+        """Levenberg–Marquardt on the sparse normal equations (Huber by IRLS weights).
+
+        The start is within a few σ of the optimum (the relative pipeline's refined map),
+        so plain LM converges in a handful of steps; without anchors the horizontal gauge
+        (translation, rotation about the vertical) is held by a tiny ridge.
+        """
+        theta = np.concatenate([x0[self.free].ravel(), [b0] if self.offset else []])
+
+        def weights(z: NDArray[np.float64]) -> NDArray[np.float64]:
+            if loss == "linear":
+                return np.ones_like(z)
+            return np.minimum(1.0, f_scale / np.maximum(np.abs(z), 1e-12))  # Huber IRLS
+
+        def cost(t: NDArray[np.float64]) -> float:
+            z = self.residuals(t)
+            w = weights(z)
+            return float(np.sum(np.where(w < 1, 2 * f_scale * np.abs(z) - f_scale**2, z**2)))
+
+        lam, c = 1e-3, cost(theta)
+        for _ in range(LM_MAX_ITER):
+            z = self.residuals(theta)
+            sw = np.sqrt(weights(z))
+            jac = scipy.sparse.diags(sw) @ self.jacobian(theta)
+            a = (jac.T @ jac).tocsc()
+            g = jac.T @ (sw * z)
+            diag = a.diagonal()
+            ridge = 1e-9 * float(diag.mean() or 1.0)
+            while True:
+                step = _solve_spd(a + scipy.sparse.diags(lam * diag + ridge), -g)
+                trial = theta + step
+                c_new = cost(trial)
+                if c_new <= c:
+                    break
+                lam *= 4.0
+                if lam > 1e8:
+                    return self.unpack(theta)
+            theta, done = trial, c - c_new <= 1e-10 * max(c, 1.0) or np.abs(step).max() < 1e-7
+            c, lam = c_new, max(lam / 3.0, 1e-9)
+            if done:
+                break
+        return self.unpack(theta)
+
+
+def _solve_spd(a: scipy.sparse.spmatrix, b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Solve a symmetric positive definite sparse system (dense Cholesky when small)."""
+    if a.shape[0] <= DENSE_SOLVE_MAX:
+        import scipy.linalg
+
+        return scipy.linalg.cho_solve(scipy.linalg.cho_factor(a.toarray(), check_finite=False), b, check_finite=False)
+    import scipy.sparse.linalg
+
+    return scipy.sparse.linalg.spsolve(a, b)
 
 
 def solve_anchored(

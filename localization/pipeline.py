@@ -757,7 +757,8 @@ def localize(
         position_cov=verdict.position_cov,
     )
     if opts.refine and (anchors is not None or altitudes is not None):
-        with clock("anchored"):
+        blas = nullcontext() if opts.blas_threads is None else _threadpools().limit(limits=opts.blas_threads)
+        with clock("anchored"), blas:
             result = with_anchors(result, d, sig_full, anchors=anchors, altitudes=altitudes,
                                   altitude_sigma=altitude_sigma, loss=opts.loss, huber_scale=opts.huber_scale)
     clock.t["total"] = time.perf_counter() - t_start

@@ -154,6 +154,24 @@ def print_summary(summary: dict[str, Any], *, paths: RunPaths | None, out: TextI
         "median latency per stage (ms): "
         + ", ".join(f"{k} {1e3 * median(v):.1f}" for k, v in sorted(stages.items())),
     ]
+    ned = [r for r in rounds if r.get("frame") == "ned"]
+    if ned:  # anchored: errors in NED directly, no fit, against the anchored CRLB
+        head |= {
+            "ned_rmse_median_m": median([r["rmse_ned_m"] for r in ned]),
+            "ned_tracked_rmse_median_m": median([r["rmse_track_ned_m"] for r in ned]),
+            "ned_crlb_median_m": median([r["crlb_ned_m"] for r in ned]),
+            "ned_rmse_over_crlb_median": median([r["rmse_ned_m"] / r["crlb_ned_m"] for r in ned]),
+            "nees_map_mean": float(np.nanmean([r["nees_map"] for r in ned])),
+            "nees_track_mean": float(np.nanmean([r["nees_track"] for r in ned])),
+        }
+        lines.insert(4, (
+            f"frame: NED in {len(ned)}/{len(rounds)} rounds; median NED RMSE (no fit): raw "
+            f"{fmt(head['ned_rmse_median_m'])} m, tracked {fmt(head['ned_tracked_rmse_median_m'])} m, anchored CRLB "
+            f"{fmt(head['ned_crlb_median_m'])} m (raw/CRLB per round, median {fmt(head['ned_rmse_over_crlb_median'], 2)}); "
+            f"mean NEES maps {fmt(head['nees_map_mean'], 2)}, tracks {fmt(head['nees_track_mean'], 2)} (3 = honest)"
+        ))
+    else:
+        lines.insert(4, "frame: relative (no anchors): maps and tracks in an arbitrary rigid frame")
     if paths is not None:
         lines.append(f"recording: {paths.rrd}   (view: rerun {paths.rrd})")
         lines.append(

@@ -59,6 +59,13 @@ class RoundOutcome:
     RMSE and the CRLB are over the *localized* UAVs (placed and uniquely determined);
     ``localized``/``ambiguous``/``flexible``/``unplaced`` count the UAVs by their status,
     ``resolved_by_track`` the ambiguous ones the tracks' prediction settled.
+
+    ``frame`` is the map's: "ned" (anchored) or "relative". In an anchored round the
+    beacons are not counted or scored, and ``rmse_ned_m`` / ``rmse_track_ned_m`` are the
+    errors in NED directly (no fit) beside ``crlb_ned_m``, the anchored CRLB of the same
+    UAVs (Fisher information at the truth, anchors fixed, baro included);
+    ``nees_map`` / ``nees_track`` are the mean eᵀP⁻¹e of the maps and the tracks (3 if
+    their covariances are honest).
     """
 
     round: int
@@ -86,6 +93,12 @@ class RoundOutcome:
     rmse_raw_anchor4_m: float = math.nan
     rmse_track_anchor4_m: float = math.nan
     crlb_m: float = math.nan
+    frame: str = "relative"
+    rmse_ned_m: float = math.nan
+    rmse_track_ned_m: float = math.nan
+    crlb_ned_m: float = math.nan
+    nees_map: float = math.nan
+    nees_track: float = math.nan
     latency_s: dict[str, float] = field(default_factory=dict)
     positions: np.ndarray | None = None
     tracks: np.ndarray | None = None
@@ -102,6 +115,8 @@ class RoundOutcome:
             rmse = f"  rmse {self.rmse_raw_m:7.3f} m"
             if math.isfinite(self.rmse_track_m):
                 rmse += f"  tracked {self.rmse_track_m:7.3f} m"
+        if self.frame == "ned" and math.isfinite(self.rmse_ned_m):
+            rmse += f"  NED rmse {self.rmse_ned_m:6.3f} m crlb {self.crlb_ned_m:6.3f} m"
         late = "" if self.complete else ("  (timed out)" if self.timed_out else "  (incomplete)")
         return f"{head}{counts}{rmse}  latency {1e3 * self.latency_s.get('total', math.nan):7.1f} ms{late}"
 
@@ -178,6 +193,9 @@ class RoundProcessor:
         self.options = scenario.localization.options()
         self.range_sigma = float(scenario.localization.range_sigma_m)
         self.period_s = float(scenario.rounds.period_s)
+        # the world frame: beacons (nodes L .. L + B - 1) and the baro the UAVs report
+        self.anchors = scenario.anchors_model()
+        self.altitude_sigma = float(scenario.baro.noise_m) if scenario.baro.enabled else None
         self._time_ref: tuple[int, float] | None = None  # (round, sim time) last known
         self._tracked_round: int | None = None
         self.tracker = (
@@ -256,7 +274,8 @@ class RoundProcessor:
             if rnd.num_uavs < 4:
                 raise ConfigError(f"round {rnd.round}: num_uavs must be >= 4 to localize; got {rnd.num_uavs}")
             res = localize(
-                rnd.ranges, self.options, range_sigma=self.range_sigma, random_state=rnd.round
+                rnd.ranges, self.options, range_sigma=self.range_sigma, random_state=rnd.round,
+                **self._world(rnd),
             )
             if not len(res.components):
                 raise GeometryError(
@@ -279,8 +298,10 @@ class RoundProcessor:
             out.placed = rnd.num_uavs - len(res.unplaced)
             out.components = len(res.components)
             out.positions = res.positions
+            out.frame = res.frame
+            uav = self._uavs(rnd.num_uavs)
             for name in ("localized", "ambiguous", "flexible", "unplaced"):
-                setattr(out, name, int((res.status == ("unique" if name == "localized" else name)).sum()))
+                setattr(out, name, int((uav & (res.status == ("unique" if name == "localized" else name))).sum()))
             if out.ambiguous:
                 reasons = sorted(set(res.info["status_reason"][res.status == "ambiguous"].tolist()))
                 self.event(rnd.round, f"{out.ambiguous} UAV(s) not uniquely determined: {'; '.join(reasons)}")
@@ -309,6 +330,22 @@ class RoundProcessor:
             self.on_outcome(out)
         return out
 
+    def _world(self, rnd: AssembledRound) -> dict[str, Any]:
+        """``localize``'s anchors and altitudes for this round (none in a relative scenario)."""
+        kw: dict[str, Any] = {}
+        if self.anchors is not None and int(self.anchors.ids.max()) < rnd.num_uavs:
+            kw["anchors"] = self.anchors
+        if self.altitude_sigma is not None and rnd.baro_altitude_m is not None:
+            kw["altitudes"], kw["altitude_sigma"] = rnd.baro_altitude_m, self.altitude_sigma
+        return kw
+
+    def _uavs(self, n: int) -> np.ndarray:
+        """(n,) bool: the rows that are UAVs, not beacons."""
+        uav = np.ones(n, dtype=bool)
+        if self.anchors is not None:
+            uav[self.anchors.ids[self.anchors.ids < n]] = False
+        return uav
+
     def _sim_time(self, rnd: AssembledRound) -> float:
         """The round's simulation time; without one, extrapolated at the scenario's period."""
         if rnd.sim_time_s is not None:
@@ -331,7 +368,8 @@ class RoundProcessor:
                 return None
             # Only localized UAVs update their tracks; a mirror-ambiguous one does when
             # the prediction tells its two candidates apart.
-            measured = np.where(res.localized[:, None], res.positions, np.nan)
+            uav = self._uavs(len(res.positions))
+            measured = np.where((res.localized & uav)[:, None], res.positions, np.nan)
             resolved = self._resolve(res, rnd, t)
             if resolved is not None:
                 measured = np.where(resolved[1][:, None], resolved[0], measured)
@@ -343,7 +381,10 @@ class RoundProcessor:
                         f"{_ids(np.flatnonzero(resolved[1]))}",
                         level="info",
                     )
-            update = tracker.update(t, measured, components=res.components)
+            if res.frame == "ned":  # anchored: no alignment, the map's covariance is R
+                update = tracker.update(t, measured, covariances=res.position_cov, in_frame=True)
+            else:
+                update = tracker.update(t, measured, components=res.components)
         except SwarmlocError as exc:
             self.event(rnd.round, f"tracker: {exc}")
             return None
@@ -399,12 +440,12 @@ class RoundProcessor:
         t0 = time.perf_counter()
         known = ~np.isnan(truth).any(axis=1)
         single = len(res.components) == 1
-        loc = res.localized & known
+        loc = res.localized & known & self._uavs(len(known))
         if loc.sum() >= 4:
             err = localized_errors(res.positions, truth, loc)
             out.rmse_raw_m = float(np.sqrt(np.nanmean(err[loc] ** 2)))
         if out.tracks is not None:
-            out.rmse_track_m = gauge_free_rmse(out.tracks, truth)
+            out.rmse_track_m = gauge_free_rmse(np.where(self._uavs(len(out.tracks))[:, None], out.tracks, np.nan), truth[: len(out.tracks)])
         if single and known[ANCHOR_IDS].all():
             try:
                 out.rmse_raw_anchor4_m = anchor_rmse(res.positions, truth, ANCHOR_IDS)
@@ -423,7 +464,42 @@ class RoundProcessor:
                 out.crlb_m = float(np.sqrt(np.mean(np.trace(cov[loc[idx]], axis1=1, axis2=2))))
             except SwarmlocError:
                 out.crlb_m = math.inf
+        if res.frame == "ned" and loc.any():
+            self._score_ned(out, rnd, res, loc, known)
         out.latency_s["score"] = time.perf_counter() - t0
+
+    def _score_ned(self, out: RoundOutcome, rnd: AssembledRound, res: Any, loc: np.ndarray, known: np.ndarray) -> None:
+        """An anchored round's errors in NED (no fit), its anchored CRLB and NEES."""
+        from localization.crlb import anchored_covariance
+        from localization.metrics import nees
+        from localization.ranges import symmetrized_sigma
+
+        truth = rnd.truth_positions
+        err = res.positions[loc] - truth[loc]
+        out.rmse_ned_m = float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+        out.nees_map = float(np.mean(nees(err, res.position_cov[loc])))
+        tracks = out.tracks
+        if tracks is not None and self.tracker is not None and self.tracker.fixed_frame:
+            n = min(len(tracks), len(truth))
+            ok = np.zeros(len(truth), dtype=bool)
+            ok[:n] = np.isfinite(tracks[:n, 0]) & known[:n] & self._uavs(len(truth))[:n]
+            if ok.any():
+                terr = tracks[ok] - truth[ok]
+                out.rmse_track_ned_m = float(np.sqrt(np.mean(np.sum(terr**2, axis=1))))
+                out.nees_track = float(np.mean(nees(terr, self.tracker.position_cov[ok])))
+        if known.all() and rnd.num_uavs <= CRLB_MAX_UAVS:
+            sigma = symmetrized_sigma(rnd.ranges, self.range_sigma)
+            placed = ~np.isnan(res.positions).any(axis=1)
+            used = np.isfinite(rnd.ranges) & placed[:, None] & placed[None, :]
+            idx = np.flatnonzero(placed)
+            fixed = ~self._uavs(len(truth))[idx]
+            baro = rnd.baro_altitude_m if self.altitude_sigma is not None else None
+            cov = anchored_covariance(
+                truth[idx], used[np.ix_(idx, idx)], sigma[np.ix_(idx, idx)], fixed=fixed,
+                altitude_sigma=self.altitude_sigma if baro is not None else None,
+                has_altitude=None if baro is None else np.isfinite(baro[idx]),
+            )
+            out.crlb_ned_m = float(np.sqrt(np.mean(np.trace(cov[loc[idx]], axis1=1, axis2=2))))
 
     def _record(
         self, out: RoundOutcome, rnd: AssembledRound, res: Any, update: Any, link_stats: dict[str, Any]
