@@ -51,6 +51,8 @@ MIN_ANCHOR_SEPARATION_M = 1.0
 """Two anchors closer than this are "at the same place"."""
 TRIM_SIGMAS = 4.0
 """After a robust (Huber) fit, links off by more than this many σ are dropped."""
+MISFIT_SIGMAS = 5.0
+"""A link or altitude off by more than this many σ at the joint solution: its UAVs are not claimed."""
 LM_MAX_ITER = 50
 DENSE_SOLVE_MAX = 1200
 """Up to this many parameters the normal equations are solved dense."""
@@ -328,7 +330,8 @@ def solve_anchored(
     -------
     dict
         ``positions`` (L, 3), ``status``, ``reason``, ``position_cov`` (L, 3, 3), ``frame``
-        ("ned" or "relative"), ``baro_offset_m``, ``mirrors_resolved``, ``trimmed_links``;
+        ("ned" or "relative"), ``baro_offset_m``, ``mirrors_resolved``, ``trimmed_links``,
+        ``misfits`` (UAVs no longer claimed because a link or altitude misfits by > 5 σ);
         or ``frame = "relative"`` and ``positions = None`` when nothing could be done
         (too few anchors placed and no altitudes): the relative result stands.
     """
@@ -414,6 +417,18 @@ def solve_anchored(
         if better_there.any():
             x, b = problem(i, j, r, s).solve(x, b, "linear", 1.0)
 
+    # a UAV whose links or baro the joint fit cannot explain is not claimed (a fold the
+    # ranges alone fitted, which the altitudes contradict)
+    z_link = np.abs(np.linalg.norm(x[i] - x[j], axis=1) - r) / s
+    misfit = np.zeros(n, dtype=bool)
+    misfit[i[z_link > MISFIT_SIGMAS]] = misfit[j[z_link > MISFIT_SIGMAS]] = True
+    if h is not None:
+        z_alt = np.abs(-x[alt_nodes, 2] + b - h[alt_nodes]) / s_alt[alt_nodes]
+        misfit[alt_nodes[z_alt > MISFIT_SIGMAS]] = True
+    misfit &= free_mask & (status == "unique")
+    status[misfit] = "ambiguous"
+    reason[misfit] = "misfit at the " + ("anchored" if frame == "ned" else "baro") + " solution (> 5 σ)"
+
     measured = np.zeros((n, n), dtype=bool)
     measured[i, j] = measured[j, i] = True
     ss = np.ones((n, n))
@@ -451,7 +466,7 @@ def solve_anchored(
     return {
         "positions": out_pos, "status": status, "reason": reason.astype(str), "position_cov": cov,
         "frame": frame, "baro_offset_m": b if offset else float("nan"), "mirrors_resolved": resolved,
-        "trimmed_links": trimmed,
+        "trimmed_links": trimmed, "misfits": int(misfit.sum()),
     }
 
 

@@ -11,7 +11,12 @@ paper's L = 50 cube at low retention, several seeded trials of the product defau
 - mean (error / predicted std)² over localized UAVs — honest std gives ≈ 1 (0.5 … 2);
 - wall-clock and CPU latency of one call, and the rigidity analysis' share of it.
 
-Prints a Markdown table. Speed is measured here, never in tests.
+Then what baro altitudes buy (:func:`run_baro`): flat 2 km × 2 km × 300 m swarms of 200
+UAVs at 8, 10 and 14 links per UAV (a disc radius chosen per trial), where the relative
+solution still has false localizations, localized from the ranges alone and with
+altitudes (σ_h = 0.7 m, an unknown common offset) beside them.
+
+Prints Markdown tables. Speed is measured here, never in tests.
 """
 
 from __future__ import annotations
@@ -28,10 +33,10 @@ from .crlb import position_covariance
 from .metrics import localized_errors, silent_errors
 from .pipeline import localize
 from .rigidity import rigid_components
-from .synthetic import geometry_case, noisy_ranges, random_swarm
+from .synthetic import box_swarm, geometry_case, measured_ranges, noisy_ranges, random_swarm
 from .uniqueness import uniqueness
 
-__all__ = ["CASES", "Trial", "run", "trial"]
+__all__ = ["BARO_DENSITIES", "CASES", "Trial", "baro_trial", "run", "run_baro", "trial"]
 
 log = logging.getLogger(__name__)
 
@@ -162,5 +167,82 @@ def run(*, quick: bool, out: TextIO, seeds: int | None = None) -> list[Trial]:
         "UAVs against the CRLB of the same UAVs on the links used\n\n"
     )
     out.write(_table(trials) + "\n\n")
+    run_baro(seeds=n_seeds, out=out)
     out.write(f"total bench time {time.perf_counter() - t0:.1f} s\n")
     return trials
+
+
+BARO_DENSITIES = (8, 10, 14)
+BARO_SIGMA_M = 0.7
+BARO_OFFSET_M = 20.0
+
+
+def _disc_with_degree(truth: np.ndarray, links_per_uav: float) -> np.ndarray:
+    """The disc graph whose radius gives ``links_per_uav`` links per UAV on average."""
+    n = len(truth)
+    dist = np.linalg.norm(truth[:, None] - truth[None], axis=2)
+    pairs = np.sort(dist[np.triu_indices(n, k=1)])
+    mask = dist <= pairs[min(round(links_per_uav * n / 2), pairs.size) - 1]
+    np.fill_diagonal(mask, False)
+    return mask
+
+
+def baro_trial(links_per_uav: float, seed: int) -> dict[str, dict[str, float]]:
+    """One flat swarm, localized without and with baro altitudes; per variant: coverage,
+    false localizations (wrong by > max(3 m, 5 σ_pred)), RMSE over the localized UAVs
+    after the best rigid fit, its mean (err/std)², and the wall time."""
+    rng = np.random.default_rng([zlib.crc32(b"baro"), int(links_per_uav), seed])
+    truth = box_swarm(200, size_m=(2000.0, 2000.0, 300.0), rng=rng)
+    truth[:, 2] = -truth[:, 2] - 100.0  # NED: the band 100-400 m above the datum
+    mask = _disc_with_degree(truth, links_per_uav)
+    ranges = measured_ranges(truth, mask, sigma_m=SIGMA_M, rng=rng)
+    alt = -truth[:, 2] + BARO_OFFSET_M + BARO_SIGMA_M * rng.standard_normal(len(truth))
+    out: dict[str, dict[str, float]] = {"links_per_uav": {"value": float(mask.sum() / len(truth))}}
+    for name, kw in (("ranges", {}), ("ranges + baro", {"altitudes": alt, "altitude_sigma": BARO_SIGMA_M})):
+        t0 = time.perf_counter()
+        res = localize(ranges, range_sigma=SIGMA_M, random_state=seed, **kw)
+        wall = time.perf_counter() - t0
+        loc = res.localized
+        err = localized_errors(res.positions, truth, loc)
+        std = res.position_std_m
+        out[name] = {
+            "coverage": float(loc.mean()),
+            "false": float(silent_errors(err, std)),
+            "rmse_m": float(np.sqrt(np.nanmean(err[loc] ** 2))) if loc.sum() >= 4 else float("nan"),
+            "nees1": float(np.nanmean((err[loc] / std[loc]) ** 2)) if loc.sum() >= 4 else float("nan"),
+            "wall_s": wall,
+        }
+    return out
+
+
+def run_baro(*, seeds: int, out: TextIO) -> list[tuple[int, int, dict[str, dict[str, float]]]]:
+    """What baro buys on flat swarms at 8-14 links per UAV: a Markdown table."""
+    rows = [(d, k, baro_trial(d, k)) for d in BARO_DENSITIES for k in range(seeds)]
+    out.write(
+        f"baro on flat swarms: L = 200, 2 km x 2 km x 300 m, range sigma {SIGMA_M:g} m, baro sigma "
+        f"{BARO_SIGMA_M:g} m (unknown common offset), {seeds} seeds per density\n\n"
+        "| links/UAV | variant | coverage mean (min) | false localizations (trials) | RMSE median | "
+        "mean (err/std)² | latency median |\n|---:|---|---:|---:|---:|---:|---:|\n"
+    )
+    for d in BARO_DENSITIES:
+        ts = [t for dd, _, t in rows if dd == d]
+        lpu = np.median([t["links_per_uav"]["value"] for t in ts])
+        for name in ("ranges", "ranges + baro"):
+            v = [t[name] for t in ts]
+            cov = np.array([x["coverage"] for x in v])
+            false = np.array([x["false"] for x in v])
+            out.write(
+                f"| {lpu:.1f} | {name} | {cov.mean():.2f} ({cov.min():.2f}) | {int(false.sum())} ({int((false > 0).sum())}) | "
+                f"{np.nanmedian([x['rmse_m'] for x in v]):.3f} m | {np.nanmean([x['nees1'] for x in v]):.2f} | "
+                f"{1e3 * np.median([x['wall_s'] for x in v]):.0f} ms |\n"
+            )
+    return rows
+
+
+if __name__ == "__main__":  # python -m localization.geobench --baro SEEDS
+    import sys
+
+    from swarmloc.entry import limit_blas_threads
+
+    limit_blas_threads(1)
+    run_baro(seeds=int(sys.argv[2]) if len(sys.argv) > 2 else 10, out=sys.stdout)
