@@ -149,3 +149,27 @@ def test_bad_altitudes_are_one_precise_error(rng):
     truth = _swarm(rng, n=10)
     with pytest.raises(ConfigError, match=r"altitudes must have shape \(14,\); got \(3,\)"):
         localize(true_ranges(truth), anchors=_anchors(10), altitudes=np.zeros(3))
+
+
+def test_a_uav_with_a_known_fix_is_an_anchor_like_a_beacon(rng):
+    """Three beacons on the ground and one UAV with a fix (off their plane): 4 anchors not
+    coplanar, no ground rule needed; the UAV's fixed position is kept as given."""
+    truth = _swarm(rng)
+    ids = np.array([5, 30, 31, 32])  # UAV 5 (its last fix) and three beacons
+    anchors = Anchors(ids=ids, positions=truth[ids], above=False)
+    res = localize(true_ranges(truth), range_sigma=0.1, anchors=anchors)
+    assert res.frame == "ned" and res.localized[:30].all()
+    np.testing.assert_allclose(res.positions, truth, atol=1e-4)
+    np.testing.assert_array_equal(res.position_cov[5], 0.0)
+    assert res.info["status_reason"][5] == "anchor: position known"
+
+
+def test_too_few_anchors_placed_this_round_leave_the_map_relative(rng):
+    truth = _swarm(rng)
+    d = true_ranges(truth)
+    for b in (31, 32):  # two beacons heard by nobody this round
+        d[b, :] = d[:, b] = np.inf
+        d[b, b] = 0.0
+    res = localize(d, range_sigma=0.1, anchors=_anchors(30))  # 2 placed: fewer than 3
+    assert res.frame == "relative"
+    assert res.localized[:30].all()  # the relative result stands
