@@ -51,6 +51,9 @@ def test_anchored_rounds_are_in_ned_and_scored_without_a_fit(anchored_run: dict)
         assert np.isfinite(r["nees_map"]) and np.isfinite(r["nees_track"])
         estimate = np.array(r["positions"])[:12]
         assert (estimate[:, 2] < -15).all()  # NED: the UAVs fly above the datum, z down
+    # NEES on a seeded run: the covariances the station claims match its errors (3 = honest)
+    assert 2.0 <= np.mean([r["nees_map"] for r in rounds]) <= 4.5
+    assert 2.0 <= np.mean([r["nees_track"] for r in rounds]) <= 4.5
     assert "frame: NED in 3/3 rounds" in anchored_run["stdout"]
     assert "NED rmse" in anchored_run["stdout"]
 
