@@ -286,13 +286,16 @@ class _Problem:
 
 def _solve_spd(a: scipy.sparse.spmatrix, b: NDArray[np.float64]) -> NDArray[np.float64]:
     """Solve a symmetric positive definite sparse system (dense Cholesky when small)."""
-    if a.shape[0] <= DENSE_SOLVE_MAX:
-        import scipy.linalg
-
-        return scipy.linalg.cho_solve(scipy.linalg.cho_factor(a.toarray(), check_finite=False), b, check_finite=False)
+    import scipy.linalg
     import scipy.sparse.linalg
 
-    return scipy.sparse.linalg.spsolve(a, b)
+    try:
+        if a.shape[0] <= DENSE_SOLVE_MAX:
+            return scipy.linalg.cho_solve(scipy.linalg.cho_factor(a.toarray(), check_finite=False), b, check_finite=False)
+        step = scipy.sparse.linalg.spsolve(a, b)
+    except (np.linalg.LinAlgError, RuntimeError):
+        return np.zeros_like(b)  # no step: the fit stops where it is
+    return np.where(np.isfinite(step), step, 0.0)
 
 
 def solve_anchored(
