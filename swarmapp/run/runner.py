@@ -109,7 +109,7 @@ def print_summary(summary: dict[str, Any], *, paths: RunPaths | None, out: TextI
             str(r["round"]),
             f"{r['links_received']}/{r['links_expected'] if r['links_expected'] is not None else '?'}",
             fmt(r["packet_loss"], 1, scale=100) + "%",
-            f"{r.get('localized', 0)}/{r['num_uavs']}" + (f" ({r['ambiguous']} amb)" if r.get("ambiguous") else ""),
+            f"{r.get('localized', 0)}/{r['num_uavs'] - r.get('beacons', 0)}" + (f" ({r['ambiguous']} amb)" if r.get("ambiguous") else ""),
             fmt(r["rmse_raw_m"]),
             fmt(r["rmse_track_m"]),
             fmt(r["rmse_raw_anchor4_m"]),
@@ -145,7 +145,7 @@ def print_summary(summary: dict[str, Any], *, paths: RunPaths | None, out: TextI
         f"   packet loss (reports): {fmt(head['packet_loss_mean'], 1, scale=100)}%"
         f"   packets rejected: {link.get('rejected', '?')}",
         f"UAVs localized per round (median): {median([r.get('localized', 0) for r in rounds]):.0f} of "
-        f"{median([r['num_uavs'] for r in rounds]):.0f}; ambiguous {median([r.get('ambiguous', 0) for r in rounds]):.0f}, "
+        f"{median([r['num_uavs'] - r.get('beacons', 0) for r in rounds]):.0f}; ambiguous {median([r.get('ambiguous', 0) for r in rounds]):.0f}, "
         f"unplaced {median([r.get('unplaced', 0) + r.get('flexible', 0) for r in rounds]):.0f}",
         f"median gauge-free RMSE over localized UAVs: raw {fmt(head['raw_rmse_median_m'])} m, tracked "
         f"{fmt(head['tracked_rmse_median_m'])} m, CRLB {fmt(head['crlb_median_m'])} m",

@@ -60,10 +60,11 @@ class RoundOutcome:
     ``localized``/``ambiguous``/``flexible``/``unplaced`` count the UAVs by their status,
     ``resolved_by_track`` the ambiguous ones the tracks' prediction settled.
 
-    ``frame`` is the map's: "ned" (anchored) or "relative". In an anchored round the
-    beacons are not counted or scored, and ``rmse_ned_m`` / ``rmse_track_ned_m`` are the
-    errors in NED directly (no fit) beside ``crlb_ned_m``, the anchored CRLB of the same
-    UAVs (Fisher information at the truth, anchors fixed, baro included);
+    ``frame`` is the map's: "ned" (anchored) or "relative". ``num_uavs`` counts every node
+    of the round, ``beacons`` of them the scenario's beacons (not counted or scored).
+    ``rmse_ned_m`` / ``rmse_track_ned_m`` are the errors in NED directly (no fit) beside
+    ``crlb_ned_m``, the anchored CRLB of the same UAVs (Fisher information at the truth,
+    anchors fixed, baro included);
     ``nees_map`` / ``nees_track`` are the mean eᵀP⁻¹e of the maps and the tracks (3 if
     their covariances are honest).
     """
@@ -94,6 +95,7 @@ class RoundOutcome:
     rmse_track_anchor4_m: float = math.nan
     crlb_m: float = math.nan
     frame: str = "relative"
+    beacons: int = 0
     rmse_ned_m: float = math.nan
     rmse_track_ned_m: float = math.nan
     crlb_ned_m: float = math.nan
@@ -300,6 +302,7 @@ class RoundProcessor:
             out.positions = res.positions
             out.frame = res.frame
             uav = self._uavs(rnd.num_uavs)
+            out.beacons = int((~uav).sum())
             for name in ("localized", "ambiguous", "flexible", "unplaced"):
                 setattr(out, name, int((uav & (res.status == ("unique" if name == "localized" else name))).sum()))
             if out.ambiguous:

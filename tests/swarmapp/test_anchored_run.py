@@ -45,7 +45,7 @@ def test_anchored_rounds_are_in_ned_and_scored_without_a_fit(anchored_run: dict)
     assert len(rounds) == 3
     for r in rounds:
         assert r["status"] == "ok" and r["frame"] == "ned"
-        assert r["num_uavs"] == 16 and r["localized"] == 12  # the 4 beacons are not counted
+        assert r["num_uavs"] == 16 and r["beacons"] == 4 and r["localized"] == 12  # beacons not counted
         assert 0 < r["rmse_ned_m"] < 1.5 and 0 < r["crlb_ned_m"] < 1.0
         assert r["rmse_ned_m"] < 2.5 * r["crlb_ned_m"]
         assert np.isfinite(r["nees_map"]) and np.isfinite(r["nees_track"])
@@ -55,6 +55,7 @@ def test_anchored_rounds_are_in_ned_and_scored_without_a_fit(anchored_run: dict)
     assert 2.0 <= np.mean([r["nees_map"] for r in rounds]) <= 4.5
     assert 2.0 <= np.mean([r["nees_track"] for r in rounds]) <= 4.5
     assert "frame: NED in 3/3 rounds" in anchored_run["stdout"]
+    assert "UAVs localized per round (median): 12 of 12" in anchored_run["stdout"]
     assert "NED rmse" in anchored_run["stdout"]
 
 
