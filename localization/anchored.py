@@ -53,6 +53,10 @@ TRIM_SIGMAS = 4.0
 """After a robust (Huber) fit, links off by more than this many σ are dropped."""
 MISFIT_SIGMAS = 5.0
 """A link or altitude off by more than this many σ at the joint solution: its UAVs are not claimed."""
+PLACE_PASSES = 20
+"""Rounds of placing UAVs from their claimed neighbours and their altitude."""
+NEIGHBOUR_SPREAD = 0.1
+"""Neighbours thinner than this (second over first singular value) are collinear."""
 LM_MAX_ITER = 50
 DENSE_SOLVE_MAX = 1200
 """Up to this many parameters the normal equations are solved dense."""
@@ -311,6 +315,7 @@ def solve_anchored(
     altitude_sigma: float | NDArray[np.float64],
     loss: str = "linear",
     huber_scale: float = 1.345,
+    grow: bool = False,
 ) -> dict[str, object]:
     """Refine a relative map into NED with anchors fixed and baro altitudes as measurements.
 
@@ -328,13 +333,18 @@ def solve_anchored(
     loss, huber_scale
         As the refinement's; a Huber fit is followed by a Gaussian fit on the links
         within :data:`TRIM_SIGMAS`.
+    grow : bool
+        With altitudes, claim and place UAVs from >= 3 claimed neighbours and their
+        altitude (:func:`_grow_with_altitude`, :func:`_place_with_altitude`).
 
     Returns
     -------
     dict
         ``positions`` (L, 3), ``status``, ``reason``, ``position_cov`` (L, 3, 3), ``frame``
         ("ned" or "relative"), ``baro_offset_m``, ``mirrors_resolved``, ``trimmed_links``,
-        ``misfits`` (UAVs no longer claimed because a link or altitude misfits by > 5 σ);
+        ``misfits`` (UAVs no longer claimed because a link or altitude misfits by > 5 σ),
+        ``grown_with_baro`` (UAVs claimed by :func:`_grow_with_altitude`),
+        ``placed_with_baro`` (UAVs no start placed, placed by :func:`_place_with_altitude`);
         or ``frame = "relative"`` and ``positions = None`` when nothing could be done
         (too few anchors placed and no altitudes): the relative result stands.
     """
@@ -376,27 +386,36 @@ def solve_anchored(
     else:  # no anchors in NED: every placed node of the component is free
         free_mask[comp] = placed[comp]
         use = free_mask.copy()
-    free = np.flatnonzero(free_mask)
-    i, j, r = edge_list(np.where(use[:, None] & use[None, :], d, np.inf))
-    keep = free_mask[i] | free_mask[j]
-    i, j, r = i[keep], j[keep], r[keep]
-    s = sigma[i, j]
-    alt_nodes = np.flatnonzero(use & np.isfinite(h)) if h is not None else np.zeros(0, np.intp)
-    offset = frame == "ned" and alt_nodes.size > 0
-    b0 = float(np.median(h[alt_nodes] + x0[alt_nodes, 2])) if offset else 0.0
+    alt_ok = np.isfinite(h) if h is not None else np.zeros(n, dtype=bool)
+    offset = frame == "ned" and bool((use & alt_ok).any())
+    b0 = float(np.median(h[use & alt_ok] + x0[use & alt_ok, 2])) if offset else 0.0
+    robust = "linear" if loss == "linear" else "huber"
 
-    def problem(ii: NDArray[np.intp], jj: NDArray[np.intp], rr: NDArray[np.float64], ss: NDArray[np.float64]) -> _Problem:
-        return _Problem(x0, free, ii, jj, rr, ss, alt_nodes, h[alt_nodes] if h is not None else np.zeros(0),
-                        s_alt[alt_nodes], offset)
+    def fit(x: NDArray[np.float64], b: float) -> tuple[NDArray[np.float64], float, tuple[NDArray, ...], int]:
+        """The joint fit of the free nodes on the links among the used ones (Huber, then
+        Gaussian on the links within TRIM_SIGMAS)."""
+        free = np.flatnonzero(free_mask)
+        ii, jj, rr = edge_list(np.where(use[:, None] & use[None, :], d, np.inf))
+        keep = free_mask[ii] | free_mask[jj]
+        ii, jj, rr = ii[keep], jj[keep], rr[keep]
+        ss = sigma[ii, jj]
+        alt_nodes = np.flatnonzero(use & alt_ok)
 
-    x, b = problem(i, j, r, s).solve(x0, b0, "linear" if loss == "linear" else "huber", huber_scale)
-    trimmed = 0
-    if loss != "linear":
-        z = np.abs(np.linalg.norm(x[i] - x[j], axis=1) - r) / s
-        ok = z <= TRIM_SIGMAS
-        trimmed = int((~ok).sum())
-        i, j, r, s = i[ok], j[ok], r[ok], s[ok]
-        x, b = problem(i, j, r, s).solve(x, b, "linear", 1.0)
+        def problem(i_, j_, r_, s_) -> _Problem:  # type: ignore[no-untyped-def]
+            return _Problem(x, free, i_, j_, r_, s_, alt_nodes, h[alt_nodes] if h is not None else np.zeros(0),
+                            s_alt[alt_nodes], offset)
+
+        x, b = problem(ii, jj, rr, ss).solve(x, b, robust, huber_scale)
+        dropped = 0
+        if robust != "linear":
+            z = np.abs(np.linalg.norm(x[ii] - x[jj], axis=1) - rr) / ss
+            ok = z <= TRIM_SIGMAS
+            dropped = int((~ok).sum())
+            ii, jj, rr, ss = ii[ok], jj[ok], rr[ok], ss[ok]
+            x, b = problem(ii, jj, rr, ss).solve(x, b, "linear", 1.0)
+        return x, b, (ii, jj, rr, ss, alt_nodes), dropped
+
+    x, b, (i, j, r, s, alt_nodes), trimmed = fit(x0, b0)
 
     status = np.asarray(status).copy()
     reason = np.asarray(reason, dtype=object).copy()
@@ -418,7 +437,25 @@ def solve_anchored(
         reason[twins[settled]] = "mirror twin settled by " + ("baro and anchors" if frame == "ned" else "baro")
         resolved = int(settled.sum())
         if better_there.any():
-            x, b = problem(i, j, r, s).solve(x, b, "linear", 1.0)
+            x, b, (i, j, r, s, alt_nodes), trimmed = fit(x, b)
+
+    grown = placed_with_baro = 0
+    if h is not None and grow:
+        grown = _grow_with_altitude(x, b, i, j, r, s, h, s_alt, status, reason, free_mask, fixed & use)
+        # UAVs no start placed: trilaterated from >= 3 claimed neighbours and their altitude
+        for _ in range(PLACE_PASSES):
+            known = use & ((status == "unique") | fixed)
+            new, pos = _place_with_altitude(x, b, d, sigma, h, s_alt, known, ~use & ~fixed & alt_ok)
+            if not new.size:
+                break
+            x[new] = pos
+            use[new] = free_mask[new] = True
+            status[new] = "unique"
+            reason[new] = "placed by >= 3 localized neighbours and its baro altitude"
+            placed_with_baro += int(new.size)
+            x, b, (i, j, r, s, alt_nodes), trimmed = fit(x, b)
+            grown += _grow_with_altitude(x, b, i, j, r, s, h, s_alt, status, reason, free_mask, fixed & use)
+    free = np.flatnonzero(free_mask)
 
     # a UAV whose links or baro the joint fit cannot explain is not claimed (a fold the
     # ranges alone fitted, which the altitudes contradict)
@@ -469,8 +506,109 @@ def solve_anchored(
     return {
         "positions": out_pos, "status": status, "reason": reason.astype(str), "position_cov": cov,
         "frame": frame, "baro_offset_m": b if offset else float("nan"), "mirrors_resolved": resolved,
-        "trimmed_links": trimmed, "misfits": int(misfit.sum()),
+        "trimmed_links": trimmed, "misfits": int(misfit.sum()), "grown_with_baro": grown,
+        "placed_with_baro": placed_with_baro,
     }
+
+
+def _grow_with_altitude(
+    x: NDArray[np.float64], b: float, i: NDArray[np.intp], j: NDArray[np.intp], r: NDArray[np.float64],
+    s: NDArray[np.float64], h: NDArray[np.float64], s_alt: NDArray[np.float64], status: NDArray[np.str_],
+    reason: NDArray[np.object_], free: NDArray[np.bool_], fixed: NDArray[np.bool_],
+) -> int:
+    """Claim the UAVs that ranges to >= 3 claimed neighbours and their altitude determine.
+
+    Three spheres about neighbours that are not collinear meet in two points, mirror
+    images through the neighbours' plane; the altitude picks one (unless that plane is
+    vertical). So a UAV the relative checks could not claim (not globally rigid on ranges
+    alone) is determined once >= 3 of its neighbours are, if its links to them and its
+    altitude fit (<= 5 σ) and its mirror fits them decisively worse (Δχ² >= 25). Grown
+    outwards from the claimed UAVs (and the anchors), pass by pass. Returns how many.
+    """
+    total = 0
+    for _ in range(50):
+        known = (status == "unique") | fixed
+        cand = np.flatnonzero(free & ~known & (status != "unplaced") & np.isfinite(h))
+        if not cand.size:
+            break
+        to_known = (np.isin(i, cand) & known[j]) | (np.isin(j, cand) & known[i])
+        ii, jj, rr, ss = i[to_known], j[to_known], r[to_known], s[to_known]
+        deg = np.bincount(np.concatenate([ii, jj]), minlength=len(x))
+        cand = cand[deg[cand] >= 3]
+        if not cand.size:
+            break
+        here, there, mirror = mirror_test(x, ii, jj, rr, ss, cand)
+        alt_here = ((-x[cand, 2] + b - h[cand]) / s_alt[cand]) ** 2
+        alt_there = ((-mirror[:, 2] + b - h[cand]) / s_alt[cand]) ** 2
+        ok = np.zeros(cand.size, dtype=bool)
+        for k, node in enumerate(cand):
+            links = (ii == node) | (jj == node)
+            nb = np.where(ii[links] == node, jj[links], ii[links])
+            z = np.abs(np.linalg.norm(x[nb] - x[node], axis=1) - rr[links]) / ss[links]
+            spread = np.linalg.svd(x[nb] - x[nb].mean(axis=0), compute_uv=False)
+            fits = z.max() <= MISFIT_SIGMAS and alt_here[k] <= MISFIT_SIGMAS**2
+            apart = spread[1] > NEIGHBOUR_SPREAD * spread[0]  # not collinear: two points, not a circle
+            ok[k] = fits and apart and (there[k] + alt_there[k]) - (here[k] + alt_here[k]) >= DECISIVE_CHI2
+        if not ok.any():
+            break
+        status[cand[ok]] = "unique"
+        reason[cand[ok]] = "determined by >= 3 localized neighbours and its baro altitude"
+        total += int(ok.sum())
+    return total
+
+
+def _place_with_altitude(
+    x: NDArray[np.float64], b: float, d: NDArray[np.float64], sigma: NDArray[np.float64],
+    h: NDArray[np.float64], s_alt: NDArray[np.float64], known: NDArray[np.bool_], cand: NDArray[np.bool_],
+) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
+    """Positions for unplaced UAVs with >= 3 links to claimed ones, claimed only when decisive.
+
+    Each UAV's position is fitted (Gauss–Newton, its neighbours fixed, its altitude a
+    measurement, from 8 starts around them at its baro height) and kept only if its links
+    and altitude fit (<= 5 σ), its neighbours are not collinear, and its mirror through
+    their plane fits decisively worse (the test of :func:`_grow_with_altitude`).
+    """
+    out_ids: list[int] = []
+    out_pos: list[NDArray[np.float64]] = []
+    for k in np.flatnonzero(cand):
+        nb = np.flatnonzero(known & np.isfinite(d[k]))
+        nb = nb[nb != k]
+        if nb.size < 3:
+            continue
+        q, rr, ss = x[nb], d[k, nb], sigma[k, nb]
+        zh = b - h[k]  # NED z from the altitude: -z + b = h
+        horiz = np.sqrt(np.maximum(rr**2 - (zh - q[:, 2]) ** 2, 0.0))
+        c = q[:, :2].mean(axis=0)
+        rad = float(np.median(horiz))
+        best, best_cost = None, np.inf
+        for ang in np.linspace(0.0, 2 * np.pi, 8, endpoint=False):
+            p = np.array([c[0] + rad * np.cos(ang), c[1] + rad * np.sin(ang), zh])
+            for _ in range(20):
+                diff = p - q
+                dist = np.maximum(np.linalg.norm(diff, axis=1), 1e-9)
+                jac = np.vstack([diff / dist[:, None] / ss[:, None], [0.0, 0.0, -1.0 / s_alt[k]]])
+                res = np.concatenate([(dist - rr) / ss, [(-p[2] + b - h[k]) / s_alt[k]]])
+                step = np.linalg.lstsq(jac, -res, rcond=None)[0]
+                p = p + step
+                if np.abs(step).max() < 1e-6:
+                    break
+            dist = np.linalg.norm(p - q, axis=1)
+            cost = float(np.sum(((dist - rr) / ss) ** 2) + ((-p[2] + b - h[k]) / s_alt[k]) ** 2)
+            if cost < best_cost:
+                best, best_cost = p, cost
+        z = np.abs(np.linalg.norm(best - q, axis=1) - rr) / ss
+        z_alt = abs(-best[2] + b - h[k]) / s_alt[k]
+        spread = np.linalg.svd(q - q.mean(axis=0), compute_uv=False)
+        if z.max() > MISFIT_SIGMAS or z_alt > MISFIT_SIGMAS or spread[1] <= NEIGHBOUR_SPREAD * spread[0]:
+            continue
+        tmp = x.copy()
+        tmp[k] = best
+        here, there, mirror = mirror_test(tmp, np.full(nb.size, k), nb, rr, ss, np.array([k]))
+        there_alt = ((-mirror[0, 2] + b - h[k]) / s_alt[k]) ** 2
+        if (there[0] + there_alt) - (here[0] + z_alt**2) >= DECISIVE_CHI2:
+            out_ids.append(int(k))
+            out_pos.append(best)
+    return np.array(out_ids, dtype=np.intp), np.array(out_pos).reshape(-1, 3)
 
 
 def _relative_vertical_covariance(

@@ -13,8 +13,8 @@ paper's L = 50 cube at low retention, several seeded trials of the product defau
 
 Then what baro altitudes buy (:func:`run_baro`): flat 2 km × 2 km × 300 m swarms of 200
 UAVs at 8, 10 and 14 links per UAV (a disc radius chosen per trial), where the relative
-solution still has false localizations, localized from the ranges alone and with
-altitudes (σ_h = 0.7 m, an unknown common offset) beside them.
+solution still has false localizations, localized from the ranges alone, with altitudes
+(σ_h = 0.7 m, an unknown common offset) beside them, and with them and ``baro_growth``.
 
 Prints Markdown tables. Speed is measured here, never in tests.
 """
@@ -198,7 +198,8 @@ def baro_trial(links_per_uav: float, seed: int) -> dict[str, dict[str, float]]:
     ranges = measured_ranges(truth, mask, sigma_m=SIGMA_M, rng=rng)
     alt = -truth[:, 2] + BARO_OFFSET_M + BARO_SIGMA_M * rng.standard_normal(len(truth))
     out: dict[str, dict[str, float]] = {"links_per_uav": {"value": float(mask.sum() / len(truth))}}
-    for name, kw in (("ranges", {}), ("ranges + baro", {"altitudes": alt, "altitude_sigma": BARO_SIGMA_M})):
+    baro = {"altitudes": alt, "altitude_sigma": BARO_SIGMA_M}
+    for name, kw in (("ranges", {}), ("ranges + baro", baro), ("ranges + baro, grown", {**baro, "baro_growth": True})):
         t0 = time.perf_counter()
         res = localize(ranges, range_sigma=SIGMA_M, random_state=seed, **kw)
         wall = time.perf_counter() - t0
@@ -227,7 +228,7 @@ def run_baro(*, seeds: int, out: TextIO) -> list[tuple[int, int, dict[str, dict[
     for d in BARO_DENSITIES:
         ts = [t for dd, _, t in rows if dd == d]
         lpu = np.median([t["links_per_uav"]["value"] for t in ts])
-        for name in ("ranges", "ranges + baro"):
+        for name in ("ranges", "ranges + baro", "ranges + baro, grown"):
             v = [t[name] for t in ts]
             cov = np.array([x["coverage"] for x in v])
             false = np.array([x["false"] for x in v])

@@ -76,6 +76,11 @@ class LocalizeOptions:
         Refinement loss; "huber" for NLoS outliers.
     huber_scale : float
         Huber threshold in units of the range σ.
+    baro_growth : bool
+        With baro altitudes: claim, and place, UAVs that ranges to >= 3 claimed
+        neighbours plus their altitude determine (:mod:`localization.anchored`), grown
+        outwards from the claimed UAVs. Off by default: it trusts the claimed UAVs, so on
+        graphs where the relative checks miss a fold it grows the fold too (docs/geometry.md).
     blas_threads : int or None
         BLAS/OpenMP threads during the call, restored afterwards; None leaves the
         process setting (on this 2-core machine one thread is fastest: spin-waiting
@@ -98,6 +103,7 @@ class LocalizeOptions:
     kernel_sigma: float | None = None
     loss: str = "linear"
     huber_scale: float = 1.345
+    baro_growth: bool = False
     blas_threads: int | None = 1
 
     def __post_init__(self) -> None:
@@ -132,6 +138,7 @@ class LocalizeOptions:
         check_choice("loss", self.loss, LOSSES)
         if not (isinstance(self.huber_scale, float | int) and np.isfinite(self.huber_scale) and self.huber_scale > 0):
             raise invalid("huber_scale", "> 0 (units of σ)", self.huber_scale)
+        check_bool("baro_growth", self.baro_growth)
         if self.blas_threads is not None and not (is_int(self.blas_threads) and self.blas_threads >= 1):
             raise invalid("blas_threads", "None or an int >= 1", self.blas_threads)
 

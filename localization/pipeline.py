@@ -760,7 +760,8 @@ def localize(
         blas = nullcontext() if opts.blas_threads is None else _threadpools().limit(limits=opts.blas_threads)
         with clock("anchored"), blas:
             result = with_anchors(result, d, sig_full, anchors=anchors, altitudes=altitudes,
-                                  altitude_sigma=altitude_sigma, loss=opts.loss, huber_scale=opts.huber_scale)
+                                  altitude_sigma=altitude_sigma, loss=opts.loss, huber_scale=opts.huber_scale,
+                                  grow=opts.baro_growth)
     clock.t["total"] = time.perf_counter() - t_start
     result.timings.update(clock.t)
     return result

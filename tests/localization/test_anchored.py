@@ -173,3 +173,41 @@ def test_too_few_anchors_placed_this_round_leave_the_map_relative(rng):
     res = localize(d, range_sigma=0.1, anchors=_anchors(30))  # 2 placed: fewer than 3
     assert res.frame == "relative"
     assert res.localized[:30].all()  # the relative result stands
+
+
+def test_a_uav_on_three_links_is_placed_by_its_altitude(rng):
+    from localization.anchored import _place_with_altitude
+
+    truth = _swarm(rng, n=10)
+    n = len(truth)
+    d = true_ranges(truth)
+    sigma = np.full((n, n), 0.1)
+    h = -truth[:, 2] + 5.0  # offset b = 5 m
+    known = np.ones(n, dtype=bool)
+    known[0] = False
+    nb = np.argsort(np.linalg.norm(truth - truth[0], axis=1))[1:4]
+    d[0, :] = d[:, 0] = np.inf
+    d[0, nb] = d[nb, 0] = np.linalg.norm(truth[nb] - truth[0], axis=1)
+    x = truth.copy()
+    x[0] = np.nan
+    cand = ~known
+    ids, pos = _place_with_altitude(x, 5.0, d, sigma, h, np.full(n, 0.1), known, cand)
+    assert ids.tolist() == [0]
+    np.testing.assert_allclose(pos[0], truth[0], atol=1e-3)
+    # neighbours on a line leave a circle of positions: not placed
+    line = truth.copy()
+    line[nb] = truth[nb[0]] + np.outer([0.0, 1.0, 2.0], [30.0, 10.0, 0.0])
+    d2 = np.full((n, n), np.inf)
+    d2[0, nb] = d2[nb, 0] = np.linalg.norm(line[nb] - truth[0], axis=1)
+    x2 = line.copy()
+    x2[0] = np.nan
+    ids, _ = _place_with_altitude(x2, 5.0, d2, sigma, h, np.full(n, 0.1), known, cand)
+    assert ids.size == 0
+
+
+def test_baro_growth_is_an_option_and_off_by_default():
+    from localization.options import LocalizeOptions
+
+    assert LocalizeOptions().baro_growth is False
+    with pytest.raises(ConfigError, match="baro_growth"):
+        LocalizeOptions(baro_growth="yes")
