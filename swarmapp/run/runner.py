@@ -109,7 +109,7 @@ def print_summary(summary: dict[str, Any], *, paths: RunPaths | None, out: TextI
             str(r["round"]),
             f"{r['links_received']}/{r['links_expected'] if r['links_expected'] is not None else '?'}",
             fmt(r["packet_loss"], 1, scale=100) + "%",
-            f"{r.get('localized', 0)}/{r['num_uavs']}" + (f" ({r['ambiguous']} amb)" if r.get("ambiguous") else ""),
+            f"{r.get('localized', 0)}/{r['num_uavs'] - r.get('beacons', 0)}" + (f" ({r['ambiguous']} amb)" if r.get("ambiguous") else ""),
             fmt(r["rmse_raw_m"]),
             fmt(r["rmse_track_m"]),
             fmt(r["rmse_raw_anchor4_m"]),
@@ -145,7 +145,7 @@ def print_summary(summary: dict[str, Any], *, paths: RunPaths | None, out: TextI
         f"   packet loss (reports): {fmt(head['packet_loss_mean'], 1, scale=100)}%"
         f"   packets rejected: {link.get('rejected', '?')}",
         f"UAVs localized per round (median): {median([r.get('localized', 0) for r in rounds]):.0f} of "
-        f"{median([r['num_uavs'] for r in rounds]):.0f}; ambiguous {median([r.get('ambiguous', 0) for r in rounds]):.0f}, "
+        f"{median([r['num_uavs'] - r.get('beacons', 0) for r in rounds]):.0f}; ambiguous {median([r.get('ambiguous', 0) for r in rounds]):.0f}, "
         f"unplaced {median([r.get('unplaced', 0) + r.get('flexible', 0) for r in rounds]):.0f}",
         f"median gauge-free RMSE over localized UAVs: raw {fmt(head['raw_rmse_median_m'])} m, tracked "
         f"{fmt(head['tracked_rmse_median_m'])} m, CRLB {fmt(head['crlb_median_m'])} m",
@@ -154,6 +154,24 @@ def print_summary(summary: dict[str, Any], *, paths: RunPaths | None, out: TextI
         "median latency per stage (ms): "
         + ", ".join(f"{k} {1e3 * median(v):.1f}" for k, v in sorted(stages.items())),
     ]
+    ned = [r for r in rounds if r.get("frame") == "ned"]
+    if ned:  # anchored: errors in NED directly, no fit, against the anchored CRLB
+        head |= {
+            "ned_rmse_median_m": median([r["rmse_ned_m"] for r in ned]),
+            "ned_tracked_rmse_median_m": median([r["rmse_track_ned_m"] for r in ned]),
+            "ned_crlb_median_m": median([r["crlb_ned_m"] for r in ned]),
+            "ned_rmse_over_crlb_median": median([r["rmse_ned_m"] / r["crlb_ned_m"] for r in ned]),
+            "nees_map_mean": float(np.nanmean([r["nees_map"] for r in ned])),
+            "nees_track_mean": float(np.nanmean([r["nees_track"] for r in ned])),
+        }
+        lines.insert(4, (
+            f"frame: NED in {len(ned)}/{len(rounds)} rounds; median NED RMSE (no fit): raw "
+            f"{fmt(head['ned_rmse_median_m'])} m, tracked {fmt(head['ned_tracked_rmse_median_m'])} m, anchored CRLB "
+            f"{fmt(head['ned_crlb_median_m'])} m (raw/CRLB per round, median {fmt(head['ned_rmse_over_crlb_median'], 2)}); "
+            f"mean NEES maps {fmt(head['nees_map_mean'], 2)}, tracks {fmt(head['nees_track_mean'], 2)} (3 = honest)"
+        ))
+    else:
+        lines.insert(4, "frame: relative (no anchors): maps and tracks in an arbitrary rigid frame")
     if paths is not None:
         lines.append(f"recording: {paths.rrd}   (view: rerun {paths.rrd})")
         lines.append(
