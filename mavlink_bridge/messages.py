@@ -150,7 +150,9 @@ class Poll:
     num_uavs : int
         Number of UAVs L in the round (ids ``0 .. L-1``), 1..65535.
     schedule_seed : int
-        Seed of the round's transmit order (uint32).
+        Seed of the round's transmit order (uint32): node k transmits in slot
+        ``numpy.random.default_rng(seed).permutation(nodes)``.index(k), one OTFS frame
+        each (``scenarios.air.slot_times``); the station sends the round number.
     M, N : int
         OTFS delay and Doppler bins, 1..65535.
     delta_f_hz, carrier_hz : float

@@ -3,8 +3,15 @@
 In a polling round every UAV transmits one frame and every other UAV tries to
 receive it, so a round has L(L−1) ordered links ``rx ← tx``. All arrays here are
 ``(L, L)`` and indexed ``[rx, tx]``. A round lasts L frame times (L · 57.9 µs,
-2.9 ms at L = 50, DESIGN §5) — UAVs move millimetres in that time, so one set of
-positions serves the whole round.
+2.9 ms at L = 50, 58 ms at L = 1000, DESIGN §5). The UAVs transmit in the order the
+round's ``SWARM_POLL`` announces (:func:`transmit_order`, seeded by its
+``schedule_seed``, the round index), one frame each, so transmitter k's frame goes
+out :func:`slot_times` ``[k]`` after the round's start; with ``[ranging] timing =
+"timed"`` (the default) link ``rx ← tx`` is measured at that instant, at both UAVs'
+positions then (constant velocity over the round: at 10 m/s and 5 m/s² the
+acceleration term is 8 mm after 58 ms), and the two directions of a pair are
+measured up to a round apart. ``"snapshot"`` measures the whole round at the
+positions of its start.
 
 Order of the effects, and why:
 
@@ -57,6 +64,8 @@ __all__ = [
     "RoundMeasurement",
     "link_geometry",
     "poll_round",
+    "slot_times",
+    "transmit_order",
     "world_state",
 ]
 
@@ -175,6 +184,35 @@ def link_geometry(positions: np.ndarray, velocities: np.ndarray) -> tuple[np.nda
     return d, radial
 
 
+def transmit_order(schedule_seed: int, size: int) -> np.ndarray:
+    """The order in which the round's ``size`` nodes transmit: a permutation drawn
+    from ``SWARM_POLL.schedule_seed`` alone, so the swarm and the station agree on it
+    without sending it (and no other random stream is touched)."""
+    return np.random.default_rng(int(schedule_seed)).permutation(int(size))
+
+
+def slot_times(schedule_seed: int, size: int, frame_s: float) -> np.ndarray:
+    """(size,) seconds after the round's start at which each node transmits its frame."""
+    t = np.empty(int(size))
+    t[transmit_order(schedule_seed, size)] = np.arange(int(size)) * float(frame_s)
+    return t
+
+
+def frame_seconds(scenario: Scenario) -> float:
+    """One transmit slot: the OTFS frame N/Δf (57.9 µs at the defaults)."""
+    return float(scenario.otfs.N) / float(scenario.otfs.delta_f_hz)
+
+
+def _timed_geometry(p: np.ndarray, v: np.ndarray, slot_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`link_geometry` with link ``rx ← tx`` at the instant ``slot_s[tx]``."""
+    dv = v[:, None, :] - v[None, :, :]
+    dp = p[:, None, :] - p[None, :, :] + dv * slot_s[None, :, None]
+    d = np.linalg.norm(dp, axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        radial = np.where(d > 0, np.einsum("ijk,ijk->ij", dp, dv) / np.where(d > 0, d, 1.0), 0.0)
+    return d, radial
+
+
 def _symmetric_mask(size: int, p: float, rng: np.random.Generator) -> np.ndarray:
     """Bernoulli(p) per unordered pair, mirrored; False on the diagonal."""
     upper = np.triu(rng.random((size, size)) < p, k=1)
@@ -218,6 +256,7 @@ def poll_round(
     rng: np.random.Generator,
     *,
     silent: np.ndarray | None = None,
+    slot_s: np.ndarray | None = None,
 ) -> RoundMeasurement:
     """Simulate one polling round: every UAV transmits once, the others receive.
 
@@ -236,6 +275,10 @@ def poll_round(
         A fault: these UAVs' radios are off this round, so they neither transmit
         nor receive. Their links are drawn as usual and then blanked, so the other
         links see the same random draws as without the fault.
+    slot_s : ndarray, shape (L,), optional
+        Each node's transmit time after the round's start (:func:`slot_times`): link
+        ``rx ← tx`` is measured at ``slot_s[tx]``, with ``positions`` and
+        ``velocities`` those of the round's start. None: all at the start (snapshot).
 
     Returns
     -------
@@ -256,7 +299,15 @@ def poll_round(
         )
     cut = off[:, None] | off[None, :]
     spec = scenario.ranging
-    distances, radial = link_geometry(p, v)
+    if slot_s is None:
+        distances, radial = link_geometry(p, v)
+    else:
+        slot = np.asarray(slot_s, dtype=np.float64)
+        if slot.shape != (size,) or not np.isfinite(slot).all() or (slot < 0).any():
+            raise ScenarioError(
+                f"poll_round slot_s must be {size} finite times >= 0 (seconds); got {describe(slot_s)}"
+            )
+        distances, radial = _timed_geometry(p, v, slot)
 
     attempted = (
         _symmetric_mask(size, spec.retention, rng)

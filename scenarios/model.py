@@ -108,6 +108,7 @@ __all__ = [
 FORMATIONS = ("uniform", "grid", "two-layers", "blobs")
 MOTIONS = ("static", "constant-velocity", "random-waypoints", "formation-flight")
 RANGING_MODELS = ("otfs", "gaussian")
+LINK_TIMING = ("timed", "snapshot")
 # Independent random streams drawn from the one scenario seed (Scenario.rng).
 RNG_PURPOSES = ("formation", "motion", "air", "network", "localization", "baro")
 
@@ -231,6 +232,11 @@ class RangingSpec(Section):
         0 (default): every link in range is measured. k >= 1: a pair is measured only
         when one of the two UAVs is among the other's k nearest (each UAV ranges its
         k nearest neighbours), the k-nearest graphs of large swarms.
+    timing : str
+        ``"timed"`` (default): each link is measured when its transmitter's slot in
+        the round comes (:func:`scenarios.air.slot_times`), at both UAVs' positions
+        of that instant. ``"snapshot"``: the whole round at the positions of its
+        start (what the product did before; exact at L = 50, optimistic at L = 1000).
     """
 
     SECTION: ClassVar[str] = "ranging"
@@ -245,6 +251,7 @@ class RangingSpec(Section):
         lambda b: 0 <= b[0] <= b[1],
     )
     nearest_k: int = int_field(0, lo=0)
+    timing: str = one_of("timed", LINK_TIMING)
 
 
 def _link_budget(section: str, key: str, value: object) -> Any:
@@ -423,6 +430,10 @@ class LocalizationSpec(Section):
         The ranging accuracy the ground station assumes (> 0), for the
         refinement's weights: a property of the radio (~0.4 m for the paper's OTFS
         frame at 25 dB, DESIGN §5), not of the truth.
+    motion_compensation : bool
+        With ``[ranging] timing = "timed"``: bring every link to the round's start
+        with the tracks' predicted velocities before localizing, its σ widened by the
+        velocities' uncertainty (``localization.ranges.ranges_at_epoch``). Default on.
     """
 
     SECTION: ClassVar[str] = "localization"
@@ -433,6 +444,7 @@ class LocalizationSpec(Section):
     min_cluster_size: int = int_field(4, lo=4)
     completion: str = one_of("edm", COMPLETIONS)
     range_sigma_m: float = real(0.5, lo=0, lo_open=True)
+    motion_compensation: bool = flag(True)
 
     def options(self) -> LocalizeOptions:
         """The options handed to ``localization.localize`` (σ and seed are per call)."""

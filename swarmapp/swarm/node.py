@@ -141,7 +141,7 @@ class SwarmNode:
 
     def make_round(self, round_idx: int) -> SentRound:
         """Move to the round's time, range, and build the packets that survive the network."""
-        from scenarios.air import poll_round, world_state
+        from scenarios.air import frame_seconds, poll_round, slot_times, world_state
 
         if round_idx in self._cache:  # a re-poll: the same round again, same loss draw
             return self._cache[round_idx]
@@ -155,9 +155,12 @@ class SwarmNode:
         t0 = time.perf_counter()
         # NED truth; the beacons are nodes L .. L + B - 1 (scenarios.air.world_state)
         pos, vel = world_state(self.scenario, self.motion.positions, self.motion.velocities)
+        # each link at its transmitter's slot in the order SWARM_POLL announced
+        timed = self.scenario.ranging.timing == "timed"
         meas = poll_round(
             self.scenario, pos, vel, self.air_rng,
             silent=self.faults.silent_mask(round_idx, self.scenario.nodes),
+            slot_s=slot_times(round_idx, len(pos), frame_seconds(self.scenario)) if timed else None,
         )
         ranging_s = time.perf_counter() - t0
         reports = messages.encode_round(
