@@ -13,7 +13,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from swarmloc.errors import ConfigError, RangeMatrixError, describe
 
-__all__ = ["as_range_matrix", "edge_list", "link_sigma", "measured_mask", "symmetrized_sigma"]
+__all__ = ["as_range_matrix", "edge_list", "link_sigma", "measured_mask", "ranges_at_epoch", "symmetrized_sigma"]
 
 MIN_NODES = 4
 
@@ -110,6 +110,70 @@ def symmetrized_sigma(ranges: ArrayLike, sigma: float | ArrayLike) -> NDArray[np
     out = np.where(fwd, sig, sig.T)
     out[both] = 0.5 * np.sqrt(sig[both] ** 2 + sig.T[both] ** 2)
     return out
+
+
+def ranges_at_epoch(
+    ranges: ArrayLike,
+    slot_s: ArrayLike,
+    positions: ArrayLike,
+    velocities: ArrayLike,
+    sigma: float | ArrayLike,
+    *,
+    velocity_std_mps: float | ArrayLike = 0.0,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Bring every directed range to the round's epoch, from predicted motion.
+
+    Link ``rx ← tx`` was measured ``slot_s[tx]`` after the epoch; to first order its
+    range then was d(0) + ḋ·t with ḋ = u·(v_rx − v_tx), u the unit vector tx → rx.
+    The predicted positions give u (a metre of position error tilts u by a
+    milliradian at 1 km: negligible) and the velocities give ḋ, so
+    d(0) = d(t) − ḋ·t. A velocity error δv adds (δḋ·t)² to the range's variance,
+    δḋ² = σ_v,rx² + σ_v,tx² (per-axis stds): returned as the links' new σ. A link
+    whose ḋ cannot be formed (a NaN or coincident position or velocity) keeps its
+    value, its σ still widened: give an unknown UAV velocity 0 and an a-priori std.
+
+    Parameters
+    ----------
+    ranges : array_like, shape (L, L)
+        Raw directed ranges ``[rx, tx]``, metres, ``inf`` = not measured.
+    slot_s : array_like, shape (L,)
+        Each node's transmit time after the epoch, seconds.
+    positions, velocities : array_like, shape (L, 3)
+        Predicted at the epoch (any common frame: ḋ is frame-free); NaN rows unknown.
+    sigma : float or array_like, shape (L, L)
+        Std of each directed range as measured.
+    velocity_std_mps : float or array_like, shape (L,)
+        Per-axis std of each predicted velocity.
+
+    Returns
+    -------
+    ranges, sigma : ndarray, shape (L, L)
+    """
+    d = np.asarray(ranges, dtype=np.float64)
+    n = d.shape[0]
+    t = np.asarray(slot_s, dtype=np.float64)
+    p = np.asarray(positions, dtype=np.float64)
+    v = np.asarray(velocities, dtype=np.float64)
+    if t.shape != (n,) or p.shape != (n, 3) or v.shape != (n, 3):
+        raise ConfigError(
+            f"ranges_at_epoch needs slot_s (L,) and positions, velocities (L, 3) for L = {n}; "
+            f"got {describe(slot_s)}, {describe(positions)}, {describe(velocities)}"
+        )
+    sv = np.broadcast_to(np.asarray(velocity_std_mps, dtype=np.float64), (n,))
+    dp = p[:, None, :] - p[None, :, :]
+    dist = np.linalg.norm(dp, axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rate = np.einsum("ijk,ijk->ij", dp, v[:, None, :] - v[None, :, :]) / dist
+    dt = np.broadcast_to(t[None, :], (n, n))
+    seen = np.isfinite(d)
+    np.fill_diagonal(seen, False)
+    ok = seen & np.isfinite(rate) & (dist > 0)
+    out = d.copy()
+    out[ok] = d[ok] - rate[ok] * dt[ok]
+    sig = np.array(np.broadcast_to(np.asarray(sigma, dtype=np.float64), d.shape))
+    extra = (sv[:, None] ** 2 + sv[None, :] ** 2) * dt**2
+    sig[seen] = np.sqrt(sig[seen] ** 2 + extra[seen])
+    return out, sig
 
 
 def measured_mask(ranges: NDArray[np.float64]) -> NDArray[np.bool_]:

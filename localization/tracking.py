@@ -351,6 +351,14 @@ class SwarmTracker:
         """Per-axis RMS std of each tracked position, shape (L,); NaN without a track."""
         return self._position_std()
 
+    @property
+    def velocity_std_mps(self) -> np.ndarray:
+        """Per-axis RMS std of each tracked velocity, shape (L,); NaN without a track."""
+        out = np.full(self._size, np.nan)
+        for i, track in self._tracks.items():
+            out[i] = math.sqrt(np.trace(track.kf.P[_DIM:, _DIM:]) / _DIM)
+        return out
+
     def _collect(self, offset: int) -> np.ndarray:
         out = np.full((self._size, _DIM), np.nan)
         for i, track in self._tracks.items():

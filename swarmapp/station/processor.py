@@ -195,6 +195,13 @@ class RoundProcessor:
         self.options = scenario.localization.options()
         self.range_sigma = float(scenario.localization.range_sigma_m)
         self.period_s = float(scenario.rounds.period_s)
+        # links measured at their transmit slots: brought to the round's start (issue 17)
+        from scenarios.air import frame_seconds
+
+        self.compensate = scenario.ranging.timing == "timed" and scenario.localization.motion_compensation
+        self.frame_s = frame_seconds(scenario)
+        self.prior_speed = float(scenario.motion.speed_mps + scenario.motion.jitter_mps)
+        self._epoch: tuple[np.ndarray, Any] | None = None  # this round's (ranges, σ) as localized
         # the world frame: beacons (nodes L .. L + B - 1) and the baro the UAVs report
         self.anchors = scenario.anchors_model()
         self.altitude_sigma = float(scenario.baro.noise_m) if scenario.baro.enabled else None
@@ -275,8 +282,9 @@ class RoundProcessor:
         try:
             if rnd.num_uavs < 4:
                 raise ConfigError(f"round {rnd.round}: num_uavs must be >= 4 to localize; got {rnd.num_uavs}")
+            ranges, sigma = self._epoch = self._at_epoch(rnd, sim_time)
             res = localize(
-                rnd.ranges, self.options, range_sigma=self.range_sigma, random_state=rnd.round,
+                ranges, self.options, range_sigma=sigma, random_state=rnd.round,
                 **self._world(rnd),
             )
             if not len(res.components):
@@ -332,6 +340,36 @@ class RoundProcessor:
         if self.on_outcome is not None:
             self.on_outcome(out)
         return out
+
+    def _at_epoch(self, rnd: AssembledRound, t: float) -> tuple[np.ndarray, Any]:
+        """The round's ranges at its start and their σ (issue 17).
+
+        With timed links, each is brought to the round's start by the tracks' predicted
+        motion, its σ widened by their velocity uncertainty; a UAV without a track
+        (the first rounds) has no known motion: its links keep their value, their σ
+        widened by the scenario's speed as the velocity's a-priori std, so that the
+        first rounds' fits are honest about what the motion within a round can do.
+        """
+        if not self.compensate:
+            return rnd.ranges, self.range_sigma
+        from localization.ranges import ranges_at_epoch
+        from scenarios.air import slot_times
+
+        n = rnd.num_uavs
+        pos, vel, vstd = np.zeros((n, 3)), np.zeros((n, 3)), np.full(n, self.prior_speed)
+        tracker = self.tracker
+        if tracker is not None and tracker.t_s is not None and t >= tracker.t_s:
+            m = min(n, len(tracker.positions))
+            pred, v, sv = tracker.predicted(t)[:m], tracker.velocities[:m], tracker.velocity_std_mps[:m]
+            has = np.isfinite(pred[:, 0]) & np.isfinite(v[:, 0]) & np.isfinite(sv)
+            idx = np.flatnonzero(has)
+            pos[idx], vel[idx], vstd[idx] = pred[idx], v[idx], sv[idx]
+            if self.anchors is not None and tracker.fixed_frame:  # beacons stand still where surveyed (NED)
+                keep = self.anchors.ids < n
+                ids = self.anchors.ids[keep]
+                pos[ids], vel[ids], vstd[ids] = self.anchors.positions[keep], 0.0, 0.0
+        slots = slot_times(rnd.round, n, self.frame_s)
+        return ranges_at_epoch(rnd.ranges, slots, pos, vel, self.range_sigma, velocity_std_mps=vstd)
 
     def _world(self, rnd: AssembledRound) -> dict[str, Any]:
         """``localize``'s anchors and altitudes for this round (none in a relative scenario)."""
@@ -435,7 +473,6 @@ class RoundProcessor:
         """Scores against the simulation-only truth, if it arrived."""
         from localization.crlb import position_covariance
         from localization.metrics import anchor_rmse, gauge_free_rmse, localized_errors
-        from localization.ranges import symmetrized_sigma
 
         truth = rnd.truth_positions
         if truth is None or res is None:
@@ -457,7 +494,7 @@ class RoundProcessor:
             except SwarmlocError:  # anchors unplaced or coplanar this round
                 pass
         if rnd.num_uavs <= CRLB_MAX_UAVS and known.all() and loc.sum() >= 4:
-            sigma = symmetrized_sigma(rnd.ranges, self.range_sigma)  # two-way pairs: σ/√2
+            sigma = self._sigma(rnd)  # two-way pairs: σ/√2
             # the bound of the same UAVs, on the links the map used, same gauge
             placed = ~np.isnan(res.positions).any(axis=1)
             used = np.isfinite(rnd.ranges) & placed[:, None] & placed[None, :]
@@ -471,11 +508,17 @@ class RoundProcessor:
             self._score_ned(out, rnd, res, loc, known)
         out.latency_s["score"] = time.perf_counter() - t0
 
+    def _sigma(self, rnd: AssembledRound) -> np.ndarray:
+        """Each symmetrized range's σ as this round was localized (for its CRLB)."""
+        from localization.ranges import symmetrized_sigma
+
+        ranges, sigma = self._epoch if self._epoch is not None else (rnd.ranges, self.range_sigma)
+        return symmetrized_sigma(ranges, sigma)
+
     def _score_ned(self, out: RoundOutcome, rnd: AssembledRound, res: Any, loc: np.ndarray, known: np.ndarray) -> None:
         """An anchored round's errors in NED (no fit), its anchored CRLB and NEES."""
         from localization.crlb import anchored_covariance
         from localization.metrics import nees
-        from localization.ranges import symmetrized_sigma
 
         truth = rnd.truth_positions
         err = res.positions[loc] - truth[loc]
@@ -491,7 +534,7 @@ class RoundProcessor:
                 out.rmse_track_ned_m = float(np.sqrt(np.mean(np.sum(terr**2, axis=1))))
                 out.nees_track = float(np.mean(nees(terr, self.tracker.position_cov[ok])))
         if known.all() and rnd.num_uavs <= CRLB_MAX_UAVS:
-            sigma = symmetrized_sigma(rnd.ranges, self.range_sigma)
+            sigma = self._sigma(rnd)
             placed = ~np.isnan(res.positions).any(axis=1)
             used = np.isfinite(rnd.ranges) & placed[:, None] & placed[None, :]
             idx = np.flatnonzero(placed)
