@@ -32,6 +32,7 @@ from localization.paper import DEVIATIONS
 from swarmloc.errors import ConfigError
 
 from .geometry_study import geometry_study
+from .motion_study import motion_study
 from .trials import StudyOutput, run_parallel, trial_rng, write_csv
 
 __all__ = [
@@ -676,6 +677,7 @@ STUDIES: dict[str, Callable[..., StudyOutput]] = {
     "ablation": ablation_study,
     "timing": timing_study,
     "geometry": geometry_study,
+    "motion": motion_study,
 }
 
 

@@ -24,6 +24,7 @@ __all__ = [
     "plot_cluster_snapshot",
     "plot_geometry",
     "plot_isac",
+    "plot_motion",
     "plot_rmse_heatmaps",
     "plot_rmse_vs_retention",
     "plot_timing",
@@ -628,4 +629,44 @@ def plot_timing(
         ax.legend(fontsize="x-small")
     if title:
         fig.suptitle(title)
+    return _finish(fig, path)
+
+
+def plot_motion(rows: Sequence[Mapping[str, object]], path: str | Path | None = None) -> Figure:
+    """The motion study: RMSE over the CRLB against swarm size, per speed and variant.
+
+    Parameters
+    ----------
+    rows : list of dict
+        :func:`scenarios.motion_study.motion_study` rows (keys ``L``, ``speed_mps``,
+        ``variant``, ``rmse_m``, ``crlb_m``).
+    path : str or Path, optional
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        One panel per speed.
+    """
+    speeds = sorted({float(r["speed_mps"]) for r in rows})
+    if not speeds:
+        raise SwarmlocError("rows must hold at least one speed; got none")
+    fig = Figure(figsize=(5.0 * len(speeds), 4.0), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(speeds), sharey=True))
+    variants = ("snapshot", "timed", "compensated")
+    for ax, speed in zip(axes, speeds, strict=True):
+        for k, variant in enumerate(variants):
+            sel = [r for r in rows if float(r["speed_mps"]) == speed and r["variant"] == variant]
+            sizes = sorted({int(r["L"]) for r in sel})  # type: ignore[call-overload]
+            ratio = [
+                float(np.nanmedian([float(r["rmse_m"]) / float(r["crlb_m"]) for r in sel if int(r["L"]) == n]))  # type: ignore[call-overload]
+                for n in sizes
+            ]
+            ax.plot(sizes, ratio, _MARKERS[k] + "-", label=variant)
+        ax.axhline(1.0, color="k", ls="--", lw=0.8)
+        ax.set_xscale("log")
+        ax.set_xlabel("UAVs L (a round lasts L × 57.9 µs)")
+        ax.set_title(f"{speed:g} m/s, random headings")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_ylabel("median RMSE / CRLB (localized UAVs)")
+    axes[0].legend(fontsize="small", loc="upper left")
     return _finish(fig, path)
