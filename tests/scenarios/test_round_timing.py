@@ -102,3 +102,19 @@ def test_the_station_brings_timed_links_to_the_round_start(compensate: bool) -> 
         assert out.rmse_raw_m < 2.0 * out.crlb_m
     else:  # as measured: the motion within the round breaks the fit, or the map is far off
         assert out.localized == 0 or out.rmse_raw_m > 5.0 * out.crlb_m
+
+
+def test_motion_study_trial_compensation_recovers_the_snapshot(tmp_path) -> None:
+    from scenarios.motion_study import VARIANTS, _motion_trial, motion_table
+    from viz.figures import plot_motion
+
+    rows = _motion_trial(0, 0, 0, 200, 20.0)
+    by = {r["variant"]: r for r in rows}
+    assert [r["variant"] for r in rows] == list(VARIANTS)
+    assert all(r["coverage"] > 0.9 and np.isfinite(r["crlb_m"]) for r in rows)
+    # the same noise draws: compensated within 10 % of the snapshot; the CRLB widens a little
+    assert by["compensated"]["rmse_m"] <= 1.1 * by["snapshot"]["rmse_m"]
+    assert by["compensated"]["crlb_m"] >= by["snapshot"]["crlb_m"]
+    assert "| 200 |" in motion_table(rows)
+    plot_motion(rows, tmp_path / "m.png")
+    assert (tmp_path / "m.png").stat().st_size > 1000
