@@ -2,19 +2,27 @@
 
 ::
 
-    ┌──────────────────────────────┬───────────────────────┐
-    │ [Swarm | Cluster maps] tabs  │ Accuracy   (metrics/accuracy)
-    │  Spatial3DView origin=world  │ Network    (metrics/network)
-    │                              │ [Latency | Other] tabs
-    │                              │ Events     (TextLogView)
-    └──────────────────────────────┴───────────────────────┘
-       column shares 3 : 2, time panel on the ``round`` timeline
+    ┌──────────────────────────────┬──────────────────────────────────┐
+    │ Swarm                        │ Gauge-free RMSE, m   (accuracy)  │
+    │  Spatial3DView origin=world  │ Latency, ms          (latency)   │
+    │  (world/links hidden)        │ Residual, m │ Count  (residuals, network)
+    │                              │ Fraction             (fractions) │
+    │                              │ Events (TextLogView)             │
+    └──────────────────────────────┴──────────────────────────────────┘
+       column shares 3 : 2; time panel collapsed, following the last round
+
+The blueprint and selection panels start collapsed, so the views get the
+screen. There is no cluster-maps view: the station's result carries no
+per-cluster local maps, and cluster memberships and public nodes are drawn in
+the swarm view (``swarmloc experiment clusters`` records the paper's Figs. 2/3).
 """
 
 from __future__ import annotations
 
 import numpy as np
 import rerun.blueprint as rrb
+from rerun.blueprint.archetypes import TextLogColumns
+from rerun.blueprint.components import TextLogColumn
 
 from swarmloc.errors import ConfigError, describe
 from viz import paths
@@ -58,20 +66,42 @@ def eye_for_bounds(lower_m: np.ndarray, upper_m: np.ndarray) -> tuple[np.ndarray
     return position, centre
 
 
+def _series_title(title: str, names: tuple[str, ...]) -> str:
+    """``"Accuracy, m — raw (blue) · CRLB (grey)"``: the legend in the title, off the data."""
+    return f"{title} — " + " · ".join(names) if names else title
+
+
 def default_blueprint(
-    *, scene_bounds_m: tuple[np.ndarray, np.ndarray] | None = None
+    *,
+    scene_bounds_m: tuple[np.ndarray, np.ndarray] | None = None,
+    error_scale: float = 1.0,
+    track_history: int = 20,
 ) -> rrb.Blueprint:
-    """The default layout: 3-D swarm view beside the metric plots and event log.
+    """The default layout: the swarm beside one plot per unit and the event log.
 
     Parameters
     ----------
     scene_bounds_m : (lower (3,), upper (3,)) or None
         Box the camera frames (e.g. the scenario cube, in the frame the estimate
         is logged in). ``None`` lets the viewer fit the camera to the data.
+    error_scale : float
+        Magnification of the error arrows and 3σ ellipsoids (named in the
+        swarm view's title, so the picture is never read at the wrong scale).
+    track_history : int
+        Rounds of track steps shown as a trail (the visible time range of
+        ``world/tracks``; every other entity shows its latest value).
 
     Returns
     -------
     rerun.blueprint.Blueprint
+
+    Notes
+    -----
+    The measured links are hidden (an entity override, toggled in the
+    blueprint panel): the first picture is the swarm, not its graph. Plot
+    legends are off and the series' colours (``viz.colors.SERIES_RGB``) are
+    named in each title instead, because an in-plot legend covers data at any
+    corner; hovering a curve names it too.
     """
     eye = None
     if scene_bounds_m is not None:
@@ -82,36 +112,68 @@ def default_blueprint(
             look_target=target,
             eye_up=(0.0, 0.0, 1.0),
         )
+    scale = "" if error_scale == 1 else f" ×{error_scale:g}"
     swarm = rrb.Spatial3DView(
-        name="Swarm",
+        name=(
+            "Swarm — colour: cluster · gold: public node · grey: truth · "
+            f"black arrow: error{scale} · rings: 3σ{scale} (legend in Events)"
+        ),
         origin=paths.WORLD,
         eye_controls=eye,
         line_grid=rrb.LineGrid3D(visible=True),
+        overrides={
+            paths.WORLD_LINKS: rrb.EntityBehavior(visible=False),
+            paths.WORLD_TRACKS: [
+                rrb.VisibleTimeRanges(
+                    timeline=paths.ROUND_TIMELINE,
+                    start=rrb.TimeRangeBoundary.cursor_relative(seq=-(int(track_history) - 1)),
+                    end=rrb.TimeRangeBoundary.cursor_relative(),
+                )
+            ],
+        },
     )
-    cluster_maps = rrb.Spatial3DView(name="Cluster maps", origin=paths.CLUSTER_MAPS)
+    no_legend = rrb.PlotLegend(visible=False)
 
-    def series(group: str, name: str) -> rrb.TimeSeriesView:
-        return rrb.TimeSeriesView(name=name, origin=f"{paths.METRICS}/{group}")
+    def series(group: str, title: str, names: tuple[str, ...] = (), **kw: object) -> rrb.TimeSeriesView:
+        unit = paths.METRIC_UNITS[group]
+        head = title if unit in ("count", "fraction") else f"{title}, {unit}"
+        return rrb.TimeSeriesView(
+            name=_series_title(head, names),
+            origin=f"{paths.METRICS}/{group}",
+            plot_legend=no_legend,
+            **kw,  # type: ignore[arg-type]
+        )
 
-    known = [g for g in paths.METRIC_GROUPS if g != "other"]
-    other = rrb.TimeSeriesView(
-        name="Other metrics",
-        origin=paths.METRICS,
-        contents=[f"+ {paths.METRICS}/**", *(f"- {paths.METRICS}/{g}/**" for g in known)],
-    )
     right = rrb.Vertical(
-        series("accuracy", "Accuracy"),
-        series("network", "Network"),
-        rrb.Tabs(series("latency", "Latency"), other, active_tab=0),
-        rrb.TextLogView(name="Events", origin=paths.EVENTS),
-        row_shares=[3, 2, 2, 2],
+        series("accuracy", "Gauge-free RMSE", ("raw (blue)", "tracked (orange)", "CRLB (grey)")),
+        series("latency", "Latency", ("total (grey)", "localize (blue)", "track (orange)", "record (red)")),
+        rrb.Horizontal(
+            series("residuals", "Residual", ("rms blue", "max red")),
+            series("network", "Count", ("links blue", "rejected red")),
+        ),
+        series(
+            "fractions",
+            "Fraction",
+            ("UAVs localized (green)", "UAVs ambiguous (orange)", "reports lost (red)"),
+            axis_y=rrb.ScalarAxis(range=(-0.02, 1.05)),
+        ),
+        rrb.TextLogView(
+            name="Events",
+            origin=paths.EVENTS,
+            # the entity path says nothing here (all are events): its width goes to the text
+            columns=TextLogColumns(
+                text_log_columns=[
+                    TextLogColumn("LogLevel"),
+                    TextLogColumn("Body"),
+                    TextLogColumn("EntityPath", visible=False),
+                ]
+            ),
+        ),
+        row_shares=[3, 2, 2, 2, 3],
     )
     return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Tabs(swarm, cluster_maps, active_tab=0),
-            right,
-            column_shares=[3, 2],
-        ),
-        rrb.TimePanel(timeline=paths.ROUND_TIMELINE),
-        collapse_panels=False,
+        rrb.Horizontal(swarm, right, column_shares=[3, 2]),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline=paths.ROUND_TIMELINE, state="collapsed", play_state="following"),
     )

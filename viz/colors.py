@@ -10,11 +10,15 @@ import numpy as np
 from matplotlib import colormaps
 
 __all__ = [
+    "ANCHOR_RGB",
     "ERROR_RGB",
     "PUBLIC_RGB",
     "RESIDUAL_CMAP",
+    "SERIES_RGB",
+    "STATUS_RGB",
     "TRACK_RGB",
     "TRUTH_RGB",
+    "UNCERTAINTY_RGBA",
     "UNCLUSTERED_RGB",
     "cluster_colors",
     "residual_colors",
@@ -22,9 +26,38 @@ __all__ = [
 
 TRUTH_RGB = (170, 170, 170)
 PUBLIC_RGB = (255, 215, 0)
-ERROR_RGB = (230, 60, 60)
+ERROR_RGB = (25, 25, 25)  # black: no cluster colour is near it
 TRACK_RGB = (120, 170, 255)
 UNCLUSTERED_RGB = (255, 255, 255)
+ANCHOR_RGB = (20, 20, 20)
+UNCERTAINTY_RGBA = (80, 80, 100, 170)
+
+STATUS_RGB: dict[str, tuple[int, int, int]] = {
+    "ambiguous": (255, 140, 0),  # a mirror twin or fold: two places fit
+    "flexible": (170, 60, 220),  # placed, but free to move (not rigid)
+    "unplaced": (220, 30, 30),  # not placed at all this round
+}
+"""Marker colour of a UAV by ``LocalizationResult.status`` (``"unique"`` is not marked)."""
+
+SERIES_RGB: dict[str, tuple[int, int, int]] = {
+    "rmse_raw_m": (31, 119, 180),
+    "rmse_tracked_m": (255, 127, 14),
+    "crlb_m": (110, 110, 110),
+    "rmse_raw_anchor4_m": (44, 160, 44),
+    "range_residual_rms_m": (31, 119, 180),
+    "range_residual_max_m": (214, 39, 40),
+    "total_ms": (110, 110, 110),
+    "localize_ms": (31, 119, 180),
+    "track_ms": (255, 127, 14),
+    "score_ms": (44, 160, 44),
+    "record_ms": (214, 39, 40),
+    "links_received": (31, 119, 180),
+    "rejected_packets": (214, 39, 40),
+    "localized_fraction": (44, 160, 44),
+    "ambiguous_fraction": (255, 140, 0),
+    "packet_loss": (214, 39, 40),
+}
+"""Fixed colours of the station's series, so a plot's title can name them."""
 
 RESIDUAL_CMAP = "RdYlGn_r"
 """Green (residual 0) → yellow → red (residual ≥ scale)."""

@@ -3,20 +3,26 @@
 One place owns the entity tree so the recorder, the blueprint and the tests
 agree on it::
 
-    /                      ViewCoordinates (static, right-handed, Z up)
-    world/truth            Points3D   true positions (simulation only)
-    world/estimate         Points3D   estimate, class id = cluster index, labelled
+    world                  ViewCoordinates (static: right-handed, Z up; Z down in NED)
+    world/truth            Points3D   true positions (simulation only), small grey
+    world/estimate         Points3D   localized UAVs, class id = cluster index, labelled
     world/estimate/public  Points3D   public nodes (shared by merged clusters)
-    world/tracks           LineStrips3D  recent tracked history per UAV
-    world/error            Arrows3D   estimate -> truth
-    world/links            LineStrips3D  measured links, coloured by range residual
-    cluster_maps/cNN       Points3D   per-cluster local maps, side by side
-    metrics/<group>/<name> Scalars    time series (groups below)
-    events                 TextLog    round timed out, graph not rigid, ...
+    world/status           Points3D   UAVs not uniquely localized, coloured by status
+    world/uncertainty      Ellipsoids3D  3σ ellipsoid per localized UAV (× error scale)
+    world/error            Arrows3D   estimate -> truth (× error scale)
+    world/tracks           LineStrips3D  trail of the last N tracked positions per UAV
+    world/links            LineStrips3D  measured links by range residual (hidden by default)
+    world/anchors          Points3D   anchors of the world frame, when there are any
+    world/axes             Arrows3D   N, E, D axes, in a NED frame only
+    metrics/<group>/<name> Scalars    time series, one plot per group (below)
+    events                 TextLog    one line per round; timeouts, silent UAVs, ...
+    events/legend          TextLog    (static) what the colours of the swarm view mean
 
-Metric groups: a metric key ``"group/name"`` is used as given; a bare ``"name"``
-is put in a group by :func:`metric_group` so the default blueprint can show
-accuracy, network and latency series in separate plots.
+Every kind is one batched entity, never one entity per UAV, so a 1000-UAV
+swarm is a handful of entities.
+
+Metric groups, one unit each: a metric key ``"group/name"`` is used as given; a
+bare ``"name"`` is put in a group by :func:`metric_group`.
 """
 
 from __future__ import annotations
@@ -26,20 +32,24 @@ import re
 from swarmloc.errors import SwarmlocError, describe
 
 __all__ = [
-    "CLUSTER_MAPS",
     "EVENTS",
+    "EVENTS_LEGEND",
     "METRICS",
     "METRIC_GROUPS",
+    "METRIC_UNITS",
     "ROUND_TIMELINE",
     "SIM_TIME_TIMELINE",
     "WORLD",
+    "WORLD_ANCHORS",
+    "WORLD_AXES",
     "WORLD_ERROR",
     "WORLD_ESTIMATE",
     "WORLD_LINKS",
     "WORLD_PUBLIC",
+    "WORLD_STATUS",
     "WORLD_TRACKS",
     "WORLD_TRUTH",
-    "cluster_map_path",
+    "WORLD_UNCERTAINTY",
     "metric_entity_path",
     "metric_group",
 ]
@@ -56,21 +66,38 @@ WORLD_PUBLIC = "world/estimate/public"
 WORLD_TRACKS = "world/tracks"
 WORLD_ERROR = "world/error"
 WORLD_LINKS = "world/links"
-CLUSTER_MAPS = "cluster_maps"
+WORLD_STATUS = "world/status"
+WORLD_UNCERTAINTY = "world/uncertainty"
+WORLD_ANCHORS = "world/anchors"
+WORLD_AXES = "world/axes"
 METRICS = "metrics"
 EVENTS = "events"
+EVENTS_LEGEND = "events/legend"
+"""Apart from ``events``: a static row would shadow every temporal row of its entity."""
 
-METRIC_GROUPS: tuple[str, ...] = ("accuracy", "network", "latency", "other")
+METRIC_UNITS: dict[str, str] = {
+    "accuracy": "m",
+    "residuals": "m",
+    "latency": "ms",
+    "stages": "ms",
+    "network": "count",
+    "fractions": "fraction",
+}
+"""Unit of each plotted metric group: a group holds series of one unit only."""
+
+METRIC_GROUPS: tuple[str, ...] = (*METRIC_UNITS, "other")
 """Groups the default blueprint plots separately (``metrics/<group>/...``)."""
 
 # Rules for bare keys, tried in order, the first hit wins: a rule hits when a
 # ``_``-separated token of the key starts with one of its prefixes (tokens, not
 # substrings, so "context" is not "tx" and "timeouts" is network, not latency).
 _GROUP_RULES: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("accuracy", ("rmse", "crlb", "error", "residual", "bound")),
+    ("residuals", ("residual",)),
+    ("fractions", ("fraction", "ratio", "loss")),
+    ("accuracy", ("rmse", "crlb", "error", "bound")),
     (
         "network",
-        ("link", "packet", "loss", "reject", "drop", "bytes", "msg", "timeout", "rx", "tx"),
+        ("link", "packet", "reject", "drop", "bytes", "msg", "timeout", "rx", "tx"),
     ),
     ("latency", ("latency", "duration", "elapsed", "stage", "time")),
 )
@@ -86,8 +113,9 @@ def metric_group(name: str) -> str:
     """Group of a bare metric name, one of :data:`METRIC_GROUPS`.
 
     Tried in order on the ``_``-separated tokens of the key: a token starting with
-    ``rmse``/``crlb``/``error``/``residual``/``bound`` → accuracy;
-    ``link``/``packet``/``loss``/``reject``/``drop``/``bytes``/``msg``/``timeout``/``rx``/``tx``
+    ``residual`` → residuals; ``fraction``/``ratio``/``loss`` → fractions;
+    ``rmse``/``crlb``/``error``/``bound`` → accuracy;
+    ``link``/``packet``/``reject``/``drop``/``bytes``/``msg``/``timeout``/``rx``/``tx``
     → network; ``latency``/``duration``/``elapsed``/``stage``/``time`` or a
     ``_s``/``_ms``/``_us`` suffix → latency; anything else → other.
     """
@@ -128,8 +156,3 @@ def metric_entity_path(key: str) -> str:
     if len(parts) == 1:
         parts = [metric_group(parts[0]), parts[0]]
     return "/".join([METRICS, *parts])
-
-
-def cluster_map_path(cluster_index: int) -> str:
-    """Entity path of the local map of cluster ``cluster_index`` (``cluster_maps/c03``)."""
-    return f"{CLUSTER_MAPS}/c{int(cluster_index):02d}"

@@ -5,10 +5,16 @@ global one), so several recorders and tests do not interfere. The entity tree
 and timelines are listed in :mod:`viz.paths`; the layout in :mod:`viz.blueprint`.
 
 Frames: every position array given for one round (``estimate``, ``truth``,
-``tracks``) must be in the same frame. When truth is known the caller passes the
-estimate already aligned to truth (``localization.metrics.align``); otherwise
-the raw estimate in its own arbitrary rigid frame. The world is drawn
-right-handed with Z up.
+``tracks``, ``status_positions``, ``position_cov``, ``anchors``) must be in the
+same frame. When truth is known the caller passes the estimate already aligned
+to truth (``localization.metrics.align``); otherwise the raw estimate in its own
+arbitrary rigid frame, drawn right-handed with Z up. With ``frame="ned"`` the
+positions are local NED (x north, y east, z down): the world is declared Z down
+and the N, E, D axes are drawn.
+
+How wrong and how sure: errors of a good map are centimetres in a kilometre, so
+the error arrows and 3σ ellipsoids are drawn magnified by ``error_scale`` about
+each estimate (named in the swarm view's title); positions are never scaled.
 
 A recording is valid (``rerun rrd verify`` passes) only once its stream is
 closed. The recorder closes on ``close()``, on leaving its ``with`` block
@@ -24,7 +30,6 @@ import atexit
 import logging
 import math
 import threading
-from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +38,7 @@ from typing import Any
 
 import numpy as np
 import rerun as rr
-from scipy.spatial.distance import cdist
+from scipy.spatial.transform import Rotation
 
 from swarmloc.errors import ConfigError, RangeMatrixError, SwarmlocError, describe
 from swarmloc.validate import check_int, check_real
@@ -45,6 +50,7 @@ __all__ = [
     "MeasuredLinks",
     "SwarmRecorder",
     "cluster_class_ids",
+    "covariance_ellipsoids",
     "measured_links",
 ]
 
@@ -65,16 +71,59 @@ _LEVELS = {
 
 # Sizes in UI points (negative radii), so the picture reads the same for a
 # 100 m and a 10 km swarm.
-_R_ESTIMATE = -5.0
-_R_TRUTH = -3.5
-_R_PUBLIC = -9.0
-_R_TRACK = -1.2
-_R_ERROR = -1.2
+_R_ESTIMATE = -6.0
+_R_TRUTH = -2.5
+_R_PUBLIC = -9.5
+_R_STATUS = -8.0
+_R_ANCHOR = -10.0
+_R_TRACK = -0.9
+_TRAIL_ALPHA = 90
+_R_ERROR = -1.5
 _R_LINK = -0.8
+_R_SHELL = -0.6
+_SIGMAS = 3.0  # ellipsoid half-axes in standard deviations
+_MAX_STATUS_LABELS = 20  # above this many marked UAVs, labels on hover only
+FRAMES = ("relative", "ned")
 _CLASS_BLOCK = 32  # annotation context grows in blocks of this many clusters
 
-_RESIDUAL_RMS_KEY = "accuracy/range_residual_rms_m"
-_RESIDUAL_MAX_KEY = "accuracy/range_residual_max_m"
+_RESIDUAL_RMS_KEY = "residuals/range_residual_rms_m"
+_RESIDUAL_MAX_KEY = "residuals/range_residual_max_m"
+
+
+def covariance_ellipsoids(
+    cov: np.ndarray, *, sigmas: float = _SIGMAS
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Half-axes and orientation of the ``sigmas``-σ ellipsoid of each 3×3 covariance.
+
+    Parameters
+    ----------
+    cov : (n, 3, 3) float
+        Symmetric positive semi-definite covariances; a block with any
+        non-finite entry (a UAV that is not localized) is skipped.
+    sigmas : float
+        Half-axis = ``sigmas`` × √eigenvalue.
+
+    Returns
+    -------
+    keep : (n,) bool
+        Which blocks gave an ellipsoid.
+    half_sizes : (m, 3) float
+        Half-axes in metres along the ellipsoid's own x, y, z.
+    quaternions : (m, 4) float
+        Rotation from those axes to the frame, ``xyzw`` (Rerun's order).
+    """
+    c = np.asarray(cov, dtype=float)
+    if c.ndim != 3 or c.shape[1:] != (3, 3):
+        raise SwarmlocError(f"position_cov must have shape (L, 3, 3); got shape {c.shape}")
+    keep = np.all(np.isfinite(c), axis=(1, 2))
+    if not keep.any():
+        return keep, np.zeros((0, 3)), np.zeros((0, 4))
+    sym = 0.5 * (c[keep] + c[keep].transpose(0, 2, 1))
+    w, v = np.linalg.eigh(sym)  # columns of v: principal axes
+    # eigh may return a reflection; flip one axis so v is a rotation
+    v[np.linalg.det(v) < 0, :, 0] *= -1.0
+    half = sigmas * np.sqrt(np.clip(w, 0.0, None))
+    return keep, half, Rotation.from_matrix(v).as_quat()
 
 
 def cluster_class_ids(num_uavs: int, clusters: Sequence[np.ndarray] | None) -> np.ndarray:
@@ -152,6 +201,19 @@ class MeasuredLinks:
     drawn: np.ndarray
 
 
+_UPPER: dict[int, np.ndarray] = {}
+
+
+def _upper_mask(num: int) -> np.ndarray:
+    """``(num, num)`` bool, True above the diagonal (cached: ``np.triu`` on bools is slow)."""
+    mask = _UPPER.get(num)
+    if mask is None:
+        mask = np.triu(np.ones((num, num), dtype=bool), k=1)
+        _UPPER.clear()  # one swarm size at a time (1 MB at L = 1000)
+        _UPPER[num] = mask
+    return mask
+
+
 def measured_links(estimate: np.ndarray, ranges: np.ndarray, *, max_links: int) -> MeasuredLinks:
     """Pairs with a measured range and both ends placed, with their residuals.
 
@@ -180,19 +242,27 @@ def measured_links(estimate: np.ndarray, ranges: np.ndarray, *, max_links: int) 
         )
     measured = np.isfinite(r)
     placed = _placed(est)
-    mask = np.triu(measured | measured.T, k=1)
-    mask &= placed[:, None]
-    mask &= placed[None, :]
-    # Flat indices and 1-D takes: cheaper than 2-D fancy indexing at large L.
+    mask = measured | measured.T
+    mask &= _upper_mask(num)
+    if not placed.all():
+        mask &= placed[:, None]
+        mask &= placed[None, :]
+    # Flat indices and 1-D takes: 2-D fancy indexing is several times slower at large L.
     flat = np.flatnonzero(mask)
-    i, j = np.divmod(flat, num)
+    i = np.repeat(np.arange(num, dtype=np.intp), np.count_nonzero(mask, axis=1))
+    j = flat - i * num
     mirror = j * num + i
     r_flat, m_flat = r.ravel(), measured.ravel()
     r_ij, r_ji = r_flat.take(flat), r_flat.take(mirror)
     ok_ij, ok_ji = m_flat.take(flat), m_flat.take(mirror)
     r_pair = np.where(ok_ij & ok_ji, 0.5 * (r_ij + r_ji), np.where(ok_ij, r_ij, r_ji))
-    pos = np.where(placed[:, None], est, 0.0)
-    residual = np.abs(cdist(pos, pos).ravel().take(flat) - r_pair)
+    # per coordinate: takes from an L-vector stay in cache
+    sq = np.zeros(flat.size)
+    for axis in range(3):
+        col = np.ascontiguousarray(est[:, axis])
+        d = col.take(i) - col.take(j)
+        sq += d * d
+    residual = np.abs(np.sqrt(sq) - r_pair)
     if i.size > max_links:
         # Step (n-1)/(max_links-1) > 1, so the rounded indices are strictly increasing.
         drawn = np.linspace(0, i.size - 1, max_links).round().astype(np.intp)
@@ -235,8 +305,15 @@ class SwarmRecorder:
         Residual metrics always use all links.
     residual_scale_m : float
         Range residual drawn fully red (colour scale 0 … this, saturating).
+    error_scale : float
+        Magnification (>= 1) of the error arrows and 3σ ellipsoids about each
+        estimate; named in the swarm view's title.
+    frame : str
+        ``"relative"`` (an arbitrary rigid frame, drawn Z up) or ``"ned"``
+        (local north-east-down: Z down, with N/E/D axes drawn).
     viewer_port, grpc_port, web_port : int
-        Ports of the native viewer, the served gRPC stream and the web viewer.
+        Ports of the native viewer, the served gRPC stream and the web viewer;
+        0 = a free port (the URLs in ``live`` say which).
     open_browser : bool
         With ``serve``, also open the system browser.
     spawn_timeout_s : float
@@ -280,6 +357,8 @@ class SwarmRecorder:
         track_history: int = 20,
         max_links: int = 5000,
         residual_scale_m: float = 5.0,
+        error_scale: float = 1.0,
+        frame: str = "relative",
         viewer_port: int = 9876,
         grpc_port: int = 9877,
         web_port: int = 9090,
@@ -296,6 +375,8 @@ class SwarmRecorder:
             track_history=track_history,
             max_links=max_links,
             residual_scale_m=residual_scale_m,
+            error_scale=error_scale,
+            frame=frame,
             ports={"viewer_port": viewer_port, "grpc_port": grpc_port, "web_port": web_port},
             spawn_timeout_s=spawn_timeout_s,
         )
@@ -303,14 +384,16 @@ class SwarmRecorder:
         self._uav_labels = list(uav_labels) if uav_labels is not None else None
         self._max_links = int(max_links)
         self._residual_scale_m = float(residual_scale_m)
-        self._history: deque[np.ndarray] = deque(maxlen=int(track_history))
+        self._error_scale = float(error_scale)
+        self._frame = frame
+        self._axes_logged = False
+        self._last_track: np.ndarray | None = None
         self._lock = threading.RLock()
         self._closed = False
         self._rrd_path = Path(rrd_path) if rrd_path is not None else None
         self._logged: set[str] = set()  # entities holding data that a later round may need to clear
         self._styled: dict[str, str] = {}  # metric entity path -> first key that mapped to it
         self._num_classes = 0
-        self._num_cluster_maps = 0
         self._label_cache: np.ndarray | None = None
 
         sinks: list[Any] = []
@@ -362,7 +445,12 @@ class SwarmRecorder:
             self._closed = True
             return
         self._rec.set_sinks(
-            *sinks, default_blueprint=default_blueprint(scene_bounds_m=scene_bounds_m)
+            *sinks,
+            default_blueprint=default_blueprint(
+                scene_bounds_m=scene_bounds_m,
+                error_scale=self._error_scale,
+                track_history=int(track_history),
+            ),
         )
         if recording_name:
             self._rec.send_recording_name(recording_name)
@@ -382,6 +470,8 @@ class SwarmRecorder:
         track_history: int,
         max_links: int,
         residual_scale_m: float,
+        error_scale: float,
+        frame: str,
         ports: Mapping[str, int],
         spawn_timeout_s: float,
     ) -> None:
@@ -404,8 +494,11 @@ class SwarmRecorder:
         check_int("SwarmRecorder.track_history", track_history, lo=2)
         check_int("SwarmRecorder.max_links", max_links, lo=1)
         check_real("SwarmRecorder.residual_scale_m", residual_scale_m, lo=0, lo_open=True, what="a finite float")
+        check_real("SwarmRecorder.error_scale", error_scale, lo=1, what="a finite float")
+        if frame not in FRAMES:
+            raise ConfigError(f"SwarmRecorder.frame must be one of {list(FRAMES)}; got {describe(frame)}")
         for name, port in ports.items():
-            check_int(f"SwarmRecorder.{name}", port, lo=1, hi=65535)
+            check_int(f"SwarmRecorder.{name}", port, lo=0, hi=65535)
         if not (isinstance(spawn_timeout_s, int | float) and spawn_timeout_s >= 0):
             raise ConfigError(
                 f"SwarmRecorder.spawn_timeout_s must be >= 0; got {describe(spawn_timeout_s)}"
@@ -430,13 +523,18 @@ class SwarmRecorder:
     # ------------------------------------------------------------------ static
     def _log_static(self) -> None:
         rec = self._rec
-        rec.log(paths.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        # NED (x north, y east, z down) is right-handed with Z down
+        coords = rr.ViewCoordinates.RIGHT_HAND_Z_DOWN if self._frame == "ned" else rr.ViewCoordinates.RIGHT_HAND_Z_UP
+        rec.log(paths.WORLD, coords, static=True)
         self._ensure_classes(_CLASS_BLOCK)
+        scale = f" ×{self._error_scale:g}" if self._error_scale != 1 else ""
         rec.log(
-            paths.EVENTS,
+            paths.EVENTS_LEGEND,
             rr.TextLog(
-                f"world/links colour = |‖p_i − p_j‖ − r_ij|: green 0 m → red ≥ {self._residual_scale_m:g} m; "
-                "world/estimate colour = cluster (white = no cluster), gold = public nodes",
+                "swarm view: colour = cluster (white = none), gold = public node, grey = truth, "
+                f"black arrow = error{scale} (estimate → truth), rings = 3σ ellipsoid{scale}, thin line = track trail; "
+                "rings: orange = ambiguous, purple = flexible, red = unplaced; "
+                f"world/links (hidden: toggle in the blueprint panel) by residual, green 0 → red ≥ {self._residual_scale_m:g} m",
                 level=rr.TextLogLevel.INFO,
             ),
             static=True,
@@ -458,18 +556,22 @@ class SwarmRecorder:
             )
         )
         context = rr.AnnotationContext([rr.ClassDescription(info=i) for i in infos])
-        # On the parent so world/estimate, world/tracks and cluster_maps all resolve it.
+        # On the parent so world/estimate and world/tracks resolve it.
         self._rec.log(paths.WORLD, context, static=True)
-        self._rec.log(paths.CLUSTER_MAPS, context, static=True)
         self._num_classes = n
 
     def _style_metric(self, entity: str, key: str) -> None:
         first = self._styled.get(entity)
         if first is None:
-            rgb = colors.cluster_colors(len(self._styled) + 1)[-1]
+            name = entity.rsplit("/", 1)[-1]
+            rgb = colors.SERIES_RGB.get(name)
+            if rgb is None:
+                rgb = tuple(int(c) for c in colors.cluster_colors(len(self._styled) + 1)[-1])
+            # the bound (and a total) drawn wider, so "at the bound" reads as "on the grey line"
+            width = 3.5 if name in ("crlb_m", "total_ms") else 2.0
             self._rec.log(
                 entity,
-                rr.SeriesLines(names=entity.rsplit("/", 1)[-1], colors=rgb, widths=2.0),
+                rr.SeriesLines(names=name, colors=rgb, widths=width),
                 static=True,
             )
             self._styled[entity] = key
@@ -530,6 +632,10 @@ class SwarmRecorder:
         tracks: np.ndarray | None = None,
         ranges: np.ndarray | None = None,
         metrics: Mapping[str, float] | None = None,
+        status: Sequence[str] | np.ndarray | None = None,
+        status_positions: np.ndarray | None = None,
+        position_cov: np.ndarray | None = None,
+        anchors: np.ndarray | None = None,
     ) -> None:
         """Log one polling round on the ``round`` and ``sim_time`` timelines.
 
@@ -550,7 +656,7 @@ class SwarmRecorder:
         truth : (L, 3) float, or None
             True positions, same frame as ``estimate`` (simulation only).
         tracks : (L, 3) float, or None
-            Tracked (filtered) positions, same frame; the last ``track_history``
+            Tracked (filtered) positions, same frame; the steps of the last ``track_history``
             rounds are drawn as one line strip per UAV.
         ranges : (L, L) float, or None
             Measured ranges in metres, ``inf`` (or NaN) = missing; an ordered
@@ -561,6 +667,21 @@ class SwarmRecorder:
         metrics : dict of str to float, or None
             Scalars to plot; each key becomes an entity by
             :func:`viz.paths.metric_entity_path`. Non-finite values are skipped.
+        status : (L,) str, or None
+            ``LocalizationResult.status`` per UAV; every UAV not ``"unique"``
+            with a finite row in ``status_positions`` is marked in
+            ``world/status`` by the colour of its status (``viz.colors.STATUS_RGB``).
+        status_positions : (L, 3) float, or None
+            Where to mark those UAVs (e.g. the map's candidate position of an
+            ambiguous one, the track or truth of an unplaced one); default
+            ``estimate``.
+        position_cov : (L, 3, 3) float, or None
+            Position covariance per UAV in the estimate's frame (Fisher
+            information or track), NaN where not localized; drawn as 3σ
+            ellipsoids about ``estimate``, magnified by ``error_scale``.
+        anchors : (A, 3) float, or None
+            Anchor positions of the world frame (surveyed beacons, UAVs with a
+            fix), drawn in ``world/anchors``.
 
         Raises
         ------
@@ -581,6 +702,9 @@ class SwarmRecorder:
             num = est.shape[0]
             tru = _positions(truth, "truth", num) if truth is not None else None
             trk = _positions(tracks, "tracks", num) if tracks is not None else None
+            marks = self._status_marks(est, status, status_positions)
+            shells = self._shells(est, position_cov)
+            anc = _positions(anchors, "anchors", None) if anchors is not None else None
             class_ids = cluster_class_ids(num, clusters)
             labels = self._labels(num)
             public = (
@@ -630,6 +754,21 @@ class SwarmRecorder:
             self._log_or_clear(paths.WORLD_TRUTH, self._truth(tru))
             self._log_or_clear(paths.WORLD_ERROR, self._errors(est, tru))
             self._log_or_clear(paths.WORLD_TRACKS, self._tracks(trk, class_ids))
+            self._log_or_clear(paths.WORLD_STATUS, marks(labels) if marks is not None else None)
+            self._log_or_clear(paths.WORLD_UNCERTAINTY, shells)
+            self._log_or_clear(
+                paths.WORLD_ANCHORS,
+                rr.Points3D(
+                    anc,
+                    colors=colors.ANCHOR_RGB,
+                    radii=_R_ANCHOR,
+                    labels=[f"anchor {k}" for k in range(len(anc))],
+                )
+                if anc is not None and len(anc)
+                else None,
+            )
+            if self._frame == "ned" and not self._axes_logged:
+                self._log_axes(est, tru)
             all_metrics: dict[str, float] = dict(metrics or {})
             if links is not None:
                 d = links.drawn
@@ -666,30 +805,111 @@ class SwarmRecorder:
             return None
         return rr.Arrows3D(
             origins=est[both],
-            vectors=tru[both] - est[both],
+            vectors=self._error_scale * (tru[both] - est[both]),
             colors=colors.ERROR_RGB,
             radii=_R_ERROR,
         )
 
+    def _status_marks(
+        self, est: np.ndarray, status: Any | None, where: np.ndarray | None
+    ) -> Any | None:
+        """A function of the labels giving ``world/status`` (checked before anything is logged)."""
+        if status is None:
+            return None
+        num = est.shape[0]
+        st = np.asarray(status).astype(str).reshape(-1)
+        if st.shape != (num,):
+            raise SwarmlocError(f"status must have shape ({num},); got shape {np.shape(status)}")
+        unknown = sorted(set(st.tolist()) - set(colors.STATUS_RGB) - {"unique"})
+        if unknown:
+            raise SwarmlocError(
+                f"status must hold {['unique', *colors.STATUS_RGB]}; got {describe(unknown)}"
+            )
+        pos = _positions(where, "status_positions", num) if where is not None else est
+        marked = np.flatnonzero((st != "unique") & _placed(pos))
+        if marked.size == 0:
+            return None
+        rgb = np.array([colors.STATUS_RGB[k] for k in st[marked]], dtype=np.uint8)
+
+        def points(labels: np.ndarray) -> Any:
+            return rr.Points3D(
+                pos[marked],
+                colors=rgb,
+                radii=_R_STATUS,
+                labels=[f"{labels[i]}: {st[i]}" for i in marked],
+                show_labels=bool(marked.size <= _MAX_STATUS_LABELS),
+            )
+
+        return points
+
+    def _shells(self, est: np.ndarray, cov: np.ndarray | None) -> Any | None:
+        if cov is None:
+            return None
+        c = np.asarray(cov, dtype=float)
+        if c.shape != (est.shape[0], 3, 3):
+            raise SwarmlocError(
+                f"position_cov must have shape ({est.shape[0]}, 3, 3) (NaN = not localized); got shape {c.shape}"
+            )
+        keep = np.all(np.isfinite(c), axis=(1, 2)) & _placed(est)
+        if not keep.any():
+            return None
+        _, half, quat = covariance_ellipsoids(c[keep])
+        return rr.Ellipsoids3D(
+            centers=est[keep],
+            half_sizes=self._error_scale * half,
+            quaternions=quat,
+            colors=colors.UNCERTAINTY_RGBA,
+            line_radii=_R_SHELL,
+            fill_mode=rr.components.FillMode.MajorWireframe,  # three rings: the dots stay visible
+        )
+
+    def _log_axes(self, est: np.ndarray, tru: np.ndarray | None) -> None:
+        """N, E, D arrows at the NED origin, a fifth of the swarm's extent long (once)."""
+        pts = est[_placed(est)]
+        if tru is not None:
+            pts = np.vstack([pts, tru[_placed(tru)]])
+        if pts.shape[0] < 2:
+            return
+        length = 0.2 * float(np.max(np.ptp(pts, axis=0)) or 1.0)
+        self._rec.log(
+            paths.WORLD_AXES,
+            rr.Arrows3D(
+                origins=np.zeros((3, 3)),
+                vectors=length * np.eye(3),
+                colors=[(220, 40, 40), (40, 170, 40), (40, 80, 220)],
+                labels=["N", "E", "D"],
+                radii=-2.0,
+            ),
+            static=True,
+        )
+        self._axes_logged = True
+
     def _tracks(self, trk: np.ndarray | None, class_ids: np.ndarray) -> Any | None:
+        """This round's step of each track, from its last position: one batched entity.
+
+        The trail of the last ``track_history`` rounds is the viewer's visible time
+        range on ``world/tracks`` (set in the blueprint), so each round logs O(L)
+        data instead of re-sending the whole history.
+        """
         if trk is None:
             return None
-        if self._history and self._history[-1].shape != trk.shape:
-            self._history.clear()  # swarm size changed: old rows name other UAVs
-        self._history.append(trk.copy())
-        hist = np.stack(self._history)  # (h, L, 3)
-        ok = np.all(np.isfinite(hist), axis=2)  # (h, L)
-        keep = np.flatnonzero(ok.sum(axis=0) >= 2)
+        last = self._last_track
+        self._last_track = trk.copy()
+        if last is None or last.shape != trk.shape:
+            return None  # first round, or the swarm size changed: old rows name other UAVs
+        keep = np.flatnonzero(_placed(last) & _placed(trk))
         if keep.size == 0:
             return None
-        if np.all(ok[:, keep]):
-            # Equal-length strips as one (n, h, 3) array: Rerun's fast path.
-            strips: np.ndarray | list[np.ndarray] = np.ascontiguousarray(
-                hist[:, keep].transpose(1, 0, 2)
-            )
-        else:
-            strips = [hist[ok[:, i], i] for i in keep]
-        return rr.LineStrips3D(strips, class_ids=class_ids[keep], radii=_R_TRACK)
+        strips = np.stack([last[keep], trk[keep]], axis=1)  # (n, 2, 3)
+        # the cluster's colour, faint: a trail must not read as an error arrow
+        ids = class_ids[keep]
+        rgba = np.empty((keep.size, 4), dtype=np.uint8)
+        clustered = ids != UNCLUSTERED_CLASS_ID
+        if clustered.any():
+            rgba[clustered, :3] = colors.cluster_colors(int(ids[clustered].max()) + 1)[ids[clustered]]
+        rgba[~clustered, :3] = colors.UNCLUSTERED_RGB
+        rgba[:, 3] = _TRAIL_ALPHA
+        return rr.LineStrips3D(strips, colors=rgba, radii=_R_TRACK)
 
     def _log_metrics(self, metrics: Mapping[str, float]) -> None:
         for key, value in metrics.items():
@@ -705,6 +925,16 @@ class SwarmRecorder:
                 self._rec.log(entity, rr.Scalars(v))
 
     # ------------------------------------------------------------ conveniences
+    def log_metrics(
+        self, round_idx: int, metrics: Mapping[str, float], *, sim_time_s: float | None = None
+    ) -> None:
+        """Plot scalars of round ``round_idx`` known only after :meth:`log_round` (e.g. its own cost)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._set_time(round_idx, sim_time_s)
+            self._log_metrics(metrics)
+
     def log_event(
         self,
         round_idx: int,

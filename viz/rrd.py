@@ -12,6 +12,7 @@ Only those two shapes are relied on; any other line is ignored.
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 from collections.abc import Mapping
@@ -23,7 +24,9 @@ from viz.live import rerun_executable
 
 __all__ = [
     "RrdSummary",
+    "blueprint_components",
     "entity_timelines",
+    "parse_blueprint_tables",
     "parse_rrd_print",
     "summarize_rrd",
     "verify_rrd",
@@ -34,6 +37,7 @@ _CHUNK = re.compile(
 )
 _STORE_KIND = re.compile(r"^\s*(Recording|Blueprint),\s*$")
 _INDEX_NAME = re.compile(r"index_name: ([A-Za-z0-9_]+)")
+_ANY_CHUNK = re.compile(r"^Chunk\([^)]*\) with \d+ rows \([^)]*\) - (?P<path>/\S*) - ")
 
 
 @dataclass(frozen=True)
@@ -60,8 +64,10 @@ def _run(args: list[str], timeout_s: float) -> subprocess.CompletedProcess[str]:
     exe = rerun_executable()
     if exe is None:
         raise SwarmlocError("the `rerun` CLI was not found (it ships with rerun-sdk)")
+    # tables are cut to the terminal's width: make it wide enough for any cell
+    env = {**os.environ, "COLUMNS": "10000"}
     return subprocess.run(
-        [exe, *args], capture_output=True, text=True, timeout=timeout_s, check=False
+        [exe, *args], capture_output=True, text=True, timeout=timeout_s, check=False, env=env
     )
 
 
@@ -127,3 +133,48 @@ def entity_timelines(path: str | Path, entity: str, *, timeout_s: float = 60.0) 
     if proc.returncode != 0:
         raise SwarmlocError(f"rerun rrd print failed on {path}: {proc.stderr.strip()}")
     return frozenset(_INDEX_NAME.findall(proc.stdout))
+
+
+def blueprint_components(path: str | Path, *, timeout_s: float = 60.0) -> dict[str, dict[str, str]]:
+    """The saved blueprint's values: entity path → component → the last row's cell.
+
+    Parsed from ``rerun rrd print -vvv`` (tables with their data). A cell is the
+    printed Arrow list, brackets removed: ``"Swarm"``, ``"false"``, ``"world"``.
+    E.g. ``{"view/<uuid>": {"ViewBlueprint:space_origin": "world", ...},
+    "view/<uuid>/ViewContents/overrides/world/links/visualizers":
+    {"EntityBehavior:visible": "false"}}``.
+    """
+    proc = _run(["rrd", "print", "-vvv", str(path)], timeout_s)
+    if proc.returncode != 0:
+        raise SwarmlocError(f"rerun rrd print failed on {path}: {proc.stderr.strip()}")
+    return parse_blueprint_tables(proc.stdout)
+
+
+def _cells(line: str) -> list[str]:
+    return [c.strip() for c in line.strip().strip("│").strip().strip("│").split("┆")]
+
+
+def parse_blueprint_tables(text: str) -> dict[str, dict[str, str]]:
+    """Parse ``rerun rrd print -vvv`` output into the blueprint store's last values."""
+    out: dict[str, dict[str, str]] = {}
+    kind, entity, header = "Recording", None, None
+    for line in text.splitlines():
+        store = _STORE_KIND.match(line)
+        if store:
+            kind = store.group(1)
+            continue
+        chunk = _ANY_CHUNK.match(line)
+        if chunk:
+            entity, header = chunk.group("path").lstrip("/"), None
+            continue
+        if kind != "Blueprint" or entity is None:
+            continue
+        body = line.strip().lstrip("│").strip()
+        if body.startswith("│ RowId") or body.startswith("RowId"):
+            header = _cells(line)
+        elif header and (body.startswith("│ row_") or body.startswith("row_")):
+            for name, cell in zip(header, _cells(line), strict=False):
+                if ":" in name:
+                    value = cell[1:-1] if cell.startswith("[") and cell.endswith("]") else cell
+                    out.setdefault(entity, {})[name] = value
+    return out

@@ -51,25 +51,24 @@ def test_bad_bounds_say_what_is_wrong(lo, hi, match):
         eye_for_bounds(lo, hi)
 
 
-def test_layout_has_the_swarm_beside_every_metric_group_and_the_events():
-    bp = default_blueprint()
-    views = {v.name: v.origin for v in _views(bp.root_container)}
-    assert views == {
-        "Swarm": paths.WORLD,
-        "Cluster maps": paths.CLUSTER_MAPS,
-        "Accuracy": f"{paths.METRICS}/accuracy",
-        "Network": f"{paths.METRICS}/network",
-        "Latency": f"{paths.METRICS}/latency",
-        "Other metrics": paths.METRICS,
-        "Events": paths.EVENTS,
+def test_layout_has_the_swarm_beside_one_plot_per_unit_and_the_events():
+    bp = default_blueprint(error_scale=50.0)
+    views = {v.origin: v.name for v in _views(bp.root_container)}
+    assert set(views) == {
+        paths.WORLD,
+        *(f"{paths.METRICS}/{g}" for g in ("accuracy", "latency", "residuals", "network", "fractions")),
+        paths.EVENTS,
     }
+    assert "×50" in views[paths.WORLD]  # the magnification is named where it is drawn
+    assert views[f"{paths.METRICS}/accuracy"].startswith("Gauge-free RMSE, m")
+    assert views[f"{paths.METRICS}/latency"].startswith("Latency, ms")
     left, right = bp.root_container.contents
-    assert isinstance(left, rrb.containers.Tabs) and isinstance(right, rrb.containers.Vertical)
+    assert left.origin == paths.WORLD and isinstance(right, rrb.containers.Vertical)
 
 
 def test_scene_bounds_give_the_3d_view_a_camera():
     def swarm(bp):
-        return next(v for v in _views(bp.root_container) if v.name == "Swarm")
+        return next(v for v in _views(bp.root_container) if v.origin == paths.WORLD)
 
     assert "EyeControls3D" in swarm(default_blueprint(scene_bounds_m=(np.zeros(3), np.full(3, 1000.0)))).properties
     assert "EyeControls3D" not in swarm(default_blueprint()).properties  # the viewer fits the data

@@ -3,7 +3,7 @@ from __future__ import annotations
 import pytest
 
 from swarmloc.errors import SwarmlocError
-from viz.paths import METRIC_GROUPS, cluster_map_path, metric_entity_path, metric_group
+from viz.paths import METRIC_GROUPS, metric_entity_path, metric_group
 
 
 @pytest.mark.parametrize(
@@ -12,8 +12,11 @@ from viz.paths import METRIC_GROUPS, cluster_map_path, metric_entity_path, metri
         ("rmse_raw_m", "metrics/accuracy/rmse_raw_m"),
         ("RMSE tracked (m)", "metrics/accuracy/rmse_tracked_m"),
         ("crlb_m", "metrics/accuracy/crlb_m"),
+        ("range_residual_rms_m", "metrics/residuals/range_residual_rms_m"),
+        ("localized_fraction", "metrics/fractions/localized_fraction"),
+        ("total_ms", "metrics/latency/total_ms"),
         ("links_received", "metrics/network/links_received"),
-        ("packet_loss", "metrics/network/packet_loss"),
+        ("packet_loss", "metrics/fractions/packet_loss"),
         ("rejected_packets", "metrics/network/rejected_packets"),
         ("round_timeouts", "metrics/network/round_timeouts"),
         ("t_localize_s", "metrics/latency/t_localize_s"),
@@ -37,9 +40,3 @@ def test_metric_group_is_always_a_known_group() -> None:
 def test_metric_keys_without_a_name_are_rejected(key: object) -> None:
     with pytest.raises(SwarmlocError, match="metric key"):
         metric_entity_path(key)  # type: ignore[arg-type]
-
-
-def test_cluster_map_paths_sort_in_cluster_order() -> None:
-    names = [cluster_map_path(k) for k in range(12)]
-    assert names == sorted(names)
-    assert names[3] == "cluster_maps/c03"

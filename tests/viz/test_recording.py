@@ -57,9 +57,9 @@ def test_two_round_recording_verifies_and_holds_the_entity_tree(tmp_path: Path, 
         "metrics/accuracy/rmse_raw_m",
         "metrics/accuracy/rmse_tracked_m",
         "metrics/accuracy/crlb_m",
-        "metrics/accuracy/range_residual_rms_m",
+        "metrics/residuals/range_residual_rms_m",
         "metrics/network/links_received",
-        "metrics/network/packet_loss",
+        "metrics/fractions/packet_loss",
         "metrics/network/rejected_packets",
         "metrics/latency/localize_s",
     ]:
@@ -72,14 +72,15 @@ def test_two_round_recording_verifies_and_holds_the_entity_tree(tmp_path: Path, 
     assert "LineStrips3D:colors" in summary.entities["world/links"]
     assert "Arrows3D:vectors" in summary.entities["world/error"]
     # one row per round for per-round entities (static rows live elsewhere);
-    # a track needs two rounds of history before it is a line
+    # a track step needs two rounds
     for entity in WORLD - {"world/tracks"}:
         assert summary.rows[entity] == 2, entity
     assert summary.rows["world/tracks"] == 1
     # static style + 2 values
     assert summary.rows["metrics/accuracy/rmse_raw_m"] == 3
-    # static legend line + 2 events
-    assert summary.rows["events"] == 3
+    # 2 events; the static legend apart (a static row would hide them in the viewer)
+    assert summary.rows["events"] == 2
+    assert summary.rows["events/legend"] == 1
     assert {"round", "sim_time"} <= entity_timelines(path, "world/estimate")
     assert summary.blueprint_entities, "default blueprint missing from the file"
 
@@ -94,8 +95,8 @@ def test_exception_inside_with_block_still_leaves_a_valid_recording(tmp_path: Pa
     verify_rrd(path)
     summary = summarize_rrd(path)
     assert summary.rows["world/estimate"] == 1
-    # static legend + the interruption note
-    assert summary.rows["events"] == 2
+    # the interruption note
+    assert summary.rows["events"] == 1
 
 
 def test_entity_without_data_this_round_is_cleared_not_left_stale(tmp_path: Path, swarm) -> None:
