@@ -188,6 +188,7 @@ class RoundProcessor:
         self.summary = StationSummary()
         self._last_round: int | None = None
         self._silent: set[int] = set()
+        self._rejects_seen: dict[str, int] = {}
 
     # ------------------------------------------------------------------ events
 
@@ -304,6 +305,10 @@ class RoundProcessor:
             self.event(rnd.round, f"not recorded: {exc}")
         out.latency_s["record"] = time.perf_counter() - t_rec
         out.latency_s["total"] = time.perf_counter() - t0
+        if self.recorder is not None:  # known only now, after the round was recorded
+            self.recorder.log_metrics(
+                rnd.round, {f"latency/{k}_ms": 1e3 * out.latency_s[k] for k in ("record", "total")}
+            )
         self.summary.rounds.append(out)
         if self.on_outcome is not None:
             self.on_outcome(out)
@@ -430,32 +435,44 @@ class RoundProcessor:
     ) -> None:
         if self.recorder is None:
             return
-        from localization.metrics import align
+        from localization.procrustes import rigid_fit
 
         truth = rnd.truth_positions
-        estimate = tracks = None
+        estimate = tracks = cov = where = None
         if res is not None:
-            # what the station claims: the localized UAVs (ambiguous ones are not shown
-            # as estimates)
+            # what the station claims: the localized UAVs (ambiguous ones are marked by
+            # status, not shown as estimates)
             estimate = np.where(res.localized[:, None], res.positions, np.nan)
+            where, cov = res.positions, res.position_cov
             if truth is not None and out.localized >= 4:
-                estimate = align(estimate, truth)
+                use = np.isfinite(estimate).all(axis=1) & np.isfinite(truth).all(axis=1)
+                tf = rigid_fit(estimate[use], truth[use])  # = localization.metrics.align
+                estimate, where = tf.apply(estimate), tf.apply(res.positions)
+                cov = tf.rotation @ cov @ tf.rotation.T  # Σ' = R Σ Rᵀ
         if out.tracks is not None:
             tracks = out.tracks
             if truth is not None and np.isfinite(tracks).all(axis=1).sum() >= 4:
+                from localization.metrics import align
+
                 tracks = align(tracks, truth)
+        if where is not None:  # an unplaced UAV is marked at its track, else its truth
+            for fill in (tracks, truth):
+                if fill is not None and len(fill) == len(where):
+                    where = np.where(np.isfinite(where).all(axis=1)[:, None], where, fill)
         metrics = {
-            "rmse_raw_m": out.rmse_raw_m,
-            "rmse_tracked_m": out.rmse_track_m,
-            "rmse_raw_anchor4_m": out.rmse_raw_anchor4_m,
-            "crlb_m": out.crlb_m,
-            "links_received": float(out.links_received),
-            "localized_fraction": out.localized / max(rnd.num_uavs, 1),
-            "ambiguous_fraction": out.ambiguous / max(rnd.num_uavs, 1),
-            "packet_loss": out.packet_loss,
-            "rejected_packets": float(link_stats.get("rejected", math.nan)),
+            "accuracy/rmse_raw_m": out.rmse_raw_m,
+            "accuracy/rmse_tracked_m": out.rmse_track_m,
+            "paper/rmse_raw_anchor4_m": out.rmse_raw_anchor4_m,  # recorded, not in the default layout
+            "accuracy/crlb_m": out.crlb_m,
+            "network/links_received": float(out.links_received),
+            "network/rejected_packets": float(link_stats.get("rejected", math.nan)),
+            "fractions/localized_fraction": out.localized / max(rnd.num_uavs, 1),
+            "fractions/ambiguous_fraction": out.ambiguous / max(rnd.num_uavs, 1),
+            "fractions/packet_loss": out.packet_loss,
         }
-        metrics |= {f"latency/{k}_s": v for k, v in out.latency_s.items()}
+        for k, v in out.latency_s.items():  # the main stages in one plot, the rest apart
+            group = "latency" if k in ("localize", "track", "record", "total") else "stages"
+            metrics[f"{group}/{k.removeprefix('localize.')}_ms"] = 1e3 * v
         nan_map = np.full((rnd.num_uavs, 3), np.nan)
         self.recorder.log_round(
             rnd.round,
@@ -467,7 +484,44 @@ class RoundProcessor:
             tracks=tracks,
             ranges=rnd.ranges,
             metrics=metrics,
+            status=res.status if res is not None else None,
+            status_positions=where,
+            position_cov=cov,
         )
+        self._record_events(out, rnd, res, link_stats)
+
+    def _record_events(self, out: RoundOutcome, rnd: AssembledRound, res: Any, link_stats: dict[str, Any]) -> None:
+        """The round in one line, and the packets rejected since the last round, to the recording only."""
+        if out.status == "ok" and res is not None:
+            # accuracy first: the table's column is cut at the right
+            line = ""
+            if math.isfinite(out.rmse_raw_m):
+                line = f"RMSE {out.rmse_raw_m:.3f} m"
+                if math.isfinite(out.crlb_m) and out.crlb_m > 0:
+                    line += f" = {out.rmse_raw_m / out.crlb_m:.2f} × CRLB {out.crlb_m:.3f} m"
+                if math.isfinite(out.rmse_track_m):
+                    line += f", tracked {out.rmse_track_m:.3f} m"
+                line += "; "
+            line += (
+                f"{out.localized}/{rnd.num_uavs} localized, {out.ambiguous} ambiguous, {out.flexible} flexible, "
+                f"{out.unplaced} unplaced; {len(res.clusters)} clusters"
+            )
+            self.recorder.log_event(rnd.round, line, level="info", sim_time_s=out.sim_time_s)
+        new = {k: int(link_stats[k]) - self._rejects_seen.get(k, 0) for k in _REJECTIONS if k in link_stats}
+        self._rejects_seen.update({k: int(link_stats[k]) for k in _REJECTIONS if k in link_stats})
+        if any(n > 0 for n in new.values()):
+            detail = ", ".join(f"{k} {n}" for k, n in new.items() if n > 0)
+            self.recorder.log_event(
+                rnd.round, f"{sum(new.values())} packet(s) rejected since the last round: {detail}",
+                sim_time_s=out.sim_time_s,
+            )
+
+
+_REJECTIONS = (
+    "bad_prefix", "bad_header", "truncated", "bad_crc", "unknown_msgid", "decode_error",
+    "unsigned", "bad_signature", "replayed", "stale", "invalid",
+)
+"""``LinkStats`` rejection counters, by name (a missing one is skipped)."""
 
 
 def _ids(idx: np.ndarray, limit: int = 12) -> str:
