@@ -17,13 +17,19 @@ from collections.abc import Callable, Sequence
 
 from swarmapp.station.outputs import ViewerOptions
 from swarmloc.entry import limit_blas_threads, restore_default_sigint
-from swarmloc.errors import SwarmlocError
+from swarmloc.errors import ConfigError, SwarmlocError
 
 log = logging.getLogger(__name__)
 
 
 def _viewer(args: argparse.Namespace) -> ViewerOptions:
-    return ViewerOptions(rrd=args.rrd, spawn=args.spawn, serve=args.serve)
+    if args.web_port is not None and not args.serve:
+        raise ConfigError(f"--web-port needs --serve (the web viewer); got --web-port {args.web_port} without it")
+    if args.grpc_port is not None and not (args.serve or args.spawn):
+        raise ConfigError(f"--grpc-port needs --serve or --spawn; got --grpc-port {args.grpc_port} with neither")
+    return ViewerOptions(
+        rrd=args.rrd, spawn=args.spawn, serve=args.serve, web_port=args.web_port, grpc_port=args.grpc_port
+    )
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -63,7 +69,7 @@ def _replay(args: argparse.Namespace) -> int:
 
     return run_replay(ReplayOptions(
         tlog=args.tlog, scenario=args.scenario, key_file=args.key_file, summary=args.summary,
-        viewer=ViewerOptions(rrd=args.rrd, spawn=args.spawn),
+        viewer=_viewer(args),
     ))
 
 
@@ -132,6 +138,17 @@ def build_parser() -> argparse.ArgumentParser:
         group = sp.add_mutually_exclusive_group()
         group.add_argument("--spawn", action="store_true", help="open a native Rerun viewer")
         group.add_argument("--serve", action="store_true", help="serve the Rerun web viewer")
+        port_options(sp, web=True)
+
+    def port_options(sp: argparse.ArgumentParser, *, web: bool) -> None:
+        if web:
+            sp.add_argument("--web-port", type=int, metavar="PORT",
+                            help="web viewer's HTTP port with --serve (default 9090; 0 = a free one, printed)")
+        else:
+            sp.set_defaults(web_port=None)
+        sp.add_argument("--grpc-port", type=int, metavar="PORT",
+                        help="gRPC port: the served stream's with --serve (default 9877), the native viewer's "
+                        "with --spawn (default 9876); 0 = a free one, printed")
 
     sp = sub.add_parser("run", help="run a scenario end to end (swarm + ground station)")
     sp.add_argument("scenario", nargs="?", default=None, help="scenario TOML (default: embedded)")
@@ -177,6 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--key-file", metavar="F", help="signing key (default: FILE.key if present)")
     sp.add_argument("--summary", metavar="FILE.json", help="write every round's outcome here")
     sp.add_argument("--spawn", action="store_true", help="open a native Rerun viewer")
+    port_options(sp, web=False)
     sp.set_defaults(serve=False)
 
     sp = sub.add_parser("keygen", help="write a 32-byte MAVLink signing key (64 hex chars)")

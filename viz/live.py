@@ -30,6 +30,7 @@ __all__ = [
     "LiveStatus",
     "ServedViewer",
     "connect_native_viewer",
+    "free_port",
     "has_display",
     "port_is_free",
     "port_is_listening",
@@ -104,6 +105,18 @@ def port_is_free(port: int, host: str = LOCALHOST) -> bool:
     return True
 
 
+def free_port(host: str = LOCALHOST) -> int:
+    """A TCP port nothing is bound to on ``host`` now (the OS's pick for port 0).
+
+    Rerun's servers take a port number, not a socket, so the port is released
+    before they bind it: another process could take it in between, which the
+    caller sees as a bind failure (reported as a problem, never raised).
+    """
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
 def rerun_executable() -> str | None:
     """Path of the ``rerun`` binary (viewer and CLI) shipped with rerun-sdk, or on PATH."""
     spec = importlib.util.find_spec("rerun_cli")
@@ -129,7 +142,8 @@ def connect_native_viewer(
 ) -> tuple[str | None, str | None, int | None]:
     """Find or start a native Rerun viewer listening on ``127.0.0.1:port``.
 
-    An already running viewer on that port is reused. Otherwise one is started
+    An already running viewer on that port is reused (``port=0``: a free port,
+    so always a new viewer). Otherwise one is started
     (detached, in its own session so Ctrl-C of the caller leaves it open) and
     given ``timeout_s`` to open its port.
 
@@ -142,6 +156,8 @@ def connect_native_viewer(
     pid : int or None
         Process id of the viewer started here, if one was and is still running.
     """
+    if port == 0:
+        port = free_port()
     url = f"rerun+http://{LOCALHOST}:{port}/proxy"
     if port_is_listening(port):
         logger.info("reusing the Rerun viewer already listening on port %d", port)
@@ -210,9 +226,10 @@ def serve_web_viewer(
     Parameters
     ----------
     grpc_port : int
-        Port of the gRPC server that buffers the recording for viewers.
+        Port of the gRPC server that buffers the recording for viewers; 0 = a free one.
     web_port : int or None
-        Port of the HTTP server of the web viewer; None = no web viewer (gRPC only).
+        Port of the HTTP server of the web viewer, 0 = a free one; None = no web
+        viewer (gRPC only). The ports chosen are in the returned URLs.
     open_browser : bool
         Open the system browser on the viewer page.
     server_memory_limit : str
@@ -229,6 +246,10 @@ def serve_web_viewer(
     stop call: it lives until the process exits. It serves only the viewer's
     HTML/Wasm; the recording itself is on the gRPC server, bound to 127.0.0.1.
     """
+    if grpc_port == 0:
+        grpc_port = free_port()
+    if web_port == 0:
+        web_port = free_port("0.0.0.0")
     if not port_is_free(grpc_port):
         return None, f"web viewer not served: gRPC port {grpc_port} is already in use"
     sink = rr.GrpcServerSink(LOCALHOST, grpc_port, server_memory_limit=server_memory_limit)

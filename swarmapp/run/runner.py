@@ -21,6 +21,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -57,6 +58,15 @@ class RunPaths:
         self._tmp.cleanup()
 
 
+def _port_args(viewer: ViewerOptions) -> list[str]:
+    """The station's ``--web-port`` / ``--grpc-port`` for ``swarmloc run``'s own."""
+    out: list[str] = []
+    for flag, port in (("--web-port", viewer.web_port), ("--grpc-port", viewer.grpc_port)):
+        if port is not None:
+            out += [flag, str(port)]
+    return out
+
+
 def start_processes(
     scenario_arg: str,
     *,
@@ -66,6 +76,7 @@ def start_processes(
     spawn: bool = False,
     serve: bool = False,
     poll: bool = False,
+    viewer_args: Sequence[str] = (),
     ready_timeout_s: float = 120.0,
     stdout: TextIO | None = None,
     children: Children | None = None,
@@ -74,11 +85,13 @@ def start_processes(
 
     The station's output lines are copied to ``stdout`` (if given) by a thread and
     collected in the returned list as they arrive. Both are added to ``children``.
+    ``viewer_args`` (e.g. ``--web-port 0``) go to the station as they are.
     """
     gs, port, lines = start_station(
         scenario_arg, tlog=paths.tlog, summary=paths.summary, key=paths.key, rrd=paths.rrd,
         exit_on_silence_s=exit_on_silence_s, ready_timeout_s=ready_timeout_s, stdout=stdout,
-        extra_args=[*(["--spawn"] if spawn else []), *(["--serve"] if serve else []), *(["--poll"] if poll else [])],
+        extra_args=[*(["--spawn"] if spawn else []), *(["--serve"] if serve else []), *(["--poll"] if poll else []),
+                    *viewer_args],
     )
     if children is not None:
         children.add(gs)
@@ -227,6 +240,7 @@ def run(opts: RunOptions) -> int:
             gs, swarm, _ = start_processes(
                 scenario_arg, paths=paths, rounds=opts.rounds, exit_on_silence_s=silence,
                 spawn=opts.viewer.spawn, serve=opts.viewer.serve, stdout=sys.stdout, children=children,
+                viewer_args=_port_args(opts.viewer),
             )
             swarm_out, _ = swarm.communicate()
             if opts.viewer.serve:  # the station keeps the web viewer up: show the summary meanwhile

@@ -204,7 +204,7 @@ def run_station(opts: StationOptions) -> int:
             processor.summary.write(opts.summary)
 
     try:
-        recorder = open_recorder(opts.viewer, scenario.size)
+        recorder = open_recorder(opts.viewer, scenario)
         processor = RoundProcessor(
             scenario,
             recorder=recorder,

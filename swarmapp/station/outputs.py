@@ -2,39 +2,92 @@
 
 from __future__ import annotations
 
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from swarmloc.errors import ConfigError
+from swarmloc.validate import check_int
 
-__all__ = ["ViewerOptions", "check_writable", "load_key", "open_recorder"]
+__all__ = ["DEFAULT_PORTS", "ViewerOptions", "check_writable", "error_scale", "load_key", "open_recorder"]
+
+DEFAULT_PORTS = {"web": 9090, "serve_grpc": 9877, "spawn_grpc": 9876}
+"""Rerun's usual ports: the web viewer, the served gRPC stream, a native viewer's."""
 
 
 @dataclass(frozen=True)
 class ViewerOptions:
-    """Where a round goes besides the summary: a ``.rrd`` file, a native or a web viewer."""
+    """Where a round goes besides the summary: a ``.rrd`` file, a native or a web viewer.
+
+    ``web_port`` / ``grpc_port`` (``None`` = :data:`DEFAULT_PORTS`, 0 = a free port,
+    printed) are the web viewer's HTTP port and the gRPC port: the served stream's with
+    ``serve``, the native viewer's with ``spawn``.
+    """
 
     rrd: str | None = None
     spawn: bool = False
     serve: bool = False
+    web_port: int | None = None
+    grpc_port: int | None = None
+
+    def __post_init__(self) -> None:
+        for flag, port in (("--web-port", self.web_port), ("--grpc-port", self.grpc_port)):
+            if port is not None:
+                check_int(flag, port, lo=0, hi=65535)
 
     @property
     def wanted(self) -> bool:
         return bool(self.rrd or self.spawn or self.serve)
 
 
-def open_recorder(viewer: ViewerOptions, num_uavs: int | None) -> Any:
-    """A :class:`viz.recording.SwarmRecorder` for ``viewer``, or ``None`` if none is wanted."""
+def error_scale(scenario: Any) -> float:
+    """Magnification of error arrows and 3σ shells for a scenario: 1, 2 or 5 × 10^k.
+
+    A UAV's position error is of the order of the ranging σ (``range_sigma_m``), a
+    few thousandths of a kilometre-wide swarm: drawn true to scale it hides under the
+    UAV's dot. Magnified so that σ spans ~2 % of the volume's diagonal, a shell and
+    an arrow are a few dots wide; rounded down to 1-2-5 so the title reads plainly.
+    """
+    try:
+        diagonal = math.dist((0.0, 0.0, 0.0), tuple(scenario.volume.box_m))
+        raw = 0.02 * diagonal / float(scenario.localization.range_sigma_m)
+    except (AttributeError, TypeError, ValueError, ZeroDivisionError):
+        return 1.0
+    if not math.isfinite(raw) or raw <= 1.0:
+        return 1.0
+    decade = 10.0 ** math.floor(math.log10(raw))
+    return max(m * decade for m in (1.0, 2.0, 5.0) if m * decade <= raw)
+
+
+def open_recorder(viewer: ViewerOptions, scenario: Any) -> Any:
+    """A :class:`viz.recording.SwarmRecorder` for ``viewer`` and ``scenario``, or ``None``."""
     if not viewer.wanted:
         return None
     from viz.recording import SwarmRecorder
 
-    rec = SwarmRecorder(rrd_path=viewer.rrd, spawn=viewer.spawn, serve=viewer.serve, num_uavs=num_uavs)
+    if viewer.spawn:
+        grpc = DEFAULT_PORTS["spawn_grpc"] if viewer.grpc_port is None else viewer.grpc_port
+    else:
+        grpc = DEFAULT_PORTS["serve_grpc"] if viewer.grpc_port is None else viewer.grpc_port
+    rec = SwarmRecorder(
+        rrd_path=viewer.rrd,
+        spawn=viewer.spawn,
+        serve=viewer.serve,
+        num_uavs=int(scenario.size),
+        error_scale=error_scale(scenario),
+        viewer_port=grpc,
+        grpc_port=grpc,
+        web_port=DEFAULT_PORTS["web"] if viewer.web_port is None else viewer.web_port,
+    )
     live = rec.live
     if live.web_url:
         print(f"web viewer: {live.web_url}", flush=True)
+    if live.grpc_url:
+        print(f"grpc stream: {live.grpc_url}", flush=True)
+    if live.viewer_url:
+        print(f"native viewer: {live.viewer_url}", flush=True)
     for problem in live.problems:
         print(f"viewer: {problem}", file=sys.stderr, flush=True)
     return rec

@@ -101,7 +101,7 @@ def run_replay(opts: ReplayOptions) -> int:
         scenario_file = str(path.with_suffix(".toml"))
         log.info("replay: using the run's scenario %s", scenario_file)
     scenario = load_scenario(scenario_file)
-    recorder = open_recorder(opts.viewer, scenario.size)
+    recorder = open_recorder(opts.viewer, scenario)
     try:
         summary = replay(
             path,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -59,6 +60,25 @@ def test_run_recording_verifies_and_holds_the_swarm(tiny_run: dict) -> None:
     for path in ("world/estimate", "world/truth", "world/tracks", "world/links", "world/error"):
         assert path in entities, sorted(entities)
     assert any(p.startswith("metrics/") for p in entities)
+
+
+def test_run_recording_fills_every_view_of_its_blueprint(tiny_run: dict) -> None:
+    import re
+
+    from viz.rrd import blueprint_components
+
+    summary = summarize_rrd(tiny_run["rrd"])
+    origins = {
+        c["ViewBlueprint:space_origin"]
+        for e, c in blueprint_components(tiny_run["rrd"]).items()
+        if re.fullmatch(r"view/[0-9a-f-]+", e) and "ViewBlueprint:space_origin" in c
+    }
+    assert "world" in origins and "events" in origins
+    for origin in origins:  # no empty view: each holds what the station recorded
+        assert any(e == origin or e.startswith(origin + "/") for e in summary.entities), origin
+    for entity in ("world/uncertainty", "metrics/latency/total_ms", "metrics/accuracy/crlb_m"):
+        assert entity in summary.entities, sorted(summary.entities)
+    assert summary.rows["events"] >= 3  # a line per round at least
 
 
 def test_replay_of_the_tlog_reproduces_the_estimates(tiny_run: dict) -> None:
@@ -153,7 +173,8 @@ def test_serve_keeps_the_web_viewer_up_after_the_run_until_ctrl_c(tmp_path: Path
 
     rrd = tmp_path / "s.rrd"
     proc = subprocess.Popen(
-        [*CLI, "run", TINY, "--serve", "--rrd", str(rrd), "--tlog", str(tmp_path / "s.tlog")],
+        [*CLI, "run", TINY, "--serve", "--web-port", "0", "--grpc-port", "0",
+         "--rrd", str(rrd), "--tlog", str(tmp_path / "s.tlog")],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     out = line_reader(proc.stdout)
@@ -162,6 +183,11 @@ def test_serve_keeps_the_web_viewer_up_after_the_run_until_ctrl_c(tmp_path: Path
         up = out.wait_for(lambda s: "viewer still up" in s, 180)
         assert url_line and up, "".join(out.lines[-10:])
         url = url_line.split(": ", 1)[1].strip()
+        # port 0 = a free port, chosen and printed: never Rerun's fixed defaults
+        web_port = int(re.match(r"http://127\.0\.0\.1:(\d+)/", url).group(1))
+        grpc_line = next(s for s in out.lines if s.startswith("grpc stream: "))
+        grpc_port = int(re.search(r":(\d+)/proxy", grpc_line).group(1))
+        assert web_port not in (0, 9090) and grpc_port not in (0, 9877, web_port), (url, grpc_line)
         assert "rounds localized: 3/3" in "".join(out.lines)
         with urllib.request.urlopen(url, timeout=10) as page:  # the run is over, the viewer is not
             assert page.status == 200
