@@ -1,10 +1,14 @@
 """Cost of recording one polling round (``swarmloc bench viz``).
 
 Each round logs everything :meth:`viz.SwarmRecorder.log_round` takes: estimate
-with clusters and public nodes, truth, tracks, the measured links at retention
-0.5 (capped at 5000 drawn), and ten metrics, to a real ``.rrd`` in a
-temporary directory. Reported: wall time per round (median and 90th
-percentile), the final ``close()``, and the file size per round.
+with clusters and public nodes, truth, tracks, per-UAV status (5 % ambiguous)
+and 3σ ellipsoids from a covariance per UAV, the measured links at retention
+0.5 (capped at 5000 drawn), and the station's metrics, to a real ``.rrd`` in a
+temporary directory. Reported: the wall time of ``log_round`` per round (median
+and 90th percentile: what the station's round waits for), the links worker's
+time per round (measured links, residuals and their drawing, computed off the
+caller's thread), the final ``close()`` (which drains the worker) and the file
+size per round.
 """
 
 from __future__ import annotations
@@ -16,21 +20,25 @@ from typing import TextIO
 
 import numpy as np
 
-from viz.recording import SwarmRecorder
+from viz.recording import SwarmRecorder, measured_links
 
 __all__ = ["run"]
 
 _METRICS = (
-    "rmse_raw_m",
-    "rmse_tracked_m",
-    "crlb_m",
-    "links_received",
-    "packet_loss",
-    "rejected_packets",
-    "latency/assemble_s",
-    "latency/localize_s",
-    "latency/track_s",
-    "latency/record_s",
+    "accuracy/rmse_raw_m",
+    "accuracy/rmse_tracked_m",
+    "accuracy/crlb_m",
+    "network/links_received",
+    "network/rejected_packets",
+    "fractions/localized_fraction",
+    "fractions/ambiguous_fraction",
+    "fractions/packet_loss",
+    "latency/localize_ms",
+    "latency/track_ms",
+    "latency/record_ms",
+    "latency/total_ms",
+    "stages/refine_ms",
+    "stages/clustering_ms",
 )
 
 
@@ -43,7 +51,18 @@ def _round_inputs(num_uavs: int, rng: np.random.Generator) -> dict[str, object]:
     size = 8
     clusters = [np.arange(s, min(num_uavs, s + size + 2)) for s in range(0, num_uavs, size)]
     public = [np.arange(s, s + 2) for s in range(size, num_uavs - 1, size)]
-    return {"truth": truth, "ranges": ranges, "clusters": clusters, "public_nodes": public}
+    status = np.where(rng.random(num_uavs) < 0.05, "ambiguous", "unique")
+    a = rng.normal(0.0, 0.3, (num_uavs, 3, 3))
+    cov = a @ a.transpose(0, 2, 1) + 0.01 * np.eye(3)
+    cov[status != "unique"] = np.nan
+    return {
+        "truth": truth,
+        "ranges": ranges,
+        "clusters": clusters,
+        "public_nodes": public,
+        "status": status,
+        "position_cov": cov,
+    }
 
 
 def _measure(
@@ -53,7 +72,7 @@ def _measure(
     truth = base["truth"]
     path = directory / f"bench_L{num_uavs}.rrd"
     times = []
-    rec = SwarmRecorder(rrd_path=path, num_uavs=num_uavs)
+    rec = SwarmRecorder(rrd_path=path, num_uavs=num_uavs, error_scale=50.0)
     for k in range(rounds):
         est = truth + rng.normal(0.0, 2.0, truth.shape)
         metrics = {key: float(rng.random()) for key in _METRICS}
@@ -68,23 +87,34 @@ def _measure(
             tracks=est,
             ranges=base["ranges"],
             metrics=metrics,
+            status=base["status"],
+            position_cov=base["position_cov"],
         )
         times.append(time.perf_counter() - t0)
+        # the next round comes after the worker is done (a round period is longer
+        # than the worker's time: 2 s rounds at L = 500-1000 in the packaged scenarios)
+        rec.flush()
     t0 = time.perf_counter()
     rec.close()
     close_s = time.perf_counter() - t0
+    worker = []
+    for _ in range(5):  # what the worker does per round, timed alone
+        t0 = time.perf_counter()
+        measured_links(est, base["ranges"], max_links=5000)
+        worker.append(time.perf_counter() - t0)
     ms = 1e3 * np.asarray(times)
     return {
         "median_ms": float(np.median(ms)),
         "p90_ms": float(np.percentile(ms, 90)),
         "close_ms": 1e3 * close_s,
+        "worker_ms": 1e3 * float(np.median(worker)),
         "kib_per_round": path.stat().st_size / 1024 / rounds,
         "links": int(np.triu(np.isfinite(base["ranges"]) | np.isfinite(base["ranges"]).T, 1).sum()),
     }
 
 
 def run(*, quick: bool = False, out: TextIO) -> None:
-    """Print the per-round recording cost at L = 50 and L = 500."""
+    """Print the per-round recording cost at L = 50, 200 and 1000."""
     rounds = 20 if quick else 100
     rng = np.random.default_rng(0)
     out.write(
@@ -92,12 +122,12 @@ def run(*, quick: bool = False, out: TextIO) -> None:
         "(links = pairs measured at least one way; at most 5000 drawn)\n"
     )
     out.write(
-        f"{'L':>5} {'links':>7} {'median ms':>10} {'p90 ms':>8} {'close ms':>9} {'KiB/round':>10}\n"
+        f"{'L':>5} {'links':>7} {'median ms':>10} {'p90 ms':>8} {'worker ms':>10} {'close ms':>9} {'KiB/round':>10}\n"
     )
     with tempfile.TemporaryDirectory(prefix="swarmloc-bench-viz-") as tmp:
-        for num_uavs in (50, 500):
+        for num_uavs in (50, 200, 1000):
             r = _measure(num_uavs, rounds, rng, Path(tmp))
             out.write(
                 f"{num_uavs:>5} {r['links']:>7} {r['median_ms']:>10.2f} {r['p90_ms']:>8.2f} "
-                f"{r['close_ms']:>9.1f} {r['kib_per_round']:>10.1f}\n"
+                f"{r['worker_ms']:>10.2f} {r['close_ms']:>9.1f} {r['kib_per_round']:>10.1f}\n"
             )

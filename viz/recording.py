@@ -29,6 +29,7 @@ from __future__ import annotations
 import atexit
 import logging
 import math
+import queue
 import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -84,6 +85,8 @@ _R_SHELL = -0.6
 _SIGMAS = 3.0  # ellipsoid half-axes in standard deviations
 _MAX_STATUS_LABELS = 20  # above this many marked UAVs, labels on hover only
 FRAMES = ("relative", "ned")
+_WORKER_LOCK_TIMEOUT_S = 5.0
+_WORKER_JOIN_TIMEOUT_S = 30.0
 _CLASS_BLOCK = 32  # annotation context grows in blocks of this many clusters
 
 _RESIDUAL_RMS_KEY = "residuals/range_residual_rms_m"
@@ -388,6 +391,8 @@ class SwarmRecorder:
         self._frame = frame
         self._axes_logged = False
         self._last_track: np.ndarray | None = None
+        self._jobs: queue.Queue[Any] = queue.Queue(maxsize=2)
+        self._worker: threading.Thread | None = None
         self._lock = threading.RLock()
         self._closed = False
         self._rrd_path = Path(rrd_path) if rrd_path is not None else None
@@ -663,7 +668,10 @@ class SwarmRecorder:
             pair measured both ways is averaged. Each measured pair with both
             ends placed is drawn between the estimates, coloured by its
             residual ``|‖p_i − p_j‖ − r_ij|``; the RMS and max residual are
-            logged as ``metrics/accuracy/range_residual_{rms,max}_m``.
+            logged as ``metrics/residuals/range_residual_{rms,max}_m``. These
+            are computed and logged by a worker thread (they cost as much as
+            the rest of the round at L = 1000): do not modify ``ranges`` after
+            the call; :meth:`close` waits for the worker.
         metrics : dict of str to float, or None
             Scalars to plot; each key becomes an entity by
             :func:`viz.paths.metric_entity_path`. Non-finite values are skipped.
@@ -719,11 +727,13 @@ class SwarmRecorder:
                 if public_nodes
                 else np.zeros(0, dtype=np.intp)
             )
-            links = (
-                measured_links(est, ranges, max_links=self._max_links)
-                if ranges is not None
-                else None
-            )
+            rng = None
+            if ranges is not None:
+                rng = np.asarray(ranges, dtype=float)
+                if rng.shape != (num, num):
+                    raise RangeMatrixError(
+                        f"ranges must have shape ({num}, {num}) matching the estimate; got {rng.shape}"
+                    )
 
             self._set_time(round_idx, sim_time_s)
             placed = _placed(est)
@@ -770,27 +780,90 @@ class SwarmRecorder:
             if self._frame == "ned" and not self._axes_logged:
                 self._log_axes(est, tru)
             all_metrics: dict[str, float] = dict(metrics or {})
-            if links is not None:
-                d = links.drawn
-                self._log_or_clear(
-                    paths.WORLD_LINKS,
-                    rr.LineStrips3D(
-                        np.stack([est[links.i[d]], est[links.j[d]]], axis=1),
-                        colors=colors.residual_colors(
-                            links.residual_m[d], scale_m=self._residual_scale_m
-                        ),
-                        radii=_R_LINK,
-                    )
-                    if d.size
-                    else None,
-                )
-                if links.residual_m.size:
-                    res = links.residual_m
-                    all_metrics.setdefault(_RESIDUAL_RMS_KEY, float(np.sqrt(np.mean(res**2))))
-                    all_metrics.setdefault(_RESIDUAL_MAX_KEY, float(np.max(res)))
-            else:
-                self._log_or_clear(paths.WORLD_LINKS, None)
+            # The links and their residuals cost O(links): at L = 1000 as much as the
+            # rest of the round, so a worker thread logs them (close() waits for it).
+            job = (round_idx, sim_time_s, est.copy(), rng, frozenset(all_metrics))
             self._log_metrics(all_metrics)
+        # outside the lock: the worker needs it, and the queue may be full
+        self._submit_links(*job)
+
+    # ------------------------------------------------------------- links worker
+    def _submit_links(
+        self,
+        round_idx: int,
+        sim_time_s: float | None,
+        est: np.ndarray,
+        ranges: np.ndarray | None,
+        given: frozenset[str],
+    ) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            if self._worker is None:
+                self._worker = threading.Thread(target=self._links_loop, name="swarmloc-links", daemon=True)
+                self._worker.start()
+        # bounded: a worker that falls behind slows log_round down instead of piling up L×L matrices
+        self._jobs.put((round_idx, sim_time_s, est, ranges, given))
+
+    def _links_loop(self) -> None:
+        while True:
+            job = self._jobs.get()
+            try:
+                if job is None:
+                    return
+                self._log_links(*job)
+            except Exception:  # a failing round must not stop the later ones
+                logger.exception("logging the links of round %s failed", job[0])
+            finally:
+                self._jobs.task_done()
+
+    def _log_links(
+        self,
+        round_idx: int,
+        sim_time_s: float | None,
+        est: np.ndarray,
+        ranges: np.ndarray | None,
+        given: frozenset[str],
+    ) -> None:
+        archetype, metrics = None, {}
+        if ranges is not None:
+            links = measured_links(est, ranges, max_links=self._max_links)
+            d = links.drawn
+            if d.size:
+                archetype = rr.LineStrips3D(
+                    np.stack([est[links.i[d]], est[links.j[d]]], axis=1),
+                    colors=colors.residual_colors(links.residual_m[d], scale_m=self._residual_scale_m),
+                    radii=_R_LINK,
+                )
+            if links.residual_m.size:
+                res = links.residual_m
+                metrics = {
+                    _RESIDUAL_RMS_KEY: float(np.sqrt(np.mean(res**2))),
+                    _RESIDUAL_MAX_KEY: float(np.max(res)),
+                }
+        # with a timeout: close() from a signal handler may hold the lock while it waits for us
+        if not self._lock.acquire(timeout=_WORKER_LOCK_TIMEOUT_S):
+            logger.warning("links of round %s dropped: the recorder is closing", round_idx)
+            return
+        try:
+            if self._closed:
+                return
+            self._set_time(round_idx, sim_time_s)
+            self._log_or_clear(paths.WORLD_LINKS, archetype)
+            self._log_metrics({k: v for k, v in metrics.items() if k not in given})
+        finally:
+            self._lock.release()
+
+    def _stop_worker(self) -> None:
+        worker = self._worker
+        if worker is None or not worker.is_alive():
+            return
+        try:
+            self._jobs.put(None, timeout=_WORKER_JOIN_TIMEOUT_S)
+        except queue.Full:
+            logger.warning("the links worker is stuck; its pending rounds are dropped")
+            return
+        worker.join(timeout=_WORKER_JOIN_TIMEOUT_S)
 
     def _truth(self, tru: np.ndarray | None) -> Any | None:
         if tru is None:
@@ -968,7 +1041,10 @@ class SwarmRecorder:
             self._rec.log(paths.EVENTS, rr.TextLog(str(text), level=lvl))
 
     def flush(self) -> None:
-        """Push buffered data to the sinks now (the file stays open)."""
+        """Wait for the links worker, then push buffered data to the sinks (the file stays open)."""
+        worker = self._worker
+        if worker is not None and worker.is_alive():
+            self._jobs.join()
         with self._lock:
             if not self._closed:
                 self._rec.flush()
@@ -980,6 +1056,8 @@ class SwarmRecorder:
         thread. May take up to ~5 s when a connected viewer has vanished (Rerun
         waits for it before dropping the pending messages).
         """
+        if not self._closed:
+            self._stop_worker()  # its last rounds first: outside the lock, which it needs
         with self._lock:
             if self._closed:
                 return

@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from swarmloc.errors import ConfigError, SwarmlocError
 from viz import SwarmRecorder, paths
 from viz.recording import covariance_ellipsoids
-from viz.rrd import blueprint_components, summarize_rrd, verify_rrd
+from viz.rrd import blueprint_components, entity_timelines, summarize_rrd, verify_rrd
 
 # the station's metric keys (swarmapp.station.processor._record), one plot per unit
 STATION_METRICS = {
@@ -116,6 +116,9 @@ def test_swarm_view_entities_status_uncertainty_and_trails(tmp_path: Path, swarm
     assert "LineStrips3D:strips" in s.entities["world/tracks"]
     assert "world/axes" not in s.entities and "world/anchors" not in s.entities
     assert s.rows["events/legend"] == 1 and s.rows["events"] == 3
+    # links are logged by the recorder's worker thread: every round's, at its own time
+    assert s.rows["world/links"] == 3 and s.rows["metrics/residuals/range_residual_rms_m"] == 1 + 3
+    assert {"round", "sim_time"} <= entity_timelines(path, "world/links")
 
 
 def test_a_ned_frame_draws_its_axes_and_anchors(tmp_path: Path, swarm) -> None:
