@@ -72,7 +72,7 @@ _LEVELS = {
 
 # Sizes in UI points (negative radii), so the picture reads the same for a
 # 100 m and a 10 km swarm.
-_R_ESTIMATE = -6.0
+_R_ESTIMATE = -5.0
 _R_TRUTH = -2.5
 _R_PUBLIC = -9.5
 _R_STATUS = -8.0
@@ -537,7 +537,7 @@ class SwarmRecorder:
             paths.EVENTS_LEGEND,
             rr.TextLog(
                 "swarm view: colour = cluster (white = none), gold = public node, grey = truth, "
-                f"black arrow = error{scale} (estimate → truth), rings = 3σ ellipsoid{scale}, thin line = track trail; "
+                f"black arrow = error{scale} (estimate → truth), rings = 3σ ellipsoid{scale}, thin pale line = track trail; "
                 "rings: orange = ambiguous, purple = flexible, red = unplaced; "
                 f"world/links (hidden: toggle in the blueprint panel) by residual, green 0 → red ≥ {self._residual_scale_m:g} m",
                 level=rr.TextLogLevel.INFO,
@@ -763,7 +763,7 @@ class SwarmRecorder:
             )
             self._log_or_clear(paths.WORLD_TRUTH, self._truth(tru))
             self._log_or_clear(paths.WORLD_ERROR, self._errors(est, tru))
-            self._log_or_clear(paths.WORLD_TRACKS, self._tracks(trk, class_ids))
+            self._log_or_clear(paths.WORLD_TRACKS, self._tracks(trk))
             self._log_or_clear(paths.WORLD_STATUS, marks(labels) if marks is not None else None)
             self._log_or_clear(paths.WORLD_UNCERTAINTY, shells)
             self._log_or_clear(
@@ -957,7 +957,7 @@ class SwarmRecorder:
         )
         self._axes_logged = True
 
-    def _tracks(self, trk: np.ndarray | None, class_ids: np.ndarray) -> Any | None:
+    def _tracks(self, trk: np.ndarray | None) -> Any | None:
         """This round's step of each track, from its last position: one batched entity.
 
         The trail of the last ``track_history`` rounds is the viewer's visible time
@@ -974,14 +974,9 @@ class SwarmRecorder:
         if keep.size == 0:
             return None
         strips = np.stack([last[keep], trk[keep]], axis=1)  # (n, 2, 3)
-        # the cluster's colour, faint: a trail must not read as an error arrow
-        ids = class_ids[keep]
-        rgba = np.empty((keep.size, 4), dtype=np.uint8)
-        clustered = ids != UNCLUSTERED_CLASS_ID
-        if clustered.any():
-            rgba[clustered, :3] = colors.cluster_colors(int(ids[clustered].max()) + 1)[ids[clustered]]
-        rgba[~clustered, :3] = colors.UNCLUSTERED_RGB
-        rgba[:, 3] = _TRAIL_ALPHA
+        # one faint colour: the cluster of a UAV changes from round to round, and a
+        # trail must not read as an error arrow
+        rgba = (*colors.TRACK_RGB, _TRAIL_ALPHA)
         return rr.LineStrips3D(strips, colors=rgba, radii=_R_TRACK)
 
     def _log_metrics(self, metrics: Mapping[str, float]) -> None:

@@ -47,12 +47,12 @@ def error_scale(scenario: Any) -> float:
 
     A UAV's position error is of the order of the ranging σ (``range_sigma_m``), a
     few thousandths of a kilometre-wide swarm: drawn true to scale it hides under the
-    UAV's dot. Magnified so that σ spans ~2 % of the volume's diagonal, a shell and
+    UAV's dot. Magnified so that σ spans ~4 % of the volume's diagonal, a shell and
     an arrow are a few dots wide; rounded down to 1-2-5 so the title reads plainly.
     """
     try:
         diagonal = math.dist((0.0, 0.0, 0.0), tuple(scenario.volume.box_m))
-        raw = 0.02 * diagonal / float(scenario.localization.range_sigma_m)
+        raw = 0.04 * diagonal / float(scenario.localization.range_sigma_m)
     except (AttributeError, TypeError, ValueError, ZeroDivisionError):
         return 1.0
     if not math.isfinite(raw) or raw <= 1.0:

@@ -37,6 +37,6 @@ def test_viewer_ports_are_validated() -> None:
 
 def test_error_scale_is_1_2_5_and_grows_with_the_swarm_over_the_ranging_sigma() -> None:
     default = error_scale(load_scenario("default"))  # 1000 m cube, sigma 0.5 m
-    assert default == 50.0
+    assert default == 100.0
     assert error_scale(load_scenario("tiny")) in {1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0}
     assert error_scale(object()) == 1.0  # nothing to go by: true scale
