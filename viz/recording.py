@@ -151,10 +151,30 @@ def cluster_class_ids(num_uavs: int, clusters: Sequence[np.ndarray] | None) -> n
         raise SwarmlocError(
             f"clusters must number fewer than {UNCLUSTERED_CLASS_ID}; got {len(clusters)}"
         )
-    # Reverse order so the lowest cluster index wins for shared nodes.
-    for k in range(len(clusters) - 1, -1, -1):
-        ids[_index_array(clusters[k], num_uavs, f"clusters[{k}]")] = k
+    idx, sizes = _index_arrays(clusters, num_uavs, "clusters")
+    if idx.size:
+        # the lowest cluster index wins for shared nodes
+        np.minimum.at(ids, idx, np.repeat(np.arange(len(clusters), dtype=np.uint16), sizes))
     return ids
+
+
+def _index_arrays(seq: Sequence[Any], num_uavs: int, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """All index arrays of ``seq`` in one, checked at once (hundreds of clusters at L = 1000).
+
+    Returns the concatenated ``(n,)`` intp indices and each array's length; a bad
+    array is named (``clusters[3] must ...``) by checking them one by one.
+    """
+    parts = [np.asarray(v).reshape(-1) for v in seq]
+    sizes = np.array([p.size for p in parts], dtype=np.intp)
+    if not parts or not sizes.sum():
+        return np.zeros(0, dtype=np.intp), sizes
+    idx = np.concatenate(parts)
+    if not np.issubdtype(idx.dtype, np.integer) or idx.min() < 0 or idx.max() >= num_uavs:
+        for k, v in enumerate(seq):
+            _index_array(v, num_uavs, f"{name}[{k}]")
+        # integers of mixed kinds can concatenate to floats though each array is fine
+        idx = np.concatenate([_index_array(v, num_uavs, f"{name}[{k}]") for k, v in enumerate(seq)])
+    return idx.astype(np.intp), sizes
 
 
 def _index_array(values: Any, num_uavs: int, name: str) -> np.ndarray:
@@ -716,14 +736,7 @@ class SwarmRecorder:
             class_ids = cluster_class_ids(num, clusters)
             labels = self._labels(num)
             public = (
-                np.unique(
-                    np.concatenate(
-                        [
-                            _index_array(p, num, f"public_nodes[{k}]")
-                            for k, p in enumerate(public_nodes)
-                        ]
-                    )
-                )
+                np.unique(_index_arrays(public_nodes, num, "public_nodes")[0])
                 if public_nodes
                 else np.zeros(0, dtype=np.intp)
             )
