@@ -558,7 +558,7 @@ class SwarmRecorder:
             rr.TextLog(
                 "swarm view: colour = cluster (white = none), gold = public node, grey = truth, "
                 f"black arrow = error{scale} (estimate → truth), rings = 3σ ellipsoid{scale}, thin pale line = track trail; "
-                "rings: orange = ambiguous, purple = flexible, red = unplaced; "
+                "large labelled dots: orange = ambiguous, purple = flexible, red = unplaced; "
                 f"world/links (hidden: toggle in the blueprint panel) by residual, green 0 → red ≥ {self._residual_scale_m:g} m",
                 level=rr.TextLogLevel.INFO,
             ),
