@@ -179,14 +179,13 @@ def print_summary(summary: dict[str, Any], *, paths: RunPaths | None, out: TextI
     return head
 
 
-def _wait_for_summary(gs: subprocess.Popen[str], paths: RunPaths, t0: float) -> bool:
+def _wait_for_summary(gs: subprocess.Popen[str], paths: RunPaths) -> bool:
     """With ``--serve``: print the summary once the station wrote it; the viewer stays up."""
     while gs.poll() is None and not paths.summary.is_file():
         time.sleep(0.1)
     if gs.poll() is not None:
         return False
     print_summary(json.loads(paths.summary.read_text()), paths=paths, out=sys.stdout)
-    print(f"wall time {time.monotonic() - t0:.1f} s; viewer still up — Ctrl-C to stop", flush=True)
     return True
 
 
@@ -244,7 +243,9 @@ def run(opts: RunOptions) -> int:
             )
             swarm_out, _ = swarm.communicate()
             if opts.viewer.serve:  # the station keeps the web viewer up: show the summary meanwhile
-                served = _wait_for_summary(gs, paths, t0)
+                served = _wait_for_summary(gs, paths)
+                if served:  # said only once `served` is set: a Ctrl-C from here on is the normal end
+                    print(f"wall time {time.monotonic() - t0:.1f} s; viewer still up — Ctrl-C to stop", flush=True)
             gs.wait()
         except RunStopped:
             interrupted = not served
