@@ -566,14 +566,15 @@ class RoundProcessor:
             # status, not shown as estimates)
             estimate = np.where(res.localized[:, None], res.positions, np.nan)
             where, cov = res.positions, res.position_cov
-            if truth is not None and out.localized >= 4:
+            if truth is not None and out.localized >= 4 and res.frame != "ned":  # NED needs no fit
                 use = np.isfinite(estimate).all(axis=1) & np.isfinite(truth).all(axis=1)
                 tf = rigid_fit(estimate[use], truth[use])  # = localization.metrics.align
                 estimate, where = tf.apply(estimate), tf.apply(res.positions)
                 cov = tf.rotation @ cov @ tf.rotation.T  # Σ' = R Σ Rᵀ
         if out.tracks is not None:
             tracks = out.tracks
-            if truth is not None and np.isfinite(tracks).all(axis=1).sum() >= 4:
+            fixed = self.tracker is not None and self.tracker.fixed_frame
+            if truth is not None and np.isfinite(tracks).all(axis=1).sum() >= 4 and not fixed:
                 from localization.metrics import align
 
                 tracks = align(tracks, truth)
@@ -609,6 +610,7 @@ class RoundProcessor:
             status=res.status if res is not None else None,
             status_positions=where,
             position_cov=cov,
+            anchors=self.anchors.positions if self.anchors is not None and out.frame == "ned" else None,
         )
         self._record_events(out, rnd, res, link_stats)
 
