@@ -21,6 +21,7 @@ in random horizontal directions at the asked speed (pairs close at up to twice i
 from __future__ import annotations
 
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -139,7 +140,7 @@ def motion_study(
 def motion_table(rows: list[dict[str, Any]]) -> str:
     """Median RMSE and CRLB per (L, speed, variant), and each variant over the snapshot."""
     lines = [
-        "| L | round | speed | snapshot RMSE / CRLB | timed RMSE / CRLB | compensated RMSE / CRLB | timed / snapshot | compensated / snapshot |",
+        "| L | round | speed | snapshot RMSE / CRLB (coverage) | timed | compensated | timed / snapshot | compensated / snapshot |",
         "|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     keys = sorted({(r["L"], r["speed_mps"]) for r in rows})
@@ -147,8 +148,14 @@ def motion_table(rows: list[dict[str, Any]]) -> str:
         med = {}
         for v in VARIANTS:
             sel = [r for r in rows if r["L"] == n and r["speed_mps"] == s and r["variant"] == v]
-            med[v] = (float(np.nanmedian([r["rmse_m"] for r in sel])), float(np.nanmedian([r["crlb_m"] for r in sel])))
-        cells = " | ".join(f"{med[v][0]:.3f} / {med[v][1]:.3f} m" for v in VARIANTS)
+            with warnings.catch_warnings():  # a variant that localized nothing: NaN, said as coverage 0
+                warnings.simplefilter("ignore", RuntimeWarning)
+                med[v] = (
+                    float(np.nanmedian([r["rmse_m"] for r in sel])),
+                    float(np.nanmedian([r["crlb_m"] for r in sel])),
+                    float(np.mean([r["coverage"] for r in sel])),
+                )
+        cells = " | ".join(f"{med[v][0]:.3f} / {med[v][1]:.3f} m ({med[v][2]:.2f})" for v in VARIANTS)
         lines.append(
             f"| {n} | {n * FRAME_S * 1e3:.1f} ms | {s:g} m/s | {cells} | "
             f"{med['timed'][0] / med['snapshot'][0]:.2f} | {med['compensated'][0] / med['snapshot'][0]:.2f} |"
