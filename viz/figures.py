@@ -9,6 +9,7 @@ the Agg renderer does the PNG. Each ``plot_*`` returns the figure and, given
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -657,11 +658,17 @@ def plot_motion(rows: Sequence[Mapping[str, object]], path: str | Path | None = 
         for k, variant in enumerate(variants):
             sel = [r for r in rows if float(r["speed_mps"]) == speed and r["variant"] == variant]
             sizes = sorted({int(r["L"]) for r in sel})  # type: ignore[call-overload]
-            ratio = [
-                float(np.nanmedian([float(r["rmse_m"]) / float(r["crlb_m"]) for r in sel if int(r["L"]) == n]))  # type: ignore[call-overload]
-                for n in sizes
-            ]
+            with np.errstate(all="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # all NaN: nothing localized
+                ratio = [
+                    float(np.nanmedian([float(r["rmse_m"]) / float(r["crlb_m"]) for r in sel if int(r["L"]) == n]))  # type: ignore[call-overload]
+                    for n in sizes
+                ]
             ax.plot(sizes, ratio, _MARKERS[k] + "-", label=variant)
+            for n, q in zip(sizes, ratio, strict=True):
+                if not np.isfinite(q):  # the fit claimed nothing: say so where the point would be
+                    ax.annotate(f"{variant}: nothing localized", (n, 1.0), xytext=(-10, 12),
+                                textcoords="offset points", ha="right", fontsize="small", color=f"C{k}")
         ax.axhline(1.0, color="k", ls="--", lw=0.8)
         ax.set_xscale("log")
         ax.set_xlabel("UAVs L (a round lasts L × 57.9 µs)")
