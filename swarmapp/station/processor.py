@@ -596,20 +596,28 @@ class RoundProcessor:
         for k, v in out.latency_s.items():  # the main stages in one plot, the rest apart
             group = "latency" if k in ("localize", "track", "record", "total") else "stages"
             metrics[f"{group}/{k.removeprefix('localize.')}_ms"] = 1e3 * v
-        nan_map = np.full((rnd.num_uavs, 3), np.nan)
+        # the UAVs' rows only: beacons (the last rows) are drawn as anchors
+        uav = self._uavs(rnd.num_uavs)
+
+        def rows(a: Any) -> Any:
+            return a[uav] if a is not None and len(a) == len(uav) else a
+
+        def nodes(sets: Any) -> Any:
+            return None if sets is None else [np.asarray(c)[uav[np.asarray(c)]] for c in sets]
+
         self.recorder.log_round(
             rnd.round,
             out.sim_time_s,
-            estimate=estimate if estimate is not None else nan_map,
-            clusters=res.clusters if res is not None else None,
-            public_nodes=res.public_nodes if res is not None else None,
-            truth=truth,
-            tracks=tracks,
-            ranges=rnd.ranges,
+            estimate=rows(estimate) if estimate is not None else np.full((int(uav.sum()), 3), np.nan),
+            clusters=nodes(res.clusters) if res is not None else None,
+            public_nodes=nodes(res.public_nodes) if res is not None else None,
+            truth=rows(truth),
+            tracks=rows(tracks),
+            ranges=rnd.ranges[np.ix_(uav, uav)],
             metrics=metrics,
-            status=res.status if res is not None else None,
-            status_positions=where,
-            position_cov=cov,
+            status=rows(res.status) if res is not None else None,
+            status_positions=rows(where),
+            position_cov=rows(cov),
             anchors=self.anchors.positions if self.anchors is not None and out.frame == "ned" else None,
         )
         self._record_events(out, rnd, res, link_stats)

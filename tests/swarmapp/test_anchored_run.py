@@ -82,3 +82,12 @@ def test_degenerate_anchors_stop_the_run_before_it_starts(tmp_path: Path) -> Non
     assert proc.returncode == 1
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "[anchors].beacons_ned_m must be >= 4 (not coplanar) anchors; got 3 anchor(s)" in lines[0]
+
+
+def test_the_recording_draws_the_uavs_and_the_beacons_as_anchors(anchored_run: dict) -> None:
+    from viz.rrd import summarize_rrd
+
+    summary = anchored_run["summary"]
+    assert not [e for e in summary["events"] if "not recorded" in e]  # every round recorded
+    entities = summarize_rrd(anchored_run["dir"] / "a.rrd").entities
+    assert "world/anchors" in entities and "world/estimate" in entities
