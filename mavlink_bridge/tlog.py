@@ -38,7 +38,7 @@ from mavlink_bridge.messages import Message
 from mavlink_bridge.wire import MAGIC_V1, MAGIC_V2, MAX_PACKET, packet_length
 from swarmloc.errors import ConfigError
 
-__all__ = ["TlogReplay", "TlogStats", "TlogWriter", "iter_tlog"]
+__all__ = ["TlogReplay", "TlogStats", "TlogWriter", "check_usable", "iter_tlog"]
 
 _TS_LEN = 8
 _MAX_RECORD = _TS_LEN + MAX_PACKET
@@ -191,6 +191,33 @@ def iter_tlog(
             last_ts = ts
             st.records += 1
             yield ts, packet
+
+
+def check_usable(path: str | os.PathLike[str], decoder: PacketDecoder) -> None:
+    """Raise :class:`ConfigError` unless some record of ``path`` is accepted by ``decoder``.
+
+    Reads until the first accepted packet (at once for a real log; the whole file for
+    garbage). A file with no record holding a packet whose CRC checks is not a ``.tlog``
+    (``/etc/passwd``); one whose packets are all rejected is named with the reason, e.g.
+    every signature failing under the key given. Use a fresh decoder configured as the
+    replay's: its counters are what the message reports.
+    """
+    stats = TlogStats()
+    for _, packet in iter_tlog(path, stats=stats):
+        if decoder.feed(packet):
+            return
+    link = decoder.stats
+    size = Path(path).stat().st_size
+    if link.packets == 0:
+        raise ConfigError(
+            f"{path} is not a .tlog: none of its {size} bytes is a record holding a MAVLink "
+            f"packet with a valid CRC ({stats.records} records framed)"
+        )
+    reasons = ", ".join(
+        f"{name.replace('_', ' ')} {getattr(link, name)}" for name in LinkStats._REJECTIONS if getattr(link, name)
+    )
+    hint = " (is the key the one the run was signed with?)" if link.bad_signature else ""
+    raise ConfigError(f"{path}: none of its {link.packets} MAVLink packets is accepted: {reasons or 'none usable'}{hint}")
 
 
 class TlogReplay:

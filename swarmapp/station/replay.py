@@ -10,7 +10,8 @@ from typing import Any
 
 from mavlink_bridge import messages
 from mavlink_bridge.assembler import AssembledRound, RoundAssembler
-from mavlink_bridge.tlog import TlogReplay
+from mavlink_bridge.framing import PacketDecoder
+from mavlink_bridge.tlog import TlogReplay, check_usable
 from swarmapp.station.live import RECV_WAIT_S
 from swarmapp.station.outputs import ViewerOptions, check_writable, load_key, open_recorder
 from swarmapp.station.processor import RoundOutcome, RoundProcessor, StationSummary, max_uavs
@@ -101,12 +102,18 @@ def run_replay(opts: ReplayOptions) -> int:
         scenario_file = str(path.with_suffix(".toml"))
         log.info("replay: using the run's scenario %s", scenario_file)
     scenario = load_scenario(scenario_file)
+    key = load_key(key_file)
+    # Garbage is an error, not "replayed 0 rounds": before any output is opened.
+    try:
+        check_usable(path, PacketDecoder(key=key, check_freshness=False))
+    except ConfigError as exc:
+        raise ConfigError(f"replay: {exc}") from None
     recorder = open_recorder(opts.viewer, scenario.size)
     try:
         summary = replay(
             path,
             scenario,
-            key=load_key(key_file),
+            key=key,
             recorder=recorder,
             on_outcome=lambda o: print(o.progress_line(), flush=True),
         )
