@@ -15,6 +15,7 @@ once) and receives the answers. Port 0 with ``udpin`` picks a free port
 from __future__ import annotations
 
 import collections
+import ipaddress
 import os
 import select
 import socket
@@ -28,7 +29,7 @@ from mavlink_bridge.tlog import TlogWriter
 from mavlink_bridge.wire import UDP_MAX
 from swarmloc.errors import ConfigError
 
-__all__ = ["MavlinkEndpoint", "parse_address"]
+__all__ = ["MavlinkEndpoint", "is_loopback", "parse_address"]
 
 
 def parse_address(address: str) -> tuple[str, str, int]:
@@ -44,6 +45,19 @@ def parse_address(address: str) -> tuple[str, str, int]:
     if not (0 if mode == "udpin" else 1) <= port <= 65535:
         raise ConfigError(f"address port must be in [{0 if mode == 'udpin' else 1}, 65535]; got {port}")
     return mode, host, port
+
+
+def is_loopback(address: str) -> bool:
+    """Whether every address ``'udpin:HOST:PORT'`` / ``'udpout:HOST:PORT'`` resolves to is loopback.
+
+    A name that does not resolve counts as not loopback (the caller then asks for a key).
+    """
+    _, host, port = parse_address(address)
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+    except (socket.gaierror, UnicodeError):
+        return False
+    return bool(infos) and all(ipaddress.ip_address(info[4][0].split("%")[0]).is_loopback for info in infos)
 
 
 class MavlinkEndpoint:

@@ -41,7 +41,7 @@ def _ground_station(args: argparse.Namespace) -> int:
     return run_station(StationOptions(
         listen=args.listen, key_file=args.key_file, scenario=args.scenario, rounds=args.rounds,
         summary=args.summary, tlog=args.tlog, exit_on_silence_s=args.exit_on_silence,
-        poll=args.poll, viewer=_viewer(args),
+        poll=args.poll, insecure=args.insecure, viewer=_viewer(args),
     ))
 
 
@@ -150,6 +150,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="stop cleanly when a swarm that was heard is silent for S seconds",
     )
     sp.add_argument("--poll", action="store_true", help="drive the swarm with SWARM_POLL")
+    sp.add_argument(
+        "--insecure", action="store_true",
+        help="allow listening off loopback without a key (unsigned packets from anyone are accepted)",
+    )
     live_options(sp)
 
     sp = sub.add_parser("swarm", help="the simulated swarm and its relay")

@@ -27,6 +27,7 @@ from mavlink_bridge.messages import MAV_STATE_ACTIVE, MAV_STATE_POWEROFF
 from swarmapp.lifecycle import stop_on_signals
 from swarmapp.station.outputs import ViewerOptions, check_writable, load_key, open_recorder
 from swarmapp.station.processor import RoundProcessor, max_uavs
+from swarmloc.errors import ConfigError
 from swarmloc.validate import check_int, check_real
 
 __all__ = ["RECV_WAIT_S", "ServeOptions", "StationOptions", "run_station", "serve"]
@@ -49,9 +50,12 @@ class StationOptions:
     tlog: str | None = None
     exit_on_silence_s: float | None = None
     poll: bool = False
+    insecure: bool = False
     viewer: ViewerOptions = field(default_factory=ViewerOptions)
 
     def __post_init__(self) -> None:
+        if self.insecure and self.key_file:
+            raise ConfigError("--insecure means no key; got it together with --key-file")
         if self.rounds is not None:
             check_int("--rounds", self.rounds, lo=1)
         if self.exit_on_silence_s is not None:
@@ -172,6 +176,25 @@ def _poll_factory(scenario: Any) -> Callable[[int], messages.Poll]:
     return make
 
 
+def check_exposure(listen: str, *, signed: bool, insecure: bool) -> str | None:
+    """Refuse an unsigned station off loopback unless ``insecure``; return the warning to repeat.
+
+    Unsigned, anyone who can reach the port can feed the map (PX4's "no key, accept
+    everything" gap); on loopback only this machine can.
+    """
+    from mavlink_bridge.endpoint import is_loopback
+
+    if signed or is_loopback(listen):
+        return None
+    if not insecure:
+        raise ConfigError(
+            f"--listen {listen} is not a loopback address and no key was given: anyone who reaches it "
+            "could feed the map. Make keys with `swarmloc keygen --swarm SCENARIO DIR` (then --key-store "
+            "DIR/keys.json) or `swarmloc keygen FILE` (then --key-file FILE), or pass --insecure"
+        )
+    return f"INSECURE: listening on {listen} without a key (--insecure): unsigned packets from anyone are accepted"
+
+
 def run_station(opts: StationOptions) -> int:
     """``swarmloc ground-station``: run until stopped; exit 0 on a clean stop."""
     from mavlink_bridge.endpoint import MavlinkEndpoint
@@ -179,6 +202,7 @@ def run_station(opts: StationOptions) -> int:
 
     scenario = load_scenario(opts.scenario)
     key = load_key(opts.key_file)
+    insecure = check_exposure(opts.listen, signed=key is not None, insecure=opts.insecure)
     for option, path in (("rrd", opts.viewer.rrd), ("tlog", opts.tlog), ("summary", opts.summary)):
         if path:
             check_writable(path, what=f"--{option}")
@@ -212,6 +236,11 @@ def run_station(opts: StationOptions) -> int:
         )
         processor.summary.rrd_path = opts.viewer.rrd
         processor.summary.tlog_path = opts.tlog
+        processor.summary.security = {"signing": "shared key" if key is not None else "off",
+                                      "insecure": insecure is not None}
+        if insecure:
+            print(insecure, flush=True)
+            processor.event(0, insecure)  # into the summary and the recording
         assembler = RoundAssembler(timeout_s=scenario.network.assembly_timeout_s, max_uavs=max_uavs(scenario))
         options = ServeOptions(
             max_rounds=opts.rounds,
@@ -245,4 +274,6 @@ def run_station(opts: StationOptions) -> int:
         f"bad signature {stats.bad_signature}, replayed {stats.replayed}, invalid {stats.invalid})",
         flush=True,
     )
+    if insecure:
+        print(insecure, flush=True)
     return 0

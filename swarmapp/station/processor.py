@@ -125,6 +125,7 @@ class StationSummary:
     rrd_path: str | None = None
     tlog_path: str | None = None
     stop_reason: str = ""
+    security: dict[str, Any] = field(default_factory=dict)
 
     def write(self, path: str | Path, *, with_positions: bool = True) -> None:
         data = {
@@ -135,6 +136,7 @@ class StationSummary:
             "rrd_path": self.rrd_path,
             "tlog_path": self.tlog_path,
             "stop_reason": self.stop_reason,
+            "security": self.security,
         }
         tmp = Path(f"{path}.tmp")
         tmp.write_text(json.dumps(data, indent=1, default=_json_default))

@@ -1,0 +1,118 @@
+"""Secure by default (issue 16): no unsigned station off loopback, garbage is an error.
+
+Real processes and real files throughout: the CLI as a user runs it.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from mavlink_bridge import messages
+from mavlink_bridge.framing import PacketEncoder
+from mavlink_bridge.signing import write_key_file
+from mavlink_bridge.tlog import TlogWriter
+from scenarios.model import packaged_scenarios
+from swarmapp.run.processes import start_station
+
+CLI = [sys.executable, "-m", "swarmapp"]
+TINY = str(packaged_scenarios()["tiny"])
+
+
+def _cli(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout)
+
+
+def _one_line_error(proc: subprocess.CompletedProcess[str], *needles: str) -> str:
+    assert proc.returncode == 1, (proc.returncode, proc.stdout, proc.stderr)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+    return lines[0]
+
+
+# --------------------------------------------------------------------------- failing honestly
+
+
+def test_replay_of_a_file_that_is_no_tlog_is_one_line_and_exit_1(tmp_path: Path) -> None:
+    passwd = tmp_path / "passwd"
+    passwd.write_text("root:x:0:0:root:/root:/bin/bash\ndaemon:x:1:1:daemon:/usr/sbin:/usr/sbin/nologin\n")
+    _one_line_error(_cli("replay", str(passwd), "--scenario", TINY), "is not a .tlog", str(passwd))
+    empty = tmp_path / "empty.tlog"
+    empty.write_bytes(b"")
+    _one_line_error(_cli("replay", str(empty), "--scenario", TINY), "is not a .tlog")
+
+
+def test_replay_under_the_wrong_key_says_so_and_writes_nothing(tmp_path: Path) -> None:
+    right, wrong = tmp_path / "right.key", tmp_path / "wrong.key"
+    key = write_key_file(right)
+    write_key_file(wrong)
+    enc = PacketEncoder(system_id=1, component_id=191, key=key)
+    tlog = tmp_path / "run.tlog"
+    with TlogWriter(tlog) as w:
+        w.write_many(enc.encode([messages.RoundEnd(round=0, num_uavs=12, reports_sent=0, links_sent=0,
+                                                   truth_sent=0, sim_time_s=0.0)] * 3))
+    rrd = tmp_path / "out.rrd"
+    line = _one_line_error(
+        _cli("replay", str(tlog), "--key-file", str(wrong), "--scenario", TINY, "--rrd", str(rrd)),
+        "none of its 3 MAVLink packets is accepted", "bad signature 3",
+    )
+    assert "key" in line
+    assert not rrd.exists()
+    # The right key replays it (0 rounds is then the truth, not a cover for garbage).
+    assert _cli("replay", str(tlog), "--key-file", str(right), "--scenario", TINY).returncode == 0
+
+
+def test_an_unusable_key_file_is_one_line_and_exit_1(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.key"
+    bad.write_text("not a key\n")
+    _one_line_error(_cli("ground-station", "--key-file", str(bad), "--scenario", TINY,
+                         "--listen", "udpin:127.0.0.1:0"), str(bad), "64 hex characters")
+    _one_line_error(_cli("replay", "/etc/hostname", "--key-file", str(tmp_path / "missing.key"),
+                         "--scenario", TINY), "does not exist", "keygen")
+
+
+# --------------------------------------------------------------------------- no unsigned off loopback
+
+
+def test_an_unsigned_station_off_loopback_is_refused_with_how_to_make_a_key() -> None:
+    line = _one_line_error(_cli("ground-station", "--listen", "udpin:0.0.0.0:0", "--scenario", TINY),
+                           "not a loopback address", "swarmloc keygen", "--insecure")
+    assert "0.0.0.0" in line
+
+
+def test_insecure_is_repeated_in_the_output_and_recorded_in_the_summary(tmp_path: Path) -> None:
+    summary = tmp_path / "gs.json"
+    gs, _, lines = start_station(
+        TINY, tlog=tmp_path / "gs.tlog", summary=summary, key=None, rrd=tmp_path / "gs.rrd",
+        listen="udpin:0.0.0.0:0", exit_on_silence_s=30.0, extra_args=["--insecure"], ready_timeout_s=60.0,
+    )
+    try:
+        gs.send_signal(signal.SIGTERM)
+        assert gs.wait(timeout=30) == 0
+    finally:
+        if gs.poll() is None:
+            gs.kill()
+            gs.wait()
+    time.sleep(0.2)  # the pump thread copies the last lines
+    insecure = [s for s in lines if s.startswith("INSECURE")]
+    assert len(insecure) == 2, lines  # at the start and in the last words
+    data = json.loads(summary.read_text())
+    assert data["security"]["insecure"] is True
+    assert any("INSECURE" in e for e in data["events"])
+
+
+def test_loopback_needs_no_key_and_insecure_with_a_key_is_refused(tmp_path: Path) -> None:
+    from mavlink_bridge.endpoint import is_loopback
+
+    assert is_loopback("udpin:127.0.0.1:0") and is_loopback("udpin:localhost:14550")
+    assert not is_loopback("udpin:0.0.0.0:14550") and not is_loopback("udpout:192.0.2.1:14550")
+    key = tmp_path / "gs.key"
+    write_key_file(key)
+    _one_line_error(_cli("ground-station", "--listen", "udpin:0.0.0.0:0", "--key-file", str(key),
+                         "--insecure", "--scenario", TINY), "--insecure")
