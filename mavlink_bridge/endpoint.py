@@ -25,6 +25,7 @@ from typing import Any
 
 from mavlink_bridge import messages
 from mavlink_bridge.framing import PacketDecoder, PacketEncoder
+from mavlink_bridge.keystore import KeyRing
 from mavlink_bridge.tlog import TlogWriter
 from mavlink_bridge.wire import UDP_MAX
 from swarmloc.errors import ConfigError
@@ -70,6 +71,9 @@ class MavlinkEndpoint:
         ``'udpout:HOST:PORT'`` (send there).
     key : bytes of length 32, optional
         Signing key: outgoing packets are signed, incoming signatures verified.
+    sign_keys, verify_keys : KeyRing, optional
+        Instead of ``key``: the ring outgoing packets are signed with and the one
+        incoming packets are verified under (a key per UAV, :mod:`mavlink_bridge.keystore`).
     require_signing : bool, optional
         Reject unsigned packets; default ``True`` when a key is given.
     system_id, component_id : int
@@ -104,6 +108,8 @@ class MavlinkEndpoint:
         address: str,
         *,
         key: bytes | None = None,
+        sign_keys: KeyRing | None = None,
+        verify_keys: KeyRing | None = None,
         require_signing: bool | None = None,
         system_id: int = 1,
         component_id: int = 1,
@@ -125,9 +131,13 @@ class MavlinkEndpoint:
         self._clock = clock
         self._tlog = TlogWriter(tlog_path) if tlog_path is not None else None
         self._tlog_batch: list[bytes] = []
-        self.encoder = PacketEncoder(system_id=system_id, component_id=component_id, key=key, clock=clock)
+        if key is not None and (sign_keys is not None or verify_keys is not None):
+            raise ConfigError("MavlinkEndpoint takes key or sign_keys/verify_keys, not both")
+        self.encoder = PacketEncoder(
+            system_id=system_id, component_id=component_id, key=key, keys=sign_keys, clock=clock,
+        )
         self.decoder = PacketDecoder(
-            key=key, require_signing=require_signing, replay_window=replay_window, clock=clock,
+            key=key, keys=verify_keys, require_signing=require_signing, replay_window=replay_window, clock=clock,
             on_packet=self._tlog_batch.append if self._tlog is not None else None,
         )
         self.stats = self.decoder.stats

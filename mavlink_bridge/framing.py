@@ -22,6 +22,7 @@ signing streams are created for authenticated packets only.
 from __future__ import annotations
 
 import collections
+import hashlib
 import struct
 import time
 from collections.abc import Callable, Iterable
@@ -29,7 +30,8 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 from mavlink_bridge import codec, dialect, messages
-from mavlink_bridge.signing import SignatureVerifier, check_key, sign, signing_timestamp
+from mavlink_bridge.keystore import PREVIOUS_KEYS_S, RELAY, KeyRing
+from mavlink_bridge.signing import SignatureVerifier, check_key, signing_timestamp
 from mavlink_bridge.wire import (
     HEADER_V1,
     HEADER_V2,
@@ -72,6 +74,10 @@ class LinkStats:
         off by the end of a datagram. bad_crc : CRC mismatch. unknown_msgid : message id not
         in the dialect. decode_error : pymavlink could not decode a standard message.
     unsigned, bad_signature, replayed, stale : signing rejections (module docstring).
+    wrong_uav_key : range reports signed with another UAV's key than the one they name
+        (``wrong_key_signers`` (dict) counts them by the UAV whose key signed them);
+        no_key : signed packets naming a UAV the key store has no key for.
+        previous_key : packets accepted under the previous key generation (a rotation).
     signed_unverified : signed packets accepted without a key to check them.
     invalid : authenticated packets whose content failed validation; ``invalid_fields``
         (dict) counts them by ``MESSAGE.field``; ``last_error`` keeps the latest message.
@@ -96,6 +102,9 @@ class LinkStats:
     bad_signature: int = 0
     replayed: int = 0
     stale: int = 0
+    wrong_uav_key: int = 0
+    no_key: int = 0
+    previous_key: int = 0
     signed_unverified: int = 0
     invalid: int = 0
     datagrams_rejected: int = 0
@@ -108,12 +117,13 @@ class LinkStats:
     send_no_peer: int = 0
     send_errors: int = 0
     invalid_fields: dict[str, int] = field(default_factory=dict)
+    wrong_key_signers: dict[int, int] = field(default_factory=dict)
     sources: dict[tuple[int, int], list[int]] = field(default_factory=dict)
     last_error: str = ""
 
     _REJECTIONS = (
         "bad_prefix", "bad_header", "truncated", "bad_crc", "unknown_msgid", "decode_error",
-        "unsigned", "bad_signature", "replayed", "stale", "invalid",
+        "unsigned", "bad_signature", "replayed", "stale", "wrong_uav_key", "no_key", "invalid",
     )
 
     @property
@@ -125,6 +135,7 @@ class LinkStats:
         """All counters as a plain dict (``sources`` keys become ``"sys:comp"``)."""
         out: dict[str, Any] = {f.name: getattr(self, f.name) for f in fields(self)}
         out["invalid_fields"] = dict(self.invalid_fields)
+        out["wrong_key_signers"] = {str(k): v for k, v in self.wrong_key_signers.items()}
         out["sources"] = {f"{s}:{c}": list(v) for (s, c), v in self.sources.items()}
         out["rejected"] = self.rejected
         return out
@@ -150,6 +161,9 @@ class PacketEncoder:
         MAVLink source ids written into every header (1..255, 0..255).
     key : bytes of length 32, optional
         Signing key; ``None`` sends unsigned packets.
+    keys : KeyRing, optional
+        Instead of ``key``: a range report is signed with the key of its ``rx`` UAV,
+        everything else with the ring's default key (:mod:`mavlink_bridge.keystore`).
     link_id : int
         Signing link id (0..255).
     clock : callable
@@ -169,13 +183,16 @@ class PacketEncoder:
         system_id: int,
         component_id: int,
         key: bytes | None = None,
+        keys: KeyRing | None = None,
         link_id: int = 0,
         clock: Callable[[], float] = time.time,
     ) -> None:
+        if key is not None and keys is not None:
+            raise ConfigError("PacketEncoder takes key or keys, not both")
         for name, value, lo in (("system_id", system_id, 1), ("component_id", component_id, 0), ("link_id", link_id, 0)):
             check_int(f"PacketEncoder.{name}", value, lo=lo, hi=255)
         self._mod = dialect.load()
-        self._key = check_key(key)
+        self._rx_offset = codec.wire_dtype(codec.ID_RANGE_REPORT).fields["rx"][1]
         self.system_id = system_id
         self.component_id = component_id
         self.link_id = link_id
@@ -185,10 +202,21 @@ class PacketEncoder:
         self._timestamp = 0
         self.seq = 0
         self._mav = self._mod.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
-        if self._key is not None:
-            self._mav.signing.secret_key = self._key
-            self._mav.signing.sign_outgoing = True
-            self._mav.signing.link_id = link_id
+        self.set_keys(keys if keys is not None else KeyRing.shared(check_key(key)))
+
+    def set_keys(self, keys: KeyRing | None) -> None:
+        """Sign with ``keys`` from the next packet on (a key rotation); ``None`` = unsigned."""
+        if keys is not None:
+            for _, k in keys.signers():
+                check_key(k)
+        self._ring = keys
+        self._sign_bases = {s: hashlib.sha256(k) for s, k in keys.signers()} if keys is not None else {}
+        self._per_uav = keys is not None and keys.per_uav
+        self._key = keys.default if keys is not None else None
+        signed = keys is not None and keys.default is not None
+        self._mav.signing.secret_key = keys.default if signed else None
+        self._mav.signing.sign_outgoing = signed
+        self._mav.signing.link_id = self.link_id
 
     @property
     def mav(self) -> Any:
@@ -205,15 +233,30 @@ class PacketEncoder:
         # MAVLink 2 trims trailing zero bytes but keeps at least one.
         while plen > 1 and payload[plen - 1] == 0:
             plen -= 1
-        iflags = IFLAG_SIGNED if self._key is not None else 0
+        if self._ring is None:
+            base = None
+        else:
+            signer = RELAY
+            if self._per_uav and msgid == codec.ID_RANGE_REPORT:
+                rx = payload[self._rx_offset : self._rx_offset + 2]
+                signer = int.from_bytes(rx.ljust(2, b"\0"), "little")
+            base = self._sign_bases.get(signer)
+            if base is None:
+                who = f"UAV {signer}" if signer >= 0 else "the relay"
+                raise ProtocolError(f"PacketEncoder: no signing key for {who}")
+        iflags = IFLAG_SIGNED if base is not None else 0
         header = pack_header_v2(plen, iflags, self.seq, self.system_id, self.component_id, msgid)
         body = header + payload[:plen]
         crc = self._crc(body[1:] + bytes((self._crc_extra[msgid],)))
         packet = body + crc.to_bytes(2, "little")
         self.seq = (self.seq + 1) & 0xFF
-        if self._key is None:
+        if base is None:
             return packet
-        return sign(self._key, packet, link_id=self.link_id, timestamp=self._next_timestamp())
+        # sha256(key + packet + link id + timestamp)[:6], the key's state hashed once
+        packet += bytes((self.link_id,)) + self._next_timestamp().to_bytes(6, "little")
+        h = base.copy()
+        h.update(packet)
+        return packet + h.digest()[:6]
 
     def _pack_pymavlink(self, msg: Any) -> bytes:
         self._mav.seq = self.seq
@@ -251,6 +294,10 @@ class PacketDecoder:
     ----------
     key : bytes of length 32, optional
         Signing key to verify signatures with.
+    keys : KeyRing, optional
+        Instead of ``key``: a range report is verified under the key of the UAV in its
+        ``rx`` field (the authoritative id, :mod:`mavlink_bridge.keystore`), everything
+        else under the ring's default key.
     require_signing : bool, optional
         Reject unsigned packets. Default: ``True`` when a key is given. Requires a key.
     replay_window : int
@@ -268,13 +315,22 @@ class PacketDecoder:
         self,
         *,
         key: bytes | None = None,
+        keys: KeyRing | None = None,
         require_signing: bool | None = None,
         replay_window: int = 256,
         check_freshness: bool = True,
         clock: Callable[[], float] = time.time,
         on_packet: Callable[[bytes], None] | None = None,
     ) -> None:
-        self._key = check_key(key)
+        if key is not None and keys is not None:
+            raise ConfigError("PacketDecoder takes key or keys, not both")
+        if keys is None:
+            keys = KeyRing.shared(check_key(key))
+        else:
+            for _, k in keys.signers():
+                check_key(k)
+        self._key = keys.default if keys is not None else None
+        self._per_uav = keys is not None and keys.per_uav
         self.require_signing = self._key is not None if require_signing is None else bool(require_signing)
         if self.require_signing and self._key is None:
             raise ConfigError("PacketDecoder.require_signing=True needs a signing key; got key=None")
@@ -290,12 +346,26 @@ class PacketDecoder:
             msgid: (bytes((cls.crc_extra,)), cls.unpacker.size)
             for msgid, cls in self._mod.mavlink_map.items()
         }
+        self._rx_offset = codec.wire_dtype(codec.ID_RANGE_REPORT).fields["rx"][1]
         self._verifier = (
-            SignatureVerifier(self._key, replay_window=replay_window, check_freshness=check_freshness, clock=clock)
-            if self._key is not None
+            SignatureVerifier(keys=dict(keys.signers()), replay_window=replay_window,
+                              check_freshness=check_freshness, clock=clock)
+            if keys is not None
             else None
         )
         self.stats = LinkStats()
+        if self._verifier is not None:
+            self.stats.wrong_key_signers = self._verifier.attributed
+
+    def rotate(self, keys: KeyRing, *, previous_for_s: float = PREVIOUS_KEYS_S) -> int:
+        """Verify under ``keys`` from now on (a key rotation; the previous keys stay valid
+        until a packet verifies under a changed new key, or ``previous_for_s``). Returns
+        how many keys changed."""
+        if self._verifier is None or keys.per_uav != self._per_uav:
+            raise ConfigError("PacketDecoder.rotate: the new keys must be of the kind the decoder started with")
+        for _, k in keys.signers():
+            check_key(k)
+        return self._verifier.rotate(dict(keys.signers()), previous_for_s=previous_for_s)
 
     def _account_seq(self, sysid: int, compid: int, seq: int) -> None:
         src = self.stats.sources.get((sysid, compid))
@@ -399,7 +469,12 @@ class PacketDecoder:
                 if self._verifier is None:
                     stats.signed_unverified += 1
                 else:
-                    verdict = self._verifier.check(packet, sysid, compid)
+                    signer = RELAY
+                    if self._per_uav and msgid == codec.ID_RANGE_REPORT:
+                        off = hlen + self._rx_offset  # in the packet; trimmed zeros are zeros
+                        signer = (packet[off] if plen > self._rx_offset else 0) | (
+                            (packet[off + 1] << 8) if plen > self._rx_offset + 1 else 0)
+                    verdict = self._verifier.check(packet, sysid, compid, signer)
                     if verdict is not None:
                         self._reject(verdict)
                         rejected = True
@@ -472,6 +547,8 @@ class PacketDecoder:
             else:
                 stats.decode_error += 1
         stats.accepted += len(out)
+        if self._verifier is not None:
+            stats.previous_key = self._verifier.previous_accepted
         stats.datagrams_rejected += len(failed - set(out_owners))
         return out, out_owners
 

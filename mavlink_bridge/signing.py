@@ -26,6 +26,7 @@ import contextlib
 import hashlib
 import hmac
 import logging
+import math
 import os
 import secrets
 import stat
@@ -150,30 +151,103 @@ class _Stream:
 
 
 class SignatureVerifier:
-    """Checks signatures and replays of received signed packets (module docstring)."""
+    """Checks signatures and replays of received signed packets (module docstring).
+
+    ``keys`` maps a signer id (a UAV id, or -1 for everything not signed by a UAV) to
+    its key; :meth:`check` is told which signer a packet claims. Streams are then
+    ``(signer, link id, system id, component id)``. A packet that fails under its
+    signer's key is tried under ``previous`` (the generation before a rotation, until
+    :meth:`retire_previous`), and, within ``attribution_budget`` key trials per second,
+    under every other UAV's key, to tell a UAV signing for another (``wrong_uav_key``;
+    ``attributed`` counts them by the signing UAV) from a plain forgery.
+    """
 
     def __init__(
         self,
-        key: bytes,
+        key: bytes | None = None,
         *,
+        keys: dict[int, bytes] | None = None,
+        previous: dict[int, bytes] | None = None,
         replay_window: int = 256,
         check_freshness: bool = True,
         clock: Callable[[], float],
+        attribution_budget: float = 20_000.0,
     ) -> None:
+        if keys is None:
+            if key is None:
+                raise ConfigError("SignatureVerifier needs key or keys; got neither")
+            keys = {-1: key}
         self.replay_window = replay_window
         self.check_freshness = check_freshness
         self._clock = clock
-        self._hash_base = hashlib.sha256(key)
-        self._streams: dict[tuple[int, int, int], _Stream] = {}
+        self._bases = {s: hashlib.sha256(k) for s, k in keys.items()}
+        self._previous = {s: hashlib.sha256(k) for s, k in (previous or {}).items() if keys.get(s) != k}
+        self._streams: dict[tuple[int, int, int, int], _Stream] = {}
+        self.attribution_budget = attribution_budget
+        self._tokens = attribution_budget
+        self._tokens_t = clock()
+        self.attributed: dict[int, int] = {}
+        self.previous_accepted = 0
 
-    def check(self, packet: bytes, sysid: int, compid: int) -> str | None:
-        """``None`` if the signed ``packet`` is acceptable, else the rejection counter's name."""
-        h = self._hash_base.copy()
+        self._previous_until = math.inf
+
+    @property
+    def has_previous(self) -> bool:
+        return bool(self._previous)
+
+    def retire_previous(self) -> None:
+        self._previous = {}
+
+    def rotate(self, keys: dict[int, bytes], *, previous_for_s: float) -> int:
+        """Verify under ``keys`` from now on, and under the current ones (those that
+        changed) until a packet verifies under a changed new key, or ``previous_for_s``
+        seconds. Replay-protection streams carry over. Returns how many keys changed."""
+        old = {s: b for s, b in self._bases.items()}
+        self._bases = {s: hashlib.sha256(k) for s, k in keys.items()}
+        self._previous = {s: b for s, b in old.items() if s not in keys or b.digest() != self._bases[s].digest()}
+        self._previous_until = self._clock() + previous_for_s
+        return len(self._previous)
+
+    def _verifies(self, base: Any, packet: bytes) -> bool:
+        h = base.copy()
         h.update(packet[:-6])
-        if not hmac.compare_digest(h.digest()[:6], packet[-6:]):
-            return "bad_signature"
+        return hmac.compare_digest(h.digest()[:6], packet[-6:])
+
+    def _attribute(self, packet: bytes, signer: int) -> int | None:
+        """The UAV whose key signed ``packet`` (which claims ``signer``), within the budget."""
+        now = self._clock()
+        self._tokens = min(self.attribution_budget, self._tokens + (now - self._tokens_t) * self.attribution_budget)
+        self._tokens_t = now
+        if self._tokens < len(self._bases):
+            return None
+        self._tokens -= len(self._bases)
+        for other, base in self._bases.items():
+            if other != signer and other >= 0 and self._verifies(base, packet):
+                return other
+        return None
+
+    def check(self, packet: bytes, sysid: int, compid: int, signer: int = -1) -> str | None:
+        """``None`` if the signed ``packet`` is acceptable, else the rejection counter's name."""
+        base = self._bases.get(signer)
+        if base is None:
+            return "no_key"
+        if self._previous and self._clock() > self._previous_until:
+            self._previous = {}
+        if not self._verifies(base, packet):
+            old = self._previous.get(signer)
+            if old is not None and self._verifies(old, packet):
+                self.previous_accepted += 1
+            else:
+                if signer >= 0:
+                    who = self._attribute(packet, signer)
+                    if who is not None:
+                        self.attributed[who] = self.attributed.get(who, 0) + 1
+                        return "wrong_uav_key"
+                return "bad_signature"
+        elif self._previous and signer in self._previous:
+            self._previous = {}  # the sender has switched to the new generation
         ts = int.from_bytes(packet[-12:-6], "little")
-        key = (packet[-13], sysid, compid)
+        key = (signer, packet[-13], sysid, compid)
         st = self._streams.get(key)
         if st is None:
             if self.check_freshness and ts + _FRESHNESS_10US < signing_timestamp(self._clock()):
@@ -195,8 +269,8 @@ class SignatureVerifier:
             st.window.append(ts)
             st.seen.add(ts)
             if len(st.window) > self.replay_window:
-                old = st.window.popleft()
-                st.seen.discard(old)
-                if old > st.floor:
-                    st.floor = old
+                old_ts = st.window.popleft()
+                st.seen.discard(old_ts)
+                if old_ts > st.floor:
+                    st.floor = old_ts
         return None
