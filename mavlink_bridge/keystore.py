@@ -223,7 +223,7 @@ class KeyStore:
         """
         d = Path(directory)
         try:
-            d.mkdir(parents=True, exist_ok=True)
+            d.mkdir(mode=0o700, parents=True, exist_ok=True)
         except OSError as exc:
             raise ConfigError(f"key store directory {d} cannot be created: {exc.strerror or exc}") from None
         store = d / "keys.json"

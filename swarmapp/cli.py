@@ -39,7 +39,8 @@ def _ground_station(args: argparse.Namespace) -> int:
     from swarmapp.station.live import StationOptions, run_station
 
     return run_station(StationOptions(
-        listen=args.listen, key_file=args.key_file, scenario=args.scenario, rounds=args.rounds,
+        listen=args.listen, key_file=args.key_file, key_store=args.key_store, scenario=args.scenario,
+        rounds=args.rounds,
         summary=args.summary, tlog=args.tlog, exit_on_silence_s=args.exit_on_silence,
         poll=args.poll, insecure=args.insecure, viewer=_viewer(args),
     ))
@@ -53,7 +54,8 @@ def _swarm(args: argparse.Namespace) -> int:
         die_mid_round=args.die_mid_round,
     )
     return run_node(SwarmOptions(
-        scenario=args.scenario, connect=args.connect, key_file=args.key_file, rounds=args.rounds,
+        scenario=args.scenario, connect=args.connect, key_file=args.key_file, key_store=args.key_store,
+        rounds=args.rounds,
         poll=args.poll, peer_timeout_s=args.peer_timeout, start_round=args.start_round, faults=faults,
     ))
 
@@ -62,17 +64,28 @@ def _replay(args: argparse.Namespace) -> int:
     from swarmapp.station.replay import ReplayOptions, run_replay
 
     return run_replay(ReplayOptions(
-        tlog=args.tlog, scenario=args.scenario, key_file=args.key_file, summary=args.summary,
+        tlog=args.tlog, scenario=args.scenario, key_file=args.key_file, key_store=args.key_store,
+        summary=args.summary,
         viewer=ViewerOptions(rrd=args.rrd, spawn=args.spawn),
     ))
 
 
 def _keygen(args: argparse.Namespace) -> int:
-    from mavlink_bridge.signing import write_key_file
+    from swarmloc.errors import ConfigError
 
-    write_key_file(args.file, overwrite=args.force)
-    print(f"wrote a 32-byte signing key to {args.file} (mode 0600)")
-    return 0
+    if args.swarm is None:
+        if args.file is None or args.rotate:
+            raise ConfigError("keygen takes FILE, or --swarm SCENARIO DIR [--rotate]; got neither")
+        from mavlink_bridge.signing import write_key_file
+
+        write_key_file(args.file, overwrite=args.force)
+        print(f"wrote a 32-byte signing key to {args.file} (mode 0600)")
+        return 0
+    if args.file is not None:
+        raise ConfigError(f"keygen takes FILE or --swarm SCENARIO DIR, not both; got FILE {args.file!r}")
+    from swarmapp.run.keys import keygen_swarm
+
+    return keygen_swarm(args.swarm[0], args.swarm[1], rotate=args.rotate, force=args.force)
 
 
 def _chaos(args: argparse.Namespace) -> int:
@@ -141,7 +154,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("ground-station", help="receive, localize, track and record")
     sp.add_argument("--listen", default="udpin:127.0.0.1:14550", help="pymavlink address")
-    sp.add_argument("--key-file", metavar="F", help="signing key (64 hex characters)")
+    sp.add_argument("--key-file", metavar="F", help="one shared signing key (64 hex characters)")
+    sp.add_argument("--key-store", metavar="KEYS.json", help="a key per UAV (swarmloc keygen --swarm)")
     sp.add_argument("--scenario", default=None, help="scenario TOML for localization options")
     sp.add_argument("--rounds", type=int, default=None, help="stop after this many rounds")
     sp.add_argument("--summary", metavar="FILE.json", help="write every round's outcome here")
@@ -159,7 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser("swarm", help="the simulated swarm and its relay")
     sp.add_argument("scenario", help="scenario TOML")
     sp.add_argument("--connect", default="udpout:127.0.0.1:14550", help="pymavlink address")
-    sp.add_argument("--key-file", metavar="F", help="signing key (64 hex characters)")
+    sp.add_argument("--key-file", metavar="F", help="one shared signing key (64 hex characters)")
+    sp.add_argument("--key-store", metavar="KEYS.json", help="a key per UAV (swarmloc keygen --swarm)")
     sp.add_argument("--rounds", type=int, default=None, help="override the number of rounds")
     sp.add_argument("--poll", action="store_true", help="run a round only when polled")
     sp.add_argument(
@@ -179,12 +194,21 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--rrd", metavar="PATH", help="write a Rerun recording of the replay")
     sp.add_argument("--scenario", default=None, help="scenario TOML for localization options")
     sp.add_argument("--key-file", metavar="F", help="signing key (default: FILE.key if present)")
+    sp.add_argument("--key-store", metavar="KEYS.json", help="key store (default: FILE.keys.json if present)")
     sp.add_argument("--summary", metavar="FILE.json", help="write every round's outcome here")
     sp.add_argument("--spawn", action="store_true", help="open a native Rerun viewer")
     sp.set_defaults(serve=False)
 
-    sp = sub.add_parser("keygen", help="write a 32-byte MAVLink signing key (64 hex chars)")
-    sp.add_argument("file")
+    sp = sub.add_parser(
+        "keygen", help="write a 32-byte MAVLink signing key (64 hex chars), or a key per UAV (--swarm)",
+    )
+    sp.add_argument("file", nargs="?", default=None, help="one shared key")
+    sp.add_argument(
+        "--swarm", nargs=2, metavar=("SCENARIO", "DIR"),
+        help="a key per UAV of SCENARIO, the station's and the relay's, and DIR/keys.json (all mode 0600)",
+    )
+    sp.add_argument("--rotate", action="store_true",
+                    help="with --swarm: replace every key, one generation up (running processes switch)")
     sp.add_argument("--force", action="store_true", help="overwrite an existing file")
 
     sp = sub.add_parser("chaos", help="fault campaign")
