@@ -216,7 +216,7 @@ def check_usable(path: str | os.PathLike[str], decoder: PacketDecoder) -> None:
     reasons = ", ".join(
         f"{name.replace('_', ' ')} {getattr(link, name)}" for name in LinkStats._REJECTIONS if getattr(link, name)
     )
-    hint = " (is the key the one the run was signed with?)" if link.bad_signature else ""
+    hint = " (is the key the one the run was signed with?)" if link.bad_signature or link.wrong_uav_key else ""
     raise ConfigError(f"{path}: none of its {link.packets} MAVLink packets is accepted: {reasons or 'none usable'}{hint}")
 
 
@@ -229,6 +229,8 @@ class TlogReplay:
         The recording.
     key : bytes of length 32, optional
         Key the stream was signed with (signatures and replays are checked).
+    keys : KeyRing, optional
+        Instead of ``key``: the station's verification ring of a key store (a key per UAV).
     require_signing : bool, optional
         Reject unsigned packets; default ``True`` when a key is given.
     replay_window : int
@@ -255,13 +257,14 @@ class TlogReplay:
         path: str | os.PathLike[str],
         *,
         key: bytes | None = None,
+        keys: Any = None,
         require_signing: bool | None = None,
         replay_window: int = 256,
         batch: int = 4096,
     ) -> None:
         self.path = Path(path)
         self.decoder = PacketDecoder(
-            key=key, require_signing=require_signing, replay_window=replay_window, check_freshness=False
+            key=key, keys=keys, require_signing=require_signing, replay_window=replay_window, check_freshness=False
         )
         self.tlog_stats = TlogStats()
         self._batch = batch

@@ -110,6 +110,7 @@ def start_station(
     summary: Path | str,
     key: Path | str | None,
     exit_on_silence_s: float,
+    key_store: Path | str | None = None,
     rrd: Path | str | None = None,
     listen: str = "udpin:127.0.0.1:0",
     extra_args: Sequence[str] = (),
@@ -125,7 +126,8 @@ def start_station(
     gs_cmd = [
         *cli_command(), "ground-station", "--listen", listen, "--scenario", scenario_arg,
         "--tlog", str(tlog), "--summary", str(summary), "--exit-on-silence", f"{exit_on_silence_s:g}",
-        *(["--key-file", str(key)] if key else []), *(["--rrd", str(rrd)] if rrd else []), *extra_args,
+        *(["--key-file", str(key)] if key else []), *(["--key-store", str(key_store)] if key_store else []),
+        *(["--rrd", str(rrd)] if rrd else []), *extra_args,
     ]
     gs = subprocess.Popen(gs_cmd, stdout=subprocess.PIPE, stderr=stderr, text=True, bufsize=1, env=_env())
     assert gs.stdout is not None
@@ -171,6 +173,7 @@ def start_swarm(
     key: Path | str | None,
     rounds: int | None,
     peer_timeout_s: float,
+    key_store: Path | str | None = None,
     extra_args: Sequence[str] = (),
     stdout: Any = subprocess.PIPE,
     stderr: Any = None,
@@ -178,7 +181,8 @@ def start_swarm(
     """Start ``swarmloc swarm`` sending to ``udpout:127.0.0.1:PORT``."""
     swarm_cmd = [
         *cli_command(), "swarm", scenario_arg, "--connect", f"udpout:127.0.0.1:{port}",
-        *(["--key-file", str(key)] if key else []), *(["--rounds", str(rounds)] if rounds is not None else []),
+        *(["--key-file", str(key)] if key else []), *(["--key-store", str(key_store)] if key_store else []),
+        *(["--rounds", str(rounds)] if rounds is not None else []),
         "--peer-timeout", f"{peer_timeout_s:g}", *extra_args,
     ]
     return subprocess.Popen(swarm_cmd, stdout=stdout, stderr=stderr, text=True, env=_env())

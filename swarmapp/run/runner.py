@@ -3,9 +3,11 @@
 The runner starts the ground station (``swarmloc ground-station``) on a free
 loopback port, then the swarm (``swarmloc swarm``) pointed at it, both as real
 child processes that talk only MAVLink over UDP. With signing on (the
-scenario's ``[network].signing``) a fresh key is written next to the ``.tlog``
-(``RUN.key``, mode 0600), and the scenario is copied there (``RUN.toml``), so
-that ``swarmloc replay RUN.tlog`` can verify and re-run the log with nothing else. The station's per-round lines are shown as they come; at the end
+scenario's ``[network].signing``) every run gets a fresh key store, a key per UAV
+(:mod:`mavlink_bridge.keystore`), written to a temporary directory that goes with
+the run; its ``keys.json`` is copied next to the ``.tlog`` (``RUN.keys.json``, mode
+0600), and the scenario too (``RUN.toml``), so that ``swarmloc replay RUN.tlog`` can
+verify and re-run the log with nothing else. The station's per-round lines are shown as they come; at the end
 the station's summary (a JSON file) becomes the table.
 """
 
@@ -46,12 +48,23 @@ class RunPaths:
         stem = OUT_DIR / scenario_name
         self.rrd = Path(rrd) if rrd else stem.with_suffix(".rrd")
         self.tlog = Path(tlog) if tlog else stem.with_suffix(".tlog")
-        self.key = self.tlog.with_suffix(".key") if signing else None
+        self.keys = self.tlog.with_suffix(".keys.json") if signing else None
+        self.key_store: Path | None = None  # the run's temporary store, once made
         self.scenario = self.tlog.with_suffix(".toml")
         check_writable(self.rrd, what="--rrd")
         check_writable(self.tlog, what="--tlog")
         self._tmp = tempfile.TemporaryDirectory(prefix="swarmloc-run-")
         self.summary = Path(self._tmp.name) / "summary.json"
+
+    def make_keys(self, num_uavs: int) -> None:
+        """A fresh key per UAV for this run (temporary), its store kept beside the ``.tlog``."""
+        from mavlink_bridge.keystore import KeyStore, write_private
+
+        if self.keys is None:
+            return
+        store = KeyStore.generate(range(num_uavs))
+        self.key_store = store.write(Path(self._tmp.name) / "keys")
+        write_private(self.keys, store.to_json(), overwrite=True)
 
     def cleanup(self) -> None:
         self._tmp.cleanup()
@@ -76,14 +89,14 @@ def start_processes(
     collected in the returned list as they arrive. Both are added to ``children``.
     """
     gs, port, lines = start_station(
-        scenario_arg, tlog=paths.tlog, summary=paths.summary, key=paths.key, rrd=paths.rrd,
+        scenario_arg, tlog=paths.tlog, summary=paths.summary, key=None, key_store=paths.key_store, rrd=paths.rrd,
         exit_on_silence_s=exit_on_silence_s, ready_timeout_s=ready_timeout_s, stdout=stdout,
         extra_args=[*(["--spawn"] if spawn else []), *(["--serve"] if serve else []), *(["--poll"] if poll else [])],
     )
     if children is not None:
         children.add(gs)
     swarm = start_swarm(
-        scenario_arg, port, key=paths.key, rounds=rounds, peer_timeout_s=exit_on_silence_s,
+        scenario_arg, port, key=None, key_store=paths.key_store, rounds=rounds, peer_timeout_s=exit_on_silence_s,
         extra_args=["--poll"] if poll else [],
     )
     if children is not None:
@@ -158,7 +171,7 @@ def print_summary(summary: dict[str, Any], *, paths: RunPaths | None, out: TextI
         lines.append(f"recording: {paths.rrd}   (view: rerun {paths.rrd})")
         lines.append(
             f"raw stream: {paths.tlog}   (replay: swarmloc replay {paths.tlog})"
-            + (f"   signing key: {paths.key}" if paths.key else "")
+            + (f"   keys (one per UAV): {paths.keys}" if paths.keys else "")
         )
     for line in lines:
         console.print(line, highlight=False)
@@ -199,7 +212,6 @@ def run(opts: RunOptions) -> int:
     reaped before this returns. With ``--serve`` a signal after the summary is the
     normal end (the viewer was kept up until then).
     """
-    from mavlink_bridge.signing import write_key_file
     from scenarios.model import load_scenario, packaged_scenarios
 
     scenario = load_scenario(opts.scenario)  # validate here: one clear error before any process
@@ -207,8 +219,7 @@ def run(opts: RunOptions) -> int:
     if not Path(scenario_arg).is_file():  # a packaged name: both processes get its path
         scenario_arg = str(packaged_scenarios()[scenario_arg])
     paths = RunPaths(scenario.name, rrd=opts.viewer.rrd, tlog=opts.tlog, signing=scenario.network.signing)
-    if paths.key is not None:
-        write_key_file(paths.key, overwrite=True)
+    paths.make_keys(scenario.size)
     # A copy of the scenario beside the log: `swarmloc replay RUN.tlog` then needs nothing else.
     shutil.copyfile(scenario_arg, paths.scenario)
     silence = max(5.0, 3.0 * scenario.rounds.period_s + 2.0)
@@ -216,7 +227,7 @@ def run(opts: RunOptions) -> int:
     print(
         f"swarmloc run: scenario {scenario.name!r} — {scenario.description}\n"
         f"  {scenario.size} UAVs, {opts.rounds or scenario.rounds.count} rounds every "
-        f"{scenario.rounds.period_s:g} s, signing {'on' if paths.key else 'off'}",
+        f"{scenario.rounds.period_s:g} s, signing {'on, a key per UAV' if paths.keys else 'off'}",
         flush=True,
     )
     interrupted = served = False

@@ -44,6 +44,7 @@ class StationOptions:
 
     listen: str = "udpin:127.0.0.1:14550"
     key_file: str | None = None
+    key_store: str | None = None
     scenario: str | None = None
     rounds: int | None = None
     summary: str | None = None
@@ -54,8 +55,10 @@ class StationOptions:
     viewer: ViewerOptions = field(default_factory=ViewerOptions)
 
     def __post_init__(self) -> None:
-        if self.insecure and self.key_file:
-            raise ConfigError("--insecure means no key; got it together with --key-file")
+        if self.insecure and (self.key_file or self.key_store):
+            raise ConfigError("--insecure means no key; got it together with --key-file/--key-store")
+        if self.key_file and self.key_store:
+            raise ConfigError("give --key-file (one shared key) or --key-store (a key per UAV), not both")
         if self.rounds is not None:
             check_int("--rounds", self.rounds, lo=1)
         if self.exit_on_silence_s is not None:
@@ -76,6 +79,8 @@ class ServeOptions:
     poll_first_round: int = 0
     poll_message: Callable[[int], messages.Poll] | None = None
     ready: Callable[[tuple[str, int]], None] | None = None
+    on_tick: Callable[[], None] | None = None
+    """Called once per loop turn, between batches (the key store's rotation check)."""
 
 
 def serve(
@@ -108,6 +113,8 @@ def serve(
 
     while not stop.is_set():
         now = time.monotonic()
+        if options.on_tick is not None:
+            options.on_tick()
         if now - last_heartbeat >= options.heartbeat_period_s:
             endpoint.heartbeat(system_status=MAV_STATE_ACTIVE)
             last_heartbeat = now
@@ -195,6 +202,41 @@ def check_exposure(listen: str, *, signed: bool, insecure: bool) -> str | None:
     return f"INSECURE: listening on {listen} without a key (--insecure): unsigned packets from anyone are accepted"
 
 
+def _key_rotation(path: str, store: Any, endpoint: Any, processor: RoundProcessor) -> Callable[[], None]:
+    """A check, at most every 0.2 s, of whether the key store was rotated (mavlink_bridge.keystore).
+
+    A new generation is verified from then on; the previous one stays valid until the
+    swarm's first packet under a changed key (its next round) or ``PREVIOUS_KEYS_S``.
+    A store that changed but cannot be used keeps the keys in use, and says so once.
+    """
+    from mavlink_bridge.keystore import StoreWatcher
+
+    watcher = StoreWatcher(path, store)
+    last = [time.monotonic()]
+
+    def tick() -> None:
+        now = time.monotonic()
+        if now - last[0] < 0.2:
+            return
+        last[0] = now
+        try:
+            new = watcher.poll()
+        except ConfigError as exc:
+            processor.event(processor._last_round or 0, f"key rotation refused: {exc}")
+            return
+        if new is None:
+            return
+        sign, verify = new.station_rings()
+        changed = endpoint.decoder.rotate(verify)
+        endpoint.encoder.set_keys(sign)
+        processor.summary.security["key_generation"] = new.generation
+        text = f"keys rotated to generation {new.generation} ({changed} keys changed)"
+        print(text, flush=True)
+        processor.event(processor._last_round or 0, text, level="info")
+
+    return tick
+
+
 def run_station(opts: StationOptions) -> int:
     """``swarmloc ground-station``: run until stopped; exit 0 on a clean stop."""
     from mavlink_bridge.endpoint import MavlinkEndpoint
@@ -202,7 +244,14 @@ def run_station(opts: StationOptions) -> int:
 
     scenario = load_scenario(opts.scenario)
     key = load_key(opts.key_file)
-    insecure = check_exposure(opts.listen, signed=key is not None, insecure=opts.insecure)
+    store = None
+    sign = verify = None
+    if opts.key_store:
+        from mavlink_bridge.keystore import KeyStore
+
+        store = KeyStore.load(opts.key_store)
+        sign, verify = store.station_rings()
+    insecure = check_exposure(opts.listen, signed=key is not None or store is not None, insecure=opts.insecure)
     for option, path in (("rrd", opts.viewer.rrd), ("tlog", opts.tlog), ("summary", opts.summary)):
         if path:
             check_writable(path, what=f"--{option}")
@@ -212,7 +261,9 @@ def run_station(opts: StationOptions) -> int:
     endpoint = MavlinkEndpoint(
         opts.listen,
         key=key,
-        require_signing=key is not None,
+        sign_keys=sign,
+        verify_keys=verify,
+        require_signing=key is not None or store is not None,
         system_id=GROUND_STATION_SYSID,
         component_id=GROUND_STATION_COMPID,
         tlog_path=opts.tlog,
@@ -236,8 +287,10 @@ def run_station(opts: StationOptions) -> int:
         )
         processor.summary.rrd_path = opts.viewer.rrd
         processor.summary.tlog_path = opts.tlog
-        processor.summary.security = {"signing": "shared key" if key is not None else "off",
-                                      "insecure": insecure is not None}
+        processor.summary.security = {
+            "signing": "per-UAV keys" if store else "shared key" if key is not None else "off",
+            "key_generation": store.generation if store else None, "insecure": insecure is not None,
+        }
         if insecure:
             print(insecure, flush=True)
             processor.event(0, insecure)  # into the summary and the recording
@@ -247,6 +300,7 @@ def run_station(opts: StationOptions) -> int:
             exit_on_silence_s=opts.exit_on_silence_s,
             poll_message=_poll_factory(scenario) if opts.poll else None,
             ready=lambda addr: print(f"listening udp {addr[0]}:{addr[1]}", flush=True),
+            on_tick=_key_rotation(opts.key_store, store, endpoint, processor) if store else None,
         )
         reason = serve(endpoint, assembler, processor, options=options, stop=stop)
         processor.summary.assembler = {

@@ -29,6 +29,7 @@ class ReplayOptions:
     tlog: str
     scenario: str | None = None
     key_file: str | None = None
+    key_store: str | None = None
     summary: str | None = None
     viewer: ViewerOptions = field(default_factory=ViewerOptions)
 
@@ -38,6 +39,7 @@ def replay(
     scenario: Any,
     *,
     key: bytes | None = None,
+    keys: Any = None,
     recorder: Any | None = None,
     on_outcome: Callable[[RoundOutcome], None] | None = None,
 ) -> StationSummary:
@@ -49,7 +51,7 @@ def replay(
     ``RECV_WAIT_S`` earlier). Timeouts so replay as they happened live, to within
     that wait.
     """
-    source = TlogReplay(tlog_path, key=key)
+    source = TlogReplay(tlog_path, key=key, keys=keys)
     assembler = RoundAssembler(timeout_s=scenario.network.assembly_timeout_s, max_uavs=max_uavs(scenario))
     processor = RoundProcessor(scenario, recorder=recorder, on_outcome=on_outcome)
     processor.summary.tlog_path = str(tlog_path)
@@ -93,8 +95,14 @@ def run_replay(opts: ReplayOptions) -> int:
     for option, out in (("rrd", opts.viewer.rrd), ("summary", opts.summary)):
         if out:
             check_writable(out, what=f"--{option}")
-    key_file = opts.key_file
-    if key_file is None and path.with_suffix(".key").is_file():
+    key_file, key_store = opts.key_file, opts.key_store
+    if key_file and key_store:
+        raise ConfigError("replay: give --key-file (one shared key) or --key-store (a key per UAV), not both")
+    beside = path.with_suffix(".keys.json")
+    if key_file is None and key_store is None and beside.is_file():
+        key_store = str(beside)
+        log.info("replay: using the run's key store %s", key_store)
+    if key_file is None and key_store is None and path.with_suffix(".key").is_file():
         key_file = str(path.with_suffix(".key"))
         log.info("replay: using the run's signing key %s", key_file)
     scenario_file = opts.scenario
@@ -103,9 +111,14 @@ def run_replay(opts: ReplayOptions) -> int:
         log.info("replay: using the run's scenario %s", scenario_file)
     scenario = load_scenario(scenario_file)
     key = load_key(key_file)
+    keys = None
+    if key_store:
+        from mavlink_bridge.keystore import KeyStore
+
+        keys = KeyStore.load(key_store).station_rings()[1]
     # Garbage is an error, not "replayed 0 rounds": before any output is opened.
     try:
-        check_usable(path, PacketDecoder(key=key, check_freshness=False))
+        check_usable(path, PacketDecoder(key=key, keys=keys, check_freshness=False))
     except ConfigError as exc:
         raise ConfigError(f"replay: {exc}") from None
     recorder = open_recorder(opts.viewer, scenario.size)
@@ -114,6 +127,7 @@ def run_replay(opts: ReplayOptions) -> int:
             path,
             scenario,
             key=key,
+            keys=keys,
             recorder=recorder,
             on_outcome=lambda o: print(o.progress_line(), flush=True),
         )

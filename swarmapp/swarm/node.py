@@ -195,8 +195,13 @@ def run_swarm(
     on_round: Any = None,
     start_round: int = 0,
     faults: SwarmFaults | None = None,
+    keys: Any = None,
 ) -> str:
-    """Run rounds ``start_round`` .. ``rounds - 1`` over ``endpoint``; return why it stopped."""
+    """Run rounds ``start_round`` .. ``rounds - 1`` over ``endpoint``; return why it stopped.
+
+    ``keys`` (a :class:`mavlink_bridge.keystore.StoreWatcher`) is asked before every
+    round whether the key store was rotated; a new generation signs that round on.
+    """
     node = SwarmNode(scenario, faults=faults)
     heard_station = _wait_for_peer(endpoint, stop, connect_timeout_s)
     start = time.monotonic()
@@ -235,6 +240,8 @@ def run_swarm(
                 stop.wait(min(0.05, due - now))
                 continue
             round_idx = next_round
+        if keys is not None:
+            _rotate_keys(keys, endpoint, round_idx)
         sent = node.make_round(round_idx)
         if round_idx == node.faults.die_mid_round:
             endpoint.send_many(sent.packets[: len(sent.packets) // 2])
@@ -254,6 +261,20 @@ def run_swarm(
     return reason
 
 
+def _rotate_keys(watcher: Any, endpoint: Any, round_idx: int) -> None:
+    """At a round boundary: switch to a rotated key store (a bad one keeps the keys in use)."""
+    try:
+        new = watcher.poll()
+    except ConfigError as exc:
+        log.warning("swarm: round %d: key rotation refused: %s", round_idx, exc)
+        return
+    if new is not None:
+        sign, verify = new.swarm_rings()
+        endpoint.encoder.set_keys(sign)
+        endpoint.decoder.rotate(verify)
+        log.warning("swarm: round %d on: keys of generation %d", round_idx, new.generation)
+
+
 @dataclass(frozen=True)
 class SwarmOptions:
     """``swarmloc swarm``: the scenario, where the station is, and the faults on purpose."""
@@ -261,6 +282,7 @@ class SwarmOptions:
     scenario: str
     connect: str = "udpout:127.0.0.1:14550"
     key_file: str | None = None
+    key_store: str | None = None
     rounds: int | None = None
     poll: bool = False
     peer_timeout_s: float = 5.0
@@ -278,14 +300,29 @@ def run_node(opts: SwarmOptions) -> int:
     rounds = scenario.rounds.count if opts.rounds is None else opts.rounds
     check_int("--rounds", rounds, lo=1)
     start_round = check_int("--start-round", opts.start_round, lo=0, hi=rounds - 1)
+    if opts.key_file and opts.key_store:
+        raise ConfigError("swarm: give --key-file (one shared key) or --key-store (a key per UAV), not both")
     key = read_key_file(opts.key_file) if opts.key_file else None
-    if scenario.network.signing and key is None:
+    watcher = sign = verify = None
+    if opts.key_store:
+        from mavlink_bridge.keystore import KeyStore, StoreWatcher
+
+        store = KeyStore.load(opts.key_store)
+        missing = sorted(set(range(scenario.size)) - set(store.uavs))
+        if missing:
+            raise ConfigError(f"--key-store {opts.key_store} must hold a key for every UAV 0..{scenario.size - 1}; "
+                              f"got none for {len(missing)} (first: {missing[0]})")
+        watcher = StoreWatcher(opts.key_store, store)
+        sign, verify = store.swarm_rings()
+    if scenario.network.signing and key is None and sign is None:
         log.warning("scenario %r asks for signing but no --key-file was given: sending unsigned", scenario.name)
     stop = threading.Event()
     stop_on_signals(stop)
     with MavlinkEndpoint(
         opts.connect,
         key=key,
+        sign_keys=sign,
+        verify_keys=verify,
         system_id=SWARM_SYSID,
         component_id=RELAY_COMPID,
         mav_type=MAV_TYPE_ONBOARD_CONTROLLER,
@@ -300,6 +337,7 @@ def run_node(opts: SwarmOptions) -> int:
             peer_timeout_s=opts.peer_timeout_s,
             start_round=start_round,
             faults=opts.faults,
+            keys=watcher,
             on_round=lambda s: log.info(
                 "round %d: %d packets sent, %d dropped by the network model, %d links",
                 s.round, len(s.packets), s.dropped, s.links,

@@ -116,3 +116,86 @@ def test_loopback_needs_no_key_and_insecure_with_a_key_is_refused(tmp_path: Path
     write_key_file(key)
     _one_line_error(_cli("ground-station", "--listen", "udpin:0.0.0.0:0", "--key-file", str(key),
                          "--insecure", "--scenario", TINY), "--insecure")
+
+
+# --------------------------------------------------------------------------- a key per UAV
+
+
+def _long_tiny(tmp_path: Path, rounds: int) -> str:
+    path = tmp_path / "long.toml"
+    path.write_text(Path(TINY).read_text().replace("count = 3", f"count = {rounds}"))
+    return str(path)
+
+
+def _wait(lines: list[str], predicate, timeout_s: float) -> str | None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for s in list(lines):
+            if predicate(s):
+                return s
+        time.sleep(0.05)
+    return None
+
+
+def test_keys_rotate_at_a_round_boundary_without_a_restart(tmp_path: Path) -> None:
+    """Station and swarm on a key store; the store is rotated mid-run by `keygen --rotate`.
+
+    Every round is still localized, nothing genuine is rejected, and afterwards a
+    report under an old UAV key is rejected.
+    """
+    from mavlink_bridge import codec
+    from mavlink_bridge.keystore import KeyStore
+    from swarmapp.proving.chaos.hostile import Hostile, send_all
+    from swarmapp.run.processes import start_swarm
+
+    scenario = _long_tiny(tmp_path, 80)
+    keys = tmp_path / "keys"
+    assert _cli("keygen", "--swarm", scenario, str(keys)).returncode == 0
+    old = KeyStore.load(keys / "keys.json")
+    summary = tmp_path / "gs.json"
+    gs, port, lines = start_station(
+        scenario, tlog=tmp_path / "gs.tlog", summary=summary, key=None, key_store=keys / "keys.json",
+        exit_on_silence_s=5.0, ready_timeout_s=60.0,
+    )
+    swarm_err = open(tmp_path / "swarm.err", "w")
+    swarm = start_swarm(scenario, port, key=None, key_store=keys / "keys.json", rounds=None,
+                        peer_timeout_s=10.0, stderr=swarm_err)
+    try:
+        assert _wait(lines, lambda s: s.startswith("round    5"), 60), lines
+        assert _cli("keygen", "--swarm", scenario, str(keys), "--rotate").returncode == 0
+        assert _wait(lines, lambda s: s.startswith("keys rotated to generation 2"), 20), lines
+        rotated_at = max(int(s.split()[1]) for s in lines if s.startswith("round "))
+        assert _wait(lines, lambda s: s.startswith(f"round {rotated_at + 3:4d}"), 30), lines
+        # UAV 3's old key, for UAV 3, after the swarm switched: rejected.
+        h = Hostile(old.uav_key(3), 12, rng=__import__("numpy").random.default_rng(0))
+        send_all([h.signed.frame(codec.ID_RANGE_REPORT, h.report(rotated_at + 6, 3, [1, 2], [100_000] * 2))], port)
+        swarm.wait(timeout=60)
+        gs.wait(timeout=60)
+    finally:
+        for p in (swarm, gs):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        swarm_err.close()
+    assert swarm.returncode == 0 and gs.returncode == 0
+    assert "keys of generation 2" in (tmp_path / "swarm.err").read_text()
+    data = json.loads(summary.read_text())
+    rounds = data["rounds"]
+    assert [r["round"] for r in rounds] == list(range(80))
+    assert all(r["status"] == "ok" and r["links_received"] == r["links_expected"] for r in rounds)
+    link = data["link"]
+    assert link["bad_signature"] == 1 and link["wrong_uav_key"] == 0, link
+    assert link["rejected"] == 1, link
+    assert data["security"] == {"signing": "per-UAV keys", "key_generation": 2, "insecure": False}
+    assert any("keys rotated to generation 2" in e for e in data["events"])
+
+
+def test_a_key_store_without_every_uav_is_refused_by_the_swarm(tmp_path: Path) -> None:
+    from mavlink_bridge.keystore import KeyStore
+
+    KeyStore.generate(range(5)).write(tmp_path)
+    _one_line_error(_cli("swarm", TINY, "--key-store", str(tmp_path / "keys.json"),
+                         "--connect", "udpout:127.0.0.1:9"), "must hold a key for every UAV 0..11")
+    (tmp_path / "keys.json").write_text("{broken")
+    _one_line_error(_cli("ground-station", "--key-store", str(tmp_path / "keys.json"), "--scenario", TINY,
+                         "--listen", "udpin:0.0.0.0:0"), "must be JSON")
