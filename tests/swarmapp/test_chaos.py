@@ -67,7 +67,8 @@ def campaign(tmp_path_factory: pytest.TempPathFactory) -> dict:
 
 def test_quick_campaign_has_its_cases(campaign: dict) -> None:
     for name in ("clean", "udp-random-30", "uav-silent", "hostile-mix", "hostile-flood", "relay-restart",
-                 "station-restart", "bad-toml", "truncated-tlog", "unwritable-rrd"):
+                 "station-restart", "bad-toml", "truncated-tlog", "unwritable-rrd",
+                 "peer-forge", "peer-replay", "peer-absurd", "peer-flood"):
         assert name in campaign
 
 
@@ -105,3 +106,13 @@ def test_loss_and_restarts_lose_nothing_heard(campaign: dict) -> None:
         r = campaign[name]
         assert not r.lost, (name, r.lost)
         assert r.rounds_ok >= 1
+
+
+def test_a_captured_uav_key_forges_nothing_and_its_own_lies_are_named(campaign: dict) -> None:
+    forge = campaign["peer-forge"]
+    assert forge.measured["attack_sent"] > 0 and forge.measured["attack_accepted"] == 0
+    assert forge.rejected.get("wrong_uav_key") == forge.measured["attack_sent"]
+    for name in ("peer-replay", "peer-absurd"):
+        r = campaign[name]
+        assert r.measured["attack_accepted"] == r.measured["attack_sent"] > 0  # its own id: its key is enough
+        assert r.measured["attacked_rmse_ratio_max"] <= 2.0 or "affected UAVs [" in r.notes, r.notes

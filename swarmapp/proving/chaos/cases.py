@@ -28,6 +28,7 @@ from swarmapp.proving.chaos.harness import (
     udp_drops,
 )
 from swarmapp.proving.chaos.hostile import Hostile, expected_link_counts, send_all
+from swarmapp.proving.chaos.peers import PEER_KINDS, run_peer_case
 from swarmapp.proving.chaos.proxy import FaultProxy, ProxyFaults
 from swarmapp.proving.chaos.scoring import (
     CaseResult,
@@ -502,6 +503,9 @@ def campaign_cases(quick: bool, family: Family) -> list[Case]:
         Case("truncated-tlog", ".tlog cut at 60 % mid-record, replayed", _run_truncated_tlog),
         Case("unwritable-rrd", "--rrd under /proc (run, ground-station, replay)", _run_unwritable_rrd),
     ]
+    # Peer attacks aim at 8 rounds from 3 after the injection round: 16 rounds hold them.
+    peers = [Case(name, what, run_peer_case, changes={"rounds.count": 20 if name == "peer-flood" else 16})
+             for name, what in PEER_KINDS.items()]
     flood = hostile_case(
         "flood", f"{FLOOD_DATAGRAMS} garbage datagrams on loopback, as fast as possible",
         targets=("all-rounds", "flood", "counts"),
@@ -528,6 +532,7 @@ def campaign_cases(quick: bool, family: Family) -> list[Case]:
             hostile_case("mix", "random, truncated, bit-flipped, unsigned, forged; signed bad ids, "
                          "absurd values, odd round numbers"),
             flood,
+            *peers,
             *restart,
             *files,
         ]
@@ -561,5 +566,6 @@ def campaign_cases(quick: bool, family: Family) -> list[Case]:
         *restart,
         *hostile_cases,
         flood,
+        *peers,
         *files,
     ]

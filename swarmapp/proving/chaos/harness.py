@@ -55,7 +55,8 @@ class Station:
         self.stderr_path = run.dir / f"{tag}.err"
         self._err = open(self.stderr_path, "w")
         self.proc, self.port, self.lines = start_station(
-            str(run.scenario_path), tlog=self.tlog, summary=self.summary_path, key=run.key_path,
+            str(run.scenario_path), tlog=self.tlog, summary=self.summary_path,
+            key=None if run.store else run.key_path, key_store=run.key_store_path,
             listen=f"udpin:127.0.0.1:{port}", exit_on_silence_s=run.silence_s,
             stderr=self._err,
         )
@@ -94,9 +95,14 @@ class Station:
 
 
 class Run:
-    """The scenario file, key and processes of one case."""
+    """The scenario file, key and processes of one case.
 
-    def __init__(self, root: Path, name: str, scenario: Any, *, silence_s: float) -> None:
+    With ``per_uav`` the run uses a key store (a key per UAV, as ``swarmloc run``
+    does) instead of the one shared ``run.key``; ``store`` then holds its keys.
+    """
+
+    def __init__(self, root: Path, name: str, scenario: Any, *, silence_s: float, per_uav: bool = False) -> None:
+        from mavlink_bridge.keystore import KeyStore
         from mavlink_bridge.signing import write_key_file
 
         self.dir = root / name
@@ -107,6 +113,8 @@ class Run:
         self.scenario_path.write_text(tomli_w.dumps(scenario.to_dict()))
         self.key_path = self.dir / "run.key"
         self.key = write_key_file(self.key_path)
+        self.store = KeyStore.generate(range(scenario.size)) if per_uav else None
+        self.key_store_path = self.store.write(self.dir / "keys") if self.store else None
         self.silence_s = silence_s
         self.stations: list[Station] = []
         self.swarms: list[subprocess.Popen[str]] = []
@@ -121,12 +129,17 @@ class Run:
     def swarm(self, port: int, *args: str, peer_timeout_s: float | None = None) -> subprocess.Popen[str]:
         err = open(self.dir / f"swarm{len(self.swarms)}.err", "w")  # closed in wait_swarm
         proc = start_swarm(
-            str(self.scenario_path), port, key=self.key_path, rounds=None,
+            str(self.scenario_path), port, key=None if self.store else self.key_path,
+            key_store=self.key_store_path, rounds=None,
             peer_timeout_s=peer_timeout_s or self.silence_s + 2.0, extra_args=args, stderr=err,
         )
         self._swarm_err[proc.pid] = err
         self.swarms.append(proc)
         return proc
+
+    def decoder_keys(self) -> dict[str, Any]:
+        """What a station's decoder of this run is given: ``key=`` or ``keys=``."""
+        return {"keys": self.store.station_rings()[1]} if self.store else {"key": self.key}
 
     def wait_swarm(self, proc: subprocess.Popen[str], timeout_s: float) -> tuple[bool, str]:
         try:

@@ -106,23 +106,23 @@ def has_map(r: dict[str, Any]) -> bool:
     return r["status"] == "ok" and r.get("placed", 0) >= 4
 
 
-def rounds_heard(tlog: Path, key: bytes) -> set[int]:
+def rounds_heard(tlog: Path, key: bytes | None, *, keys: Any = None) -> set[int]:
     """Round numbers of the genuine messages a station accepted, from its ``.tlog``."""
     from mavlink_bridge.tlog import TlogReplay
 
     heard = set()
     with contextlib.suppress(OSError):
-        for _, msg in TlogReplay(tlog, key=key):
+        for _, msg in TlogReplay(tlog, key=key, keys=keys):
             if isinstance(msg, messages.RangeReport | messages.RoundEnd | messages.Truth):
                 heard.add(msg.round)
     return heard
 
 
-def first_round_after(tlog: Path, key: bytes, unix_s: float) -> int | None:
+def first_round_after(tlog: Path, key: bytes | None, unix_s: float, *, keys: Any = None) -> int | None:
     """The first genuine round the station received a report of after ``unix_s``."""
     from mavlink_bridge.tlog import TlogReplay
 
-    for ts_us, msg in TlogReplay(tlog, key=key):
+    for ts_us, msg in TlogReplay(tlog, key=key, keys=keys):
         if isinstance(msg, messages.RangeReport) and ts_us / 1e6 > unix_s:
             return msg.round
     return None

@@ -1,0 +1,325 @@
+"""Signed-peer attacks: a captured UAV's key in the attacker's hands (issue 16).
+
+The run uses a key per UAV (as ``swarmloc run`` does). The attacker holds UAV
+``CAPTURED``'s key, and only that, and sends from its own socket:
+
+- ``peer-forge``: reports naming other UAVs, signed with the captured key, for the
+  next rounds (each would displace the genuine report of its (UAV, chunk)). Target:
+  every one rejected (``wrong_uav_key``), the map identical to the clean run's;
+- ``peer-replay``: a genuine report of UAV ``VICTIM`` (captured off the air, here
+  through the proxy) re-sent under the captured UAV's own id and key, ahead of the
+  captured UAV's genuine report of the same rounds — cryptographically its own;
+- ``peer-absurd``: absurd ranges (5 m to every UAV) for the captured UAV's own links;
+  the robust refinement's job;
+- ``peer-flood``: 20 000 datagrams as the captured UAV: half its own reports for far-off
+  rounds (signed, valid), half reports for other UAVs under its key.
+
+Each row says what was accepted, what was rejected and how good the map was in the
+attacked rounds: RMSE × clean there, and the UAVs the attack moved (position, after a
+rigid fit of the attacked map on the clean one, off by more than
+``max(AFFECTED_FLOOR_M, AFFECTED_FACTOR × clean RMSE)``, or no longer localized).
+Target: within 2 × the clean RMSE, or the affected UAVs named.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import threading
+import time
+import zlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mavlink_bridge import messages
+from swarmapp.proving.chaos.harness import CASE_SLACK_S, Run, rss_kb, udp_drops
+from swarmapp.proving.chaos.hostile import HOSTILE_SYSID, send_all
+from swarmapp.proving.chaos.proxy import FaultProxy, ProxyFaults
+from swarmapp.proving.chaos.scoring import (
+    CaseResult,
+    Family,
+    check_log_not_spammed,
+    check_order,
+    check_processes,
+    collect_rejections,
+    has_map,
+    rounds_by_number,
+    rounds_heard,
+    score_rounds,
+)
+from swarmloc.errors import ConfigError
+
+__all__ = ["CAPTURED", "PEER_KINDS", "VICTIM", "affected_uavs", "run_peer_case"]
+
+CAPTURED = 3
+VICTIM = 5
+ATTACKED_ROUNDS = 8
+"""Rounds the forge / replay / absurd attacks aim at, from the injection round on. As an
+attacker in the air would, it keeps to the swarm's schedule: each round's reports leave
+a quarter period before the round is due (after the previous round, before the genuine
+report it displaces), the schedule read off the first report in the station's ``.tlog``."""
+LEAD = 0.25
+AFFECTED_FLOOR_M = 1.0
+AFFECTED_FACTOR = 5.0
+PEER_FLOOD = 20_000
+_LINK_REJECTIONS = ("bad_signature", "wrong_uav_key", "no_key", "replayed", "stale", "unsigned", "invalid")
+
+PEER_KINDS = {
+    "peer-forge": f"UAV {CAPTURED}'s key signs reports naming other UAVs, next {ATTACKED_ROUNDS} rounds",
+    "peer-replay": f"UAV {VICTIM}'s genuine report re-sent as UAV {CAPTURED}'s own (its key), next {ATTACKED_ROUNDS} rounds",
+    "peer-absurd": f"UAV {CAPTURED} reports 5 m to every UAV (its own key), next {ATTACKED_ROUNDS} rounds",
+    "peer-flood": f"{PEER_FLOOD} datagrams as UAV {CAPTURED}: own reports far ahead, others' under its key",
+}
+
+
+def _attacker(run: Run) -> Any:
+    from mavlink_bridge.framing import PacketEncoder
+
+    assert run.store is not None
+    return PacketEncoder(system_id=HOSTILE_SYSID, component_id=9, key=run.store.uav_key(CAPTURED))
+
+
+def _report(round_idx: int, rx: int, tx: list[int], range_m: list[float]) -> messages.RangeReport:
+    n = len(tx)
+    return messages.RangeReport(
+        round=round_idx, rx=rx, tx=np.asarray(tx), range_m=np.asarray(range_m, float),
+        doppler_hz=np.zeros(n), snr_db=np.full(n, 20.0), quality=np.ones(n, np.uint8),
+    )
+
+
+def _victim_report(run: Run) -> messages.RangeReport | None:
+    """A genuine report of ``VICTIM`` out of the datagrams the proxy captured."""
+    from mavlink_bridge.framing import PacketDecoder
+
+    assert run.proxy is not None
+    dec = PacketDecoder(check_freshness=False, **run.decoder_keys())
+    for msg in dec.feed_many(list(run.proxy.captured)):
+        if isinstance(msg, messages.RangeReport) and msg.rx == VICTIM:
+            return msg
+    return None
+
+
+def _prepare(kind: str, run: Run, first: int) -> dict[str, Any]:
+    """The attack's datagrams (built before it is sent), aimed at rounds ``first`` on."""
+    enc = _attacker(run)
+    L = run.scenario.size
+    others = [u for u in range(L) if u != CAPTURED]
+    targets = list(range(first, first + ATTACKED_ROUNDS))
+    if kind == "peer-forge":
+        # Each named UAV's chunk 0, as its genuine report of the round would be.
+        return {"by_round": {r: enc.encode([_report(r, u, [t for t in range(L) if t != u][:24],
+                                                     [50.0] * min(L - 1, 24)) for u in others])
+                             for r in targets}}
+    if kind == "peer-replay":
+        victim = _victim_report(run)
+        if victim is None:
+            return {"by_round": {}, "note": f"no report of UAV {VICTIM} captured; "}
+        keep = victim.tx != CAPTURED
+        return {"by_round": {r: enc.encode([_report(r, CAPTURED, victim.tx[keep].tolist(),
+                                                    victim.range_m[keep].tolist())]) for r in targets}}
+    if kind == "peer-absurd":
+        return {"by_round": {r: enc.encode([_report(r, CAPTURED, others[:24], [5.0] * min(len(others), 24))])
+                             for r in targets}}
+    if kind == "peer-flood":
+        # Rounds more than the assembler's jump limit ahead: valid, signed, and refused there.
+        far = first + 5000
+        half = PEER_FLOOD // 2
+        own = [_report(far + k % 500, CAPTURED, others[:3], [100.0] * 3) for k in range(half)]
+        forged = [_report(far + k % 500, others[k % len(others)], [CAPTURED], [100.0]) for k in range(half)]
+        return {"flood": enc.encode([p for pair in zip(own, forged, strict=True) for p in pair])}
+    raise ConfigError(f"chaos: unknown peer attack {kind!r}")
+
+
+def affected_uavs(attacked: dict[str, Any], clean: dict[str, Any]) -> list[int]:
+    """UAVs the attack moved in one round (module docstring), by comparing with the clean map."""
+    from localization.metrics import align
+
+    if clean.get("positions") is None:
+        return []
+    ref = np.asarray(clean["positions"], float)
+    if attacked.get("positions") is None or not has_map(attacked):
+        return [int(i) for i in np.flatnonzero(np.isfinite(ref).all(axis=1))]
+    est = np.asarray(attacked["positions"], float)
+    try:
+        moved = align(est, ref)
+    except Exception:  # degenerate: everything is suspect
+        return [int(i) for i in np.flatnonzero(np.isfinite(ref).all(axis=1))]
+    err = np.linalg.norm(moved - ref, axis=1)
+    limit = max(AFFECTED_FLOOR_M, AFFECTED_FACTOR * float(clean.get("rmse_raw_m") or 0.0))
+    lost = np.isfinite(ref).all(axis=1) & ~np.isfinite(est).all(axis=1)
+    return [int(i) for i in np.flatnonzero((err > limit) | lost)]
+
+
+def _schedule_t0(tlog: Path, keys: Any, period_s: float, timeout_s: float, *, rounds: int = 3) -> float | None:
+    """Unix time the swarm's round 0 was due, from the reports in the station's ``.tlog``.
+
+    A round leaves on schedule or late (ranging takes time; a slow start is caught up),
+    never early: the earliest ``arrival - round × period`` over the first ``rounds``
+    rounds is the schedule.
+    """
+    from mavlink_bridge.tlog import TlogReplay
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        best: dict[int, float] = {}
+        with contextlib.suppress(OSError):
+            for ts_us, msg in TlogReplay(tlog, keys=keys):
+                if isinstance(msg, messages.RangeReport):
+                    best[msg.round] = min(best.get(msg.round, math.inf), ts_us / 1e6 - msg.round * period_s)
+        if len(best) >= rounds:
+            return min(best.values())
+        time.sleep(0.05)
+    return None
+
+
+def _send_paced(by_round: dict[int, list[bytes]], port: int, t0: float, period_s: float) -> tuple[int, list[int]]:
+    """Each round's datagrams ``LEAD`` periods before it is due; rounds already too late are skipped."""
+    sent, on_time = 0, []
+    for r in sorted(by_round):
+        due = t0 + (r - LEAD) * period_s
+        wait = due - time.time()
+        if wait < -0.5 * LEAD * period_s:
+            continue
+        if wait > 0:
+            time.sleep(wait)
+        sent += send_all(by_round[r], port)
+        on_time.append(r)
+    return sent, on_time
+
+
+def _first_genuine_after(tlog: Path, keys: Any, unix_s: float, count: int) -> int | None:
+    from mavlink_bridge.tlog import TlogReplay
+
+    for ts_us, msg in TlogReplay(tlog, keys=keys):
+        if isinstance(msg, messages.RangeReport) and ts_us / 1e6 > unix_s and msg.round < count:
+            return msg.round
+    return None
+
+
+def _same_as_clean(rounds: dict[int, dict[str, Any]], family: Family) -> bool:
+    """Maps and tracks of the rounds the clean run also has equal its (the attack changed nothing)."""
+    for r, c in family.clean.items():
+        got = rounds.get(r)
+        if got is None or got["status"] != c["status"]:
+            return False
+        for key in ("positions", "tracks"):
+            if (c.get(key) is None) != (got.get(key) is None):
+                return False
+            if c.get(key) is not None and not np.allclose(
+                np.asarray(got[key], float), np.asarray(c[key], float), atol=1e-9, equal_nan=True
+            ):
+                return False
+    return bool(family.clean)
+
+
+def run_peer_case(case: Any, family: Family, root: Path) -> CaseResult:
+    t0 = time.monotonic()
+    scenario = family.scenario.updated(case.changes) if case.changes else family.scenario
+    period = float(scenario.rounds.period_s)
+    res = CaseResult(case.name, case.injected)
+    run = Run(root, case.name, scenario, silence_s=family.silence_s, per_uav=True)
+    keys = run.decoder_keys()["keys"]
+    rng = np.random.default_rng(zlib.crc32(case.name.encode()))
+    first = family.hostile_after_round + 2
+    flood = case.name == "peer-flood"
+    injected: dict[str, Any] = {} if case.name == "peer-replay" else _prepare(case.name, run, first)
+    rss = [0, 0]
+    on_time: list[int] = []
+    sent, drops, send_s, flood_end = 0, 0, math.nan, math.inf
+    try:
+        st = run.station()
+        port = st.port
+        if case.name == "peer-replay":
+            run.proxy = FaultProxy(st.port, ProxyFaults(), rng=rng, capture=40).start()
+            port = run.proxy.port
+        swarm = run.swarm(port)
+        t_round0 = _schedule_t0(st.tlog, keys, period, 60.0)
+        if t_round0 is None:
+            res.notes = "no genuine report reached the station; "
+        elif case.name == "peer-replay":
+            injected = _prepare(case.name, run, first)
+        drops0 = udp_drops(st.port) or 0
+        rss[0] = rss[1] = rss_kb(st.proc.pid) or 0
+        if flood:
+            st.wait_round(first, 60)
+            stop = threading.Event()
+
+            def sample() -> None:
+                while not stop.is_set():
+                    rss[1] = max(rss[1], rss_kb(st.proc.pid) or 0)
+                    time.sleep(0.02)
+
+            sampler = threading.Thread(target=sample, daemon=True)
+            sampler.start()
+            t_send = time.monotonic()
+            sent = send_all(injected["flood"], st.port)
+            send_s, flood_end = time.monotonic() - t_send, time.time()
+            st.wait_round(max(st.rounds_printed(), default=0) + 3, 30)
+            stop.set()
+            sampler.join()
+        elif t_round0 is not None:
+            sent, on_time = _send_paced(injected.get("by_round", {}), st.port, t_round0, period)
+        drops = max(0, (udp_drops(st.port) or 0) - drops0)
+        swarm_ok, _ = run.wait_swarm(swarm, scenario.rounds.count * period + CASE_SLACK_S)
+        station_ok = st.wait(family.silence_s + 60)
+    finally:
+        run.kill_all()
+    summary = st.summary()
+    check_processes(res, run, swarm_ok=[swarm_ok], station_ok=[station_ok])
+    rounds = rounds_by_number(summary)
+    score_rounds(res, family, rounds, genuine=range(scenario.rounds.count), heard=rounds_heard(st.tlog, None, keys=keys))
+    res.rejected = collect_rejections([summary])
+    check_log_not_spammed(res)
+    check_order(res, summary, scenario.rounds.count)
+    res.check(summary is not None, "station wrote its summary")
+    res.notes += injected.get("note", "")
+
+    link_rejected = sum(res.rejected.get(k, 0) for k in _LINK_REJECTIONS)
+    asm_rejected = {k: v for k, v in res.rejected.items() if k.startswith("asm.")}
+    # The genuine traffic of these runs has no rejection of its own; what the kernel
+    # dropped under a flood (genuine datagrams among them) never reached the decoder.
+    accepted = max(0, sent - link_rejected - drops)
+    attacked = [r for r in on_time if r in rounds]
+    ratios = [rounds[r]["rmse_raw_m"] / family.clean[r]["rmse_raw_m"] for r in attacked
+              if r in family.clean and has_map(rounds[r]) and family.clean[r].get("rmse_raw_m")]
+    attacked_ratio = max(ratios) if ratios else math.nan
+    affected = sorted({u for r in attacked if r in family.clean for u in affected_uavs(rounds[r], family.clean[r])})
+    unmapped = [r for r in attacked if not has_map(rounds[r])]
+    res.measured.update({"kernel_drops": drops, "attack_sent": sent, "attack_accepted": accepted,
+                         "attack_rejected": link_rejected, "attacked_rmse_ratio_max": attacked_ratio})
+    res.notes += (
+        f"sent {sent} as UAV {CAPTURED}: accepted {accepted}, rejected {link_rejected} at the link "
+        f"(wrong_uav_key {res.rejected.get('wrong_uav_key', 0)}, bad_signature {res.rejected.get('bad_signature', 0)})"
+        + (f", {drops} datagrams dropped by the kernel" if drops else "")
+        + (f"; assembler refused {sum(asm_rejected.values())}" if asm_rejected else "")
+        + f"; attacked rounds {attacked or '-'}"
+        + (f" (compared with clean: {[r for r in attacked if r in family.clean]})" if attacked else "")
+        + f": RMSE ×clean max {attacked_ratio:.2f}, localized (min) "
+        + (f"{min(rounds[r].get('localized', 0) for r in attacked)}/{scenario.size}" if attacked else "-")
+        + f", affected UAVs {affected or 'none'}"
+        + (f", unmapped rounds {unmapped}" if unmapped else "") + "; "
+    )
+    if case.name == "peer-forge":
+        res.check(sent > 0 and accepted == 0 and res.rejected.get("wrong_uav_key", 0) == sent,
+                  f"0 forged reports accepted ({accepted} of {sent}), each counted wrong_uav_key")
+        res.check(_same_as_clean(rounds, family), "genuine rounds identical to the clean run")
+    elif case.name in ("peer-replay", "peer-absurd"):
+        res.check(sent > 0 and accepted == sent, "the captured UAV's own reports pass the link (its key)")
+        res.check(bool(attacked) and not unmapped, "every attacked round mapped")
+        res.check(attacked_ratio <= 2.0 or bool(affected),
+                  f"attacked rounds within 2x clean RMSE ({attacked_ratio:.2f}) or the affected UAVs named")
+    elif flood:
+        growth = (rss[1] - rss[0]) / 1024
+        res.measured.update({"rss_growth_mb": growth, "send_s": send_s})
+        res.notes += f"RSS +{growth:.1f} MB; sent in {send_s:.1f} s; "
+        after = _first_genuine_after(st.tlog, keys, flood_end, scenario.rounds.count)
+        res.check(after is not None and after in rounds and has_map(rounds[after]),
+                  f"the first round after the flood (round {after}) is localized")
+        forged_rejected = res.rejected.get("wrong_uav_key", 0) + res.rejected.get("bad_signature", 0)
+        res.check(forged_rejected >= sent // 2 - drops,
+                  f"every report under the captured key naming another UAV rejected ({forged_rejected})")
+        res.check(growth <= 50.0, f"RSS growth <= 50 MB ({growth:.1f})")
+    res.seconds = time.monotonic() - t0
+    return res
