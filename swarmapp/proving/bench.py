@@ -13,8 +13,12 @@ L = 50, 200 and 1000 it measures, signed:
 - bytes on the wire (packets incl. header, CRC and signature) and packets per round.
 
 Times are the best of ``repeats`` runs, wall clock and process CPU time (the CPU time
-is the steadier figure on a shared machine). Then the
-signing check (valid / unsigned / forged / replayed, 100 % each way expected) and the fuzz
+is the steadier figure on a shared machine). Then **key handling**: the same decode
+unsigned, under one shared key and under a key per UAV (:mod:`mavlink_bridge.keystore`:
+the key chosen per report by its ``rx``), runs interleaved, best of several (issue 16's
+target: a key per UAV adds <= 10 % to the decode at L = 1000). Then the
+signing check (valid / unsigned / forged / replayed, 100 % each way expected; with a
+key per UAV, a captured UAV's key forging the others and signing uplink) and the fuzz
 of :mod:`swarmapp.proving.fuzz` (1 MB quick, 4 MB full, of random and corrupted bytes).
 """
 
@@ -60,9 +64,57 @@ def _encode(key: bytes, ranges: np.ndarray, doppler: np.ndarray, snr: np.ndarray
     return framing.PacketEncoder(system_id=1, component_id=1, key=key).encode(reports)
 
 
-def _decode(key: bytes, packets: list[bytes], L: int) -> np.ndarray:
-    msgs = framing.PacketDecoder(key=key).feed_many(packets)
+def _decode(key: bytes | None, packets: list[bytes], L: int, keys: Any = None) -> np.ndarray:
+    msgs = framing.PacketDecoder(key=key, keys=keys).feed_many(packets)
     return messages.assemble(msgs, L)[0]
+
+
+def _key_handling(L: int, repeats: int, rng: np.random.Generator) -> dict[str, tuple[float, float]]:
+    """Best (wall, cpu) decode seconds of one L-round unsigned, shared key, a key per UAV."""
+    from mavlink_bridge.keystore import KeyStore
+
+    store = KeyStore.generate(range(L))
+    sign, verify = store.swarm_rings()[0], store.station_rings()[1]
+    shared = store.relay
+    reports = messages.encode_round(1, *_round(L, rng))
+    packets = {
+        "unsigned": framing.PacketEncoder(system_id=1, component_id=1).encode(reports),
+        "shared key": framing.PacketEncoder(system_id=1, component_id=1, key=shared).encode(reports),
+        "key per UAV": framing.PacketEncoder(system_id=1, component_id=1, keys=sign).encode(reports),
+    }
+    how = {"unsigned": {"key": None}, "shared key": {"key": shared}, "key per UAV": {"key": None, "keys": verify}}
+    best = {name: (float("inf"), float("inf")) for name in packets}
+    for _ in range(repeats):  # interleaved: a load change on the machine hits all three alike
+        for name, pk in packets.items():
+            wall, cpu, out = _best(functools.partial(_decode, packets=pk, L=L, **how[name]), 1)
+            if not np.isfinite(out[~np.eye(L, dtype=bool)]).all():
+                raise AssertionError(f"{name}: not every range of the L={L} round was accepted")
+            best[name] = (min(best[name][0], wall), min(best[name][1], cpu))
+    return best
+
+
+def _peer_check(L: int = 12) -> dict[str, tuple[int, int]]:
+    """With a key per UAV: what a captured UAV's key gets through (rejected or accepted, total)."""
+    from mavlink_bridge.keystore import KeyStore
+
+    store = KeyStore.generate(range(L))
+    rng = np.random.default_rng(6)
+    reports = messages.encode_round(1, *_round(L, rng))
+    captured = 3
+    stolen = framing.PacketEncoder(system_id=1, component_id=1, key=store.uav_key(captured))
+    others = [r for r in reports if r.rx != captured]
+    own = [r for r in reports if r.rx == captured]
+    dec = framing.PacketDecoder(keys=store.station_rings()[1])
+    dec.feed_many(stolen.encode(others))
+    forged_rejected = dec.stats.wrong_uav_key
+    own_accepted = len(dec.feed_many(stolen.encode(own)))
+    uplink = [stolen.frame(codec.ID_POLL, bytes(8)) for _ in range(L)]
+    uplink_rejected = sum(not store.verify_uplink(p, u) for p, u in zip(uplink, range(L), strict=True))
+    return {
+        "others' reports under UAV 3's key rejected": (forged_rejected, len(others)),
+        "UAV 3's own reports accepted": (own_accepted, len(own)),
+        "uplink under a UAV key rejected": (uplink_rejected, len(uplink)),
+    }
 
 
 def _reference(packets: list[bytes]) -> int:
@@ -126,9 +178,21 @@ def run(*, quick: bool, out: TextIO) -> None:
     out.write(" encode = encode_round + signed framing; decode = framing + CRC + signature + replay check\n")
     out.write(" + validation + assemble; pymav = pymavlink parse_buffer + from_mavlink, no assemble)\n\n")
 
+    out.write("Key handling: decode + assemble of one round (interleaved, best of "
+              f"{max(3, repeats)}; cpu ms, wall ms in brackets)\n")
+    out.write(f"{'L':>5} {'unsigned':>17} {'shared key':>17} {'key per UAV':>17} {'per-UAV/shared':>15} {'signed/unsigned':>16}\n")
+    for L in (50, 1000) if quick else (50, 200, 1000):
+        kh = _key_handling(L, max(3, repeats), rng)
+        cells = " ".join(f"{1e3 * c:>7.1f} ({1e3 * w:>6.1f})" for w, c in kh.values())
+        out.write(f"{L:>5} {cells} {kh['key per UAV'][1] / kh['shared key'][1]:>15.3f} "
+                  f"{kh['shared key'][1] / kh['unsigned'][1]:>16.3f}\n")
+    out.write("(per-UAV/shared: the cost of a key per UAV over one shared key, CPU time; target <= 1.10 at L = 1000)\n\n")
+
     out.write("Signing (fresh decoder requiring signatures)\n")
     for name, (got, total) in _signing_check(key, 60).items():
         out.write(f"  {name:<18} {got}/{total} ({100.0 * got / total:.1f} %)\n")
+    for name, (got, total) in _peer_check().items():
+        out.write(f"  {name:<44} {got}/{total} ({100.0 * got / total:.1f} %)\n")
     out.write("\n")
 
     n_bytes = 1_000_000 if quick else 4_000_000
