@@ -178,6 +178,12 @@ class KeyStore:
         """
         return verify_signature(packet, self.uplink_key(uav))
 
+    def uplink_ring(self, uav: int) -> KeyRing:
+        """The ring of UAV ``uav``'s uplink: the station signs with it, the companion's
+        :class:`~mavlink_bridge.framing.PacketDecoder` verifies under it (with replay
+        protection, which :meth:`verify_uplink` alone does not give)."""
+        return KeyRing(default=self.uplink_key(uav), generation=self.generation)
+
     def _span(self) -> str:
         ids = sorted(self.uavs)
         return f"{ids[0]}..{ids[-1]} ({len(ids)})" if ids else "none"

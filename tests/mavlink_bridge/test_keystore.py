@@ -156,6 +156,16 @@ def test_uplink_is_accepted_only_under_the_uplink_key_of_that_uav(store):
         assert store.verify_uplink(packet, 4) is ok
     unsigned = framing.PacketEncoder(system_id=255, component_id=190).frame(codec.ID_POLL, payload)
     assert not store.verify_uplink(unsigned, 4)
+    # Through a companion's decoder: the same rule, plus replay protection.
+    poll = messages.Poll(round=1, num_uavs=L, schedule_seed=1, M=32, N=32, delta_f_hz=552.3e3,
+                         carrier_hz=5.1e9, pilot_snr_db=25.0, data_to_pilot_db=-10.0)
+    companion = framing.PacketDecoder(keys=store.uplink_ring(4))
+    good = framing.PacketEncoder(system_id=255, component_id=190, keys=store.uplink_ring(4)).encode([poll])
+    bad = [framing.PacketEncoder(system_id=255, component_id=190, key=k).encode([poll])[0]
+           for k in (store.uav_key(4), store.uplink_key(5), store.station_key)]
+    assert len(companion.feed_many(good)) == 1 and companion.feed_many(good) == []
+    assert companion.feed_many(bad) == [] and companion.stats.bad_signature == 3
+    assert companion.stats.replayed == 1 and companion.stats.accepted == 1
 
 
 def test_rotation_switches_at_the_first_packet_under_the_new_keys(rng, store):
