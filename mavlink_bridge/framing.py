@@ -410,6 +410,10 @@ class PacketDecoder:
         pos = 0
         rejected = False
         failure: str | None = None  # first failure of the corrupt stretch being skipped
+        # Hoisted: the message whose payload names its signer (a key per UAV), where.
+        keyed_id = codec.ID_RANGE_REPORT if self._per_uav else -1
+        rx_at = self._rx_offset
+        check = self._verifier.check if self._verifier is not None else None
         while pos < n:
             magic = data[pos]
             if magic == MAGIC_V2:
@@ -470,11 +474,13 @@ class PacketDecoder:
                     stats.signed_unverified += 1
                 else:
                     signer = RELAY
-                    if self._per_uav and msgid == codec.ID_RANGE_REPORT:
-                        off = hlen + self._rx_offset  # in the packet; trimmed zeros are zeros
-                        signer = (packet[off] if plen > self._rx_offset else 0) | (
-                            (packet[off + 1] << 8) if plen > self._rx_offset + 1 else 0)
-                    verdict = self._verifier.check(packet, sysid, compid, signer)
+                    if msgid == keyed_id:
+                        off = hlen + rx_at  # in the packet; trimmed zeros are zeros
+                        if plen > rx_at + 1:
+                            signer = packet[off] | (packet[off + 1] << 8)
+                        else:
+                            signer = packet[off] if plen > rx_at else 0
+                    verdict = check(packet, sysid, compid, signer)
                     if verdict is not None:
                         self._reject(verdict)
                         rejected = True

@@ -233,7 +233,9 @@ class SignatureVerifier:
             return "no_key"
         if self._previous and self._clock() > self._previous_until:
             self._previous = {}
-        if not self._verifies(base, packet):
+        h = base.copy()  # inline: this runs for every packet
+        h.update(packet[:-6])
+        if not hmac.compare_digest(h.digest()[:6], packet[-6:]):
             old = self._previous.get(signer)
             if old is not None and self._verifies(old, packet):
                 self.previous_accepted += 1
