@@ -15,15 +15,15 @@ The run uses a key per UAV (as ``swarmloc run`` does). The attacker holds UAV
   rounds (signed, valid), half reports for other UAVs under its key.
 
 Each row says what was accepted, what was rejected and how good the map was in the
-attacked rounds: RMSE × clean there, and the UAVs the attack moved (position, after a
-rigid fit of the attacked map on the clean one, off by more than
-``max(AFFECTED_FLOOR_M, AFFECTED_FACTOR × clean RMSE)``, or no longer localized).
-Target: within 2 × the clean RMSE, or the affected UAVs named.
+attacked rounds, against the simulation's truth (from the run's own ``.tlog``): the
+gauge-free RMSE over every placed UAV there × that of the run's rounds before the attack,
+and the UAVs the attack moved (error after the rigid fit more than
+``max(AFFECTED_FLOOR_M, AFFECTED_FACTOR × the RMSE before)``, or no longer placed).
+Target: within 2 × the RMSE before, or the affected UAVs named.
 """
 
 from __future__ import annotations
 
-import contextlib
 import math
 import threading
 import time
@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from mavlink_bridge import messages
+from mavlink_bridge import codec, messages
 from swarmapp.proving.chaos.harness import CASE_SLACK_S, Run, rss_kb, udp_drops
 from swarmapp.proving.chaos.hostile import HOSTILE_SYSID, send_all
 from swarmapp.proving.chaos.proxy import FaultProxy, ProxyFaults
@@ -57,10 +57,9 @@ CAPTURED = 3
 VICTIM = 5
 ATTACKED_ROUNDS = 8
 """Rounds the forge / replay / absurd attacks aim at, from the injection round on. As an
-attacker in the air would, it keeps to the swarm's schedule: each round's reports leave
-a quarter period before the round is due (after the previous round, before the genuine
-report it displaces), the schedule read off the first report in the station's ``.tlog``."""
-LEAD = 0.25
+attacker on the air would, it reacts to the traffic it hears (:class:`_OnTheAir`). A
+round counts as attacked only if the attack's report reached the station before the
+genuine one it aims at (their order in the ``.tlog``)."""
 AFFECTED_FLOOR_M = 1.0
 AFFECTED_FACTOR = 5.0
 PEER_FLOOD = 20_000
@@ -132,61 +131,92 @@ def _prepare(kind: str, run: Run, first: int) -> dict[str, Any]:
     raise ConfigError(f"chaos: unknown peer attack {kind!r}")
 
 
-def affected_uavs(attacked: dict[str, Any], clean: dict[str, Any]) -> list[int]:
-    """UAVs the attack moved in one round (module docstring), by comparing with the clean map."""
+def round_errors(summary_round: dict[str, Any], truth: np.ndarray | None) -> np.ndarray | None:
+    """Per-UAV error (m) of a round's map after the best rigid fit on the truth; NaN = not placed."""
     from localization.metrics import align
 
-    if clean.get("positions") is None:
-        return []
-    ref = np.asarray(clean["positions"], float)
-    if attacked.get("positions") is None or not has_map(attacked):
-        return [int(i) for i in np.flatnonzero(np.isfinite(ref).all(axis=1))]
-    est = np.asarray(attacked["positions"], float)
+    if truth is None or summary_round.get("positions") is None:
+        return None
+    est = np.asarray(summary_round["positions"], float)
+    if est.shape != truth.shape or np.isfinite(est).all(axis=1).sum() < 4:
+        return None
     try:
-        moved = align(est, ref)
-    except Exception:  # degenerate: everything is suspect
-        return [int(i) for i in np.flatnonzero(np.isfinite(ref).all(axis=1))]
-    err = np.linalg.norm(moved - ref, axis=1)
-    limit = max(AFFECTED_FLOOR_M, AFFECTED_FACTOR * float(clean.get("rmse_raw_m") or 0.0))
-    lost = np.isfinite(ref).all(axis=1) & ~np.isfinite(est).all(axis=1)
-    return [int(i) for i in np.flatnonzero((err > limit) | lost)]
+        return np.linalg.norm(align(est, truth) - truth, axis=1)
+    except Exception:  # degenerate map: no error to speak of
+        return None
 
 
-def _schedule_t0(tlog: Path, keys: Any, period_s: float, timeout_s: float, *, rounds: int = 3) -> float | None:
-    """Unix time the swarm's round 0 was due, from the reports in the station's ``.tlog``.
+def affected_uavs(errors: np.ndarray | None, before: np.ndarray | None, rmse_before: float) -> list[int]:
+    """UAVs an attack moved in one round (module docstring)."""
+    if errors is None:
+        return [] if before is None else [int(i) for i in np.flatnonzero(np.isfinite(before))]
+    limit = max(AFFECTED_FLOOR_M, AFFECTED_FACTOR * rmse_before)
+    lost = np.isnan(errors) & (np.isfinite(before) if before is not None else False)
+    return [int(i) for i in np.flatnonzero((errors > limit) | lost)]
 
-    A round leaves on schedule or late (ranging takes time; a slow start is caught up),
-    never early: the earliest ``arrival - round × period`` over the first ``rounds``
-    rounds is the schedule.
-    """
+
+def _truth(tlog: Path, keys: Any, L: int) -> dict[int, np.ndarray]:
+    """The simulation's truth of every round, ``(L, 3)``, from the station's ``.tlog`` (scoring only)."""
     from mavlink_bridge.tlog import TlogReplay
 
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        best: dict[int, float] = {}
-        with contextlib.suppress(OSError):
-            for ts_us, msg in TlogReplay(tlog, keys=keys):
-                if isinstance(msg, messages.RangeReport):
-                    best[msg.round] = min(best.get(msg.round, math.inf), ts_us / 1e6 - msg.round * period_s)
-        if len(best) >= rounds:
-            return min(best.values())
-        time.sleep(0.05)
-    return None
+    out: dict[int, np.ndarray] = {}
+    for _, msg in TlogReplay(tlog, keys=keys):
+        if isinstance(msg, messages.Truth):
+            keep = msg.ids < L
+            out.setdefault(msg.round, np.full((L, 3), np.nan))[msg.ids[keep]] = msg.positions[keep]
+    return out
 
 
-def _send_paced(by_round: dict[int, list[bytes]], port: int, t0: float, period_s: float) -> tuple[int, list[int]]:
-    """Each round's datagrams ``LEAD`` periods before it is due; rounds already too late are skipped."""
-    sent, on_time = 0, []
-    for r in sorted(by_round):
-        due = t0 + (r - LEAD) * period_s
-        wait = due - time.time()
-        if wait < -0.5 * LEAD * period_s:
+class _OnTheAir:
+    """The attacker listening on the air (the proxy's ``on_forward``): as soon as round
+    ``q``'s ``SWARM_ROUND_END`` passes, round ``q + 1``'s attack leaves — after round
+    ``q``, a period ahead of the genuine report of round ``q + 1`` it aims to displace."""
+
+    def __init__(self, by_round: dict[int, list[bytes]], station_port: int) -> None:
+        from mavlink_bridge.framing import PacketDecoder
+
+        self.by_round = dict(by_round)
+        self.port = station_port
+        self.sent = 0
+        self.rounds: list[int] = []
+        self._listen = PacketDecoder(require_signing=False, check_freshness=False)  # reads, verifies nothing
+        self._lock = threading.Lock()
+
+    def __call__(self, datagram: bytes) -> None:
+        if not self.by_round:
+            return
+        for msg in self._listen.feed(datagram):
+            if isinstance(msg, messages.RoundEnd) and msg.round + 1 in self.by_round:
+                with self._lock:
+                    packets = self.by_round.pop(msg.round + 1)
+                    self.sent += send_all(packets, self.port)
+                    self.rounds.append(msg.round + 1)
+
+
+def _landed(tlog: Path, kind: str) -> list[int]:
+    """Rounds whose attack report reached the station before the genuine report it aims at.
+
+    ``peer-replay`` / ``peer-absurd`` aim at the captured UAV's own report of the round
+    (the attack's copy taken first displaces it); ``peer-forge`` at any genuine report of
+    the round (all of them would be displaced, were the forgeries accepted).
+    """
+    from mavlink_bridge.tlog import iter_tlog
+    from mavlink_bridge.wire import parse_header
+
+    first_genuine: dict[int, int] = {}
+    first_attack: dict[int, int] = {}
+    for i, (_, packet) in enumerate(iter_tlog(tlog)):
+        h = parse_header(packet)
+        if h is None or h.msgid != codec.ID_RANGE_REPORT:
             continue
-        if wait > 0:
-            time.sleep(wait)
-        sent += send_all(by_round[r], port)
-        on_time.append(r)
-    return sent, on_time
+        m = codec.decode_payloads(h.msgid, [h.payload(packet)])[0]
+        if not isinstance(m, messages.RangeReport):
+            continue
+        if h.system_id == HOSTILE_SYSID:
+            first_attack.setdefault(m.round, i)
+        elif kind == "peer-forge" or m.rx == CAPTURED:
+            first_genuine.setdefault(m.round, i)
+    return sorted(r for r, i in first_attack.items() if i < first_genuine.get(r, math.inf))
 
 
 def _first_genuine_after(tlog: Path, keys: Any, unix_s: float, count: int) -> int | None:
@@ -217,29 +247,31 @@ def _same_as_clean(rounds: dict[int, dict[str, Any]], family: Family) -> bool:
 def run_peer_case(case: Any, family: Family, root: Path) -> CaseResult:
     t0 = time.monotonic()
     scenario = family.scenario.updated(case.changes) if case.changes else family.scenario
-    period = float(scenario.rounds.period_s)
+    L = scenario.size
     res = CaseResult(case.name, case.injected)
     run = Run(root, case.name, scenario, silence_s=family.silence_s, per_uav=True)
     keys = run.decoder_keys()["keys"]
     rng = np.random.default_rng(zlib.crc32(case.name.encode()))
-    first = family.hostile_after_round + 2
+    first = family.hostile_after_round
     flood = case.name == "peer-flood"
     injected: dict[str, Any] = {} if case.name == "peer-replay" else _prepare(case.name, run, first)
     rss = [0, 0]
-    on_time: list[int] = []
+    air: _OnTheAir | None = None
     sent, drops, send_s, flood_end = 0, 0, math.nan, math.inf
     try:
         st = run.station()
         port = st.port
-        if case.name == "peer-replay":
-            run.proxy = FaultProxy(st.port, ProxyFaults(), rng=rng, capture=40).start()
+        if not flood:
+            air = _OnTheAir(injected.get("by_round", {}), st.port)
+            run.proxy = FaultProxy(st.port, ProxyFaults(), rng=rng, capture=40, on_forward=air).start()
             port = run.proxy.port
         swarm = run.swarm(port)
-        t_round0 = _schedule_t0(st.tlog, keys, period, 60.0)
-        if t_round0 is None:
-            res.notes = "no genuine report reached the station; "
-        elif case.name == "peer-replay":
+        if not st.wait_round(0, 60):
+            res.notes = "no round reached the station; "
+        if case.name == "peer-replay":  # a genuine report of the victim is on the air by now
             injected = _prepare(case.name, run, first)
+            assert air is not None
+            air.by_round = dict(injected.get("by_round", {}))
         drops0 = udp_drops(st.port) or 0
         rss[0] = rss[1] = rss_kb(st.proc.pid) or 0
         if flood:
@@ -259,13 +291,13 @@ def run_peer_case(case: Any, family: Family, root: Path) -> CaseResult:
             st.wait_round(max(st.rounds_printed(), default=0) + 3, 30)
             stop.set()
             sampler.join()
-        elif t_round0 is not None:
-            sent, on_time = _send_paced(injected.get("by_round", {}), st.port, t_round0, period)
+        swarm_ok, _ = run.wait_swarm(swarm, scenario.rounds.count * scenario.rounds.period_s + CASE_SLACK_S)
         drops = max(0, (udp_drops(st.port) or 0) - drops0)
-        swarm_ok, _ = run.wait_swarm(swarm, scenario.rounds.count * period + CASE_SLACK_S)
         station_ok = st.wait(family.silence_s + 60)
     finally:
         run.kill_all()
+    if air is not None:
+        sent = air.sent
     summary = st.summary()
     check_processes(res, run, swarm_ok=[swarm_ok], station_ok=[station_ok])
     rounds = rounds_by_number(summary)
@@ -281,25 +313,37 @@ def run_peer_case(case: Any, family: Family, root: Path) -> CaseResult:
     # The genuine traffic of these runs has no rejection of its own; what the kernel
     # dropped under a flood (genuine datagrams among them) never reached the decoder.
     accepted = max(0, sent - link_rejected - drops)
-    attacked = [r for r in on_time if r in rounds]
-    ratios = [rounds[r]["rmse_raw_m"] / family.clean[r]["rmse_raw_m"] for r in attacked
-              if r in family.clean and has_map(rounds[r]) and family.clean[r].get("rmse_raw_m")]
+    aimed = sorted(air.rounds) if air is not None else []
+    landed = _landed(st.tlog, case.name) if aimed else []
+    attacked = [r for r in aimed if r in rounds and r in landed]
+    late = [r for r in aimed if r not in landed]
+
+    # Accuracy against the truth in the run's own log: attacked rounds vs the rounds before.
+    truth = _truth(st.tlog, keys, L)
+    errors = {r: round_errors(rounds[r], truth.get(r)) for r in rounds}
+    before = [r for r in rounds if r < first and errors[r] is not None and has_map(rounds[r])]
+    rmse = {r: float(np.sqrt(np.nanmean(e**2))) for r, e in errors.items() if e is not None}
+    rmse_before = float(np.median([rmse[r] for r in before])) if before else math.nan
+    placed_before = errors[before[-1]] if before else None
+    ratios = [rmse.get(r, math.inf) / rmse_before for r in attacked]
     attacked_ratio = max(ratios) if ratios else math.nan
-    affected = sorted({u for r in attacked if r in family.clean for u in affected_uavs(rounds[r], family.clean[r])})
+    affected = sorted({u for r in attacked for u in affected_uavs(errors[r], placed_before, rmse_before)})
     unmapped = [r for r in attacked if not has_map(rounds[r])]
-    res.measured.update({"kernel_drops": drops, "attack_sent": sent, "attack_accepted": accepted,
-                         "attack_rejected": link_rejected, "attacked_rmse_ratio_max": attacked_ratio})
+    res.measured.update({
+        "kernel_drops": drops, "attack_sent": sent, "attack_accepted": accepted, "attack_rejected": link_rejected,
+        "attacked_rmse_ratio_max": attacked_ratio, "rmse_before_attack_m": rmse_before,
+    })
     res.notes += (
         f"sent {sent} as UAV {CAPTURED}: accepted {accepted}, rejected {link_rejected} at the link "
         f"(wrong_uav_key {res.rejected.get('wrong_uav_key', 0)}, bad_signature {res.rejected.get('bad_signature', 0)})"
         + (f", {drops} datagrams dropped by the kernel" if drops else "")
         + (f"; assembler refused {sum(asm_rejected.values())}" if asm_rejected else "")
-        + f"; attacked rounds {attacked or '-'}"
-        + (f" (compared with clean: {[r for r in attacked if r in family.clean]})" if attacked else "")
-        + f": RMSE ×clean max {attacked_ratio:.2f}, localized (min) "
-        + (f"{min(rounds[r].get('localized', 0) for r in attacked)}/{scenario.size}" if attacked else "-")
-        + f", affected UAVs {affected or 'none'}"
-        + (f", unmapped rounds {unmapped}" if unmapped else "") + "; "
+        + (f"; attacked rounds {attacked or '-'}: RMSE of placed UAVs ×before {attacked_ratio:.2f} "
+           f"({rmse_before:.3f} m before), localized (min) "
+           + (f"{min(rounds[r].get('localized', 0) for r in attacked)}/{L}" if attacked else "-")
+           + f", affected UAVs {affected or 'none'}" if not flood else "")
+        + (f", unmapped rounds {unmapped}" if unmapped else "")
+        + (f"; arrived after the genuine report (no effect): rounds {late}" if late else "") + "; "
     )
     if case.name == "peer-forge":
         res.check(sent > 0 and accepted == 0 and res.rejected.get("wrong_uav_key", 0) == sent,
@@ -307,9 +351,9 @@ def run_peer_case(case: Any, family: Family, root: Path) -> CaseResult:
         res.check(_same_as_clean(rounds, family), "genuine rounds identical to the clean run")
     elif case.name in ("peer-replay", "peer-absurd"):
         res.check(sent > 0 and accepted == sent, "the captured UAV's own reports pass the link (its key)")
-        res.check(bool(attacked) and not unmapped, "every attacked round mapped")
+        res.check(bool(attacked), "the attack reached the station ahead of the reports it aims at")
         res.check(attacked_ratio <= 2.0 or bool(affected),
-                  f"attacked rounds within 2x clean RMSE ({attacked_ratio:.2f}) or the affected UAVs named")
+                  f"attacked rounds within 2x the RMSE before ({attacked_ratio:.2f}) or the affected UAVs named")
     elif flood:
         growth = (rss[1] - rss[0]) / 1024
         res.measured.update({"rss_growth_mb": growth, "send_s": send_s})

@@ -80,6 +80,9 @@ class FaultProxy:
     capture : int
         Keep a copy of the first this many forwarded datagrams (``captured``),
         for a replay attack.
+    on_forward : callable, optional
+        Called (in the proxy's thread) with every datagram forwarded to the station:
+        an attacker listening on the air, reacting to what passes.
 
     Attributes
     ----------
@@ -91,7 +94,8 @@ class FaultProxy:
     CONTROL_BYTES = 64
 
     def __init__(
-        self, station_port: int, faults: ProxyFaults, *, rng: np.random.Generator, capture: int = 0
+        self, station_port: int, faults: ProxyFaults, *, rng: np.random.Generator, capture: int = 0,
+        on_forward: Any = None,
     ) -> None:
         from scenarios.air import PacketLossModel
 
@@ -112,6 +116,7 @@ class FaultProxy:
         self._swarm: tuple[str, int] | None = None
         self._held: list[list[Any]] = []  # [datagrams still to overtake it, release time, data]
         self._capture = capture
+        self._on_forward = on_forward
         self.captured: list[bytes] = []
         self.counts = dict.fromkeys(
             ("received", "forwarded", "dropped", "duplicated", "reordered", "replies"), 0
@@ -136,6 +141,8 @@ class FaultProxy:
         self.counts["forwarded"] += 1
         if len(self.captured) < self._capture:
             self.captured.append(data)
+        if self._on_forward is not None:
+            self._on_forward(data)
 
     def _flush_held(self, *, force: bool = False) -> None:
         now = time.monotonic()
