@@ -291,8 +291,10 @@ def run_peer_case(case: Any, family: Family, root: Path) -> CaseResult:
             st.wait_round(max(st.rounds_printed(), default=0) + 3, 30)
             stop.set()
             sampler.join()
+            drops = max(0, (udp_drops(st.port) or drops0) - drops0)  # while the socket is still there
         swarm_ok, _ = run.wait_swarm(swarm, scenario.rounds.count * scenario.rounds.period_s + CASE_SLACK_S)
-        drops = max(0, (udp_drops(st.port) or 0) - drops0)
+        if not flood:
+            drops = max(0, (udp_drops(st.port) or drops0) - drops0)
         station_ok = st.wait(family.silence_s + 60)
     finally:
         run.kill_all()
