@@ -199,3 +199,27 @@ def test_a_key_store_without_every_uav_is_refused_by_the_swarm(tmp_path: Path) -
     (tmp_path / "keys.json").write_text("{broken")
     _one_line_error(_cli("ground-station", "--key-store", str(tmp_path / "keys.json"), "--scenario", TINY,
                          "--listen", "udpin:0.0.0.0:0"), "must be JSON")
+
+
+def test_swarmloc_run_uses_a_fresh_key_per_uav_and_keeps_the_store_for_replay(tmp_path: Path) -> None:
+    import stat
+
+    from mavlink_bridge.keystore import KeyStore
+
+    summary = tmp_path / "run.json"
+    proc = subprocess.run([*CLI, "run", "tiny", "--summary", str(summary), "--tlog", str(tmp_path / "t.tlog"),
+                           "--rrd", str(tmp_path / "t.rrd")], capture_output=True, text=True, timeout=240,
+                          cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    data = json.loads(summary.read_text())
+    assert data["security"]["signing"] == "per-UAV keys" and data["security"]["insecure"] is False
+    assert data["link"]["accepted"] > 0 and data["link"]["rejected"] == 0
+    store_path = tmp_path / "t.keys.json"
+    assert stat.S_IMODE(store_path.stat().st_mode) == 0o600
+    store = KeyStore.load(store_path)
+    assert sorted(store.uavs) == list(range(12))
+    assert not list(tmp_path.glob("**/uav-0000.key"))  # the per-UAV files went with the run
+    again = subprocess.run([*CLI, "run", "tiny", "--tlog", str(tmp_path / "u.tlog"), "--rrd", str(tmp_path / "u.rrd")],
+                           capture_output=True, text=True, timeout=240, cwd=tmp_path)
+    assert again.returncode == 0
+    assert KeyStore.load(tmp_path / "u.keys.json").uav_key(0) != store.uav_key(0)  # fresh per run
