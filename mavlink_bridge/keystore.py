@@ -32,10 +32,12 @@ swarm load), ``DIR/station.key``, ``DIR/relay.key``, and per UAV ``DIR/uav-NNNN.
 (its report key) and ``DIR/uav-NNNN.uplink.key`` — what one UAV's companion is given.
 
 Rotation: write a store of a higher ``generation`` over ``keys.json`` (``swarmloc keygen
---swarm SCENARIO DIR --rotate``; atomic rename). The swarm and the station look at the
-file at each round boundary and switch without a restart; the station accepts the
-previous generation's keys only until a packet verifies under a changed key of the new
-one (the swarm has switched), or for ``PREVIOUS_KEYS_S`` at most.
+--swarm SCENARIO DIR --rotate``; atomic rename). The station looks at the file every
+loop turn and loads a newer generation at once, accepting the previous generation's keys
+until a packet verifies under a changed key of the new one (the swarm has switched), or
+for ``PREVIOUS_KEYS_S`` at most; the swarm looks before every round and signs with the
+new keys from the first round boundary 2 s after it saw them (the station's time to
+load them first). Neither restarts.
 """
 
 from __future__ import annotations

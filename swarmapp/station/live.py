@@ -203,7 +203,7 @@ def check_exposure(listen: str, *, signed: bool, insecure: bool) -> str | None:
 
 
 def _key_rotation(path: str, store: Any, endpoint: Any, processor: RoundProcessor) -> Callable[[], None]:
-    """A check, at most every 0.2 s, of whether the key store was rotated (mavlink_bridge.keystore).
+    """A check, every loop turn (a stat), of whether the key store was rotated (mavlink_bridge.keystore).
 
     A new generation is verified from then on; the previous one stays valid until the
     swarm's first packet under a changed key (its next round) or ``PREVIOUS_KEYS_S``.
@@ -212,13 +212,8 @@ def _key_rotation(path: str, store: Any, endpoint: Any, processor: RoundProcesso
     from mavlink_bridge.keystore import StoreWatcher
 
     watcher = StoreWatcher(path, store)
-    last = [time.monotonic()]
 
     def tick() -> None:
-        now = time.monotonic()
-        if now - last[0] < 0.2:
-            return
-        last[0] = now
         try:
             new = watcher.poll()
         except ConfigError as exc:

@@ -200,9 +200,11 @@ def run_swarm(
     """Run rounds ``start_round`` .. ``rounds - 1`` over ``endpoint``; return why it stopped.
 
     ``keys`` (a :class:`mavlink_bridge.keystore.StoreWatcher`) is asked before every
-    round whether the key store was rotated; a new generation signs that round on.
+    round whether the key store was rotated; a new generation signs from the first round
+    boundary ``ROTATION_DELAY_S`` after it was seen.
     """
     node = SwarmNode(scenario, faults=faults)
+    rotation = _KeyRotation(keys) if keys is not None else None
     heard_station = _wait_for_peer(endpoint, stop, connect_timeout_s)
     start = time.monotonic()
     last_heartbeat = -math.inf
@@ -240,8 +242,8 @@ def run_swarm(
                 stop.wait(min(0.05, due - now))
                 continue
             round_idx = next_round
-        if keys is not None:
-            _rotate_keys(keys, endpoint, round_idx)
+        if rotation is not None:
+            rotation.at_round_boundary(endpoint, round_idx)
         sent = node.make_round(round_idx)
         if round_idx == node.faults.die_mid_round:
             endpoint.send_many(sent.packets[: len(sent.packets) // 2])
@@ -261,18 +263,34 @@ def run_swarm(
     return reason
 
 
-def _rotate_keys(watcher: Any, endpoint: Any, round_idx: int) -> None:
-    """At a round boundary: switch to a rotated key store (a bad one keeps the keys in use)."""
-    try:
-        new = watcher.poll()
-    except ConfigError as exc:
-        log.warning("swarm: round %d: key rotation refused: %s", round_idx, exc)
-        return
-    if new is not None:
-        sign, verify = new.swarm_rings()
-        endpoint.encoder.set_keys(sign)
-        endpoint.decoder.rotate(verify)
-        log.warning("swarm: round %d on: keys of generation %d", round_idx, new.generation)
+ROTATION_DELAY_S = 2.0
+"""A rotated key store signs from the first round boundary this long after the swarm saw it:
+time for the station (which looks every loop turn, but may be busy with a round) to load it
+first, so that no round is sent under keys the station does not know yet."""
+
+
+class _KeyRotation:
+    """Switches the endpoint to a rotated key store at a round boundary (a bad one keeps the keys)."""
+
+    def __init__(self, watcher: Any) -> None:
+        self.watcher = watcher
+        self.pending: Any = None
+        self.seen_at = 0.0
+
+    def at_round_boundary(self, endpoint: Any, round_idx: int) -> None:
+        try:
+            new = self.watcher.poll()
+        except ConfigError as exc:
+            log.warning("swarm: round %d: key rotation refused: %s", round_idx, exc)
+            new = None
+        if new is not None:
+            self.pending, self.seen_at = new, time.monotonic()
+        if self.pending is not None and time.monotonic() - self.seen_at >= ROTATION_DELAY_S:
+            sign, verify = self.pending.swarm_rings()
+            endpoint.encoder.set_keys(sign)
+            endpoint.decoder.rotate(verify)
+            log.warning("swarm: round %d on: keys of generation %d", round_idx, self.pending.generation)
+            self.pending = None
 
 
 @dataclass(frozen=True)

@@ -164,8 +164,14 @@ def test_keys_rotate_at_a_round_boundary_without_a_restart(tmp_path: Path) -> No
         assert _wait(lines, lambda s: s.startswith("round    5"), 60), lines
         assert _cli("keygen", "--swarm", scenario, str(keys), "--rotate").returncode == 0
         assert _wait(lines, lambda s: s.startswith("keys rotated to generation 2"), 20), lines
-        rotated_at = max(int(s.split()[1]) for s in lines if s.startswith("round "))
-        assert _wait(lines, lambda s: s.startswith(f"round {rotated_at + 3:4d}"), 30), lines
+        err = tmp_path / "swarm.err"
+        deadline = time.monotonic() + 30
+        while "keys of generation 2" not in err.read_text() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert "keys of generation 2" in err.read_text()  # the swarm switched at a round boundary
+        switched = max(int(s.split()[1]) for s in lines if s.startswith("round "))
+        assert _wait(lines, lambda s: s.startswith(f"round {switched + 3:4d}"), 30), lines
+        rotated_at = switched
         # UAV 3's old key, for UAV 3, after the swarm switched: rejected.
         h = Hostile(old.uav_key(3), 12, rng=__import__("numpy").random.default_rng(0))
         send_all([h.signed.frame(codec.ID_RANGE_REPORT, h.report(rotated_at + 6, 3, [1, 2], [100_000] * 2))], port)
@@ -178,7 +184,6 @@ def test_keys_rotate_at_a_round_boundary_without_a_restart(tmp_path: Path) -> No
                 p.wait()
         swarm_err.close()
     assert swarm.returncode == 0 and gs.returncode == 0
-    assert "keys of generation 2" in (tmp_path / "swarm.err").read_text()
     data = json.loads(summary.read_text())
     rounds = data["rounds"]
     assert [r["round"] for r in rounds] == list(range(80))
