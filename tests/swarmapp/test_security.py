@@ -87,24 +87,37 @@ def test_an_unsigned_station_off_loopback_is_refused_with_how_to_make_a_key() ->
 
 
 def test_insecure_is_repeated_in_the_output_and_recorded_in_the_summary(tmp_path: Path) -> None:
-    summary = tmp_path / "gs.json"
-    gs, _, lines = start_station(
-        TINY, tlog=tmp_path / "gs.tlog", summary=summary, key=None, rrd=tmp_path / "gs.rrd",
-        listen="udpin:0.0.0.0:0", exit_on_silence_s=30.0, extra_args=["--insecure"], ready_timeout_s=60.0,
-    )
+    from viz.rrd import summarize_rrd
+
+    # An --insecure station off loopback and, for the recording's baseline, a plain one on loopback.
+    stations = {}
+    for tag, listen, extra in (("insecure", "udpin:0.0.0.0:0", ["--insecure"]), ("plain", "udpin:127.0.0.1:0", [])):
+        stations[tag] = start_station(
+            TINY, tlog=tmp_path / f"{tag}.tlog", summary=tmp_path / f"{tag}.json", key=None,
+            rrd=tmp_path / f"{tag}.rrd", listen=listen, exit_on_silence_s=30.0, extra_args=extra,
+            ready_timeout_s=60.0,
+        )
     try:
-        gs.send_signal(signal.SIGTERM)
-        assert gs.wait(timeout=30) == 0
+        for gs, _, _ in stations.values():
+            gs.send_signal(signal.SIGTERM)
+        for gs, _, _ in stations.values():
+            assert gs.wait(timeout=30) == 0
     finally:
-        if gs.poll() is None:
-            gs.kill()
-            gs.wait()
-    time.sleep(0.2)  # the pump thread copies the last lines
+        for gs, _, _ in stations.values():
+            if gs.poll() is None:
+                gs.kill()
+                gs.wait()
+    time.sleep(0.2)  # the pump threads copy the last lines
+    lines = stations["insecure"][2]
     insecure = [s for s in lines if s.startswith("INSECURE")]
     assert len(insecure) == 2, lines  # at the start and in the last words
-    data = json.loads(summary.read_text())
+    assert not [s for s in stations["plain"][2] if "INSECURE" in s]
+    data = json.loads((tmp_path / "insecure.json").read_text())
     assert data["security"]["insecure"] is True
-    assert any("INSECURE" in e for e in data["events"])
+    assert data["events"] == [e for e in data["events"] if "INSECURE" in e] != []
+    assert json.loads((tmp_path / "plain.json").read_text())["security"]["insecure"] is False
+    rows = {tag: summarize_rrd(tmp_path / f"{tag}.rrd").rows.get("events", 0) for tag in stations}
+    assert rows["insecure"] == rows["plain"] + 1, rows  # the one event, in the recording's event log
 
 
 def test_loopback_needs_no_key_and_insecure_with_a_key_is_refused(tmp_path: Path) -> None:
