@@ -13,7 +13,15 @@ from numpy.typing import ArrayLike, NDArray
 
 from swarmloc.errors import ConfigError, RangeMatrixError, describe
 
-__all__ = ["as_range_matrix", "edge_list", "link_sigma", "measured_mask", "ranges_at_epoch", "symmetrized_sigma"]
+__all__ = [
+    "as_range_matrix",
+    "contradicting_reporters",
+    "edge_list",
+    "link_sigma",
+    "measured_mask",
+    "ranges_at_epoch",
+    "symmetrized_sigma",
+]
 
 MIN_NODES = 4
 
@@ -174,6 +182,31 @@ def ranges_at_epoch(
     extra = (sv[:, None] ** 2 + sv[None, :] ** 2) * dt**2
     sig[seen] = np.sqrt(sig[seen] ** 2 + extra[seen])
     return out, sig
+
+
+def contradicting_reporters(
+    ranges: ArrayLike, sigma: float | ArrayLike, *, k_sigma: float = 8.0, slack_m: float = 1.0, min_pairs: int = 3
+) -> NDArray[np.intp]:
+    """Receivers whose ranges most of their two-way peers contradict.
+
+    Row ``u`` of the matrix is what UAV ``u`` reported; column ``u`` is what the others
+    measured of it. A pair measured both ways disagrees when
+    ``|d_uv − d_vu| > k_sigma · sqrt(σ_uv² + σ_vu²) + slack_m`` (NLoS biases both
+    directions alike and does not count). An honest UAV disagrees only with the liars
+    among its peers; a UAV whose reports are false (a captured radio, a broken
+    receiver, another UAV's report replayed under its id) disagrees with nearly all.
+    Returned: the UAVs with at least ``min_pairs`` two-way pairs of which more than
+    half disagree — their rows should not be used; their peers' measurements of them
+    (the columns) still are.
+    """
+    d = np.asarray(ranges, dtype=np.float64)
+    sig = np.broadcast_to(np.asarray(sigma, dtype=np.float64), d.shape)
+    both = np.isfinite(d) & np.isfinite(d.T)
+    np.fill_diagonal(both, False)
+    with np.errstate(invalid="ignore"):
+        bad = both & (np.abs(d - d.T) > k_sigma * np.sqrt(sig**2 + sig.T**2) + slack_m)
+    pairs = both.sum(axis=1)
+    return np.flatnonzero((pairs >= min_pairs) & (bad.sum(axis=1) > 0.5 * pairs))
 
 
 def measured_mask(ranges: NDArray[np.float64]) -> NDArray[np.bool_]:

@@ -285,7 +285,7 @@ class RoundProcessor:
         try:
             if rnd.num_uavs < 4:
                 raise ConfigError(f"round {rnd.round}: num_uavs must be >= 4 to localize; got {rnd.num_uavs}")
-            ranges, sigma = self._epoch = self._at_epoch(rnd, sim_time)
+            ranges, sigma = self._epoch = self._drop_contradicted(rnd, *self._at_epoch(rnd, sim_time))
             res = localize(
                 ranges, self.options, range_sigma=sigma, random_state=rnd.round,
                 **self._world(rnd),
@@ -377,6 +377,24 @@ class RoundProcessor:
                 pos[ids], vel[ids], vstd[ids] = self.anchors.positions[keep], 0.0, 0.0
         slots = slot_times(rnd.round, n, self.frame_s)
         return ranges_at_epoch(rnd.ranges, slots, pos, vel, self.range_sigma, velocity_std_mps=vstd)
+
+    def _drop_contradicted(self, rnd: AssembledRound, ranges: np.ndarray, sigma: Any) -> tuple[np.ndarray, Any]:
+        """The round without the reports of UAVs that most of their two-way peers
+        contradict (their rows); what the others measured of them stays. Said as an event."""
+        from localization.ranges import contradicting_reporters
+
+        liars = contradicting_reporters(ranges, sigma)
+        if not liars.size:
+            return ranges, sigma
+        self.event(
+            rnd.round,
+            f"reports of UAV(s) {_ids(liars)} contradict most of their peers' two-way ranges: "
+            "their reports are not used, their peers' ranges of them are",
+        )
+        out = np.array(ranges, dtype=np.float64)
+        out[liars, :] = np.inf
+        out[liars, liars] = 0.0
+        return out, sigma
 
     def _world(self, rnd: AssembledRound) -> dict[str, Any]:
         """``localize``'s anchors and altitudes for this round (none in a relative scenario)."""

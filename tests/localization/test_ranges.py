@@ -90,3 +90,23 @@ def test_edge_list_and_mask_count_each_link_once():
     assert len(i) == 5 and np.all(i < j) and np.all(r == 10.0)
     m = measured_mask(d)
     assert m.sum() == 10 and not m.diagonal().any()
+
+
+def test_a_lying_receiver_is_found_by_its_two_way_peers(rng: np.random.Generator) -> None:
+    from localization.ranges import contradicting_reporters
+    from localization.synthetic import random_swarm, true_ranges
+
+    p = random_swarm(12, side_m=300.0, rng=rng)
+    d = true_ranges(p) + 0.3 * rng.standard_normal((12, 12))
+    np.fill_diagonal(d, 0.0)
+    assert contradicting_reporters(d, 0.3).size == 0
+    nlos = d.copy()
+    nlos[2, 7] += 120.0
+    nlos[7, 2] += 120.0  # NLoS biases both directions alike: not a contradiction
+    assert contradicting_reporters(nlos, 0.3).size == 0
+    lie = d.copy()
+    lie[3, :] = 5.0  # UAV 3 reports 5 m to everyone
+    lie[3, 3] = 0.0
+    lie[5, :] = d[8, :]  # UAV 5's row is UAV 8's report replayed
+    lie[5, 5] = 0.0
+    assert contradicting_reporters(lie, 0.3).tolist() == [3, 5]
