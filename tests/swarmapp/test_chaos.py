@@ -115,4 +115,5 @@ def test_a_captured_uav_key_forges_nothing_and_its_own_lies_are_named(campaign: 
     for name in ("peer-replay", "peer-absurd"):
         r = campaign[name]
         assert r.measured["attack_accepted"] == r.measured["attack_sent"] > 0  # its own id: its key is enough
-        assert r.measured["attacked_rmse_ratio_max"] <= 2.0 or "affected UAVs [" in r.notes, r.notes
+        # its lies are caught by the two-way check: the map stays within 2x
+        assert r.measured["attacked_rmse_ratio_max"] <= 2.0, r.notes
