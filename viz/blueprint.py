@@ -76,6 +76,7 @@ def default_blueprint(
     scene_bounds_m: tuple[np.ndarray, np.ndarray] | None = None,
     error_scale: float = 1.0,
     track_history: int = 20,
+    frame: str = "relative",
 ) -> rrb.Blueprint:
     """The default layout: the swarm beside one plot per unit and the event log.
 
@@ -90,6 +91,9 @@ def default_blueprint(
     track_history : int
         Rounds of track steps shown as a trail (the visible time range of
         ``world/tracks``; every other entity shows its latest value).
+    frame : str
+        ``"ned"``: the accuracy plot holds errors in NED against the anchored CRLB
+        (no fit), and is titled so; ``"relative"``: gauge-free errors.
 
     Returns
     -------
@@ -145,7 +149,11 @@ def default_blueprint(
         )
 
     right = rrb.Vertical(
-        series("accuracy", "Gauge-free RMSE", ("raw (blue)", "tracked (orange)", "CRLB (grey)")),
+        series(
+            "accuracy",
+            "NED RMSE (no fit)" if frame == "ned" else "Gauge-free RMSE",
+            ("raw (blue)", "tracked (orange)", "anchored CRLB (grey)" if frame == "ned" else "CRLB (grey)"),
+        ),
         series("latency", "Latency", ("total (grey)", "localize (blue)", "track (orange)", "record (red)")),
         rrb.Horizontal(
             series("residuals", "Residual", ("rms blue", "max red")),

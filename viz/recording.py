@@ -475,6 +475,7 @@ class SwarmRecorder:
                 scene_bounds_m=scene_bounds_m,
                 error_scale=self._error_scale,
                 track_history=int(track_history),
+                frame=frame,
             ),
         )
         if recording_name:

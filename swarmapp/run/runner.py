@@ -249,7 +249,7 @@ def run(opts: RunOptions) -> int:
     if not Path(scenario_arg).is_file():  # a packaged name: both processes get its path
         scenario_arg = str(packaged_scenarios()[scenario_arg])
     paths = RunPaths(scenario.name, rrd=opts.viewer.rrd, tlog=opts.tlog, signing=scenario.network.signing)
-    paths.make_keys(scenario.size)
+    paths.make_keys(scenario.nodes)  # the beacons report like UAVs: a key each
     # A copy of the scenario beside the log: `swarmloc replay RUN.tlog` then needs nothing else.
     shutil.copyfile(scenario_arg, paths.scenario)
     silence = max(5.0, 3.0 * scenario.rounds.period_s + 2.0)

@@ -602,15 +602,16 @@ class RoundProcessor:
             for fill in (tracks, truth):
                 if fill is not None and len(fill) == len(where):
                     where = np.where(np.isfinite(where).all(axis=1)[:, None], where, fill)
+        ned = out.frame == "ned"  # the accuracy plot is in NED (no fit) when the round is
         metrics = {
-            "accuracy/rmse_raw_m": out.rmse_raw_m,
-            "accuracy/rmse_tracked_m": out.rmse_track_m,
+            "accuracy/rmse_raw_m": out.rmse_ned_m if ned else out.rmse_raw_m,
+            "accuracy/rmse_tracked_m": out.rmse_track_ned_m if ned else out.rmse_track_m,
             "paper/rmse_raw_anchor4_m": out.rmse_raw_anchor4_m,  # recorded, not in the default layout
-            "accuracy/crlb_m": out.crlb_m,
+            "accuracy/crlb_m": out.crlb_ned_m if ned else out.crlb_m,
             "network/links_received": float(out.links_received),
             "network/rejected_packets": float(link_stats.get("rejected", math.nan)),
-            "fractions/localized_fraction": out.localized / max(rnd.num_uavs, 1),
-            "fractions/ambiguous_fraction": out.ambiguous / max(rnd.num_uavs, 1),
+            "fractions/localized_fraction": out.localized / max(rnd.num_uavs - out.beacons, 1),
+            "fractions/ambiguous_fraction": out.ambiguous / max(rnd.num_uavs - out.beacons, 1),
             "fractions/packet_loss": out.packet_loss,
         }
         for k, v in out.latency_s.items():  # the main stages in one plot, the rest apart
@@ -647,15 +648,18 @@ class RoundProcessor:
         if out.status == "ok" and res is not None:
             # accuracy first: the table's column is cut at the right
             line = ""
-            if math.isfinite(out.rmse_raw_m):
-                line = f"RMSE {out.rmse_raw_m:.3f} m"
-                if math.isfinite(out.crlb_m) and out.crlb_m > 0:
-                    line += f" = {out.rmse_raw_m / out.crlb_m:.2f} × CRLB {out.crlb_m:.3f} m"
-                if math.isfinite(out.rmse_track_m):
-                    line += f", tracked {out.rmse_track_m:.3f} m"
+            ned = out.frame == "ned"
+            raw, crlb = (out.rmse_ned_m, out.crlb_ned_m) if ned else (out.rmse_raw_m, out.crlb_m)
+            tracked = out.rmse_track_ned_m if ned else out.rmse_track_m
+            if math.isfinite(raw):
+                line = f"{'NED ' if ned else ''}RMSE {raw:.3f} m"
+                if math.isfinite(crlb) and crlb > 0:
+                    line += f" = {raw / crlb:.2f} × {'anchored ' if ned else ''}CRLB {crlb:.3f} m"
+                if math.isfinite(tracked):
+                    line += f", tracked {tracked:.3f} m"
                 line += "; "
             line += (
-                f"{out.localized}/{rnd.num_uavs} localized, {out.ambiguous} ambiguous, {out.flexible} flexible, "
+                f"{out.localized}/{rnd.num_uavs - out.beacons} localized, {out.ambiguous} ambiguous, {out.flexible} flexible, "
                 f"{out.unplaced} unplaced; {len(res.clusters)} clusters"
             )
             self.recorder.log_event(rnd.round, line, level="info", sim_time_s=out.sim_time_s)

@@ -334,9 +334,9 @@ def run_node(opts: SwarmOptions) -> int:
         from mavlink_bridge.keystore import KeyStore, StoreWatcher
 
         store = KeyStore.load(opts.key_store)
-        missing = sorted(set(range(scenario.size)) - set(store.uavs))
+        missing = sorted(set(range(scenario.nodes)) - set(store.uavs))
         if missing:
-            raise ConfigError(f"--key-store {opts.key_store} must hold a key for every UAV 0..{scenario.size - 1}; "
+            raise ConfigError(f"--key-store {opts.key_store} must hold a key for every node (UAVs, then beacons) 0..{scenario.nodes - 1}; "
                               f"got none for {len(missing)} (first: {missing[0]})")
         watcher = StoreWatcher(opts.key_store, store)
         sign, verify = store.swarm_rings()
