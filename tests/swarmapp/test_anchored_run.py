@@ -91,3 +91,7 @@ def test_the_recording_draws_the_uavs_and_the_beacons_as_anchors(anchored_run: d
     assert not [e for e in summary["events"] if "not recorded" in e]  # every round recorded
     entities = summarize_rrd(anchored_run["dir"] / "a.rrd").entities
     assert "world/anchors" in entities and "world/estimate" in entities
+    from viz.rrd import blueprint_components
+
+    names = [v.get("ViewBlueprint:display_name", "") for v in blueprint_components(anchored_run["dir"] / "a.rrd").values()]
+    assert any(n.startswith("NED RMSE (no fit)") and "anchored CRLB" in n for n in names), names
