@@ -33,7 +33,10 @@ Order of the effects, and why:
    ``d + bias + N(0, sigma_m²)`` (clipped at 0), with no Doppler or SNR.
 
 One-way ranging d = c·τ assumes the UAVs' clocks are synchronized (DESIGN §6.8);
-the simulation, like the paper, makes that assumption.
+with ``[clocks] model = "ideal"`` (the default) the simulation, like the paper, makes
+that assumption. With clocks (:mod:`scenarios.clocks`, issue 15) each one-way range
+rx ← tx is c·(τ + θ_rx(t) − θ_tx(t)) at its transmission t, and its frequency offset
+f_c·(s_tx − s_rx) adds to the Doppler (see :func:`poll_round`).
 
 :class:`PacketLossModel` is the relay → ground-station network's packet loss,
 which the swarm node applies to the MAVLink packets it sends.
@@ -118,6 +121,9 @@ class RoundMeasurement:
         and so were simulated.
     nlos : ndarray of bool
         Simulation truth: the links ranged on a reflected (biased) path.
+    clock_range_m : ndarray of float64, optional
+        Simulation truth: c·(θ_rx − θ_tx) at each link's transmission, the clocks'
+        part of ``ranges``; None with ideal clocks.
     """
 
     ranges: np.ndarray
@@ -130,6 +136,7 @@ class RoundMeasurement:
     true_distances_m: np.ndarray
     attempted: np.ndarray
     nlos: np.ndarray
+    clock_range_m: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         shape = self.ranges.shape
@@ -257,6 +264,8 @@ def poll_round(
     *,
     silent: np.ndarray | None = None,
     slot_s: np.ndarray | None = None,
+    clock_offsets_s: np.ndarray | None = None,
+    clock_skews: np.ndarray | None = None,
 ) -> RoundMeasurement:
     """Simulate one polling round: every UAV transmits once, the others receive.
 
@@ -279,6 +288,20 @@ def poll_round(
         Each node's transmit time after the round's start (:func:`slot_times`): link
         ``rx ← tx`` is measured at ``slot_s[tx]``, with ``positions`` and
         ``velocities`` those of the round's start. None: all at the start (snapshot).
+    clock_offsets_s, clock_skews : ndarray, shape (L,), optional
+        Every node's clock offset θ at the round's start (seconds) and skew s
+        (dimensionless, 1e-6 = 1 ppm), e.g. :class:`scenarios.clocks.ClockModel`'s
+        ``offsets_s`` / ``skews``. Link ``rx ← tx``, sent at t = ``slot_s[tx]``, then
+        measures ``c·(θ_rx + s_rx·t − θ_tx − s_tx·t)`` more than its distance, and its
+        carrier is off by ``f_c·(s_tx − s_rx)`` Hz (a fast transmitter looks like an
+        approaching one). Gaussian model: added to the noisy range (not clipped at 0:
+        a pseudo-range may be negative). OTFS model: the frequency offset is handed to
+        ``simulate_links`` as the equivalent radial speed, so the receiver estimates it
+        like Doppler, and a link whose total lies outside the receiver's Doppler window
+        is not detected; the offset is added to the measured range *after*
+        ``simulate_links``, because it moves the receiver's time reference, not the
+        signal: path loss, SNR and the timing acquisition are the true distance's.
+        None (the default): ideal clocks, today's ranges bit for bit.
 
     Returns
     -------
@@ -308,6 +331,7 @@ def poll_round(
                 f"poll_round slot_s must be {size} finite times >= 0 (seconds); got {describe(slot_s)}"
             )
         distances, radial = _timed_geometry(p, v, slot)
+    clock_m, cfo_mps = _clock_terms(size, clock_offsets_s, clock_skews, slot_s)
 
     attempted = (
         _symmetric_mask(size, spec.retention, rng)
@@ -335,16 +359,26 @@ def poll_round(
     if spec.model == "gaussian":
         noisy = distances[rx, tx] + bias[rx, tx] + spec.sigma_m * rng.standard_normal(rx.size)
         ranges[rx, tx] = np.maximum(noisy, 0.0)
+        if clock_m is not None:
+            ranges[rx, tx] += clock_m[rx, tx]
         detected[rx, tx] = True
         quality[rx, tx] = LinkQuality.DETECTED
     else:
         import otfs
 
         cfg = _otfs_config(scenario.otfs)
-        links = otfs.simulate_links(distances[rx, tx] + bias[rx, tx], radial[rx, tx], cfg, rng=rng)
+        speed = radial[rx, tx]
+        if cfo_mps is not None:
+            # the carrier offset is Doppler to the receiver; outside its window it hears nothing
+            speed = speed + cfo_mps[rx, tx]
+            inside = np.abs(speed) <= cfg.max_speed_mps
+            rx, tx, speed = rx[inside], tx[inside], speed[inside]
+        links = otfs.simulate_links(distances[rx, tx] + bias[rx, tx], speed, cfg, rng=rng)
         heard = np.asarray(links.detected, dtype=bool)
         r, t = rx[heard], tx[heard]
         ranges[r, t] = np.asarray(links.range_m, dtype=float)[heard]
+        if clock_m is not None:
+            ranges[r, t] += clock_m[r, t]
         doppler[r, t] = np.asarray(links.doppler_hz, dtype=float)[heard]
         # The receiver reports its own matched-filter SNR estimate, not the truth.
         snr[r, t] = np.asarray(links.metric_db, dtype=float)[heard]
@@ -382,7 +416,36 @@ def poll_round(
         true_distances_m=distances,
         attempted=attempted,
         nlos=nlos,
+        clock_range_m=clock_m,
     )
+
+
+def _clock_terms(
+    size: int, offsets: object, skews: object, slot_s: object
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(L, L) c·(θ_rx − θ_tx) at each link's transmission, and the frequency offset as the
+    equivalent radial speed c·(s_rx − s_tx) (ν = −v·f_c/c); (None, None) for ideal clocks."""
+    if offsets is None and skews is None:
+        return None, None
+    from otfs import SPEED_OF_LIGHT
+
+    arrays = []
+    for name, value in (("clock_offsets_s", offsets), ("clock_skews", skews)):
+        a = np.zeros(size) if value is None else np.asarray(value, dtype=np.float64)
+        if a.shape != (size,) or not np.isfinite(a).all():
+            raise ScenarioError(f"poll_round {name} must be {size} finite numbers; got {describe(value)}")
+        arrays.append(a)
+    theta, s = arrays
+    if (np.abs(s) >= 1e-3).any():
+        raise ScenarioError(
+            f"poll_round clock_skews must be fractional frequencies with |s| < 1e-3; got max {np.abs(s).max():g}"
+        )
+    t_tx = np.zeros(size) if slot_s is None else np.asarray(slot_s, dtype=np.float64)
+    # θ_k at tx's transmission, to first order within the round
+    at_tx = theta[:, None] + s[:, None] * t_tx[None, :]
+    diff = at_tx - np.diag(at_tx)[None, :]
+    np.fill_diagonal(diff, 0.0)
+    return SPEED_OF_LIGHT * diff, SPEED_OF_LIGHT * (s[:, None] - s[None, :])
 
 
 def world_state(scenario: Scenario, positions: np.ndarray, velocities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

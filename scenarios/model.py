@@ -30,6 +30,8 @@ Schema (section → keys; see the section classes for units, ranges and defaults
     [frame]         datum_lat_deg, datum_lon_deg, datum_alt_m, floor_alt_m
     [anchors]       beacons_ned_m = [[x, y, z], ...], above_ground
     [baro]          enabled, noise_m, offset_m, drift_m_per_sqrt_s
+    [clocks]        model, offset_std_s, skew_std_ppm, offset_walk_s_per_sqrt_s,
+                    skew_walk_ppm_per_sqrt_s
 
 The world frame: truth lives in a local NED frame (x north, y east, z down, metres)
 whose origin is the geodetic datum; the flight volume's box (x, y, height) sits with
@@ -88,6 +90,7 @@ __all__ = [
     "RNG_PURPOSES",
     "AnchorsSpec",
     "BaroSpec",
+    "ClocksSpec",
     "FormationSpec",
     "FrameSpec",
     "LocalizationSpec",
@@ -109,8 +112,9 @@ FORMATIONS = ("uniform", "grid", "two-layers", "blobs")
 MOTIONS = ("static", "constant-velocity", "random-waypoints", "formation-flight")
 RANGING_MODELS = ("otfs", "gaussian")
 LINK_TIMING = ("timed", "snapshot")
+CLOCK_MODELS = ("ideal", "tcxo")
 # Independent random streams drawn from the one scenario seed (Scenario.rng).
-RNG_PURPOSES = ("formation", "motion", "air", "network", "localization", "baro")
+RNG_PURPOSES = ("formation", "motion", "air", "network", "localization", "baro", "clocks")
 
 
 @dataclass(frozen=True)
@@ -610,6 +614,40 @@ class BaroSpec(Section):
     drift_m_per_sqrt_s: float = real(0.05, lo=0, hi=100)
 
 
+@dataclass(frozen=True)
+class ClocksSpec(Section):
+    """``[clocks]``: every node's (UAV's and beacon's) own clock (issue 15, :mod:`scenarios.clocks`).
+
+    Without GNSS nothing disciplines the oscillators: node k's clock reads
+    t + θ_k(t), θ_k(t) = θ_k(0) + ∫ s_k, with the skew s_k (fractional frequency error)
+    itself a random walk. A one-way range rx ← tx is then c·(τ + θ_rx − θ_tx) and its
+    carrier is off by f_c·(s_tx − s_rx).
+
+    Attributes
+    ----------
+    model : str
+        ``"ideal"`` (the default): perfect, common clocks, today's behaviour, and the
+        numbers below are not used; ``"tcxo"``: clocks drawn with the numbers below
+        (their defaults are TCXO-class: skews within ±1 ppm at 2σ).
+    offset_std_s : float
+        Std of the initial offsets θ_k(0), seconds (>= 0, <= 1e-3); default 1 µs (a
+        coarse time transfer, e.g. from the poll, leaves microseconds).
+    skew_std_ppm : float
+        Std of the initial skews, ppm (>= 0, <= 2).
+    offset_walk_s_per_sqrt_s : float
+        White frequency noise: the offset's random walk, seconds per √s (>= 0, <= 1e-6).
+    skew_walk_ppm_per_sqrt_s : float
+        Random-walk frequency noise: the skew's random walk, ppm per √s (>= 0, <= 0.1).
+    """
+
+    SECTION: ClassVar[str] = "clocks"
+    model: str = one_of("ideal", CLOCK_MODELS)
+    offset_std_s: float = real(1e-6, lo=0, hi=1e-3)
+    skew_std_ppm: float = real(0.5, lo=0, hi=2)
+    offset_walk_s_per_sqrt_s: float = real(1e-10, lo=0, hi=1e-6)
+    skew_walk_ppm_per_sqrt_s: float = real(1e-4, lo=0, hi=0.1)
+
+
 _SECTIONS: dict[str, type] = {
     cls.SECTION: cls  # type: ignore[attr-defined]
     for cls in (
@@ -626,6 +664,7 @@ _SECTIONS: dict[str, type] = {
         FrameSpec,
         AnchorsSpec,
         BaroSpec,
+        ClocksSpec,
     )
 }
 _TOP_LEVEL = ("name", "description", "seed")
@@ -647,7 +686,7 @@ class Scenario:
     seed : int
         The one seed every random stream derives from (:meth:`rng`), >= 0.
     swarm, volume, formation, motion, ranging, otfs, network, rounds, localization, tracking,
-    frame, anchors, baro
+    frame, anchors, baro, clocks
         The sections; see their classes.
     source : str
         Where it came from (the path given, a packaged file's name such as
@@ -670,6 +709,7 @@ class Scenario:
     frame: FrameSpec = field(default_factory=FrameSpec)
     anchors: AnchorsSpec = field(default_factory=AnchorsSpec)
     baro: BaroSpec = field(default_factory=BaroSpec)
+    clocks: ClocksSpec = field(default_factory=ClocksSpec)
     source: str = field(default="<dict>", compare=False)
 
     def __post_init__(self) -> None:

@@ -1,0 +1,130 @@
+"""Every node's own clock in the simulation (issue 15): offsets, drift, frequency offset."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from otfs import SPEED_OF_LIGHT
+from scenarios.air import poll_round, slot_times
+from scenarios.clocks import PPM, ClockModel
+from scenarios.model import load_scenario, scenario_from_dict
+from swarmloc.errors import ScenarioError
+
+TINY = load_scenario("tiny")
+
+
+def _gaussian(scenario, sigma_m=0.0):
+    ranging = dataclasses.replace(scenario.ranging, model="gaussian", sigma_m=sigma_m, retention=1.0)
+    return dataclasses.replace(scenario, ranging=ranging)
+
+
+def _swarm(n=6, seed=1):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(0, 300, (n, 3)), rng.normal(0, 5, (n, 3))
+
+
+def test_clock_options_are_validated_with_one_line_errors(tmp_path: Path) -> None:
+    for body, needle in (
+        ('model = "gps"', "[clocks].model must be one of"),
+        ("skew_std_ppm = 5", "[clocks].skew_std_ppm must be"),
+        ("offset_std_s = -1e-6", "[clocks].offset_std_s must be"),
+        ("skew_walk_ppm_per_sqrt_s = 1", "[clocks].skew_walk_ppm_per_sqrt_s must be"),
+        ("drift = 1", "drift"),
+    ):
+        path = tmp_path / "c.toml"
+        path.write_text(f"[clocks]\n{body}\n")
+        with pytest.raises(ScenarioError) as exc:
+            load_scenario(path)
+        msg = str(exc.value)
+        assert needle in msg and "\n" not in msg, msg
+    with pytest.raises(ScenarioError, match="got 'gps'"):
+        scenario_from_dict({"clocks": {"model": "gps"}})
+
+
+def test_ideal_clocks_are_no_model_and_leave_the_ranges_bit_for_bit() -> None:
+    assert TINY.clocks.model == "ideal" and ClockModel.from_scenario(TINY) is None
+    for model in ("gaussian", "otfs"):
+        sc = dataclasses.replace(TINY, ranging=dataclasses.replace(TINY.ranging, model=model))
+        p, v = _swarm(5)
+        slot = slot_times(3, 5, 57.9e-6)
+        a = poll_round(sc, p, v, np.random.default_rng(4), slot_s=slot)
+        b = poll_round(sc, p, v, np.random.default_rng(4), slot_s=slot,
+                       clock_offsets_s=np.zeros(5), clock_skews=np.zeros(5))
+        for name in ("ranges", "doppler_hz", "snr_db", "quality"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"{model} {name}")
+
+
+def test_tcxo_clocks_draw_from_their_own_stream() -> None:
+    sc = scenario_from_dict({**_gaussian(TINY, 0.3).to_dict(), "clocks": {"model": "tcxo"}})
+    clocks = ClockModel.from_scenario(sc)
+    assert clocks is not None and clocks.offsets_s.shape == (sc.nodes,)
+    assert np.std(clocks.offsets_s) > 0 and np.abs(clocks.skews).max() < 3 * 0.5 * PPM * 3
+    p, v = _swarm(sc.nodes)
+    a_rng, b_rng = sc.rng("air"), sc.rng("air")
+    a = poll_round(sc, p, v, a_rng)
+    b = poll_round(sc, p, v, b_rng, clock_offsets_s=clocks.offsets_s, clock_skews=clocks.skews)
+    # the same air draws: the clocks add exactly their own term and nothing else
+    np.testing.assert_allclose(b.ranges - a.ranges, b.clock_range_m, atol=1e-6)
+    assert a_rng.random() == b_rng.random()
+
+
+def test_a_constant_offset_cancels_in_the_two_way_average() -> None:
+    p, v = _swarm(6)
+    slot = slot_times(9, 6, 1e-3)
+    theta = np.array([3e-6, -2e-6, 0.5e-6, 7e-6, 0.0, -4e-6])  # microseconds: kilometres one way
+    sc = _gaussian(TINY)
+    ideal = poll_round(sc, p, v, np.random.default_rng(0), slot_s=slot)
+    off = poll_round(sc, p, v, np.random.default_rng(0), slot_s=slot, clock_offsets_s=theta)
+    one_way = off.ranges - ideal.ranges
+    np.testing.assert_allclose(one_way, SPEED_OF_LIGHT * (theta[:, None] - theta[None, :]), atol=1e-6)
+    assert np.abs(one_way).max() > 1000
+    np.testing.assert_allclose(off.ranges + off.ranges.T, ideal.ranges + ideal.ranges.T, atol=1e-6)
+
+
+def test_drift_does_not_cancel_half_the_skew_difference_times_the_gap() -> None:
+    p, v = _swarm(6)
+    slot = slot_times(9, 6, 1e-3)
+    skew = np.array([1.0, -1.0, 0.5, 0.0, 0.8, -0.3]) * PPM
+    sc = _gaussian(TINY)
+    ideal = poll_round(sc, p, v, np.random.default_rng(0), slot_s=slot)
+    drift = poll_round(sc, p, v, np.random.default_rng(0), slot_s=slot, clock_skews=skew)
+    residual = (drift.ranges + drift.ranges.T) / 2 - (ideal.ranges + ideal.ranges.T) / 2
+    # i <- j is sent at t_j, j <- i at t_i: c (s_i - s_j)(t_j - t_i) / 2
+    expect = SPEED_OF_LIGHT * (skew[:, None] - skew[None, :]) * (slot[None, :] - slot[:, None]) / 2
+    np.testing.assert_allclose(residual, expect, atol=1e-6)
+    assert np.abs(residual).max() > 0.5  # metres: above the ranging sigma
+
+
+def test_the_frequency_offset_appears_in_the_measured_doppler() -> None:
+    # two UAVs at rest 200 m apart; UAV 1's clock runs 1 ppm fast: at 5.1 GHz its
+    # carrier is 5.1 kHz high at UAV 0 (as if approaching), and UAV 1 hears 0 5.1 kHz low
+    sc = dataclasses.replace(TINY, ranging=dataclasses.replace(TINY.ranging, model="otfs", retention=1.0))
+    p = np.array([[0.0, 0.0, 0.0], [200.0, 0.0, 0.0]])
+    v = np.zeros((2, 3))
+    skew = np.array([0.0, 1.0]) * PPM
+    fc = sc.otfs.carrier_hz
+    rng = np.random.default_rng(2)
+    rounds = [poll_round(sc, p, v, rng, clock_skews=skew) for _ in range(40)]
+    assert all(m.detected[0, 1] and m.detected[1, 0] for m in rounds)
+    # one link's Doppler estimate has a std of ~470 Hz: the mean of 40 is good to ~75 Hz
+    at_0 = np.mean([m.doppler_hz[0, 1] for m in rounds])
+    at_1 = np.mean([m.doppler_hz[1, 0] for m in rounds])
+    assert at_0 == pytest.approx(+fc * 1e-6, abs=300)
+    assert at_1 == pytest.approx(-fc * 1e-6, abs=300)
+    ideal = np.mean([poll_round(sc, p, v, rng).doppler_hz[0, 1] for _ in range(40)])
+    assert abs(ideal) < 300
+
+
+def test_clock_model_advances_offset_by_skew_and_never_backwards() -> None:
+    clocks = ClockModel(4, offset_std_s=1e-6, skew_std_ppm=1.0, rng=np.random.default_rng(0))
+    theta, s = clocks.offsets_s.copy(), clocks.skews.copy()
+    clocks.advance(2.0)
+    np.testing.assert_allclose(clocks.offsets_s, theta + 2.0 * s, rtol=0, atol=1e-18)
+    with pytest.raises(ScenarioError, match=r"ClockModel\.advance t_s must be"):
+        clocks.advance(1.0)
+    with pytest.raises(ScenarioError, match="clock_skews must be 3 finite numbers"):
+        poll_round(_gaussian(TINY), *_swarm(3), np.random.default_rng(0), clock_skews=np.zeros(2))
