@@ -31,6 +31,7 @@ import numpy as np
 from localization.paper import DEVIATIONS
 from swarmloc.errors import ConfigError
 
+from .clock_study import clock_study
 from .geometry_study import geometry_study
 from .motion_study import motion_study
 from .trials import StudyOutput, run_parallel, trial_rng, write_csv
@@ -678,6 +679,7 @@ STUDIES: dict[str, Callable[..., StudyOutput]] = {
     "timing": timing_study,
     "geometry": geometry_study,
     "motion": motion_study,
+    "clocks": clock_study,
 }
 
 

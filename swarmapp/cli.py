@@ -244,7 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="the paper's experiments and ours: CSV + PNG; curves 'paper (as printed)', "
         "'proposed (errata fixed)', MDS-MAP, MDS-MAP(P), 'ours: proposed + refinement'",
     )
-    sp.add_argument("name", choices=["retention", "size", "isac", "clusters", "ablation", "timing", "geometry", "motion"])
+    sp.add_argument("name", choices=["retention", "size", "isac", "clusters", "ablation", "timing", "geometry", "motion", "clocks"])
     sp.add_argument("--quick", action="store_true", help="CI-sized run")
     sp.add_argument("--out", default="out", help="output directory")
     sp.add_argument("--trials", type=int, default=None, help="trials per point")
