@@ -67,6 +67,10 @@ class RoundOutcome:
     anchors fixed, baro included);
     ``nees_map`` / ``nees_track`` are the mean eᵀP⁻¹e of the maps and the tracks (3 if
     their covariances are honest).
+    ``clock_*`` (``[clocks]`` not ideal, issue 15): the round's clock estimate
+    (:class:`localization.clocks.ClockEstimate`: every node's offset and skew at the
+    round's start, mean-zero gauge, and their σ), the RMS of its offset σ (ns) and skew σ
+    (ppm), and the two-way pairs it used; NaN / None / 0 with ideal clocks.
     """
 
     round: int
@@ -101,6 +105,10 @@ class RoundOutcome:
     crlb_ned_m: float = math.nan
     nees_map: float = math.nan
     nees_track: float = math.nan
+    clock_offset_std_ns: float = math.nan
+    clock_skew_std_ppm: float = math.nan
+    clock_pairs: int = 0
+    clocks: Any = None
     latency_s: dict[str, float] = field(default_factory=dict)
     positions: np.ndarray | None = None
     tracks: np.ndarray | None = None
@@ -128,6 +136,9 @@ class RoundOutcome:
             value = out.pop(key)
             if with_positions and value is not None:
                 out[key] = np.asarray(value).tolist()
+        clocks = out.pop("clocks")  # per node, like the positions
+        if with_positions and clocks is not None:
+            out["clocks"] = {k: np.asarray(v).tolist() for k, v in clocks.items()}
         return out
 
 
@@ -200,10 +211,12 @@ class RoundProcessor:
         # links measured at their transmit slots: brought to the round's start (issue 17)
         from scenarios.air import frame_seconds
 
-        self.compensate = scenario.ranging.timing == "timed" and scenario.localization.motion_compensation
+        self._timed = scenario.ranging.timing == "timed"
+        self.compensate = self._timed and scenario.localization.motion_compensation
         self.frame_s = frame_seconds(scenario)
         self.prior_speed = float(scenario.motion.speed_mps + scenario.motion.jitter_mps)
         self._epoch: tuple[np.ndarray, Any] | None = None  # this round's (ranges, σ) as localized
+        self.clocks = self._clock_tracker(scenario)
         # the world frame: beacons (nodes L .. L + B - 1) and the baro the UAVs report
         self.anchors = scenario.anchors_model()
         self.altitude_sigma = float(scenario.baro.noise_m) if scenario.baro.enabled else None
@@ -285,7 +298,9 @@ class RoundProcessor:
         try:
             if rnd.num_uavs < 4:
                 raise ConfigError(f"round {rnd.round}: num_uavs must be >= 4 to localize; got {rnd.num_uavs}")
-            ranges, sigma = self._epoch = self._drop_contradicted(rnd, *self._at_epoch(rnd, sim_time))
+            ranges, sigma = self._epoch = self._drop_contradicted(
+                rnd, *self._clocks_removed(out, rnd, sim_time, *self._at_epoch(rnd, sim_time))
+            )
             res = localize(
                 ranges, self.options, range_sigma=sigma, random_state=rnd.round,
                 **self._world(rnd),
@@ -377,6 +392,41 @@ class RoundProcessor:
                 pos[ids], vel[ids], vstd[ids] = self.anchors.positions[keep], 0.0, 0.0
         slots = slot_times(rnd.round, n, self.frame_s)
         return ranges_at_epoch(rnd.ranges, slots, pos, vel, self.range_sigma, velocity_std_mps=vstd)
+
+    @staticmethod
+    def _clock_tracker(scenario: Any) -> Any:
+        """Every node's own clock (issue 15): estimated from the two-way pairs when the
+        scenario's clocks are not ideal; None (nothing done) with ideal clocks."""
+        c = scenario.clocks
+        if c.model == "ideal":
+            return None
+        from localization.clocks import ClockTracker
+
+        return ClockTracker(
+            offset_walk_s_per_sqrt_s=c.offset_walk_s_per_sqrt_s, skew_walk_ppm_per_sqrt_s=c.skew_walk_ppm_per_sqrt_s
+        )
+
+    def _clocks_removed(
+        self, out: RoundOutcome, rnd: AssembledRound, t: float, ranges: np.ndarray, sigma: Any
+    ) -> tuple[np.ndarray, Any]:
+        """The epoch's ranges without the clocks' c·(θ_rx − θ_tx): estimated from this
+        round's two-way pairs and the earlier rounds (issue 15, docs/clocks.md)."""
+        if self.clocks is None:
+            return ranges, sigma
+        from localization.clocks import correct_ranges
+        from scenarios.air import slot_times
+
+        n = rnd.num_uavs
+        slots = slot_times(rnd.round, n, self.frame_s) if self._timed else np.zeros(n)
+        last = self.clocks.estimate
+        if last is not None and t < last.t_s:  # a late round: the last estimate, taken back to it
+            out.clocks = last
+            return correct_ranges(ranges, slots, (last.offsets_s + last.skews * (t - last.t_s))[:n], last.skews[:n]), sigma
+        est = self.clocks.update(t, ranges, slots, sigma)
+        out.clocks, out.clock_pairs = est, est.pairs
+        out.clock_offset_std_ns = float(np.sqrt(np.mean(est.offset_std_s[:n] ** 2))) * 1e9
+        out.clock_skew_std_ppm = float(np.sqrt(np.mean(est.skew_std[:n] ** 2))) * 1e6
+        return correct_ranges(ranges, slots, est.offsets_s[:n], est.skews[:n]), sigma
 
     def _drop_contradicted(self, rnd: AssembledRound, ranges: np.ndarray, sigma: Any) -> tuple[np.ndarray, Any]:
         """The round without the reports of UAVs that most of their two-way peers

@@ -128,3 +128,42 @@ def test_clock_model_advances_offset_by_skew_and_never_backwards() -> None:
         clocks.advance(1.0)
     with pytest.raises(ScenarioError, match="clock_skews must be 3 finite numbers"):
         poll_round(_gaussian(TINY), *_swarm(3), np.random.default_rng(0), clock_skews=np.zeros(2))
+
+
+def test_the_station_removes_the_clocks_before_localizing() -> None:
+    from localization.clocks import gauge_free_rms
+    from localization.synthetic import random_swarm
+    from mavlink_bridge.assembler import AssembledRound
+    from swarmapp.station.processor import RoundProcessor
+
+    base = dataclasses.replace(_gaussian(TINY, 0.05), localization=dataclasses.replace(
+        TINY.localization, range_sigma_m=0.05))
+    sc = scenario_from_dict({**base.to_dict(), "clocks": {"model": "tcxo", "skew_std_ppm": 1.0}})
+    n, period = sc.size, sc.rounds.period_s
+    truth = random_swarm(n, side_m=300.0, rng=np.random.default_rng(3))
+    vel = np.zeros_like(truth)
+    clocks, air = ClockModel.from_scenario(sc), sc.rng("air")
+    station, unaware = RoundProcessor(sc), RoundProcessor(base)
+    nan = np.full((n, n), np.nan)
+    for r in range(6):
+        clocks.advance(r * period)
+        slot = slot_times(r, n, 57.9e-6)
+        m = poll_round(sc, truth, vel, air, slot_s=slot, clock_offsets_s=clocks.offsets_s, clock_skews=clocks.skews)
+        links = int(np.isfinite(m.ranges).sum() - n)
+
+        def rnd(r=r, m=m, links=links):
+            return AssembledRound(
+                round=r, num_uavs=n, ranges=m.ranges, doppler_hz=nan, snr_db=nan,
+                quality=np.ones((n, n), np.uint8), reports_expected=n, reports_received=n,
+                links_expected=links, links_received=links, duplicates=0, complete=True,
+                timed_out=False, truth_positions=truth, truth_velocities=vel, truth_expected=None,
+                truth_received=0, sim_time_s=r * period, first_seen_s=0.0, last_seen_s=0.0,
+            )
+
+        out, blind = station.process(rnd()), unaware.process(rnd())
+    assert out.status == "ok" and out.rmse_raw_m < 2.0 * out.crlb_m
+    assert out.clock_pairs == n * (n - 1) // 2 and out.clock_offset_std_ns < 0.2
+    assert gauge_free_rms(out.clocks.offsets_s, clocks.offsets_s) < 3 * out.clock_offset_std_ns * 1e-9
+    assert "clocks" in out.to_json(with_positions=True) and "clocks" not in out.to_json(with_positions=False)
+    # a station that assumes common time: the pseudo-ranges break the map (or it is far off)
+    assert blind.status == "failed" or blind.rmse_raw_m > 5.0 * blind.crlb_m
