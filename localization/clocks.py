@@ -17,11 +17,14 @@ d_rx,tx = D + c·(θ_rx + s_rx·t_tx − θ_tx − s_tx·t_tx). For a pair measu
   ns and ppm inside. Between rounds θ += s·Δt, with the process noise of an offset
   random walk (white FM) and a skew random walk (random-walk FM).
 * **update**: one weighted least-squares solve over all nodes jointly (a 2N × 2N
-  information matrix: every node's predicted state as a prior plus every two-way
+  information matrix: the predicted joint state as a prior plus every two-way
   pair of the round), pairs whose residual exceeds ``gate_sigma`` σ dropped and the
-  solve repeated once (a liar's or a broken receiver's reports). The per-node
-  marginals are kept: the cross-covariances are dropped between rounds (say so: the
-  reported σ are the joint solve's, the next prior slightly too loose).
+  solve repeated once (a liar's or a broken receiver's reports). The joint 2N × 2N
+  covariance is kept across rounds: a sparse swarm's long-wavelength offset errors
+  are strongly correlated between neighbours, and a filter that kept only per-node
+  marginals would take them as independent and stop averaging them down (measured:
+  0.76 ns after ten rounds at L = 1000 against a claimed 0.13 ns). Cost: two dense
+  2N × 2N inversions a round (≈ 1 s at N = 1000 here).
 * **gauge**: only differences are observable. The solution is held at mean zero over
   the nodes the round measured, offsets and skews alike (the priors shifted to that
   gauge first, a hard constraint in the solve, the covariance projected), so compare
@@ -147,29 +150,50 @@ class ClockTracker:
         self.gate = float(gate_sigma)
         self.t_s: float | None = None
         self.x = np.zeros((0, 2))  # (θ ns, s ppm) per node
-        self.P = np.zeros((0, 2, 2))
+        self.C = np.zeros((0, 0))  # joint covariance, order [θ (N); s (N)]
         self.estimate: ClockEstimate | None = None
 
     # ------------------------------------------------------------------ filter
-    def _predict(self, t_s: float, n: int) -> None:
-        if self.x.shape[0] < n:  # new nodes: the a-priori
-            k = n - self.x.shape[0]
-            self.x = np.vstack([self.x, np.zeros((k, 2))])
-            self.P = np.concatenate([self.P, np.broadcast_to(np.diag(self.prior), (k, 2, 2))])
+    @property
+    def nodes(self) -> int:
+        return int(self.x.shape[0])
+
+    def _grow(self, n: int) -> None:
+        """New nodes enter with the a-priori, uncorrelated."""
+        old = self.nodes
+        if n <= old:
+            return
+        C = np.zeros((2 * n, 2 * n))
+        idx = np.r_[np.arange(old), n + np.arange(old)]
+        C[np.ix_(idx, idx)] = self.C
+        new = np.arange(old, n)
+        C[new, new], C[n + new, n + new] = self.prior[0], self.prior[1]
+        self.x = np.vstack([self.x, np.zeros((n - old, 2))])
+        self.C = C
+
+    def _predict(self, t_s: float) -> None:
         if self.t_s is None:
             self.t_s = float(t_s)
             return
         dt = float(t_s) - self.t_s
         if dt < 0:
             raise ConfigError(f"ClockTracker.update t_s must not go backwards: last {self.t_s}, got {t_s}")
+        n = self.nodes
         a = 1e3 * dt  # ns of offset per ppm of skew over dt seconds
-        F = np.array([[1.0, a], [0.0, 1.0]])
-        Q = np.array([
-            [self.q_offset * dt + self.q_skew * a * a * dt / 3, self.q_skew * a * dt / 2],
-            [self.q_skew * a * dt / 2, self.q_skew * dt],
-        ])
-        self.x = self.x @ F.T
-        self.P = F @ self.P @ F.T + Q
+        self.x = self.x @ np.array([[1.0, 0.0], [a, 1.0]])  # θ += a·s
+        C = self.C
+        tt, ts, ss = C[:n, :n], C[:n, n:], C[n:, n:]
+        out = np.empty_like(C)
+        out[:n, :n] = tt + a * (ts + ts.T) + a * a * ss
+        out[:n, n:] = ts + a * ss
+        out[n:, :n] = out[:n, n:].T
+        out[n:, n:] = ss
+        d = np.arange(n)
+        out[d, d] += self.q_offset * dt + self.q_skew * a * a * dt / 3
+        out[d, n + d] += self.q_skew * a * dt / 2
+        out[n + d, d] += self.q_skew * a * dt / 2
+        out[n + d, n + d] += self.q_skew * dt
+        self.C = out
         self.t_s = float(t_s)
 
     def update(
@@ -190,79 +214,82 @@ class ClockTracker:
             Std of each directed range, metres.
         """
         i, j, y, mid, s = two_way_pairs(ranges, slot_s, sigma)
-        n = np.asarray(ranges).shape[0]
-        self._predict(t_s, n)
+        self._grow(np.asarray(ranges).shape[0])
+        self._predict(t_s)
+        n = self.nodes
         keep = np.isfinite(y) & (s > 0)
         rejected = 0
         for _ in range(2):
-            x, cov = self._solve(n, i[keep], j[keep], y[keep], mid[keep], s[keep])
+            x, C = self._solve(n, i[keep], j[keep], y[keep], mid[keep], s[keep])
             r = (y - (x[i, 0] - x[j, 0]) - (x[i, 1] - x[j, 1]) * mid) / np.where(s > 0, s, 1.0)
             new = keep & (np.abs(r) <= self.gate)
             if new.sum() == keep.sum():
                 break
             rejected = int(keep.sum() - new.sum())
             keep = new
-        self.x[:n], self.P[:n] = x, cov
+        self.x, self.C = x, C
+        seen = np.zeros(n, dtype=bool)
+        seen[i[keep]] = seen[j[keep]] = True
+        var = self._gauge_free_variances(C, seen)
         self.estimate = ClockEstimate(
             t_s=float(t_s),
             offsets_s=x[:, 0] * _NS,
             skews=x[:, 1] * _PPM,
-            offset_std_s=np.sqrt(cov[:, 0, 0]) * _NS,
-            skew_std=np.sqrt(cov[:, 1, 1]) * _PPM,
+            offset_std_s=np.sqrt(var[:n]) * _NS,
+            skew_std=np.sqrt(var[n:]) * _PPM,
             pairs=int(keep.sum()),
             rejected=rejected,
         )
         return self.estimate
 
+    @staticmethod
+    def _gauge_free_variances(C: np.ndarray, seen: np.ndarray) -> np.ndarray:
+        """diag(J C Jᵀ): the variances of every θ and s minus their mean over ``seen``."""
+        n = seen.size
+        out = np.empty(2 * n)
+        for blk in (slice(0, n), slice(n, 2 * n)):
+            sub = C[blk, blk]
+            if seen.any():
+                g = seen / seen.sum()
+                cg = sub @ g
+                out[blk] = np.diag(sub) - 2 * cg + g @ cg
+            else:
+                out[blk] = np.diag(sub)
+        return out
+
     def _solve(
         self, n: int, i: np.ndarray, j: np.ndarray, y: np.ndarray, mid: np.ndarray, s: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Joint WLS over all n nodes: priors + pairs, mean zero over the measured nodes.
-        Unknowns [θ (n); s (n)]."""
+        """Joint WLS over all n nodes: the joint prior + the pairs, mean zero over the
+        measured nodes. Unknowns [θ (n); s (n)]. Returns the state and its covariance."""
         seen = np.zeros(n, dtype=bool)
         seen[i] = seen[j] = True
         if not seen.any():
-            return self.x[:n].copy(), self.P[:n].copy()
-        self.x[:n] -= self.x[:n][seen].mean(axis=0)  # the priors in this round's gauge
-        lam = np.zeros((2 * n, 2 * n))
-        eta = np.zeros(2 * n)
-        # priors: the per-node predicted states
-        info = np.linalg.inv(self.P[:n])
-        for a in range(2):
-            for b in range(2):
-                lam[a * n + np.arange(n), b * n + np.arange(n)] += info[:, a, b]
-        eta[:n] += np.einsum("kab,kb->ka", info, self.x[:n])[:, 0]
-        eta[n:] += np.einsum("kab,kb->ka", info, self.x[:n])[:, 1]
+            return self.x.copy(), self.C.copy()
+        x0 = self.x - self.x[seen].mean(axis=0)  # the prior in this round's gauge
+        prior = np.concatenate([x0[:, 0], x0[:, 1]])
+        lam = np.linalg.inv(self.C)
+        eta = lam @ prior
         # pairs: row with +1 at θ_i, −1 at θ_j, +mid at s_i, −mid at s_j
         w = 1.0 / s**2
         cols = np.stack([i, j, n + i, n + j], axis=1)
         vals = np.stack([np.ones_like(mid), -np.ones_like(mid), mid, -mid], axis=1)
         for a in range(4):
-            eta_part = w * vals[:, a] * y
-            np.add.at(eta, cols[:, a], eta_part)
+            np.add.at(eta, cols[:, a], w * vals[:, a] * y)
             for b in range(4):
                 np.add.at(lam, (cols[:, a], cols[:, b]), w * vals[:, a] * vals[:, b])
-        # gauge: mean zero, θ and s alike (the common mode is not observable)
+        # gauge: mean zero over the measured nodes, θ and s alike (the common mode is not
+        # observable); the penalty makes it hard, the kept covariance stays invertible
         m = int(seen.sum())
         g = np.zeros((2, 2 * n))
         g[0, :n][seen] = g[1, n:][seen] = 1.0 / m
-        scale = float(np.max(np.diag(lam))) * m
-        lam += scale * g.T @ g
-        cov_full = np.linalg.inv(lam)
-        sol = cov_full @ eta
-        # the constrained (mean-zero) solution and its projected covariance
-        ones = np.zeros((2, 2 * n))
-        ones[0, :n], ones[1, n:] = 1.0, 1.0
-        J = np.eye(2 * n) - ones.T @ g
-        sol = J @ sol
-        cov_full = J @ cov_full @ J.T
-        x = np.stack([sol[:n], sol[n:]], axis=1)
-        d = np.arange(n)
-        cov = np.empty((n, 2, 2))
-        cov[:, 0, 0] = cov_full[d, d]
-        cov[:, 1, 1] = cov_full[n + d, n + d]
-        cov[:, 0, 1] = cov[:, 1, 0] = cov_full[d, n + d]
-        return x, cov
+        lam += float(np.max(np.diag(lam))) * m * (g.T @ g)
+        C = np.linalg.inv(lam)
+        C = 0.5 * (C + C.T)
+        sol = C @ eta
+        sol[:n] -= sol[:n][seen].mean()
+        sol[n:] -= sol[n:][seen].mean()
+        return np.stack([sol[:n], sol[n:]], axis=1), C
 
     def correct(self, ranges: ArrayLike, slot_s: ArrayLike) -> NDArray[np.float64]:
         """:func:`correct_ranges` with the last estimate (ranges unchanged before any)."""
