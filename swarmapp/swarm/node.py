@@ -127,6 +127,12 @@ class SwarmNode:
         from scenarios.air import BaroModel, PacketLossModel
         from scenarios.motion import SwarmMotion
 
+        if scenario.clocks.model != "ideal":  # issue 15: the wire has no signed pseudo-range yet
+            raise ConfigError(
+                "[clocks].model must be 'ideal' in a live run: SWARM_RANGE.range (uint32 mm >= 0) cannot "
+                f"carry the negative one-way pseudo-ranges clock offsets give; got {scenario.clocks.model!r} "
+                "(experiment clocks runs it; docs/clocks.md)"
+            )
         self.scenario = scenario
         self.faults = faults or SwarmFaults()
         for uav, _, _ in self.faults.silent:
