@@ -198,12 +198,17 @@ def _plot(rows: list[dict[str, Any]], path: Path) -> None:
     plt.close(fig)
 
 
+def _ratio(a: float, b: float) -> str:
+    return f"{a / b:.2f}" if np.isfinite(a / b) else "— (not localized)"
+
+
 def clock_table(rows: list[dict[str, Any]]) -> str:
     """Median RMSE per (L, variant) over the ideal's, and the clock estimate's errors."""
     lines = [
         "| L | round | ideal RMSE / CRLB (coverage) | two-way | estimated | two-way / ideal | estimated / ideal "
+        "| two-way range error RMS: ideal / two-way / estimated "
         "| offset RMS, round 1 → 10 (claimed σ) | skew RMS, round 1 → 10 (claimed σ) |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for n in sorted({r["L"] for r in rows}):
         sel = {v: [r for r in rows if r["L"] == n and r["variant"] == v] for v in VARIANTS}
@@ -212,8 +217,9 @@ def clock_table(rows: list[dict[str, Any]]) -> str:
         ideal = sel["ideal"]
         cells = " | ".join(f"{med[v][0]:.3f} / {med[v][1]:.3f} m ({med[v][2]:.2f})" for v in VARIANTS)
         lines.append(
-            f"| {n} | {ideal[0]['round_ms']:.1f} ms | {cells} | {med['two-way'][0] / med['ideal'][0]:.2f} | "
-            f"{med['estimated'][0] / med['ideal'][0]:.2f} | "
+            f"| {n:g} | {ideal[0]['round_ms']:.1f} ms | {cells} | {_ratio(med['two-way'][0], med['ideal'][0])} | "
+            f"{_ratio(med['estimated'][0], med['ideal'][0])} | "
+            + " / ".join(f"{_median(sel[v], 'range_err_rms_m'):.3f}" for v in VARIANTS) + " m | "
             f"{_median(ideal, 'offset_rms_ns_round1'):.2f} → {_median(ideal, 'offset_rms_ns'):.3f} ns "
             f"({_median(ideal, 'offset_std_ns'):.3f}) | "
             f"{_median(ideal, 'skew_rms_ppm_round1'):.3f} → {_median(ideal, 'skew_rms_ppm'):.5f} ppm "
