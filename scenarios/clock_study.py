@@ -188,8 +188,12 @@ def _plot(rows: list[dict[str, Any]], path: Path) -> None:
     width = 0.25
     for k, v in enumerate(VARIANTS):
         med = [_median([r for r in rows if r["L"] == n and r["variant"] == v], "rmse_m") for n in sizes]
-        ax.bar(np.arange(len(sizes)) + (k - 1) * width, med, width, label=v)
-    ax.set_xticks(np.arange(len(sizes)), [f"L = {n}" for n in sizes])
+        x = np.arange(len(sizes)) + (k - 1) * width
+        ax.bar(x, med, width, label=v, color=f"C{k}")
+        for xi, m in zip(x, med, strict=True):
+            if not np.isfinite(m):  # the fit failed its consistency test: no map
+                ax.text(xi, 0.01, "no map", rotation=90, ha="center", va="bottom", color=f"C{k}")
+    ax.set_xticks(np.arange(len(sizes)), [f"L = {n:g}" for n in sizes])
     ax.set_ylabel("gauge-free RMSE (m)")
     ax.set_title("TCXO clocks (±1 ppm): ideal, two-way averaged, estimated")
     ax.legend()
