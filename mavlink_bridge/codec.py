@@ -8,6 +8,10 @@ Quantization (the XML descriptions say the same):
 - Doppler: int16 hertz; NaN (unknown) <-> INT16_MIN; ``|f| >= 32766.5`` -> +-32767 -> +-inf.
 - SNR: int8 half-decibels; NaN <-> INT8_MIN; ``|snr| >= 63.25`` -> +-127 -> +-inf.
 - quality: uint8 flags, passed through; truth: float32; times: uint64 microseconds.
+- uplink (``SWARM_NAV_ESTIMATE``): position int32 mm (NaN <-> INT32_MIN); velocity int16
+  cm/s (saturating like Doppler); standard deviations uint16 mm (mm/s), rounded *up* so a
+  quantized covariance never claims more than the station knows (65535 = unknown);
+  correlations int8 steps of 1/127 (-128 = unknown, decoded as 0).
 
 :func:`pack_payloads` / :func:`decode_payloads` work on many raw payloads at once (the
 framer's path); :func:`to_mavlink` / :func:`from_mavlink` convert single pymavlink message
@@ -28,10 +32,12 @@ from mavlink_bridge.messages import (
     LINKS_PER_REPORT,
     MAX_UAV_ID,
     UAVS_PER_BARO,
+    UAVS_PER_NAV,
     UAVS_PER_TRUTH,
     Baro,
     Heartbeat,
     Message,
+    NavEstimate,
     Poll,
     RangeReport,
     RoundEnd,
@@ -44,6 +50,7 @@ __all__ = [
     "CUSTOM_IDS",
     "ID_BARO",
     "ID_HEARTBEAT",
+    "ID_NAV",
     "ID_POLL",
     "ID_RANGE_REPORT",
     "ID_ROUND_END",
@@ -60,6 +67,7 @@ ID_RANGE_REPORT = 61001
 ID_ROUND_END = 61002
 ID_TRUTH = 61003
 ID_BARO = 61004
+ID_NAV = 61005
 ID_HEARTBEAT = 0
 
 _RANGE_MISSING = 2**32 - 1
@@ -68,6 +76,13 @@ _DOPPLER_UNKNOWN = -32768
 _DOPPLER_SAT = 32767
 _SNR_UNKNOWN = -128
 _SNR_SAT = 127
+_POS_UNKNOWN = -(2**31)
+_VEL_UNKNOWN = -32768
+_VEL_SAT = 32767
+_STD_UNKNOWN = 65535
+_CORR_UNKNOWN = -128
+# the (row, column) of the correlations xy, xz, yz
+_CORR_PAIRS = ((0, 1), (0, 2), (1, 2))
 
 _NP_TYPES = {
     "char": "S1",
@@ -188,6 +203,38 @@ def _fill_baro(rec: np.ndarray, objs: Sequence[Baro]) -> None:
         rec["altitude"][i, :n] = o.altitude_m
 
 
+def _std_code(std: np.ndarray) -> np.ndarray:
+    with np.errstate(invalid="ignore", over="ignore"):
+        mm = np.ceil(np.where(np.isfinite(std), std, np.inf) * 1e3)
+        return np.where(mm < _STD_UNKNOWN, mm, _STD_UNKNOWN).astype(np.uint16)
+
+
+def _fill_nav(rec: np.ndarray, objs: Sequence[NavEstimate]) -> None:
+    for i, o in enumerate(objs):
+        n = o.ids.shape[0]
+        rec["time_usec"][i] = _time_code(o.time_s)
+        rec["round"][i] = o.round
+        rec["chunk"][i] = o.chunk
+        rec["count"][i] = n
+        rec["epoch"][i] = o.epoch
+        rec["ids"][i, :n] = o.ids
+        pos = o.positions.ravel()
+        rec["position"][i, : 3 * n] = np.where(np.isnan(pos), _POS_UNKNOWN, np.rint(np.nan_to_num(pos) * 1e3))
+        rec["velocity"][i, : 3 * n] = _saturating_code(o.velocities.ravel(), 100.0, _VEL_UNKNOWN, _VEL_SAT, np.int16)
+        with np.errstate(invalid="ignore"):
+            std = np.sqrt(np.diagonal(o.position_cov, axis1=1, axis2=2))  # (n, 3)
+        rec["position_std"][i, : 3 * n] = _std_code(std).ravel()
+        corr = np.full((n, 3), _CORR_UNKNOWN, dtype=np.int16)
+        for k, (a, b) in enumerate(_CORR_PAIRS):
+            with np.errstate(invalid="ignore", divide="ignore"):
+                c = o.position_cov[:, a, b] / (std[:, a] * std[:, b])
+            ok = np.isfinite(c)
+            corr[ok, k] = np.rint(np.clip(c[ok], -1.0, 1.0) * 127)
+        rec["correlation"][i, : 3 * n] = corr.ravel()
+        rec["velocity_std"][i, :n] = _std_code(o.velocity_std)
+        rec["status"][i, :n] = o.status
+
+
 # Wire field -> typed attribute for the messages without arrays; times travel in us.
 _SCALAR_FIELDS: dict[type, tuple[str, dict[str, str]]] = {
     Poll: ("SWARM_POLL", {
@@ -213,6 +260,7 @@ _FILLERS = {
     RangeReport: (ID_RANGE_REPORT, _fill_reports),
     Truth: (ID_TRUTH, _fill_truth),
     Baro: (ID_BARO, _fill_baro),
+    NavEstimate: (ID_NAV, _fill_nav),
     Poll: (ID_POLL, _fill_scalars),
     RoundEnd: (ID_ROUND_END, _fill_scalars),
 }
@@ -373,6 +421,43 @@ def _decode_baro(rec: np.ndarray) -> list[Baro | ProtocolError]:
     return out
 
 
+def _decode_nav(rec: np.ndarray) -> list[NavEstimate | ProtocolError]:
+    name = "SWARM_NAV_ESTIMATE"
+    out: list[NavEstimate | ProtocolError] = []
+    for i in range(rec.shape[0]):
+        c = int(rec["count"][i])
+        if not 1 <= c <= UAVS_PER_NAV:
+            out.append(_error(name, "count", f"must be in [1, {UAVS_PER_NAV}]; got {c}"))
+            continue
+        ids = rec["ids"][i, :c].copy()
+        if ids.max() > MAX_UAV_ID or np.unique(ids).shape[0] != c:
+            out.append(_error(name, "ids", f"must hold unique UAV ids in [0, {MAX_UAV_ID}]; got {describe(ids.tolist())}"))
+            continue
+        status = rec["status"][i, :c].copy()
+        if status.max() > 3:
+            out.append(_error(name, "status", f"must hold codes in [0, 3]; got {describe(status.tolist())}"))
+            continue
+        pcode = rec["position"][i, : 3 * c].astype(np.int64)
+        pos = np.where(pcode == _POS_UNKNOWN, np.nan, pcode / 1e3).reshape(c, 3)
+        vel = _code_to_saturating(rec["velocity"][i, : 3 * c], 0.01, _VEL_UNKNOWN, _VEL_SAT).reshape(c, 3)
+        scode = rec["position_std"][i, : 3 * c].reshape(c, 3)
+        std = np.where(scode == _STD_UNKNOWN, np.nan, scode / 1e3)
+        corr = rec["correlation"][i, : 3 * c].reshape(c, 3).astype(np.float64)
+        corr = np.where(corr == _CORR_UNKNOWN, 0.0, corr / 127.0)
+        cov = std[:, :, None] * std[:, None, :]
+        for k, (a, b) in enumerate(_CORR_PAIRS):
+            cov[:, a, b] *= corr[:, k]
+            cov[:, b, a] *= corr[:, k]
+        vcode = rec["velocity_std"][i, :c]
+        vstd = np.where(vcode == _STD_UNKNOWN, np.nan, vcode / 1e3)
+        out.append(make_unchecked(
+            NavEstimate, round=int(rec["round"][i]), time_s=int(rec["time_usec"][i]) / 1e6, ids=ids,
+            positions=pos, velocities=vel, position_cov=cov, velocity_std=vstd, status=status,
+            epoch=int(rec["epoch"][i]), chunk=int(rec["chunk"][i]),
+        ))
+    return out
+
+
 def _decode_scalars(cls: type, rec: np.ndarray) -> list[Any]:
     msgname, fields = _SCALAR_FIELDS[cls]
     out: list[Any] = []
@@ -390,6 +475,7 @@ _DECODERS = {
     ID_RANGE_REPORT: _decode_reports,
     ID_TRUTH: _decode_truth,
     ID_BARO: _decode_baro,
+    ID_NAV: _decode_nav,
     ID_POLL: functools.partial(_decode_scalars, Poll),
     ID_ROUND_END: functools.partial(_decode_scalars, RoundEnd),
 }

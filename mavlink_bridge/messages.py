@@ -14,6 +14,10 @@ class                     MAVLink message           fields
 :class:`Truth`            ``SWARM_TRUTH_SIM_ONLY``  round, ids (n,), positions (n, 3),
                                                     velocities (n, 3), sim_time_s, chunk; n <= 9
 :class:`Baro`             ``SWARM_BARO``            round, ids (n,), altitude_m (n,), chunk; n <= 40
+:class:`NavEstimate`      ``SWARM_NAV_ESTIMATE``    round, time_s, ids (n,), positions (n, 3),
+                                                    velocities (n, 3), position_cov (n, 3, 3),
+                                                    velocity_std (n,), status (n,), epoch,
+                                                    chunk; n <= 7 (station -> swarm)
 :class:`Heartbeat`        ``HEARTBEAT``             system_id, component_id, mav_type,
                                                     autopilot, system_status
 ========================  ========================  ==========================================
@@ -45,18 +49,22 @@ __all__ = [
     "MAX_RANGE_M",
     "MAX_ROUND",
     "MAX_UAV_ID",
+    "NAV_STATUS",
     "NO_UAV",
     "UAVS_PER_BARO",
+    "UAVS_PER_NAV",
     "UAVS_PER_TRUTH",
     "Baro",
     "Heartbeat",
     "Message",
+    "NavEstimate",
     "Poll",
     "RangeReport",
     "RoundEnd",
     "Truth",
     "assemble",
     "encode_baro",
+    "encode_nav",
     "encode_round",
     "encode_truth",
     "round_end",
@@ -70,6 +78,10 @@ LINKS_PER_REPORT = 24
 UAVS_PER_TRUTH = 9
 #: UAVs carried by one SWARM_BARO.
 UAVS_PER_BARO = 40
+#: UAVs carried by one SWARM_NAV_ESTIMATE (the uplink).
+UAVS_PER_NAV = 7
+#: SWARM_NAV_ESTIMATE status codes.
+NAV_STATUS = {"localized": 0, "ambiguous": 1, "coasting": 2, "lost": 3}
 #: Largest valid UAV id; ``NO_UAV`` is reserved.
 MAX_UAV_ID = 65534
 NO_UAV = 65535
@@ -365,6 +377,70 @@ class Baro:
         set_(self, "altitude_m", alt)
 
 
+@dataclass(frozen=True, eq=False)
+class NavEstimate:
+    """Ground station -> swarm: tracked NED estimates of up to 7 UAVs (``SWARM_NAV_ESTIMATE``).
+
+    Attributes
+    ----------
+    round : int
+        Round the estimates come from (uint32).
+    time_s : float
+        Swarm clock time of the estimates [s] (the round's ``sim_time``; us on the wire).
+    ids : ndarray of uint16, shape (n,)
+        UAV ids, unique; 1 <= n <= 7.
+    positions, velocities : ndarray of float64, shape (n, 3)
+        NED position [m] (1 mm on the wire) and velocity [m/s] (1 cm/s); NaN = unknown.
+    position_cov : ndarray of float64, shape (n, 3, 3)
+        Position covariance [m²]; on the wire its standard deviations (1 mm, rounded up)
+        and correlations (1/127); NaN diagonal = unknown.
+    velocity_std : ndarray of float64, shape (n,)
+        Per-axis RMS velocity standard deviation [m/s]; NaN = unknown.
+    status : ndarray of uint8, shape (n,)
+        :data:`NAV_STATUS` codes (0 localized, 1 ambiguous, 2 coasting, 3 lost).
+    epoch : int
+        Frame epoch (uint8), stepped when the station re-anchors its tracks.
+    chunk : int
+        Index of this message among the round's estimate messages (uint16).
+    """
+
+    round: int
+    time_s: float
+    ids: np.ndarray
+    positions: np.ndarray
+    velocities: np.ndarray
+    position_cov: np.ndarray
+    velocity_std: np.ndarray
+    status: np.ndarray
+    epoch: int = 0
+    chunk: int = 0
+
+    def __post_init__(self) -> None:
+        o = "NavEstimate"
+        set_ = object.__setattr__
+        set_(self, "round", _check_int(o, "round", self.round, 0, MAX_ROUND))
+        set_(self, "chunk", _check_int(o, "chunk", self.chunk, 0, 65535))
+        set_(self, "epoch", _check_int(o, "epoch", self.epoch, 0, 255))
+        t = _check_real(o, "time_s", self.time_s)
+        if t < 0.0 or t * 1e6 >= 2.0**64:
+            raise ProtocolError(f"{o}.time_s must be >= 0 and < 1.8e13 s; got {describe(self.time_s)}")
+        set_(self, "time_s", t)
+        ids = _check_ids(o, "ids", self.ids, max_n=UAVS_PER_NAV)
+        n = ids.shape[0]
+        set_(self, "ids", ids)
+        pos = _check_float_array(o, "positions", self.positions, (n, 3))
+        if np.any(np.abs(pos[np.isfinite(pos)]) > 2.1e6) or np.any(np.isinf(pos)):
+            raise ProtocolError(f"{o}.positions must be within +-2.1e6 m or NaN; got {describe(pos)}")
+        set_(self, "positions", pos)
+        set_(self, "velocities", _check_float_array(o, "velocities", self.velocities, (n, 3)))
+        set_(self, "position_cov", _check_float_array(o, "position_cov", self.position_cov, (n, 3, 3)))
+        set_(self, "velocity_std", _check_float_array(o, "velocity_std", self.velocity_std, (n,)))
+        status = np.asarray(self.status)
+        if status.shape != (n,) or status.dtype.kind not in "iu" or status.min() < 0 or status.max() > 3:
+            raise ProtocolError(f"{o}.status must be {n} codes in [0, 3]; got {describe(status)}")
+        set_(self, "status", status.astype(np.uint8))
+
+
 @dataclass(frozen=True)
 class Heartbeat:
     """A standard MAVLink ``HEARTBEAT`` (so ordinary MAVLink tools see our processes).
@@ -393,9 +469,9 @@ class Heartbeat:
         _check_int(o, "system_status", self.system_status, 0, 255)
 
 
-Message: TypeAlias = Poll | RangeReport | RoundEnd | Truth | Baro | Heartbeat
+Message: TypeAlias = Poll | RangeReport | RoundEnd | Truth | Baro | NavEstimate | Heartbeat
 #: The typed messages of our dialect (packed in bulk by :mod:`mavlink_bridge.codec`).
-CUSTOM_TYPES = (Poll, RangeReport, RoundEnd, Truth, Baro)
+CUSTOM_TYPES = (Poll, RangeReport, RoundEnd, Truth, Baro, NavEstimate)
 
 
 # --------------------------------------------------------------------------- rounds <-> chunks
@@ -536,6 +612,37 @@ def encode_baro(round: int, altitude_m: np.ndarray, *, ids: np.ndarray | None = 
     return [
         Baro(round=round, ids=id_arr[lo : lo + UAVS_PER_BARO], altitude_m=alt[lo : lo + UAVS_PER_BARO], chunk=k)
         for k, lo in enumerate(range(0, alt.shape[0], UAVS_PER_BARO))
+    ]
+
+
+def encode_nav(
+    round: int,
+    time_s: float,
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    position_cov: np.ndarray,
+    velocity_std: np.ndarray,
+    status: np.ndarray,
+    *,
+    ids: np.ndarray | None = None,
+    epoch: int = 0,
+) -> list[NavEstimate]:
+    """Split a round's tracked estimates (rows of shape (n, ...), ids default ``0 .. n-1``)
+    into :class:`NavEstimate` chunks of 7, in row order."""
+    pos = np.asarray(positions, dtype=np.float64)
+    n = pos.shape[0] if pos.ndim == 2 else -1
+    id_arr = np.arange(n) if ids is None else np.asarray(ids)
+    if pos.shape != (n, 3) or id_arr.shape != (n,):
+        raise ProtocolError(f"encode_nav: positions must be (n, 3) and ids (n,); got {pos.shape}, {id_arr.shape}")
+    k = UAVS_PER_NAV
+    return [
+        NavEstimate(
+            round=round, time_s=time_s, ids=id_arr[lo : lo + k], positions=pos[lo : lo + k],
+            velocities=np.asarray(velocities)[lo : lo + k], position_cov=np.asarray(position_cov)[lo : lo + k],
+            velocity_std=np.asarray(velocity_std)[lo : lo + k], status=np.asarray(status)[lo : lo + k],
+            epoch=epoch, chunk=c,
+        )
+        for c, lo in enumerate(range(0, n, k))
     ]
 
 

@@ -10,6 +10,8 @@ id      name                     direction                   max payload [B]
 61001   ``SWARM_RANGE_REPORT``   relay -> ground station     249 (24 links)
 61002   ``SWARM_ROUND_END``      relay -> ground station     24
 61003   ``SWARM_TRUTH_SIM_ONLY`` relay -> ground station     249 (9 UAVs)
+61004   ``SWARM_BARO``           relay -> ground station     247 (40 UAVs)
+61005   ``SWARM_NAV_ESTIMATE``   ground station -> swarm     240 (7 UAVs)
 ======  =======================  ==========================  ===============
 
 Units and quantization are in the XML descriptions; :mod:`mavlink_bridge.messages`
@@ -69,6 +71,7 @@ CUSTOM_MESSAGES = {
     "SWARM_ROUND_END": 61002,
     "SWARM_TRUTH_SIM_ONLY": 61003,
     "SWARM_BARO": 61004,
+    "SWARM_NAV_ESTIMATE": 61005,
 }
 #: MAVLink's payload limit; mavgen itself does not enforce it.
 MAX_PAYLOAD_LEN = 255

@@ -3,7 +3,7 @@
   swarm_ranging: the MAVLink 2 dialect between the simulated UAV swarm (its relay)
   and the swarmloc ground station.
 
-  Message ids 61000-61004: no public dialect shipped with pymavlink uses 61000-61999
+  Message ids 61000-61005: no public dialect shipped with pymavlink uses 61000-61999
   (the highest ones in use are 60000-60047, storm32; 52000 is csAirLink).
 
   UAV ids are uint16 payload fields, independent of the MAVLink system id, so a swarm
@@ -69,6 +69,21 @@
       <field type="uint8_t" name="count">Number of valid UAVs in the arrays below (1 .. 40).</field>
       <field type="uint16_t[40]" name="ids">UAV ids (unique within the message).</field>
       <field type="float[40]" name="altitude" units="m">Barometric altitude, up (float32, about 0.1 mm at 1 km).</field>
+    </message>
+    <message id="61005" name="SWARM_NAV_ESTIMATE">
+      <description>Ground station to swarm (the uplink): the station's tracked NED estimates of up to 7 UAVs at time time_usec, with their covariance and status. Sent only when the station's frame is NED (anchored); a relative station sends none. A round's estimates are split over chunks 0, 1, ...; each chunk stands alone, so a lost chunk loses only its UAVs for that round. Signed with the link's key: the companion forwards only signed, fresh estimates.</description>
+      <field type="uint64_t" name="time_usec" units="us">Swarm clock time of the estimates: the sim_time of round "round" (SWARM_ROUND_END).</field>
+      <field type="uint32_t" name="round">Polling round the estimates were made from.</field>
+      <field type="uint16_t" name="chunk">Index of this message among the round's estimate messages (0-based).</field>
+      <field type="uint8_t" name="count">Number of valid UAVs in the arrays below (1 .. 7).</field>
+      <field type="uint8_t" name="epoch">Frame epoch: stepped (mod 256) when the station re-anchors its tracks (restart); the companion steps ODOMETRY reset_counter with it.</field>
+      <field type="uint16_t[7]" name="ids">UAV ids (unique within the message).</field>
+      <field type="int32_t[21]" name="position" units="mm">NED position x y z per UAV, quantized to 1 mm. -2147483648 (INT32_MIN): unknown.</field>
+      <field type="int16_t[21]" name="velocity" units="cm/s">NED velocity x y z per UAV, quantized to 1 cm/s. -32768 (INT16_MIN): unknown; +-32767: out of range.</field>
+      <field type="uint16_t[21]" name="position_std" units="mm">Standard deviation of x y z per UAV (square root of the covariance's diagonal), rounded up to 1 mm. 65535: unknown or >= 65.535 m.</field>
+      <field type="int8_t[21]" name="correlation">Position correlation coefficients xy xz yz per UAV, in steps of 1/127. -128: unknown (0 assumed).</field>
+      <field type="uint16_t[7]" name="velocity_std" units="mm/s">Per-axis RMS standard deviation of the velocity, rounded up to 1 mm/s. 65535: unknown or >= 65.535 m/s.</field>
+      <field type="uint8_t[7]" name="status">Estimate status per UAV: 0 localized (the track was updated from this round's map), 1 ambiguous (the map could not tell the UAV from a mirror twin; track predicted), 2 coasting (no usable measurement this round; track predicted), 3 lost (no track: position unknown).</field>
     </message>
   </messages>
 </mavlink>
