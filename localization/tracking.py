@@ -370,6 +370,14 @@ class SwarmTracker:
             out[i] = track.kf.P[:_DIM, :_DIM]
         return out
 
+    @property
+    def velocity_cov(self) -> np.ndarray:
+        """Each track's velocity covariance, shape (L, 3, 3); NaN without a track."""
+        out = np.full((self._size, _DIM, _DIM), np.nan)
+        for i, track in self._tracks.items():
+            out[i] = track.kf.P[_DIM:, _DIM:]
+        return out
+
     def _meas_cov(self, i: int) -> np.ndarray:
         """Node i's measurement covariance this round: its map's, else ``meas_std_m``²."""
         if self._Rs is not None and i < len(self._Rs) and np.isfinite(self._Rs[i]).all():

@@ -216,10 +216,10 @@ class RoundAssembler:
     def add(self, msg: messages.Message, now_s: float) -> list[AssembledRound]:
         """Take one typed message; return the rounds it made ready (usually none or one), in order.
 
-        Heartbeats are ignored; a :class:`~mavlink_bridge.messages.Poll` only records the
+        Heartbeats and uplink estimates are ignored; a :class:`~mavlink_bridge.messages.Poll` only records the
         round's ``num_uavs``.
         """
-        if isinstance(msg, messages.Heartbeat):
+        if isinstance(msg, messages.Heartbeat | messages.NavEstimate):  # the uplink is not a round's
             return []
         r = msg.round
         if r in self._done:

@@ -63,6 +63,8 @@ class MavlinkEndpoint:
     tlog_path : path-like, optional
         Record every received packet that framed with a valid CRC (accepted or rejected,
         so a replay reproduces the counts) to this ``.tlog``; flushed per datagram batch.
+    tlog_sent : bool
+        Also record every packet we send (both directions in one ``.tlog``).
     replay_window : int
         See :class:`PacketDecoder`.
     mav_type : int
@@ -94,6 +96,7 @@ class MavlinkEndpoint:
         system_id: int = 1,
         component_id: int = 1,
         tlog_path: str | os.PathLike[str] | None = None,
+        tlog_sent: bool = False,
         replay_window: int = 256,
         mav_type: int = 6,
         rcvbuf_bytes: int = 4 << 20,
@@ -111,6 +114,7 @@ class MavlinkEndpoint:
         self._clock = clock
         self._tlog = TlogWriter(tlog_path) if tlog_path is not None else None
         self._tlog_batch: list[bytes] = []
+        self.tlog_sent = tlog_sent
         self.encoder = PacketEncoder(system_id=system_id, component_id=component_id, key=key, clock=clock)
         self.decoder = PacketDecoder(
             key=key, require_signing=require_signing, replay_window=replay_window, clock=clock,
@@ -151,6 +155,8 @@ class MavlinkEndpoint:
         MAVLink routers parse several packets per datagram).
         """
         packets = self.encoder.encode(objs)
+        if self._tlog is not None and self.tlog_sent and packets:
+            self._tlog.write_many(packets, timestamp_us=int(self._clock() * 1e6))
         if self.peer is None:
             self.stats.send_no_peer += len(packets)
             return 0

@@ -192,6 +192,7 @@ def run_station(opts: StationOptions) -> int:
         system_id=GROUND_STATION_SYSID,
         component_id=GROUND_STATION_COMPID,
         tlog_path=opts.tlog,
+        tlog_sent=True,  # both directions: what the swarm sent and the uplink
     )
     recorder = None
     processor: RoundProcessor | None = None
@@ -209,6 +210,7 @@ def run_station(opts: StationOptions) -> int:
             scenario,
             recorder=recorder,
             on_outcome=lambda o: print(o.progress_line(), flush=True),
+            on_uplink=endpoint.send_many,
         )
         processor.summary.rrd_path = opts.viewer.rrd
         processor.summary.tlog_path = opts.tlog

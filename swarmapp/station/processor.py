@@ -101,6 +101,7 @@ class RoundOutcome:
     crlb_ned_m: float = math.nan
     nees_map: float = math.nan
     nees_track: float = math.nan
+    uplink_uavs: int = 0
     latency_s: dict[str, float] = field(default_factory=dict)
     positions: np.ndarray | None = None
     tracks: np.ndarray | None = None
@@ -189,6 +190,7 @@ class RoundProcessor:
         *,
         recorder: Any | None = None,
         on_outcome: Callable[[RoundOutcome], None] | None = None,
+        on_uplink: Callable[[list[Any]], None] | None = None,
     ) -> None:
         from localization.tracking import SwarmTracker
 
@@ -205,6 +207,9 @@ class RoundProcessor:
         )
         self.recorder = recorder
         self.on_outcome = on_outcome
+        self.on_uplink = on_uplink  # the round's SWARM_NAV_ESTIMATEs go here (swarmapp.station.uplink)
+        self.frame_epoch = 0  # stepped when the tracks restart: the swarm's reset_counter
+        self._said_relative = False
         self.summary = StationSummary()
         self._last_round: int | None = None
         self._silent: set[int] = set()
@@ -316,6 +321,8 @@ class RoundProcessor:
                 )
         update = self._track(out, rnd, res) if self.tracker is not None else None
         out.latency_s["track"] = time.perf_counter() - t_loc
+        if self.on_uplink is not None and self.tracker is not None:
+            self._uplink(out, rnd, res, update)
         # Scoring and recording use the truth, which a peer sends too: never fatal.
         try:
             self._score(out, rnd, res)
@@ -365,6 +372,7 @@ class RoundProcessor:
         if tracker.t_s is not None and t < tracker.t_s:
             self.event(rnd.round, f"sim time {t:g} s is before the tracks' {tracker.t_s:g} s: tracks restarted")
             tracker.restart()
+            self.frame_epoch += 1
         try:
             if res is None:
                 out.tracks = tracker.predicted(t)
@@ -394,6 +402,28 @@ class RoundProcessor:
         self._tracked_round = rnd.round
         out.tracks = update.positions
         return update
+
+    def _uplink(self, out: RoundOutcome, rnd: AssembledRound, res: Any, update: Any) -> None:
+        """Send the round's tracked NED estimates to the swarm; a relative station sends none."""
+        from swarmapp.station.uplink import round_estimates
+
+        if self.tracker.t_s is None or (update is None and res is not None):
+            return
+        try:
+            msgs = round_estimates(
+                rnd.round, out.sim_time_s, self.tracker, update, res, self._uavs(max(rnd.num_uavs, 1)),
+                epoch=self.frame_epoch,
+            )
+        except SwarmlocError as exc:
+            self.event(rnd.round, f"uplink: {exc}")
+            return
+        if not msgs:
+            if not self._said_relative:
+                self._said_relative = True
+                self.event(rnd.round, "frame relative (no anchors): no positions sent to the swarm", level="info")
+            return
+        out.uplink_uavs = int(sum(int((m.status != 3).sum()) for m in msgs))
+        self.on_uplink(msgs)
 
     def _resolve(self, res: Any, rnd: AssembledRound, t: float) -> tuple[np.ndarray, np.ndarray] | None:
         """The map with mirror-ambiguous UAVs settled by the predicted tracks, and which."""
