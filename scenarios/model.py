@@ -30,6 +30,8 @@ Schema (section → keys; see the section classes for units, ranges and defaults
     [frame]         datum_lat_deg, datum_lon_deg, datum_alt_m, floor_alt_m
     [anchors]       beacons_ned_m = [[x, y, z], ...], above_ground
     [baro]          enabled, noise_m, offset_m, drift_m_per_sqrt_s
+    [autopilot]     guidance, imu_rate_hz, accel_noise_mps2, accel_bias_mps2, kp, kd,
+                    uplink_loss, max_age_s, jump_gate_m, station_dies_at_s
 
 The world frame: truth lives in a local NED frame (x north, y east, z down, metres)
 whose origin is the geodetic datum; the flight volume's box (x, y, height) sits with
@@ -87,6 +89,7 @@ __all__ = [
     "RANGING_MODELS",
     "RNG_PURPOSES",
     "AnchorsSpec",
+    "AutopilotSpec",
     "BaroSpec",
     "FormationSpec",
     "FrameSpec",
@@ -109,7 +112,7 @@ FORMATIONS = ("uniform", "grid", "two-layers", "blobs")
 MOTIONS = ("static", "constant-velocity", "random-waypoints", "formation-flight")
 RANGING_MODELS = ("otfs", "gaussian")
 # Independent random streams drawn from the one scenario seed (Scenario.rng).
-RNG_PURPOSES = ("formation", "motion", "air", "network", "localization", "baro")
+RNG_PURPOSES = ("formation", "motion", "air", "network", "localization", "baro", "autopilot", "uplink")
 
 
 @dataclass(frozen=True)
@@ -598,6 +601,51 @@ class BaroSpec(Section):
     drift_m_per_sqrt_s: float = real(0.05, lo=0, hi=100)
 
 
+GUIDANCE = ("truth", "onboard")
+
+
+@dataclass(frozen=True)
+class AutopilotSpec(Section):
+    """``[autopilot]``: each UAV's simulated autopilot and how the swarm flies on it.
+
+    Attributes
+    ----------
+    guidance : str
+        ``"truth"``: the UAVs fly their planned path exactly (the autopilots still run and
+        are scored); ``"onboard"``: each UAV is steered along its plan by its autopilot's
+        own estimate (IMU + the ODOMETRY its companion forwards), so truth drifts from the
+        plan by the estimation error and latency.
+    imu_rate_hz : float
+        IMU samples per second (the autopilot's prediction rate), in (0, 1000].
+    accel_noise_mps2, accel_bias_mps2 : float
+        Per-axis white accelerometer noise (std per sample) and the constant bias (std of
+        its draw per UAV and axis), m/s².
+    kp, kd : float
+        Guidance gains: commanded acceleration kp (p_plan − p̂) + kd (v_plan − v̂) + a_plan.
+    uplink_loss : float
+        Fraction of uplink packets (station → swarm) lost, in [0, 1).
+    max_age_s : float
+        A companion forwards no estimate older than this on the swarm clock (> 0).
+    jump_gate_m : float
+        An estimate farther than this (plus 5 σ) from the last one forwarded, carried
+        forward by its velocity, is gated out as implausible (> 0).
+    station_dies_at_s : float
+        Swarm-clock time at which the uplink stops for good (the station dies); < 0 = never.
+    """
+
+    SECTION: ClassVar[str] = "autopilot"
+    guidance: str = one_of("truth", GUIDANCE)
+    imu_rate_hz: float = real(50.0, lo=0, hi=1000, lo_open=True)
+    accel_noise_mps2: float = real(0.05, lo=0, hi=10)
+    accel_bias_mps2: float = real(0.02, lo=0, hi=10)
+    kp: float = real(0.6, lo=0, hi=100)
+    kd: float = real(1.6, lo=0, hi=100)
+    uplink_loss: float = real(0.0, lo=0, hi=1, hi_open=True)
+    max_age_s: float = real(2.0, lo=0, lo_open=True)
+    jump_gate_m: float = real(15.0, lo=0, lo_open=True)
+    station_dies_at_s: float = real(-1.0)
+
+
 _SECTIONS: dict[str, type] = {
     cls.SECTION: cls  # type: ignore[attr-defined]
     for cls in (
@@ -614,6 +662,7 @@ _SECTIONS: dict[str, type] = {
         FrameSpec,
         AnchorsSpec,
         BaroSpec,
+        AutopilotSpec,
     )
 }
 _TOP_LEVEL = ("name", "description", "seed")
@@ -658,6 +707,7 @@ class Scenario:
     frame: FrameSpec = field(default_factory=FrameSpec)
     anchors: AnchorsSpec = field(default_factory=AnchorsSpec)
     baro: BaroSpec = field(default_factory=BaroSpec)
+    autopilot: AutopilotSpec = field(default_factory=AutopilotSpec)
     source: str = field(default="<dict>", compare=False)
 
     def __post_init__(self) -> None:

@@ -55,6 +55,8 @@ def _swarm(args: argparse.Namespace) -> int:
     return run_node(SwarmOptions(
         scenario=args.scenario, connect=args.connect, key_file=args.key_file, rounds=args.rounds,
         poll=args.poll, peer_timeout_s=args.peer_timeout, start_round=args.start_round, faults=faults,
+        autopilots=tuple(args.autopilot or ()), autopilot_tlog=args.autopilot_tlog,
+        autopilot_mode=args.autopilot_mode, flight_summary=args.flight_summary,
     ))
 
 
@@ -163,6 +165,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="stop cleanly when the ground station, once heard, is silent for S seconds",
     )
     sp.add_argument("--start-round", type=int, default=0, metavar="N", help="first round to run (a restart)")
+    loop = sp.add_argument_group("the loop back to the UAVs (anchored scenarios)")
+    loop.add_argument(
+        "--autopilot", action="append", metavar="ID=udpout:HOST:PORT",
+        help="forward UAV ID's estimates to this autopilot as common-dialect MAVLink (repeatable)",
+    )
+    loop.add_argument("--autopilot-tlog", metavar="DIR", help="write each forwarded stream as DIR/uav-ID.tlog")
+    loop.add_argument(
+        "--autopilot-mode", choices=["odometry", "gps-input", "vision"], default="odometry",
+        help="ODOMETRY (default), GPS_INPUT or VISION_POSITION_ESTIMATE",
+    )
+    loop.add_argument("--flight-summary", metavar="FILE.json", help="write the onboard/flight errors here")
     faults = sp.add_argument_group("faults on purpose (swarmloc chaos)")
     faults.add_argument(
         "--silent-uav", action="append", metavar="UAV:FIRST:LAST",

@@ -123,7 +123,7 @@ class SwarmNode:
     scenario : scenarios.model.Scenario
     """
 
-    def __init__(self, scenario: Any, *, faults: SwarmFaults | None = None) -> None:
+    def __init__(self, scenario: Any, *, faults: SwarmFaults | None = None, flight: Any = None) -> None:
         from scenarios.air import BaroModel, PacketLossModel
         from scenarios.motion import SwarmMotion
 
@@ -138,6 +138,8 @@ class SwarmNode:
         self.baro = BaroModel.from_scenario(scenario)
         self.period_s = float(scenario.rounds.period_s)
         self._cache: dict[int, SentRound] = {}
+        self.flight = flight  # scenarios.autopilot.FlightSim: the UAVs' autopilots (None: none)
+        self.flight_log: list[tuple[int, float, np.ndarray, np.ndarray]] = []
 
     def make_round(self, round_idx: int) -> SentRound:
         """Move to the round's time, range, and build the packets that survive the network."""
@@ -154,7 +156,13 @@ class SwarmNode:
         self.motion.advance(t_round - self.motion.t_s)
         t0 = time.perf_counter()
         # NED truth; the beacons are nodes L .. L + B - 1 (scenarios.air.world_state)
-        pos, vel = world_state(self.scenario, self.motion.positions, self.motion.velocities)
+        box_p, box_v = self.motion.positions, self.motion.velocities
+        if self.flight is not None:
+            self.flight.advance(t_round)
+            self.flight_log.append((round_idx, t_round, *self.flight.errors()))
+            if self.flight.guidance == "onboard":  # the UAVs fly on their own estimates
+                box_p, box_v = self.flight.box_positions(), self.flight.box_velocities()
+        pos, vel = world_state(self.scenario, box_p, box_v)
         meas = poll_round(
             self.scenario, pos, vel, self.air_rng,
             silent=self.faults.silent_mask(round_idx, self.scenario.nodes),
@@ -173,6 +181,10 @@ class SwarmNode:
         out = SentRound(round_idx, kept, int(lost.sum()), sum(len(r.tx) for r in reports), ranging_s)
         self._cache = {round_idx: out}  # only the latest round can be re-polled
         return out
+
+
+nodes_run: list[SwarmNode] = []
+"""The node of each :func:`run_swarm` of this process (its flight log is read at the end)."""
 
 
 def _wait_for_peer(endpoint: Any, stop: threading.Event, timeout_s: float) -> bool:
@@ -200,9 +212,16 @@ def run_swarm(
     on_round: Any = None,
     start_round: int = 0,
     faults: SwarmFaults | None = None,
+    node: SwarmNode | None = None,
+    on_uplink: Any = None,
 ) -> str:
-    """Run rounds ``start_round`` .. ``rounds - 1`` over ``endpoint``; return why it stopped."""
-    node = SwarmNode(scenario, faults=faults)
+    """Run rounds ``start_round`` .. ``rounds - 1`` over ``endpoint``; return why it stopped.
+
+    ``on_uplink(msg, swarm_time_s)`` gets every authenticated ``SWARM_NAV_ESTIMATE`` (the
+    companions, :mod:`swarmapp.swarm.companion`).
+    """
+    node = node or SwarmNode(scenario, faults=faults)
+    nodes_run.append(node)
     heard_station = _wait_for_peer(endpoint, stop, connect_timeout_s)
     start = time.monotonic()
     last_heartbeat = -math.inf
@@ -220,6 +239,9 @@ def run_swarm(
             heard_station = True
             if isinstance(msg, messages.Poll):
                 requested.append(msg.round)
+            elif isinstance(msg, messages.NavEstimate) and on_uplink is not None:
+                clock = node.motion.t_s if poll else start_round * node.period_s + time.monotonic() - start
+                on_uplink(msg, clock)
         if heard_station and time.monotonic() - last_heard > peer_timeout_s:
             reason = f"the ground station went silent (nothing for {peer_timeout_s:g} s)"
             log.warning("swarm: %s; stopping", reason)
@@ -271,6 +293,10 @@ class SwarmOptions:
     peer_timeout_s: float = 5.0
     start_round: int = 0
     faults: SwarmFaults = field(default_factory=SwarmFaults)
+    autopilots: tuple[str, ...] = ()
+    autopilot_tlog: str | None = None
+    autopilot_mode: str = "odometry"
+    flight_summary: str | None = None
 
 
 def run_node(opts: SwarmOptions) -> int:
@@ -286,6 +312,9 @@ def run_node(opts: SwarmOptions) -> int:
     key = read_key_file(opts.key_file) if opts.key_file else None
     if scenario.network.signing and key is None:
         log.warning("scenario %r asks for signing but no --key-file was given: sending unsigned", scenario.name)
+    from swarmapp.swarm.companion import open_loop
+
+    loop = open_loop(scenario, opts, key=key, faults=opts.faults)  # checks --autopilot* first
     stop = threading.Event()
     stop_on_signals(stop)
     with MavlinkEndpoint(
@@ -305,6 +334,8 @@ def run_node(opts: SwarmOptions) -> int:
             peer_timeout_s=opts.peer_timeout_s,
             start_round=start_round,
             faults=opts.faults,
+            node=SwarmNode(scenario, faults=opts.faults, flight=loop.flight),
+            on_uplink=loop.on_uplink,
             on_round=lambda s: log.info(
                 "round %d: %d packets sent, %d dropped by the network model, %d links",
                 s.round, len(s.packets), s.dropped, s.links,
@@ -316,4 +347,5 @@ def run_node(opts: SwarmOptions) -> int:
             f"({stats.sent_bytes / 1e6:.2f} MB)",
             flush=True,
         )
+        loop.finish(nodes_run[-1] if nodes_run else None)
     return 0
