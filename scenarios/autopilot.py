@@ -20,99 +20,104 @@ the estimation error and its latency.
 from __future__ import annotations
 
 import math
-from collections import deque
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
+from filterpy.common import Q_discrete_white_noise
+from filterpy.kalman import update as kf_update
 
 from scenarios.model import Scenario
 from scenarios.motion import SwarmMotion
 from swarmloc.errors import ScenarioError
 
-__all__ = ["FlightSim", "SimAutopilot"]
+__all__ = ["AutopilotBank", "FlightSim"]
 
 _HISTORY_S = 5.0  # how far back a delayed measurement may reach
 _INIT_STD_M = 2.0  # the autopilots start from the plan with this uncertainty (a last fix)
+_BIAS_WALK = 1e-3  # m/s² per √s: the bias the filter lets drift (it is constant in the simulation)
 
 
-def _cv_matrices(dt: float, accel_std: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    I3 = np.eye(3)
-    F = np.block([[I3, dt * I3], [np.zeros((3, 3)), I3]])
-    B = np.vstack([0.5 * dt * dt * I3, dt * I3])
-    Q = B @ B.T * accel_std**2
+def _ins_matrices(dt: float, accel_std: float, bias_walk: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """F, B, Q of the state (position, velocity, accelerometer bias), 9 per UAV, NED, driven
+    by the measured acceleration u: p' = v, v' = u − b, b' = white (a slow random walk).
+
+    Q: the accelerometer's noise as piecewise-constant white acceleration per axis
+    (filterpy's ``Q_discrete_white_noise``, dim 2) on (p, v), and the bias's walk.
+    """
+    I3, Z3 = np.eye(3), np.zeros((3, 3))
+    F = np.block([[I3, dt * I3, -0.5 * dt * dt * I3], [Z3, I3, -dt * I3], [Z3, Z3, I3]])
+    B = np.vstack([0.5 * dt * dt * I3, dt * I3, Z3])
+    Q = np.zeros((9, 9))
+    Q[:6, :6] = np.kron(Q_discrete_white_noise(dim=2, dt=dt, var=accel_std**2), I3)
+    Q[6:, 6:] = bias_walk**2 * dt * I3
     return F, B, Q
 
 
-class SimAutopilot:
-    """One UAV's navigation filter: IMU-driven prediction, delayed external positions.
+class AutopilotBank:
+    """Every UAV's navigation filter: IMU-driven prediction, delayed external positions.
+
+    One filter per UAV (state: NED position, velocity, accelerometer bias), predicted together (the same F, B, Q
+    for all; ``x ← F x + B u``, ``P ← F P Fᵀ + Q`` as filterpy's ``predict``) and updated
+    one at a time with filterpy's ``update``. A history of states and IMU inputs over
+    the last ``_HISTORY_S`` lets a measurement be fused at its own time and the filter
+    re-predicted to now (module docstring).
 
     Parameters
     ----------
-    position, velocity : ndarray (3,)
-        Initial estimate (NED).
-    t_s : float
-        Its time.
-    dt_s : float
-        IMU period.
-    accel_std_mps2 : float
-        What the filter assumes of its accelerometer's error (noise and bias) per axis.
+    positions, velocities : ndarray (L, 3) — the initial estimates.
+    dt_s : float — the IMU period.
+    accel_std_mps2 : float — what the filters assume of their accelerometers' error.
     """
 
-    def __init__(self, position: np.ndarray, velocity: np.ndarray, *, t_s: float, dt_s: float, accel_std_mps2: float) -> None:
-        self.kf = KalmanFilter(dim_x=6, dim_z=3, dim_u=3)
-        self.kf.x = np.concatenate([position, velocity]).reshape(6, 1).astype(float)
-        self.kf.P = np.diag([_INIT_STD_M**2] * 3 + [1.0] * 3)
-        self.kf.F, self.kf.B, self.kf.Q = _cv_matrices(dt_s, accel_std_mps2)
-        self.kf.H = np.hstack([np.eye(3), np.zeros((3, 3))])
-        self.t_s = t_s
+    def __init__(
+        self, positions: np.ndarray, velocities: np.ndarray, *, dt_s: float, accel_std_mps2: float,
+        bias_std_mps2: float,
+    ) -> None:
+        L = positions.shape[0]
+        self.x = np.hstack([positions, velocities, np.zeros((L, 3))]).astype(float)
+        self.P = np.tile(np.diag([_INIT_STD_M**2] * 3 + [1.0] * 3 + [max(bias_std_mps2, 1e-4) ** 2] * 3), (L, 1, 1))
+        self.F, self.B, self.Q = _ins_matrices(dt_s, accel_std_mps2, _BIAS_WALK)
+        self.H = np.hstack([np.eye(3), np.zeros((3, 6))])
         self.dt_s = dt_s
-        self._hist: deque[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = deque(maxlen=int(_HISTORY_S / dt_s) + 2)
-        self.fused = 0
-        self.rejected = 0
-
-    @property
-    def position(self) -> np.ndarray:
-        return self.kf.x[:3, 0].copy()
-
-    @property
-    def velocity(self) -> np.ndarray:
-        return self.kf.x[3:, 0].copy()
+        self.step = 0  # IMU steps since t = 0
+        n = int(_HISTORY_S / dt_s) + 2
+        self._hx = np.zeros((n, L, 9))
+        self._hP = np.zeros((n, L, 9, 9))
+        self._hu = np.zeros((n, L, 3))
+        self.fused = np.zeros(L, dtype=int)
+        self.rejected = np.zeros(L, dtype=int)
 
     def predict(self, accel_measured: np.ndarray) -> None:
-        """One IMU step of ``dt_s`` with the measured acceleration."""
-        u = np.asarray(accel_measured, dtype=float).reshape(3, 1)
-        self._hist.append((self.t_s, self.kf.x.copy(), self.kf.P.copy(), u))
-        self.kf.predict(u=u)
-        self.t_s += self.dt_s
+        """One IMU step for every UAV; ``accel_measured`` shape (L, 3)."""
+        k = self.step % len(self._hx)
+        self._hx[k], self._hP[k], self._hu[k] = self.x, self.P, accel_measured
+        self.x = self.x @ self.F.T + accel_measured @ self.B.T
+        self.P = self.F @ self.P @ self.F.T + self.Q
+        self.step += 1
 
-    def fuse(self, t_meas: float, position: np.ndarray, cov: np.ndarray) -> bool:
-        """Fuse an external position of time ``t_meas`` (<= now); ``False`` if too old or unusable."""
+    def fuse(self, uav: int, t_meas: float, position: np.ndarray, cov: np.ndarray) -> bool:
+        """Fuse UAV ``uav``'s external position of time ``t_meas``; ``False`` if unusable or too old."""
         if not (np.isfinite(position).all() and np.isfinite(cov).all()):
-            self.rejected += 1
+            self.rejected[uav] += 1
             return False
-        hist = self._hist
-        if t_meas >= self.t_s - 1e-9 or not hist:
-            self.kf.update(np.asarray(position).reshape(3, 1), R=cov)
-            self.fused += 1
-            return True
-        if t_meas < hist[0][0]:
-            self.rejected += 1
+        back = self.step - round(t_meas / self.dt_s)  # IMU steps since the measurement
+        n = len(self._hx)
+        if back >= min(n, self.step + 1):
+            self.rejected[uav] += 1
             return False
-        # the stored state at the IMU step nearest the measurement's time
-        k = min(range(len(hist)), key=lambda i: abs(hist[i][0] - t_meas))
-        _, x, P, _ = hist[k]
-        later = list(hist)[k:]
-        self.kf.x, self.kf.P = x.copy(), P.copy()
-        self.kf.update(np.asarray(position).reshape(3, 1), R=cov)
-        # re-predict to now through the same IMU samples, rewriting the history
-        for _ in range(len(later)):
-            hist.pop()
-        t = later[0][0]
-        for _, _, _, u in later:
-            hist.append((t, self.kf.x.copy(), self.kf.P.copy(), u))
-            self.kf.predict(u=u)
-            t += self.dt_s
-        self.fused += 1
+        z = np.asarray(position, dtype=float).reshape(3, 1)
+        if back <= 0:
+            x, P = kf_update(self.x[uav].reshape(9, 1), self.P[uav], z, cov, self.H)
+            self.x[uav], self.P[uav] = x[:, 0], P
+        else:
+            k0 = self.step - back
+            x, P = kf_update(self._hx[k0 % n, uav].reshape(9, 1), self._hP[k0 % n, uav], z, cov, self.H)
+            x = x[:, 0]
+            for k in range(k0, self.step):  # re-predict through the stored IMU samples
+                self._hx[k % n, uav], self._hP[k % n, uav] = x, P
+                x = self.F @ x + self.B @ self._hu[k % n, uav]
+                P = self.F @ P @ self.F.T + self.Q
+            self.x[uav], self.P[uav] = x, P
+        self.fused[uav] += 1
         return True
 
 
@@ -140,11 +145,11 @@ class FlightSim:
         self.t_s = 0.0
         self.p_plan, self.v_plan = self._plan_state()
         self.p_true, self.v_true = self.p_plan.copy(), self.v_plan.copy()
-        accel_std = math.hypot(a.accel_noise_mps2 * math.sqrt(a.imu_rate_hz / 50.0), a.accel_bias_mps2) + 0.05
         start = self.p_true + rng.normal(scale=_INIT_STD_M, size=(L, 3))
-        self.autopilots = [
-            SimAutopilot(start[i], self.v_true[i], t_s=0.0, dt_s=self.dt_s, accel_std_mps2=accel_std) for i in range(L)
-        ]
+        self.autopilots = AutopilotBank(
+            start, self.v_true.copy(), dt_s=self.dt_s, accel_std_mps2=max(a.accel_noise_mps2, 1e-3),
+            bias_std_mps2=a.accel_bias_mps2,
+        )
 
     def _plan_state(self) -> tuple[np.ndarray, np.ndarray]:
         return self._to_ned(self.plan.positions), self._vel_to_ned(self.plan.velocities)
@@ -152,7 +157,7 @@ class FlightSim:
     @property
     def estimates(self) -> np.ndarray:
         """The autopilots' position estimates, shape (L, 3)."""
-        return np.array([ap.position for ap in self.autopilots])
+        return self.autopilots.x[:, :3].copy()
 
     def box_positions(self) -> np.ndarray:
         """Truth in the box's coordinates (what the motion model and the air side use)."""
@@ -179,20 +184,19 @@ class FlightSim:
                 a_true = (self.v_plan - v0) / dt
                 self.p_true, self.v_true = self.p_plan.copy(), self.v_plan.copy()
             else:
-                est = np.array([np.concatenate([ap.position, ap.velocity]) for ap in self.autopilots])
+                est = self.autopilots.x
                 a_plan = (self.v_plan - v0) / dt
                 # the command towards where the plan is *now*, from where we think we are
-                a_true = a_plan + self.kp * (p0 - est[:, :3]) + self.kd * (v0 - est[:, 3:])
+                a_true = a_plan + self.kp * (p0 - est[:, :3]) + self.kd * (v0 - est[:, 3:6])
                 self.p_true = self.p_true + self.v_true * dt + 0.5 * a_true * dt * dt
                 self.v_true = self.v_true + a_true * dt
             imu = a_true + self.bias + self._rng.normal(scale=self.accel_noise, size=(L, 3))
-            for i, ap in enumerate(self.autopilots):
-                ap.predict(imu[i])
+            self.autopilots.predict(imu)
             self.t_s += dt
 
     def fuse(self, uav: int, t_meas: float, position: np.ndarray, cov: np.ndarray) -> bool:
         """Uav ``uav``'s autopilot fuses an external position (its ODOMETRY)."""
-        return self.autopilots[uav].fuse(t_meas, position, cov)
+        return self.autopilots.fuse(uav, t_meas, position, cov)
 
     def errors(self) -> tuple[np.ndarray, np.ndarray]:
         """(onboard error |p̂ − truth|, flight error |truth − plan|), each shape (L,)."""

@@ -10,8 +10,8 @@ only if it is also
   estimate is not, even properly signed) — ``repeated``;
 - **fresh**: at most ``max_age_s`` old on the swarm clock, and not from the future —
   ``too_old`` / ``from_future``;
-- **plausible**: within ``jump_gate_m`` + 5 σ of the last forwarded estimate carried forward
-  by its velocity — ``jumped``; after ``REANCHOR_AFTER`` consecutive gated estimates that
+- **plausible**: within ``jump_gate_m`` + 5 σ + 2 ``max_speed`` Δt (a full turn) of the last
+  forwarded estimate carried forward by its velocity — ``jumped``; after ``REANCHOR_AFTER`` consecutive gated estimates that
   agree with each other it is the frame that moved (a re-anchored station): the estimate is
   forwarded and ODOMETRY's ``reset_counter`` steps, as it does when the uplink's frame
   epoch changes;
@@ -96,11 +96,12 @@ class CompanionOptions:
     mode: str = "odometry"
     max_age_s: float = 2.0
     jump_gate_m: float = 15.0
+    max_speed_mps: float = 12.0
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ConfigError(f"--autopilot-mode must be one of {', '.join(MODES)}; got {self.mode!r}")
-        for name in ("max_age_s", "jump_gate_m"):
+        for name in ("max_age_s", "jump_gate_m", "max_speed_mps"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"CompanionOptions.{name} must be a number > 0; got {v!r}")
@@ -146,7 +147,8 @@ class Companion:
             d = float(np.linalg.norm(fix.position - (last.position + v * dt)))
             with np.errstate(invalid="ignore"):
                 sigma = math.sqrt(max(0.0, float(np.nansum(np.diag(fix.position_cov) + np.diag(last.position_cov)))))
-            if d > self.options.jump_gate_m + 5.0 * sigma:
+            # what flight could do: any turn at up to max_speed since the last estimate
+            if d > self.options.jump_gate_m + 5.0 * sigma + 2.0 * self.options.max_speed_mps * dt:
                 self._gated.append(fix.position)
                 spread = np.ptp(np.array(self._gated), axis=0).max() if len(self._gated) > 1 else 0.0
                 if len(self._gated) < REANCHOR_AFTER or spread > self.options.jump_gate_m + 30.0:
@@ -254,6 +256,7 @@ class ClosedLoop:
         self._rng = scenario.rng("uplink")
         self._decoders: dict[int, AutopilotDecoder] = {}
         self.uplink: Counter[str] = Counter()
+        self.ages_s: list[float] = []  # uplink latency: arrival on the swarm clock − estimate time
 
     def sink(self, uav: int) -> Callable[[bytes], None]:
         """The simulated autopilot's serial port: bytes → decoded ODOMETRY → its filter."""
@@ -269,6 +272,7 @@ class ClosedLoop:
 
     def on_uplink(self, msg: NavEstimate, now_s: float) -> None:
         self.uplink["received"] += 1
+        self.ages_s.append(now_s - msg.time_s)
         if now_s >= self.dies_at:
             self.uplink["after_station_death"] += 1
             return
@@ -283,6 +287,9 @@ class ClosedLoop:
     def report(self, node: Any) -> dict[str, Any]:
         """Onboard and flight errors over the run, and what the companions did."""
         out: dict[str, Any] = {"uplink": dict(self.uplink)}
+        if self.ages_s:
+            out["uplink_age_median_s"] = float(np.median(self.ages_s))
+            out["uplink_age_max_s"] = float(np.max(self.ages_s))
         if self.companions is not None:
             out["companions"] = self.companions.counts()
         if node is None or not node.flight_log:
@@ -323,7 +330,11 @@ class ClosedLoop:
                 flush=True,
             )
         if self.uplink or self.companions is not None:
-            print(f"uplink: {dict(self.uplink)}; companions: {rep.get('companions', {})}", flush=True)
+            age = (
+                f"; estimate age on arrival median {rep['uplink_age_median_s']:.3f} s, max {rep['uplink_age_max_s']:.3f} s"
+                if self.ages_s else ""
+            )
+            print(f"uplink: {dict(self.uplink)}{age}; companions: {rep.get('companions', {})}", flush=True)
         if self.summary_path:
             Path(self.summary_path).write_text(json.dumps(rep, indent=1))
 
@@ -339,6 +350,7 @@ def open_loop(scenario: Any, opts: Any, *, key: bytes | None, faults: Any = None
         raise ConfigError(f"--flight-summary must be in an existing directory; got {opts.flight_summary!r}")
     options = CompanionOptions(
         mode=opts.autopilot_mode, max_age_s=scenario.autopilot.max_age_s, jump_gate_m=scenario.autopilot.jump_gate_m,
+        max_speed_mps=scenario.tracking.max_speed_mps,
     )
     if (autopilots or tlog_dir) and key is None:
         raise ConfigError("--autopilot/--autopilot-tlog need --key-file: a UAV forwards only signed estimates; got none")

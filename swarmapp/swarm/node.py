@@ -227,6 +227,7 @@ def run_swarm(
     last_heartbeat = -math.inf
     last_heard = time.monotonic()
     next_round = start_round
+    round_wall = time.monotonic()  # wall time of the latest round made
     reason = f"{rounds - start_round} rounds sent"
     while not stop.is_set():
         now = time.monotonic()
@@ -240,8 +241,9 @@ def run_swarm(
             if isinstance(msg, messages.Poll):
                 requested.append(msg.round)
             elif isinstance(msg, messages.NavEstimate) and on_uplink is not None:
-                clock = node.motion.t_s if poll else start_round * node.period_s + time.monotonic() - start
-                on_uplink(msg, clock)
+                # the swarm clock: the latest round's sim time, run on by the wall clock
+                # up to the next round's (a swarm running late does not outrun its rounds)
+                on_uplink(msg, node.motion.t_s + min(node.period_s, time.monotonic() - round_wall))
         if heard_station and time.monotonic() - last_heard > peer_timeout_s:
             reason = f"the ground station went silent (nothing for {peer_timeout_s:g} s)"
             log.warning("swarm: %s; stopping", reason)
@@ -263,6 +265,7 @@ def run_swarm(
                 continue
             round_idx = next_round
         sent = node.make_round(round_idx)
+        round_wall = time.monotonic()
         if round_idx == node.faults.die_mid_round:
             endpoint.send_many(sent.packets[: len(sent.packets) // 2])
             log.warning("swarm: fault injected: the relay dies in the middle of round %d", round_idx)
