@@ -257,6 +257,7 @@ class ClosedLoop:
         self._decoders: dict[int, AutopilotDecoder] = {}
         self.uplink: Counter[str] = Counter()
         self.ages_s: list[float] = []  # uplink latency: arrival on the swarm clock − estimate time
+        self.last_uplink_s: float | None = None
 
     def sink(self, uav: int) -> Callable[[bytes], None]:
         """The simulated autopilot's serial port: bytes → decoded ODOMETRY → its filter."""
@@ -273,6 +274,7 @@ class ClosedLoop:
     def on_uplink(self, msg: NavEstimate, now_s: float) -> None:
         self.uplink["received"] += 1
         self.ages_s.append(now_s - msg.time_s)
+        self.last_uplink_s = now_s
         if now_s >= self.dies_at:
             self.uplink["after_station_death"] += 1
             return
@@ -284,9 +286,11 @@ class ClosedLoop:
         if self.companions is not None:
             self.companions.handle(msg, now_s)
 
-    def report(self, node: Any) -> dict[str, Any]:
+    def report(self, node: Any, link: Any = None) -> dict[str, Any]:
         """Onboard and flight errors over the run, and what the companions did."""
         out: dict[str, Any] = {"uplink": dict(self.uplink)}
+        if link is not None:
+            out["link"] = {k: getattr(link, k) for k in ("accepted", "bad_signature", "replayed", "unsigned", "stale", "invalid")}
         if self.ages_s:
             out["uplink_age_median_s"] = float(np.median(self.ages_s))
             out["uplink_age_max_s"] = float(np.max(self.ages_s))
@@ -307,19 +311,28 @@ class ClosedLoop:
             "flight_error_p95_m": float(np.percentile(flight[steady], 95)),
             "flight_error_max_m": float(flight.max()),
             "uavs_lost": int((onboard > 10.0).any(axis=0).sum()),
+            "onboard_error_last_m": float(np.median(onboard[-1])),
             "per_round": [
                 {"round": r, "t_s": t, "onboard_median_m": float(np.median(e)), "flight_median_m": float(np.median(f))}
                 for r, t, e, f in node.flight_log
             ],
         }
+        end = node.flight_log[-1][1]
+        heard = self.last_uplink_s
+        if heard is None or end - heard > 2.0 * self.scenario.rounds.period_s:
+            since = 0.0 if heard is None else min(heard, self.dies_at)
+            out["coasting"] = (
+                f"no uplink since t = {since:.1f} s: the autopilots coasted on the IMU for the last "
+                f"{end - since:.1f} s (onboard error then {out['onboard_error_last_m']:.3f} m, median)"
+            )
         return out
 
-    def finish(self, node: Any) -> None:
+    def finish(self, node: Any, link: Any = None) -> None:
         import json
 
         if self.companions is not None:
             self.companions.close()
-        rep = self.report(node)
+        rep = self.report(node, link)
         if "rounds" in rep:
             print(
                 f"flight ({rep['guidance']} guidance, {rep['rounds']} rounds, after round 3): onboard error "
@@ -335,6 +348,8 @@ class ClosedLoop:
                 if self.ages_s else ""
             )
             print(f"uplink: {dict(self.uplink)}{age}; companions: {rep.get('companions', {})}", flush=True)
+        if "coasting" in rep:
+            print(f"status: {rep['coasting']}", flush=True)
         if self.summary_path:
             Path(self.summary_path).write_text(json.dumps(rep, indent=1))
 

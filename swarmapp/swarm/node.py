@@ -350,5 +350,5 @@ def run_node(opts: SwarmOptions) -> int:
             f"({stats.sent_bytes / 1e6:.2f} MB)",
             flush=True,
         )
-        loop.finish(nodes_run[-1] if nodes_run else None)
+        loop.finish(nodes_run[-1] if nodes_run else None, link=stats)
     return 0

@@ -44,6 +44,7 @@ from swarmapp.proving.chaos.scoring import (
     same_as_clean,
     score_rounds,
 )
+from swarmapp.proving.chaos.uplink import uplink_cases
 from swarmloc.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -530,6 +531,7 @@ def campaign_cases(quick: bool, family: Family) -> list[Case]:
             flood,
             *restart,
             *files,
+            *uplink_cases(Case),
         ]
     hostile_cases = [
         hostile_case("random", "200 random datagrams (1…1472 bytes)"),
@@ -562,4 +564,5 @@ def campaign_cases(quick: bool, family: Family) -> list[Case]:
         *hostile_cases,
         flood,
         *files,
+        *uplink_cases(Case),
     ]
