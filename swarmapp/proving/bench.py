@@ -126,6 +126,15 @@ def run(*, quick: bool, out: TextIO) -> None:
     out.write(" encode = encode_round + signed framing; decode = framing + CRC + signature + replay check\n")
     out.write(" + validation + assemble; pymav = pymavlink parse_buffer + from_mavlink, no assemble)\n\n")
 
+    from swarmapp.station.uplink import uplink_bytes_per_round
+
+    out.write(f"Uplink per round (SWARM_NAV_ESTIMATE, {messages.UAVS_PER_NAV} UAVs per message, signed)\n")
+    out.write(f"{'L':>5} {'packets':>8} {'bytes':>8} {'B/UAV':>6}\n")
+    for L in (50, 1000):
+        n_pk, n_bytes = uplink_bytes_per_round(L)
+        out.write(f"{L:>5} {n_pk:>8} {n_bytes:>8} {n_bytes / L:>6.1f}\n")
+    out.write("\n")
+
     out.write("Signing (fresh decoder requiring signatures)\n")
     for name, (got, total) in _signing_check(key, 60).items():
         out.write(f"  {name:<18} {got}/{total} ({100.0 * got / total:.1f} %)\n")

@@ -531,7 +531,7 @@ def campaign_cases(quick: bool, family: Family) -> list[Case]:
             flood,
             *restart,
             *files,
-            *uplink_cases(Case),
+            *uplink_cases(Case, quick=True),
         ]
     hostile_cases = [
         hostile_case("random", "200 random datagrams (1…1472 bytes)"),

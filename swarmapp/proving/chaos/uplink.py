@@ -186,9 +186,10 @@ def _run_uplink(case: Any, family: Any, root: Path) -> CaseResult:
     return res
 
 
-def uplink_cases(case_type: Any) -> list[Any]:
-    """The uplink cases, as :class:`~swarmapp.proving.chaos.cases.Case` rows."""
-    return [
+def uplink_cases(case_type: Any, *, quick: bool = False) -> list[Any]:
+    """The uplink cases, as :class:`~swarmapp.proving.chaos.cases.Case` rows (quick: the
+    two whose target is a hard 0, forged and replayed; the full campaign: all five)."""
+    cases = [
         case_type("uplink-forged", "uplink estimates signed with a wrong key, sent to the swarm", _run_uplink,
                   kind="forged"),
         case_type("uplink-replayed", "the station's signed uplink packets sent to the swarm again", _run_uplink,
@@ -198,3 +199,4 @@ def uplink_cases(case_type: Any) -> list[Any]:
         case_type("station-killed", "station SIGKILLed mid-flight: autopilots coast on the IMU", _run_uplink,
                   kind="station-killed"),
     ]
+    return cases[:2] if quick else cases
