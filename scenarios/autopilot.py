@@ -124,8 +124,14 @@ class AutopilotBank:
 class FlightSim:
     """The swarm flying its plan, by truth or by its autopilots' estimates (module docstring).
 
-    Positions are NED, shape (L, 3). ``plan`` is the scenario's motion model (its own copy,
-    drawn from the same streams as the swarm's, so the plan is the uncontrolled flight).
+    Positions are NED, shape (L, 3). ``plan`` is the scenario's motion model, a copy of the
+    swarm's advanced round by round exactly as the swarm advances its own (same draws, so
+    at the rounds' times the plan *is* the swarm's uncontrolled flight, bit for bit).
+    Between two rounds the reference is the straight segment between them; the truth is
+    integrated from its acceleration as the IMU sees it (``p += v dt + a dt²/2``), and with
+    ``guidance = "truth"`` that acceleration is the one impulse per round that lands the
+    UAV on the plan's next round position exactly — so the air side's truth, and every
+    number of a truth-guided run, is that of a run without autopilots.
     """
 
     def __init__(self, scenario: Scenario) -> None:
@@ -133,6 +139,13 @@ class FlightSim:
         self.scenario = scenario
         self.guidance = a.guidance
         self.dt_s = 1.0 / a.imu_rate_hz
+        self.period_s = float(scenario.rounds.period_s)
+        self.steps = round(self.period_s / self.dt_s)
+        if self.steps < 1 or abs(self.steps * self.dt_s - self.period_s) > 1e-9:
+            raise ScenarioError(
+                f"autopilot.imu_rate_hz × rounds.period_s must be a whole number of IMU samples per round; "
+                f"got {a.imu_rate_hz:g} × {self.period_s:g}"
+            )
         self.kp, self.kd = a.kp, a.kd
         self.accel_noise = a.accel_noise_mps2
         self.plan = SwarmMotion.from_scenario(scenario)
@@ -142,9 +155,13 @@ class FlightSim:
         self.bias = rng.normal(scale=a.accel_bias_mps2, size=(L, 3)) if a.accel_bias_mps2 > 0 else np.zeros((L, 3))
         f = scenario.frame
         self._to_ned, self._vel_to_ned = f.to_ned, f.velocity_to_ned
+        self.step = 0  # IMU steps since t = 0
         self.t_s = 0.0
-        self.p_plan, self.v_plan = self._plan_state()
-        self.p_true, self.v_true = self.p_plan.copy(), self.v_plan.copy()
+        p0, v0 = self._plan_state()
+        self.p_true, self.v_true = p0.copy(), v0.copy()
+        self._seg = (0, p0, p0, np.zeros_like(p0))  # (first step, start, end, velocity)
+        self._v_seg_prev = v0.copy()
+        self.p_plan, self.v_plan = p0.copy(), v0.copy()
         start = self.p_true + rng.normal(scale=_INIT_STD_M, size=(L, 3))
         self.autopilots = AutopilotBank(
             start, self.v_true.copy(), dt_s=self.dt_s, accel_std_mps2=max(a.accel_noise_mps2, 1e-3),
@@ -153,6 +170,15 @@ class FlightSim:
 
     def _plan_state(self) -> tuple[np.ndarray, np.ndarray]:
         return self._to_ned(self.plan.positions), self._vel_to_ned(self.plan.velocities)
+
+    def _next_segment(self) -> None:
+        """The plan's next round: advanced as the swarm advances its motion (same dt)."""
+        k = self.step // self.steps + 1  # the round this segment ends at
+        start = self._seg[2]
+        self.plan.advance(k * self.period_s - self.plan.t_s)
+        end, _ = self._plan_state()
+        self._v_seg_prev = self._seg[3]
+        self._seg = (self.step, start, end, (end - start) / self.period_s)
 
     @property
     def estimates(self) -> np.ndarray:
@@ -175,27 +201,37 @@ class FlightSim:
         if not math.isfinite(t_s):
             raise ScenarioError(f"FlightSim.advance t_s must be finite; got {t_s!r}")
         L = self.scenario.size
-        while self.t_s + self.dt_s <= t_s + 1e-9:
-            dt = self.dt_s
-            p0, v0 = self.p_plan, self.v_plan
-            self.plan.advance(dt)
-            self.p_plan, self.v_plan = self._plan_state()
+        dt, n = self.dt_s, self.steps
+        while (self.step + 1) * dt <= t_s + 1e-9:
+            if self.step % n == 0:
+                self._next_segment()
+            first, start, end, v_seg = self._seg
+            j = self.step - first  # steps into the segment
+            # the reference: the plan's straight segment between its two rounds
+            p_ref = start + v_seg * (j * dt)
             if self.guidance == "truth":
-                a_true = (self.v_plan - v0) / dt
-                self.p_true, self.v_true = self.p_plan.copy(), self.v_plan.copy()
+                if j == 0:  # the one impulse that lands the truth on the plan's next round
+                    v_new = (end - self.p_true - 0.5 * self.v_true * dt) / ((n - 0.5) * dt)
+                    a_true = (v_new - self.v_true) / dt
+                else:
+                    a_true = np.zeros((L, 3))
             else:
-                est = self.autopilots.x
-                a_plan = (self.v_plan - v0) / dt
-                # the command towards where the plan is *now*, from where we think we are
-                a_true = a_plan + self.kp * (p0 - est[:, :3]) + self.kd * (v0 - est[:, 3:6])
-                self.p_true = self.p_true + self.v_true * dt + 0.5 * a_true * dt * dt
-                self.v_true = self.v_true + a_true * dt
+                x = self.autopilots.x
+                a_ff = (v_seg - self._v_seg_prev) / dt if j == 0 else 0.0
+                a_true = a_ff + self.kp * (p_ref - x[:, :3]) + self.kd * (v_seg - x[:, 3:6])
+            self.p_true = self.p_true + self.v_true * dt + 0.5 * a_true * dt * dt
+            self.v_true = self.v_true + a_true * dt
             imu = a_true + self.bias + self._rng.normal(scale=self.accel_noise, size=(L, 3))
             self.autopilots.predict(imu)
-            self.t_s += dt
+            self.step += 1
+            self.t_s = self.step * dt
+            if self.guidance == "truth" and self.step % n == 0:
+                self.p_true = end.copy()  # exact (float rounding only)
+            self.p_plan = start + v_seg * ((j + 1) * dt)
+            self.v_plan = v_seg
 
     def fuse(self, uav: int, t_meas: float, position: np.ndarray, cov: np.ndarray) -> bool:
-        """Uav ``uav``'s autopilot fuses an external position (its ODOMETRY)."""
+        """UAV ``uav``'s autopilot fuses an external position (its ODOMETRY)."""
         return self.autopilots.fuse(uav, t_meas, position, cov)
 
     def errors(self) -> tuple[np.ndarray, np.ndarray]:
