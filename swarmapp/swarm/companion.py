@@ -273,11 +273,11 @@ class ClosedLoop:
 
     def on_uplink(self, msg: NavEstimate, now_s: float) -> None:
         self.uplink["received"] += 1
-        self.ages_s.append(now_s - msg.time_s)
-        self.last_uplink_s = now_s
         if now_s >= self.dies_at:
             self.uplink["after_station_death"] += 1
             return
+        self.ages_s.append(now_s - msg.time_s)
+        self.last_uplink_s = now_s
         if self.loss > 0 and self._rng.random() < self.loss:
             self.uplink["lost"] += 1
             return
@@ -320,7 +320,7 @@ class ClosedLoop:
         end = node.flight_log[-1][1]
         heard = self.last_uplink_s
         if heard is None or end - heard > 2.0 * self.scenario.rounds.period_s:
-            since = 0.0 if heard is None else min(heard, self.dies_at)
+            since = 0.0 if heard is None else heard
             out["coasting"] = (
                 f"no uplink since t = {since:.1f} s: the autopilots coasted on the IMU for the last "
                 f"{end - since:.1f} s (onboard error then {out['onboard_error_last_m']:.3f} m, median)"
