@@ -17,13 +17,19 @@ from collections.abc import Callable, Sequence
 
 from swarmapp.station.outputs import ViewerOptions
 from swarmloc.entry import limit_blas_threads, restore_default_sigint
-from swarmloc.errors import SwarmlocError
+from swarmloc.errors import ConfigError, SwarmlocError
 
 log = logging.getLogger(__name__)
 
 
 def _viewer(args: argparse.Namespace) -> ViewerOptions:
-    return ViewerOptions(rrd=args.rrd, spawn=args.spawn, serve=args.serve)
+    if args.web_port is not None and not args.serve:
+        raise ConfigError(f"--web-port needs --serve (the web viewer); got --web-port {args.web_port} without it")
+    if args.grpc_port is not None and not (args.serve or args.spawn):
+        raise ConfigError(f"--grpc-port needs --serve or --spawn; got --grpc-port {args.grpc_port} with neither")
+    return ViewerOptions(
+        rrd=args.rrd, spawn=args.spawn, serve=args.serve, web_port=args.web_port, grpc_port=args.grpc_port
+    )
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -39,9 +45,10 @@ def _ground_station(args: argparse.Namespace) -> int:
     from swarmapp.station.live import StationOptions, run_station
 
     return run_station(StationOptions(
-        listen=args.listen, key_file=args.key_file, scenario=args.scenario, rounds=args.rounds,
+        listen=args.listen, key_file=args.key_file, key_store=args.key_store, scenario=args.scenario,
+        rounds=args.rounds,
         summary=args.summary, tlog=args.tlog, exit_on_silence_s=args.exit_on_silence,
-        poll=args.poll, viewer=_viewer(args),
+        poll=args.poll, insecure=args.insecure, viewer=_viewer(args),
     ))
 
 
@@ -53,7 +60,8 @@ def _swarm(args: argparse.Namespace) -> int:
         die_mid_round=args.die_mid_round,
     )
     return run_node(SwarmOptions(
-        scenario=args.scenario, connect=args.connect, key_file=args.key_file, rounds=args.rounds,
+        scenario=args.scenario, connect=args.connect, key_file=args.key_file, key_store=args.key_store,
+        rounds=args.rounds,
         poll=args.poll, peer_timeout_s=args.peer_timeout, start_round=args.start_round, faults=faults,
         autopilots=tuple(args.autopilot or ()), autopilot_tlog=args.autopilot_tlog,
         autopilot_mode=args.autopilot_mode, flight_summary=args.flight_summary,
@@ -64,17 +72,28 @@ def _replay(args: argparse.Namespace) -> int:
     from swarmapp.station.replay import ReplayOptions, run_replay
 
     return run_replay(ReplayOptions(
-        tlog=args.tlog, scenario=args.scenario, key_file=args.key_file, summary=args.summary,
-        viewer=ViewerOptions(rrd=args.rrd, spawn=args.spawn),
+        tlog=args.tlog, scenario=args.scenario, key_file=args.key_file, key_store=args.key_store,
+        summary=args.summary,
+        viewer=_viewer(args),
     ))
 
 
 def _keygen(args: argparse.Namespace) -> int:
-    from mavlink_bridge.signing import write_key_file
+    from swarmloc.errors import ConfigError
 
-    write_key_file(args.file, overwrite=args.force)
-    print(f"wrote a 32-byte signing key to {args.file} (mode 0600)")
-    return 0
+    if args.swarm is None:
+        if args.file is None or args.rotate:
+            raise ConfigError("keygen takes FILE, or --swarm SCENARIO DIR [--rotate]; got neither")
+        from mavlink_bridge.signing import write_key_file
+
+        write_key_file(args.file, overwrite=args.force)
+        print(f"wrote a 32-byte signing key to {args.file} (mode 0600)")
+        return 0
+    if args.file is not None:
+        raise ConfigError(f"keygen takes FILE or --swarm SCENARIO DIR, not both; got FILE {args.file!r}")
+    from swarmapp.run.keys import keygen_swarm
+
+    return keygen_swarm(args.swarm[0], args.swarm[1], rotate=args.rotate, force=args.force)
 
 
 def _chaos(args: argparse.Namespace) -> int:
@@ -134,6 +153,17 @@ def build_parser() -> argparse.ArgumentParser:
         group = sp.add_mutually_exclusive_group()
         group.add_argument("--spawn", action="store_true", help="open a native Rerun viewer")
         group.add_argument("--serve", action="store_true", help="serve the Rerun web viewer")
+        port_options(sp, web=True)
+
+    def port_options(sp: argparse.ArgumentParser, *, web: bool) -> None:
+        if web:
+            sp.add_argument("--web-port", type=int, metavar="PORT",
+                            help="web viewer's HTTP port with --serve (default 9090; 0 = a free one, printed)")
+        else:
+            sp.set_defaults(web_port=None)
+        sp.add_argument("--grpc-port", type=int, metavar="PORT",
+                        help="gRPC port: the served stream's with --serve (default 9877), the native viewer's "
+                        "with --spawn (default 9876); 0 = a free one, printed")
 
     sp = sub.add_parser("run", help="run a scenario end to end (swarm + ground station)")
     sp.add_argument("scenario", nargs="?", default=None, help="scenario TOML (default: embedded)")
@@ -143,7 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("ground-station", help="receive, localize, track and record")
     sp.add_argument("--listen", default="udpin:127.0.0.1:14550", help="pymavlink address")
-    sp.add_argument("--key-file", metavar="F", help="signing key (64 hex characters)")
+    sp.add_argument("--key-file", metavar="F", help="one shared signing key (64 hex characters)")
+    sp.add_argument("--key-store", metavar="KEYS.json", help="a key per UAV (swarmloc keygen --swarm)")
     sp.add_argument("--scenario", default=None, help="scenario TOML for localization options")
     sp.add_argument("--rounds", type=int, default=None, help="stop after this many rounds")
     sp.add_argument("--summary", metavar="FILE.json", help="write every round's outcome here")
@@ -152,12 +183,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="stop cleanly when a swarm that was heard is silent for S seconds",
     )
     sp.add_argument("--poll", action="store_true", help="drive the swarm with SWARM_POLL")
+    sp.add_argument(
+        "--insecure", action="store_true",
+        help="allow listening off loopback without a key (unsigned packets from anyone are accepted)",
+    )
     live_options(sp)
 
     sp = sub.add_parser("swarm", help="the simulated swarm and its relay")
     sp.add_argument("scenario", help="scenario TOML")
     sp.add_argument("--connect", default="udpout:127.0.0.1:14550", help="pymavlink address")
-    sp.add_argument("--key-file", metavar="F", help="signing key (64 hex characters)")
+    sp.add_argument("--key-file", metavar="F", help="one shared signing key (64 hex characters)")
+    sp.add_argument("--key-store", metavar="KEYS.json", help="a key per UAV (swarmloc keygen --swarm)")
     sp.add_argument("--rounds", type=int, default=None, help="override the number of rounds")
     sp.add_argument("--poll", action="store_true", help="run a round only when polled")
     sp.add_argument(
@@ -188,12 +224,22 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--rrd", metavar="PATH", help="write a Rerun recording of the replay")
     sp.add_argument("--scenario", default=None, help="scenario TOML for localization options")
     sp.add_argument("--key-file", metavar="F", help="signing key (default: FILE.key if present)")
+    sp.add_argument("--key-store", metavar="KEYS.json", help="key store (default: FILE.keys.json if present)")
     sp.add_argument("--summary", metavar="FILE.json", help="write every round's outcome here")
     sp.add_argument("--spawn", action="store_true", help="open a native Rerun viewer")
+    port_options(sp, web=False)
     sp.set_defaults(serve=False)
 
-    sp = sub.add_parser("keygen", help="write a 32-byte MAVLink signing key (64 hex chars)")
-    sp.add_argument("file")
+    sp = sub.add_parser(
+        "keygen", help="write a 32-byte MAVLink signing key (64 hex chars), or a key per UAV (--swarm)",
+    )
+    sp.add_argument("file", nargs="?", default=None, help="one shared key")
+    sp.add_argument(
+        "--swarm", nargs=2, metavar=("SCENARIO", "DIR"),
+        help="a key per UAV of SCENARIO, the station's and the relay's, and DIR/keys.json (all mode 0600)",
+    )
+    sp.add_argument("--rotate", action="store_true",
+                    help="with --swarm: replace every key, one generation up (running processes switch)")
     sp.add_argument("--force", action="store_true", help="overwrite an existing file")
 
     sp = sub.add_parser("chaos", help="fault campaign")
@@ -211,7 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="the paper's experiments and ours: CSV + PNG; curves 'paper (as printed)', "
         "'proposed (errata fixed)', MDS-MAP, MDS-MAP(P), 'ours: proposed + refinement'",
     )
-    sp.add_argument("name", choices=["retention", "size", "isac", "clusters", "ablation", "timing", "geometry"])
+    sp.add_argument("name", choices=["retention", "size", "isac", "clusters", "ablation", "timing", "geometry", "motion"])
     sp.add_argument("--quick", action="store_true", help="CI-sized run")
     sp.add_argument("--out", default="out", help="output directory")
     sp.add_argument("--trials", type=int, default=None, help="trials per point")

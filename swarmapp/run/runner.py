@@ -3,9 +3,11 @@
 The runner starts the ground station (``swarmloc ground-station``) on a free
 loopback port, then the swarm (``swarmloc swarm``) pointed at it, both as real
 child processes that talk only MAVLink over UDP. With signing on (the
-scenario's ``[network].signing``) a fresh key is written next to the ``.tlog``
-(``RUN.key``, mode 0600), and the scenario is copied there (``RUN.toml``), so
-that ``swarmloc replay RUN.tlog`` can verify and re-run the log with nothing else. The station's per-round lines are shown as they come; at the end
+scenario's ``[network].signing``) every run gets a fresh key store, a key per UAV
+(:mod:`mavlink_bridge.keystore`), written to a temporary directory that goes with
+the run; its ``keys.json`` is copied next to the ``.tlog`` (``RUN.keys.json``, mode
+0600), and the scenario too (``RUN.toml``), so that ``swarmloc replay RUN.tlog`` can
+verify and re-run the log with nothing else. The station's per-round lines are shown as they come; at the end
 the station's summary (a JSON file) becomes the table.
 """
 
@@ -21,6 +23,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -46,15 +49,35 @@ class RunPaths:
         stem = OUT_DIR / scenario_name
         self.rrd = Path(rrd) if rrd else stem.with_suffix(".rrd")
         self.tlog = Path(tlog) if tlog else stem.with_suffix(".tlog")
-        self.key = self.tlog.with_suffix(".key") if signing else None
+        self.keys = self.tlog.with_suffix(".keys.json") if signing else None
+        self.key_store: Path | None = None  # the run's temporary store, once made
         self.scenario = self.tlog.with_suffix(".toml")
         check_writable(self.rrd, what="--rrd")
         check_writable(self.tlog, what="--tlog")
         self._tmp = tempfile.TemporaryDirectory(prefix="swarmloc-run-")
         self.summary = Path(self._tmp.name) / "summary.json"
 
+    def make_keys(self, num_uavs: int) -> None:
+        """A fresh key per UAV for this run (temporary), its store kept beside the ``.tlog``."""
+        from mavlink_bridge.keystore import KeyStore, write_private
+
+        if self.keys is None:
+            return
+        store = KeyStore.generate(range(num_uavs))
+        self.key_store = store.write(Path(self._tmp.name) / "keys")
+        write_private(self.keys, store.to_json(), overwrite=True)
+
     def cleanup(self) -> None:
         self._tmp.cleanup()
+
+
+def _port_args(viewer: ViewerOptions) -> list[str]:
+    """The station's ``--web-port`` / ``--grpc-port`` for ``swarmloc run``'s own."""
+    out: list[str] = []
+    for flag, port in (("--web-port", viewer.web_port), ("--grpc-port", viewer.grpc_port)):
+        if port is not None:
+            out += [flag, str(port)]
+    return out
 
 
 def start_processes(
@@ -66,6 +89,7 @@ def start_processes(
     spawn: bool = False,
     serve: bool = False,
     poll: bool = False,
+    viewer_args: Sequence[str] = (),
     ready_timeout_s: float = 120.0,
     stdout: TextIO | None = None,
     children: Children | None = None,
@@ -74,16 +98,18 @@ def start_processes(
 
     The station's output lines are copied to ``stdout`` (if given) by a thread and
     collected in the returned list as they arrive. Both are added to ``children``.
+    ``viewer_args`` (e.g. ``--web-port 0``) go to the station as they are.
     """
     gs, port, lines = start_station(
-        scenario_arg, tlog=paths.tlog, summary=paths.summary, key=paths.key, rrd=paths.rrd,
+        scenario_arg, tlog=paths.tlog, summary=paths.summary, key=None, key_store=paths.key_store, rrd=paths.rrd,
         exit_on_silence_s=exit_on_silence_s, ready_timeout_s=ready_timeout_s, stdout=stdout,
-        extra_args=[*(["--spawn"] if spawn else []), *(["--serve"] if serve else []), *(["--poll"] if poll else [])],
+        extra_args=[*(["--spawn"] if spawn else []), *(["--serve"] if serve else []), *(["--poll"] if poll else []),
+                    *viewer_args],
     )
     if children is not None:
         children.add(gs)
     swarm = start_swarm(
-        scenario_arg, port, key=paths.key, rounds=rounds, peer_timeout_s=exit_on_silence_s,
+        scenario_arg, port, key=None, key_store=paths.key_store, rounds=rounds, peer_timeout_s=exit_on_silence_s,
         extra_args=["--poll"] if poll else [],
     )
     if children is not None:
@@ -176,7 +202,7 @@ def print_summary(summary: dict[str, Any], *, paths: RunPaths | None, out: TextI
         lines.append(f"recording: {paths.rrd}   (view: rerun {paths.rrd})")
         lines.append(
             f"raw stream: {paths.tlog}   (replay: swarmloc replay {paths.tlog})"
-            + (f"   signing key: {paths.key}" if paths.key else "")
+            + (f"   keys (one per UAV): {paths.keys}" if paths.keys else "")
         )
     for line in lines:
         console.print(line, highlight=False)
@@ -184,14 +210,13 @@ def print_summary(summary: dict[str, Any], *, paths: RunPaths | None, out: TextI
     return head
 
 
-def _wait_for_summary(gs: subprocess.Popen[str], paths: RunPaths, t0: float) -> bool:
+def _wait_for_summary(gs: subprocess.Popen[str], paths: RunPaths) -> bool:
     """With ``--serve``: print the summary once the station wrote it; the viewer stays up."""
     while gs.poll() is None and not paths.summary.is_file():
         time.sleep(0.1)
     if gs.poll() is not None:
         return False
     print_summary(json.loads(paths.summary.read_text()), paths=paths, out=sys.stdout)
-    print(f"wall time {time.monotonic() - t0:.1f} s; viewer still up — Ctrl-C to stop", flush=True)
     return True
 
 
@@ -217,7 +242,6 @@ def run(opts: RunOptions) -> int:
     reaped before this returns. With ``--serve`` a signal after the summary is the
     normal end (the viewer was kept up until then).
     """
-    from mavlink_bridge.signing import write_key_file
     from scenarios.model import load_scenario, packaged_scenarios
 
     scenario = load_scenario(opts.scenario)  # validate here: one clear error before any process
@@ -225,8 +249,7 @@ def run(opts: RunOptions) -> int:
     if not Path(scenario_arg).is_file():  # a packaged name: both processes get its path
         scenario_arg = str(packaged_scenarios()[scenario_arg])
     paths = RunPaths(scenario.name, rrd=opts.viewer.rrd, tlog=opts.tlog, signing=scenario.network.signing)
-    if paths.key is not None:
-        write_key_file(paths.key, overwrite=True)
+    paths.make_keys(scenario.nodes)  # the beacons report like UAVs: a key each
     # A copy of the scenario beside the log: `swarmloc replay RUN.tlog` then needs nothing else.
     shutil.copyfile(scenario_arg, paths.scenario)
     silence = max(5.0, 3.0 * scenario.rounds.period_s + 2.0)
@@ -234,7 +257,7 @@ def run(opts: RunOptions) -> int:
     print(
         f"swarmloc run: scenario {scenario.name!r} — {scenario.description}\n"
         f"  {scenario.size} UAVs, {opts.rounds or scenario.rounds.count} rounds every "
-        f"{scenario.rounds.period_s:g} s, signing {'on' if paths.key else 'off'}",
+        f"{scenario.rounds.period_s:g} s, signing {'on, a key per UAV' if paths.keys else 'off'}",
         flush=True,
     )
     interrupted = served = False
@@ -245,10 +268,13 @@ def run(opts: RunOptions) -> int:
             gs, swarm, _ = start_processes(
                 scenario_arg, paths=paths, rounds=opts.rounds, exit_on_silence_s=silence,
                 spawn=opts.viewer.spawn, serve=opts.viewer.serve, stdout=sys.stdout, children=children,
+                viewer_args=_port_args(opts.viewer),
             )
             swarm_out, _ = swarm.communicate()
             if opts.viewer.serve:  # the station keeps the web viewer up: show the summary meanwhile
-                served = _wait_for_summary(gs, paths, t0)
+                served = _wait_for_summary(gs, paths)
+                if served:  # said only once `served` is set: a Ctrl-C from here on is the normal end
+                    print(f"wall time {time.monotonic() - t0:.1f} s; viewer still up — Ctrl-C to stop", flush=True)
             gs.wait()
         except RunStopped:
             interrupted = not served

@@ -143,6 +143,7 @@ class StationSummary:
     rrd_path: str | None = None
     tlog_path: str | None = None
     stop_reason: str = ""
+    security: dict[str, Any] = field(default_factory=dict)
 
     def write(self, path: str | Path, *, with_positions: bool = True) -> None:
         data = {
@@ -153,6 +154,7 @@ class StationSummary:
             "rrd_path": self.rrd_path,
             "tlog_path": self.tlog_path,
             "stop_reason": self.stop_reason,
+            "security": self.security,
         }
         tmp = Path(f"{path}.tmp")
         tmp.write_text(json.dumps(data, indent=1, default=_json_default))
@@ -197,6 +199,13 @@ class RoundProcessor:
         self.options = scenario.localization.options()
         self.range_sigma = float(scenario.localization.range_sigma_m)
         self.period_s = float(scenario.rounds.period_s)
+        # links measured at their transmit slots: brought to the round's start (issue 17)
+        from scenarios.air import frame_seconds
+
+        self.compensate = scenario.ranging.timing == "timed" and scenario.localization.motion_compensation
+        self.frame_s = frame_seconds(scenario)
+        self.prior_speed = float(scenario.motion.speed_mps + scenario.motion.jitter_mps)
+        self._epoch: tuple[np.ndarray, Any] | None = None  # this round's (ranges, σ) as localized
         # the world frame: beacons (nodes L .. L + B - 1) and the baro the UAVs report
         self.anchors = scenario.anchors_model()
         self.altitude_sigma = float(scenario.baro.noise_m) if scenario.baro.enabled else None
@@ -213,6 +222,7 @@ class RoundProcessor:
         self.summary = StationSummary()
         self._last_round: int | None = None
         self._silent: set[int] = set()
+        self._rejects_seen: dict[str, int] = {}
 
     # ------------------------------------------------------------------ events
 
@@ -280,8 +290,9 @@ class RoundProcessor:
         try:
             if rnd.num_uavs < 4:
                 raise ConfigError(f"round {rnd.round}: num_uavs must be >= 4 to localize; got {rnd.num_uavs}")
+            ranges, sigma = self._epoch = self._drop_contradicted(rnd, *self._at_epoch(rnd, sim_time))
             res = localize(
-                rnd.ranges, self.options, range_sigma=self.range_sigma, random_state=rnd.round,
+                ranges, self.options, range_sigma=sigma, random_state=rnd.round,
                 **self._world(rnd),
             )
             if not len(res.components):
@@ -335,10 +346,62 @@ class RoundProcessor:
             self.event(rnd.round, f"not recorded: {exc}")
         out.latency_s["record"] = time.perf_counter() - t_rec
         out.latency_s["total"] = time.perf_counter() - t0
+        if self.recorder is not None:  # known only now, after the round was recorded
+            self.recorder.log_metrics(
+                rnd.round, {f"latency/{k}_ms": 1e3 * out.latency_s[k] for k in ("record", "total")}
+            )
         self.summary.rounds.append(out)
         if self.on_outcome is not None:
             self.on_outcome(out)
         return out
+
+    def _at_epoch(self, rnd: AssembledRound, t: float) -> tuple[np.ndarray, Any]:
+        """The round's ranges at its start and their σ (issue 17).
+
+        With timed links, each is brought to the round's start by the tracks' predicted
+        motion, its σ widened by their velocity uncertainty; a UAV without a track
+        (the first rounds) has no known motion: its links keep their value, their σ
+        widened by the scenario's speed as the velocity's a-priori std, so that the
+        first rounds' fits are honest about what the motion within a round can do.
+        """
+        if not self.compensate:
+            return rnd.ranges, self.range_sigma
+        from localization.ranges import ranges_at_epoch
+        from scenarios.air import slot_times
+
+        n = rnd.num_uavs
+        pos, vel, vstd = np.zeros((n, 3)), np.zeros((n, 3)), np.full(n, self.prior_speed)
+        tracker = self.tracker
+        if tracker is not None and tracker.t_s is not None and t >= tracker.t_s:
+            m = min(n, len(tracker.positions))
+            pred, v, sv = tracker.predicted(t)[:m], tracker.velocities[:m], tracker.velocity_std_mps[:m]
+            has = np.isfinite(pred[:, 0]) & np.isfinite(v[:, 0]) & np.isfinite(sv)
+            idx = np.flatnonzero(has)
+            pos[idx], vel[idx], vstd[idx] = pred[idx], v[idx], sv[idx]
+            if self.anchors is not None and tracker.fixed_frame:  # beacons stand still where surveyed (NED)
+                keep = self.anchors.ids < n
+                ids = self.anchors.ids[keep]
+                pos[ids], vel[ids], vstd[ids] = self.anchors.positions[keep], 0.0, 0.0
+        slots = slot_times(rnd.round, n, self.frame_s)
+        return ranges_at_epoch(rnd.ranges, slots, pos, vel, self.range_sigma, velocity_std_mps=vstd)
+
+    def _drop_contradicted(self, rnd: AssembledRound, ranges: np.ndarray, sigma: Any) -> tuple[np.ndarray, Any]:
+        """The round without the reports of UAVs that most of their two-way peers
+        contradict (their rows); what the others measured of them stays. Said as an event."""
+        from localization.ranges import contradicting_reporters
+
+        liars = contradicting_reporters(ranges, sigma)
+        if not liars.size:
+            return ranges, sigma
+        self.event(
+            rnd.round,
+            f"reports of UAV(s) {_ids(liars)} contradict most of their peers' two-way ranges: "
+            "their reports are not used, their peers' ranges of them are",
+        )
+        out = np.array(ranges, dtype=np.float64)
+        out[liars, :] = np.inf
+        out[liars, liars] = 0.0
+        return out, sigma
 
     def _world(self, rnd: AssembledRound) -> dict[str, Any]:
         """``localize``'s anchors and altitudes for this round (none in a relative scenario)."""
@@ -465,7 +528,6 @@ class RoundProcessor:
         """Scores against the simulation-only truth, if it arrived."""
         from localization.crlb import position_covariance
         from localization.metrics import anchor_rmse, gauge_free_rmse, localized_errors
-        from localization.ranges import symmetrized_sigma
 
         truth = rnd.truth_positions
         if truth is None or res is None:
@@ -487,7 +549,7 @@ class RoundProcessor:
             except SwarmlocError:  # anchors unplaced or coplanar this round
                 pass
         if rnd.num_uavs <= CRLB_MAX_UAVS and known.all() and loc.sum() >= 4:
-            sigma = symmetrized_sigma(rnd.ranges, self.range_sigma)  # two-way pairs: σ/√2
+            sigma = self._sigma(rnd)  # two-way pairs: σ/√2
             # the bound of the same UAVs, on the links the map used, same gauge
             placed = ~np.isnan(res.positions).any(axis=1)
             used = np.isfinite(rnd.ranges) & placed[:, None] & placed[None, :]
@@ -501,11 +563,17 @@ class RoundProcessor:
             self._score_ned(out, rnd, res, loc, known)
         out.latency_s["score"] = time.perf_counter() - t0
 
+    def _sigma(self, rnd: AssembledRound) -> np.ndarray:
+        """Each symmetrized range's σ as this round was localized (for its CRLB)."""
+        from localization.ranges import symmetrized_sigma
+
+        ranges, sigma = self._epoch if self._epoch is not None else (rnd.ranges, self.range_sigma)
+        return symmetrized_sigma(ranges, sigma)
+
     def _score_ned(self, out: RoundOutcome, rnd: AssembledRound, res: Any, loc: np.ndarray, known: np.ndarray) -> None:
         """An anchored round's errors in NED (no fit), its anchored CRLB and NEES."""
         from localization.crlb import anchored_covariance
         from localization.metrics import nees
-        from localization.ranges import symmetrized_sigma
 
         truth = rnd.truth_positions
         err = res.positions[loc] - truth[loc]
@@ -521,7 +589,7 @@ class RoundProcessor:
                 out.rmse_track_ned_m = float(np.sqrt(np.mean(np.sum(terr**2, axis=1))))
                 out.nees_track = float(np.mean(nees(terr, self.tracker.position_cov[ok])))
         if known.all() and rnd.num_uavs <= CRLB_MAX_UAVS:
-            sigma = symmetrized_sigma(rnd.ranges, self.range_sigma)
+            sigma = self._sigma(rnd)
             placed = ~np.isnan(res.positions).any(axis=1)
             used = np.isfinite(rnd.ranges) & placed[:, None] & placed[None, :]
             idx = np.flatnonzero(placed)
@@ -539,44 +607,107 @@ class RoundProcessor:
     ) -> None:
         if self.recorder is None:
             return
-        from localization.metrics import align
+        from localization.procrustes import rigid_fit
 
         truth = rnd.truth_positions
-        estimate = tracks = None
+        estimate = tracks = cov = where = None
         if res is not None:
-            # what the station claims: the localized UAVs (ambiguous ones are not shown
-            # as estimates)
+            # what the station claims: the localized UAVs (ambiguous ones are marked by
+            # status, not shown as estimates)
             estimate = np.where(res.localized[:, None], res.positions, np.nan)
-            if truth is not None and out.localized >= 4:
-                estimate = align(estimate, truth)
+            where, cov = res.positions, res.position_cov
+            if truth is not None and out.localized >= 4 and res.frame != "ned":  # NED needs no fit
+                use = np.isfinite(estimate).all(axis=1) & np.isfinite(truth).all(axis=1)
+                tf = rigid_fit(estimate[use], truth[use])  # = localization.metrics.align
+                estimate, where = tf.apply(estimate), tf.apply(res.positions)
+                cov = tf.rotation @ cov @ tf.rotation.T  # Σ' = R Σ Rᵀ
         if out.tracks is not None:
             tracks = out.tracks
-            if truth is not None and np.isfinite(tracks).all(axis=1).sum() >= 4:
+            fixed = self.tracker is not None and self.tracker.fixed_frame
+            if truth is not None and np.isfinite(tracks).all(axis=1).sum() >= 4 and not fixed:
+                from localization.metrics import align
+
                 tracks = align(tracks, truth)
+        if where is not None:  # an unplaced UAV is marked at its track, else its truth
+            for fill in (tracks, truth):
+                if fill is not None and len(fill) == len(where):
+                    where = np.where(np.isfinite(where).all(axis=1)[:, None], where, fill)
+        ned = out.frame == "ned"  # the accuracy plot is in NED (no fit) when the round is
         metrics = {
-            "rmse_raw_m": out.rmse_raw_m,
-            "rmse_tracked_m": out.rmse_track_m,
-            "rmse_raw_anchor4_m": out.rmse_raw_anchor4_m,
-            "crlb_m": out.crlb_m,
-            "links_received": float(out.links_received),
-            "localized_fraction": out.localized / max(rnd.num_uavs, 1),
-            "ambiguous_fraction": out.ambiguous / max(rnd.num_uavs, 1),
-            "packet_loss": out.packet_loss,
-            "rejected_packets": float(link_stats.get("rejected", math.nan)),
+            "accuracy/rmse_raw_m": out.rmse_ned_m if ned else out.rmse_raw_m,
+            "accuracy/rmse_tracked_m": out.rmse_track_ned_m if ned else out.rmse_track_m,
+            "paper/rmse_raw_anchor4_m": out.rmse_raw_anchor4_m,  # recorded, not in the default layout
+            "accuracy/crlb_m": out.crlb_ned_m if ned else out.crlb_m,
+            "network/links_received": float(out.links_received),
+            "network/rejected_packets": float(link_stats.get("rejected", math.nan)),
+            "fractions/localized_fraction": out.localized / max(rnd.num_uavs - out.beacons, 1),
+            "fractions/ambiguous_fraction": out.ambiguous / max(rnd.num_uavs - out.beacons, 1),
+            "fractions/packet_loss": out.packet_loss,
         }
-        metrics |= {f"latency/{k}_s": v for k, v in out.latency_s.items()}
-        nan_map = np.full((rnd.num_uavs, 3), np.nan)
+        for k, v in out.latency_s.items():  # the main stages in one plot, the rest apart
+            group = "latency" if k in ("localize", "track", "record", "total") else "stages"
+            metrics[f"{group}/{k.removeprefix('localize.')}_ms"] = 1e3 * v
+        # the UAVs' rows only: beacons (the last rows) are drawn as anchors
+        uav = self._uavs(rnd.num_uavs)
+
+        def rows(a: Any) -> Any:
+            return a[uav] if a is not None and len(a) == len(uav) else a
+
+        def nodes(sets: Any) -> Any:
+            return None if sets is None else [np.asarray(c)[uav[np.asarray(c)]] for c in sets]
+
         self.recorder.log_round(
             rnd.round,
             out.sim_time_s,
-            estimate=estimate if estimate is not None else nan_map,
-            clusters=res.clusters if res is not None else None,
-            public_nodes=res.public_nodes if res is not None else None,
-            truth=truth,
-            tracks=tracks,
-            ranges=rnd.ranges,
+            estimate=rows(estimate) if estimate is not None else np.full((int(uav.sum()), 3), np.nan),
+            clusters=nodes(res.clusters) if res is not None else None,
+            public_nodes=nodes(res.public_nodes) if res is not None else None,
+            truth=rows(truth),
+            tracks=rows(tracks),
+            ranges=rnd.ranges[np.ix_(uav, uav)],
             metrics=metrics,
+            status=rows(res.status) if res is not None else None,
+            status_positions=rows(where),
+            position_cov=rows(cov),
+            anchors=self.anchors.positions if self.anchors is not None and out.frame == "ned" else None,
         )
+        self._record_events(out, rnd, res, link_stats)
+
+    def _record_events(self, out: RoundOutcome, rnd: AssembledRound, res: Any, link_stats: dict[str, Any]) -> None:
+        """The round in one line, and the packets rejected since the last round, to the recording only."""
+        if out.status == "ok" and res is not None:
+            # accuracy first: the table's column is cut at the right
+            line = ""
+            ned = out.frame == "ned"
+            raw, crlb = (out.rmse_ned_m, out.crlb_ned_m) if ned else (out.rmse_raw_m, out.crlb_m)
+            tracked = out.rmse_track_ned_m if ned else out.rmse_track_m
+            if math.isfinite(raw):
+                line = f"{'NED ' if ned else ''}RMSE {raw:.3f} m"
+                if math.isfinite(crlb) and crlb > 0:
+                    line += f" = {raw / crlb:.2f} × {'anchored ' if ned else ''}CRLB {crlb:.3f} m"
+                if math.isfinite(tracked):
+                    line += f", tracked {tracked:.3f} m"
+                line += "; "
+            line += (
+                f"{out.localized}/{rnd.num_uavs - out.beacons} localized, {out.ambiguous} ambiguous, {out.flexible} flexible, "
+                f"{out.unplaced} unplaced; {len(res.clusters)} clusters"
+            )
+            self.recorder.log_event(rnd.round, line, level="info", sim_time_s=out.sim_time_s)
+        new = {k: int(link_stats[k]) - self._rejects_seen.get(k, 0) for k in _REJECTIONS if k in link_stats}
+        self._rejects_seen.update({k: int(link_stats[k]) for k in _REJECTIONS if k in link_stats})
+        if any(n > 0 for n in new.values()):
+            detail = ", ".join(f"{k} {n}" for k, n in new.items() if n > 0)
+            self.recorder.log_event(
+                rnd.round, f"{sum(new.values())} packet(s) rejected since the last round: {detail}",
+                sim_time_s=out.sim_time_s,
+            )
+
+
+_REJECTIONS = (
+    "bad_prefix", "bad_header", "truncated", "bad_crc", "unknown_msgid", "decode_error",
+    "unsigned", "bad_signature", "replayed", "stale", "invalid",
+)
+"""``LinkStats`` rejection counters, by name (a missing one is skipped)."""
 
 
 def _ids(idx: np.ndarray, limit: int = 12) -> str:

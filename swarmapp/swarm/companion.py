@@ -354,10 +354,11 @@ class ClosedLoop:
             Path(self.summary_path).write_text(json.dumps(rep, indent=1))
 
 
-def open_loop(scenario: Any, opts: Any, *, key: bytes | None, faults: Any = None) -> ClosedLoop:
+def open_loop(scenario: Any, opts: Any, *, authenticated: bool) -> ClosedLoop:
     """Check the swarm's ``--autopilot*`` options and open its side of the loop (before anything runs).
 
-    Companions forward only authenticated estimates: real ``--autopilot`` links need a key.
+    Companions forward only authenticated estimates: real ``--autopilot`` links need the
+    swarm's endpoint to verify the station's signature (a key file or a key store).
     """
     autopilots = dict(parse_autopilot(t, scenario.size) for t in opts.autopilots)
     tlog_dir = str(check_tlog_dir(opts.autopilot_tlog)) if opts.autopilot_tlog else None
@@ -367,8 +368,10 @@ def open_loop(scenario: Any, opts: Any, *, key: bytes | None, faults: Any = None
         mode=opts.autopilot_mode, max_age_s=scenario.autopilot.max_age_s, jump_gate_m=scenario.autopilot.jump_gate_m,
         max_speed_mps=scenario.tracking.max_speed_mps,
     )
-    if (autopilots or tlog_dir) and key is None:
-        raise ConfigError("--autopilot/--autopilot-tlog need --key-file: a UAV forwards only signed estimates; got none")
+    if (autopilots or tlog_dir) and not authenticated:
+        raise ConfigError(
+            "--autopilot/--autopilot-tlog need --key-file or --key-store: a UAV forwards only signed estimates; got neither"
+        )
     flight = None
     if scenario.anchors_model() is not None:
         from scenarios.autopilot import FlightSim
@@ -376,7 +379,7 @@ def open_loop(scenario: Any, opts: Any, *, key: bytes | None, faults: Any = None
         flight = FlightSim(scenario)
     loop = ClosedLoop(scenario, flight, None, summary=opts.flight_summary)
     sinks = {}
-    if flight is not None and key is not None and opts.autopilot_mode == "odometry":
+    if flight is not None and authenticated and opts.autopilot_mode == "odometry":
         sinks = {u: loop.sink(u) for u in range(scenario.size)}
     if autopilots or tlog_dir or sinks:
         loop.companions = Companions.open(scenario, autopilots=autopilots, tlog_dir=tlog_dir, options=options, sinks=sinks)
