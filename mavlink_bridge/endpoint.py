@@ -81,6 +81,8 @@ class MavlinkEndpoint:
     tlog_path : path-like, optional
         Record every received packet that framed with a valid CRC (accepted or rejected,
         so a replay reproduces the counts) to this ``.tlog``; flushed per datagram batch.
+    tlog_sent : bool
+        Also record every packet we send (both directions in one ``.tlog``).
     replay_window : int
         See :class:`PacketDecoder`.
     mav_type : int
@@ -114,6 +116,7 @@ class MavlinkEndpoint:
         system_id: int = 1,
         component_id: int = 1,
         tlog_path: str | os.PathLike[str] | None = None,
+        tlog_sent: bool = False,
         replay_window: int = 256,
         mav_type: int = 6,
         rcvbuf_bytes: int = 4 << 20,
@@ -131,6 +134,7 @@ class MavlinkEndpoint:
         self._clock = clock
         self._tlog = TlogWriter(tlog_path) if tlog_path is not None else None
         self._tlog_batch: list[bytes] = []
+        self.tlog_sent = tlog_sent
         if key is not None and (sign_keys is not None or verify_keys is not None):
             raise ConfigError("MavlinkEndpoint takes key or sign_keys/verify_keys, not both")
         self.encoder = PacketEncoder(
@@ -175,6 +179,8 @@ class MavlinkEndpoint:
         MAVLink routers parse several packets per datagram).
         """
         packets = self.encoder.encode(objs)
+        if self._tlog is not None and self.tlog_sent and packets:
+            self._tlog.write_many(packets, timestamp_us=int(self._clock() * 1e6))
         if self.peer is None:
             self.stats.send_no_peer += len(packets)
             return 0

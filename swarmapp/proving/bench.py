@@ -187,6 +187,14 @@ def run(*, quick: bool, out: TextIO) -> None:
         out.write(f"{L:>5} {cells} {kh['key per UAV'][1] / kh['shared key'][1]:>15.3f} "
                   f"{kh['shared key'][1] / kh['unsigned'][1]:>16.3f}\n")
     out.write("(per-UAV/shared: the cost of a key per UAV over one shared key, CPU time; target <= 1.10 at L = 1000)\n\n")
+    from swarmapp.station.uplink import uplink_bytes_per_round
+
+    out.write(f"Uplink per round (SWARM_NAV_ESTIMATE, {messages.UAVS_PER_NAV} UAVs per message, signed)\n")
+    out.write(f"{'L':>5} {'packets':>8} {'bytes':>8} {'B/UAV':>6}\n")
+    for L in (50, 1000):
+        n_pk, n_bytes = uplink_bytes_per_round(L)
+        out.write(f"{L:>5} {n_pk:>8} {n_bytes:>8} {n_bytes / L:>6.1f}\n")
+    out.write("\n")
 
     out.write("Signing (fresh decoder requiring signatures)\n")
     for name, (got, total) in _signing_check(key, 60).items():

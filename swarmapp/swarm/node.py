@@ -123,7 +123,7 @@ class SwarmNode:
     scenario : scenarios.model.Scenario
     """
 
-    def __init__(self, scenario: Any, *, faults: SwarmFaults | None = None) -> None:
+    def __init__(self, scenario: Any, *, faults: SwarmFaults | None = None, flight: Any = None) -> None:
         from scenarios.air import BaroModel, PacketLossModel
         from scenarios.motion import SwarmMotion
 
@@ -144,6 +144,8 @@ class SwarmNode:
         self.baro = BaroModel.from_scenario(scenario)
         self.period_s = float(scenario.rounds.period_s)
         self._cache: dict[int, SentRound] = {}
+        self.flight = flight  # scenarios.autopilot.FlightSim: the UAVs' autopilots (None: none)
+        self.flight_log: list[tuple[int, float, np.ndarray, np.ndarray]] = []
 
     def make_round(self, round_idx: int) -> SentRound:
         """Move to the round's time, range, and build the packets that survive the network."""
@@ -160,7 +162,13 @@ class SwarmNode:
         self.motion.advance(t_round - self.motion.t_s)
         t0 = time.perf_counter()
         # NED truth; the beacons are nodes L .. L + B - 1 (scenarios.air.world_state)
-        pos, vel = world_state(self.scenario, self.motion.positions, self.motion.velocities)
+        box_p, box_v = self.motion.positions, self.motion.velocities
+        if self.flight is not None:
+            self.flight.advance(t_round)
+            self.flight_log.append((round_idx, t_round, *self.flight.errors()))
+            if self.flight.guidance == "onboard":  # the UAVs fly on their own estimates
+                box_p, box_v = self.flight.box_positions(), self.flight.box_velocities()
+        pos, vel = world_state(self.scenario, box_p, box_v)
         # each link at its transmitter's slot in the order SWARM_POLL announced
         timed = self.scenario.ranging.timing == "timed"
         meas = poll_round(
@@ -182,6 +190,10 @@ class SwarmNode:
         out = SentRound(round_idx, kept, int(lost.sum()), sum(len(r.tx) for r in reports), ranging_s)
         self._cache = {round_idx: out}  # only the latest round can be re-polled
         return out
+
+
+nodes_run: list[SwarmNode] = []
+"""The node of each :func:`run_swarm` of this process (its flight log is read at the end)."""
 
 
 def _wait_for_peer(endpoint: Any, stop: threading.Event, timeout_s: float) -> bool:
@@ -210,20 +222,25 @@ def run_swarm(
     start_round: int = 0,
     faults: SwarmFaults | None = None,
     keys: Any = None,
+    node: SwarmNode | None = None,
+    on_uplink: Any = None,
 ) -> str:
     """Run rounds ``start_round`` .. ``rounds - 1`` over ``endpoint``; return why it stopped.
 
     ``keys`` (a :class:`mavlink_bridge.keystore.StoreWatcher`) is asked before every
     round whether the key store was rotated; a new generation signs from the first round
-    boundary ``ROTATION_DELAY_S`` after it was seen.
+    boundary ``ROTATION_DELAY_S`` after it was seen. ``on_uplink(msg, swarm_time_s)`` gets
+    every authenticated ``SWARM_NAV_ESTIMATE`` (the companions, :mod:`swarmapp.swarm.companion`).
     """
-    node = SwarmNode(scenario, faults=faults)
+    node = node or SwarmNode(scenario, faults=faults)
+    nodes_run.append(node)
     rotation = _KeyRotation(keys) if keys is not None else None
     heard_station = _wait_for_peer(endpoint, stop, connect_timeout_s)
     start = time.monotonic()
     last_heartbeat = -math.inf
     last_heard = time.monotonic()
     next_round = start_round
+    round_wall = time.monotonic()  # wall time of the latest round made
     reason = f"{rounds - start_round} rounds sent"
     while not stop.is_set():
         now = time.monotonic()
@@ -236,6 +253,10 @@ def run_swarm(
             heard_station = True
             if isinstance(msg, messages.Poll):
                 requested.append(msg.round)
+            elif isinstance(msg, messages.NavEstimate) and on_uplink is not None:
+                # the swarm clock: the latest round's sim time, run on by the wall clock
+                # up to the next round's (a swarm running late does not outrun its rounds)
+                on_uplink(msg, node.motion.t_s + min(node.period_s, time.monotonic() - round_wall))
         if heard_station and time.monotonic() - last_heard > peer_timeout_s:
             reason = f"the ground station went silent (nothing for {peer_timeout_s:g} s)"
             log.warning("swarm: %s; stopping", reason)
@@ -259,6 +280,7 @@ def run_swarm(
         if rotation is not None:
             rotation.at_round_boundary(endpoint, round_idx)
         sent = node.make_round(round_idx)
+        round_wall = time.monotonic()
         if round_idx == node.faults.die_mid_round:
             endpoint.send_many(sent.packets[: len(sent.packets) // 2])
             log.warning("swarm: fault injected: the relay dies in the middle of round %d", round_idx)
@@ -320,6 +342,10 @@ class SwarmOptions:
     peer_timeout_s: float = 5.0
     start_round: int = 0
     faults: SwarmFaults = field(default_factory=SwarmFaults)
+    autopilots: tuple[str, ...] = ()
+    autopilot_tlog: str | None = None
+    autopilot_mode: str = "odometry"
+    flight_summary: str | None = None
 
 
 def run_node(opts: SwarmOptions) -> int:
@@ -348,6 +374,10 @@ def run_node(opts: SwarmOptions) -> int:
         sign, verify = store.swarm_rings()
     if scenario.network.signing and key is None and sign is None:
         log.warning("scenario %r asks for signing but no --key-file was given: sending unsigned", scenario.name)
+    from swarmapp.swarm.companion import open_loop
+
+    # checks --autopilot* first; the uplink is authenticated by the key file or the key store
+    loop = open_loop(scenario, opts, authenticated=key is not None or verify is not None)
     stop = threading.Event()
     stop_on_signals(stop)
     with MavlinkEndpoint(
@@ -370,6 +400,8 @@ def run_node(opts: SwarmOptions) -> int:
             start_round=start_round,
             faults=opts.faults,
             keys=watcher,
+            node=SwarmNode(scenario, faults=opts.faults, flight=loop.flight),
+            on_uplink=loop.on_uplink,
             on_round=lambda s: log.info(
                 "round %d: %d packets sent, %d dropped by the network model, %d links",
                 s.round, len(s.packets), s.dropped, s.links,
@@ -381,4 +413,5 @@ def run_node(opts: SwarmOptions) -> int:
             f"({stats.sent_bytes / 1e6:.2f} MB)",
             flush=True,
         )
+        loop.finish(nodes_run[-1] if nodes_run else None, link=stats)
     return 0

@@ -45,6 +45,7 @@ from swarmapp.proving.chaos.scoring import (
     same_as_clean,
     score_rounds,
 )
+from swarmapp.proving.chaos.uplink import uplink_cases
 from swarmloc.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -535,6 +536,7 @@ def campaign_cases(quick: bool, family: Family) -> list[Case]:
             *peers,
             *restart,
             *files,
+            *uplink_cases(Case, quick=True),
         ]
     hostile_cases = [
         hostile_case("random", "200 random datagrams (1…1472 bytes)"),
@@ -568,4 +570,5 @@ def campaign_cases(quick: bool, family: Family) -> list[Case]:
         flood,
         *peers,
         *files,
+        *uplink_cases(Case),
     ]
