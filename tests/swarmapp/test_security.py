@@ -213,7 +213,7 @@ def test_a_key_store_without_every_uav_is_refused_by_the_swarm(tmp_path: Path) -
 
     KeyStore.generate(range(5)).write(tmp_path)
     _one_line_error(_cli("swarm", TINY, "--key-store", str(tmp_path / "keys.json"),
-                         "--connect", "udpout:127.0.0.1:9"), "must hold a key for every UAV 0..11")
+                         "--connect", "udpout:127.0.0.1:9"), "must hold a key for every node (UAVs, then beacons) 0..11")
     (tmp_path / "keys.json").write_text("{broken")
     _one_line_error(_cli("ground-station", "--key-store", str(tmp_path / "keys.json"), "--scenario", TINY,
                          "--listen", "udpin:0.0.0.0:0"), "must be JSON")
