@@ -24,7 +24,14 @@ from swarmloc.errors import ConfigError, GeometryError
 from .banded import BANDED_ABOVE, BANDED_MAX_DEGREE, node_covariance_banded
 from .ranges import link_sigma
 
-__all__ = ["anchored_covariance", "fisher_information", "gauge_basis", "position_covariance", "relative_rmse_bound"]
+__all__ = [
+    "anchored_covariance",
+    "fisher_information",
+    "gauge_basis",
+    "localized_bound",
+    "position_covariance",
+    "relative_rmse_bound",
+]
 
 log = logging.getLogger(__name__)
 
@@ -107,6 +114,28 @@ def gauge_basis(positions: ArrayLike) -> NDArray[np.float64]:
         gauge[:, :, 3 + a] = np.cross(w, c)
     basis, _ = np.linalg.qr(gauge.reshape(3 * n, GAUGE_DIM))
     return basis
+
+
+def localized_bound(
+    truth: ArrayLike, measured: ArrayLike, positions: ArrayLike, localized: ArrayLike, sigma: float | ArrayLike
+) -> float:
+    """The CRLB a map's localized UAVs are scored against: RMS over them of the
+    :func:`position_covariance` at the truth, on the links among the UAVs the map placed
+    (finite ``positions``), in the gauge of the localized UAVs. NaN below 4 localized.
+
+    ``measured`` and ``sigma`` (a float or (L, L)) are those of the whole round.
+    """
+    loc = np.asarray(localized, dtype=bool)
+    if loc.sum() < 4:
+        return float("nan")
+    placed = np.flatnonzero(np.isfinite(np.asarray(positions, dtype=np.float64)[:, 0]))
+    sel = np.ix_(placed, placed)
+    s = np.asarray(sigma, dtype=np.float64)
+    cov = position_covariance(
+        np.asarray(truth, dtype=np.float64)[placed], np.asarray(measured)[sel], s[sel] if s.ndim == 2 else s,
+        gauge=loc[placed],
+    )
+    return float(np.sqrt(np.mean(np.trace(cov[loc[placed]], axis1=1, axis2=2))))
 
 
 def relative_rmse_bound(

@@ -29,7 +29,7 @@ from typing import TextIO
 
 import numpy as np
 
-from .crlb import position_covariance
+from .crlb import localized_bound
 from .metrics import localized_errors, silent_errors
 from .pipeline import localize
 from .rigidity import rigid_components
@@ -99,11 +99,7 @@ def trial(name: str, seed: int) -> Trial:
     std = res.position_std_m
     measured = np.isfinite(ranges) & ~np.eye(n, dtype=bool)
     if loc.sum() >= 4:
-        placed = np.isfinite(res.positions[:, 0])
-        used = measured & placed[:, None] & placed[None, :]
-        main = np.flatnonzero(placed)
-        cov = position_covariance(truth[main], used[np.ix_(main, main)], SIGMA_M, gauge=loc[main])
-        bound = float(np.sqrt(np.mean(np.trace(cov[loc[main]], axis1=1, axis2=2))))
+        bound = localized_bound(truth, measured, res.positions, loc, SIGMA_M)
         rmse = float(np.sqrt(np.nanmean(err[loc] ** 2)))
         nees = float(np.nanmean((err[loc] / std[loc]) ** 2))
     else:

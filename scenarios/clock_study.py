@@ -59,7 +59,7 @@ def _two_way(d: np.ndarray) -> np.ndarray:
 def _clock_trial(point: int, trial: int, seed: int, n_uavs: int) -> list[dict[str, Any]]:
     from localization import localize
     from localization.clocks import ClockTracker, correct_ranges, gauge_free_rms
-    from localization.crlb import position_covariance
+    from localization.crlb import localized_bound
     from localization.metrics import localized_errors
     from localization.synthetic import box_swarm
     from scenarios.air import frame_seconds, poll_round, slot_times
@@ -120,12 +120,7 @@ def _clock_trial(point: int, trial: int, seed: int, n_uavs: int) -> list[dict[st
         loc = res.localized
         err = localized_errors(res.positions, truth, loc)
         rmse = float(np.sqrt(np.nanmean(err[loc] ** 2))) if loc.sum() >= 4 else float("nan")
-        bound = float("nan")
-        if loc.sum() >= 4:
-            placed = np.flatnonzero(np.isfinite(res.positions[:, 0]))
-            sig = np.full((placed.size, placed.size), sigma)
-            cov = position_covariance(truth[placed], mask[np.ix_(placed, placed)], sig, gauge=loc[placed])
-            bound = float(np.sqrt(np.mean(np.trace(cov[loc[placed]], axis1=1, axis2=2))))
+        bound = localized_bound(truth, mask, res.positions, loc, sigma)
         both = mask & np.isfinite(inputs["ideal"])
         rows.append({
             "L": n_uavs,

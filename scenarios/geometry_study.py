@@ -57,22 +57,11 @@ def _radio_graph_with_degree(truth: np.ndarray, links_per_uav: float) -> np.ndar
     return mask
 
 
-def _bound_of(truth: np.ndarray, mask: np.ndarray, positions: np.ndarray, loc: np.ndarray) -> float:
-    """CRLB of the localized UAVs on the links the map used (truth, gauge = those UAVs)."""
-    from localization.crlb import position_covariance
-
-    if loc.sum() < 4:
-        return float("nan")
-    placed = np.flatnonzero(np.isfinite(positions[:, 0]))
-    cov = position_covariance(truth[placed], mask[np.ix_(placed, placed)], SIGMA_M, gauge=loc[placed])
-    return float(np.sqrt(np.mean(np.trace(cov[loc[placed]], axis1=1, axis2=2))))
-
-
 def _geometry_trial(
     point: int, trial: int, seed: int, geometry: str, n_uavs: int, links_per_uav: float, curves: tuple[str, ...]
 ) -> list[dict[str, Any]]:
     from localization import localize
-    from localization.crlb import relative_rmse_bound
+    from localization.crlb import localized_bound, relative_rmse_bound
     from localization.metrics import gauge_free_rmse, localized_errors, silent_errors
     from localization.rigidity import rigid_components
     from localization.synthetic import box_swarm, measured_ranges
@@ -105,7 +94,7 @@ def _geometry_trial(
             loc = res.localized
             err = localized_errors(res.positions, truth, loc)
             rmse_loc = float(np.sqrt(np.nanmean(err[loc] ** 2))) if loc.sum() >= 4 else float("nan")
-            bound_loc = _bound_of(truth, mask, res.positions, loc)
+            bound_loc = localized_bound(truth, mask, res.positions, loc, SIGMA_M)
             false = silent_errors(err, res.position_std_m)
             placed = np.isfinite(res.positions[:, 0])
             gf = gauge_free_rmse(res.positions, truth, components=res.components) if placed.sum() >= 4 else float("nan")

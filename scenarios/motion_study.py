@@ -58,7 +58,7 @@ def _directed_ranges(p: np.ndarray, v: np.ndarray, slot: np.ndarray, mask: np.nd
 
 def _motion_trial(point: int, trial: int, seed: int, n_uavs: int, speed: float) -> list[dict[str, Any]]:
     from localization import localize
-    from localization.crlb import position_covariance
+    from localization.crlb import localized_bound
     from localization.metrics import localized_errors
     from localization.ranges import ranges_at_epoch, symmetrized_sigma
     from localization.synthetic import box_swarm, radio_graph
@@ -85,12 +85,7 @@ def _motion_trial(point: int, trial: int, seed: int, n_uavs: int, speed: float) 
         loc = res.localized
         err = localized_errors(res.positions, truth, loc)
         rmse = float(np.sqrt(np.nanmean(err[loc] ** 2))) if loc.sum() >= 4 else float("nan")
-        bound = float("nan")
-        if loc.sum() >= 4:  # the CRLB of the localized UAVs, in their gauge
-            placed = np.flatnonzero(np.isfinite(res.positions[:, 0]))
-            sig = symmetrized_sigma(d, sigma)[np.ix_(placed, placed)]
-            cov = position_covariance(truth[placed], mask[np.ix_(placed, placed)], sig, gauge=loc[placed])
-            bound = float(np.sqrt(np.mean(np.trace(cov[loc[placed]], axis1=1, axis2=2))))
+        bound = localized_bound(truth, mask, res.positions, loc, symmetrized_sigma(d, sigma))
         rows.append({
             "L": n_uavs,
             "speed_mps": speed,

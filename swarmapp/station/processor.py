@@ -576,7 +576,7 @@ class RoundProcessor:
 
     def _score(self, out: RoundOutcome, rnd: AssembledRound, res: Any) -> None:
         """Scores against the simulation-only truth, if it arrived."""
-        from localization.crlb import position_covariance
+        from localization.crlb import localized_bound
         from localization.metrics import anchor_rmse, gauge_free_rmse, localized_errors
 
         truth = rnd.truth_positions
@@ -599,14 +599,9 @@ class RoundProcessor:
             except SwarmlocError:  # anchors unplaced or coplanar this round
                 pass
         if rnd.num_uavs <= CRLB_MAX_UAVS and known.all() and loc.sum() >= 4:
-            sigma = self._sigma(rnd)  # two-way pairs: σ/√2
-            # the bound of the same UAVs, on the links the map used, same gauge
-            placed = ~np.isnan(res.positions).any(axis=1)
-            used = np.isfinite(rnd.ranges) & placed[:, None] & placed[None, :]
-            idx = np.flatnonzero(placed)
+            # the bound of the same UAVs, on the links the map used, same gauge (two-way pairs: σ/√2)
             try:
-                cov = position_covariance(truth[idx], used[np.ix_(idx, idx)], sigma[np.ix_(idx, idx)], gauge=loc[idx])
-                out.crlb_m = float(np.sqrt(np.mean(np.trace(cov[loc[idx]], axis1=1, axis2=2))))
+                out.crlb_m = localized_bound(truth, np.isfinite(rnd.ranges), res.positions, loc, self._sigma(rnd))
             except SwarmlocError:
                 out.crlb_m = math.inf
         if res.frame == "ned" and loc.any():
