@@ -167,13 +167,18 @@ class RoundMeasurement:
         return self.bit_errors / self.bits if self.bits else math.nan
 
 
-def link_geometry(positions: np.ndarray, velocities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def link_geometry(
+    positions: np.ndarray, velocities: np.ndarray, slot_s: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Distances and radial speeds of every ordered pair.
 
     Parameters
     ----------
     positions, velocities : ndarray, shape (L, 3)
         Metres and m/s.
+    slot_s : ndarray, shape (L,), optional
+        Each node's transmit time (:func:`slot_times`): link ``rx ← tx`` is taken at
+        ``slot_s[tx]``, both UAVs moved on at constant velocity. None: all at once.
 
     Returns
     -------
@@ -185,6 +190,8 @@ def link_geometry(positions: np.ndarray, velocities: np.ndarray) -> tuple[np.nda
     """
     dp = positions[:, None, :] - positions[None, :, :]
     dv = velocities[:, None, :] - velocities[None, :, :]
+    if slot_s is not None:
+        dp = dp + dv * slot_s[None, :, None]
     d = np.linalg.norm(dp, axis=-1)
     with np.errstate(invalid="ignore", divide="ignore"):
         radial = np.where(d > 0, np.einsum("ijk,ijk->ij", dp, dv) / np.where(d > 0, d, 1.0), 0.0)
@@ -208,16 +215,6 @@ def slot_times(schedule_seed: int, size: int, frame_s: float) -> np.ndarray:
 def frame_seconds(scenario: Scenario) -> float:
     """One transmit slot: the OTFS frame N/Δf (57.9 µs at the defaults)."""
     return float(scenario.otfs.N) / float(scenario.otfs.delta_f_hz)
-
-
-def _timed_geometry(p: np.ndarray, v: np.ndarray, slot_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`link_geometry` with link ``rx ← tx`` at the instant ``slot_s[tx]``."""
-    dv = v[:, None, :] - v[None, :, :]
-    dp = p[:, None, :] - p[None, :, :] + dv * slot_s[None, :, None]
-    d = np.linalg.norm(dp, axis=-1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        radial = np.where(d > 0, np.einsum("ijk,ijk->ij", dp, dv) / np.where(d > 0, d, 1.0), 0.0)
-    return d, radial
 
 
 def _symmetric_mask(size: int, p: float, rng: np.random.Generator) -> np.ndarray:
@@ -322,15 +319,10 @@ def poll_round(
         )
     cut = off[:, None] | off[None, :]
     spec = scenario.ranging
-    if slot_s is None:
-        distances, radial = link_geometry(p, v)
-    else:
-        slot = np.asarray(slot_s, dtype=np.float64)
-        if slot.shape != (size,) or not np.isfinite(slot).all() or (slot < 0).any():
-            raise ScenarioError(
-                f"poll_round slot_s must be {size} finite times >= 0 (seconds); got {describe(slot_s)}"
-            )
-        distances, radial = _timed_geometry(p, v, slot)
+    slot = None if slot_s is None else np.asarray(slot_s, dtype=np.float64)
+    if slot is not None and (slot.shape != (size,) or not np.isfinite(slot).all() or (slot < 0).any()):
+        raise ScenarioError(f"poll_round slot_s must be {size} finite times >= 0 (seconds); got {describe(slot_s)}")
+    distances, radial = link_geometry(p, v, slot)
     clock_m, cfo_mps = _clock_terms(size, clock_offsets_s, clock_skews, slot_s)
 
     attempted = (

@@ -49,8 +49,9 @@ VARIANTS = ("snapshot", "timed", "compensated")
 
 def _directed_ranges(p: np.ndarray, v: np.ndarray, slot: np.ndarray, mask: np.ndarray, noise: np.ndarray) -> np.ndarray:
     """Ranges ``[rx, tx]`` at ``slot[tx]`` (zeros = all at the start), noise added."""
-    dp = p[:, None, :] - p[None, :, :] + (v[:, None, :] - v[None, :, :]) * slot[None, :, None]
-    d = np.linalg.norm(dp, axis=-1) + noise
+    from scenarios.air import link_geometry
+
+    d = link_geometry(p, v, slot)[0] + noise
     out = np.where(mask, np.maximum(d, 0.0), np.inf)
     np.fill_diagonal(out, 0.0)
     return out
