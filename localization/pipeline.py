@@ -769,7 +769,7 @@ def localize(
             info["mirror_repairs"] = repaired + flips
         verdict = check_solution(
             d, sig_full, positions, robust=opts.loss == "huber", rng=rng, refined=opts.refine,
-            dependent=dependent, alternative=second if np.isfinite(second).any() or np.isinf(second).any() else None,
+            dependent=dependent, alternative=None if np.isnan(second).all() else second,
         )
         for stage, spent in verdict.timings.items():
             clock.t[stage] = clock.t.get(stage, 0.0) + spent

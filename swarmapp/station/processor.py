@@ -388,8 +388,9 @@ class RoundProcessor:
         pos, vel, vstd = np.zeros((n, 3)), np.zeros((n, 3)), np.full(n, self.prior_speed)
         tracker = self.tracker
         if tracker is not None and tracker.t_s is not None and t >= tracker.t_s:
-            m = min(n, len(tracker.positions))
-            pred, v, sv = tracker.predicted(t)[:m], tracker.velocities[:m], tracker.velocity_std_mps[:m]
+            pred = tracker.predicted(t)
+            m = min(n, len(pred))
+            pred, v, sv = pred[:m], tracker.velocities[:m], tracker.velocity_std_mps[:m]
             has = np.isfinite(pred[:, 0]) & np.isfinite(v[:, 0]) & np.isfinite(sv)
             idx = np.flatnonzero(has)
             pos[idx], vel[idx], vstd[idx] = pred[idx], v[idx], sv[idx]
