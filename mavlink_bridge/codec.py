@@ -370,6 +370,20 @@ def _report_error(
     )
 
 
+def _chunk_ids(name: str, rec: np.ndarray, i: int, per_message: int) -> np.ndarray | ProtocolError:
+    """Record ``i``'s UAV ids (its ``count`` first entries of ``ids``), or the error
+    naming the field that failed: the count, an id out of range, a repeated id."""
+    c = int(rec["count"][i])
+    if not 1 <= c <= per_message:
+        return _error(name, "count", f"must be in [1, {per_message}]; got {c}")
+    ids = rec["ids"][i, :c].copy()
+    if ids.max() > MAX_UAV_ID:
+        return _error(name, "ids", f"must hold UAV ids in [0, {MAX_UAV_ID}]; got {describe(ids.tolist())}")
+    if np.unique(ids).shape[0] != c:
+        return _error(name, "ids", f"must not repeat an id; got {describe(ids.tolist())}")
+    return ids
+
+
 def _decode_truth(rec: np.ndarray) -> list[Truth | ProtocolError]:
     name = "SWARM_TRUTH_SIM_ONLY"
     out: list[Truth | ProtocolError] = []
@@ -377,17 +391,11 @@ def _decode_truth(rec: np.ndarray) -> list[Truth | ProtocolError]:
         position = rec["position"].astype(np.float64)
         velocity = rec["velocity"].astype(np.float64)
     for i in range(rec.shape[0]):
-        c = int(rec["count"][i])
-        if not 1 <= c <= UAVS_PER_TRUTH:
-            out.append(_error(name, "count", f"must be in [1, {UAVS_PER_TRUTH}]; got {c}"))
+        ids = _chunk_ids(name, rec, i, UAVS_PER_TRUTH)
+        if isinstance(ids, ProtocolError):
+            out.append(ids)
             continue
-        ids = rec["ids"][i, :c].copy()
-        if ids.max() > MAX_UAV_ID:
-            out.append(_error(name, "ids", f"must hold UAV ids in [0, {MAX_UAV_ID}]; got {describe(ids.tolist())}"))
-            continue
-        if np.unique(ids).shape[0] != c:
-            out.append(_error(name, "ids", f"must not repeat an id; got {describe(ids.tolist())}"))
-            continue
+        c = ids.shape[0]
         out.append(
             make_unchecked(
                 Truth, round=int(rec["round"][i]), chunk=int(rec["chunk"][i]), ids=ids,
@@ -405,17 +413,11 @@ def _decode_baro(rec: np.ndarray) -> list[Baro | ProtocolError]:
     with np.errstate(invalid="ignore"):
         altitude = rec["altitude"].astype(np.float64)
     for i in range(rec.shape[0]):
-        c = int(rec["count"][i])
-        if not 1 <= c <= UAVS_PER_BARO:
-            out.append(_error(name, "count", f"must be in [1, {UAVS_PER_BARO}]; got {c}"))
+        ids = _chunk_ids(name, rec, i, UAVS_PER_BARO)
+        if isinstance(ids, ProtocolError):
+            out.append(ids)
             continue
-        ids = rec["ids"][i, :c].copy()
-        if ids.max() > MAX_UAV_ID:
-            out.append(_error(name, "ids", f"must hold UAV ids in [0, {MAX_UAV_ID}]; got {describe(ids.tolist())}"))
-            continue
-        if np.unique(ids).shape[0] != c:
-            out.append(_error(name, "ids", f"must not repeat an id; got {describe(ids.tolist())}"))
-            continue
+        c = ids.shape[0]
         out.append(make_unchecked(Baro, round=int(rec["round"][i]), chunk=int(rec["chunk"][i]), ids=ids,
                                   altitude_m=altitude[i, :c]))
     return out
@@ -425,14 +427,11 @@ def _decode_nav(rec: np.ndarray) -> list[NavEstimate | ProtocolError]:
     name = "SWARM_NAV_ESTIMATE"
     out: list[NavEstimate | ProtocolError] = []
     for i in range(rec.shape[0]):
-        c = int(rec["count"][i])
-        if not 1 <= c <= UAVS_PER_NAV:
-            out.append(_error(name, "count", f"must be in [1, {UAVS_PER_NAV}]; got {c}"))
+        ids = _chunk_ids(name, rec, i, UAVS_PER_NAV)
+        if isinstance(ids, ProtocolError):
+            out.append(ids)
             continue
-        ids = rec["ids"][i, :c].copy()
-        if ids.max() > MAX_UAV_ID or np.unique(ids).shape[0] != c:
-            out.append(_error(name, "ids", f"must hold unique UAV ids in [0, {MAX_UAV_ID}]; got {describe(ids.tolist())}"))
-            continue
+        c = ids.shape[0]
         status = rec["status"][i, :c].copy()
         if status.max() > 3:
             out.append(_error(name, "status", f"must hold codes in [0, 3]; got {describe(status.tolist())}"))
