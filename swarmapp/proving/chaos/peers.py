@@ -47,6 +47,7 @@ from swarmapp.proving.chaos.scoring import (
     has_map,
     rounds_by_number,
     rounds_heard,
+    same_round,
     score_rounds,
 )
 from swarmloc.errors import ConfigError
@@ -230,18 +231,7 @@ def _first_genuine_after(tlog: Path, keys: Any, unix_s: float, count: int) -> in
 
 def _same_as_clean(rounds: dict[int, dict[str, Any]], family: Family) -> bool:
     """Maps and tracks of the rounds the clean run also has equal its (the attack changed nothing)."""
-    for r, c in family.clean.items():
-        got = rounds.get(r)
-        if got is None or got["status"] != c["status"]:
-            return False
-        for key in ("positions", "tracks"):
-            if (c.get(key) is None) != (got.get(key) is None):
-                return False
-            if c.get(key) is not None and not np.allclose(
-                np.asarray(got[key], float), np.asarray(c[key], float), atol=1e-9, equal_nan=True
-            ):
-                return False
-    return bool(family.clean)
+    return bool(family.clean) and all(same_round(rounds.get(r), c) for r, c in family.clean.items())
 
 
 def run_peer_case(case: Any, family: Family, root: Path) -> CaseResult:

@@ -210,24 +210,27 @@ def check_log_not_spammed(res: CaseResult) -> None:
     res.check(res.log_lines <= 4 * max(res.rounds_sent, 1) + 20, f"log not spammed ({res.log_lines} lines)")
 
 
+def same_round(got: dict[str, Any] | None, clean: dict[str, Any] | None) -> bool:
+    """One round's summary equals the clean run's: status, map and tracks (to 1e-9)."""
+    if clean is None or got is None or got["status"] != clean["status"]:
+        return False
+    for key in ("positions", "tracks"):
+        if (clean.get(key) is None) != (got.get(key) is None):
+            return False
+        if clean.get(key) is not None and not np.allclose(
+            np.asarray(got[key], float), np.asarray(clean[key], float), atol=1e-9, equal_nan=True
+        ):
+            return False
+    return True
+
+
 def same_as_clean(rounds: dict[int, dict[str, Any]], run: Run) -> bool:
     """Maps and tracks of every genuine round equal the clean run's (the fault changed nothing)."""
     clean_path = run.dir.parent / "clean" / "station0.json"
     if not clean_path.is_file():
         return False
     clean = rounds_by_number(json.loads(clean_path.read_text()))
-    for r in range(run.scenario.rounds.count):
-        c, got = clean.get(r), rounds.get(r)
-        if c is None or got is None or got["status"] != c["status"]:
-            return False
-        for key in ("positions", "tracks"):
-            if (c.get(key) is None) != (got.get(key) is None):
-                return False
-            if c.get(key) is not None and not np.allclose(
-                np.asarray(got[key], float), np.asarray(c[key], float), atol=1e-9, equal_nan=True
-            ):
-                return False
-    return True
+    return all(same_round(rounds.get(r), clean.get(r)) for r in range(run.scenario.rounds.count))
 
 
 def expect_one_line_error(res: CaseResult, proc: subprocess.CompletedProcess[str], what: str, needle: str) -> None:
