@@ -111,6 +111,8 @@ def _bench(args: argparse.Namespace) -> int:
         from otfs import bench
     elif args.target == "viz":
         from viz import bench
+    elif args.target == "station":
+        from swarmapp.proving import station_bench as bench
     else:
         from swarmapp.proving import bench
     bench.run(quick=args.quick, out=sys.stdout)
@@ -249,7 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--jobs", type=int, default=1, help="cases run at once after the clean reference")
 
     sp = sub.add_parser("bench", help="benchmarks (print tables)")
-    sp.add_argument("target", choices=["localization", "geometry", "otfs", "mavlink", "viz"])
+    sp.add_argument("target", choices=["localization", "geometry", "otfs", "mavlink", "viz", "station"])
     sp.add_argument("--quick", action="store_true", help="a small, fast version")
 
     sp = sub.add_parser(
