@@ -8,8 +8,9 @@ path in this process — :class:`~mavlink_bridge.framing.PacketDecoder` and
 :meth:`~swarmapp.station.processor.RoundProcessor.process` with a ``.rrd`` recorder
 and, where the scenario has a world frame, the uplink framed and signed. The stages
 are the processor's own ``latency_s`` (``localize`` — warm or cold, as the round
-went — ``track``, ``record``, ``uplink``, ``total``) plus decode + assemble, timed
-here. No socket: the bench measures the station's work, not the kernel's.
+went — ``track``, ``score`` (against the simulation's truth), ``record``,
+``total``; ``other`` is the rest of ``total``) plus decode + assemble and the uplink's
+framing and signing, timed here. No socket: the bench measures the station's work, not the kernel's.
 
 Each stage is reported as the median and the maximum over the rounds after the
 first (the station's steady state), the first round apart (a cold start, no
@@ -32,7 +33,7 @@ import numpy as np
 
 __all__ = ["StationCase", "measure_case", "run"]
 
-STAGES = ("decode", "localize", "track", "record", "uplink", "total")
+STAGES = ("decode", "localize", "track", "score", "record", "uplink", "other", "total")
 
 
 @dataclass(frozen=True)
@@ -125,6 +126,9 @@ def measure_case(case: StationCase, *, rounds: int, workdir: Path) -> CaseResult
             stages["track"].append(lat.get("track", math.nan))
             stages["record"].append(lat.get("record", math.nan))
             stages["uplink"].append(up if len(uplink_s) > n_uplink else math.nan)
+            stages["score"].append(lat.get("score", math.nan))
+            named = sum(v for k, v in lat.items() if k in ("localize", "track", "score", "record"))
+            stages["other"].append(lat["total"] - named)
             stages["total"].append(t_decode + lat["total"] + up)
             paths.append(str(getattr(out, "localize_path", None) or ("failed" if out.status != "ok" else "cold")))
             localized.append(int(out.localized))
