@@ -29,7 +29,10 @@ Order of the effects, and why:
    the bias is added to the true distance.
 4. **Ranging**: ``"otfs"`` simulates every surviving ordered link with
    :func:`otfs.simulate_links` (independent noise per direction, detection,
-   Doppler, SNR and the bit errors of the frame's data); ``"gaussian"`` draws
+   Doppler, SNR and the bit errors of the frame's data); ``"otfs-abstract"`` draws
+   the same results from the link abstraction calibrated on it
+   (:func:`otfs.abstract.sample_links`, for large swarms), on the same path (NLoS
+   distance, clock offsets and frequency offsets alike); ``"gaussian"`` draws
    ``d + bias + N(0, sigma_m²)`` (clipped at 0), with no Doppler or SNR.
 
 One-way ranging d = c·τ assumes the UAVs' clocks are synchronized (DESIGN §6.8);
@@ -53,7 +56,9 @@ import enum
 import functools
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -253,6 +258,17 @@ def _otfs_config(spec: OtfsSpec) -> object:
     return spec.config()
 
 
+def _link_model(model: str) -> Callable[..., Any]:
+    """``simulate_links``'s signature and result: the full frame simulation or its abstraction."""
+    if model == "otfs-abstract":
+        from otfs.abstract import sample_links
+
+        return sample_links
+    import otfs
+
+    return otfs.simulate_links
+
+
 def poll_round(
     scenario: Scenario,
     positions: np.ndarray,
@@ -356,8 +372,6 @@ def poll_round(
         detected[rx, tx] = True
         quality[rx, tx] = LinkQuality.DETECTED
     else:
-        import otfs
-
         cfg = _otfs_config(scenario.otfs)
         speed = radial[rx, tx]
         if cfo_mps is not None:
@@ -365,7 +379,7 @@ def poll_round(
             speed = speed + cfo_mps[rx, tx]
             inside = np.abs(speed) <= cfg.max_speed_mps
             rx, tx, speed = rx[inside], tx[inside], speed[inside]
-        links = otfs.simulate_links(distances[rx, tx] + bias[rx, tx], speed, cfg, rng=rng)
+        links = _link_model(spec.model)(distances[rx, tx] + bias[rx, tx], speed, cfg, rng=rng)
         heard = np.asarray(links.detected, dtype=bool)
         r, t = rx[heard], tx[heard]
         ranges[r, t] = np.asarray(links.range_m, dtype=float)[heard]

@@ -113,7 +113,7 @@ __all__ = [
 
 FORMATIONS = ("uniform", "grid", "two-layers", "blobs")
 MOTIONS = ("static", "constant-velocity", "random-waypoints", "formation-flight")
-RANGING_MODELS = ("otfs", "gaussian")
+RANGING_MODELS = ("otfs", "otfs-abstract", "gaussian")
 LINK_TIMING = ("timed", "snapshot")
 CLOCK_MODELS = ("ideal", "tcxo")
 # Independent random streams drawn from the one scenario seed (Scenario.rng).
@@ -220,7 +220,10 @@ class RangingSpec(Section):
     ----------
     model : str
         ``"otfs"`` (every link simulated by :func:`otfs.simulate_links` with the
-        ``[otfs]`` parameters) or ``"gaussian"`` (true distance + N(0, sigma_m²)).
+        ``[otfs]`` parameters), ``"otfs-abstract"`` (the link abstraction calibrated
+        on it, :func:`otfs.abstract.sample_links`: the same results drawn from tables,
+        for large swarms; ``[otfs] data_to_pilot_db`` must lie in its tables' range,
+        −20 … 0 dB) or ``"gaussian"`` (true distance + N(0, sigma_m²)).
     sigma_m : float
         ``"gaussian"`` only: range noise standard deviation in metres (>= 0).
     retention : float
@@ -802,6 +805,13 @@ class Scenario:
                 "[anchors].above_ground must be false, or every beacon at or below the flight volume's floor "
                 f"(z >= -[frame].floor_alt_m = {floor_z:g}); got beacon {k} at z = {beacons[k, 2]:g}"
             )
+        if self.ranging.model == "otfs-abstract":
+            from otfs.abstract import check_config
+
+            try:
+                check_config(self.otfs.config())
+            except SwarmlocError as exc:
+                raise ScenarioError(f"[ranging] model = 'otfs-abstract': {exc}") from None
         clusters = self.localization.clusters
         if isinstance(clusters, int) and clusters > size:
             raise bad("localization", "clusters", f"'auto' or an int in [1, {size}]", clusters)

@@ -153,7 +153,7 @@ def test_rng_streams_are_independent_and_reproducible() -> None:
         ),
         (
             "[ranging]\nmodel = 'sonar'\n",
-            r"\[ranging\]\.model must be one of 'otfs', 'gaussian'; got 'sonar'",
+            r"\[ranging\]\.model must be one of 'otfs', 'otfs-abstract', 'gaussian'; got 'sonar'",
         ),
         ("[volume]\nbox_m = [100, 100]\n", r"\[volume\]\.box_m must be a list of 3 numbers > 0"),
         (
