@@ -117,6 +117,16 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _calibrate(args: argparse.Namespace) -> int:
+    from otfs.abstract import regenerate
+
+    given = {"links_per_node": args.links_per_node, "seed": args.seed}
+    tables = regenerate(args.out, **{k: v for k, v in given.items() if v is not None})
+    meta = tables.meta
+    print(f"otfs-abstract tables: {meta['links']} links in {meta['seconds']:.0f} s")
+    return 0
+
+
 def _experiment(args: argparse.Namespace) -> int:
     from scenarios.studies import run_study
 
@@ -134,6 +144,7 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "keygen": _keygen,
     "chaos": _chaos,
     "bench": _bench,
+    "calibrate": _calibrate,
     "experiment": _experiment,
 }
 """Each command and the function that unpacks its arguments into typed options."""
@@ -251,6 +262,16 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser("bench", help="benchmarks (print tables)")
     sp.add_argument("target", choices=["localization", "geometry", "otfs", "mavlink", "viz"])
     sp.add_argument("--quick", action="store_true", help="a small, fast version")
+
+    sp = sub.add_parser(
+        "calibrate",
+        help="regenerate the otfs-abstract link tables from the full OTFS simulation (~4 min)",
+    )
+    sp.add_argument("--out", default=None, metavar="FILE",
+                    help="default: the packaged otfs/data/abstract.npz")
+    sp.add_argument("--links-per-node", type=int, default=None,
+                    help="links per (SNR, data/pilot, fractional delay) node (default 1536)")
+    sp.add_argument("--seed", type=int, default=None, help="default: the packaged tables' seed")
 
     sp = sub.add_parser(
         "experiment",
