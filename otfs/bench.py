@@ -2,7 +2,9 @@
 
 Throughput is wall-clock links per second of :func:`otfs.simulate_links` with the
 full frame simulated, after a warm-up call that builds the FFT plans, (random distances up to 1800 m, speeds ±30 m/s), for the
-pilot-only receiver and the data-aided one, on 1 and 2 worker threads. Then the
+pilot-only receiver and the data-aided one, on 1 and 2 worker threads; then the
+link abstraction :func:`otfs.abstract.sample_links` (one thread, the same links, with
+and without a link budget) next to the full simulation's pilot-receiver rate. Then the
 Fig. 6 sweep (:func:`otfs.sweep_data_to_pilot`) at a few data/pilot ratios.
 """
 
@@ -13,7 +15,8 @@ from typing import TextIO
 
 import numpy as np
 
-from otfs.config import OtfsConfig
+from otfs.abstract import sample_links
+from otfs.config import LinkBudget, OtfsConfig
 from otfs.link import simulate_links
 from otfs.sweep import sweep_data_to_pilot
 
@@ -31,18 +34,56 @@ def _throughput(n: int, cfg: OtfsConfig, workers: int, seed: int) -> float:
     return n / (time.perf_counter() - t0)
 
 
+def _abstract_rate(n: int, cfg: OtfsConfig, seed: int) -> float:
+    """Links per second of :func:`otfs.abstract.sample_links` (best of 3, after a warm-up)."""
+    rng = np.random.default_rng(seed)
+    d = rng.uniform(10.0, 1800.0, n)
+    v = rng.uniform(-30.0, 30.0, n)
+    sample_links(d[:1000], v[:1000], cfg, rng=rng)  # loads the tables, slices them for cfg
+    best = np.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        sample_links(d, v, cfg, rng=rng)
+        best = min(best, time.perf_counter() - t0)
+    return n / best
+
+
+def _abstract_table(
+    base: OtfsConfig, sizes: tuple[int, ...], full: dict[int, float], out: TextIO
+) -> None:
+    budget = base.replace(link_budget=LinkBudget())
+    out.write(
+        "\n## otfs: link abstraction (otfs.abstract.sample_links) vs full simulation "
+        "(links/s, wall clock)\n\n"
+        "| links | abstract, fixed SNR | abstract, link budget | full (pilot, best workers) "
+        "| speed-up |\n|---:|---:|---:|---:|---:|\n"
+    )
+    for n in (*sizes, 1_000_000):
+        fixed = _abstract_rate(n, base, n)
+        with_budget = _abstract_rate(n, budget, n + 1)
+        f = full.get(n)
+        shown = f"{f:,.0f}" if f else "—"
+        ratio = f"{fixed / f:,.0f}×" if f else "—"
+        out.write(f"| {n} | {fixed:,.0f} | {with_budget:,.0f} | {shown} | {ratio} |\n")
+        out.flush()
+
+
 def run(*, quick: bool, out: TextIO) -> None:
     """Print the benchmark tables (markdown) to ``out``."""
     base = OtfsConfig()
     sizes = (1_000, 10_000) if quick else (1_000, 10_000, 100_000)
     out.write("## otfs: simulate_links throughput (links/s, wall clock)\n\n")
     out.write("| links | receiver | workers=1 | workers=2 |\n|---:|---|---:|---:|\n")
+    rates: dict[int, float] = {}
     for n in sizes:
         for name, cfg in (("pilot", base), ("data-aided", base.replace(data_aided=True))):
             w1 = _throughput(n, cfg, 1, n)
             w2 = _throughput(n, cfg, 2, n)
+            if name == "pilot":
+                rates[n] = max(w1, w2)
             out.write(f"| {n} | {name} | {w1:,.0f} | {w2:,.0f} |\n")
             out.flush()
+    _abstract_table(base, sizes, rates, out)
     ratios = (
         (-20.0, -15.0, -10.0, -7.0, -5.0, 0.0) if quick else tuple(float(r) for r in range(-20, 1))
     )
