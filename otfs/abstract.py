@@ -1,11 +1,12 @@
 """Link abstraction of :func:`otfs.simulate_links`: calibrated tables, sampled in bulk.
 
-The full frame simulation costs ~10⁻⁴ s per link; a polling round of a 1000-UAV swarm
-has up to 10⁶ links. :func:`sample_links` returns the same :class:`otfs.LinkResults`
-by drawing each link's outcome from tables measured once with the full simulation
-(:func:`calibrate`; ``swarmloc calibrate`` or ``python -m otfs.abstract``
-regenerates the packaged file in ~4 minutes), in pure vectorized NumPy
-(several million links per second, ``swarmloc bench otfs``).
+The full frame simulation simulates every frame; a polling round of a 1000-UAV swarm has
+up to 10⁶ links. :func:`sample_links` returns the same :class:`otfs.LinkResults` by
+drawing each link's outcome from tables measured once with the full simulation
+(:func:`calibrate`; ``swarmloc calibrate`` or ``python -m otfs.abstract`` regenerates
+the packaged ``otfs/data/abstract.npz``), in pure vectorized NumPy. Its speed
+(``swarmloc bench otfs``) and its agreement with the simulation are in docs/results.md
+("OTFS link abstraction"); ``tests/otfs/test_abstract.py`` checks the agreement.
 
 What the tables hold
 --------------------
@@ -19,55 +20,54 @@ ratio (:data:`RATIO_GRID_DB`) and the folded fractional delay ψ (:data:`PSI_GRI
   receiver's SNR metric relative to the true pilot SNR ``metric_db − snr_db``;
   the same metric distribution for the missed links;
 * ``p_zero``, the probability that a detected frame has no bit error (the
-  ``PAYLOAD_OK`` flag), and the quantiles of the bit errors of the others.
+  ``PAYLOAD_OK`` flag), and the quantiles of the bit errors of the others;
+* ``edge_factor``: the detection near the edge of the receiver's Doppler window
+  relative to its centre, per bin of |v| / ``max_speed_mps`` (clock frequency offsets
+  can take a link there; inside, the errors do not depend on the Doppler).
 
 Storing quantiles, not moments, keeps the tails: the worst links of the calibration
-are drawn again at their rate (down to 1/(links per node), ~10⁻³).
+are drawn again at their rate (down to about 1/(links per node)).
 
 Why the fractional delay is an axis. With a fractional delay the data leak into the
 pilot guard through the Dirichlet tails (see :mod:`otfs`); at a whole-sample delay
-they do not. At 40 dB and data/pilot 0 dB the range error's σ is 0.09 m at ψ = 0 and
-1.7 m at ψ = 0.5, so a table averaged over ψ would give every link the mean. The
-delay's fractional part is ψ' = (d / c·Ts) mod 1, folded to ψ = min(ψ', 1 − ψ') (the
-error statistics are symmetric in it, measured).
+they do not, so at high SNR and data/pilot ratio the range error grows many-fold from
+ψ = 0 to ψ = 0.5. The delay's fractional part is ψ' = (d / c·Ts) mod 1, folded to
+ψ = min(ψ', 1 − ψ') (the statistics are symmetric in it).
 
 What the distance does not change. Beyond the 543 m wrap the coarse timing
 acquisition places the window, and the error statistics are those of the residual:
-measured flat in distance from 17 m to the acquisition range (bias within ±0.1 m,
-σ within the sampling noise, 200 m bins at 13 and 25 dB). The one distance effect is
-the acquisition window: a delay beyond ``acquisition_window_samples − 0.5`` samples
-(2163 m at the defaults) is never found — a miss, as in the full simulation. The
-distance enters otherwise through the link budget (the per-link SNR, the same
-:func:`otfs.budget.pilot_snr_db` as the simulation) and through ψ.
+measured flat in distance from one delay bin to the acquisition range. The one
+distance effect of the receiver is the acquisition window: a delay beyond
+``acquisition_window_samples − 0.5`` samples (2163 m at the defaults) is never found —
+a miss, as in the simulation. The distance enters otherwise through the link budget
+(the per-link SNR, the same :func:`otfs.budget.pilot_snr_db` as the simulation) and ψ.
 
 NLoS. :func:`scenarios.air.poll_round` hands the reflected path's length (distance +
 NLoS bias) to the link model as its distance, for both models alike: the abstraction
-measures, and budgets, that longer path exactly as the simulation does.
+ranges, and budgets, that longer path as the simulation does.
 
-Doppler. The error statistics do not depend on the Doppler inside the receiver's
-window (measured flat to ±1350 m/s); near the window's edge the detection falls
-(clock frequency offsets can take a link there), which ``edge_factor`` — the
-detection relative to the centre per bin of |v| / ``max_speed_mps`` — reproduces.
+Interpolation and clamping
+--------------------------
+Once per data/pilot ratio (cached) the tables are resampled to a fine grid (0.25 dB,
+ψ steps of 1/64): error quantiles geometrically (their scale goes as a power of SNR and
+ratio), probabilities in the logit (they cross the waterfall as a sigmoid), metric
+quantiles linearly; across the ratio the bit-error fields at equal *data* SNR (pilot
+SNR + ratio), which sets them. Per link, the SNR and ψ pick one of the two bracketing
+fine nodes at random with the interpolation weights. A ratio outside
+:data:`RATIO_GRID_DB` is a :class:`~swarmloc.errors.ConfigError`. An SNR outside
+:data:`SNR_GRID_DB` is **clamped** to the grid's end: below 6 dB the detection
+probability is 6 dB's (≤ 10⁻³), above 60 dB the errors are 60 dB's (centimetres; an
+over-estimate for a stronger link). The reported ``snr_db`` is always the link's own.
 
-Interpolation and clamping. The data/pilot ratio is one number per configuration:
-the tables are interpolated to it once (quantile functions, linearly) and cached. A
-ratio outside :data:`RATIO_GRID_DB` is a :class:`~swarmloc.errors.ConfigError`.
-Per link, the SNR and ψ pick one of the two bracketing grid nodes of each axis at
-random with the linear-interpolation weights (a mixture: detection probabilities and
-error variances interpolate linearly). An SNR outside :data:`SNR_GRID_DB` is
-**clamped** to the grid's end: below 6 dB the detection probability is that of
-6 dB (< 10⁻³, measured), above 60 dB the errors are those of 60 dB (a few cm; an
-over-estimate for a stronger link).
-
-Not modelled: correlation between links (the two directions of a pair, or
-successive rounds of one link, are independent draws — as in the full simulation,
-whose noise is independent per frame — but one link's range, Doppler, metric and
-bit errors are drawn independently of each other, where the simulation correlates
-them weakly); extra multipath (``OtfsConfig.nlos_paths``: refused), the data-aided
-receiver, other pulses, grids, thresholds or modulations than the table's (refused,
+Not modelled: correlation between links (the two directions of a pair, or successive
+rounds of one link, are independent draws given their geometry — as in the
+simulation, whose noise is independent per frame); correlation inside a link (its
+range, Doppler, metric and bit errors are drawn independently, where the simulation
+correlates them weakly); extra multipath (``OtfsConfig.nlos_paths``), the data-aided
+receiver, other pulses, grids, thresholds or modulations than the tables' (refused:
 the configuration is checked field by field); links shorter than one delay bin
-(17 m; the simulation's detection dips a few % there); events rarer than one in the
-links per grid node.
+(17 m, where the simulation's detection dips a few %); events rarer than about one in
+the links per grid node.
 """
 
 from __future__ import annotations
@@ -133,7 +133,10 @@ _FREE_FIELDS = ("pilot_snr_db", "data_to_pilot_db", "link_budget")
 _CALIBRATION_SPEED_MPS = 100.0
 _LINKS_PER_NODE = 1536
 _SEED = 20260418
-_MIN_SAMPLES = 16  # fewer missed links than this at a node: their metric is the pooled one
+_MIN_SAMPLES = 16  # fewer missed links than this in all: their metric is the detected links'
+_RARE_DETECTION = 0.25
+_EXTRA_BATCHES = 3
+_POOL_BELOW = 256
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -225,31 +228,45 @@ def _quantiles(x: np.ndarray) -> np.ndarray:
 
 
 def _point(
-    cfg: OtfsConfig, n: int, rng: np.random.Generator
+    cfg: OtfsConfig, n: int, rng: np.random.Generator, calls: list[int]
 ) -> tuple[np.ndarray, ...]:
-    """Every table entry at one (SNR, ratio): arrays over the ψ nodes."""
-    d, v, node = _node_links(n, cfg, rng)
-    links = simulate_links(d, v, cfg, rng=rng)
-    nu = -v * cfg.carrier_hz / SPEED_OF_LIGHT
-    det = links.detected
-    rel = links.metric_db - links.snr_db
+    """Every table entry at one (SNR, ratio): arrays over the ψ nodes.
+
+    Where fewer than :data:`_RARE_DETECTION` of the links are detected (the foot of the
+    waterfall), :data:`_EXTRA_BATCHES` more batches are simulated so that the detected
+    links' distributions rest on more than a few dozen links per node; a ψ node with fewer
+    than :data:`_POOL_BELOW` detected links then takes its distributions from all ψ nodes
+    pooled (at such SNRs noise, not the data's leakage, sets the error). The number of
+    links simulated is appended to ``calls``.
+    """
+    batches = [_node_links(n, cfg, rng)]
+    links = [simulate_links(batches[0][0], batches[0][1], cfg, rng=rng)]
+    if 0.0 < links[0].detected.mean() < _RARE_DETECTION:
+        for _ in range(_EXTRA_BATCHES):
+            batches.append(_node_links(n, cfg, rng))
+            links.append(simulate_links(batches[-1][0], batches[-1][1], cfg, rng=rng))
+    d, v, node = (np.concatenate([b[i] for b in batches]) for i in range(3))
+    det = np.concatenate([lk.detected for lk in links])
+    err = np.concatenate([lk.range_m for lk in links]) - d
+    dop = np.concatenate([lk.doppler_hz for lk in links]) + v * cfg.carrier_hz / SPEED_OF_LIGHT
+    rel = np.concatenate([lk.metric_db - lk.snr_db for lk in links])
+    errors = np.concatenate([lk.bit_errors for lk in links])
+    calls.append(d.size)
     p = PSI_GRID.size
     out = [np.empty(p), *(np.empty((p, LEVELS.size)) for _ in range(4)), np.empty(p),
            np.empty((p, LEVELS.size))]
-    miss_pool = rel[~det]
     for k in range(p):
         at = node == k
-        hit = at & det
-        miss = at & ~det
-        out[0][k] = hit.sum() / at.sum()
-        out[1][k] = _quantiles(links.range_m[hit] - d[hit])
-        out[2][k] = _quantiles(links.doppler_hz[hit] - nu[hit])
+        out[0][k] = det[at].mean()
+        hit = at & det if (at & det).sum() >= _POOL_BELOW else det
+        miss = at & ~det if (at & ~det).sum() >= _POOL_BELOW else ~det
+        out[1][k] = _quantiles(err[hit])
+        out[2][k] = _quantiles(dop[hit])
         out[3][k] = _quantiles(rel[hit])
-        pool = rel[miss] if miss.sum() >= _MIN_SAMPLES else miss_pool
-        out[4][k] = _quantiles(pool) if pool.size >= _MIN_SAMPLES else out[3][k]
-        errors = links.bit_errors[hit]
-        out[5][k] = np.mean(errors == 0) if errors.size else 1.0
-        out[6][k] = _quantiles(errors[errors > 0].astype(float))
+        out[4][k] = _quantiles(rel[miss]) if miss.sum() >= _MIN_SAMPLES else out[3][k]
+        e = errors[hit]
+        out[5][k] = np.mean(e == 0) if e.size else 1.0
+        out[6][k] = _quantiles(e[e > 0].astype(float))
     return tuple(out)
 
 
@@ -274,7 +291,8 @@ def calibrate(
 ) -> AbstractTables:
     """Measure the tables with :func:`otfs.simulate_links`.
 
-    At every (ratio, SNR) node one call simulates ``links_per_node`` links at each ψ node
+    At every (ratio, SNR) node one call (four at the waterfall's foot) simulates
+    ``links_per_node`` links at each ψ node
     (distances ``(k + ψ)·c·Ts`` or ``(k + 1 − ψ)·c·Ts``, k uniform over the acquisition
     window, radial speeds uniform in ±100 m/s), with the pilot SNR fixed (no link budget).
 
@@ -283,7 +301,8 @@ def calibrate(
     cfg : OtfsConfig, optional
         The receiver; default ``OtfsConfig()``. Its SNR, ratio and link budget are replaced.
     links_per_node : int
-        Links per (ratio, SNR, ψ) node (default 1536: 2.0 M links in all).
+        Links per (ratio, SNR, ψ) node (default 1536: ~2.7 M links in all with the
+        extra batches at the foot of the waterfall, see :func:`_point`).
     seed : int
     snr_db, ratio_db : ndarray
         The grid (increasing).
@@ -299,16 +318,17 @@ def calibrate(
     t0 = time.perf_counter()
     shape = (len(ratio_db), len(snr_db))
     parts: list[list[tuple[np.ndarray, ...]]] = [[] for _ in range(shape[0])]
+    calls: list[int] = []
     for i, ratio in enumerate(ratio_db):
         for snr in snr_db:
             c = base.replace(pilot_snr_db=float(snr), data_to_pilot_db=float(ratio))
-            parts[i].append(_point(c, links_per_node, rng))
+            parts[i].append(_point(c, links_per_node, rng, calls))
             log.info("calibrated ratio %+g dB, SNR %g dB (%.0f s)", ratio, snr,
                      time.perf_counter() - t0)
     stacked = [np.array([[p[f] for p in row] for row in parts]) for f in range(7)]
     edge = _edge_factor(base, 2 * links_per_node, rng)
     seconds = time.perf_counter() - t0
-    links = shape[0] * shape[1] * PSI_GRID.size * links_per_node + 2 * EDGE_BINS * links_per_node
+    links = sum(calls) + 2 * EDGE_BINS * links_per_node
     return AbstractTables(
         snr_db=np.asarray(snr_db, dtype=float),
         ratio_db=np.asarray(ratio_db, dtype=float),
@@ -397,12 +417,27 @@ def _weights(nodes: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return i, f - i
 
 
-def _mix(lo: np.ndarray, hi: np.ndarray, w: np.ndarray, geometric: bool) -> np.ndarray:
-    """Interpolate quantiles: linearly, or — for error quantiles, whose scale grows as a power
-    of the SNR and of the ratio — geometrically where both have the same sign."""
+_P_CLIP = 1e-6
+
+
+def _mix(lo: np.ndarray, hi: np.ndarray, w: np.ndarray, mode: str) -> np.ndarray:
+    """Interpolate between two nodes' values with weight ``w`` on ``hi``.
+
+    ``"linear"``; ``"geometric"`` for error quantiles, whose scale goes as a power of the
+    SNR and the ratio (where both have the same sign, else linear); ``"logit"`` for
+    probabilities, which cross the waterfall as a sigmoid (linear interpolation of a
+    convex foot overestimates it: +7 % at 11.5 dB).
+    """
     w = np.asarray(w, dtype=float)
+    if mode == "logit":
+        a = np.clip(lo, _P_CLIP, 1.0 - _P_CLIP)
+        b = np.clip(hi, _P_CLIP, 1.0 - _P_CLIP)
+        x = (1.0 - w) * np.log(a / (1.0 - a)) + w * np.log(b / (1.0 - b))
+        p = 1.0 / (1.0 + np.exp(-x))
+        # the clip's ends back to exact 0 and 1, so a certain outcome stays certain
+        return np.where(p <= _P_CLIP * 1.0001, 0.0, np.where(p >= 1.0 - _P_CLIP * 1.0001, 1.0, p))
     linear = (1.0 - w) * lo + w * hi
-    if not geometric:
+    if mode == "linear":
         return linear
     same = (lo * hi) > 0
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -410,16 +445,16 @@ def _mix(lo: np.ndarray, hi: np.ndarray, w: np.ndarray, geometric: bool) -> np.n
     return np.where(same, geo, linear)
 
 
-def _along(a: np.ndarray, nodes: np.ndarray, x: np.ndarray, axis: int, geometric: bool) -> np.ndarray:
+def _along(a: np.ndarray, nodes: np.ndarray, x: np.ndarray, axis: int, mode: str) -> np.ndarray:
     """``a`` interpolated along ``axis`` from ``nodes`` to the points ``x``."""
     i, w = _weights(nodes, x)
     shape = [1] * a.ndim
     shape[axis] = w.size
-    return _mix(np.take(a, i, axis=axis), np.take(a, i + 1, axis=axis), w.reshape(shape), geometric)
+    return _mix(np.take(a, i, axis=axis), np.take(a, i + 1, axis=axis), w.reshape(shape), mode)
 
 
-_GEOMETRIC = {"range_q": True, "doppler_q": True, "metric_q": False, "metric_miss_q": False,
-              "p_det": False, "p_zero": False, "bits_q": True}
+_MODES = {"range_q": "geometric", "doppler_q": "geometric", "metric_q": "linear",
+          "metric_miss_q": "linear", "p_det": "logit", "p_zero": "logit", "bits_q": "geometric"}
 _DATA_FIELDS = ("p_zero", "bits_q")  # interpolated across the ratio at equal data SNR
 
 
@@ -437,14 +472,14 @@ def _slice(tables: AbstractTables, ratio_db: float) -> _Slice:
     i, w = _weights(tables.ratio_db, np.array([ratio_db]))
     i, w = int(i[0]), float(w[0])
     out = {}
-    for name, geometric in _GEOMETRIC.items():
+    for name, mode in _MODES.items():
         a = getattr(tables, name).astype(float)
         per_node = []
         for k in (i, i + 1):
             at_snr = snr + (ratio_db - tables.ratio_db[k] if name in _DATA_FIELDS else 0.0)
-            fine = _along(a[k], tables.snr_db, at_snr, 0, geometric)
-            per_node.append(_along(fine, tables.psi, psi, 1, geometric))
-        mixed = _mix(per_node[0], per_node[1], np.asarray(w), geometric)
+            fine = _along(a[k], tables.snr_db, at_snr, 0, mode)
+            per_node.append(_along(fine, tables.psi, psi, 1, mode))
+        mixed = _mix(per_node[0], per_node[1], np.asarray(w), mode)
         out[name] = np.ascontiguousarray(
             mixed.reshape(snr.size * psi.size, *a.shape[3:]), dtype=np.float32
         )
