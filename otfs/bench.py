@@ -4,7 +4,8 @@ Throughput is wall-clock links per second of :func:`otfs.simulate_links` with th
 full frame simulated, after a warm-up call that builds the FFT plans, (random distances up to 1800 m, speeds ±30 m/s), for the
 pilot-only receiver and the data-aided one, on 1 and 2 worker threads; then the
 link abstraction :func:`otfs.abstract.sample_links` (one thread, the same links, with
-and without a link budget) next to the full simulation's pilot-receiver rate. Then the
+and without a link budget) next to the full simulation's pilot-receiver rate, and the
+abstraction's statistics next to the full simulation's at :data:`VALIDATION_POINTS`. Then the
 Fig. 6 sweep (:func:`otfs.sweep_data_to_pilot`) at a few data/pilot ratios.
 """
 
@@ -16,8 +17,8 @@ from typing import TextIO
 import numpy as np
 
 from otfs.abstract import sample_links
-from otfs.config import LinkBudget, OtfsConfig
-from otfs.link import simulate_links
+from otfs.config import SPEED_OF_LIGHT, LinkBudget, OtfsConfig
+from otfs.link import LinkResults, simulate_links
 from otfs.sweep import sweep_data_to_pilot
 
 __all__ = ["run"]
@@ -68,6 +69,48 @@ def _abstract_table(
         out.flush()
 
 
+def _link_stats(links: LinkResults, d: np.ndarray, nu: np.ndarray) -> dict[str, float]:
+    det = links.detected
+    err = links.range_m[det] - d[det]
+    return {
+        "p_det": float(det.mean()),
+        "rmse": float(np.sqrt(np.mean(err**2))) if det.any() else np.nan,
+        "p99": float(np.quantile(np.abs(err), 0.99)) if det.any() else np.nan,
+        "doppler": float(np.sqrt(np.mean((links.doppler_hz[det] - nu[det]) ** 2))) if det.any() else np.nan,
+        "ber": float(links.bit_errors[det].sum() / max(links.bits[det].sum(), 1)),
+        "ok": float(np.mean(links.bit_errors[det] == 0)) if det.any() else np.nan,
+    }
+
+
+VALIDATION_POINTS = (
+    (-10.0, 11.0), (-10.0, 12.5), (-10.0, 14.0), (-10.0, 18.0), (-10.0, 25.0), (-10.0, 40.0),
+    (-20.0, 17.0), (-20.0, 40.0), (-7.0, 16.0), (0.0, 13.0), (0.0, 40.0),
+)
+"""(data/pilot dB, pilot SNR dB) where the abstraction is compared with the full simulation."""
+
+
+def validation_table(n_full: int, out: TextIO, *, seed: int = 11) -> None:
+    """Full simulation vs abstraction on the same kind of links (20–2100 m, ±30 m/s)."""
+    out.write(
+        f"\n## otfs: abstraction vs full simulation ({n_full} full / {20 * n_full} abstract "
+        "links per point, 20–2100 m, ±30 m/s)\n\n"
+        "| data/pilot dB | SNR dB | model | detected | RMSE m | p99 |err| m | Doppler RMSE Hz "
+        "| BER | payload OK |\n|---:|---:|---|---:|---:|---:|---:|---:|---:|\n"
+    )
+    rng = np.random.default_rng(seed)
+    for ratio, snr in VALIDATION_POINTS:
+        cfg = OtfsConfig(pilot_snr_db=snr, data_to_pilot_db=ratio)
+        for name, n, fn in (("full", n_full, simulate_links), ("abstract", 20 * n_full, sample_links)):
+            d = rng.uniform(20.0, 2100.0, n)
+            v = rng.uniform(-30.0, 30.0, n)
+            st = _link_stats(fn(d, v, cfg, rng=rng), d, -v * cfg.carrier_hz / SPEED_OF_LIGHT)
+            out.write(
+                f"| {ratio:g} | {snr:g} | {name} | {st['p_det']:.4f} | {st['rmse']:.3f} | "
+                f"{st['p99']:.2f} | {st['doppler']:.0f} | {st['ber']:.3g} | {st['ok']:.3f} |\n"
+            )
+            out.flush()
+
+
 def run(*, quick: bool, out: TextIO) -> None:
     """Print the benchmark tables (markdown) to ``out``."""
     base = OtfsConfig()
@@ -84,6 +127,7 @@ def run(*, quick: bool, out: TextIO) -> None:
             out.write(f"| {n} | {name} | {w1:,.0f} | {w2:,.0f} |\n")
             out.flush()
     _abstract_table(base, sizes, rates, out)
+    validation_table(2_000 if quick else 20_000, out)
     ratios = (
         (-20.0, -15.0, -10.0, -7.0, -5.0, 0.0) if quick else tuple(float(r) for r in range(-20, 1))
     )
