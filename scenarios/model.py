@@ -808,8 +808,9 @@ class Scenario:
         if self.ranging.model == "otfs-abstract":
             from otfs.abstract import check_config
 
+            cfg = self.otfs.config()  # its own [otfs] errors first
             try:
-                check_config(self.otfs.config())
+                check_config(cfg)
             except SwarmlocError as exc:
                 raise ScenarioError(f"[ranging] model = 'otfs-abstract': {exc}") from None
         clusters = self.localization.clusters
