@@ -196,3 +196,11 @@ def test_the_tables_ship_inside_the_package() -> None:
     t = default_tables()
     assert t.p_det.shape == (t.ratio_db.size, t.snr_db.size, t.psi.size)
     assert t.meta["links_per_node"] >= 1000
+
+
+def test_calibrate_command_rejects_a_bad_link_count_in_one_line(capsys) -> None:
+    from swarmapp.cli import main
+
+    assert main(["calibrate", "--links-per-node", "3", "--out", "/nonexistent/t.npz"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err == "swarmloc calibrate: error: links_per_node must be an int >= 16; got 3"
