@@ -308,11 +308,11 @@ def poll_round(
         measures ``c·(θ_rx + s_rx·t − θ_tx − s_tx·t)`` more than its distance, and its
         carrier is off by ``f_c·(s_tx − s_rx)`` Hz (a fast transmitter looks like an
         approaching one). Gaussian model: added to the noisy range (not clipped at 0:
-        a pseudo-range may be negative). OTFS model: the frequency offset is handed to
-        ``simulate_links`` as the equivalent radial speed, so the receiver estimates it
-        like Doppler, and a link whose total lies outside the receiver's Doppler window
-        is not detected; the offset is added to the measured range *after*
-        ``simulate_links``, because it moves the receiver's time reference, not the
+        a pseudo-range may be negative). OTFS models (``"otfs"`` and ``"otfs-abstract"``
+        alike): the frequency offset is handed to the link model as the equivalent
+        radial speed, so the receiver estimates it like Doppler, and a link whose total
+        lies outside the receiver's Doppler window is not detected; the offset is added
+        to the measured range *after* the link model, because it moves the receiver's time reference, not the
         signal: path loss, SNR and the timing acquisition are the true distance's.
         None (the default): ideal clocks, today's ranges bit for bit.
 

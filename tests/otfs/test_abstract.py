@@ -54,6 +54,23 @@ def test_detection_and_rmse_within_10_percent_of_the_full_simulation(
     assert abs(rmse_abs - rmse_full) <= 0.10 * rmse_full, (rmse_abs, rmse_full)
 
 
+@pytest.mark.parametrize("band_m", [(20.0, 540.0), (560.0, 1080.0), (1100.0, 2100.0)])
+def test_beyond_the_delay_wrap_the_tables_hold_as_near(band_m: tuple[float, float]) -> None:
+    # the tables pool all distances: the full simulation must not depend on them, beyond
+    # the 543 m wrap included (the timing acquisition places the window). 13 dB: the knee,
+    # where a distance effect on acquisition would show first
+    cfg = CFG.replace(pilot_snr_db=13.0)
+    rng = np.random.default_rng(int(band_m[0]))
+    d = rng.uniform(*band_m, 3000)
+    v = rng.uniform(-30.0, 30.0, d.size)
+    full = simulate_links(d, v, cfg, rng=rng)
+    da = rng.uniform(*band_m, 100_000)
+    abstract = sample_links(da, rng.uniform(-30.0, 30.0, da.size), cfg, rng=rng)
+    (p_full, rmse_full), (p_abs, rmse_abs) = _stats(full, d), _stats(abstract, da)
+    assert abs(p_abs - p_full) <= 0.10 * p_full, (p_abs, p_full)
+    assert abs(rmse_abs - rmse_full) <= 0.10 * rmse_full, (rmse_abs, rmse_full)
+
+
 @pytest.mark.parametrize("snr_db", [16.0, 35.0])
 def test_an_off_grid_data_to_pilot_ratio_is_interpolated(snr_db: float) -> None:
     # -7 dB lies between the tables' -10 and -5 dB; at 16 dB the BER is ~1e-2, at 35 dB
