@@ -9,5 +9,6 @@ from __future__ import annotations
 
 from .options import LocalizeOptions
 from .pipeline import LocalizationResult, localize
+from .warm import WarmCache, WarmFallback, warm_localize
 
-__all__ = ["LocalizationResult", "LocalizeOptions", "localize"]
+__all__ = ["LocalizationResult", "LocalizeOptions", "WarmCache", "WarmFallback", "localize", "warm_localize"]

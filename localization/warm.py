@@ -1,0 +1,498 @@
+"""Warm localization: this round's ranges fitted from the tracks' prediction (issue 18).
+
+The cold path (:func:`localization.localize`) builds a map from nothing every round:
+seconds at L = 1000. A station that tracks every UAV already knows where the swarm
+should be. :func:`warm_localize` starts there:
+
+1. **Start.** The prediction (the tracks' frame); UAVs without one (new, or back after
+   their track was dropped) are trilaterated onto it (:func:`localization.sync.place_leftovers`,
+   decisive: a UAV whose mirror fits as well waits).
+2. **Fit.** The same objective as the cold refinement (:mod:`localization.refine`):
+   with ``loss="huber"`` a Huber fit, the links beyond ``OUTLIER_Z`` σ trimmed (never
+   leaving a UAV under ``MIN_INLIER_DEGREE`` links), then the Gaussian ML fit on the
+   rest; with ``loss="linear"`` the Gaussian fit on every link. Solved by Gauss–Newton
+   *chord* steps: the normal matrix JᵀWJ (3 × 3 blocks per link, scipy.sparse) is
+   factored once, at the start (SuperLU), and every step is one solve with the exact
+   gradient — so the fixed point is the true minimum, at the cost of one sparse LU
+   per round. The gauge (rigid motions, no curvature) is held by a floor of 1e-6 of
+   the mean curvature on the diagonal: the map stays in the prediction's frame, and
+   since the floor acts on the step, not on the distance to the prediction, the
+   result is the ranges' map — no fusion with the prior (the tracker fuses it later).
+3. **Residual test.** The fit must explain the ranges: the χ² test of the cold path
+   (:func:`localization.refine.fit_is_plausible`) on the kept links, at most
+   ``MAX_OUTLIER_FRACTION`` of the links trimmed, and per UAV its links' χ² within
+   the ``1e-4`` quantile of its degree. A UAV that fails is taken out and trilaterated
+   again from the others (its track was wrong: a bad map node the tracker kept);
+   more than ``MAX_REPLACED`` (or ``REPLACED_FRACTION``) such UAVs, or one that still
+   fails, means the prediction is folded: :class:`WarmFallback` with the reason, and the
+   caller runs the cold path.
+4. **Verdict** (the contract of :class:`~localization.pipeline.LocalizationResult`):
+   *uniqueness* — a sparse trilateration growth from a 4-clique over the kept links
+   (sufficient for generic global rigidity: a UAV on 4 links into a globally rigid body
+   has one position); when it does not cover every fitted UAV, the full test
+   (:func:`localization.rigidity.rigid_components` + :func:`localization.uniqueness.uniqueness`)
+   runs, every round (a k-nearest swarm's links change ~4 % per round: a cached analysis
+   never holds exactly). Then the mirror test of every UAV
+   (:func:`localization.verify.mirror_test`) and the unplaced UAVs whose links contradict the
+   map (:func:`localization.sync.contradicted`), as in :func:`localization.verify.check_solution`.
+   *Covariance* (``position_std_m``) — the Fisher information at the fit
+   (:func:`localization.crlb.position_covariance`, banded above 250 UAVs), recomputed
+   when the localized set changed, the links changed by more than ``COV_MAX_CHURN``
+   since it was computed, it is ``COV_MAX_AGE`` rounds old, or the swarm is small
+   (``COV_ALWAYS_BELOW`` UAVs: the dense route costs a few ms); otherwise the cached
+   blocks rotated into this map's frame (Σ' = R Σ Rᵀ, R from the rigid fit of the two maps
+   on the localized UAVs). The UAVs whose std exceeds ``WEAK_STD_FRACTION`` of their link
+   lengths are not localized, as on the cold path.
+
+The anchored (NED) path is not warm yet: with anchors the station stays cold.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
+from numpy.typing import ArrayLike, NDArray
+from scipy.stats import chi2
+
+from swarmloc.errors import ConfigError, GeometryError, SwarmlocError
+
+from .crlb import gauge_basis, position_covariance
+from .options import LocalizeOptions
+from .pipeline import LocalizationResult
+from .procrustes import rigid_fit
+from .ranges import as_range_matrix, symmetrized_sigma
+from .refine import MIN_INLIER_DEGREE, OUTLIER_Z, fit_is_plausible
+from .rigidity import rigid_components
+from .sync import contradicted, place_leftovers
+from .uniqueness import uniqueness
+from .verify import DECISIVE_CHI2, MAX_OUTLIER_FRACTION, WEAK_STD_FRACTION, mirror_test
+
+__all__ = ["WarmCache", "WarmFallback", "warm_localize"]
+
+MAX_STEPS = 15
+"""Chord steps per stage at most (a good start converges in 3–6)."""
+HUBER_STEPS = 6
+HUBER_TOL = 0.05
+"""The Huber stage only has to find the outliers: at most this many steps, or until no
+UAV moves by more than this fraction of the median σ (its IRLS converges slowly on a
+fixed factor)."""
+STEP_TOL = 1e-3
+"""Converged when no UAV moves by more than this fraction of the median link σ."""
+PER_UAV_QUANTILE = 1e-4
+"""A UAV misfits when its links' χ² exceeds this upper quantile of χ²(its degree)."""
+MAX_REPLACED = 5
+REPLACED_FRACTION = 0.02
+"""More misfitting UAVs than max(``MAX_REPLACED``, this fraction of the fitted ones): a fold."""
+COV_MAX_AGE = 5
+"""Rounds a cached covariance is reused at most."""
+COV_MAX_CHURN = 0.10
+"""Fraction of links changed since the cached covariance beyond which it is recomputed."""
+COV_ALWAYS_BELOW = 250
+"""Below this many localized UAVs the covariance is recomputed every round (dense, cheap)."""
+_FLOOR = 1e-6
+"""Diagonal floor of the normal matrix, relative to its mean curvature (holds the gauge)."""
+
+
+class WarmFallback(SwarmlocError):
+    """The warm fit does not explain the ranges: run the cold path. ``str()`` is why."""
+
+
+@dataclass
+class WarmCache:
+    """What one warm round hands the next: the covariance last computed, the map, the
+    localized set (its gauge) and the links it was computed on, and the UAVs its weak-std
+    rule took out. Counters: how often it was ``computed`` and ``reused``."""
+
+    positions: NDArray[np.float64] | None = None
+    cov: NDArray[np.float64] | None = None
+    gauge: NDArray[np.bool_] | None = None
+    weak: NDArray[np.bool_] | None = None
+    links: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    age: int = 0
+    reused: int = 0
+    computed: int = 0
+
+
+@dataclass
+class _Fit:
+    x: NDArray[np.float64]
+    keep: NDArray[np.bool_]
+    z: NDArray[np.float64]
+    steps: int
+
+
+def _edges(d: NDArray[np.float64], nodes: NDArray[np.intp]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Links among ``nodes`` as local indices, each once."""
+    sub = np.isfinite(d[np.ix_(nodes, nodes)])
+    i, j = np.nonzero(np.triu(sub, k=1))
+    return i, j
+
+
+def _normal_factor(x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], inv: NDArray[np.float64]) -> tuple:
+    """SuperLU factor of JᵀJ + floor at x, and the orthonormal gauge basis at x (its null space)."""
+    n, m = x.shape[0], i.size
+    diff = x[i] - x[j]
+    u = diff / np.maximum(np.linalg.norm(diff, axis=1), 1e-12)[:, None]
+    g = u * inv[:, None]
+    cols = np.concatenate([3 * i[:, None] + np.arange(3), 3 * j[:, None] + np.arange(3)], axis=1).ravel()
+    jac = scipy.sparse.csr_matrix((np.concatenate([g, -g], axis=1).ravel(), cols, np.arange(0, 6 * m + 1, 6)), shape=(m, 3 * n))
+    h = (jac.T @ jac).tocsc()
+    diag = h.diagonal()
+    floor = _FLOOR * max(float(diag.mean()), 1e-300)
+    h = h + scipy.sparse.diags(np.full(3 * n, floor))
+    lu = scipy.sparse.linalg.splu(h.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+    return lu, gauge_basis(x)
+
+
+def _chord(
+    x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], r: NDArray[np.float64], s: NDArray[np.float64],
+    keep: NDArray[np.bool_], factor: tuple, huber: float | None, tol: float, max_steps: int = MAX_STEPS,
+) -> tuple[NDArray[np.float64], int, bool]:
+    """Gauss–Newton chord steps (fixed factor, exact gradient) on the kept links;
+    ``huber`` = Huber scale in σ (IRLS weights), None = Gaussian. Returns x, steps, converged."""
+    n = x.shape[0]
+    lu, basis = factor
+    ik, jk, rk, sk = i[keep], j[keep], r[keep], s[keep]
+
+    def cost_grad(p: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
+        diff = p[ik] - p[jk]
+        dist = np.maximum(np.linalg.norm(diff, axis=1), 1e-12)
+        z = (dist - rk) / sk
+        a = np.abs(z)
+        if huber is None:
+            w, cost = np.ones_like(z), 0.5 * float((z**2).sum())
+        else:
+            w = np.where(a <= huber, 1.0, huber / np.maximum(a, 1e-300))
+            cost = 0.5 * float(np.where(a <= huber, z**2, 2 * huber * a - huber**2).sum())
+        ge = (w * z / sk / dist)[:, None] * diff
+        grad = np.zeros((n, 3))
+        for k in range(3):
+            grad[:, k] = np.bincount(ik, ge[:, k], n) - np.bincount(jk, ge[:, k], n)
+        return cost, grad
+
+    cost, grad = cost_grad(x)
+    for step_no in range(1, max_steps + 1):
+        # the factor's null space is the rigid motions at its own point: the gradient's
+        # (tiny) part along them would be amplified by 1/floor, so it is taken out first
+        g = grad.ravel()
+        step = -lu.solve(g - basis @ (basis.T @ g)).reshape(n, 3)
+        for _ in range(4):  # halve a step that does not decrease the cost
+            trial = x + step
+            c_t, g_t = cost_grad(trial)
+            if c_t <= cost:
+                break
+            step = 0.5 * step
+        else:
+            return x, step_no, False
+        x, cost, grad = trial, c_t, g_t
+        if float(np.abs(step).max()) < tol:
+            return x, step_no, True
+    return x, max_steps, False
+
+
+def _fit(
+    x0: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], r: NDArray[np.float64],
+    s: NDArray[np.float64], opts: LocalizeOptions,
+) -> _Fit:
+    """The cold refinement's objective from a warm start (see the module docstring, step 2)."""
+    tol = STEP_TOL * float(np.median(s))
+    lu = _normal_factor(x0, i, j, 1.0 / s)
+    keep = np.ones(i.size, dtype=bool)
+    x, steps = x0, 0
+    if opts.loss == "huber":
+        x, k, _ = _chord(x, i, j, r, s, keep, lu, opts.huber_scale, HUBER_TOL * float(np.median(s)), HUBER_STEPS)
+        steps += k
+        z = np.abs((np.linalg.norm(x[i] - x[j], axis=1) - r) / s)
+        degree = np.bincount(i, minlength=len(x)) + np.bincount(j, minlength=len(x))
+        for e in np.argsort(-z):
+            if z[e] <= OUTLIER_Z:
+                break
+            if degree[i[e]] > MIN_INLIER_DEGREE and degree[j[e]] > MIN_INLIER_DEGREE:
+                keep[e] = False
+                degree[i[e]] -= 1
+                degree[j[e]] -= 1
+    x, k, ok = _chord(x, i, j, r, s, keep, lu, None, tol)
+    steps += k
+    if ok and not keep.all():  # links trimmed on the looser Huber fit that fit now: back in
+        z = np.abs((np.linalg.norm(x[i] - x[j], axis=1) - r) / s)
+        back = ~keep & (z <= OUTLIER_Z)
+        if back.any():
+            keep |= back
+            x, k, ok = _chord(x, i, j, r, s, keep, lu, None, tol)
+            steps += k
+    if not ok:
+        raise WarmFallback(f"the warm fit did not converge in {MAX_STEPS} Gauss–Newton steps")
+    z = (np.linalg.norm(x[i] - x[j], axis=1) - r) / s
+    return _Fit(x=x, keep=keep, z=z, steps=steps + k)
+
+
+def _misfits(fit: _Fit, i: NDArray[np.intp], j: NDArray[np.intp], n: int, robust: bool) -> NDArray[np.intp]:
+    """Fitted UAVs (local indices) whose links the fit does not explain."""
+    z2 = np.where(fit.keep, fit.z**2, 0.0)
+    deg = np.bincount(i[fit.keep], minlength=n) + np.bincount(j[fit.keep], minlength=n)
+    chi = np.bincount(i, z2, n) + np.bincount(j, z2, n)
+    bad_chi = (deg > 0) & (chi > chi2.isf(PER_UAV_QUANTILE, np.maximum(deg, 1)))
+    scale = max(1.0, 1.4826 * float(np.median(np.abs(fit.z[fit.keep]))))
+    bad = np.abs(fit.z) > OUTLIER_Z * scale
+    nbad = np.bincount(i[bad], minlength=n) + np.bincount(j[bad], minlength=n)
+    alldeg = np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
+    flagged = nbad > 0.25 * alldeg if robust else nbad > 0
+    return np.flatnonzero(bad_chi | flagged)
+
+
+def _check_fit(fit: _Fit, n: int) -> None:
+    """The whole map must fit its ranges (the cold path's tests); else WarmFallback."""
+    kept = int(fit.keep.sum())
+    cost = 0.5 * float((fit.z[fit.keep] ** 2).sum())
+    if not fit_is_plausible(cost, kept, n):
+        raise WarmFallback(
+            f"the warm fit does not explain the ranges: chi-square {2 * cost:.0f} on {kept} links of {n} UAVs"
+        )
+    trimmed = fit.keep.size - kept
+    if trimmed > MAX_OUTLIER_FRACTION * fit.keep.size:
+        raise WarmFallback(f"{trimmed} of {fit.keep.size} links misfit at the warm fit: more than outliers (a fold)")
+
+
+def _trilateration_body(n: int, i: NDArray[np.intp], j: NDArray[np.intp]) -> NDArray[np.bool_]:
+    """Nodes a 4-clique grown by nodes with >= 4 links into it reaches (sparse, O(E))."""
+    adj = scipy.sparse.coo_matrix((np.ones(2 * i.size, dtype=np.int32), (np.r_[i, j], np.r_[j, i])), shape=(n, n)).tocsr()
+    body = np.zeros(n, dtype=bool)
+    deg = np.diff(adj.indptr)
+    seed = None
+    for v in np.argsort(-deg)[:5]:
+        nb = adj.indices[adj.indptr[v] : adj.indptr[v + 1]]
+        sub = (adj[nb][:, nb].toarray() > 0).astype(np.int32)
+        tri = np.argwhere(np.triu((sub @ sub) * sub, k=1) > 0)  # linked neighbours with a common one
+        sub = sub > 0
+        for a, b in tri:
+            c = np.flatnonzero(sub[a] & sub[b])
+            if c.size:
+                seed = [int(v), int(nb[a]), int(nb[b]), int(nb[c[0]])]
+                break
+        if seed is not None:
+            break
+    if seed is None:
+        return body
+    body[seed] = True
+    count = np.asarray(adj[seed].sum(axis=0)).ravel()
+    while True:
+        add = np.flatnonzero(~body & (count >= 4))
+        if not add.size:
+            return body
+        body[add] = True
+        count += np.asarray(adj[add].sum(axis=0)).ravel()
+
+
+@dataclass
+class _Verdict:
+    status: NDArray[np.str_]
+    reason: NDArray[np.str_]
+    comps: list[NDArray[np.intp]]
+    mirror: int
+
+
+def _verdict(
+    n: int, fitted: NDArray[np.intp], x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp],
+    r: NDArray[np.float64], s: NDArray[np.float64], keep: NDArray[np.bool_], rng: np.random.Generator,
+) -> _Verdict:
+    """Status of every UAV (graph and mirror tests) for a warm fit of ``fitted``."""
+    status = np.full(n, "unplaced", dtype="<U9")
+    reason = np.full(n, "no start placed it", dtype="<U80")
+    ik, jk = i[keep], j[keep]
+    body = _trilateration_body(fitted.size, ik, jk)
+    if body.all():
+        status[fitted], reason[fitted] = "unique", "globally rigid"
+        comps = [fitted]
+    else:
+        adj = np.zeros((fitted.size, fitted.size), dtype=bool)
+        adj[ik, jk] = adj[jk, ik] = True
+        local, _ = rigid_components(adj, rng=rng)
+        u = uniqueness(adj, local, rng=rng)
+        status[fitted], reason[fitted] = u.status, u.reason
+        comps = [fitted[c] for c in local]
+    main = np.flatnonzero(status[fitted] == "unique")
+    zk = (np.linalg.norm(x[ik] - x[jk], axis=1) - r[keep]) / s[keep]
+    scale = max(1.0, 1.4826 * float(np.median(np.abs(zk))))  # as the cold checks judge it
+    here, there, _ = mirror_test(x, ik, jk, r[keep], s[keep], main)
+    deg = np.bincount(ik, minlength=fitted.size) + np.bincount(jk, minlength=fitted.size)
+    twin = (there - here < DECISIVE_CHI2 * scale**2) & (deg[main] >= 4)
+    status[fitted[main[twin]]] = "ambiguous"
+    reason[fitted[main[twin]]] = "its mirror through its neighbours' plane fits its links as well"
+    return _Verdict(status=status, reason=reason, comps=comps, mirror=int(twin.sum()))
+
+
+def _covariance(
+    cache: WarmCache, positions: NDArray[np.float64], d: NDArray[np.float64], sig: NDArray[np.float64],
+    status: NDArray[np.str_], reason: NDArray[np.str_], links: NDArray[np.int64], i: NDArray[np.intp],
+    j: NDArray[np.intp],
+) -> tuple[NDArray[np.float64], str]:
+    """(L, 3, 3) covariance of the localized UAVs, computed or reused (module docstring);
+    ``status``/``reason`` updated for the UAVs it does not determine or finds weak.
+    ``links`` are this round's as sorted keys a·L + b, ``i``, ``j`` its endpoints (L-indices)."""
+    n = len(positions)
+    loc = status == "unique"
+    cov = np.full((n, 3, 3), np.nan)
+    if loc.sum() < 4:
+        return cov, "none"
+    same = cache.gauge is not None and len(cache.gauge) == n and bool((cache.gauge == loc).all())
+    churn = np.setxor1d(links, cache.links, assume_unique=True).size / max(links.size, 1)
+    if same and loc.sum() >= COV_ALWAYS_BELOW and cache.age < COV_MAX_AGE and churn <= COV_MAX_CHURN:
+        tf = rigid_fit(cache.positions[loc], positions[loc], planarity_tol=0.0)
+        cov[loc] = tf.rotation @ cache.cov[loc] @ tf.rotation.T
+        how = "reused"
+        cache.age += 1
+        cache.reused += 1
+    else:
+        idx = np.flatnonzero(np.isfinite(positions[:, 0]))
+        meas = np.isfinite(d[np.ix_(idx, idx)])
+        cov[idx] = position_covariance(positions[idx], meas, sig[np.ix_(idx, idx)], gauge=loc[idx])
+        soft = loc & ~np.isfinite(cov).all(axis=(1, 2))
+        length = np.linalg.norm(positions[i] - positions[j], axis=1)
+        deg = np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
+        typical = (np.bincount(i, length, n) + np.bincount(j, length, n)) / np.maximum(deg, 1)
+        std = np.sqrt(np.trace(np.where(np.isfinite(cov), cov, 0.0), axis1=1, axis2=2))
+        weak = loc & ~soft & (std > WEAK_STD_FRACTION * typical)
+        status[soft] = "ambiguous"
+        reason[soft] = "the Fisher information at the estimate does not determine it"
+        cache.positions, cache.cov, cache.gauge, cache.weak = positions.copy(), cov.copy(), loc.copy(), weak | soft
+        cache.links, cache.age = links, 0
+        cache.computed += 1
+        how = "computed"
+    weak = cache.weak & loc & (status == "unique")
+    status[weak] = "ambiguous"
+    reason[weak] = "std over 5 % of its link lengths: the linear error bound does not hold"
+    cov[status != "unique"] = np.nan
+    return cov, how
+
+
+def warm_localize(
+    ranges: ArrayLike,
+    prediction: ArrayLike,
+    options: LocalizeOptions | None = None,
+    *,
+    range_sigma: float | ArrayLike = 1.0,
+    cache: WarmCache | None = None,
+    random_state: int = 0,
+) -> LocalizationResult:
+    """One round's relative map, fitted from a predicted map (see the module docstring).
+
+    Parameters
+    ----------
+    ranges : array_like, shape (L, L)
+        As for :func:`localization.localize` (``inf`` = not measured).
+    prediction : array_like, shape (M, 3)
+        Where the UAVs should be now (the tracks' prediction, their frame); NaN rows (and
+        rows beyond M) for UAVs without one.
+    options : LocalizeOptions, optional
+        ``loss`` and ``huber_scale`` are used (the cold refinement's), ``method`` is
+        reported.
+    range_sigma : float or array_like (L, L)
+        Std of one directed range, metres (symmetrized as the cold path does).
+    cache : WarmCache, optional
+        The covariance reused across rounds (updated in place).
+    random_state : int
+        Seeds the full rigidity test when it runs.
+
+    Returns
+    -------
+    LocalizationResult
+        In the prediction's frame (``frame = "relative"``); ``info["warm"]`` has the
+        steps, trimmed links, re-placed UAVs and whether the covariance was reused.
+
+    Raises
+    ------
+    WarmFallback
+        The fit does not explain the ranges (folded prediction, too many misfits, no
+        convergence, too few predicted UAVs): ``str()`` says why. Run the cold path.
+    RangeMatrixError, ConfigError
+        Malformed ranges, prediction or σ.
+    """
+    t0 = time.perf_counter()
+    opts = options or LocalizeOptions()
+    d = as_range_matrix(ranges)
+    n = d.shape[0]
+    pred = np.asarray(prediction, dtype=np.float64)
+    if pred.ndim != 2 or pred.shape[1] != 3 or np.isinf(pred).any():
+        raise ConfigError(f"warm_localize prediction must be (M, 3) finite or NaN rows; got shape {pred.shape}")
+    x0 = np.full((n, 3), np.nan)
+    x0[: min(n, len(pred))] = pred[:n]
+    sig = np.broadcast_to(symmetrized_sigma(ranges, np.asarray(range_sigma, dtype=np.float64)), d.shape)
+    heard = np.isfinite(d).sum(axis=1) > 1
+    x0[~heard] = np.nan
+    if np.isfinite(x0[:, 0]).sum() < max(4, n // 2):
+        raise WarmFallback(f"only {int(np.isfinite(x0[:, 0]).sum())} of {n} UAVs have a prediction")
+    new = int((heard & ~np.isfinite(x0[:, 0])).sum())
+    timings: dict[str, float] = {}
+    rng = np.random.default_rng(random_state)
+    cache = cache if cache is not None else WarmCache()
+    replaced = 0
+    for attempt in range(2):
+        for _ in range(n if (heard & ~np.isfinite(x0[:, 0])).any() else 0):  # new UAVs onto the predicted map, decisive trilateration only
+            grown = place_leftovers(x0, d, sig)
+            if np.isfinite(grown[:, 0]).sum() == np.isfinite(x0[:, 0]).sum():
+                break
+            x0 = grown
+        fitted = np.flatnonzero(np.isfinite(x0[:, 0]))
+        i, j = _edges(d, fitted)
+        if fitted.size < 4 or i.size < 6:
+            raise WarmFallback(f"{fitted.size} predicted UAVs with {i.size} links: nothing to fit")
+        r, s = d[fitted[i], fitted[j]], sig[fitted[i], fitted[j]]
+        t1 = time.perf_counter()
+        fit = _fit(x0[fitted], i, j, r, s, opts)
+        timings["fit"] = timings.get("fit", 0.0) + time.perf_counter() - t1
+        _check_fit(fit, fitted.size)
+        bad = _misfits(fit, i, j, fitted.size, opts.loss == "huber")
+        if not bad.size:
+            break
+        if attempt or bad.size > max(MAX_REPLACED, REPLACED_FRACTION * fitted.size):
+            raise WarmFallback(
+                f"{bad.size} UAV(s)' links misfit at the warm fit{' after re-placing' if attempt else ''}: "
+                "the prediction is folded there"
+            )
+        x0 = np.full((n, 3), np.nan)  # their tracks were wrong: trilaterate them again from the rest
+        x0[fitted] = fit.x
+        x0[fitted[bad]] = np.nan
+        replaced = int(bad.size)
+    t2 = time.perf_counter()
+    positions = np.full((n, 3), np.nan)
+    positions[fitted] = fit.x
+    v = _verdict(n, fitted, fit.x, i, j, r, s, fit.keep, rng)
+    against = contradicted(positions, d, sig)
+    if against.size:
+        near = np.isfinite(d[np.ix_(against, np.arange(n))]).any(axis=0) & (v.status == "unique")
+        v.status[near] = "ambiguous"
+        v.reason[near] = "links of a UAV that could not be placed contradict its neighbourhood"
+    timings["checks"] = time.perf_counter() - t2
+    t3 = time.perf_counter()
+    a, b = fitted[i[fit.keep]], fitted[j[fit.keep]]
+    links = np.sort(np.minimum(a, b).astype(np.int64) * n + np.maximum(a, b))
+    cov, cov_how = _covariance(cache, positions, d, sig, v.status, v.reason, links, fitted[i], fitted[j])
+    timings["covariance"] = time.perf_counter() - t3
+    try:
+        result = LocalizationResult(
+            positions=positions,
+            clusters=[fitted],
+            public_nodes=[],
+            components=v.comps,
+            unplaced=np.flatnonzero(np.isnan(positions[:, 0])),
+            timings={**timings, "total": time.perf_counter() - t0},
+            method=opts.method,
+            info={
+                "status_reason": v.reason,
+                "mirror_ambiguous": v.mirror,
+                "misfit_nodes": 0,
+                "warm": {
+                    "steps": fit.steps, "trimmed": int((~fit.keep).sum()), "new": new, "replaced": replaced,
+                    "covariance": cov_how,
+                },
+            },
+            status=v.status,
+            position_cov=cov,
+        )
+    except ConfigError as exc:  # an internal inconsistency, not the caller's data
+        raise GeometryError(f"warm_localize built an invalid result: {exc}") from exc
+    return result
