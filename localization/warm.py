@@ -75,6 +75,8 @@ __all__ = ["WarmCache", "WarmFallback", "warm_localize"]
 
 MAX_STEPS = 15
 """Chord steps per stage at most (a good start converges in 3–6)."""
+REFACTOR = 3
+"""Factorizations of the normal matrix at most (each followed by up to ``MAX_STEPS`` steps)."""
 HUBER_STEPS = 6
 HUBER_TOL = 0.05
 """The Huber stage only has to find the outliers: at most this many steps, or until no
@@ -215,8 +217,12 @@ def _fit(
                 keep[e] = False
                 degree[i[e]] -= 1
                 degree[j[e]] -= 1
-    x, k, ok = _chord(x, i, j, r, s, keep, lu, None, tol)
-    steps += k
+    for _ in range(REFACTOR):  # far from the start (a first round's zero velocities): a new factor
+        x, k, ok = _chord(x, i, j, r, s, keep, lu, None, tol)
+        steps += k
+        if ok:
+            break
+        lu = _normal_factor(x, i, j, 1.0 / s)
     if ok and not keep.all():  # links trimmed on the looser Huber fit that fit now: back in
         z = np.abs((np.linalg.norm(x[i] - x[j], axis=1) - r) / s)
         back = ~keep & (z <= OUTLIER_Z)
@@ -225,7 +231,7 @@ def _fit(
             x, k, ok = _chord(x, i, j, r, s, keep, lu, None, tol)
             steps += k
     if not ok:
-        raise WarmFallback(f"the warm fit did not converge in {MAX_STEPS} Gauss–Newton steps")
+        raise WarmFallback(f"the warm fit did not converge ({steps} Gauss–Newton steps, {REFACTOR} factorizations)")
     z = (np.linalg.norm(x[i] - x[j], axis=1) - r) / s
     return _Fit(x=x, keep=keep, z=z, steps=steps + k)
 

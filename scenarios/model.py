@@ -441,6 +441,11 @@ class LocalizationSpec(Section):
         With ``[ranging] timing = "timed"``: bring every link to the round's start
         with the tracks' predicted velocities before localizing, its σ widened by the
         velocities' uncertainty (``localization.ranges.ranges_at_epoch``). Default on.
+    warm : bool
+        The station's rounds with live tracks are localized warm, from the tracks'
+        prediction (``localization.warm.warm_localize``), and cold (``localize``) when
+        the warm fit does not explain the ranges, in the first round and with anchors.
+        False: every round cold. A station choice, not a ``LocalizeOptions`` field.
     """
 
     SECTION: ClassVar[str] = "localization"
@@ -452,6 +457,7 @@ class LocalizationSpec(Section):
     completion: str = one_of("edm", COMPLETIONS)
     range_sigma_m: float = real(0.5, lo=0, lo_open=True)
     motion_compensation: bool = flag(True)
+    warm: bool = flag(True)
 
     def options(self) -> LocalizeOptions:
         """The options handed to ``localization.localize`` (σ and seed are per call)."""

@@ -71,6 +71,10 @@ class RoundOutcome:
     (:class:`localization.clocks.ClockEstimate`: every node's offset and skew at the
     round's start, mean-zero gauge, and their σ), the RMS of its offset σ (ns) and skew σ
     (ppm), and the two-way pairs it used; NaN / None / 0 with ideal clocks.
+    ``path`` is how the round was localized (issue 18): ``"warm"`` (from the tracks'
+    prediction, :func:`localization.warm.warm_localize`), ``"cold"`` (``localize``: no
+    live tracks, ``[localization] warm = false``, anchors) or ``"fallback: <reason>"``
+    (the warm fit did not explain the ranges; the cold map was used).
     """
 
     round: int
@@ -110,6 +114,7 @@ class RoundOutcome:
     clock_pairs: int = 0
     clocks: Any = None
     uplink_uavs: int = 0
+    path: str = ""
     latency_s: dict[str, float] = field(default_factory=dict)
     positions: np.ndarray | None = None
     tracks: np.ndarray | None = None
@@ -129,7 +134,8 @@ class RoundOutcome:
         if self.frame == "ned" and math.isfinite(self.rmse_ned_m):
             rmse += f"  NED rmse {self.rmse_ned_m:6.3f} m crlb {self.crlb_ned_m:6.3f} m"
         late = "" if self.complete else ("  (timed out)" if self.timed_out else "  (incomplete)")
-        return f"{head}{counts}{rmse}  latency {1e3 * self.latency_s.get('total', math.nan):7.1f} ms{late}"
+        path = f"  {self.path.split(':')[0]}" if self.path else ""
+        return f"{head}{counts}{rmse}  latency {1e3 * self.latency_s.get('total', math.nan):7.1f} ms{path}{late}"
 
     def to_json(self, *, with_positions: bool) -> dict[str, Any]:
         out = asdict(self)
@@ -155,6 +161,15 @@ class StationSummary:
     tlog_path: str | None = None
     stop_reason: str = ""
     security: dict[str, Any] = field(default_factory=dict)
+    paths: dict[str, Any] = field(default_factory=lambda: {"warm": 0, "cold": 0, "fallback": 0, "reasons": {}})
+    """Rounds localized warm, cold and by a fallback (issue 18), and each fallback reason's count."""
+
+    def count_path(self, path: str) -> None:
+        """Count one round's localization path (``RoundOutcome.path``)."""
+        kind, _, reason = path.partition(": ")
+        self.paths[kind] = self.paths.get(kind, 0) + 1
+        if reason:
+            self.paths["reasons"][reason] = self.paths["reasons"].get(reason, 0) + 1
 
     def write(self, path: str | Path, *, with_positions: bool = True) -> None:
         data = {
@@ -166,6 +181,7 @@ class StationSummary:
             "tlog_path": self.tlog_path,
             "stop_reason": self.stop_reason,
             "security": self.security,
+            "paths": self.paths,
         }
         tmp = Path(f"{path}.tmp")
         tmp.write_text(json.dumps(data, indent=1, default=_json_default))
@@ -206,8 +222,12 @@ class RoundProcessor:
         on_uplink: Callable[[list[Any]], None] | None = None,
     ) -> None:
         from localization.tracking import SwarmTracker
+        from localization.warm import WarmCache
 
         self.options = scenario.localization.options()
+        self.warm = bool(getattr(scenario.localization, "warm", True))
+        self._warm_cache = WarmCache()  # the warm rounds' covariance, reused (localization.warm)
+        self._path_latency: dict[str, float] = {}
         self.range_sigma = float(scenario.localization.range_sigma_m)
         self.period_s = float(scenario.rounds.period_s)
         # links measured at their transmit slots: brought to the round's start (issue 17)
@@ -256,8 +276,6 @@ class RoundProcessor:
         ``now_s`` (the assembler's clock when the round was handed out) gives
         ``latency_s["assembly_wait"]``: how long after its last packet the round closed.
         """
-        from localization import localize
-
         t0 = time.perf_counter()
         sim_time = self._sim_time(rnd)
         expected = rnd.reports_expected
@@ -306,10 +324,7 @@ class RoundProcessor:
             ranges, sigma = self._epoch = self._drop_contradicted(
                 rnd, *self._clocks_removed(out, rnd, sim_time, *self._at_epoch(rnd, sim_time))
             )
-            res = localize(
-                ranges, self.options, range_sigma=sigma, random_state=rnd.round,
-                **self._world(rnd),
-            )
+            res = self._localize(out, rnd, sim_time, ranges, sigma)
             if not len(res.components):
                 raise GeometryError(
                     f"round {rnd.round}: no rigid group of >= 4 UAVs in {rnd.links_received} links"
@@ -327,6 +342,7 @@ class RoundProcessor:
             self._time_ref = (rnd.round, sim_time)
         if res is not None:
             out.latency_s.update({f"localize.{k}": v for k, v in res.timings.items() if k != "total"})
+            out.latency_s.update(self._path_latency)
             out.latency_s["localize"] = t_loc - t0
             out.placed = rnd.num_uavs - len(res.unplaced)
             out.components = len(res.components)
@@ -365,10 +381,53 @@ class RoundProcessor:
             self.recorder.log_metrics(
                 rnd.round, {f"latency/{k}_ms": 1e3 * out.latency_s[k] for k in ("record", "total")}
             )
+        if out.path:
+            self.summary.count_path(out.path)
         self.summary.rounds.append(out)
         if self.on_outcome is not None:
             self.on_outcome(out)
         return out
+
+    def _localize(self, out: RoundOutcome, rnd: AssembledRound, t: float, ranges: np.ndarray, sigma: Any) -> Any:
+        """The round's map: warm from the tracks' prediction when there are live tracks,
+        else (or when the warm fit fails its residual test) cold. Sets ``out.path`` and
+        ``localize.warm`` / ``localize.cold`` (seconds) in ``self._path_latency``."""
+        from localization import localize
+        from localization.warm import WarmFallback, warm_localize
+
+        self._path_latency = {}
+        world = self._world(rnd)
+        tracker = self.tracker
+        reason = ""
+        if self.warm and not world and self._tracks_move(t):
+            t0 = time.perf_counter()
+            try:
+                res = warm_localize(
+                    ranges, tracker.predicted(t), self.options, range_sigma=sigma, cache=self._warm_cache,
+                    random_state=rnd.round,
+                )
+                reason = "" if res.localized.sum() >= 4 else f"{int(res.localized.sum())} UAV(s) localized warm"
+            except WarmFallback as exc:
+                reason = str(exc)
+            self._path_latency["localize.warm"] = time.perf_counter() - t0
+            if not reason:
+                out.path = "warm"
+                return res
+            self.event(rnd.round, f"warm localization fell back to cold: {reason}", level="info")
+        t0 = time.perf_counter()
+        res = localize(ranges, self.options, range_sigma=sigma, random_state=rnd.round, **world)
+        self._path_latency["localize.cold"] = time.perf_counter() - t0
+        out.path = f"fallback: {reason}" if reason else "cold"
+        return res
+
+    def _tracks_move(self, t: float) -> bool:
+        """Live tracks (>= 4) with velocities (two rounds seen: a one-round track's
+        prediction is off by the UAV's speed × period) that ``t`` does not precede."""
+        tracker = self.tracker
+        if tracker is None or tracker.t_s is None or t < tracker.t_s or len(tracker.track_ids) < 4:
+            return False
+        vstd = tracker.velocity_std_mps
+        return bool(np.nanmedian(vstd) < 0.5 * tracker.init_velocity_std_mps)
 
     def _at_epoch(self, rnd: AssembledRound, t: float) -> tuple[np.ndarray, Any]:
         """The round's ranges at its start and their σ (issue 17).
