@@ -441,8 +441,14 @@ class SwarmTracker:
         Q = Q_discrete_white_noise(
             dim=2, dt=dt, var=self.accel_std_mps2**2, block_size=_DIM, order_by_dim=False
         )
-        for track in self._tracks.values():
-            track.kf.predict(F=F, Q=Q)
+        # filterpy's predict (x ← F x, P ← F P Fᵀ + Q) for every track at once
+        tracks = list(self._tracks.values())
+        x = np.stack([t.kf.x for t in tracks])
+        p = np.stack([t.kf.P for t in tracks])
+        x = F @ x
+        p = F @ p @ F.T + Q
+        for t, xi, pi in zip(tracks, x, p, strict=True):
+            t.kf.x, t.kf.P = xi, pi
 
     def _result(
         self,
@@ -634,14 +640,58 @@ class SwarmTracker:
         gated = np.zeros(n, dtype=bool)
         outliers = np.zeros(n, dtype=bool)
         before = {i: t.kf.x[_DIM:, 0].copy() for i, t in self._tracks.items()}
-        for group, _ in fits:
-            for i in map(int, group):
-                seen.add(i)
-                self._update_track(i, aligned[i], inliers, opened, gated, outliers)
+        ids = np.concatenate([group for group, _ in fits]).astype(int)
+        seen.update(ids.tolist())
+        self._update_tracks(ids, aligned, inliers, opened, gated, outliers)
         self._count_misses(seen)
         if not self._fixed_frame:
             self._fix_velocity_gauge(inliers & ~opened, before)
         return self._result("aligned", aligned, inliers, opened, fits[0][1], gated, outliers)
+
+    def _update_tracks(
+        self,
+        ids: np.ndarray,
+        aligned: np.ndarray,
+        inliers: np.ndarray,
+        opened: np.ndarray,
+        gated: np.ndarray,
+        outliers: np.ndarray,
+    ) -> None:
+        """:meth:`_update_track` for many tracks: the gate and filterpy's update (Joseph
+        form) batched over the tracks whose measurement passes; the rest one by one."""
+        known = np.array([i in self._tracks for i in ids.tolist()], dtype=bool)
+        idx = ids[known]
+        if idx.size:
+            tracks = [self._tracks[i] for i in idx.tolist()]
+            x = np.stack([t.kf.x[:, 0] for t in tracks])
+            p = np.stack([t.kf.P for t in tracks])
+            r = np.broadcast_to(self._R, (idx.size, _DIM, _DIM)).copy()
+            if self._Rs is not None:
+                inside = idx < len(self._Rs)
+                own = np.zeros(idx.size, dtype=bool)
+                own[inside] = np.isfinite(self._Rs[idx[inside]]).all(axis=(1, 2))
+                r[own] = self._Rs[idx[own]]
+            z = aligned[idx]
+            y = z - x[:, :_DIM]
+            s_mat = p[:, :_DIM, :_DIM] + r
+            d2 = np.einsum("ma,ma->m", y, np.linalg.solve(s_mat, y[..., None])[..., 0])
+            ok = d2 <= self.gate_sigma**2
+            if ok.any():
+                pht = p[ok][:, :, :_DIM]  # P Hᵀ
+                k = pht @ np.linalg.inv(s_mat[ok])
+                xn = x[ok] + np.einsum("mab,mb->ma", k, y[ok])
+                ikh = np.eye(2 * _DIM) - np.concatenate([k, np.zeros_like(k)], axis=2)  # I − K H
+                pn = ikh @ p[ok] @ np.transpose(ikh, (0, 2, 1)) + k @ r[ok] @ np.transpose(k, (0, 2, 1))
+                for i, xi, pi, ri in zip(idx[ok].tolist(), xn, pn, r[ok], strict=True):
+                    track = self._tracks[i]
+                    track.kf.x, track.kf.P, track.kf.R = xi[:, None], pi, ri
+                    track.rejected = track.missed = 0
+                    track.last_rejected = None
+                inliers[idx[ok]] = True
+            for i in idx[~ok].tolist():
+                self._update_track(i, aligned[i], inliers, opened, gated, outliers)
+        for i in ids[~known].tolist():
+            self._update_track(i, aligned[i], inliers, opened, gated, outliers)
 
     def _update_track(
         self,
@@ -725,13 +775,16 @@ class SwarmTracker:
 
         increments = np.array([self._tracks[i].kf.x[_DIM:, 0] - before[i] for i in ids])
         common, omega = rigid(increments)
-        for i, ri in zip(ids, r, strict=True):
-            self._tracks[i].kf.x[_DIM:, 0] -= common + np.cross(omega, ri)
+        fix = common + np.cross(omega, r)
+        for i, f in zip(ids, fix, strict=True):
+            self._tracks[i].kf.x[_DIM:, 0] -= f
         common, omega = rigid(np.array([self._tracks[i].kf.x[_DIM:, 0] for i in ids]))
         bleed = 1.0 - math.exp(-self._last_dt / _GAUGE_TIME_S)
-        for track in self._tracks.values():
-            x = track.kf.x
-            x[_DIM:, 0] -= bleed * (common + np.cross(omega, x[:_DIM, 0] - centre))
+        tracks = list(self._tracks.values())
+        pos = np.array([t.kf.x[:_DIM, 0] for t in tracks])
+        fix = bleed * (common + np.cross(omega, pos - centre))
+        for track, f in zip(tracks, fix, strict=True):
+            track.kf.x[_DIM:, 0] -= f
 
     def _count_misses(self, seen: set[int]) -> None:
         for i in list(self._tracks):
