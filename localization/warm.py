@@ -75,6 +75,9 @@ __all__ = ["WarmCache", "WarmFallback", "warm_localize"]
 
 MAX_STEPS = 15
 """Chord steps per stage at most (a good start converges in 3–6)."""
+ATTEMPTS = 3
+"""Fits per round at most: the predicted UAVs; again with the new and re-placed ones; a
+last one to confirm them (misfits there: a fold)."""
 REFACTOR = 3
 """Factorizations of the normal matrix at most (each followed by up to ``MAX_STEPS`` steps)."""
 HUBER_STEPS = 6
@@ -248,6 +251,24 @@ def _misfits(fit: _Fit, i: NDArray[np.intp], j: NDArray[np.intp], n: int, robust
     alldeg = np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
     flagged = nbad > 0.25 * alldeg if robust else nbad > 0
     return np.flatnonzero(bad_chi | flagged)
+
+
+def _off_prediction(x0: NDArray[np.float64], d: NDArray[np.float64], sig: NDArray[np.float64]) -> NDArray[np.intp]:
+    """Predicted UAVs most of whose links contradict the prediction far beyond its own
+    spread (a track that followed a bad map node, or a fold): fitted from there, one
+    such UAV can hold the whole fit in a local minimum."""
+    pred = np.flatnonzero(np.isfinite(x0[:, 0]))
+    i, j = _edges(d, pred)
+    if not i.size:
+        return np.zeros(0, dtype=np.intp)
+    a, b = pred[i], pred[j]
+    z = np.abs((np.linalg.norm(x0[a] - x0[b], axis=1) - d[a, b]) / sig[a, b])
+    scale = max(1.0, 1.4826 * float(np.median(z)))  # the prediction's own error, in σ
+    gross = z > 2.0 * OUTLIER_Z * scale
+    n = len(x0)
+    deg = np.bincount(a, minlength=n) + np.bincount(b, minlength=n)
+    many = np.bincount(a[gross], minlength=n) + np.bincount(b[gross], minlength=n)
+    return np.flatnonzero((deg > 0) & (many > 0.5 * deg))
 
 
 def _check_fit(fit: _Fit, n: int) -> None:
@@ -435,13 +456,12 @@ def warm_localize(
     timings: dict[str, float] = {}
     rng = np.random.default_rng(random_state)
     cache = cache if cache is not None else WarmCache()
-    replaced = 0
-    for attempt in range(2):
-        for _ in range(n if (heard & ~np.isfinite(x0[:, 0])).any() else 0):  # new UAVs onto the predicted map, decisive trilateration only
-            grown = place_leftovers(x0, d, sig)
-            if np.isfinite(grown[:, 0]).sum() == np.isfinite(x0[:, 0]).sum():
-                break
-            x0 = grown
+    off = _off_prediction(x0, d, sig)
+    if off.size > max(MAX_REPLACED, REPLACED_FRACTION * n):
+        raise WarmFallback(f"{off.size} UAV(s)' links contradict the prediction: the prediction is folded")
+    x0[off] = np.nan  # placed again from the fitted others, like new UAVs
+    replaced = int(off.size)
+    for attempt in range(ATTEMPTS):
         fitted = np.flatnonzero(np.isfinite(x0[:, 0]))
         i, j = _edges(d, fitted)
         if fitted.size < 4 or i.size < 6:
@@ -452,17 +472,26 @@ def warm_localize(
         timings["fit"] = timings.get("fit", 0.0) + time.perf_counter() - t1
         _check_fit(fit, fitted.size)
         bad = _misfits(fit, i, j, fitted.size, opts.loss == "huber")
-        if not bad.size:
-            break
-        if attempt or bad.size > max(MAX_REPLACED, REPLACED_FRACTION * fitted.size):
+        if bad.size and (attempt == ATTEMPTS - 1 or bad.size > max(MAX_REPLACED, REPLACED_FRACTION * fitted.size)):
             raise WarmFallback(
                 f"{bad.size} UAV(s)' links misfit at the warm fit{' after re-placing' if attempt else ''}: "
                 "the prediction is folded there"
             )
-        x0 = np.full((n, 3), np.nan)  # their tracks were wrong: trilaterate them again from the rest
-        x0[fitted] = fit.x
-        x0[fitted[bad]] = np.nan
-        replaced = int(bad.size)
+        replaced += int(bad.size)
+        # new UAVs, and those whose track was wrong, trilaterated onto the fitted map
+        # (decisively: a UAV whose mirror fits as well waits), then everything refitted
+        grown = np.full((n, 3), np.nan)
+        grown[fitted] = fit.x
+        grown[fitted[bad]] = np.nan
+        before = np.isfinite(grown[:, 0]).sum()
+        for _ in range(n if attempt < ATTEMPTS - 1 and (heard & ~np.isfinite(grown[:, 0])).any() else 0):
+            nxt = place_leftovers(grown, d, sig)
+            if np.isfinite(nxt[:, 0]).sum() == np.isfinite(grown[:, 0]).sum():
+                break
+            grown = nxt
+        if not bad.size and np.isfinite(grown[:, 0]).sum() == before:
+            break
+        x0 = grown
     t2 = time.perf_counter()
     positions = np.full((n, 3), np.nan)
     positions[fitted] = fit.x

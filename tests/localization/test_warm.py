@@ -1,0 +1,120 @@
+"""Warm localization from a predicted map (issue 18): same map as cold, honest fallbacks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from localization import LocalizeOptions, WarmCache, WarmFallback, localize, warm_localize
+from localization.metrics import localized_errors
+from localization.synthetic import box_swarm, knn_graph, measured_ranges
+from swarmloc.errors import ConfigError
+
+SIGMA = 0.4
+OPTS = LocalizeOptions(method="patch-sync", loss="huber")
+
+
+def _flat(rng: np.random.Generator, n: int = 60) -> tuple[np.ndarray, np.ndarray]:
+    """A flat k-nearest swarm (the station's large-swarm geometry, small) and its velocities."""
+    p = box_swarm(n, size_m=(700.0, 700.0, 300.0), rng=rng)
+    heading = rng.uniform(0, 2 * np.pi, n)
+    v = 10.0 * np.column_stack([np.cos(heading), np.sin(heading), 0.1 * rng.normal(size=n)])
+    return p, v
+
+
+def _ranges(p: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    return measured_ranges(p, knn_graph(p, 12), sigma_m=SIGMA, rng=rng)
+
+
+def _rmse(res, truth: np.ndarray) -> float:
+    err = localized_errors(res.positions, truth, res.localized)
+    return float(np.sqrt(np.nanmean(err[res.localized] ** 2)))
+
+
+def _prediction(truth: np.ndarray, rng: np.random.Generator, std_m: float = 0.8) -> np.ndarray:
+    """A track-like prediction: the truth in another frame, ~std_m off per axis."""
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    return (truth + std_m * rng.normal(size=truth.shape)) @ q + rng.normal(scale=200.0, size=3)
+
+
+def test_warm_rounds_of_a_moving_swarm_match_cold(rng: np.random.Generator) -> None:
+    p, v = _flat(rng)
+    cache = WarmCache()
+    for r in range(3):
+        truth = p + v * r
+        d = _ranges(truth, rng)
+        warm = warm_localize(d, _prediction(truth, rng), OPTS, range_sigma=SIGMA, cache=cache)
+        cold = localize(d, OPTS, range_sigma=SIGMA)
+        # the same objective on the same links, both at its minimum: the same map up to
+        # the steps' tolerance (1e-3 σ), so the RMSEs agree to well under 2 %
+        assert warm.localized.sum() == cold.localized.sum() >= 0.9 * len(p)
+        assert _rmse(warm, truth) == pytest.approx(_rmse(cold, truth), rel=0.02)
+        # and its predicted errors are cold's too (same Fisher information, same gauge)
+        np.testing.assert_allclose(
+            np.nanmean(warm.position_std_m**2), np.nanmean(cold.position_std_m**2), rtol=0.02
+        )
+        assert warm.info["warm"]["new"] == 0 and warm.frame == "relative"
+
+
+def test_a_folded_prediction_falls_back_with_the_reason(rng: np.random.Generator) -> None:
+    p, _ = _flat(rng)
+    d = _ranges(p, rng)
+    folded = p + 0.5 * rng.normal(size=p.shape)
+    west = p[:, 0] < np.median(p[:, 0])
+    folded[west, 2] = 2 * p[:, 2].mean() - folded[west, 2]  # half the swarm mirrored in height
+    with pytest.raises(WarmFallback, match="misfit|chi-square|did not converge"):
+        warm_localize(d, folded, OPTS, range_sigma=SIGMA)
+
+
+def test_uavs_without_a_track_are_trilaterated_and_judged(rng: np.random.Generator) -> None:
+    p, _ = _flat(rng)
+    d = _ranges(p, rng)
+    pred = _prediction(p, rng)
+    pred[[3, 17]] = np.nan
+    res = warm_localize(d, pred[:-1], OPTS, range_sigma=SIGMA)  # the last UAV: beyond the prediction
+    assert res.info["warm"]["new"] == 3
+    placed = np.isfinite(res.positions[:, 0])
+    assert placed[[3, 17, len(p) - 1]].all()
+    assert _rmse(res, p) < 3 * SIGMA
+
+
+def test_a_wrong_track_is_placed_again_from_the_others(rng: np.random.Generator) -> None:
+    p, _ = _flat(rng)
+    d = _ranges(p, rng)
+    pred = p + 0.5 * rng.normal(size=p.shape)
+    pred[7] += np.array([40.0, -30.0, 25.0])  # a bad map node the tracker kept
+    res = warm_localize(d, pred, OPTS, range_sigma=SIGMA)
+    assert res.info["warm"]["replaced"] >= 1
+    assert res.localized[7]
+    err = localized_errors(res.positions, p, res.localized)
+    assert err[7] < 3.0
+
+
+def test_a_silent_uav_is_unplaced_not_guessed(rng: np.random.Generator) -> None:
+    p, _ = _flat(rng)
+    d = _ranges(p, rng)
+    d[5, :] = d[:, 5] = np.inf
+    d[5, 5] = 0.0
+    res = warm_localize(d, p + 0.5 * rng.normal(size=p.shape), OPTS, range_sigma=SIGMA)
+    assert res.status[5] == "unplaced" and 5 in res.unplaced and np.isnan(res.position_std_m[5])
+
+
+def test_the_covariance_is_reused_on_a_large_swarm_and_stays_close(rng: np.random.Generator) -> None:
+    p = box_swarm(300, size_m=(1700.0, 1700.0, 300.0), rng=rng)
+    cache = WarmCache()
+    first = warm_localize(_ranges(p, rng), p + 0.5 * rng.normal(size=p.shape), OPTS, range_sigma=SIGMA, cache=cache)
+    moved = p + 0.5 * rng.normal(size=p.shape)  # the same links (knn of p), new noise
+    second = warm_localize(
+        measured_ranges(p, knn_graph(p, 12), sigma_m=SIGMA, rng=rng), moved, OPTS, range_sigma=SIGMA, cache=cache
+    )
+    assert first.info["warm"]["covariance"] == "computed" and second.info["warm"]["covariance"] == "reused"
+    both = first.localized & second.localized
+    np.testing.assert_allclose(second.position_std_m[both], first.position_std_m[both], rtol=0.05)
+
+
+def test_a_malformed_prediction_is_one_clear_error(rng: np.random.Generator) -> None:
+    p, _ = _flat(rng, 20)
+    with pytest.raises(ConfigError, match="prediction must be"):
+        warm_localize(_ranges(p, rng), p[:, :2], OPTS, range_sigma=SIGMA)
+    with pytest.raises(WarmFallback, match="have a prediction"):
+        warm_localize(_ranges(p, rng), np.full((20, 3), np.nan), OPTS, range_sigma=SIGMA)
