@@ -92,6 +92,10 @@ PER_UAV_QUANTILE = 1e-4
 MAX_REPLACED = 5
 REPLACED_FRACTION = 0.02
 """More misfitting UAVs than max(``MAX_REPLACED``, this fraction of the fitted ones): a fold."""
+MIRROR_SAFE = 10.0
+MIRROR_EVERY = 5
+"""A UAV's mirror test is repeated when its neighbours changed, its last Δχ² was under
+``MIRROR_SAFE`` × ``DECISIVE_CHI2``, or every ``MIRROR_EVERY`` rounds (by id, in turn)."""
 COV_MAX_AGE = 5
 """Rounds a cached covariance is reused at most."""
 COV_MAX_CHURN = 0.10
@@ -110,7 +114,8 @@ class WarmFallback(SwarmlocError):
 class WarmCache:
     """What one warm round hands the next: the covariance last computed, the map, the
     localized set (its gauge) and the links it was computed on, and the UAVs its weak-std
-    rule took out. Counters: how often it was ``computed`` and ``reused``."""
+    rule took out; each UAV's last mirror-test Δχ² and its neighbours' signature (count,
+    Σ id, Σ id²). Counters: covariance ``computed`` / ``reused``, UAVs ``mirror_tested``."""
 
     positions: NDArray[np.float64] | None = None
     cov: NDArray[np.float64] | None = None
@@ -120,6 +125,10 @@ class WarmCache:
     age: int = 0
     reused: int = 0
     computed: int = 0
+    mirror_gap: NDArray[np.float64] | None = None
+    mirror_sig: NDArray[np.float64] | None = None
+    rounds: int = 0
+    mirror_tested: int = 0
 
 
 @dataclass
@@ -130,11 +139,15 @@ class _Fit:
     steps: int
 
 
-def _edges(d: NDArray[np.float64], nodes: NDArray[np.intp]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-    """Links among ``nodes`` as local indices, each once."""
-    sub = np.isfinite(d[np.ix_(nodes, nodes)])
-    i, j = np.nonzero(np.triu(sub, k=1))
-    return i, j
+def _edges(
+    gi: NDArray[np.intp], gj: NDArray[np.intp], nodes: NDArray[np.intp], n: int
+) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """The round's links (``gi < gj``, L-indices) among ``nodes``, as indices into ``nodes``."""
+    local = np.full(n, -1)
+    local[nodes] = np.arange(nodes.size)
+    a, b = local[gi], local[gj]
+    use = (a >= 0) & (b >= 0)
+    return a[use], b[use]
 
 
 def _normal_factor(x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], inv: NDArray[np.float64]) -> tuple:
@@ -253,12 +266,14 @@ def _misfits(fit: _Fit, i: NDArray[np.intp], j: NDArray[np.intp], n: int, robust
     return np.flatnonzero(bad_chi | flagged)
 
 
-def _off_prediction(x0: NDArray[np.float64], d: NDArray[np.float64], sig: NDArray[np.float64]) -> NDArray[np.intp]:
+def _off_prediction(
+    x0: NDArray[np.float64], d: NDArray[np.float64], sig: NDArray[np.float64], gi: NDArray[np.intp], gj: NDArray[np.intp]
+) -> NDArray[np.intp]:
     """Predicted UAVs most of whose links contradict the prediction far beyond its own
     spread (a track that followed a bad map node, or a fold): fitted from there, one
     such UAV can hold the whole fit in a local minimum."""
     pred = np.flatnonzero(np.isfinite(x0[:, 0]))
-    i, j = _edges(d, pred)
+    i, j = _edges(gi, gj, pred, len(x0))
     if not i.size:
         return np.zeros(0, dtype=np.intp)
     a, b = pred[i], pred[j]
@@ -285,33 +300,35 @@ def _check_fit(fit: _Fit, n: int) -> None:
 
 
 def _trilateration_body(n: int, i: NDArray[np.intp], j: NDArray[np.intp]) -> NDArray[np.bool_]:
-    """Nodes a 4-clique grown by nodes with >= 4 links into it reaches (sparse, O(E))."""
-    adj = scipy.sparse.coo_matrix((np.ones(2 * i.size, dtype=np.int32), (np.r_[i, j], np.r_[j, i])), shape=(n, n)).tocsr()
+    """Nodes a 4-clique grown by nodes with >= 4 links into it reaches.
+
+    On a dense (n, n) bool adjacency: each node enters once, so the growth costs
+    O(n²) bool operations in all — 1–2 ms at L = 1000, less than CSR slicing (measured)."""
+    adj = np.zeros((n, n), dtype=bool)
+    adj[i, j] = adj[j, i] = True
     body = np.zeros(n, dtype=bool)
-    deg = np.diff(adj.indptr)
+    deg = adj.sum(axis=1)
     seed = None
     for v in np.argsort(-deg)[:5]:
-        nb = adj.indices[adj.indptr[v] : adj.indptr[v + 1]]
-        sub = (adj[nb][:, nb].toarray() > 0).astype(np.int32)
-        tri = np.argwhere(np.triu((sub @ sub) * sub, k=1) > 0)  # linked neighbours with a common one
-        sub = sub > 0
-        for a, b in tri:
-            c = np.flatnonzero(sub[a] & sub[b])
-            if c.size:
-                seed = [int(v), int(nb[a]), int(nb[b]), int(nb[c[0]])]
-                break
-        if seed is not None:
+        nb = np.flatnonzero(adj[v])
+        sub = adj[np.ix_(nb, nb)]
+        common = (sub.astype(np.int32) @ sub.astype(np.int32)) * sub  # linked neighbours, common neighbours
+        pairs = np.argwhere(np.triu(common, k=1) > 0)
+        if pairs.size:
+            a, b = pairs[0]
+            c = np.flatnonzero(sub[a] & sub[b])[0]
+            seed = [int(v), int(nb[a]), int(nb[b]), int(nb[c])]
             break
     if seed is None:
         return body
     body[seed] = True
-    count = np.asarray(adj[seed].sum(axis=0)).ravel()
+    count = adj[seed].sum(axis=0)
     while True:
         add = np.flatnonzero(~body & (count >= 4))
         if not add.size:
             return body
         body[add] = True
-        count += np.asarray(adj[add].sum(axis=0)).ravel()
+        count += adj[add].sum(axis=0)
 
 
 @dataclass
@@ -325,6 +342,7 @@ class _Verdict:
 def _verdict(
     n: int, fitted: NDArray[np.intp], x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp],
     r: NDArray[np.float64], s: NDArray[np.float64], keep: NDArray[np.bool_], rng: np.random.Generator,
+    cache: WarmCache,
 ) -> _Verdict:
     """Status of every UAV (graph and mirror tests) for a warm fit of ``fitted``."""
     status = np.full(n, "unplaced", dtype="<U9")
@@ -344,12 +362,39 @@ def _verdict(
     main = np.flatnonzero(status[fitted] == "unique")
     zk = (np.linalg.norm(x[ik] - x[jk], axis=1) - r[keep]) / s[keep]
     scale = max(1.0, 1.4826 * float(np.median(np.abs(zk))))  # as the cold checks judge it
-    here, there, _ = mirror_test(x, ik, jk, r[keep], s[keep], main)
     deg = np.bincount(ik, minlength=fitted.size) + np.bincount(jk, minlength=fitted.size)
-    twin = (there - here < DECISIVE_CHI2 * scale**2) & (deg[main] >= 4)
+    gap = _mirror_gaps(cache, n, fitted, x, ik, jk, r[keep], s[keep], main) / scale**2
+    twin = (gap < DECISIVE_CHI2) & (deg[main] >= 4)
     status[fitted[main[twin]]] = "ambiguous"
     reason[fitted[main[twin]]] = "its mirror through its neighbours' plane fits its links as well"
     return _Verdict(status=status, reason=reason, comps=comps, mirror=int(twin.sum()))
+
+
+def _mirror_gaps(
+    cache: WarmCache, n: int, fitted: NDArray[np.intp], x: NDArray[np.float64], ik: NDArray[np.intp],
+    jk: NDArray[np.intp], r: NDArray[np.float64], s: NDArray[np.float64], main: NDArray[np.intp],
+) -> NDArray[np.float64]:
+    """χ²(mirror) − χ²(here) of the ``main`` UAVs (:func:`localization.verify.mirror_test`),
+    retested only where it may have changed (module docstring): the UAVs whose neighbours
+    changed, whose last gap was within ``MIRROR_SAFE`` × ``DECISIVE_CHI2``, or whose turn it is
+    (every UAV at least every ``MIRROR_EVERY`` rounds); the others keep their last gap."""
+    ids = fitted[main]
+    nb = np.r_[fitted[jk], fitted[ik]] + 1.0  # each link from both ends, ids from 1
+    end = np.r_[fitted[ik], fitted[jk]]
+    sig = np.stack([np.bincount(end, minlength=n), np.bincount(end, nb, n), np.bincount(end, nb**2, n)], axis=1)
+    cache.rounds += 1
+    if cache.mirror_gap is None or len(cache.mirror_gap) != n:
+        cache.mirror_gap, cache.mirror_sig = np.full(n, -np.inf), np.zeros((n, 3))
+    redo = (
+        (sig[ids] != cache.mirror_sig[ids]).any(axis=1)
+        | (cache.mirror_gap[ids] < MIRROR_SAFE * DECISIVE_CHI2)
+        | (ids % MIRROR_EVERY == cache.rounds % MIRROR_EVERY)
+    )
+    here, there, _ = mirror_test(x, ik, jk, r, s, main[redo])
+    cache.mirror_gap[ids[redo]] = there - here
+    cache.mirror_sig[ids] = sig[ids]
+    cache.mirror_tested += int(redo.sum())
+    return cache.mirror_gap[ids].copy()
 
 
 def _covariance(
@@ -456,14 +501,15 @@ def warm_localize(
     timings: dict[str, float] = {}
     rng = np.random.default_rng(random_state)
     cache = cache if cache is not None else WarmCache()
-    off = _off_prediction(x0, d, sig)
+    gi, gj = np.nonzero(np.triu(np.isfinite(d), k=1))
+    off = _off_prediction(x0, d, sig, gi, gj)
     if off.size > max(MAX_REPLACED, REPLACED_FRACTION * n):
         raise WarmFallback(f"{off.size} UAV(s)' links contradict the prediction: the prediction is folded")
     x0[off] = np.nan  # placed again from the fitted others, like new UAVs
     replaced = int(off.size)
     for attempt in range(ATTEMPTS):
         fitted = np.flatnonzero(np.isfinite(x0[:, 0]))
-        i, j = _edges(d, fitted)
+        i, j = _edges(gi, gj, fitted, n)
         if fitted.size < 4 or i.size < 6:
             raise WarmFallback(f"{fitted.size} predicted UAVs with {i.size} links: nothing to fit")
         r, s = d[fitted[i], fitted[j]], sig[fitted[i], fitted[j]]
@@ -495,7 +541,7 @@ def warm_localize(
     t2 = time.perf_counter()
     positions = np.full((n, 3), np.nan)
     positions[fitted] = fit.x
-    v = _verdict(n, fitted, fit.x, i, j, r, s, fit.keep, rng)
+    v = _verdict(n, fitted, fit.x, i, j, r, s, fit.keep, rng, cache)
     against = contradicted(positions, d, sig)
     if against.size:
         near = np.isfinite(d[np.ix_(against, np.arange(n))]).any(axis=0) & (v.status == "unique")
