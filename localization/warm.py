@@ -49,6 +49,7 @@ The anchored (NED) path is not warm yet: with anchors the station stays cold.
 
 from __future__ import annotations
 
+import inspect
 import time
 from dataclasses import dataclass, field
 
@@ -64,8 +65,8 @@ from .crlb import gauge_basis, position_covariance
 from .options import LocalizeOptions
 from .pipeline import LocalizationResult
 from .procrustes import rigid_fit
-from .ranges import as_range_matrix, symmetrized_sigma
-from .refine import MIN_INLIER_DEGREE, OUTLIER_Z, fit_is_plausible
+from .ranges import as_range_matrix
+from .refine import MIN_INLIER_DEGREE, OUTLIER_Z, fit_is_plausible, lm_direct
 from .rigidity import rigid_components
 from .sync import contradicted, place_leftovers
 from .uniqueness import uniqueness
@@ -73,14 +74,18 @@ from .verify import DECISIVE_CHI2, MAX_OUTLIER_FRACTION, WEAK_STD_FRACTION, mirr
 
 __all__ = ["WarmCache", "WarmFallback", "warm_localize"]
 
-MAX_STEPS = 15
-"""Chord steps per stage at most (a good start converges in 3–6)."""
+MAX_STEPS = 10
+"""Gauss–Newton steps per stage at most (a good start converges in 2–4)."""
+CG_ITER = 30
+CG_RTOL = 1e-3
+"""Conjugate-gradient iterations per Gauss–Newton step at most, and their relative tolerance."""
+_CG_TOL = "rtol" if "rtol" in inspect.signature(scipy.sparse.linalg.cg).parameters else "tol"  # scipy < 1.12: tol
 ATTEMPTS = 3
 """Fits per round at most: the predicted UAVs; again with the new and re-placed ones; a
 last one to confirm them (misfits there: a fold)."""
-REFACTOR = 3
-"""Factorizations of the normal matrix at most (each followed by up to ``MAX_STEPS`` steps)."""
-HUBER_STEPS = 6
+LM_STEPS = 50
+"""Damped LM steps at most where the chord steps did not converge (the cold refinement's)."""
+HUBER_STEPS = 3
 HUBER_TOL = 0.05
 """The Huber stage only has to find the outliers: at most this many steps, or until no
 UAV moves by more than this fraction of the median σ (its IRLS converges slowly on a
@@ -98,8 +103,10 @@ MIRROR_EVERY = 5
 ``MIRROR_SAFE`` × ``DECISIVE_CHI2``, or every ``MIRROR_EVERY`` rounds (by id, in turn)."""
 COV_MAX_AGE = 5
 """Rounds a cached covariance is reused at most."""
-COV_MAX_CHURN = 0.10
+COV_MAX_CHURN = 0.5
 """Fraction of links changed since the cached covariance beyond which it is recomputed."""
+COV_GAUGE_SLACK = 0.01
+"""A cached covariance whose gauge held up to this fraction more UAVs is still reused."""
 COV_ALWAYS_BELOW = 250
 """Below this many localized UAVs the covariance is recomputed every round (dense, cheap)."""
 _FLOOR = 1e-6
@@ -139,15 +146,66 @@ class _Fit:
     steps: int
 
 
+class _Links:
+    """One round's links, each once (``i < j``), symmetrized as :func:`as_range_matrix` and
+    :func:`symmetrized_sigma` do, from the directed (L, L) matrix without its dense copies
+    (those cost ~40 ms at L = 1000, measured); the dense ones built only when needed
+    (trilateration, contradiction test, covariance)."""
+
+    def __init__(self, ranges: ArrayLike, sigma: float | ArrayLike) -> None:
+        raw = np.asarray(ranges, dtype=np.float64) if isinstance(ranges, np.ndarray) else None
+        n = raw.shape[0] if raw is not None and raw.ndim == 2 else 0
+        if (
+            raw is None or raw.ndim != 2 or raw.shape != (n, n) or n < 4 or np.isnan(raw).any()
+            or (raw < 0).any() or (np.diagonal(raw) != 0).any()
+        ):
+            as_range_matrix(ranges)  # its precise error for the malformed matrix
+            raw = np.asarray(ranges, dtype=np.float64)
+            n = raw.shape[0]
+        sig = np.asarray(sigma, dtype=np.float64)
+        if sig.ndim == 2 and sig.shape != raw.shape:
+            raise ConfigError(f"range_sigma must be a float or an {raw.shape} array; got shape {sig.shape}")
+        if sig.ndim not in (0, 2) or not np.all(np.isfinite(sig) & (sig > 0)):
+            raise ConfigError(f"range_sigma must be finite metres > 0; got shape {sig.shape}")
+        self.raw, self.sigma, self.n = raw, sig, n
+        fi, fj = np.nonzero(np.isfinite(raw))
+        off = fi != fj
+        key = np.unique(np.minimum(fi[off], fj[off]).astype(np.int64) * n + np.maximum(fi[off], fj[off]))
+        self.i, self.j = (key // n).astype(np.intp), (key % n).astype(np.intp)
+        dij, dji = raw[self.i, self.j], raw[self.j, self.i]
+        fwd, bwd = np.isfinite(dij), np.isfinite(dji)
+        self.r = np.where(fwd & bwd, 0.5 * (dij + dji), np.where(fwd, dij, dji))
+        if sig.ndim == 0:
+            sij = sji = np.full(key.size, float(sig))
+        else:
+            sij, sji = sig[self.i, self.j], sig[self.j, self.i]
+        two = fwd & bwd & (dij != dji)  # an exactly equal pair is one measurement written twice
+        self.s = np.where(two, 0.5 * np.sqrt(sij**2 + sji**2), np.where(fwd, sij, sji))
+        self.degree = np.bincount(self.i, minlength=n) + np.bincount(self.j, minlength=n)
+        self._dense: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+
+    def dense(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The symmetric (L, L) ranges (``inf`` = none) and their σ."""
+        if self._dense is None:
+            d = np.full((self.n, self.n), np.inf)
+            sig = np.ones((self.n, self.n))
+            d[self.i, self.j] = d[self.j, self.i] = self.r
+            sig[self.i, self.j] = sig[self.j, self.i] = self.s
+            np.fill_diagonal(d, 0.0)
+            self._dense = (d, sig)
+        return self._dense
+
+
 def _edges(
     gi: NDArray[np.intp], gj: NDArray[np.intp], nodes: NDArray[np.intp], n: int
-) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-    """The round's links (``gi < gj``, L-indices) among ``nodes``, as indices into ``nodes``."""
+) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.bool_]]:
+    """The round's links (``gi < gj``, L-indices) among ``nodes``, as indices into ``nodes``,
+    and which of the round's links they are."""
     local = np.full(n, -1)
     local[nodes] = np.arange(nodes.size)
     a, b = local[gi], local[gj]
     use = (a >= 0) & (b >= 0)
-    return a[use], b[use]
+    return a[use], b[use], use
 
 
 def _normal_factor(x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], inv: NDArray[np.float64]) -> tuple:
@@ -166,50 +224,76 @@ def _normal_factor(x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.in
     return lu, gauge_basis(x)
 
 
-def _chord(
+def _gauss_newton(
     x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], r: NDArray[np.float64], s: NDArray[np.float64],
     keep: NDArray[np.bool_], factor: tuple, huber: float | None, tol: float, max_steps: int = MAX_STEPS,
 ) -> tuple[NDArray[np.float64], int, bool]:
-    """Gauss–Newton chord steps (fixed factor, exact gradient) on the kept links;
-    ``huber`` = Huber scale in σ (IRLS weights), None = Gaussian. Returns x, steps, converged."""
+    """Gauss–Newton steps on the kept links, each solved by conjugate gradients
+    (scipy.sparse.linalg.cg) on JᵀWJ at the current point, preconditioned by the start's
+    factor: a few CG iterations a step, one sparse LU a round. ``huber`` = Huber scale in σ
+    (IRLS weights W), None = Gaussian (W = I). Returns x, steps, converged."""
     n = x.shape[0]
     lu, basis = factor
-    ik, jk, rk, sk = i[keep], j[keep], r[keep], s[keep]
+    ik, jk, rk, inv = i[keep], j[keep], r[keep], 1.0 / s[keep]
+    m = ik.size
+    cols = np.concatenate([3 * ik[:, None] + np.arange(3), 3 * jk[:, None] + np.arange(3)], axis=1).ravel()
+    indptr = np.arange(0, 6 * m + 1, 6)
+    # the factor's null space is the rigid motions at its own point: a vector's (tiny) part
+    # along them would come back amplified by 1/floor, so it is taken out first
+    precond = scipy.sparse.linalg.LinearOperator(
+        (3 * n, 3 * n), matvec=lambda v: lu.solve(v - basis @ (basis.T @ v)), dtype=np.float64
+    )
 
-    def cost_grad(p: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
+    def evaluate(p: NDArray[np.float64]) -> tuple[float, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         diff = p[ik] - p[jk]
         dist = np.maximum(np.linalg.norm(diff, axis=1), 1e-12)
-        z = (dist - rk) / sk
+        z = (dist - rk) * inv
         a = np.abs(z)
         if huber is None:
             w, cost = np.ones_like(z), 0.5 * float((z**2).sum())
         else:
             w = np.where(a <= huber, 1.0, huber / np.maximum(a, 1e-300))
             cost = 0.5 * float(np.where(a <= huber, z**2, 2 * huber * a - huber**2).sum())
-        ge = (w * z / sk / dist)[:, None] * diff
-        grad = np.zeros((n, 3))
-        for k in range(3):
-            grad[:, k] = np.bincount(ik, ge[:, k], n) - np.bincount(jk, ge[:, k], n)
-        return cost, grad
+        return cost, z, w, diff / dist[:, None]
 
-    cost, grad = cost_grad(x)
+    cost, z, w, u = evaluate(x)
     for step_no in range(1, max_steps + 1):
-        # the factor's null space is the rigid motions at its own point: the gradient's
-        # (tiny) part along them would be amplified by 1/floor, so it is taken out first
-        g = grad.ravel()
-        step = -lu.solve(g - basis @ (basis.T @ g)).reshape(n, 3)
+        g = u * inv[:, None]
+        jac = scipy.sparse.csr_matrix((np.concatenate([g, -g], axis=1).ravel(), cols, indptr), shape=(m, 3 * n))
+        jt = jac.T.tocsr()
+        grad = jt @ (w * z)
+        normal = scipy.sparse.linalg.LinearOperator(
+            (3 * n, 3 * n), matvec=lambda v, jac=jac, jt=jt, w=w: jt @ (w * (jac @ v)), dtype=np.float64
+        )
+        step, _ = scipy.sparse.linalg.cg(normal, -grad, M=precond, maxiter=CG_ITER, **{_CG_TOL: CG_RTOL})
+        step = step.reshape(n, 3)
         for _ in range(4):  # halve a step that does not decrease the cost
             trial = x + step
-            c_t, g_t = cost_grad(trial)
+            c_t, z_t, w_t, u_t = evaluate(trial)
             if c_t <= cost:
                 break
             step = 0.5 * step
         else:
             return x, step_no, False
-        x, cost, grad = trial, c_t, g_t
+        x, cost, z, w, u = trial, c_t, z_t, w_t, u_t
         if float(np.abs(step).max()) < tol:
             return x, step_no, True
     return x, max_steps, False
+
+
+def _gaussian(
+    x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], r: NDArray[np.float64], s: NDArray[np.float64],
+    keep: NDArray[np.bool_], lu: tuple, tol: float, steps: int,
+) -> tuple[NDArray[np.float64], int, bool]:
+    """The Gaussian fit on the kept links: chord steps on the start's factor; where they
+    do not converge (a start far off: the factor no longer fits), the cold refinement's
+    damped LM (:func:`localization.refine.lm_direct`, a factor per step) from there."""
+    x, k, ok = _gauss_newton(x, i, j, r, s, keep, lu, None, tol)
+    steps += k
+    if ok:
+        return x, steps, True
+    x, _, nfev, status = lm_direct(x, i[keep], j[keep], r[keep], 1.0 / s[keep], max_iter=LM_STEPS)
+    return x, steps + nfev, status == 1
 
 
 def _fit(
@@ -222,7 +306,7 @@ def _fit(
     keep = np.ones(i.size, dtype=bool)
     x, steps = x0, 0
     if opts.loss == "huber":
-        x, k, _ = _chord(x, i, j, r, s, keep, lu, opts.huber_scale, HUBER_TOL * float(np.median(s)), HUBER_STEPS)
+        x, k, _ = _gauss_newton(x, i, j, r, s, keep, lu, opts.huber_scale, HUBER_TOL * float(np.median(s)), HUBER_STEPS)
         steps += k
         z = np.abs((np.linalg.norm(x[i] - x[j], axis=1) - r) / s)
         degree = np.bincount(i, minlength=len(x)) + np.bincount(j, minlength=len(x))
@@ -233,23 +317,17 @@ def _fit(
                 keep[e] = False
                 degree[i[e]] -= 1
                 degree[j[e]] -= 1
-    for _ in range(REFACTOR):  # far from the start (a first round's zero velocities): a new factor
-        x, k, ok = _chord(x, i, j, r, s, keep, lu, None, tol)
-        steps += k
-        if ok:
-            break
-        lu = _normal_factor(x, i, j, 1.0 / s)
+    x, steps, ok = _gaussian(x, i, j, r, s, keep, lu, tol, steps)
     if ok and not keep.all():  # links trimmed on the looser Huber fit that fit now: back in
         z = np.abs((np.linalg.norm(x[i] - x[j], axis=1) - r) / s)
         back = ~keep & (z <= OUTLIER_Z)
         if back.any():
             keep |= back
-            x, k, ok = _chord(x, i, j, r, s, keep, lu, None, tol)
-            steps += k
+            x, steps, ok = _gaussian(x, i, j, r, s, keep, lu, tol, steps)
     if not ok:
-        raise WarmFallback(f"the warm fit did not converge ({steps} Gauss–Newton steps, {REFACTOR} factorizations)")
+        raise WarmFallback(f"the warm fit did not converge ({steps} Gauss–Newton steps, then damped LM)")
     z = (np.linalg.norm(x[i] - x[j], axis=1) - r) / s
-    return _Fit(x=x, keep=keep, z=z, steps=steps + k)
+    return _Fit(x=x, keep=keep, z=z, steps=steps)
 
 
 def _misfits(fit: _Fit, i: NDArray[np.intp], j: NDArray[np.intp], n: int, robust: bool) -> NDArray[np.intp]:
@@ -266,18 +344,15 @@ def _misfits(fit: _Fit, i: NDArray[np.intp], j: NDArray[np.intp], n: int, robust
     return np.flatnonzero(bad_chi | flagged)
 
 
-def _off_prediction(
-    x0: NDArray[np.float64], d: NDArray[np.float64], sig: NDArray[np.float64], gi: NDArray[np.intp], gj: NDArray[np.intp]
-) -> NDArray[np.intp]:
+def _off_prediction(x0: NDArray[np.float64], links: _Links) -> NDArray[np.intp]:
     """Predicted UAVs most of whose links contradict the prediction far beyond its own
     spread (a track that followed a bad map node, or a fold): fitted from there, one
     such UAV can hold the whole fit in a local minimum."""
-    pred = np.flatnonzero(np.isfinite(x0[:, 0]))
-    i, j = _edges(gi, gj, pred, len(x0))
-    if not i.size:
+    use = np.isfinite(x0[links.i, 0]) & np.isfinite(x0[links.j, 0])
+    if not use.any():
         return np.zeros(0, dtype=np.intp)
-    a, b = pred[i], pred[j]
-    z = np.abs((np.linalg.norm(x0[a] - x0[b], axis=1) - d[a, b]) / sig[a, b])
+    a, b = links.i[use], links.j[use]
+    z = np.abs((np.linalg.norm(x0[a] - x0[b], axis=1) - links.r[use]) / links.s[use])
     scale = max(1.0, 1.4826 * float(np.median(z)))  # the prediction's own error, in σ
     gross = z > 2.0 * OUTLIER_Z * scale
     n = len(x0)
@@ -398,7 +473,7 @@ def _mirror_gaps(
 
 
 def _covariance(
-    cache: WarmCache, positions: NDArray[np.float64], d: NDArray[np.float64], sig: NDArray[np.float64],
+    cache: WarmCache, positions: NDArray[np.float64], round_links: _Links,
     status: NDArray[np.str_], reason: NDArray[np.str_], links: NDArray[np.int64], i: NDArray[np.intp],
     j: NDArray[np.intp],
 ) -> tuple[NDArray[np.float64], str]:
@@ -410,7 +485,12 @@ def _covariance(
     cov = np.full((n, 3, 3), np.nan)
     if loc.sum() < 4:
         return cov, "none"
-    same = cache.gauge is not None and len(cache.gauge) == n and bool((cache.gauge == loc).all())
+    # the cached gauge may hold a few more UAVs (those that left the localized set): the
+    # rigid fit over ~all the same UAVs hardly moves; a newly localized UAV has no block
+    same = (
+        cache.gauge is not None and len(cache.gauge) == n and not (loc & ~cache.gauge).any()
+        and (cache.gauge & ~loc).sum() <= COV_GAUGE_SLACK * loc.sum()
+    )
     churn = np.setxor1d(links, cache.links, assume_unique=True).size / max(links.size, 1)
     if same and loc.sum() >= COV_ALWAYS_BELOW and cache.age < COV_MAX_AGE and churn <= COV_MAX_CHURN:
         tf = rigid_fit(cache.positions[loc], positions[loc], planarity_tol=0.0)
@@ -420,6 +500,7 @@ def _covariance(
         cache.reused += 1
     else:
         idx = np.flatnonzero(np.isfinite(positions[:, 0]))
+        d, sig = round_links.dense()
         meas = np.isfinite(d[np.ix_(idx, idx)])
         cov[idx] = position_covariance(positions[idx], meas, sig[np.ix_(idx, idx)], gauge=loc[idx])
         soft = loc & ~np.isfinite(cov).all(axis=(1, 2))
@@ -485,15 +566,14 @@ def warm_localize(
     """
     t0 = time.perf_counter()
     opts = options or LocalizeOptions()
-    d = as_range_matrix(ranges)
-    n = d.shape[0]
+    lk = _Links(ranges, range_sigma)
+    n = lk.n
     pred = np.asarray(prediction, dtype=np.float64)
     if pred.ndim != 2 or pred.shape[1] != 3 or np.isinf(pred).any():
         raise ConfigError(f"warm_localize prediction must be (M, 3) finite or NaN rows; got shape {pred.shape}")
     x0 = np.full((n, 3), np.nan)
     x0[: min(n, len(pred))] = pred[:n]
-    sig = np.broadcast_to(symmetrized_sigma(ranges, np.asarray(range_sigma, dtype=np.float64)), d.shape)
-    heard = np.isfinite(d).sum(axis=1) > 1
+    heard = lk.degree > 0
     x0[~heard] = np.nan
     if np.isfinite(x0[:, 0]).sum() < max(4, n // 2):
         raise WarmFallback(f"only {int(np.isfinite(x0[:, 0]).sum())} of {n} UAVs have a prediction")
@@ -501,18 +581,17 @@ def warm_localize(
     timings: dict[str, float] = {}
     rng = np.random.default_rng(random_state)
     cache = cache if cache is not None else WarmCache()
-    gi, gj = np.nonzero(np.triu(np.isfinite(d), k=1))
-    off = _off_prediction(x0, d, sig, gi, gj)
+    off = _off_prediction(x0, lk)
     if off.size > max(MAX_REPLACED, REPLACED_FRACTION * n):
         raise WarmFallback(f"{off.size} UAV(s)' links contradict the prediction: the prediction is folded")
     x0[off] = np.nan  # placed again from the fitted others, like new UAVs
     replaced = int(off.size)
     for attempt in range(ATTEMPTS):
         fitted = np.flatnonzero(np.isfinite(x0[:, 0]))
-        i, j = _edges(gi, gj, fitted, n)
+        i, j, use = _edges(lk.i, lk.j, fitted, n)
         if fitted.size < 4 or i.size < 6:
             raise WarmFallback(f"{fitted.size} predicted UAVs with {i.size} links: nothing to fit")
-        r, s = d[fitted[i], fitted[j]], sig[fitted[i], fitted[j]]
+        r, s = lk.r[use], lk.s[use]
         t1 = time.perf_counter()
         fit = _fit(x0[fitted], i, j, r, s, opts)
         timings["fit"] = timings.get("fit", 0.0) + time.perf_counter() - t1
@@ -531,7 +610,7 @@ def warm_localize(
         grown[fitted[bad]] = np.nan
         before = np.isfinite(grown[:, 0]).sum()
         for _ in range(n if attempt < ATTEMPTS - 1 and (heard & ~np.isfinite(grown[:, 0])).any() else 0):
-            nxt = place_leftovers(grown, d, sig)
+            nxt = place_leftovers(grown, *lk.dense())
             if np.isfinite(nxt[:, 0]).sum() == np.isfinite(grown[:, 0]).sum():
                 break
             grown = nxt
@@ -542,16 +621,18 @@ def warm_localize(
     positions = np.full((n, 3), np.nan)
     positions[fitted] = fit.x
     v = _verdict(n, fitted, fit.x, i, j, r, s, fit.keep, rng, cache)
-    against = contradicted(positions, d, sig)
+    placed = np.isfinite(positions[:, 0])
+    to_map = np.bincount(lk.i[placed[lk.j]], minlength=n) + np.bincount(lk.j[placed[lk.i]], minlength=n)
+    against = contradicted(positions, *lk.dense()) if (~placed & (to_map >= 4)).any() else np.zeros(0, np.intp)
     if against.size:
-        near = np.isfinite(d[np.ix_(against, np.arange(n))]).any(axis=0) & (v.status == "unique")
+        near = np.isfinite(lk.dense()[0][against]).any(axis=0) & (v.status == "unique")
         v.status[near] = "ambiguous"
         v.reason[near] = "links of a UAV that could not be placed contradict its neighbourhood"
     timings["checks"] = time.perf_counter() - t2
     t3 = time.perf_counter()
     a, b = fitted[i[fit.keep]], fitted[j[fit.keep]]
     links = np.sort(np.minimum(a, b).astype(np.int64) * n + np.maximum(a, b))
-    cov, cov_how = _covariance(cache, positions, d, sig, v.status, v.reason, links, fitted[i], fitted[j])
+    cov, cov_how = _covariance(cache, positions, lk, v.status, v.reason, links, fitted[i], fitted[j])
     timings["covariance"] = time.perf_counter() - t3
     try:
         result = LocalizationResult(

@@ -42,6 +42,13 @@ ANCHOR_IDS = np.arange(4)
 CRLB_MAX_UAVS = 1500
 """Above this swarm size the per-round CRLB (per-UAV Fisher blocks) is skipped."""
 
+CRLB_REUSE_ABOVE = 250
+CRLB_MAX_AGE = 5
+"""Above ``CRLB_REUSE_ABOVE`` UAVs (the banded Fisher route: ~0.2 s a round at L = 1000)
+the score's CRLB is recomputed every ``CRLB_MAX_AGE`` rounds, or sooner when the localized
+count changes by more than 1 %; in between the last value is used (the swarm's geometry
+changes by a few % of its links a round)."""
+
 MAX_UAVS_FACTOR = 2
 """A round may hold up to this many times the scenario's swarm size (a swarm that grew)."""
 
@@ -228,6 +235,7 @@ class RoundProcessor:
         self.warm = bool(getattr(scenario.localization, "warm", True))
         self._warm_cache = WarmCache()  # the warm rounds' covariance, reused (localization.warm)
         self._path_latency: dict[str, float] = {}
+        self._crlb_last: tuple[int, int, int, float] | None = None  # (round, L, localized, CRLB)
         self.range_sigma = float(scenario.localization.range_sigma_m)
         self.period_s = float(scenario.rounds.period_s)
         # links measured at their transmit slots: brought to the round's start (issue 17)
@@ -402,9 +410,11 @@ class RoundProcessor:
         if self.warm and not world and self._tracks_move(t):
             t0 = time.perf_counter()
             try:
+                # a track that never got a velocity (seen once) predicts no better than a new UAV
+                pred = tracker.predicted(t)
+                pred[~(tracker.velocity_std_mps < 0.5 * tracker.init_velocity_std_mps)] = np.nan
                 res = warm_localize(
-                    ranges, tracker.predicted(t), self.options, range_sigma=sigma, cache=self._warm_cache,
-                    random_state=rnd.round,
+                    ranges, pred, self.options, range_sigma=sigma, cache=self._warm_cache, random_state=rnd.round,
                 )
                 reason = "" if res.localized.sum() >= 4 else f"{int(res.localized.sum())} UAV(s) localized warm"
             except WarmFallback as exc:
@@ -660,10 +670,18 @@ class RoundProcessor:
                 pass
         if rnd.num_uavs <= CRLB_MAX_UAVS and known.all() and loc.sum() >= 4:
             # the bound of the same UAVs, on the links the map used, same gauge (two-way pairs: σ/√2)
-            try:
-                out.crlb_m = localized_bound(truth, np.isfinite(rnd.ranges), res.positions, loc, self._sigma(rnd))
-            except SwarmlocError:
-                out.crlb_m = math.inf
+            last = self._crlb_last
+            if (
+                rnd.num_uavs > CRLB_REUSE_ABOVE and last is not None and last[1] == rnd.num_uavs
+                and 0 <= rnd.round - last[0] < CRLB_MAX_AGE and abs(int(loc.sum()) - last[2]) <= 0.01 * loc.sum()
+            ):
+                out.crlb_m = last[3]
+            else:
+                try:
+                    out.crlb_m = localized_bound(truth, np.isfinite(rnd.ranges), res.positions, loc, self._sigma(rnd))
+                except SwarmlocError:
+                    out.crlb_m = math.inf
+                self._crlb_last = (rnd.round, rnd.num_uavs, int(loc.sum()), out.crlb_m)
         if res.frame == "ned" and loc.any():
             self._score_ned(out, rnd, res, loc, known)
         out.latency_s["score"] = time.perf_counter() - t0

@@ -62,7 +62,7 @@ def test_a_folded_prediction_falls_back_with_the_reason(rng: np.random.Generator
     folded = p + 0.5 * rng.normal(size=p.shape)
     west = p[:, 0] < np.median(p[:, 0])
     folded[west, 2] = 2 * p[:, 2].mean() - folded[west, 2]  # half the swarm mirrored in height
-    with pytest.raises(WarmFallback, match="misfit|chi-square|did not converge"):
+    with pytest.raises(WarmFallback, match=r"misfit|chi-square|did not converge|contradict the prediction"):
         warm_localize(d, folded, OPTS, range_sigma=SIGMA)
 
 
@@ -118,3 +118,24 @@ def test_a_malformed_prediction_is_one_clear_error(rng: np.random.Generator) -> 
         warm_localize(_ranges(p, rng), p[:, :2], OPTS, range_sigma=SIGMA)
     with pytest.raises(WarmFallback, match="have a prediction"):
         warm_localize(_ranges(p, rng), np.full((20, 3), np.nan), OPTS, range_sigma=SIGMA)
+
+
+def test_the_round_links_are_symmetrized_as_the_cold_path_does(rng: np.random.Generator) -> None:
+    from localization.ranges import as_range_matrix, symmetrized_sigma
+    from localization.warm import _Links
+
+    p, _ = _flat(rng, 30)
+    d = _ranges(p, rng)
+    d = d + np.triu(rng.normal(scale=0.3, size=d.shape), 1) * np.isfinite(d)  # two different directions
+    one_way = np.argwhere(np.triu(np.isfinite(d), 1))[:5]
+    d[one_way[:, 0], one_way[:, 1]] = np.inf  # measured by one side only
+    sigma = rng.uniform(0.2, 0.6, size=d.shape)
+    links = _Links(d, sigma)
+    dense, sig = as_range_matrix(d), symmetrized_sigma(d, sigma)
+    np.testing.assert_allclose(links.r, dense[links.i, links.j])
+    np.testing.assert_allclose(links.s, sig[links.i, links.j])
+    assert links.i.size == int(np.isfinite(dense[np.triu_indices(len(dense), 1)]).sum())
+    got, got_sig = links.dense()
+    np.testing.assert_array_equal(got, dense)
+    links_mask = np.isfinite(dense) & ~np.eye(len(dense), dtype=bool)  # a diagonal σ means nothing
+    np.testing.assert_allclose(got_sig[links_mask], sig[links_mask])
