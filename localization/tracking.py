@@ -354,15 +354,27 @@ class SwarmTracker:
     @property
     def velocity_std_mps(self) -> np.ndarray:
         """Per-axis RMS std of each tracked velocity, shape (L,); NaN without a track."""
-        out = np.full(self._size, np.nan)
-        for i, track in self._tracks.items():
-            out[i] = math.sqrt(np.trace(track.kf.P[_DIM:, _DIM:]) / _DIM)
-        return out
+        return self._std(_DIM)
+
+    def _arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The live tracks' ids, states (m, 6) and covariances (m, 6, 6), stacked once."""
+        ids = np.fromiter(self._tracks, dtype=int, count=len(self._tracks))
+        tracks = self._tracks.values()
+        x = np.array([t.kf.x[:, 0] for t in tracks]).reshape(-1, 2 * _DIM)
+        p = np.array([t.kf.P for t in tracks]).reshape(-1, 2 * _DIM, 2 * _DIM)
+        return ids, x, p
 
     def _collect(self, offset: int) -> np.ndarray:
         out = np.full((self._size, _DIM), np.nan)
-        for i, track in self._tracks.items():
-            out[i] = track.kf.x[offset : offset + _DIM, 0]
+        ids, x, _ = self._arrays()
+        out[ids] = x[:, offset : offset + _DIM]
+        return out
+
+    def _std(self, offset: int) -> np.ndarray:
+        out = np.full(self._size, np.nan)
+        ids, _, p = self._arrays()
+        block = p[:, offset : offset + _DIM, offset : offset + _DIM]
+        out[ids] = np.sqrt(np.trace(block, axis1=1, axis2=2) / _DIM)
         return out
 
     @property
@@ -373,17 +385,17 @@ class SwarmTracker:
     @property
     def position_cov(self) -> np.ndarray:
         """Each track's position covariance, shape (L, 3, 3); NaN without a track."""
-        out = np.full((self._size, _DIM, _DIM), np.nan)
-        for i, track in self._tracks.items():
-            out[i] = track.kf.P[:_DIM, :_DIM]
-        return out
+        return self._cov(0)
 
     @property
     def velocity_cov(self) -> np.ndarray:
         """Each track's velocity covariance, shape (L, 3, 3); NaN without a track."""
+        return self._cov(_DIM)
+
+    def _cov(self, offset: int) -> np.ndarray:
         out = np.full((self._size, _DIM, _DIM), np.nan)
-        for i, track in self._tracks.items():
-            out[i] = track.kf.P[_DIM:, _DIM:]
+        ids, _, p = self._arrays()
+        out[ids] = p[:, offset : offset + _DIM, offset : offset + _DIM]
         return out
 
     def _meas_cov(self, i: int) -> np.ndarray:
@@ -393,10 +405,7 @@ class SwarmTracker:
         return self._R
 
     def _position_std(self) -> np.ndarray:
-        out = np.full(self._size, np.nan)
-        for i, track in self._tracks.items():
-            out[i] = math.sqrt(np.trace(track.kf.P[:_DIM, :_DIM]) / _DIM)
-        return out
+        return self._std(0)
 
     # ------------------------------------------------------------------ filter pieces
 
