@@ -99,7 +99,7 @@ REPLACED_FRACTION = 0.02
 """More misfitting UAVs than max(``MAX_REPLACED``, this fraction of the fitted ones): a fold."""
 MIRROR_SAFE = 10.0
 MIRROR_EVERY = 5
-"""A UAV's mirror test is repeated when its neighbours changed, its last Δχ² was under
+"""A UAV's mirror test is repeated when it lost a link, its last Δχ² was under
 ``MIRROR_SAFE`` × ``DECISIVE_CHI2``, or every ``MIRROR_EVERY`` rounds (by id, in turn)."""
 COV_MAX_AGE = 5
 """Rounds a cached covariance is reused at most."""
@@ -121,8 +121,7 @@ class WarmFallback(SwarmlocError):
 class WarmCache:
     """What one warm round hands the next: the covariance last computed, the map, the
     localized set (its gauge) and the links it was computed on, and the UAVs its weak-std
-    rule took out; each UAV's last mirror-test Δχ² and its neighbours' signature (count,
-    Σ id, Σ id²). Counters: covariance ``computed`` / ``reused``, UAVs ``mirror_tested``."""
+    rule took out; each UAV's last mirror-test Δχ² and the links it was tested on. Counters: covariance ``computed`` / ``reused``, UAVs ``mirror_tested``."""
 
     positions: NDArray[np.float64] | None = None
     cov: NDArray[np.float64] | None = None
@@ -133,7 +132,7 @@ class WarmCache:
     reused: int = 0
     computed: int = 0
     mirror_gap: NDArray[np.float64] | None = None
-    mirror_sig: NDArray[np.float64] | None = None
+    mirror_keys: NDArray[np.int64] | None = None
     rounds: int = 0
     mirror_tested: int = 0
 
@@ -450,24 +449,28 @@ def _mirror_gaps(
     jk: NDArray[np.intp], r: NDArray[np.float64], s: NDArray[np.float64], main: NDArray[np.intp],
 ) -> NDArray[np.float64]:
     """χ²(mirror) − χ²(here) of the ``main`` UAVs (:func:`localization.verify.mirror_test`),
-    retested only where it may have changed (module docstring): the UAVs whose neighbours
-    changed, whose last gap was within ``MIRROR_SAFE`` × ``DECISIVE_CHI2``, or whose turn it is
+    retested only where it may have changed (module docstring): the UAVs that lost a link,
+    whose last gap was within ``MIRROR_SAFE`` × ``DECISIVE_CHI2``, or whose turn it is
     (every UAV at least every ``MIRROR_EVERY`` rounds); the others keep their last gap."""
     ids = fitted[main]
-    nb = np.r_[fitted[jk], fitted[ik]] + 1.0  # each link from both ends, ids from 1
-    end = np.r_[fitted[ik], fitted[jk]]
-    sig = np.stack([np.bincount(end, minlength=n), np.bincount(end, nb, n), np.bincount(end, nb**2, n)], axis=1)
+    a, b = fitted[ik], fitted[jk]
+    keys = np.unique(np.minimum(a, b).astype(np.int64) * n + np.maximum(a, b))
     cache.rounds += 1
     if cache.mirror_gap is None or len(cache.mirror_gap) != n:
-        cache.mirror_gap, cache.mirror_sig = np.full(n, -np.inf), np.zeros((n, 3))
+        cache.mirror_gap, cache.mirror_keys = np.full(n, -np.inf), np.zeros(0, dtype=np.int64)
+    # a link added can lower a UAV's Δχ² by its own residual only (the mirror's χ² gains a
+    # term too); a link removed can take all of it (the one neighbour off the plane)
+    gone = np.setdiff1d(cache.mirror_keys, keys, assume_unique=True)
+    lost = np.zeros(n, dtype=bool)
+    lost[gone // n] = lost[gone % n] = True
     redo = (
-        (sig[ids] != cache.mirror_sig[ids]).any(axis=1)
+        lost[ids]
         | (cache.mirror_gap[ids] < MIRROR_SAFE * DECISIVE_CHI2)
         | (ids % MIRROR_EVERY == cache.rounds % MIRROR_EVERY)
     )
     here, there, _ = mirror_test(x, ik, jk, r, s, main[redo])
     cache.mirror_gap[ids[redo]] = there - here
-    cache.mirror_sig[ids] = sig[ids]
+    cache.mirror_keys = keys
     cache.mirror_tested += int(redo.sum())
     return cache.mirror_gap[ids].copy()
 

@@ -407,12 +407,13 @@ class RoundProcessor:
         world = self._world(rnd)
         tracker = self.tracker
         reason = ""
-        if self.warm and not world and self._tracks_move(t):
+        vstd = self._tracks_move(t) if self.warm and not world else None
+        if vstd is not None:
             t0 = time.perf_counter()
             try:
                 # a track that never got a velocity (seen once) predicts no better than a new UAV
                 pred = tracker.predicted(t)
-                pred[~(tracker.velocity_std_mps < 0.5 * tracker.init_velocity_std_mps)] = np.nan
+                pred[~(vstd < 0.5 * tracker.init_velocity_std_mps)] = np.nan
                 res = warm_localize(
                     ranges, pred, self.options, range_sigma=sigma, cache=self._warm_cache, random_state=rnd.round,
                 )
@@ -430,14 +431,15 @@ class RoundProcessor:
         out.path = f"fallback: {reason}" if reason else "cold"
         return res
 
-    def _tracks_move(self, t: float) -> bool:
-        """Live tracks (>= 4) with velocities (two rounds seen: a one-round track's
-        prediction is off by the UAV's speed × period) that ``t`` does not precede."""
+    def _tracks_move(self, t: float) -> np.ndarray | None:
+        """The tracks' velocity std when they can start a warm round: >= 4 live tracks,
+        most with a velocity (seen twice: a one-round track's prediction is off by the
+        UAV's speed × period), at a time ``t`` they do not postdate; else None."""
         tracker = self.tracker
         if tracker is None or tracker.t_s is None or t < tracker.t_s or len(tracker.track_ids) < 4:
-            return False
+            return None
         vstd = tracker.velocity_std_mps
-        return bool(np.nanmedian(vstd) < 0.5 * tracker.init_velocity_std_mps)
+        return vstd if np.nanmedian(vstd) < 0.5 * tracker.init_velocity_std_mps else None
 
     def _at_epoch(self, rnd: AssembledRound, t: float) -> tuple[np.ndarray, Any]:
         """The round's ranges at its start and their σ (issue 17).
