@@ -4,45 +4,58 @@ The cold path (:func:`localization.localize`) builds a map from nothing every ro
 seconds at L = 1000. A station that tracks every UAV already knows where the swarm
 should be. :func:`warm_localize` starts there:
 
-1. **Start.** The prediction (the tracks' frame); UAVs without one (new, or back after
-   their track was dropped) are trilaterated onto it (:func:`localization.sync.place_leftovers`,
-   decisive: a UAV whose mirror fits as well waits).
+1. **Start.** The prediction (the tracks' frame). A predicted UAV most of whose links
+   contradict the prediction far beyond its spread is taken out first (a track that
+   followed a bad map node): fitted from there it could hold the fit in a local minimum.
 2. **Fit.** The same objective as the cold refinement (:mod:`localization.refine`):
    with ``loss="huber"`` a Huber fit, the links beyond ``OUTLIER_Z`` σ trimmed (never
    leaving a UAV under ``MIN_INLIER_DEGREE`` links), then the Gaussian ML fit on the
-   rest; with ``loss="linear"`` the Gaussian fit on every link. Solved by Gauss–Newton
-   *chord* steps: the normal matrix JᵀWJ (3 × 3 blocks per link, scipy.sparse) is
-   factored once, at the start (SuperLU), and every step is one solve with the exact
-   gradient — so the fixed point is the true minimum, at the cost of one sparse LU
-   per round. The gauge (rigid motions, no curvature) is held by a floor of 1e-6 of
-   the mean curvature on the diagonal: the map stays in the prediction's frame, and
-   since the floor acts on the step, not on the distance to the prediction, the
-   result is the ranges' map — no fusion with the prior (the tracker fuses it later).
+   rest (trimmed links that fit it are taken back); with ``loss="linear"`` the Gaussian
+   fit on every link. Solved by Gauss–Newton steps, each by conjugate gradients on JᵀWJ
+   (3 × 3 blocks per link, scipy.sparse) preconditioned with the sparse LU (SuperLU) of
+   the normal matrix at the start: one factorization a round, 3–4 steps from starts
+   0.3–3 m off at L = 1000 (measured); where they do not converge, the cold
+   refinement's damped LM (:func:`localization.refine.lm_direct`) from there. The gauge
+   (rigid motions, no curvature) gets a floor of 1e-6 of the mean curvature in the
+   factor and is projected out of its input: the map stays in the prediction's frame,
+   and since nothing pulls towards the prediction the result is the ranges' map — no
+   fusion with the prior (the tracker fuses it later, once).
 3. **Residual test.** The fit must explain the ranges: the χ² test of the cold path
    (:func:`localization.refine.fit_is_plausible`) on the kept links, at most
    ``MAX_OUTLIER_FRACTION`` of the links trimmed, and per UAV its links' χ² within
-   the ``1e-4`` quantile of its degree. A UAV that fails is taken out and trilaterated
-   again from the others (its track was wrong: a bad map node the tracker kept);
-   more than ``MAX_REPLACED`` (or ``REPLACED_FRACTION``) such UAVs, or one that still
-   fails, means the prediction is folded: :class:`WarmFallback` with the reason, and the
-   caller runs the cold path.
+   the ``PER_UAV_QUANTILE`` upper quantile of χ²(its degree), and no more than a quarter
+   of its links beyond ``OUTLIER_Z`` robust σ. A UAV that fails is taken out; it, the
+   UAVs without a prediction (new, or back after their track was dropped) and those
+   taken out at the start are trilaterated onto the fitted map
+   (:func:`localization.sync.place_leftovers`, decisive: a UAV whose mirror fits as well
+   stays unplaced) and everything is fitted again. More than ``MAX_REPLACED`` (or
+   ``REPLACED_FRACTION``) such UAVs, a misfit in the last fit, a failed χ² test or no
+   convergence: :class:`WarmFallback` with the reason, and the caller runs the cold path.
 4. **Verdict** (the contract of :class:`~localization.pipeline.LocalizationResult`):
-   *uniqueness* — a sparse trilateration growth from a 4-clique over the kept links
+   *uniqueness* — a trilateration growth from a 4-clique over the kept links
    (sufficient for generic global rigidity: a UAV on 4 links into a globally rigid body
-   has one position); when it does not cover every fitted UAV, the full test
-   (:func:`localization.rigidity.rigid_components` + :func:`localization.uniqueness.uniqueness`)
-   runs, every round (a k-nearest swarm's links change ~4 % per round: a cached analysis
-   never holds exactly). Then the mirror test of every UAV
-   (:func:`localization.verify.mirror_test`) and the unplaced UAVs whose links contradict the
-   map (:func:`localization.sync.contradicted`), as in :func:`localization.verify.check_solution`.
+   has one position; 1–2 ms at L = 1000); where it does not cover every fitted UAV, the
+   full test (:func:`localization.rigidity.rigid_components` +
+   :func:`localization.uniqueness.uniqueness`) runs, every such round — a k-nearest
+   swarm's links change ~4 % a round, so an analysis of an earlier graph never holds
+   exactly. *Mirrors* — :func:`localization.verify.mirror_test`, judged on the robust
+   residual scale as in :func:`localization.verify.check_solution`, repeated for the UAVs
+   that lost a link since their last test (an added link lowers the Δχ² by its own
+   residual at most; a removed one can take all of it), whose last Δχ² was under
+   ``MIRROR_SAFE`` × ``DECISIVE_CHI2``, and for every UAV at least every ``MIRROR_EVERY``
+   rounds; the others keep their last Δχ². Then the unplaced UAVs whose links contradict
+   the map (:func:`localization.sync.contradicted`) take their neighbours out.
    *Covariance* (``position_std_m``) — the Fisher information at the fit
-   (:func:`localization.crlb.position_covariance`, banded above 250 UAVs), recomputed
-   when the localized set changed, the links changed by more than ``COV_MAX_CHURN``
-   since it was computed, it is ``COV_MAX_AGE`` rounds old, or the swarm is small
-   (``COV_ALWAYS_BELOW`` UAVs: the dense route costs a few ms); otherwise the cached
-   blocks rotated into this map's frame (Σ' = R Σ Rᵀ, R from the rigid fit of the two maps
-   on the localized UAVs). The UAVs whose std exceeds ``WEAK_STD_FRACTION`` of their link
-   lengths are not localized, as on the cold path.
+   (:func:`localization.crlb.position_covariance`, banded above 250 UAVs: 0.15–0.3 s at
+   L = 1000), recomputed when a UAV became localized that the cached one had not, the
+   cached gauge holds more than ``COV_GAUGE_SLACK`` more UAVs, the links changed by more
+   than ``COV_MAX_CHURN`` (symmetric difference over this round's), it is
+   ``COV_MAX_AGE`` rounds old, or below ``COV_ALWAYS_BELOW`` localized UAVs (the dense
+   route costs a few ms); otherwise the cached blocks rotated into this map's frame
+   (Σ' = R Σ Rᵀ, R from the rigid fit of the two maps on the localized UAVs). Measured on
+   a moving L = 1000 k-nearest swarm: a 5-round-old covariance's RMS std within 2.2 % of
+   the fresh one, per UAV within 0.91–1.09 (5–95 %). The UAVs whose std exceeds
+   ``WEAK_STD_FRACTION`` of their link lengths are not localized, as on the cold path.
 
 The anchored (NED) path is not warm yet: with anchors the station stays cold.
 """
