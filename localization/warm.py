@@ -67,6 +67,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.linalg
 import scipy.sparse
 import scipy.sparse.linalg
 from numpy.typing import ArrayLike, NDArray
@@ -79,7 +80,7 @@ from .options import LocalizeOptions
 from .pipeline import LocalizationResult
 from .procrustes import rigid_fit
 from .ranges import as_range_matrix
-from .refine import MIN_INLIER_DEGREE, OUTLIER_Z, fit_is_plausible, lm_direct
+from .refine import DENSE_LM_VARS, MIN_INLIER_DEGREE, OUTLIER_Z, fit_is_plausible, lm_direct
 from .rigidity import rigid_components
 from .sync import contradicted, place_leftovers
 from .uniqueness import uniqueness
@@ -232,8 +233,20 @@ def _normal_factor(x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.in
     diag = h.diagonal()
     floor = _FLOOR * max(float(diag.mean()), 1e-300)
     h = h + scipy.sparse.diags(np.full(3 * n, floor))
+    if 3 * n <= DENSE_LM_VARS:  # small: a dense Cholesky is cheaper than building a sparse LU
+        return _DenseFactor(h.toarray()), gauge_basis(x)
     lu = scipy.sparse.linalg.splu(h.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
     return lu, gauge_basis(x)
+
+
+class _DenseFactor:
+    """Cholesky factor of a small SPD matrix, with SuperLU's ``solve``."""
+
+    def __init__(self, a: NDArray[np.float64]) -> None:
+        self._c = scipy.linalg.cho_factor(a, check_finite=False)
+
+    def solve(self, b: NDArray[np.float64]) -> NDArray[np.float64]:
+        return scipy.linalg.cho_solve(self._c, b, check_finite=False)
 
 
 def _gauss_newton(
