@@ -6,6 +6,13 @@ Shared by the live loop (:mod:`swarmapp.station.live`) and the replay of a ``.tl
 estimates. Truth (``SWARM_TRUTH_SIM_ONLY``) is used for scoring only — it never reaches
 ``localize`` or the tracker.
 
+Each round with live, moving tracks is localized *warm* (issue 18): from the tracks'
+prediction, a few sparse Gauss–Newton steps on this round's links and the cold path's
+residual tests (:func:`localization.warm.warm_localize`); when the warm fit does not
+explain the ranges the round falls back to the cold ``localize``, and says why
+(``RoundOutcome.path``, an event, ``StationSummary.paths``). The first rounds (no
+velocities yet), ``[localization] warm = false`` and anchored (NED) scenarios are cold.
+
 Nothing a peer sends can stop it: a round that cannot be localized is logged, recorded
 as an event and skipped, and the tracker coasts through it. The tracker is kept
 consistent with its clock: a round arriving after a later one was tracked is localized
