@@ -222,31 +222,29 @@ def _edges(
 
 
 def _normal_factor(x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], inv: NDArray[np.float64]) -> tuple:
-    """SuperLU factor of JᵀJ + floor at x, and the orthonormal gauge basis at x (its null space)."""
+    """SuperLU factor of JᵀJ + floor at x (a marker for a small problem), and the
+    orthonormal gauge basis at x (the normal matrix's null space)."""
     n, m = x.shape[0], i.size
+    # the mean curvature: each link adds |∂r/∂p|² = 1/σ² at both of its ends
+    floor = _FLOOR * max(2.0 * float((inv**2).sum()) / (3 * n), 1e-300)
+    if 3 * n <= DENSE_LM_VARS:  # small: dense exact steps are cheaper than a sparse LU and CG
+        return _DenseFactor(floor), gauge_basis(x)
     diff = x[i] - x[j]
     u = diff / np.maximum(np.linalg.norm(diff, axis=1), 1e-12)[:, None]
     g = u * inv[:, None]
     cols = np.concatenate([3 * i[:, None] + np.arange(3), 3 * j[:, None] + np.arange(3)], axis=1).ravel()
     jac = scipy.sparse.csr_matrix((np.concatenate([g, -g], axis=1).ravel(), cols, np.arange(0, 6 * m + 1, 6)), shape=(m, 3 * n))
-    h = (jac.T @ jac).tocsc()
-    diag = h.diagonal()
-    floor = _FLOOR * max(float(diag.mean()), 1e-300)
-    h = h + scipy.sparse.diags(np.full(3 * n, floor))
-    if 3 * n <= DENSE_LM_VARS:  # small: a dense Cholesky is cheaper than building a sparse LU
-        return _DenseFactor(h.toarray()), gauge_basis(x)
+    h = (jac.T @ jac).tocsc() + scipy.sparse.diags(np.full(3 * n, floor))
     lu = scipy.sparse.linalg.splu(h.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
     return lu, gauge_basis(x)
 
 
+@dataclass(frozen=True)
 class _DenseFactor:
-    """Cholesky factor of a small SPD matrix, with SuperLU's ``solve``."""
+    """A small problem's marker in place of the factor: its steps are exact Gauss–Newton
+    steps, the dense normal matrix (plus ``floor``) factored by Cholesky each step."""
 
-    def __init__(self, a: NDArray[np.float64]) -> None:
-        self._c = scipy.linalg.cho_factor(a, check_finite=False)
-
-    def solve(self, b: NDArray[np.float64]) -> NDArray[np.float64]:
-        return scipy.linalg.cho_solve(self._c, b, check_finite=False)
+    floor: float
 
 
 def _gauss_newton(
@@ -281,17 +279,43 @@ def _gauss_newton(
             cost = 0.5 * float(np.where(a <= huber, z**2, 2 * huber * a - huber**2).sum())
         return cost, z, w, diff / dist[:, None]
 
+    small = isinstance(lu, _DenseFactor)  # a few hundred unknowns: exact steps, dense
+    if small:  # where each link's four 3 × 3 blocks land in the flat (3n)² normal matrix
+        a3, b3 = 3 * ik[:, None] + np.arange(3), 3 * jk[:, None] + np.arange(3)
+
+        def flat(p: NDArray[np.intp], q: NDArray[np.intp]) -> NDArray[np.intp]:
+            return (p[:, :, None] * (3 * n) + q[:, None, :]).reshape(m, 9)
+
+        where = np.concatenate([flat(a3, a3), flat(b3, b3), flat(a3, b3), flat(b3, a3)], axis=1).ravel()
+        diag = np.arange(3 * n) * (3 * n + 1)
     cost, z, w, u = evaluate(x)
     for step_no in range(1, max_steps + 1):
         g = u * inv[:, None]
-        jac = scipy.sparse.csr_matrix((np.concatenate([g, -g], axis=1).ravel(), cols, indptr), shape=(m, 3 * n))
-        jt = jac.T.tocsr()
-        grad = jt @ (w * z)
-        normal = scipy.sparse.linalg.LinearOperator(
-            (3 * n, 3 * n), matvec=lambda v, jac=jac, jt=jt, w=w: jt @ (w * (jac @ v)), dtype=np.float64
-        )
-        step, _ = scipy.sparse.linalg.cg(normal, -grad, M=precond, maxiter=CG_ITER, **{_CG_TOL: CG_RTOL})
+        vals = np.concatenate([g, -g], axis=1).ravel()
+        if small:
+            ge = (w * z)[:, None] * g
+            grad = np.zeros((n, 3))
+            for k in range(3):
+                grad[:, k] = np.bincount(ik, ge[:, k], n) - np.bincount(jk, ge[:, k], n)
+            grad = grad.ravel()
+            blk = ((w * inv**2)[:, None, None] * u[:, :, None] * u[:, None, :]).reshape(m, 9)
+            h = np.bincount(where, np.concatenate([blk, blk, -blk, -blk], axis=1).ravel(), (3 * n) ** 2)
+            h[diag] += lu.floor
+            h = h.reshape(3 * n, 3 * n)
+            # the gradient is orthogonal to this point's rigid motions (JᵀWJ's null space here):
+            # no projection (the start's basis would put a part of it there, 1/floor-amplified)
+            step = -scipy.linalg.cho_solve(scipy.linalg.cho_factor(h, check_finite=False), grad, check_finite=False)
+        else:
+            jac = scipy.sparse.csr_matrix((vals, cols, indptr), shape=(m, 3 * n))
+            jt = jac.T.tocsr()
+            grad = jt @ (w * z)
+            normal = scipy.sparse.linalg.LinearOperator(
+                (3 * n, 3 * n), matvec=lambda v, jac=jac, jt=jt, w=w: jt @ (w * (jac @ v)), dtype=np.float64
+            )
+            step, _ = scipy.sparse.linalg.cg(normal, -grad, M=precond, maxiter=CG_ITER, **{_CG_TOL: CG_RTOL})
         step = step.reshape(n, 3)
+        if float(np.abs(step).max()) < tol:  # at the minimum: the cost change is round-off
+            return x + step, step_no, True
         for _ in range(4):  # halve a step that does not decrease the cost
             trial = x + step
             c_t, z_t, w_t, u_t = evaluate(trial)
