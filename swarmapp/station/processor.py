@@ -425,8 +425,8 @@ class RoundProcessor:
                     ranges, pred, self.options, range_sigma=sigma, cache=self._warm_cache, random_state=rnd.round,
                 )
                 reason = "" if res.localized.sum() >= 4 else f"{int(res.localized.sum())} UAV(s) localized warm"
-            except WarmFallback as exc:
-                reason = str(exc)
+            except SwarmlocError as exc:  # WarmFallback, or anything else the warm path met: cold
+                reason = str(exc) if isinstance(exc, WarmFallback) else f"warm path failed: {exc}"
             self._path_latency["localize.warm"] = time.perf_counter() - t0
             if not reason:
                 out.path = "warm"
