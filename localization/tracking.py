@@ -364,6 +364,17 @@ class SwarmTracker:
         p = np.array([t.kf.P for t in tracks]).reshape(-1, 2 * _DIM, 2 * _DIM)
         return ids, x, p
 
+    def _state(self) -> dict[str, np.ndarray]:
+        """Positions, velocities, position std and covariance, (L, …) NaN without a track,
+        from one stacking of the tracks (each getter alone stacks them again)."""
+        ids, x, p = self._arrays()
+        pos, vel = np.full((self._size, _DIM), np.nan), np.full((self._size, _DIM), np.nan)
+        std, cov = np.full(self._size, np.nan), np.full((self._size, _DIM, _DIM), np.nan)
+        pos[ids], vel[ids] = x[:, :_DIM], x[:, _DIM:]
+        cov[ids] = p[:, :_DIM, :_DIM]
+        std[ids] = np.sqrt(np.trace(cov[ids], axis1=1, axis2=2) / _DIM)
+        return {"positions": pos, "velocities": vel, "position_std_m": std, "position_cov": cov}
+
     def _collect(self, offset: int) -> np.ndarray:
         out = np.full((self._size, _DIM), np.nan)
         ids, x, _ = self._arrays()
@@ -478,7 +489,8 @@ class SwarmTracker:
         gated = fit(np.zeros(0, bool) if gated is None else gated, False)
         outliers = fit(np.zeros(0, bool) if outliers is None else outliers, False)
         aligned = fit(aligned, np.nan)
-        positions = self.positions
+        state = self._state()
+        positions = state["positions"]
         # A gated node is in doubt this round: a manoeuvre (the measurement is right)
         # or a bad map node (the track is right). Report the measurement unless the
         # jump is too large for a manoeuvre.
@@ -488,15 +500,15 @@ class SwarmTracker:
             t_s=float(self._t if self._t is not None else math.nan),
             status=status,
             positions=positions,
-            velocities=self.velocities,
-            position_std_m=self._position_std(),
+            velocities=state["velocities"],
+            position_std_m=state["position_std_m"],
             aligned_measurement=aligned,
             inliers=fit(inliers, False),
             opened=fit(opened, False),
             gated=gated,
             outliers=outliers,
             transform=transform,
-            position_cov=self.position_cov,
+            position_cov=state["position_cov"],
         )
 
     # ------------------------------------------------------------------ public steps
@@ -533,7 +545,9 @@ class SwarmTracker:
         GeometryError
             ``t_s`` not finite, or before the last round.
         """
-        return self.positions + self._dt(t_s) * self.velocities
+        dt = self._dt(t_s)
+        state = self._state()
+        return state["positions"] + dt * state["velocities"]
 
     def update(
         self,
