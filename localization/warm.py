@@ -91,7 +91,7 @@ __all__ = ["WarmCache", "WarmFallback", "warm_localize"]
 MAX_STEPS = 10
 """Gauss–Newton steps per stage at most (a good start converges in 2–4)."""
 CG_ITER = 30
-CG_RTOL = 1e-3
+CG_RTOL = 1e-2
 """Conjugate-gradient iterations per Gauss–Newton step at most, and their relative tolerance."""
 _CG_TOL = "rtol" if "rtol" in inspect.signature(scipy.sparse.linalg.cg).parameters else "tol"  # scipy < 1.12: tol
 ATTEMPTS = 3
