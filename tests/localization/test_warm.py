@@ -139,3 +139,20 @@ def test_the_round_links_are_symmetrized_as_the_cold_path_does(rng: np.random.Ge
     np.testing.assert_array_equal(got, dense)
     links_mask = np.isfinite(dense) & ~np.eye(len(dense), dtype=bool)  # a diagonal σ means nothing
     np.testing.assert_allclose(got_sig[links_mask], sig[links_mask])
+
+
+def test_nlos_links_are_trimmed_as_on_the_cold_path(rng: np.random.Generator) -> None:
+    p, _ = _flat(rng)
+    d = _ranges(p, rng)
+    links = np.argwhere(np.triu(np.isfinite(d), 1))
+    for a, b in links[rng.choice(len(links), size=4, replace=False)]:
+        d[a, b] = d[b, a] = d[a, b] + rng.uniform(40.0, 120.0)  # excess paths
+    warm = warm_localize(d, _prediction(p, rng), OPTS, range_sigma=SIGMA)
+    cold = localize(d, OPTS, range_sigma=SIGMA)
+    assert warm.info["warm"]["trimmed"] >= 4
+    # the same objective, but the trimming rules differ (cold cuts in batches of the worst;
+    # warm cuts every link beyond OUTLIER_Z σ of its Huber fit and takes back those that
+    # fit the Gaussian one), so the kept links may differ: warm must not be worse
+    assert warm.localized.sum() >= cold.localized.sum() - 1
+    assert _rmse(warm, p) <= 1.05 * _rmse(cold, p)
+    assert _rmse(warm, p) < 2 * SIGMA
