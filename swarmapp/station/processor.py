@@ -54,7 +54,8 @@ CRLB_MAX_AGE = 5
 """Above ``CRLB_REUSE_ABOVE`` UAVs (the banded Fisher route: ~0.2 s a round at L = 1000)
 the score's CRLB is recomputed every ``CRLB_MAX_AGE`` rounds, or sooner when the localized
 count changes by more than 1 %; in between the last value is used (the swarm's geometry
-changes by a few % of its links a round)."""
+changes by a few % of its links a round). A recompute due in a round whose warm map
+computed its covariance (as costly) waits up to two rounds, so the two do not add up."""
 
 MAX_UAVS_FACTOR = 2
 """A round may hold up to this many times the scenario's swarm size (a swarm that grew)."""
@@ -680,9 +681,12 @@ class RoundProcessor:
         if rnd.num_uavs <= CRLB_MAX_UAVS and known.all() and loc.sum() >= 4:
             # the bound of the same UAVs, on the links the map used, same gauge (two-way pairs: σ/√2)
             last = self._crlb_last
+            # not in the round the warm map computed its own covariance (the same cost): later
+            busy = isinstance(res.info.get("warm"), dict) and res.info["warm"].get("covariance") == "computed"
             if (
                 rnd.num_uavs > CRLB_REUSE_ABOVE and last is not None and last[1] == rnd.num_uavs
-                and 0 <= rnd.round - last[0] < CRLB_MAX_AGE and abs(int(loc.sum()) - last[2]) <= 0.01 * loc.sum()
+                and 0 <= rnd.round - last[0] < CRLB_MAX_AGE + (2 if busy else 0)
+                and abs(int(loc.sum()) - last[2]) <= 0.01 * loc.sum()
             ):
                 out.crlb_m = last[3]
             else:
