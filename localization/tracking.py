@@ -354,15 +354,38 @@ class SwarmTracker:
     @property
     def velocity_std_mps(self) -> np.ndarray:
         """Per-axis RMS std of each tracked velocity, shape (L,); NaN without a track."""
-        out = np.full(self._size, np.nan)
-        for i, track in self._tracks.items():
-            out[i] = math.sqrt(np.trace(track.kf.P[_DIM:, _DIM:]) / _DIM)
-        return out
+        return self._std(_DIM)
+
+    def _arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The live tracks' ids, states (m, 6) and covariances (m, 6, 6), stacked once."""
+        ids = np.fromiter(self._tracks, dtype=int, count=len(self._tracks))
+        tracks = self._tracks.values()
+        x = np.array([t.kf.x[:, 0] for t in tracks]).reshape(-1, 2 * _DIM)
+        p = np.array([t.kf.P for t in tracks]).reshape(-1, 2 * _DIM, 2 * _DIM)
+        return ids, x, p
+
+    def _state(self) -> dict[str, np.ndarray]:
+        """Positions, velocities, position std and covariance, (L, …) NaN without a track,
+        from one stacking of the tracks (each getter alone stacks them again)."""
+        ids, x, p = self._arrays()
+        pos, vel = np.full((self._size, _DIM), np.nan), np.full((self._size, _DIM), np.nan)
+        std, cov = np.full(self._size, np.nan), np.full((self._size, _DIM, _DIM), np.nan)
+        pos[ids], vel[ids] = x[:, :_DIM], x[:, _DIM:]
+        cov[ids] = p[:, :_DIM, :_DIM]
+        std[ids] = np.sqrt(np.trace(cov[ids], axis1=1, axis2=2) / _DIM)
+        return {"positions": pos, "velocities": vel, "position_std_m": std, "position_cov": cov}
 
     def _collect(self, offset: int) -> np.ndarray:
         out = np.full((self._size, _DIM), np.nan)
-        for i, track in self._tracks.items():
-            out[i] = track.kf.x[offset : offset + _DIM, 0]
+        ids, x, _ = self._arrays()
+        out[ids] = x[:, offset : offset + _DIM]
+        return out
+
+    def _std(self, offset: int) -> np.ndarray:
+        out = np.full(self._size, np.nan)
+        ids, _, p = self._arrays()
+        block = p[:, offset : offset + _DIM, offset : offset + _DIM]
+        out[ids] = np.sqrt(np.trace(block, axis1=1, axis2=2) / _DIM)
         return out
 
     @property
@@ -373,17 +396,17 @@ class SwarmTracker:
     @property
     def position_cov(self) -> np.ndarray:
         """Each track's position covariance, shape (L, 3, 3); NaN without a track."""
-        out = np.full((self._size, _DIM, _DIM), np.nan)
-        for i, track in self._tracks.items():
-            out[i] = track.kf.P[:_DIM, :_DIM]
-        return out
+        return self._cov(0)
 
     @property
     def velocity_cov(self) -> np.ndarray:
         """Each track's velocity covariance, shape (L, 3, 3); NaN without a track."""
+        return self._cov(_DIM)
+
+    def _cov(self, offset: int) -> np.ndarray:
         out = np.full((self._size, _DIM, _DIM), np.nan)
-        for i, track in self._tracks.items():
-            out[i] = track.kf.P[_DIM:, _DIM:]
+        ids, _, p = self._arrays()
+        out[ids] = p[:, offset : offset + _DIM, offset : offset + _DIM]
         return out
 
     def _meas_cov(self, i: int) -> np.ndarray:
@@ -393,10 +416,7 @@ class SwarmTracker:
         return self._R
 
     def _position_std(self) -> np.ndarray:
-        out = np.full(self._size, np.nan)
-        for i, track in self._tracks.items():
-            out[i] = math.sqrt(np.trace(track.kf.P[:_DIM, :_DIM]) / _DIM)
-        return out
+        return self._std(0)
 
     # ------------------------------------------------------------------ filter pieces
 
@@ -441,8 +461,14 @@ class SwarmTracker:
         Q = Q_discrete_white_noise(
             dim=2, dt=dt, var=self.accel_std_mps2**2, block_size=_DIM, order_by_dim=False
         )
-        for track in self._tracks.values():
-            track.kf.predict(F=F, Q=Q)
+        # filterpy's predict (x ← F x, P ← F P Fᵀ + Q) for every track at once
+        tracks = list(self._tracks.values())
+        x = np.stack([t.kf.x for t in tracks])
+        p = np.stack([t.kf.P for t in tracks])
+        x = F @ x
+        p = F @ p @ F.T + Q
+        for t, xi, pi in zip(tracks, x, p, strict=True):
+            t.kf.x, t.kf.P = xi, pi
 
     def _result(
         self,
@@ -463,7 +489,8 @@ class SwarmTracker:
         gated = fit(np.zeros(0, bool) if gated is None else gated, False)
         outliers = fit(np.zeros(0, bool) if outliers is None else outliers, False)
         aligned = fit(aligned, np.nan)
-        positions = self.positions
+        state = self._state()
+        positions = state["positions"]
         # A gated node is in doubt this round: a manoeuvre (the measurement is right)
         # or a bad map node (the track is right). Report the measurement unless the
         # jump is too large for a manoeuvre.
@@ -473,15 +500,15 @@ class SwarmTracker:
             t_s=float(self._t if self._t is not None else math.nan),
             status=status,
             positions=positions,
-            velocities=self.velocities,
-            position_std_m=self._position_std(),
+            velocities=state["velocities"],
+            position_std_m=state["position_std_m"],
             aligned_measurement=aligned,
             inliers=fit(inliers, False),
             opened=fit(opened, False),
             gated=gated,
             outliers=outliers,
             transform=transform,
-            position_cov=self.position_cov,
+            position_cov=state["position_cov"],
         )
 
     # ------------------------------------------------------------------ public steps
@@ -518,7 +545,9 @@ class SwarmTracker:
         GeometryError
             ``t_s`` not finite, or before the last round.
         """
-        return self.positions + self._dt(t_s) * self.velocities
+        dt = self._dt(t_s)
+        state = self._state()
+        return state["positions"] + dt * state["velocities"]
 
     def update(
         self,
@@ -634,14 +663,58 @@ class SwarmTracker:
         gated = np.zeros(n, dtype=bool)
         outliers = np.zeros(n, dtype=bool)
         before = {i: t.kf.x[_DIM:, 0].copy() for i, t in self._tracks.items()}
-        for group, _ in fits:
-            for i in map(int, group):
-                seen.add(i)
-                self._update_track(i, aligned[i], inliers, opened, gated, outliers)
+        ids = np.concatenate([group for group, _ in fits]).astype(int)
+        seen.update(ids.tolist())
+        self._update_tracks(ids, aligned, inliers, opened, gated, outliers)
         self._count_misses(seen)
         if not self._fixed_frame:
             self._fix_velocity_gauge(inliers & ~opened, before)
         return self._result("aligned", aligned, inliers, opened, fits[0][1], gated, outliers)
+
+    def _update_tracks(
+        self,
+        ids: np.ndarray,
+        aligned: np.ndarray,
+        inliers: np.ndarray,
+        opened: np.ndarray,
+        gated: np.ndarray,
+        outliers: np.ndarray,
+    ) -> None:
+        """:meth:`_update_track` for many tracks: the gate and filterpy's update (Joseph
+        form) batched over the tracks whose measurement passes; the rest one by one."""
+        known = np.array([i in self._tracks for i in ids.tolist()], dtype=bool)
+        idx = ids[known]
+        if idx.size:
+            tracks = [self._tracks[i] for i in idx.tolist()]
+            x = np.stack([t.kf.x[:, 0] for t in tracks])
+            p = np.stack([t.kf.P for t in tracks])
+            r = np.broadcast_to(self._R, (idx.size, _DIM, _DIM)).copy()
+            if self._Rs is not None:
+                inside = idx < len(self._Rs)
+                own = np.zeros(idx.size, dtype=bool)
+                own[inside] = np.isfinite(self._Rs[idx[inside]]).all(axis=(1, 2))
+                r[own] = self._Rs[idx[own]]
+            z = aligned[idx]
+            y = z - x[:, :_DIM]
+            s_mat = p[:, :_DIM, :_DIM] + r
+            d2 = np.einsum("ma,ma->m", y, np.linalg.solve(s_mat, y[..., None])[..., 0])
+            ok = d2 <= self.gate_sigma**2
+            if ok.any():
+                pht = p[ok][:, :, :_DIM]  # P Hᵀ
+                k = pht @ np.linalg.inv(s_mat[ok])
+                xn = x[ok] + np.einsum("mab,mb->ma", k, y[ok])
+                ikh = np.eye(2 * _DIM) - np.concatenate([k, np.zeros_like(k)], axis=2)  # I − K H
+                pn = ikh @ p[ok] @ np.transpose(ikh, (0, 2, 1)) + k @ r[ok] @ np.transpose(k, (0, 2, 1))
+                for i, xi, pi, ri in zip(idx[ok].tolist(), xn, pn, r[ok], strict=True):
+                    track = self._tracks[i]
+                    track.kf.x, track.kf.P, track.kf.R = xi[:, None], pi, ri
+                    track.rejected = track.missed = 0
+                    track.last_rejected = None
+                inliers[idx[ok]] = True
+            for i in idx[~ok].tolist():
+                self._update_track(i, aligned[i], inliers, opened, gated, outliers)
+        for i in ids[~known].tolist():
+            self._update_track(i, aligned[i], inliers, opened, gated, outliers)
 
     def _update_track(
         self,
@@ -725,13 +798,16 @@ class SwarmTracker:
 
         increments = np.array([self._tracks[i].kf.x[_DIM:, 0] - before[i] for i in ids])
         common, omega = rigid(increments)
-        for i, ri in zip(ids, r, strict=True):
-            self._tracks[i].kf.x[_DIM:, 0] -= common + np.cross(omega, ri)
+        fix = common + np.cross(omega, r)
+        for i, f in zip(ids, fix, strict=True):
+            self._tracks[i].kf.x[_DIM:, 0] -= f
         common, omega = rigid(np.array([self._tracks[i].kf.x[_DIM:, 0] for i in ids]))
         bleed = 1.0 - math.exp(-self._last_dt / _GAUGE_TIME_S)
-        for track in self._tracks.values():
-            x = track.kf.x
-            x[_DIM:, 0] -= bleed * (common + np.cross(omega, x[:_DIM, 0] - centre))
+        tracks = list(self._tracks.values())
+        pos = np.array([t.kf.x[:_DIM, 0] for t in tracks])
+        fix = bleed * (common + np.cross(omega, pos - centre))
+        for track, f in zip(tracks, fix, strict=True):
+            track.kf.x[_DIM:, 0] -= f
 
     def _count_misses(self, seen: set[int]) -> None:
         for i in list(self._tracks):

@@ -1,0 +1,713 @@
+"""Warm localization: this round's ranges fitted from the tracks' prediction (issue 18).
+
+The cold path (:func:`localization.localize`) builds a map from nothing every round:
+seconds at L = 1000. A station that tracks every UAV already knows where the swarm
+should be. :func:`warm_localize` starts there:
+
+1. **Start.** The prediction (the tracks' frame). A predicted UAV most of whose links
+   contradict the prediction far beyond its spread is taken out first (a track that
+   followed a bad map node): fitted from there it could hold the fit in a local minimum.
+2. **Fit.** The same objective as the cold refinement (:mod:`localization.refine`):
+   with ``loss="huber"`` a Huber fit, the links beyond ``OUTLIER_Z`` σ trimmed (never
+   leaving a UAV under ``MIN_INLIER_DEGREE`` links), then the Gaussian ML fit on the
+   rest (trimmed links that fit it are taken back); with ``loss="linear"`` the Gaussian
+   fit on every link. Solved by Gauss–Newton steps, each by conjugate gradients on JᵀWJ
+   (3 × 3 blocks per link, scipy.sparse) preconditioned with the sparse LU (SuperLU) of
+   the normal matrix at the start: one factorization a round, 3–4 steps from starts
+   0.3–3 m off at L = 1000 (measured); where they do not converge, the cold
+   refinement's damped LM (:func:`localization.refine.lm_direct`) from there. The gauge
+   (rigid motions, no curvature) gets a floor of 1e-6 of the mean curvature in the
+   factor and is projected out of its input: the map stays in the prediction's frame,
+   and since nothing pulls towards the prediction the result is the ranges' map — no
+   fusion with the prior (the tracker fuses it later, once).
+3. **Residual test.** The fit must explain the ranges: the χ² test of the cold path
+   (:func:`localization.refine.fit_is_plausible`) on the kept links, at most
+   ``MAX_OUTLIER_FRACTION`` of the links trimmed, and per UAV its links' χ² within
+   the ``PER_UAV_QUANTILE`` upper quantile of χ²(its degree), and no more than a quarter
+   of its links beyond ``OUTLIER_Z`` robust σ. A UAV that fails is taken out; it, the
+   UAVs without a prediction (new, or back after their track was dropped) and those
+   taken out at the start are trilaterated onto the fitted map
+   (:func:`localization.sync.place_leftovers`, decisive: a UAV whose mirror fits as well
+   stays unplaced) and everything is fitted again. More than ``MAX_REPLACED`` (or
+   ``REPLACED_FRACTION``) such UAVs, a misfit in the last fit, a failed χ² test or no
+   convergence: :class:`WarmFallback` with the reason, and the caller runs the cold path.
+4. **Verdict** (the contract of :class:`~localization.pipeline.LocalizationResult`):
+   *uniqueness* — a trilateration growth from a 4-clique over the kept links
+   (sufficient for generic global rigidity: a UAV on 4 links into a globally rigid body
+   has one position; 1–2 ms at L = 1000); where it does not cover every fitted UAV, the
+   full test (:func:`localization.rigidity.rigid_components` +
+   :func:`localization.uniqueness.uniqueness`) runs, every such round — a k-nearest
+   swarm's links change ~4 % a round, so an analysis of an earlier graph never holds
+   exactly. *Mirrors* — :func:`localization.verify.mirror_test`, judged on the robust
+   residual scale as in :func:`localization.verify.check_solution`, repeated for the UAVs
+   that lost a link since their last test (an added link lowers the Δχ² by its own
+   residual at most; a removed one can take all of it), whose last Δχ² was under
+   ``MIRROR_SAFE`` × ``DECISIVE_CHI2``, and for every UAV at least every ``MIRROR_EVERY``
+   rounds; the others keep their last Δχ². Then the unplaced UAVs whose links contradict
+   the map (:func:`localization.sync.contradicted`) take their neighbours out.
+   *Covariance* (``position_std_m``) — the Fisher information at the fit
+   (:func:`localization.crlb.position_covariance`, banded above 250 UAVs: 0.15–0.3 s at
+   L = 1000), recomputed when a UAV became localized that the cached one had not, the
+   cached gauge holds more than ``COV_GAUGE_SLACK`` more UAVs, the links changed by more
+   than ``COV_MAX_CHURN`` (symmetric difference over this round's), it is
+   ``COV_MAX_AGE`` rounds old, or below ``COV_ALWAYS_BELOW`` localized UAVs (the dense
+   route costs a few ms); otherwise the cached blocks rotated into this map's frame
+   (Σ' = R Σ Rᵀ, R from the rigid fit of the two maps on the localized UAVs). Measured on
+   a moving L = 1000 k-nearest swarm: a 5-round-old covariance's RMS std within 2.2 % of
+   the fresh one, per UAV within 0.91–1.09 (5–95 %). The UAVs whose std exceeds
+   ``WEAK_STD_FRACTION`` of their link lengths are not localized, as on the cold path.
+
+The anchored (NED) path is not warm yet: with anchors the station stays cold.
+"""
+
+from __future__ import annotations
+
+import inspect
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse
+import scipy.sparse.linalg
+from numpy.typing import ArrayLike, NDArray
+from scipy.stats import chi2
+
+from swarmloc.errors import ConfigError, GeometryError, SwarmlocError
+
+from .crlb import gauge_basis, position_covariance
+from .options import LocalizeOptions
+from .pipeline import LocalizationResult
+from .procrustes import rigid_fit
+from .ranges import as_range_matrix
+from .refine import DENSE_LM_VARS, MIN_INLIER_DEGREE, OUTLIER_Z, fit_is_plausible, lm_direct
+from .rigidity import rigid_components
+from .sync import contradicted, place_leftovers
+from .uniqueness import uniqueness
+from .verify import DECISIVE_CHI2, MAX_OUTLIER_FRACTION, WEAK_STD_FRACTION, mirror_test
+
+__all__ = ["WarmCache", "WarmFallback", "warm_localize"]
+
+MAX_STEPS = 10
+"""Gauss–Newton steps per stage at most (a good start converges in 2–4)."""
+CG_ITER = 30
+CG_RTOL = 1e-2
+"""Conjugate-gradient iterations per Gauss–Newton step at most, and their relative tolerance."""
+_CG_TOL = "rtol" if "rtol" in inspect.signature(scipy.sparse.linalg.cg).parameters else "tol"  # scipy < 1.12: tol
+ATTEMPTS = 3
+"""Fits per round at most: the predicted UAVs; again with the new and re-placed ones; a
+last one to confirm them (misfits there: a fold)."""
+LM_STEPS = 50
+"""Damped LM steps at most where the chord steps did not converge (the cold refinement's)."""
+HUBER_STEPS = 3
+HUBER_TOL = 0.05
+"""The Huber stage only has to find the outliers: at most this many steps, or until no
+UAV moves by more than this fraction of the median σ (its IRLS converges slowly on a
+fixed factor)."""
+STEP_TOL = 1e-3
+"""Converged when no UAV moves by more than this fraction of the median link σ."""
+PER_UAV_QUANTILE = 1e-4
+"""A UAV misfits when its links' χ² exceeds this upper quantile of χ²(its degree)."""
+MAX_REPLACED = 5
+REPLACED_FRACTION = 0.02
+"""More misfitting UAVs than max(``MAX_REPLACED``, this fraction of the fitted ones): a fold."""
+MIRROR_SAFE = 10.0
+MIRROR_EVERY = 5
+"""A UAV's mirror test is repeated when it lost a link, its last Δχ² was under
+``MIRROR_SAFE`` × ``DECISIVE_CHI2``, or every ``MIRROR_EVERY`` rounds (by id, in turn)."""
+COV_MAX_AGE = 5
+"""Rounds a cached covariance is reused at most."""
+COV_MAX_CHURN = 0.5
+"""Fraction of links changed since the cached covariance beyond which it is recomputed."""
+COV_GAUGE_SLACK = 0.01
+"""A cached covariance whose gauge held up to this fraction more UAVs is still reused."""
+COV_ALWAYS_BELOW = 250
+"""Below this many localized UAVs the covariance is recomputed every round (dense, cheap)."""
+_FLOOR = 1e-6
+"""Diagonal floor of the normal matrix, relative to its mean curvature (holds the gauge)."""
+
+
+class WarmFallback(SwarmlocError):
+    """The warm fit does not explain the ranges: run the cold path. ``str()`` is why."""
+
+
+@dataclass
+class WarmCache:
+    """What one warm round hands the next: the covariance last computed, the map, the
+    localized set (its gauge) and the links it was computed on, and the UAVs its weak-std
+    rule took out; each UAV's last mirror-test Δχ² and the links it was tested on. Counters: covariance ``computed`` / ``reused``, UAVs ``mirror_tested``."""
+
+    positions: NDArray[np.float64] | None = None
+    cov: NDArray[np.float64] | None = None
+    gauge: NDArray[np.bool_] | None = None
+    weak: NDArray[np.bool_] | None = None
+    links: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    age: int = 0
+    reused: int = 0
+    computed: int = 0
+    mirror_gap: NDArray[np.float64] | None = None
+    mirror_keys: NDArray[np.int64] | None = None
+    rounds: int = 0
+    mirror_tested: int = 0
+
+
+@dataclass
+class _Fit:
+    x: NDArray[np.float64]
+    keep: NDArray[np.bool_]
+    z: NDArray[np.float64]
+    steps: int
+
+
+class _Links:
+    """One round's links, each once (``i < j``), symmetrized as :func:`as_range_matrix` and
+    :func:`symmetrized_sigma` do, from the directed (L, L) matrix without its dense copies
+    (those cost ~40 ms at L = 1000, measured); the dense ones built only when needed
+    (trilateration, contradiction test, covariance)."""
+
+    def __init__(self, ranges: ArrayLike, sigma: float | ArrayLike) -> None:
+        raw = np.asarray(ranges, dtype=np.float64) if isinstance(ranges, np.ndarray) else None
+        n = raw.shape[0] if raw is not None and raw.ndim == 2 else 0
+        if (
+            raw is None or raw.ndim != 2 or raw.shape != (n, n) or n < 4 or np.isnan(raw).any()
+            or (raw < 0).any() or (np.diagonal(raw) != 0).any()
+        ):
+            as_range_matrix(ranges)  # its precise error for the malformed matrix
+            raw = np.asarray(ranges, dtype=np.float64)
+            n = raw.shape[0]
+        sig = np.asarray(sigma, dtype=np.float64)
+        if sig.ndim == 2 and sig.shape != raw.shape:
+            raise ConfigError(f"range_sigma must be a float or an {raw.shape} array; got shape {sig.shape}")
+        if sig.ndim not in (0, 2) or not np.all(np.isfinite(sig) & (sig > 0)):
+            raise ConfigError(f"range_sigma must be finite metres > 0; got shape {sig.shape}")
+        self.raw, self.sigma, self.n = raw, sig, n
+        fi, fj = np.nonzero(np.isfinite(raw))
+        off = fi != fj
+        key = np.unique(np.minimum(fi[off], fj[off]).astype(np.int64) * n + np.maximum(fi[off], fj[off]))
+        self.i, self.j = (key // n).astype(np.intp), (key % n).astype(np.intp)
+        dij, dji = raw[self.i, self.j], raw[self.j, self.i]
+        fwd, bwd = np.isfinite(dij), np.isfinite(dji)
+        self.r = np.where(fwd & bwd, 0.5 * (dij + dji), np.where(fwd, dij, dji))
+        if sig.ndim == 0:
+            sij = sji = np.full(key.size, float(sig))
+        else:
+            sij, sji = sig[self.i, self.j], sig[self.j, self.i]
+        two = fwd & bwd & (dij != dji)  # an exactly equal pair is one measurement written twice
+        self.s = np.where(two, 0.5 * np.sqrt(sij**2 + sji**2), np.where(fwd, sij, sji))
+        self.degree = np.bincount(self.i, minlength=n) + np.bincount(self.j, minlength=n)
+        self._dense: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+
+    def dense(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The symmetric (L, L) ranges (``inf`` = none) and their σ."""
+        if self._dense is None:
+            d = np.full((self.n, self.n), np.inf)
+            sig = np.ones((self.n, self.n))
+            d[self.i, self.j] = d[self.j, self.i] = self.r
+            sig[self.i, self.j] = sig[self.j, self.i] = self.s
+            np.fill_diagonal(d, 0.0)
+            self._dense = (d, sig)
+        return self._dense
+
+
+def _edges(
+    gi: NDArray[np.intp], gj: NDArray[np.intp], nodes: NDArray[np.intp], n: int
+) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.bool_]]:
+    """The round's links (``gi < gj``, L-indices) among ``nodes``, as indices into ``nodes``,
+    and which of the round's links they are."""
+    local = np.full(n, -1)
+    local[nodes] = np.arange(nodes.size)
+    a, b = local[gi], local[gj]
+    use = (a >= 0) & (b >= 0)
+    return a[use], b[use], use
+
+
+def _normal_factor(x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], inv: NDArray[np.float64]) -> tuple:
+    """SuperLU factor of JᵀJ + floor at x (a marker for a small problem), and the
+    orthonormal gauge basis at x (the normal matrix's null space)."""
+    n, m = x.shape[0], i.size
+    # the mean curvature: each link adds |∂r/∂p|² = 1/σ² at both of its ends
+    floor = _FLOOR * max(2.0 * float((inv**2).sum()) / (3 * n), 1e-300)
+    if 3 * n <= DENSE_LM_VARS:  # small: dense exact steps are cheaper than a sparse LU and CG
+        return _DenseFactor(floor), gauge_basis(x)
+    diff = x[i] - x[j]
+    u = diff / np.maximum(np.linalg.norm(diff, axis=1), 1e-12)[:, None]
+    g = u * inv[:, None]
+    cols = np.concatenate([3 * i[:, None] + np.arange(3), 3 * j[:, None] + np.arange(3)], axis=1).ravel()
+    jac = scipy.sparse.csr_matrix((np.concatenate([g, -g], axis=1).ravel(), cols, np.arange(0, 6 * m + 1, 6)), shape=(m, 3 * n))
+    h = (jac.T @ jac).tocsc() + scipy.sparse.diags(np.full(3 * n, floor))
+    lu = scipy.sparse.linalg.splu(h.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+    return lu, gauge_basis(x)
+
+
+@dataclass(frozen=True)
+class _DenseFactor:
+    """A small problem's marker in place of the factor: its steps are exact Gauss–Newton
+    steps, the dense normal matrix (plus ``floor``) factored by Cholesky each step."""
+
+    floor: float
+
+
+def _gauss_newton(
+    x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], r: NDArray[np.float64], s: NDArray[np.float64],
+    keep: NDArray[np.bool_], factor: tuple, huber: float | None, tol: float, max_steps: int = MAX_STEPS,
+) -> tuple[NDArray[np.float64], int, bool]:
+    """Gauss–Newton steps on the kept links, each solved by conjugate gradients
+    (scipy.sparse.linalg.cg) on JᵀWJ at the current point, preconditioned by the start's
+    factor: a few CG iterations a step, one sparse LU a round. ``huber`` = Huber scale in σ
+    (IRLS weights W), None = Gaussian (W = I). Returns x, steps, converged."""
+    n = x.shape[0]
+    lu, basis = factor
+    ik, jk, rk, inv = i[keep], j[keep], r[keep], 1.0 / s[keep]
+    m = ik.size
+    cols = np.concatenate([3 * ik[:, None] + np.arange(3), 3 * jk[:, None] + np.arange(3)], axis=1).ravel()
+    indptr = np.arange(0, 6 * m + 1, 6)
+    # the factor's null space is the rigid motions at its own point: a vector's (tiny) part
+    # along them would come back amplified by 1/floor, so it is taken out first
+    precond = scipy.sparse.linalg.LinearOperator(
+        (3 * n, 3 * n), matvec=lambda v: lu.solve(v - basis @ (basis.T @ v)), dtype=np.float64
+    )
+
+    def evaluate(p: NDArray[np.float64]) -> tuple[float, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        diff = p[ik] - p[jk]
+        dist = np.maximum(np.linalg.norm(diff, axis=1), 1e-12)
+        z = (dist - rk) * inv
+        a = np.abs(z)
+        if huber is None:
+            w, cost = np.ones_like(z), 0.5 * float((z**2).sum())
+        else:
+            w = np.where(a <= huber, 1.0, huber / np.maximum(a, 1e-300))
+            cost = 0.5 * float(np.where(a <= huber, z**2, 2 * huber * a - huber**2).sum())
+        return cost, z, w, diff / dist[:, None]
+
+    small = isinstance(lu, _DenseFactor)  # a few hundred unknowns: exact steps, dense
+    if small:  # where each link's four 3 × 3 blocks land in the flat (3n)² normal matrix
+        a3, b3 = 3 * ik[:, None] + np.arange(3), 3 * jk[:, None] + np.arange(3)
+
+        def flat(p: NDArray[np.intp], q: NDArray[np.intp]) -> NDArray[np.intp]:
+            return (p[:, :, None] * (3 * n) + q[:, None, :]).reshape(m, 9)
+
+        where = np.concatenate([flat(a3, a3), flat(b3, b3), flat(a3, b3), flat(b3, a3)], axis=1).ravel()
+        diag = np.arange(3 * n) * (3 * n + 1)
+    cost, z, w, u = evaluate(x)
+    for step_no in range(1, max_steps + 1):
+        g = u * inv[:, None]
+        vals = np.concatenate([g, -g], axis=1).ravel()
+        if small:
+            ge = (w * z)[:, None] * g
+            grad = np.zeros((n, 3))
+            for k in range(3):
+                grad[:, k] = np.bincount(ik, ge[:, k], n) - np.bincount(jk, ge[:, k], n)
+            grad = grad.ravel()
+            blk = ((w * inv**2)[:, None, None] * u[:, :, None] * u[:, None, :]).reshape(m, 9)
+            h = np.bincount(where, np.concatenate([blk, blk, -blk, -blk], axis=1).ravel(), (3 * n) ** 2)
+            h[diag] += lu.floor
+            h = h.reshape(3 * n, 3 * n)
+            # the gradient is orthogonal to this point's rigid motions (JᵀWJ's null space here):
+            # no projection (the start's basis would put a part of it there, 1/floor-amplified)
+            step = -scipy.linalg.cho_solve(scipy.linalg.cho_factor(h, check_finite=False), grad, check_finite=False)
+        else:
+            jac = scipy.sparse.csr_matrix((vals, cols, indptr), shape=(m, 3 * n))
+            jt = jac.T.tocsr()
+            grad = jt @ (w * z)
+            normal = scipy.sparse.linalg.LinearOperator(
+                (3 * n, 3 * n), matvec=lambda v, jac=jac, jt=jt, w=w: jt @ (w * (jac @ v)), dtype=np.float64
+            )
+            step, _ = scipy.sparse.linalg.cg(normal, -grad, M=precond, maxiter=CG_ITER, **{_CG_TOL: CG_RTOL})
+        step = step.reshape(n, 3)
+        if float(np.abs(step).max()) < tol:  # at the minimum: the cost change is round-off
+            return x + step, step_no, True
+        for _ in range(4):  # halve a step that does not decrease the cost
+            trial = x + step
+            c_t, z_t, w_t, u_t = evaluate(trial)
+            if c_t <= cost:
+                break
+            step = 0.5 * step
+        else:
+            return x, step_no, False
+        x, cost, z, w, u = trial, c_t, z_t, w_t, u_t
+        if float(np.abs(step).max()) < tol:
+            return x, step_no, True
+    return x, max_steps, False
+
+
+def _gaussian(
+    x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], r: NDArray[np.float64], s: NDArray[np.float64],
+    keep: NDArray[np.bool_], lu: tuple, tol: float, steps: int,
+) -> tuple[NDArray[np.float64], int, bool]:
+    """The Gaussian fit on the kept links: chord steps on the start's factor; where they
+    do not converge (a start far off: the factor no longer fits), the cold refinement's
+    damped LM (:func:`localization.refine.lm_direct`, a factor per step) from there."""
+    x, k, ok = _gauss_newton(x, i, j, r, s, keep, lu, None, tol)
+    steps += k
+    if ok:
+        return x, steps, True
+    x, _, nfev, status = lm_direct(x, i[keep], j[keep], r[keep], 1.0 / s[keep], max_iter=LM_STEPS)
+    return x, steps + nfev, status == 1
+
+
+def _fit(
+    x0: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], r: NDArray[np.float64],
+    s: NDArray[np.float64], opts: LocalizeOptions,
+) -> _Fit:
+    """The cold refinement's objective from a warm start (see the module docstring, step 2)."""
+    tol = STEP_TOL * float(np.median(s))
+    lu = _normal_factor(x0, i, j, 1.0 / s)
+    keep = np.ones(i.size, dtype=bool)
+    x, steps = x0, 0
+    if opts.loss == "huber":
+        x, k, _ = _gauss_newton(x, i, j, r, s, keep, lu, opts.huber_scale, HUBER_TOL * float(np.median(s)), HUBER_STEPS)
+        steps += k
+        z = np.abs((np.linalg.norm(x[i] - x[j], axis=1) - r) / s)
+        degree = np.bincount(i, minlength=len(x)) + np.bincount(j, minlength=len(x))
+        for e in np.argsort(-z):
+            if z[e] <= OUTLIER_Z:
+                break
+            if degree[i[e]] > MIN_INLIER_DEGREE and degree[j[e]] > MIN_INLIER_DEGREE:
+                keep[e] = False
+                degree[i[e]] -= 1
+                degree[j[e]] -= 1
+    x, steps, ok = _gaussian(x, i, j, r, s, keep, lu, tol, steps)
+    if ok and not keep.all():  # links trimmed on the looser Huber fit that fit now: back in
+        z = np.abs((np.linalg.norm(x[i] - x[j], axis=1) - r) / s)
+        back = ~keep & (z <= OUTLIER_Z)
+        if back.any():
+            keep |= back
+            x, steps, ok = _gaussian(x, i, j, r, s, keep, lu, tol, steps)
+    if not ok:
+        raise WarmFallback(f"the warm fit did not converge ({steps} Gauss–Newton steps, then damped LM)")
+    z = (np.linalg.norm(x[i] - x[j], axis=1) - r) / s
+    return _Fit(x=x, keep=keep, z=z, steps=steps)
+
+
+def _misfits(fit: _Fit, i: NDArray[np.intp], j: NDArray[np.intp], n: int, robust: bool) -> NDArray[np.intp]:
+    """Fitted UAVs (local indices) whose links the fit does not explain."""
+    z2 = np.where(fit.keep, fit.z**2, 0.0)
+    deg = np.bincount(i[fit.keep], minlength=n) + np.bincount(j[fit.keep], minlength=n)
+    chi = np.bincount(i, z2, n) + np.bincount(j, z2, n)
+    bad_chi = (deg > 0) & (chi > chi2.isf(PER_UAV_QUANTILE, np.maximum(deg, 1)))
+    scale = max(1.0, 1.4826 * float(np.median(np.abs(fit.z[fit.keep]))))
+    bad = np.abs(fit.z) > OUTLIER_Z * scale
+    nbad = np.bincount(i[bad], minlength=n) + np.bincount(j[bad], minlength=n)
+    alldeg = np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
+    flagged = nbad > 0.25 * alldeg if robust else nbad > 0
+    return np.flatnonzero(bad_chi | flagged)
+
+
+def _off_prediction(x0: NDArray[np.float64], links: _Links) -> NDArray[np.intp]:
+    """Predicted UAVs most of whose links contradict the prediction far beyond its own
+    spread (a track that followed a bad map node, or a fold): fitted from there, one
+    such UAV can hold the whole fit in a local minimum."""
+    use = np.isfinite(x0[links.i, 0]) & np.isfinite(x0[links.j, 0])
+    if not use.any():
+        return np.zeros(0, dtype=np.intp)
+    a, b = links.i[use], links.j[use]
+    z = np.abs((np.linalg.norm(x0[a] - x0[b], axis=1) - links.r[use]) / links.s[use])
+    scale = max(1.0, 1.4826 * float(np.median(z)))  # the prediction's own error, in σ
+    gross = z > 2.0 * OUTLIER_Z * scale
+    n = len(x0)
+    deg = np.bincount(a, minlength=n) + np.bincount(b, minlength=n)
+    many = np.bincount(a[gross], minlength=n) + np.bincount(b[gross], minlength=n)
+    return np.flatnonzero((deg > 0) & (many > 0.5 * deg))
+
+
+def _check_fit(fit: _Fit, n: int) -> None:
+    """The whole map must fit its ranges (the cold path's tests); else WarmFallback."""
+    kept = int(fit.keep.sum())
+    cost = 0.5 * float((fit.z[fit.keep] ** 2).sum())
+    if not fit_is_plausible(cost, kept, n):
+        raise WarmFallback(
+            f"the warm fit does not explain the ranges: chi-square {2 * cost:.0f} on {kept} links of {n} UAVs"
+        )
+    trimmed = fit.keep.size - kept
+    if trimmed > MAX_OUTLIER_FRACTION * fit.keep.size:
+        raise WarmFallback(f"{trimmed} of {fit.keep.size} links misfit at the warm fit: more than outliers (a fold)")
+
+
+def _trilateration_body(n: int, i: NDArray[np.intp], j: NDArray[np.intp]) -> NDArray[np.bool_]:
+    """Nodes a 4-clique grown by nodes with >= 4 links into it reaches.
+
+    On a dense (n, n) bool adjacency: each node enters once, so the growth costs
+    O(n²) bool operations in all — 1–2 ms at L = 1000, less than CSR slicing (measured)."""
+    adj = np.zeros((n, n), dtype=bool)
+    adj[i, j] = adj[j, i] = True
+    body = np.zeros(n, dtype=bool)
+    deg = adj.sum(axis=1)
+    seed = None
+    for v in np.argsort(-deg)[:5]:
+        nb = np.flatnonzero(adj[v])
+        sub = adj[np.ix_(nb, nb)]
+        common = (sub.astype(np.int32) @ sub.astype(np.int32)) * sub  # linked neighbours, common neighbours
+        pairs = np.argwhere(np.triu(common, k=1) > 0)
+        if pairs.size:
+            a, b = pairs[0]
+            c = np.flatnonzero(sub[a] & sub[b])[0]
+            seed = [int(v), int(nb[a]), int(nb[b]), int(nb[c])]
+            break
+    if seed is None:
+        return body
+    body[seed] = True
+    count = adj[seed].sum(axis=0)
+    while True:
+        add = np.flatnonzero(~body & (count >= 4))
+        if not add.size:
+            return body
+        body[add] = True
+        count += adj[add].sum(axis=0)
+
+
+@dataclass
+class _Verdict:
+    status: NDArray[np.str_]
+    reason: NDArray[np.str_]
+    comps: list[NDArray[np.intp]]
+    mirror: int
+
+
+def _verdict(
+    n: int, fitted: NDArray[np.intp], x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp],
+    r: NDArray[np.float64], s: NDArray[np.float64], keep: NDArray[np.bool_], rng: np.random.Generator,
+    cache: WarmCache,
+) -> _Verdict:
+    """Status of every UAV (graph and mirror tests) for a warm fit of ``fitted``."""
+    status = np.full(n, "unplaced", dtype="<U9")
+    reason = np.full(n, "no start placed it", dtype="<U80")
+    ik, jk = i[keep], j[keep]
+    body = _trilateration_body(fitted.size, ik, jk)
+    if body.all():
+        status[fitted], reason[fitted] = "unique", "globally rigid"
+        comps = [fitted]
+    else:
+        adj = np.zeros((fitted.size, fitted.size), dtype=bool)
+        adj[ik, jk] = adj[jk, ik] = True
+        local, _ = rigid_components(adj, rng=rng)
+        u = uniqueness(adj, local, rng=rng)
+        status[fitted], reason[fitted] = u.status, u.reason
+        comps = [fitted[c] for c in local]
+    main = np.flatnonzero(status[fitted] == "unique")
+    zk = (np.linalg.norm(x[ik] - x[jk], axis=1) - r[keep]) / s[keep]
+    scale = max(1.0, 1.4826 * float(np.median(np.abs(zk))))  # as the cold checks judge it
+    deg = np.bincount(ik, minlength=fitted.size) + np.bincount(jk, minlength=fitted.size)
+    gap = _mirror_gaps(cache, n, fitted, x, ik, jk, r[keep], s[keep], main) / scale**2
+    twin = (gap < DECISIVE_CHI2) & (deg[main] >= 4)
+    status[fitted[main[twin]]] = "ambiguous"
+    reason[fitted[main[twin]]] = "its mirror through its neighbours' plane fits its links as well"
+    return _Verdict(status=status, reason=reason, comps=comps, mirror=int(twin.sum()))
+
+
+def _mirror_gaps(
+    cache: WarmCache, n: int, fitted: NDArray[np.intp], x: NDArray[np.float64], ik: NDArray[np.intp],
+    jk: NDArray[np.intp], r: NDArray[np.float64], s: NDArray[np.float64], main: NDArray[np.intp],
+) -> NDArray[np.float64]:
+    """χ²(mirror) − χ²(here) of the ``main`` UAVs (:func:`localization.verify.mirror_test`),
+    retested only where it may have changed (module docstring): the UAVs that lost a link,
+    whose last gap was within ``MIRROR_SAFE`` × ``DECISIVE_CHI2``, or whose turn it is
+    (every UAV at least every ``MIRROR_EVERY`` rounds); the others keep their last gap."""
+    ids = fitted[main]
+    a, b = fitted[ik], fitted[jk]
+    keys = np.unique(np.minimum(a, b).astype(np.int64) * n + np.maximum(a, b))
+    cache.rounds += 1
+    if cache.mirror_gap is None or len(cache.mirror_gap) != n:
+        cache.mirror_gap, cache.mirror_keys = np.full(n, -np.inf), np.zeros(0, dtype=np.int64)
+    # a link added can lower a UAV's Δχ² by its own residual only (the mirror's χ² gains a
+    # term too); a link removed can take all of it (the one neighbour off the plane)
+    gone = np.setdiff1d(cache.mirror_keys, keys, assume_unique=True)
+    lost = np.zeros(n, dtype=bool)
+    lost[gone // n] = lost[gone % n] = True
+    redo = (
+        lost[ids]
+        | (cache.mirror_gap[ids] < MIRROR_SAFE * DECISIVE_CHI2)
+        | (ids % MIRROR_EVERY == cache.rounds % MIRROR_EVERY)
+    )
+    here, there, _ = mirror_test(x, ik, jk, r, s, main[redo])
+    cache.mirror_gap[ids[redo]] = there - here
+    cache.mirror_keys = keys
+    cache.mirror_tested += int(redo.sum())
+    return cache.mirror_gap[ids].copy()
+
+
+def _covariance(
+    cache: WarmCache, positions: NDArray[np.float64], round_links: _Links,
+    status: NDArray[np.str_], reason: NDArray[np.str_], links: NDArray[np.int64], i: NDArray[np.intp],
+    j: NDArray[np.intp],
+) -> tuple[NDArray[np.float64], str]:
+    """(L, 3, 3) covariance of the localized UAVs, computed or reused (module docstring);
+    ``status``/``reason`` updated for the UAVs it does not determine or finds weak.
+    ``links`` are this round's as sorted keys a·L + b, ``i``, ``j`` its endpoints (L-indices)."""
+    n = len(positions)
+    loc = status == "unique"
+    cov = np.full((n, 3, 3), np.nan)
+    if loc.sum() < 4:
+        return cov, "none"
+    # the cached gauge may hold a few more UAVs (those that left the localized set): the
+    # rigid fit over ~all the same UAVs hardly moves; a newly localized UAV has no block
+    same = (
+        cache.gauge is not None and len(cache.gauge) == n and not (loc & ~cache.gauge).any()
+        and (cache.gauge & ~loc).sum() <= COV_GAUGE_SLACK * loc.sum()
+    )
+    churn = np.setxor1d(links, cache.links, assume_unique=True).size / max(links.size, 1)
+    if same and loc.sum() >= COV_ALWAYS_BELOW and cache.age < COV_MAX_AGE and churn <= COV_MAX_CHURN:
+        tf = rigid_fit(cache.positions[loc], positions[loc], planarity_tol=0.0)
+        cov[loc] = tf.rotation @ cache.cov[loc] @ tf.rotation.T
+        how = "reused"
+        cache.age += 1
+        cache.reused += 1
+    else:
+        idx = np.flatnonzero(np.isfinite(positions[:, 0]))
+        d, sig = round_links.dense()
+        meas = np.isfinite(d[np.ix_(idx, idx)])
+        cov[idx] = position_covariance(positions[idx], meas, sig[np.ix_(idx, idx)], gauge=loc[idx])
+        soft = loc & ~np.isfinite(cov).all(axis=(1, 2))
+        length = np.linalg.norm(positions[i] - positions[j], axis=1)
+        deg = np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
+        typical = (np.bincount(i, length, n) + np.bincount(j, length, n)) / np.maximum(deg, 1)
+        std = np.sqrt(np.trace(np.where(np.isfinite(cov), cov, 0.0), axis1=1, axis2=2))
+        weak = loc & ~soft & (std > WEAK_STD_FRACTION * typical)
+        status[soft] = "ambiguous"
+        reason[soft] = "the Fisher information at the estimate does not determine it"
+        cache.positions, cache.cov, cache.gauge, cache.weak = positions.copy(), cov.copy(), loc.copy(), weak | soft
+        cache.links, cache.age = links, 0
+        cache.computed += 1
+        how = "computed"
+    weak = cache.weak & loc & (status == "unique")
+    status[weak] = "ambiguous"
+    reason[weak] = "std over 5 % of its link lengths: the linear error bound does not hold"
+    cov[status != "unique"] = np.nan
+    return cov, how
+
+
+def warm_localize(
+    ranges: ArrayLike,
+    prediction: ArrayLike,
+    options: LocalizeOptions | None = None,
+    *,
+    range_sigma: float | ArrayLike = 1.0,
+    cache: WarmCache | None = None,
+    random_state: int = 0,
+) -> LocalizationResult:
+    """One round's relative map, fitted from a predicted map (see the module docstring).
+
+    Parameters
+    ----------
+    ranges : array_like, shape (L, L)
+        As for :func:`localization.localize` (``inf`` = not measured).
+    prediction : array_like, shape (M, 3)
+        Where the UAVs should be now (the tracks' prediction, their frame); NaN rows (and
+        rows beyond M) for UAVs without one.
+    options : LocalizeOptions, optional
+        ``loss`` and ``huber_scale`` are used (the cold refinement's), ``method`` is
+        reported.
+    range_sigma : float or array_like (L, L)
+        Std of one directed range, metres (symmetrized as the cold path does).
+    cache : WarmCache, optional
+        The covariance reused across rounds (updated in place).
+    random_state : int
+        Seeds the full rigidity test when it runs.
+
+    Returns
+    -------
+    LocalizationResult
+        In the prediction's frame (``frame = "relative"``); ``info["warm"]`` has the
+        steps, trimmed links, re-placed UAVs and whether the covariance was reused.
+
+    Raises
+    ------
+    WarmFallback
+        The fit does not explain the ranges (folded prediction, too many misfits, no
+        convergence, too few predicted UAVs): ``str()`` says why. Run the cold path.
+    RangeMatrixError, ConfigError
+        Malformed ranges, prediction or σ.
+    """
+    t0 = time.perf_counter()
+    opts = options or LocalizeOptions()
+    lk = _Links(ranges, range_sigma)
+    n = lk.n
+    pred = np.asarray(prediction, dtype=np.float64)
+    if pred.ndim != 2 or pred.shape[1] != 3 or np.isinf(pred).any():
+        raise ConfigError(f"warm_localize prediction must be (M, 3) finite or NaN rows; got shape {pred.shape}")
+    x0 = np.full((n, 3), np.nan)
+    x0[: min(n, len(pred))] = pred[:n]
+    heard = lk.degree > 0
+    x0[~heard] = np.nan
+    if np.isfinite(x0[:, 0]).sum() < max(4, n // 2):
+        raise WarmFallback(f"only {int(np.isfinite(x0[:, 0]).sum())} of {n} UAVs have a prediction")
+    new = int((heard & ~np.isfinite(x0[:, 0])).sum())
+    timings: dict[str, float] = {}
+    rng = np.random.default_rng(random_state)
+    cache = cache if cache is not None else WarmCache()
+    off = _off_prediction(x0, lk)
+    if off.size > max(MAX_REPLACED, REPLACED_FRACTION * n):
+        raise WarmFallback(f"{off.size} UAV(s)' links contradict the prediction: the prediction is folded")
+    x0[off] = np.nan  # placed again from the fitted others, like new UAVs
+    replaced = int(off.size)
+    for attempt in range(ATTEMPTS):
+        fitted = np.flatnonzero(np.isfinite(x0[:, 0]))
+        i, j, use = _edges(lk.i, lk.j, fitted, n)
+        if fitted.size < 4 or i.size < 6:
+            raise WarmFallback(f"{fitted.size} predicted UAVs with {i.size} links: nothing to fit")
+        r, s = lk.r[use], lk.s[use]
+        t1 = time.perf_counter()
+        fit = _fit(x0[fitted], i, j, r, s, opts)
+        timings["fit"] = timings.get("fit", 0.0) + time.perf_counter() - t1
+        _check_fit(fit, fitted.size)
+        bad = _misfits(fit, i, j, fitted.size, opts.loss == "huber")
+        if bad.size and (attempt == ATTEMPTS - 1 or bad.size > max(MAX_REPLACED, REPLACED_FRACTION * fitted.size)):
+            raise WarmFallback(
+                f"{bad.size} UAV(s)' links misfit at the warm fit{' after re-placing' if attempt else ''}: "
+                "the prediction is folded there"
+            )
+        replaced += int(bad.size)
+        # new UAVs, and those whose track was wrong, trilaterated onto the fitted map
+        # (decisively: a UAV whose mirror fits as well waits), then everything refitted
+        grown = np.full((n, 3), np.nan)
+        grown[fitted] = fit.x
+        grown[fitted[bad]] = np.nan
+        before = np.isfinite(grown[:, 0]).sum()
+        for _ in range(n if attempt < ATTEMPTS - 1 and (heard & ~np.isfinite(grown[:, 0])).any() else 0):
+            nxt = place_leftovers(grown, *lk.dense())
+            if np.isfinite(nxt[:, 0]).sum() == np.isfinite(grown[:, 0]).sum():
+                break
+            grown = nxt
+        if not bad.size and np.isfinite(grown[:, 0]).sum() == before:
+            break
+        x0 = grown
+    t2 = time.perf_counter()
+    positions = np.full((n, 3), np.nan)
+    positions[fitted] = fit.x
+    v = _verdict(n, fitted, fit.x, i, j, r, s, fit.keep, rng, cache)
+    placed = np.isfinite(positions[:, 0])
+    to_map = np.bincount(lk.i[placed[lk.j]], minlength=n) + np.bincount(lk.j[placed[lk.i]], minlength=n)
+    against = contradicted(positions, *lk.dense()) if (~placed & (to_map >= 4)).any() else np.zeros(0, np.intp)
+    if against.size:
+        near = np.isfinite(lk.dense()[0][against]).any(axis=0) & (v.status == "unique")
+        v.status[near] = "ambiguous"
+        v.reason[near] = "links of a UAV that could not be placed contradict its neighbourhood"
+    timings["checks"] = time.perf_counter() - t2
+    t3 = time.perf_counter()
+    a, b = fitted[i[fit.keep]], fitted[j[fit.keep]]
+    links = np.sort(np.minimum(a, b).astype(np.int64) * n + np.maximum(a, b))
+    cov, cov_how = _covariance(cache, positions, lk, v.status, v.reason, links, fitted[i], fitted[j])
+    timings["covariance"] = time.perf_counter() - t3
+    try:
+        result = LocalizationResult(
+            positions=positions,
+            clusters=[fitted],
+            public_nodes=[],
+            components=v.comps,
+            unplaced=np.flatnonzero(np.isnan(positions[:, 0])),
+            timings={**timings, "total": time.perf_counter() - t0},
+            method=opts.method,
+            info={
+                "status_reason": v.reason,
+                "mirror_ambiguous": v.mirror,
+                "misfit_nodes": 0,
+                "warm": {
+                    "steps": fit.steps, "trimmed": int((~fit.keep).sum()), "new": new, "replaced": replaced,
+                    "covariance": cov_how,
+                },
+            },
+            status=v.status,
+            position_cov=cov,
+        )
+    except ConfigError as exc:  # an internal inconsistency, not the caller's data
+        raise GeometryError(f"warm_localize built an invalid result: {exc}") from exc
+    return result
