@@ -130,7 +130,7 @@ def measure_case(case: StationCase, *, rounds: int, workdir: Path) -> CaseResult
             named = sum(v for k, v in lat.items() if k in ("localize", "track", "score", "record"))
             stages["other"].append(lat["total"] - named)
             stages["total"].append(t_decode + lat["total"] + up)
-            paths.append(str(getattr(out, "localize_path", None) or ("failed" if out.status != "ok" else "cold")))
+            paths.append("failed" if out.status != "ok" else out.path.split(":")[0])
             localized.append(int(out.localized))
             rmse.append(float(out.rmse_raw_m))
             crlb.append(float(out.crlb_m))

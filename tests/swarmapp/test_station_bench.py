@@ -12,7 +12,8 @@ from swarmapp.proving.station_bench import STAGES, StationCase, measure_case, wr
 def test_station_bench_runs_every_round_through_decode_localize_track_record(tmp_path):
     res = measure_case(StationCase("tiny", "tiny"), rounds=3, workdir=tmp_path)
     assert res.size == 12
-    assert len(res.paths) == 3 and set(res.paths) <= {"cold", "warm"} | {p for p in res.paths if p.startswith("fallback")}
+    assert len(res.paths) == 3 and set(res.paths) <= {"cold", "warm", "fallback"}
+    assert res.paths[0] == "cold"  # no tracks yet
     for stage in ("decode", "localize", "track", "record", "other", "total"):
         assert len(res.stages[stage]) == 3 and np.all(np.isfinite(res.stages[stage])), stage
     assert np.all(np.isnan(res.stages["uplink"]))  # a relative frame: no uplink
