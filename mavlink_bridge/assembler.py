@@ -1,6 +1,7 @@
 """Reassemble polling rounds from typed messages that arrive late, twice, or never.
 
-:class:`RoundAssembler` collects ``RangeReport``, ``Truth`` and ``RoundEnd`` messages by
+:class:`RoundAssembler` collects ``RangeReport`` and ``CompactReport`` (the two forms of
+a receiver's report, merged into the same matrices), ``Truth`` and ``RoundEnd`` messages by
 round and hands out an :class:`AssembledRound` once the round is
 
 - **complete**: its ``RoundEnd`` and as many distinct reports and truth chunks as it
@@ -12,8 +13,8 @@ round and hands out an :class:`AssembledRound` once the round is
 - **evicted**: more than ``max_open_rounds`` are open (the oldest closes, ``timed_out``);
 - **flushed**: :meth:`~RoundAssembler.flush` at the end of a stream or replay.
 
-Rounds leave in increasing order. A report is identified by ``(rx, chunk)``, a truth
-message by ``chunk``: copies count in ``duplicates``, never twice in a range. The
+Rounds leave in increasing order. A report is identified by its form, ``rx`` and
+``chunk`` (each form numbers its chunks apart), a truth message by ``chunk``: copies count in ``duplicates``, never twice in a range. The
 assembler reads no clock: the caller passes ``now_s`` (monotonic live, the ``.tlog``
 stamp in a replay). Rejections are counted by reason in ``rejected``:
 ``round_already_done``, ``round_too_old`` (beyond ``history``), ``round_too_far_ahead``
@@ -52,13 +53,13 @@ class AssembledRound:
     ranges : ndarray of float64, shape (L, L)
         ``[rx, tx]`` ranges [m]; ``np.inf`` = missing; diagonal 0.
     doppler_hz, snr_db : ndarray of float64, shape (L, L)
-        NaN = missing.
+        NaN = missing (Doppler also for links of compact reports, which do not carry it).
     quality : ndarray of uint8, shape (L, L)
-        0 = missing.
+        0 = missing or not carried (compact reports).
     reports_expected : int or None
-        From ``RoundEnd`` (``None`` if it never arrived).
+        From ``RoundEnd`` (``None`` if it never arrived): reports of both forms.
     reports_received : int
-        Distinct reports that arrived.
+        Distinct reports (full and compact) that arrived.
     links_expected : int or None
         From ``RoundEnd``.
     links_received : int
@@ -123,7 +124,7 @@ class AssembledRound:
 class _OpenRound:
     first_seen_s: float
     last_seen_s: float
-    reports: dict[tuple[int, int], messages.RangeReport] = field(default_factory=dict)
+    reports: dict[tuple[bool, int, int], messages.Report] = field(default_factory=dict)
     truth: dict[int, messages.Truth] = field(default_factory=dict)
     baro: dict[int, messages.Baro] = field(default_factory=dict)
     end: messages.RoundEnd | None = None
@@ -230,7 +231,7 @@ class RoundAssembler:
             if r > self._newest + self.max_round_jump:
                 return self._reject("round_too_far_ahead")
         top = -1
-        if isinstance(msg, messages.RangeReport):
+        if isinstance(msg, messages.RangeReport | messages.CompactReport):
             top = max(msg.rx, int(msg.tx.max()))
         elif isinstance(msg, messages.Truth | messages.Baro):
             top = int(msg.ids.max())
@@ -249,8 +250,8 @@ class RoundAssembler:
             st = self._open[r] = _OpenRound(first_seen_s=now_s, last_seen_s=now_s)
             self._newest = r if self._newest is None else max(self._newest, r)
         st.last_seen_s = max(st.last_seen_s, now_s)
-        if isinstance(msg, messages.RangeReport):
-            key = (msg.rx, msg.chunk)
+        if isinstance(msg, messages.RangeReport | messages.CompactReport):
+            key = (isinstance(msg, messages.CompactReport), msg.rx, msg.chunk)
             if key in st.reports:
                 st.duplicates += 1
                 self.duplicates += 1

@@ -8,6 +8,10 @@ Quantization (the XML descriptions say the same):
 - Doppler: int16 hertz; NaN (unknown) <-> INT16_MIN; ``|f| >= 32766.5`` -> +-32767 -> +-inf.
 - SNR: int8 half-decibels; NaN <-> INT8_MIN; ``|snr| >= 63.25`` -> +-127 -> +-inf.
 - quality: uint8 flags, passed through; truth: float32; times: uint64 microseconds.
+- compact report (``SWARM_RANGE_COMPACT``): 5 packed bytes per link in its ``links``
+  field: tx uint16; range uint16 in steps of ``COMPACT_RANGE_STEP_M`` = 3 cm, round to
+  nearest (error <= 1.5 cm) over 0 .. ``COMPACT_RANGE_SPAN_M`` (1966 m), 65534 = beyond
+  the span (decoded ``inf``), 65535 = missing (``inf``); SNR int8 half-decibels as above.
 - uplink (``SWARM_NAV_ESTIMATE``): position int32 mm (NaN <-> INT32_MIN); velocity int16
   cm/s (saturating like Doppler); standard deviations uint16 mm (mm/s), rounded *up* so a
   quantized covariance never claims more than the station knows (65535 = unknown);
@@ -29,12 +33,16 @@ import numpy as np
 
 from mavlink_bridge import dialect
 from mavlink_bridge.messages import (
+    COMPACT_RANGE_SPAN_M,
+    COMPACT_RANGE_STEP_M,
+    LINKS_PER_COMPACT,
     LINKS_PER_REPORT,
     MAX_UAV_ID,
     UAVS_PER_BARO,
     UAVS_PER_NAV,
     UAVS_PER_TRUTH,
     Baro,
+    CompactReport,
     Heartbeat,
     Message,
     NavEstimate,
@@ -47,17 +55,20 @@ from mavlink_bridge.messages import (
 from swarmloc.errors import ProtocolError, describe
 
 __all__ = [
+    "COMPACT_LINK",
     "CUSTOM_IDS",
     "ID_BARO",
     "ID_HEARTBEAT",
     "ID_NAV",
     "ID_POLL",
+    "ID_RANGE_COMPACT",
     "ID_RANGE_REPORT",
     "ID_ROUND_END",
     "ID_TRUTH",
     "decode_payloads",
     "from_mavlink",
     "pack_payloads",
+    "report_payload_bytes",
     "to_mavlink",
     "wire_dtype",
 ]
@@ -68,6 +79,7 @@ ID_ROUND_END = 61002
 ID_TRUTH = 61003
 ID_BARO = 61004
 ID_NAV = 61005
+ID_RANGE_COMPACT = 61006
 ID_HEARTBEAT = 0
 
 _RANGE_MISSING = 2**32 - 1
@@ -76,6 +88,8 @@ _DOPPLER_UNKNOWN = -32768
 _DOPPLER_SAT = 32767
 _SNR_UNKNOWN = -128
 _SNR_SAT = 127
+_COMPACT_MISSING = 65535
+_COMPACT_BEYOND = 65534
 _POS_UNKNOWN = -(2**31)
 _VEL_UNKNOWN = -32768
 _VEL_SAT = 32767
@@ -127,6 +141,34 @@ def _wire_dtype(msgid: int) -> np.dtype:
     return dt
 
 
+#: One packed link of ``SWARM_RANGE_COMPACT.links`` (5 bytes, little-endian).
+COMPACT_LINK = np.dtype([("tx", "<u2"), ("range", "<u2"), ("snr", "i1")])
+
+
+def report_payload_bytes(message: str, links: int) -> int:
+    """Payload bytes on the wire of a range report carrying ``links`` links, at most.
+
+    Through the last byte of the last valid link (MAVLink 2 trims trailing zero bytes;
+    the unused slots are zeros, a zero last byte may be trimmed too, hence "at most").
+
+    Parameters
+    ----------
+    message : {"full", "compact"}
+        ``SWARM_RANGE_REPORT`` or ``SWARM_RANGE_COMPACT``.
+    links : int
+        1 .. the message's capacity.
+    """
+    msgid, cap, last = (ID_RANGE_REPORT, LINKS_PER_REPORT, "quality") if message == "full" else (
+        ID_RANGE_COMPACT, LINKS_PER_COMPACT, "links"
+    )
+    if message not in ("full", "compact") or not 1 <= links <= cap:
+        raise ProtocolError(f"report_payload_bytes: message must be full or compact, links in [1, {cap}]; "
+                            f"got {message!r}, {links!r}")
+    dt = _wire_dtype(msgid)
+    per_slot = 1 if message == "full" else COMPACT_LINK.itemsize
+    return dt.fields[last][1] + per_slot * links
+
+
 # --------------------------------------------------------------------------- SI <-> wire codes
 
 
@@ -134,6 +176,13 @@ def _range_to_code(range_m: np.ndarray) -> np.ndarray:
     finite = np.isfinite(range_m)
     mm = np.rint(np.where(finite, range_m, 0.0) * 1e3)
     return np.where(finite, mm, _RANGE_MISSING).astype(np.uint32)
+
+
+def _compact_range_code(range_m: np.ndarray) -> np.ndarray:
+    finite = np.isfinite(range_m)
+    beyond = finite & (range_m >= COMPACT_RANGE_SPAN_M)
+    code = np.rint(np.where(finite & ~beyond, range_m, 0.0) / COMPACT_RANGE_STEP_M)
+    return np.where(finite, np.where(beyond, _COMPACT_BEYOND, code), _COMPACT_MISSING).astype(np.uint16)
 
 
 def _saturating_code(values: np.ndarray, scale: float, unknown: int, sat: int, dtype: type) -> np.ndarray:
@@ -179,6 +228,23 @@ def _fill_reports(rec: np.ndarray, objs: Sequence[RangeReport]) -> None:
         np.concatenate([o.snr_db for o in objs]), 2.0, _SNR_UNKNOWN, _SNR_SAT, np.int8
     )
     rec["quality"][rows, cols] = np.concatenate([o.quality for o in objs])
+
+
+def _fill_compact(rec: np.ndarray, objs: Sequence[CompactReport]) -> None:
+    n = len(objs)
+    counts = np.fromiter((o.tx.shape[0] for o in objs), dtype=np.int64, count=n)
+    rec["round"] = [o.round for o in objs]
+    rec["rx"] = [o.rx for o in objs]
+    rec["chunk"] = [o.chunk for o in objs]
+    rec["count"] = counts
+    links = rec["links"].view(COMPACT_LINK)  # (n, 49): the packed links, in place
+    rows = np.repeat(np.arange(n), counts)
+    cols = np.arange(rows.shape[0]) - np.repeat(np.cumsum(counts) - counts, counts)
+    links["tx"][rows, cols] = np.concatenate([o.tx for o in objs])
+    links["range"][rows, cols] = _compact_range_code(np.concatenate([o.range_m for o in objs]))
+    links["snr"][rows, cols] = _saturating_code(
+        np.concatenate([o.snr_db for o in objs]), 2.0, _SNR_UNKNOWN, _SNR_SAT, np.int8
+    )
 
 
 def _fill_truth(rec: np.ndarray, objs: Sequence[Truth]) -> None:
@@ -258,6 +324,7 @@ def _fill_scalars(rec: np.ndarray, objs: Sequence[Poll | RoundEnd]) -> None:
 
 _FILLERS = {
     RangeReport: (ID_RANGE_REPORT, _fill_reports),
+    CompactReport: (ID_RANGE_COMPACT, _fill_compact),
     Truth: (ID_TRUTH, _fill_truth),
     Baro: (ID_BARO, _fill_baro),
     NavEstimate: (ID_NAV, _fill_nav),
@@ -302,22 +369,31 @@ def _error(msgname: str, field: str, detail: str) -> ProtocolError:
     return ProtocolError(f"{msgname}.{field} {detail}")
 
 
+def _link_checks(count: np.ndarray, rx: np.ndarray, tx: np.ndarray, width: int) -> dict[str, np.ndarray]:
+    """Per record, which rule of a range report's header and tx ids failed (bool (n,) each):
+    ``count`` out of [1, width], ``rx`` / ``tx`` not a UAV id, ``self`` (tx == rx),
+    ``dup`` (a tx repeated); ``valid`` (n, width) marks the slots in use."""
+    valid = np.arange(width)[None, :] < count[:, None]
+    # Unused slots get distinct negative keys so that only real ids can collide.
+    keyed = np.sort(np.where(valid, tx, -1 - np.arange(width)[None, :]), axis=1)
+    return {
+        "valid": valid,
+        "count": (count < 1) | (count > width),
+        "rx": rx > MAX_UAV_ID,
+        "tx": np.any(valid & (tx > MAX_UAV_ID), axis=1),
+        "self": np.any(valid & (tx == rx[:, None]), axis=1),
+        "dup": np.any(np.diff(keyed, axis=1) == 0, axis=1),
+    }
+
+
 def _decode_reports(rec: np.ndarray) -> list[RangeReport | ProtocolError]:
     n = rec.shape[0]
     count = rec["count"].astype(np.int64)
     rx = rec["rx"].astype(np.int64)
-    tx = rec["tx"].astype(np.int64)
     code = rec["range"]
-    valid = np.arange(LINKS_PER_REPORT)[None, :] < count[:, None]
-    bad_count = (count < 1) | (count > LINKS_PER_REPORT)
-    bad_rx = rx > MAX_UAV_ID
-    bad_tx = np.any(valid & (tx > MAX_UAV_ID), axis=1)
-    self_link = np.any(valid & (tx == rx[:, None]), axis=1)
-    # Unused slots get distinct negative keys so that only real ids can collide.
-    keyed = np.sort(np.where(valid, tx, -1 - np.arange(LINKS_PER_REPORT)[None, :]), axis=1)
-    dup_tx = np.any(np.diff(keyed, axis=1) == 0, axis=1)
-    bad_range = np.any(valid & (code > _RANGE_MAX_MM) & (code != _RANGE_MISSING), axis=1)
-    bad = bad_count | bad_rx | bad_tx | self_link | dup_tx | bad_range
+    checks = _link_checks(count, rx, rec["tx"].astype(np.int64), LINKS_PER_REPORT)
+    bad_range = np.any(checks["valid"] & (code > _RANGE_MAX_MM) & (code != _RANGE_MISSING), axis=1)
+    bad = checks["count"] | checks["rx"] | checks["tx"] | checks["self"] | checks["dup"] | bad_range
     range_m = np.where(code == _RANGE_MISSING, np.inf, code / 1000.0)
     doppler = _code_to_saturating(rec["doppler"], 1.0, _DOPPLER_UNKNOWN, _DOPPLER_SAT)
     snr = _code_to_saturating(rec["snr"], 0.5, _SNR_UNKNOWN, _SNR_SAT)
@@ -331,7 +407,12 @@ def _decode_reports(rec: np.ndarray) -> list[RangeReport | ProtocolError]:
     out: list[RangeReport | ProtocolError] = []
     for i in range(n):
         if bad_list[i]:
-            out.append(_report_error(i, counts, rxs, flat_tx, code, bad_count, bad_rx, bad_tx, self_link, dup_tx))
+            err = _report_error("SWARM_RANGE_REPORT", LINKS_PER_REPORT, i, counts, rxs, flat_tx, checks)
+            out.append(err or _error(
+                "SWARM_RANGE_REPORT", "range",
+                f"must be <= {_RANGE_MAX_MM} mm or {_RANGE_MISSING} (missing); "
+                f"got {describe(code[i, : counts[i]].tolist())}",
+            ))
             continue
         lo = i * width
         hi = lo + counts[i]
@@ -345,29 +426,57 @@ def _decode_reports(rec: np.ndarray) -> list[RangeReport | ProtocolError]:
     return out
 
 
+def _decode_compact(rec: np.ndarray) -> list[CompactReport | ProtocolError]:
+    n = rec.shape[0]
+    count = rec["count"].astype(np.int64)
+    rx = rec["rx"].astype(np.int64)
+    links = np.ascontiguousarray(rec["links"]).view(COMPACT_LINK)  # (n, 49)
+    checks = _link_checks(count, rx, links["tx"].astype(np.int64), LINKS_PER_COMPACT)
+    bad = checks["count"] | checks["rx"] | checks["tx"] | checks["self"] | checks["dup"]
+    code = links["range"]
+    # every range code is valid: 65534 (beyond the span) and 65535 (missing) both mean inf
+    range_m = np.where(code >= _COMPACT_BEYOND, np.inf, code * COMPACT_RANGE_STEP_M)
+    snr = _code_to_saturating(links["snr"], 0.5, _SNR_UNKNOWN, _SNR_SAT)
+    flat_tx = np.array(links["tx"]).ravel()
+    flat_range, flat_snr = range_m.ravel(), snr.ravel()
+    bad_list = bad.tolist()
+    rounds, rxs, chunks, counts = rec["round"].tolist(), rx.tolist(), rec["chunk"].tolist(), count.tolist()
+    new, set_dict, width = object.__new__, object.__setattr__, LINKS_PER_COMPACT
+    out: list[CompactReport | ProtocolError] = []
+    for i in range(n):
+        if bad_list[i]:
+            err = _report_error("SWARM_RANGE_COMPACT", LINKS_PER_COMPACT, i, counts, rxs, flat_tx, checks)
+            out.append(err if err is not None else ProtocolError("SWARM_RANGE_COMPACT: invalid"))
+            continue
+        lo = i * width
+        hi = lo + counts[i]
+        obj = new(CompactReport)
+        set_dict(obj, "__dict__", {
+            "round": rounds[i], "rx": rxs[i], "tx": flat_tx[lo:hi], "range_m": flat_range[lo:hi],
+            "snr_db": flat_snr[lo:hi], "chunk": chunks[i],
+        })
+        out.append(obj)
+    return out
+
+
 def _report_error(
-    i: int, counts: list[int], rxs: list[int], flat_tx: np.ndarray, code: np.ndarray,
-    bad_count: np.ndarray, bad_rx: np.ndarray, bad_tx: np.ndarray, self_link: np.ndarray,
-    dup_tx: np.ndarray,
-) -> ProtocolError:
-    """The error naming the first failed check of bad record ``i``."""
-    name = "SWARM_RANGE_REPORT"
+    name: str, width: int, i: int, counts: list[int], rxs: list[int], flat_tx: np.ndarray,
+    checks: dict[str, np.ndarray],
+) -> ProtocolError | None:
+    """The error naming the first failed header or tx check of bad record ``i`` (None: they passed)."""
     c = counts[i]
-    if bad_count[i]:
-        return _error(name, "count", f"must be in [1, {LINKS_PER_REPORT}]; got {c}")
-    if bad_rx[i]:
+    if checks["count"][i]:
+        return _error(name, "count", f"must be in [1, {width}]; got {c}")
+    if checks["rx"][i]:
         return _error(name, "rx", f"must be a UAV id in [0, {MAX_UAV_ID}]; got {rxs[i]}")
-    ids = describe(flat_tx[i * LINKS_PER_REPORT : i * LINKS_PER_REPORT + c].tolist())
-    if bad_tx[i]:
+    ids = describe(flat_tx[i * width : i * width + c].tolist())
+    if checks["tx"][i]:
         return _error(name, "tx", f"must hold UAV ids in [0, {MAX_UAV_ID}]; got {ids}")
-    if self_link[i]:
+    if checks["self"][i]:
         return _error(name, "tx", f"must not contain rx={rxs[i]}; got {ids}")
-    if dup_tx[i]:
+    if checks["dup"][i]:
         return _error(name, "tx", f"must not repeat an id; got {ids}")
-    return _error(
-        name, "range",
-        f"must be <= {_RANGE_MAX_MM} mm or {_RANGE_MISSING} (missing); got {describe(code[i, :c].tolist())}",
-    )
+    return None
 
 
 def _chunk_ids(name: str, rec: np.ndarray, i: int, per_message: int) -> np.ndarray | ProtocolError:
@@ -472,6 +581,7 @@ def _decode_scalars(cls: type, rec: np.ndarray) -> list[Any]:
 
 _DECODERS = {
     ID_RANGE_REPORT: _decode_reports,
+    ID_RANGE_COMPACT: _decode_compact,
     ID_TRUTH: _decode_truth,
     ID_BARO: _decode_baro,
     ID_NAV: _decode_nav,

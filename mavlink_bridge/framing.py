@@ -51,6 +51,11 @@ _MAX_SOURCES = 1024
 _SEQ_REORDER = 32
 
 
+def _rx_offsets() -> dict[int, int]:
+    """Payload offset of ``rx`` in the messages signed by their receiver's key (a key per UAV)."""
+    return {i: codec.wire_dtype(i).fields["rx"][1] for i in (codec.ID_RANGE_REPORT, codec.ID_RANGE_COMPACT)}
+
+
 # --------------------------------------------------------------------------- statistics
 
 
@@ -162,7 +167,7 @@ class PacketEncoder:
     key : bytes of length 32, optional
         Signing key; ``None`` sends unsigned packets.
     keys : KeyRing, optional
-        Instead of ``key``: a range report is signed with the key of its ``rx`` UAV,
+        Instead of ``key``: a range report (full or compact) is signed with the key of its ``rx`` UAV,
         everything else with the ring's default key (:mod:`mavlink_bridge.keystore`).
     link_id : int
         Signing link id (0..255).
@@ -192,7 +197,7 @@ class PacketEncoder:
         for name, value, lo in (("system_id", system_id, 1), ("component_id", component_id, 0), ("link_id", link_id, 0)):
             check_int(f"PacketEncoder.{name}", value, lo=lo, hi=255)
         self._mod = dialect.load()
-        self._rx_offset = codec.wire_dtype(codec.ID_RANGE_REPORT).fields["rx"][1]
+        self._rx_offset = _rx_offsets()
         self.system_id = system_id
         self.component_id = component_id
         self.link_id = link_id
@@ -237,8 +242,9 @@ class PacketEncoder:
             base = None
         else:
             signer = RELAY
-            if self._per_uav and msgid == codec.ID_RANGE_REPORT:
-                rx = payload[self._rx_offset : self._rx_offset + 2]
+            rx_at = self._rx_offset.get(msgid) if self._per_uav else None
+            if rx_at is not None:
+                rx = payload[rx_at : rx_at + 2]
                 signer = int.from_bytes(rx.ljust(2, b"\0"), "little")
             base = self._sign_bases.get(signer)
             if base is None:
@@ -295,7 +301,7 @@ class PacketDecoder:
     key : bytes of length 32, optional
         Signing key to verify signatures with.
     keys : KeyRing, optional
-        Instead of ``key``: a range report is verified under the key of the UAV in its
+        Instead of ``key``: a range report (full or compact) is verified under the key of the UAV in its
         ``rx`` field (the authoritative id, :mod:`mavlink_bridge.keystore`), everything
         else under the ring's default key.
     require_signing : bool, optional
@@ -346,7 +352,7 @@ class PacketDecoder:
             msgid: (bytes((cls.crc_extra,)), cls.unpacker.size)
             for msgid, cls in self._mod.mavlink_map.items()
         }
-        self._rx_offset = codec.wire_dtype(codec.ID_RANGE_REPORT).fields["rx"][1]
+        self._rx_offset = _rx_offsets()
         self._verifier = (
             SignatureVerifier(keys=dict(keys.signers()), replay_window=replay_window,
                               check_freshness=check_freshness, clock=clock)
@@ -410,9 +416,8 @@ class PacketDecoder:
         pos = 0
         rejected = False
         failure: str | None = None  # first failure of the corrupt stretch being skipped
-        # Hoisted: the message whose payload names its signer (a key per UAV), where.
-        keyed_id = codec.ID_RANGE_REPORT if self._per_uav else -1
-        rx_at = self._rx_offset
+        # Hoisted: the messages whose payload names its signer (a key per UAV), and where.
+        keyed = self._rx_offset if self._per_uav else {}
         check = self._verifier.check if self._verifier is not None else None
         while pos < n:
             magic = data[pos]
@@ -474,7 +479,8 @@ class PacketDecoder:
                     stats.signed_unverified += 1
                 else:
                     signer = RELAY
-                    if msgid == keyed_id:
+                    rx_at = keyed.get(msgid)
+                    if rx_at is not None:
                         off = hlen + rx_at  # in the packet; trimmed zeros are zeros
                         if plen > rx_at + 1:
                             signer = packet[off] | (packet[off + 1] << 8)

@@ -9,6 +9,8 @@ class                     MAVLink message           fields
 :class:`RangeReport`      ``SWARM_RANGE_REPORT``    round, rx, tx (n,), range_m (n,),
                                                     doppler_hz (n,), snr_db (n,), quality (n,),
                                                     chunk; 1 <= n <= 24
+:class:`CompactReport`    ``SWARM_RANGE_COMPACT``   round, rx, tx (n,), range_m (n,), snr_db (n,),
+                                                    chunk; 1 <= n <= 49 (3 cm, 0 .. 1966 m)
 :class:`RoundEnd`         ``SWARM_ROUND_END``       round, num_uavs, reports_sent, links_sent,
                                                     truth_sent, sim_time_s
 :class:`Truth`            ``SWARM_TRUTH_SIM_ONLY``  round, ids (n,), positions (n, 3),
@@ -25,8 +27,9 @@ class                     MAVLink message           fields
 Frozen dataclasses validated in ``__post_init__`` (a bad field raises
 :class:`~swarmloc.errors.ProtocolError` naming it). UAV ids are ints in ``0 .. 65534``
 (``NO_UAV`` = 65535 is reserved); round numbers are uint32. :func:`encode_round` /
-:func:`encode_truth` split a round's ``(L, L)`` matrices into messages; :func:`assemble`
-puts reports back into the matrices, indexed ``[rx, tx]``, that ``localize`` expects.
+:func:`encode_truth` split a round's ``(L, L)`` matrices into messages (``encode_round``
+in full or compact reports); :func:`assemble` puts reports of both kinds back into the
+matrices, indexed ``[rx, tx]``, that ``localize`` expects.
 """
 
 from __future__ import annotations
@@ -42,7 +45,10 @@ from swarmloc.errors import ProtocolError, describe
 from swarmloc.validate import check_int
 
 __all__ = [
+    "COMPACT_RANGE_SPAN_M",
+    "COMPACT_RANGE_STEP_M",
     "CUSTOM_TYPES",
+    "LINKS_PER_COMPACT",
     "LINKS_PER_REPORT",
     "MAV_STATE_ACTIVE",
     "MAV_STATE_POWEROFF",
@@ -51,15 +57,18 @@ __all__ = [
     "MAX_UAV_ID",
     "NAV_STATUS",
     "NO_UAV",
+    "REPORT_KINDS",
     "UAVS_PER_BARO",
     "UAVS_PER_NAV",
     "UAVS_PER_TRUTH",
     "Baro",
+    "CompactReport",
     "Heartbeat",
     "Message",
     "NavEstimate",
     "Poll",
     "RangeReport",
+    "Report",
     "RoundEnd",
     "Truth",
     "assemble",
@@ -74,6 +83,15 @@ _F32_MAX = float(np.finfo(np.float32).max)
 
 #: Links carried by one SWARM_RANGE_REPORT (the largest that fits 255 payload bytes).
 LINKS_PER_REPORT = 24
+#: Links carried by one SWARM_RANGE_COMPACT (5 bytes each in its 245-byte ``links`` field).
+LINKS_PER_COMPACT = 49
+#: Range step of SWARM_RANGE_COMPACT [m]: the quantization error is at most half of it.
+COMPACT_RANGE_STEP_M = 0.03
+#: Ranges up to this [m] fit SWARM_RANGE_COMPACT (codes 0 .. 65533, round to nearest);
+#: longer ones travel saturated and arrive as missing (``inf``).
+COMPACT_RANGE_SPAN_M = 65533.5 * COMPACT_RANGE_STEP_M
+#: The two report messages ``encode_round`` can make.
+REPORT_KINDS = ("full", "compact")
 #: UAVs carried by one SWARM_TRUTH_SIM_ONLY.
 UAVS_PER_TRUTH = 9
 #: UAVs carried by one SWARM_BARO.
@@ -262,6 +280,60 @@ class RangeReport:
 
 
 @dataclass(frozen=True, eq=False)
+class CompactReport:
+    """Links measured by one receiver in one round, compactly (``SWARM_RANGE_COMPACT``).
+
+    The same links as :class:`RangeReport` in about half the bytes: ranges in steps of
+    ``COMPACT_RANGE_STEP_M`` (3 cm, error <= 1.5 cm) up to ``COMPACT_RANGE_SPAN_M``
+    (1966 m), SNR in 0.5 dB steps, no Doppler and no quality flags.
+
+    Attributes
+    ----------
+    round : int
+        Round number (uint32).
+    rx : int
+        Receiving UAV id, 0..65534.
+    tx : ndarray of uint16, shape (n,)
+        Transmitting UAV ids, unique, none equal to ``rx``; 1 <= n <= 49.
+    range_m : ndarray of float64, shape (n,)
+        One-way ranges [m]; ``np.inf`` = heard without a valid range. Finite values must
+        lie in ``[0, MAX_RANGE_M]``; those beyond ``COMPACT_RANGE_SPAN_M`` are sent
+        saturated and decode as ``inf``. NaN is rejected.
+    snr_db : ndarray of float64, shape (n,)
+        Post-detection SNR [dB]; NaN = unknown, +-inf = beyond +-63.25 dB.
+    chunk : int
+        Index of this report among receiver ``rx``'s compact reports of the round (uint16).
+    """
+
+    round: int
+    rx: int
+    tx: np.ndarray
+    range_m: np.ndarray
+    snr_db: np.ndarray
+    chunk: int = 0
+
+    def __post_init__(self) -> None:
+        o = "CompactReport"
+        set_ = object.__setattr__
+        set_(self, "round", _check_int(o, "round", self.round, 0, MAX_ROUND))
+        set_(self, "rx", _check_int(o, "rx", self.rx, 0, MAX_UAV_ID))
+        set_(self, "chunk", _check_int(o, "chunk", self.chunk, 0, 65535))
+        tx = _check_ids(o, "tx", self.tx, max_n=LINKS_PER_COMPACT)
+        if np.any(tx == self.rx):
+            raise ProtocolError(f"{o}.tx must not contain rx={self.rx}; got {describe(tx)}")
+        n = tx.shape[0]
+        rng = _check_float_array(o, "range_m", self.range_m, (n,))
+        if np.any(np.isnan(rng)) or np.any(rng < 0.0) or np.any(np.isfinite(rng) & (rng > MAX_RANGE_M)):
+            raise ProtocolError(
+                f"{o}.range_m must hold ranges in [0, {MAX_RANGE_M:g}] m or inf (missing); "
+                f"got {describe(rng)}"
+            )
+        set_(self, "tx", tx)
+        set_(self, "range_m", rng)
+        set_(self, "snr_db", _check_float_array(o, "snr_db", self.snr_db, (n,)))
+
+
+@dataclass(frozen=True, eq=False)
 class RoundEnd:
     """All reports of a round have been sent (``SWARM_ROUND_END``).
 
@@ -272,7 +344,8 @@ class RoundEnd:
     num_uavs : int
         Number of UAVs L in the round, 1..65535.
     reports_sent, links_sent : int
-        Number of :class:`RangeReport` messages, and links in them, sent (uint32).
+        Number of range messages (:class:`RangeReport` and :class:`CompactReport`
+        together), and links in them, sent (uint32).
     truth_sent : int
         Number of :class:`Truth` messages sent (uint16; 0 outside simulation).
     sim_time_s : float
@@ -471,9 +544,11 @@ class Heartbeat:
         _check_int(o, "system_status", self.system_status, 0, 255)
 
 
-Message: TypeAlias = Poll | RangeReport | RoundEnd | Truth | Baro | NavEstimate | Heartbeat
+Message: TypeAlias = Poll | RangeReport | CompactReport | RoundEnd | Truth | Baro | NavEstimate | Heartbeat
 #: The typed messages of our dialect (packed in bulk by :mod:`mavlink_bridge.codec`).
-CUSTOM_TYPES = (Poll, RangeReport, RoundEnd, Truth, Baro, NavEstimate)
+CUSTOM_TYPES = (Poll, RangeReport, CompactReport, RoundEnd, Truth, Baro, NavEstimate)
+#: A receiver's report of its links, in either form.
+Report: TypeAlias = RangeReport | CompactReport
 
 
 # --------------------------------------------------------------------------- rounds <-> chunks
@@ -493,8 +568,10 @@ def encode_round(
     doppler_hz: np.ndarray | None = None,
     snr_db: np.ndarray | None = None,
     quality: np.ndarray | None = None,
-) -> list[RangeReport]:
-    """Split one round's measurements into :class:`RangeReport` chunks.
+    *,
+    message: str = "full",
+) -> list[Report]:
+    """Split one round's measurements into :class:`RangeReport` (or :class:`CompactReport`) chunks.
 
     Parameters
     ----------
@@ -507,14 +584,19 @@ def encode_round(
         Per-link Doppler [Hz] and SNR [dB]; NaN (or ``None`` for all) = unknown.
     quality : ndarray of ints in [0, 255], shape (L, L), optional
         Per-link quality flags; ``None`` = 0.
+    message : {"full", "compact"}
+        ``"full"``: :class:`RangeReport`, 24 links each. ``"compact"``:
+        :class:`CompactReport`, 49 links each; Doppler and quality are not carried.
 
     Returns
     -------
-    list of RangeReport
+    list of RangeReport or CompactReport
         Receiver by receiver in increasing id, each receiver's measured links in
-        increasing transmitter id, 24 per report, ``chunk`` counting from 0 per receiver.
+        increasing transmitter id, ``chunk`` counting from 0 per receiver.
         Receivers that measured nothing get no report.
     """
+    if message not in REPORT_KINDS:
+        raise ProtocolError(f"encode_round: message must be one of {', '.join(REPORT_KINDS)}; got {message!r}")
     r = _check_int("encode_round", "round", round, 0, MAX_ROUND)
     rng = _check_matrix("ranges", ranges, None)
     L = rng.shape[0]
@@ -542,17 +624,24 @@ def encode_round(
     tx_all = tx_idx.astype(np.uint16)
     rng_all, dop_all = rng[rx_idx, tx_idx], dop[rx_idx, tx_idx]
     snr_all, q_all = snr[rx_idx, tx_idx], qual[rx_idx, tx_idx]
-    reports: list[RangeReport] = []
+    compact = message == "compact"
+    width = LINKS_PER_COMPACT if compact else LINKS_PER_REPORT
+    reports: list[Report] = []
     start = 0
     for rx, n in enumerate(counts.tolist()):
-        for chunk, lo in enumerate(range(start, start + n, LINKS_PER_REPORT)):
-            hi = min(lo + LINKS_PER_REPORT, start + n)
-            reports.append(
-                make_unchecked(
+        for chunk, lo in enumerate(range(start, start + n, width)):
+            hi = min(lo + width, start + n)
+            if compact:
+                rep: Report = make_unchecked(
+                    CompactReport, round=r, rx=rx, chunk=chunk, tx=tx_all[lo:hi], range_m=rng_all[lo:hi],
+                    snr_db=snr_all[lo:hi],
+                )
+            else:
+                rep = make_unchecked(
                     RangeReport, round=r, rx=rx, chunk=chunk, tx=tx_all[lo:hi], range_m=rng_all[lo:hi],
                     doppler_hz=dop_all[lo:hi], snr_db=snr_all[lo:hi], quality=q_all[lo:hi],
                 )
-            )
+            reports.append(rep)
         start += n
     return reports
 
@@ -651,12 +740,13 @@ def encode_nav(
 def round_end(
     round: int,
     num_uavs: int,
-    reports: Sequence[RangeReport],
+    reports: Sequence[Report],
     truth: Sequence[Truth] = (),
     *,
     sim_time_s: float = 0.0,
 ) -> RoundEnd:
-    """The :class:`RoundEnd` that closes a round made of ``reports`` and ``truth``."""
+    """The :class:`RoundEnd` that closes a round made of ``reports`` (full and compact
+    alike: both count in ``reports_sent`` and ``links_sent``) and ``truth``."""
     return RoundEnd(
         round=round, num_uavs=num_uavs, reports_sent=len(reports),
         links_sent=sum(len(r.tx) for r in reports), truth_sent=len(truth), sim_time_s=sim_time_s,
@@ -664,14 +754,15 @@ def round_end(
 
 
 def assemble(
-    reports: Iterable[RangeReport], num_uavs: int
+    reports: Iterable[Report], num_uavs: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Turn the reports of one round into ``[rx, tx]`` matrices.
 
     Parameters
     ----------
-    reports : iterable of RangeReport
-        Any order; a link listed twice keeps its last value (never counted twice).
+    reports : iterable of RangeReport or CompactReport
+        Any order, any mix; a link listed twice keeps its last value (never counted
+        twice). A compact report's links get NaN Doppler and quality 0 (not carried).
     num_uavs : int
         L; every id must be < L.
 
@@ -698,8 +789,13 @@ def assemble(
             bad = int(max(rx.max(), tx.max()))
             raise ProtocolError(f"assemble: UAV ids must be < num_uavs={L}; got id {bad}")
         ranges[rx, tx] = np.concatenate([r.range_m for r in reports])
-        doppler[rx, tx] = np.concatenate([r.doppler_hz for r in reports])
         snr[rx, tx] = np.concatenate([r.snr_db for r in reports])
-        quality[rx, tx] = np.concatenate([r.quality for r in reports])
+        # compact reports carry no Doppler and no quality: NaN and 0, as for a missing link
+        doppler[rx, tx] = np.concatenate(
+            [r.doppler_hz if isinstance(r, RangeReport) else np.full(r.tx.shape[0], np.nan) for r in reports]
+        )
+        quality[rx, tx] = np.concatenate(
+            [r.quality if isinstance(r, RangeReport) else np.zeros(r.tx.shape[0], np.uint8) for r in reports]
+        )
     np.fill_diagonal(ranges, 0.0)
     return ranges, doppler, snr, quality

@@ -1,7 +1,7 @@
 """The swarm_ranging MAVLink dialect: XML and its generated pymavlink module.
 
 ``swarm_ranging.xml`` (beside this file) includes pymavlink's ``common.xml`` and adds
-four messages, ids in the otherwise unused block 61000-61999:
+seven messages, ids in the otherwise unused block 61000-61999:
 
 ======  =======================  ==========================  ===============
 id      name                     direction                   max payload [B]
@@ -12,6 +12,7 @@ id      name                     direction                   max payload [B]
 61003   ``SWARM_TRUTH_SIM_ONLY`` relay -> ground station     249 (9 UAVs)
 61004   ``SWARM_BARO``           relay -> ground station     247 (40 UAVs)
 61005   ``SWARM_NAV_ESTIMATE``   ground station -> swarm     240 (7 UAVs)
+61006   ``SWARM_RANGE_COMPACT``  relay -> ground station     254 (49 links)
 ======  =======================  ==========================  ===============
 
 Units and quantization are in the XML descriptions; :mod:`mavlink_bridge.messages`
@@ -72,6 +73,7 @@ CUSTOM_MESSAGES = {
     "SWARM_TRUTH_SIM_ONLY": 61003,
     "SWARM_BARO": 61004,
     "SWARM_NAV_ESTIMATE": 61005,
+    "SWARM_RANGE_COMPACT": 61006,
 }
 #: MAVLink's payload limit; mavgen itself does not enforce it.
 MAX_PAYLOAD_LEN = 255

@@ -3,14 +3,14 @@
   swarm_ranging: the MAVLink 2 dialect between the simulated UAV swarm (its relay)
   and the swarmloc ground station.
 
-  Message ids 61000-61005: no public dialect shipped with pymavlink uses 61000-61999
+  Message ids 61000-61006: no public dialect shipped with pymavlink uses 61000-61999
   (the highest ones in use are 60000-60047, storm32; 52000 is csAirLink).
 
   UAV ids are uint16 payload fields, independent of the MAVLink system id, so a swarm
   may have up to 65535 members (id 65535 is reserved as "no UAV").
 
-  Every custom payload is at most 249 bytes (limit 255), so a signed packet is at most
-  10 (header) + 249 + 2 (CRC) + 13 (signature) = 274 bytes.
+  Every custom payload is at most 254 bytes (limit 255), so a signed packet is at most
+  10 (header) + 254 + 2 (CRC) + 13 (signature) = 279 bytes.
 
   Array fields are used as variable-length lists: "count" says how many leading
   entries are valid; the rest are zero and MAVLink 2 trims trailing zero bytes off
@@ -47,8 +47,8 @@
       <description>Relay to ground station: all reports of round "round" have been sent. The ground station compares the counts with what it received to account for loss.</description>
       <field type="uint32_t" name="round">Polling round number.</field>
       <field type="uint16_t" name="num_uavs">Number of UAVs L in this round.</field>
-      <field type="uint32_t" name="reports_sent">Number of SWARM_RANGE_REPORT messages sent for this round.</field>
-      <field type="uint32_t" name="links_sent">Total number of links in those reports.</field>
+      <field type="uint32_t" name="reports_sent">Number of range messages sent for this round: SWARM_RANGE_REPORT and SWARM_RANGE_COMPACT together (a round may mix them; each is identified by its kind, rx and chunk).</field>
+      <field type="uint32_t" name="links_sent">Total number of links in those messages (of both kinds).</field>
       <field type="uint16_t" name="truth_sent">Number of SWARM_TRUTH_SIM_ONLY messages sent for this round (0 outside simulation).</field>
       <field type="uint64_t" name="sim_time" units="us">Simulation time of the round.</field>
     </message>
@@ -84,6 +84,14 @@
       <field type="int8_t[21]" name="correlation">Position correlation coefficients xy xz yz per UAV, in steps of 1/127. -128: unknown (0 assumed).</field>
       <field type="uint16_t[7]" name="velocity_std" units="mm/s">Per-axis RMS standard deviation of the velocity, rounded up to 1 mm/s. 65535: unknown or >= 65.535 m/s.</field>
       <field type="uint8_t[7]" name="status">Estimate status per UAV: 0 localized (the track was updated from this round's map), 1 ambiguous (the map could not tell the UAV from a mirror twin; track predicted), 2 coasting (no usable measurement this round; track predicted), 3 lost (no track: position unknown).</field>
+    </message>
+    <message id="61006" name="SWARM_RANGE_COMPACT">
+      <description>Relay to ground station: the compact form of SWARM_RANGE_REPORT, up to 49 links measured by receiver "rx" in round "round", 5 bytes per link, for reporting policies that fit a byte budget. A receiver's links are split over chunks 0, 1, ... (its own chunk numbering, apart from SWARM_RANGE_REPORT's). Links absent from every chunk were not reported. Doppler and the quality flags are not carried.</description>
+      <field type="uint32_t" name="round">Polling round number.</field>
+      <field type="uint16_t" name="rx">Id of the receiving UAV.</field>
+      <field type="uint16_t" name="chunk">Index of this message among the compact reports of receiver rx in this round (0-based).</field>
+      <field type="uint8_t" name="count">Number of valid links in "links" (1 .. 49).</field>
+      <field type="uint8_t[245]" name="links">count packed links of 5 bytes each, little-endian, link k at bytes 5k .. 5k+4: tx (uint16: id of the transmitting UAV, != rx, unique within the message); range (uint16: one-way range in steps of 0.03 m, round to nearest, so codes 0 .. 65533 span 0 .. 1965.99 m with an error of at most 0.015 m; 65534: beyond the span, a range of 1966.005 m or more (saturated: the receiver decodes it as missing); 65535: link heard but no valid range (missing)); snr (int8: post-detection SNR in steps of 0.5 dB, as in SWARM_RANGE_REPORT: -128 unknown, +127 / -127 out of range). A byte array rather than three arrays so that MAVLink 2 trims the unused tail: a message of n links has a payload of at most 9 + 5 n bytes.</field>
     </message>
   </messages>
 </mavlink>

@@ -134,7 +134,11 @@ def _largest_messages() -> list[messages.Message]:
     )
     b = messages.UAVS_PER_BARO
     baro = messages.Baro(round=2**32 - 1, ids=np.arange(65534 - b, 65534), altitude_m=np.full(b, -1e30), chunk=65535)
-    return [report, truth, poll, end, baro]
+    c = messages.LINKS_PER_COMPACT
+    compact = messages.CompactReport(
+        round=2**32 - 1, rx=65534, tx=np.arange(c), range_m=np.full(c, 1e3), snr_db=np.full(c, 9.0), chunk=65535,
+    )
+    return [report, truth, poll, end, baro, compact]
 
 
 def test_every_custom_message_fits_mavlink_limits(mavmod, key):
