@@ -21,6 +21,7 @@ Schema (section → keys; see the section classes for units, ranges and defaults
     [otfs.link_budget]  tx_power_dbm, tx_antenna_gain_dbi, rx_antenna_gain_dbi,
                     noise_figure_db, bandwidth_hz      (optional: present = on)
     [network]       packet_loss, burst_length, signing, assembly_timeout_s
+    [reporting]     policy, k, by, budget_bytes, message
     [rounds]        count, period_s
     [localization]  method, refine, loss, clusters, min_cluster_size, completion,
                     range_sigma_m
@@ -79,6 +80,10 @@ from scenarios.fields import (
     set_field,
     text,
 )
+from scenarios.reporting import BY as REPORTING_BY
+from scenarios.reporting import MESSAGES as REPORT_MESSAGES
+from scenarios.reporting import POLICIES as REPORTING_POLICIES
+from scenarios.reporting import REPORT_FORMATS
 from swarmloc.errors import ScenarioError, SwarmlocError, describe
 
 if TYPE_CHECKING:
@@ -101,6 +106,7 @@ __all__ = [
     "NetworkSpec",
     "OtfsSpec",
     "RangingSpec",
+    "ReportingSpec",
     "RoundsSpec",
     "Scenario",
     "SwarmSpec",
@@ -377,6 +383,56 @@ class NetworkSpec(Section):
                 f"1 (independent) or >= 1/(1 - packet_loss) = {independent_run:.3g}",
                 self.burst_length,
             )
+
+
+@dataclass(frozen=True)
+class ReportingSpec(Section):
+    """``[reporting]``: which measured links the relay reports (:mod:`scenarios.reporting`).
+
+    Attributes
+    ----------
+    policy : str
+        ``"all"`` (default: every measured link), ``"nearest"`` (each receiver its ``k``
+        best links) or ``"budget"`` (at most ``budget_bytes`` of report packets a round,
+        links chosen to keep the graph rigid).
+    k : int
+        ``nearest``: links per receiver; ``budget``: each UAV's best pairs taken before
+        the rest. >= 1; default 8. Below 4, or too small a budget, logs a warning with
+        the reported graph's numbers (it cannot be rigid), it does not fail.
+    by : str
+        What "best" means: ``"range"`` (shortest measured range, default) or ``"snr"``.
+    budget_bytes : int
+        ``budget`` only: bytes of report packets per round, MAVLink framing and signature
+        included; at least one signed packet of one link of ``message``. Default 100000.
+    message : str
+        The report message: ``"full"`` (``SWARM_RANGE_REPORT``, 24 links, 1 mm, Doppler),
+        ``"compact"`` (``SWARM_RANGE_COMPACT``, 49 links, 3 cm, no Doppler) or ``"auto"``
+        (default: full for ``all``, so today's scenarios are unchanged; compact otherwise).
+    """
+
+    SECTION: ClassVar[str] = "reporting"
+    policy: str = one_of("all", REPORTING_POLICIES)
+    k: int = int_field(8, lo=1)
+    by: str = one_of("range", REPORTING_BY)
+    budget_bytes: int = int_field(100_000, lo=1)
+    message: str = one_of("auto", ("auto", *REPORT_MESSAGES))
+
+    def _validate(self) -> None:
+        fmt = REPORT_FORMATS[self.report_message]
+        one_packet = fmt.packet_bytes(1, signed=True)
+        if self.budget_bytes < one_packet:
+            raise bad(
+                self.SECTION, "budget_bytes",
+                f"an int >= {one_packet} (one signed {self.report_message} report packet of one link)",
+                self.budget_bytes,
+            )
+
+    @property
+    def report_message(self) -> str:
+        """The message actually sent: ``message``, with ``"auto"`` resolved."""
+        if self.message != "auto":
+            return self.message
+        return "full" if self.policy == "all" else "compact"
 
 
 @dataclass(frozen=True)
@@ -706,6 +762,7 @@ _SECTIONS: dict[str, type] = {
         RangingSpec,
         OtfsSpec,
         NetworkSpec,
+        ReportingSpec,
         RoundsSpec,
         LocalizationSpec,
         TrackingSpec,
@@ -734,8 +791,8 @@ class Scenario:
         One line on what the scenario shows.
     seed : int
         The one seed every random stream derives from (:meth:`rng`), >= 0.
-    swarm, volume, formation, motion, ranging, otfs, network, rounds, localization, tracking,
-    frame, anchors, baro, clocks
+    swarm, volume, formation, motion, ranging, otfs, network, reporting, rounds, localization,
+    tracking, frame, anchors, baro, clocks
         The sections; see their classes.
     source : str
         Where it came from (the path given, a packaged file's name such as
@@ -752,6 +809,7 @@ class Scenario:
     ranging: RangingSpec = field(default_factory=RangingSpec)
     otfs: OtfsSpec = field(default_factory=OtfsSpec)
     network: NetworkSpec = field(default_factory=NetworkSpec)
+    reporting: ReportingSpec = field(default_factory=ReportingSpec)
     rounds: RoundsSpec = field(default_factory=RoundsSpec)
     localization: LocalizationSpec = field(default_factory=LocalizationSpec)
     tracking: TrackingSpec = field(default_factory=TrackingSpec)

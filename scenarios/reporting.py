@@ -1,0 +1,361 @@
+"""Which measured links the relay reports each round: the ``[reporting]`` policies.
+
+The relay measures every link in radio range (:class:`scenarios.air.RoundMeasurement`,
+``(L, L)`` matrices indexed ``[rx, tx]``) but the data link to the station has a rate, so a
+1000-UAV round cannot report them all (999 000 links, 11.5 MB in full reports). Policies:
+
+``all``
+    Every measured link (the default; the round is sent exactly as before).
+``nearest``
+    Each receiver reports its ``k`` best links: smallest measured range (``by = "range"``)
+    or highest SNR (``by = "snr"``). Both directions of a pair may be reported.
+``budget``
+    At most ``budget_bytes`` of report packets per round (framing and signature
+    included), chosen to keep the reported graph rigid. Pairs (one direction is enough to
+    range; the station averages two) are taken in tiers, each tier best first:
+
+    0. a spanning tree of the measured graph (:func:`scipy.sparse.csgraph.minimum_spanning_tree`
+       on the range, or on the SNR's deficit): it bridges clusters, so the reported graph is
+       connected if the measured one is (first: a tight budget still connects the swarm);
+    1. each UAV's 4 best pairs, so that every UAV has at least 4 distinct neighbours (a
+       generic 3-D graph needs 4 to be rigid);
+    2. the rest of each UAV's ``k`` best pairs;
+    3. every other measured pair;
+    4. the second direction of the pairs taken.
+
+    A link is taken if its bytes still fit: one link costs ``per_link`` bytes in a
+    receiver's open packet, a new packet's overhead when it opens one. A pair's direction
+    is the one that costs less (an open packet), else the better measurement.
+
+The reported graph is checked every round: if its minimum degree is below 4 (and the
+measured graph's is not) or it has more components than the measured graph, one warning
+with the numbers is logged (once per :class:`LinkReporter`); the round is still reported.
+
+Packet sizes (:data:`REPORT_FORMATS`) restate the wire layout of ``SWARM_RANGE_REPORT``
+and ``SWARM_RANGE_COMPACT`` (``mavlink_bridge/dialect/swarm_ranging.xml``; scenarios sit
+below mavlink_bridge); ``tests/scenarios/test_reporting.py`` checks them against the
+encoder's real packets.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
+
+__all__ = [
+    "BY",
+    "FRAMING_BYTES",
+    "MESSAGES",
+    "MIN_RIGID_DEGREE",
+    "POLICIES",
+    "REPORT_FORMATS",
+    "SIGNATURE_BYTES",
+    "GraphStats",
+    "LinkReporter",
+    "ReportFormat",
+    "graph_stats",
+    "report_bytes",
+    "select_budget",
+    "select_nearest",
+]
+
+log = logging.getLogger(__name__)
+
+POLICIES = ("all", "nearest", "budget")
+BY = ("range", "snr")
+MESSAGES = ("full", "compact")
+#: Distinct neighbours a UAV needs in a generically rigid 3-D graph.
+MIN_RIGID_DEGREE = 4
+#: MAVLink 2 header (10) and CRC (2) of every packet; the signature adds 13.
+FRAMING_BYTES = 12
+SIGNATURE_BYTES = 13
+
+
+@dataclass(frozen=True)
+class ReportFormat:
+    """Bytes of one report message kind: payload ``fixed + per_link × n`` for n links.
+
+    Attributes
+    ----------
+    links_per_packet : int
+        The message's capacity.
+    fixed_bytes : int
+        Payload bytes up to the first link's last field (the header fields and, for
+        ``SWARM_RANGE_REPORT``, the fixed-size arrays before its last one).
+    per_link_bytes : int
+        Payload bytes each further link adds (MAVLink 2 trims the unused tail).
+    """
+
+    links_per_packet: int
+    fixed_bytes: int
+    per_link_bytes: int
+
+    def packet_bytes(self, links: int, *, signed: bool) -> int:
+        """Bytes on the wire of one packet of ``links`` links (at most: a zero last byte is trimmed too)."""
+        return FRAMING_BYTES + (SIGNATURE_BYTES if signed else 0) + self.fixed_bytes + self.per_link_bytes * links
+
+
+#: ``SWARM_RANGE_REPORT``: u32 round, u32 range[24], u16 rx, chunk, tx[24], i16 doppler[24],
+#: u8 count, i8 snr[24], then u8 quality[24] (the trimmed tail); ``SWARM_RANGE_COMPACT``:
+#: u32 round, u16 rx, chunk, u8 count, then 5 bytes a link.
+REPORT_FORMATS = {
+    "full": ReportFormat(links_per_packet=24, fixed_bytes=225, per_link_bytes=1),
+    "compact": ReportFormat(links_per_packet=49, fixed_bytes=9, per_link_bytes=5),
+}
+
+
+def report_bytes(mask: np.ndarray, fmt: ReportFormat, *, signed: bool) -> int:
+    """Bytes of report packets that send the links ``mask`` ((L, L) bool, ``[rx, tx]``)."""
+    n = np.count_nonzero(mask, axis=1)
+    cap = fmt.links_per_packet
+    packets = -(-n // cap)
+    overhead = FRAMING_BYTES + (SIGNATURE_BYTES if signed else 0) + fmt.fixed_bytes
+    return int(packets.sum() * overhead + n.sum() * fmt.per_link_bytes)
+
+
+@dataclass(frozen=True)
+class GraphStats:
+    """The undirected graph of reported pairs (a pair counts once, whichever direction).
+
+    Attributes
+    ----------
+    pairs : int
+        Distinct pairs reported.
+    links : int
+        Directed links reported.
+    min_degree : int
+        Fewest distinct neighbours of any node.
+    mean_degree : float
+        Mean distinct neighbours per node.
+    components : int
+        Connected components (isolated nodes count).
+    """
+
+    pairs: int
+    links: int
+    min_degree: int
+    mean_degree: float
+    components: int
+
+
+def graph_stats(mask: np.ndarray) -> GraphStats:
+    """:class:`GraphStats` of the links ``mask`` ((L, L) bool, ``[rx, tx]``)."""
+    pair = mask | mask.T
+    np.fill_diagonal(pair, False)
+    deg = pair.sum(axis=1)
+    n_comp, _ = connected_components(coo_matrix(pair), directed=False)
+    return GraphStats(
+        pairs=int(np.count_nonzero(np.triu(pair))), links=int(np.count_nonzero(mask)),
+        min_degree=int(deg.min()) if deg.size else 0, mean_degree=float(deg.mean()) if deg.size else 0.0,
+        components=int(n_comp),
+    )
+
+
+def _keys(ranges: np.ndarray, snr_db: np.ndarray, by: str) -> tuple[np.ndarray, np.ndarray]:
+    """The measured links (L, L) bool, and each link's sort key (smaller = better, inf = none)."""
+    avail = np.isfinite(ranges)
+    np.fill_diagonal(avail, False)
+    if by == "range":
+        key = np.where(avail, ranges, np.inf)
+    else:  # highest SNR first; a link of unknown SNR after every known one
+        snr = np.where(np.isnan(snr_db), -1e6, snr_db)
+        key = np.where(avail, -snr, np.inf)
+    return avail, key
+
+
+def _best_k(key: np.ndarray, k: int) -> np.ndarray:
+    """(L, L) bool: each row's ``k`` smallest finite keys (ties: lower column)."""
+    L = key.shape[0]
+    out = np.zeros(key.shape, dtype=bool)
+    if k >= L - 1:
+        return np.isfinite(key)
+    order = np.argsort(key, axis=1, kind="stable")[:, :k]
+    rows = np.repeat(np.arange(L), k)
+    cols = order.ravel()
+    keep = np.isfinite(key[rows, cols])
+    out[rows[keep], cols[keep]] = True
+    return out
+
+
+def select_nearest(ranges: np.ndarray, snr_db: np.ndarray, *, k: int, by: str = "range") -> np.ndarray:
+    """Each receiver's ``k`` best links.
+
+    Parameters
+    ----------
+    ranges, snr_db : ndarray, shape (L, L)
+        The round's measured ranges [m] (``inf`` = not measured) and SNR [dB] (NaN = unknown).
+    k : int
+        Links per receiver, >= 1 (fewer if it measured fewer).
+    by : {"range", "snr"}
+        Smallest range or highest SNR first.
+
+    Returns
+    -------
+    ndarray of bool, shape (L, L)
+        The links to report, ``[rx, tx]``.
+    """
+    _, key = _keys(ranges, snr_db, by)
+    return _best_k(key, k)
+
+
+def _pair_order(avail: np.ndarray, key: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (i < j) of the measured graph in budget order (module docstring, tiers 0-3)."""
+    pair_avail = avail | avail.T
+    pkey = np.minimum(key, key.T)  # a pair is as good as its better direction
+    tree_w = pkey - np.nanmin(np.where(pair_avail, pkey, np.inf)) + 1.0  # > 0 for csgraph
+    tree = minimum_spanning_tree(coo_matrix(np.where(pair_avail, tree_w, 0.0))).tocoo()
+    tier = np.full(key.shape, 4, dtype=np.int8)
+    tier[pair_avail] = 3
+    best_k = _best_k(np.where(pair_avail, pkey, np.inf), k)
+    tier[best_k | best_k.T] = 2
+    best_4 = _best_k(np.where(pair_avail, pkey, np.inf), MIN_RIGID_DEGREE)
+    tier[best_4 | best_4.T] = 1
+    tier[tree.row, tree.col] = 0
+    tier[tree.col, tree.row] = 0
+    i, j = np.nonzero(np.triu(pair_avail, 1))
+    order = np.lexsort((pkey[i, j], tier[i, j]))
+    return i[order], j[order]
+
+
+def select_budget(
+    ranges: np.ndarray,
+    snr_db: np.ndarray,
+    *,
+    budget_bytes: int,
+    fmt: ReportFormat,
+    signed: bool,
+    k: int,
+    by: str = "range",
+) -> np.ndarray:
+    """The links that fit ``budget_bytes`` of report packets, rigid first (module docstring).
+
+    Parameters
+    ----------
+    ranges, snr_db : ndarray, shape (L, L)
+        The round's measured ranges [m] (``inf`` = not measured) and SNR [dB].
+    budget_bytes : int
+        Bytes of report packets per round, framing (and signature) included.
+    fmt : ReportFormat
+        The report message used.
+    signed : bool
+        Whether packets carry a signature.
+    k : int
+        Each UAV's best pairs taken before the rest (tier 2).
+    by : {"range", "snr"}
+        What "best" means.
+
+    Returns
+    -------
+    ndarray of bool, shape (L, L)
+        The links to report, ``[rx, tx]``; their :func:`report_bytes` <= ``budget_bytes``.
+    """
+    avail, key = _keys(ranges, snr_db, by)
+    L = avail.shape[0]
+    chosen = np.zeros((L, L), dtype=bool)
+    if not avail.any():
+        return chosen
+    pi, pj = _pair_order(avail, key, k)
+    cap, per = fmt.links_per_packet, fmt.per_link_bytes
+    opening = FRAMING_BYTES + (SIGNATURE_BYTES if signed else 0) + fmt.fixed_bytes + per
+    count = [0] * L
+    left = int(budget_bytes)
+    avail_l = avail.tolist()
+    key_l = key.tolist()
+
+    def cost(rx: int) -> int:
+        return per if count[rx] % cap else opening
+
+    for i, j in zip(pi.tolist(), pj.tolist(), strict=True):
+        if left < per:
+            break
+        ij, ji = avail_l[i][j], avail_l[j][i]  # (rx = i, tx = j) and (rx = j, tx = i)
+        if ij and ji:
+            ci, cj = cost(i), cost(j)
+            rx = i if (ci, key_l[i][j]) <= (cj, key_l[j][i]) else j
+        else:
+            rx = i if ij else j
+        c = cost(rx)
+        if c <= left:
+            tx = j if rx == i else i
+            chosen[rx, tx] = True
+            count[rx] += 1
+            left -= c
+    for i, j in zip(pi.tolist(), pj.tolist(), strict=True):  # tier 4: the other directions
+        if left < per:
+            break
+        for rx, tx in ((i, j), (j, i)):
+            if avail_l[rx][tx] and not chosen[rx, tx] and chosen[tx, rx] and cost(rx) <= left:
+                left -= cost(rx)
+                chosen[rx, tx] = True
+                count[rx] += 1
+    return chosen
+
+
+class LinkReporter:
+    """A ``[reporting]`` policy applied round after round (warns once, see the module docstring).
+
+    Parameters
+    ----------
+    policy : {"all", "nearest", "budget"}
+    k : int
+        ``nearest``: links per receiver; ``budget``: each UAV's best pairs of tier 1.
+    by : {"range", "snr"}
+    budget_bytes : int
+        ``budget`` only: bytes of report packets per round.
+    message : {"full", "compact"}
+        The report message the relay sends (the budget is counted in its packets).
+    signed : bool
+        Whether the packets are signed (13 bytes each, counted in the budget).
+    """
+
+    def __init__(self, *, policy: str, k: int, by: str, budget_bytes: int, message: str, signed: bool) -> None:
+        self.policy, self.k, self.by = policy, int(k), by
+        self.budget_bytes, self.message, self.signed = int(budget_bytes), message, bool(signed)
+        self.fmt = REPORT_FORMATS[message]
+        self.warned = False
+
+    @classmethod
+    def from_scenario(cls, scenario: object) -> LinkReporter:
+        """The reporter of ``scenario.reporting``, signed as ``scenario.network.signing``."""
+        spec = scenario.reporting  # type: ignore[attr-defined]
+        return cls(
+            policy=spec.policy, k=spec.k, by=spec.by, budget_bytes=spec.budget_bytes,
+            message=spec.report_message, signed=scenario.network.signing,  # type: ignore[attr-defined]
+        )
+
+    def select(self, ranges: np.ndarray, snr_db: np.ndarray) -> np.ndarray | None:
+        """The links to report this round ((L, L) bool, ``[rx, tx]``); ``None`` = all measured."""
+        if self.policy == "all":
+            return None
+        if self.policy == "nearest":
+            mask = select_nearest(ranges, snr_db, k=self.k, by=self.by)
+        else:
+            mask = select_budget(
+                ranges, snr_db, budget_bytes=self.budget_bytes, fmt=self.fmt, signed=self.signed,
+                k=self.k, by=self.by,
+            )
+        if not self.warned:
+            self._check_rigid(ranges, mask)
+        return mask
+
+    def _check_rigid(self, ranges: np.ndarray, mask: np.ndarray) -> None:
+        measured = np.isfinite(ranges)
+        np.fill_diagonal(measured, False)
+        have, could = graph_stats(mask), graph_stats(measured)
+        short_degree = have.min_degree < min(MIN_RIGID_DEGREE, could.min_degree)
+        split = have.components > could.components
+        if short_degree or split:
+            what = f"k={self.k}" if self.policy == "nearest" else f"budget_bytes={self.budget_bytes} (k={self.k})"
+            log.warning(
+                "[reporting] policy %r %s cannot hold a rigid graph: the reported graph has min degree %d "
+                "(needs >= %d) and %d component(s), %d pairs in %d bytes; the measured graph has min degree %d "
+                "and %d component(s), %d pairs",
+                self.policy, what, have.min_degree, MIN_RIGID_DEGREE, have.components, have.pairs,
+                report_bytes(mask, self.fmt, signed=self.signed), could.min_degree, could.components, could.pairs,
+            )
+            self.warned = True
+
