@@ -2,7 +2,8 @@
 
 Every polling round the swarm moves to the round's time, every UAV transmits one
 OTFS frame and the others range it (:func:`scenarios.air.poll_round`); the relay
-then sends the round to the ground station as ``SWARM_RANGE_REPORT`` chunks, the
+then sends the links its ``[reporting]`` policy chooses (:mod:`scenarios.reporting`;
+default all) to the ground station as ``SWARM_RANGE_REPORT`` (or ``SWARM_RANGE_COMPACT``) chunks, the
 simulation-only ``SWARM_TRUTH_SIM_ONLY`` chunks and one ``SWARM_ROUND_END``.
 The scenario's ``[network]`` packet loss drops packets of the round (reports,
 truth and the round end alike) before they reach the socket; HEARTBEATs are not
@@ -126,6 +127,7 @@ class SwarmNode:
     def __init__(self, scenario: Any, *, faults: SwarmFaults | None = None, flight: Any = None) -> None:
         from scenarios.air import BaroModel, PacketLossModel
         from scenarios.motion import SwarmMotion
+        from scenarios.reporting import LinkReporter
 
         if scenario.clocks.model != "ideal":  # issue 15: the wire has no signed pseudo-range yet
             raise ConfigError(
@@ -142,13 +144,15 @@ class SwarmNode:
         self.air_rng = scenario.rng("air")
         self.loss = PacketLossModel.from_scenario(scenario)
         self.baro = BaroModel.from_scenario(scenario)
+        self.reporter = LinkReporter.from_scenario(scenario)  # [reporting]: which links are sent
         self.period_s = float(scenario.rounds.period_s)
         self._cache: dict[int, SentRound] = {}
         self.flight = flight  # scenarios.autopilot.FlightSim: the UAVs' autopilots (None: none)
         self.flight_log: list[tuple[int, float, np.ndarray, np.ndarray]] = []
 
     def make_round(self, round_idx: int) -> SentRound:
-        """Move to the round's time, range, and build the packets that survive the network."""
+        """Move to the round's time, range, choose the links to report (``[reporting]``), and
+        build the packets that survive the network."""
         from scenarios.air import frame_seconds, poll_round, slot_times, world_state
 
         if round_idx in self._cache:  # a re-poll: the same round again, same loss draw
@@ -177,8 +181,13 @@ class SwarmNode:
             slot_s=slot_times(round_idx, len(pos), frame_seconds(self.scenario)) if timed else None,
         )
         ranging_s = time.perf_counter() - t0
+        ranges = meas.ranges
+        chosen = self.reporter.select(ranges, meas.snr_db)  # None: every measured link
+        if chosen is not None:
+            ranges = np.where(chosen, ranges, np.inf)
         reports = messages.encode_round(
-            round_idx, meas.ranges, meas.doppler_hz, meas.snr_db, meas.quality.astype(np.uint8)
+            round_idx, ranges, meas.doppler_hz, meas.snr_db, meas.quality.astype(np.uint8),
+            message=self.reporter.message,
         )
         truth = messages.encode_truth(round_idx, pos, vel, t_round)
         size = self.scenario.size
