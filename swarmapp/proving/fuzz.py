@@ -69,7 +69,7 @@ class FuzzResult:
 
 
 def corpus(*, key: bytes | None, rng: np.random.Generator, num_uavs: int = 40) -> list[bytes]:
-    """Valid packets of every kind (one round with truth, a poll, a heartbeat)."""
+    """Valid packets of every kind (one round in full and compact reports with truth, a poll, a heartbeat)."""
     L = num_uavs
     ranges = rng.uniform(0.0, 1800.0, (L, L))
     ranges[rng.random((L, L)) < 0.3] = np.inf
@@ -77,12 +77,14 @@ def corpus(*, key: bytes | None, rng: np.random.Generator, num_uavs: int = 40) -
     snr = rng.normal(20.0, 8.0, (L, L))
     quality = rng.integers(0, 256, (L, L))
     reports = messages.encode_round(3, ranges, doppler, snr, quality)
+    compact = messages.encode_round(3, ranges, doppler, snr, quality, message="compact")
     truth = messages.encode_truth(3, rng.normal(0.0, 300.0, (L, 3)), rng.normal(0.0, 10.0, (L, 3)), 12.0)
     poll = messages.Poll(
         round=4, num_uavs=L, schedule_seed=7, M=32, N=32, delta_f_hz=552.3e3, carrier_hz=5.1e9,
         pilot_snr_db=25.0, data_to_pilot_db=-10.0,
     )
-    msgs: list[Any] = [messages.Heartbeat(), poll, *reports, *truth, messages.round_end(3, L, reports, truth, sim_time_s=12.0)]
+    end = messages.round_end(3, L, [*reports, *compact], truth, sim_time_s=12.0)
+    msgs: list[Any] = [messages.Heartbeat(), poll, *reports, *compact, *truth, end]
     return framing.PacketEncoder(system_id=1, component_id=1, key=key).encode(msgs)
 
 
@@ -156,6 +158,13 @@ def run_payload_fuzz(*, n_packets: int, key: bytes | None, rng: np.random.Genera
             rec = np.frombuffer(payload, dtype=codec.wire_dtype(msgid)).copy()
             rec["count"] = rng.integers(1, messages.LINKS_PER_REPORT + 1)
             rec["tx"] = rng.permutation(messages.LINKS_PER_REPORT * 3)[: messages.LINKS_PER_REPORT] + 100
+            payload = rec.tobytes()
+        elif msgid == codec.ID_RANGE_COMPACT and rng.random() < 0.5:
+            rec = np.frombuffer(payload, dtype=codec.wire_dtype(msgid)).copy()
+            n = messages.LINKS_PER_COMPACT
+            rec["count"] = rng.integers(1, n + 1)
+            links = rec["links"].view(codec.COMPACT_LINK)
+            links["tx"] = rng.permutation(n * 3)[:n] + 100  # distinct: the range and SNR codes get decoded
             payload = rec.tobytes()
         return encoder.frame(msgid, payload)
 
