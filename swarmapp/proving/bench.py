@@ -1,10 +1,13 @@
 """``swarmloc bench mavlink``: codec throughput, bytes on the wire, signing and fuzz checks.
 
 For one full round (every ordered pair measured, Doppler, SNR and quality set) at
-L = 50, 200 and 1000 it measures, signed:
+L = 50, 200 and 1000, in full reports (``SWARM_RANGE_REPORT``) and in compact ones
+(``SWARM_RANGE_COMPACT``), and at L = 1000 also each receiver's 12 nearest links in
+compact reports (``[reporting] policy = "nearest"``, :mod:`scenarios.reporting`), it
+measures, signed:
 
 - **encode**: :func:`~mavlink_bridge.messages.encode_round` + :class:`~mavlink_bridge.framing.PacketEncoder`
-  (typed chunks -> signed packets);
+  (typed chunks -> signed packets; the link selection of a policy is not included);
 - **decode**: :class:`~mavlink_bridge.framing.PacketDecoder` (framing, CRC, signature, replay
   window, validation, bulk payload decoding) + :func:`~mavlink_bridge.messages.assemble`
   (packets -> L x L matrices), the receive path of the ground station minus the socket;
@@ -59,8 +62,10 @@ def _round(L: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
     return ranges, doppler, snr, quality
 
 
-def _encode(key: bytes, ranges: np.ndarray, doppler: np.ndarray, snr: np.ndarray, quality: np.ndarray) -> list[bytes]:
-    reports = messages.encode_round(1, ranges, doppler, snr, quality)
+def _encode(
+    key: bytes, ranges: np.ndarray, doppler: np.ndarray, snr: np.ndarray, quality: np.ndarray, message: str = "full"
+) -> list[bytes]:
+    reports = messages.encode_round(1, ranges, doppler, snr, quality, message=message)
     return framing.PacketEncoder(system_id=1, component_id=1, key=key).encode(reports)
 
 
@@ -151,32 +156,41 @@ def run(*, quick: bool, out: TextIO) -> None:
     rng = np.random.default_rng(0)
     repeats = 1 if quick else 3
     out.write("MAVLink bridge benchmark (signed MAVLink 2, swarm_ranging dialect)\n")
-    out.write(f"{messages.LINKS_PER_REPORT} links per SWARM_RANGE_REPORT, {messages.UAVS_PER_TRUTH} UAVs per truth message\n\n")
+    out.write(f"{messages.LINKS_PER_REPORT} links per SWARM_RANGE_REPORT (1 mm), {messages.LINKS_PER_COMPACT} per "
+              f"SWARM_RANGE_COMPACT ({100 * messages.COMPACT_RANGE_STEP_M:g} cm), "
+              f"{messages.UAVS_PER_TRUTH} UAVs per truth message\n\n")
     header = (
-        f"{'L':>5} {'ranges':>9} {'packets':>8} {'MB/round':>9} {'B/range':>8} "
+        f"{'L':>5} {'message':>12} {'ranges':>9} {'packets':>8} {'MB/round':>9} {'B/range':>8} "
         f"{'enc s':>7} {'enc cpu':>8} {'dec s':>7} {'dec cpu':>8} {'dec Mr/s':>9} {'pymav s':>8}\n"
     )
     out.write(header)
-    for L in (50, 200, 1000):
+    for L, message, k in ((50, "full", 0), (50, "compact", 0), (200, "full", 0), (200, "compact", 0),
+                          (1000, "full", 0), (1000, "compact", 0), (1000, "compact", 12)):
         ranges, doppler, snr, quality = _round(L, rng)
-        n_ranges = L * (L - 1)
-        t_enc, c_enc, packets = _best(functools.partial(_encode, key, ranges, doppler, snr, quality), repeats)
+        if k:
+            from scenarios.reporting import select_nearest
+
+            ranges = np.where(select_nearest(ranges, snr, k=k), ranges, np.inf)
+        sent = np.isfinite(ranges) & ~np.eye(L, dtype=bool)
+        n_ranges = int(sent.sum())
+        t_enc, c_enc, packets = _best(functools.partial(_encode, key, ranges, doppler, snr, quality, message), repeats)
         t_dec, c_dec, assembled = _best(functools.partial(_decode, key, packets, L), repeats)
-        expected = ranges.copy()
-        np.fill_diagonal(expected, 0.0)
-        err = float(np.max(np.abs(assembled - expected)))
-        if err > 5e-4 + 1e-9:
-            raise AssertionError(f"decoded ranges differ from the input by {err} m at L={L}")
+        err = float(np.max(np.abs(assembled[sent] - ranges[sent])))
+        tol = 5e-4 if message == "full" else messages.COMPACT_RANGE_STEP_M / 2
+        if err > tol + 1e-9 or not np.array_equal(np.isfinite(assembled) & sent, sent):
+            raise AssertionError(f"decoded ranges differ from the input by {err} m at L={L} ({message})")
         t_py = float("nan") if quick and L > 200 else _best(functools.partial(_reference, packets), 1)[0]
         wire = sum(len(p) for p in packets)
+        label = message if not k else f"{message} k={k}"
         out.write(
-            f"{L:>5} {n_ranges:>9} {len(packets):>8} {wire / 1e6:>9.3f} {wire / n_ranges:>8.2f} "
+            f"{L:>5} {label:>12} {n_ranges:>9} {len(packets):>8} {wire / 1e6:>9.3f} {wire / n_ranges:>8.2f} "
             f"{t_enc:>7.3f} {c_enc:>8.3f} {t_dec:>7.3f} {c_dec:>8.3f} {n_ranges / t_dec / 1e6:>9.3f} "
             f"{t_py:>8.3f}\n"
         )
     out.write("\n(s = best wall-clock seconds, cpu = best process CPU seconds, Mr/s = million ranges/s of wall time;\n")
     out.write(" encode = encode_round + signed framing; decode = framing + CRC + signature + replay check\n")
-    out.write(" + validation + assemble; pymav = pymavlink parse_buffer + from_mavlink, no assemble)\n\n")
+    out.write(" + validation + assemble; pymav = pymavlink parse_buffer + from_mavlink, no assemble;\n")
+    out.write(" compact k=12: each receiver's 12 nearest links, [reporting] policy = \"nearest\")\n\n")
 
     out.write("Key handling: decode + assemble of one round (interleaved, best of "
               f"{max(3, repeats)}; cpu ms, wall ms in brackets)\n")
