@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 import dataclasses
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
+import pymavlink
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mavlink_bridge import codec, framing, messages, signing
+from mavlink_bridge import codec, dialect, framing, messages, signing
 from mavlink_bridge.assembler import RoundAssembler
 from mavlink_bridge.keystore import KeyStore
 from swarmloc.errors import ProtocolError
@@ -239,3 +244,90 @@ def test_a_lost_compact_report_leaves_the_round_incomplete(rng):
     assert asm.add(end, 0.0) == []
     (rnd,) = asm.poll(5.0)
     assert not rnd.complete and rnd.reports_lost == 1 and np.all(np.isinf(rnd.ranges[0, 1:]))
+
+
+C_PROGRAM = r"""
+#include <stdio.h>
+#include "swarm_ranging/mavlink.h"
+/* Decode every SWARM_RANGE_COMPACT on stdin, print its fields, and send it back re-encoded
+   (unsigned) by the C library, hex, one packet a line. */
+int main(void) {
+    static unsigned char buf[1 << 16];
+    size_t n = fread(buf, 1, sizeof buf, stdin);
+    mavlink_message_t msg, out;
+    mavlink_status_t status;
+    int seen = 0;
+    for (size_t i = 0; i < n; i++) {
+        if (!mavlink_parse_char(MAVLINK_COMM_0, buf[i], &msg, &status) || msg.msgid != MAVLINK_MSG_ID_SWARM_RANGE_COMPACT)
+            continue;
+        mavlink_swarm_range_compact_t c;
+        mavlink_msg_swarm_range_compact_decode(&msg, &c);
+        printf("R %u %u %u %u", c.round, c.rx, c.chunk, c.count);
+        for (int k = 0; k < c.count; k++) {
+            const uint8_t *l = c.links + 5 * k;  /* tx u16, range u16, snr i8, little-endian */
+            printf(" %u:%u:%d", l[0] | (l[1] << 8), l[2] | (l[3] << 8), (int8_t)l[4]);
+        }
+        printf("\n");
+        mavlink_msg_swarm_range_compact_encode(7, 3, &out, &c);
+        uint8_t wire[MAVLINK_MAX_PACKET_LEN];
+        uint16_t len = mavlink_msg_to_send_buffer(wire, &out);
+        printf("P ");
+        for (int b = 0; b < len; b++) printf("%02x", wire[b]);
+        printf("\n");
+        seen++;
+    }
+    return seen ? 0 : 1;
+}
+"""
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
+def test_the_c_library_mavgen_makes_from_our_xml_reads_and_writes_compact_reports(tmp_path, rng, key):
+    xml_dir = tmp_path / "xml"
+    xml_dir.mkdir()
+    shutil.copyfile(dialect.XML_PATH, xml_dir / dialect.XML_PATH.name)
+    for name in ("common.xml", "standard.xml", "minimal.xml"):
+        shutil.copyfile(Path(pymavlink.__file__).parent / "dialects" / "v20" / name, xml_dir / name)
+    gen = subprocess.run(
+        [sys.executable, "-m", "pymavlink.tools.mavgen", "--lang=C", "--wire-protocol=2.0",
+         f"--output={tmp_path / 'c'}", str(xml_dir / dialect.XML_PATH.name)],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert gen.returncode == 0, gen.stderr[-2000:]
+    (tmp_path / "prog.c").write_text(C_PROGRAM)
+    cc = subprocess.run(["cc", "-O0", "-I", str(tmp_path / "c"), "-o", str(tmp_path / "prog"), str(tmp_path / "prog.c")],
+                        capture_output=True, text=True, timeout=300)
+    assert cc.returncode == 0, cc.stderr[-2000:]
+    L = 60
+    ranges = rng.uniform(0.0, 1900.0, (L, L))
+    ranges[rng.random((L, L)) < 0.3] = np.inf
+    snr = rng.normal(20.0, 8.0, (L, L))
+    reps = [r for r in messages.encode_round(9, ranges, None, snr, message="compact") if r.rx in (0, 1, 7)]
+    # missing, beyond the span, an ordinary range; SNR unknown, saturated, ordinary
+    reps.append(messages.CompactReport(round=9, rx=3, tx=np.array([4, 5, 6]), range_m=np.array([np.inf, 2500.0, 12.34]),
+                                       snr_db=np.array([np.nan, 70.0, -3.0])))
+    packets = framing.PacketEncoder(system_id=1, component_id=191, key=key).encode(reps)
+    run = subprocess.run([str(tmp_path / "prog")], input=b"".join(packets), capture_output=True, timeout=30)
+    assert run.returncode == 0, run.stderr
+    lines = run.stdout.decode().splitlines()
+    decoded = [ln.split() for ln in lines if ln.startswith("R ")]
+    back = [bytes.fromhex(ln[2:]) for ln in lines if ln.startswith("P ")]
+    assert len(decoded) == len(back) == len(reps)
+    for fields, rep in zip(decoded, reps, strict=True):
+        assert [int(x) for x in fields[1:5]] == [rep.round, rep.rx, rep.chunk, len(rep.tx)]
+        links = np.array([[int(v) for v in f.split(":")] for f in fields[5:]])
+        assert links[:, 0].tolist() == rep.tx.tolist()
+        want = np.where(np.isinf(rep.range_m), 65535,
+                        np.where(rep.range_m >= SPAN, 65534, np.rint(np.where(np.isfinite(rep.range_m), rep.range_m, 0) / STEP)))
+        assert links[:, 1].tolist() == want.astype(int).tolist()
+        snr_code = np.where(np.isnan(rep.snr_db), -128, np.clip(np.rint(np.nan_to_num(rep.snr_db) * 2), -127, 127))
+        assert links[:, 2].tolist() == snr_code.astype(int).tolist()
+    # what the C library wrote, our decoder reads as the same messages
+    ours = framing.PacketDecoder().feed_many(back)
+    assert len(ours) == len(reps)
+    for a, b in zip(ours, reps, strict=True):
+        assert (a.round, a.rx, a.chunk) == (b.round, b.rx, b.chunk) and np.array_equal(a.tx, b.tx)
+        inside = np.isfinite(b.range_m) & (b.range_m < SPAN)
+        assert np.all(np.abs(a.range_m[inside] - b.range_m[inside]) <= STEP / 2 + 1e-9)
+        assert np.all(np.isinf(a.range_m[~inside]))
+    assert decoded[-1][5:] == ["4:65535:-128", "5:65534:127", "6:411:-6"]  # the special codes, in C
