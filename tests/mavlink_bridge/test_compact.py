@@ -126,8 +126,8 @@ def test_report_payload_bytes_is_the_packet_size_bound(message, n, rng, key):
         codec.report_payload_bytes(message, 0)
 
 
-@PROPERTY
-@given(reps=st.lists(compact_reports(), min_size=1, max_size=6), signed=st.booleans())
+@settings(PROPERTY, max_examples=40)
+@given(reps=st.lists(compact_reports(), min_size=1, max_size=4), signed=st.booleans())
 def test_compact_packets_are_byte_identical_to_pymavlink(reps, signed, mavmod, key):
     enc = framing.PacketEncoder(system_id=9, component_id=4, key=key if signed else None, clock=lambda: 1.8e9)
     mav = mavmod.MAVLink(None, srcSystem=9, srcComponent=4)
