@@ -25,7 +25,9 @@ The relay measures every link in radio range (:class:`scenarios.air.RoundMeasure
 
     A link is taken if its bytes still fit: one link costs ``per_link`` bytes in a
     receiver's open packet, a new packet's overhead when it opens one. A pair's direction
-    is the one that costs less (an open packet), else the better measurement.
+    is the one that costs less (an open packet), else the receiver with fewer links: never
+    the better-looking of the two measurements, which would bias the reported ranges low
+    (the shorter of two noisy ranges is short by σ/√π on average).
 
 The reported graph is checked every round: if its minimum degree is below 4 (and the
 measured graph's is not) or it has more components than the measured graph, one warning
@@ -205,7 +207,10 @@ def select_nearest(ranges: np.ndarray, snr_db: np.ndarray, *, k: int, by: str = 
 def _pair_order(avail: np.ndarray, key: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Pairs (i < j) of the measured graph in budget order (module docstring, tiers 0-3)."""
     pair_avail = avail | avail.T
-    pkey = np.minimum(key, key.T)  # a pair is as good as its better direction
+    # A pair's key is the mean of its measured directions: the better of two noisy ranges
+    # would prefer, at every tier's margin, the pairs whose noise happens to be negative.
+    both = avail & avail.T
+    pkey = np.where(both, 0.5 * (np.where(both, key, 0.0) + np.where(both, key.T, 0.0)), np.minimum(key, key.T))
     tree_w = pkey - np.nanmin(np.where(pair_avail, pkey, np.inf)) + 1.0  # > 0 for csgraph
     tree = minimum_spanning_tree(coo_matrix(np.where(pair_avail, tree_w, 0.0))).tocoo()
     tier = np.full(key.shape, 4, dtype=np.int8)
@@ -264,7 +269,6 @@ def select_budget(
     count = [0] * L
     left = int(budget_bytes)
     avail_l = avail.tolist()
-    key_l = key.tolist()
 
     def cost(rx: int) -> int:
         return per if count[rx] % cap else opening
@@ -274,8 +278,9 @@ def select_budget(
             break
         ij, ji = avail_l[i][j], avail_l[j][i]  # (rx = i, tx = j) and (rx = j, tx = i)
         if ij and ji:
-            ci, cj = cost(i), cost(j)
-            rx = i if (ci, key_l[i][j]) <= (cj, key_l[j][i]) else j
+            # the cheaper direction, else the receiver with fewer links; never the shorter
+            # range of the two (that would report min(r_ij, r_ji), biased by -σ/√π)
+            rx = i if (cost(i), count[i]) <= (cost(j), count[j]) else j
         else:
             rx = i if ij else j
         c = cost(rx)

@@ -14,15 +14,17 @@ from scenarios.reporting import REPORT_FORMATS, LinkReporter, graph_stats, repor
 from swarmloc.errors import ScenarioError
 
 
-def _radio_round(rng: np.random.Generator, L: int = 120, radio_m: float = 300.0, box=(1200.0, 1200.0, 150.0)):
-    """Ranges (inf beyond the radio range, both directions measured with their own noise) and SNR."""
+def _radio_round(rng: np.random.Generator, L: int = 120, radio_m: float = 300.0, box=(1200.0, 1200.0, 150.0),
+                 truth: bool = False):
+    """Ranges (inf beyond the radio range, both directions measured with their own noise) and SNR
+    (and the true distances, if asked)."""
     p = rng.uniform(0.0, 1.0, (L, 3)) * np.array(box)
     d = np.linalg.norm(p[:, None] - p[None], axis=2)
     ranges = d + rng.normal(0.0, 0.5, (L, L))
     ranges[d > radio_m] = np.inf
     np.fill_diagonal(ranges, 0.0)
     snr = 40.0 - 20.0 * np.log10(np.maximum(d, 1.0) / 10.0) + rng.normal(0.0, 1.0, (L, L))
-    return ranges, snr
+    return (ranges, snr, d) if truth else (ranges, snr)
 
 
 @pytest.mark.parametrize("message", ["full", "compact"])
@@ -96,6 +98,16 @@ def test_budget_takes_one_direction_of_a_pair_before_the_second(rng):
     pairs_measured = np.triu(measured | measured.T, 1).sum()
     assert graph_stats(mask).pairs < pairs_measured  # the budget did not reach every pair ...
     assert both.sum() <= 0.1 * mask.sum()  # ... so it spent hardly anything on second directions
+
+
+@pytest.mark.parametrize("budget", [16_000, 24_000])
+def test_budget_reports_unbiased_ranges(budget, rng):
+    ranges, snr, d = _radio_round(rng, L=300, radio_m=250.0, box=(2000.0, 2000.0, 150.0), truth=True)
+    mask = reporting.select_budget(ranges, snr, budget_bytes=budget, fmt=REPORT_FORMATS["compact"], signed=True, k=8)
+    noise = (ranges - d)[mask]
+    assert noise.size > 1000
+    # choosing the shorter direction of a pair would make this -0.5 / sqrt(pi) = -0.28 m
+    assert abs(noise.mean()) < 4 * 0.5 / np.sqrt(noise.size)
 
 
 def test_budget_bridges_two_clusters_through_their_few_links(rng):
