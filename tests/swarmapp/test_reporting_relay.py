@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+
 import numpy as np
 
 from mavlink_bridge import framing, messages
@@ -66,3 +70,24 @@ def test_a_budget_round_fits_its_bytes_and_assembles_completely(key):
     assert reported.sum() == sent.links
     stats = graph_stats(reported)
     assert stats.components == 1 and stats.min_degree >= 4
+
+
+def test_a_budgeted_compact_run_end_to_end_localizes_from_what_it_sent(tmp_path):
+    """Two real processes over loopback UDP, a key per UAV: compact reports on the wire."""
+    scenario = tmp_path / "budget.toml"
+    scenario.write_text(
+        'seed = 3\n[swarm]\nsize = 40\n[volume]\nbox_m = [800.0, 800.0, 200.0]\n'
+        '[ranging]\nmodel = "gaussian"\nretention = 1.0\nmax_range_m = 450.0\n'
+        '[reporting]\npolicy = "budget"\nbudget_bytes = 4000\n[rounds]\ncount = 2\nperiod_s = 0.5\n'
+        '[localization]\nmethod = "patch-sync"\n'
+    )
+    summary = tmp_path / "summary.json"
+    proc = subprocess.run([sys.executable, "-m", "swarmapp", "run", str(scenario), "--summary", str(summary)],
+                          capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    rounds = json.loads(summary.read_text())["rounds"]
+    assert [r["round"] for r in rounds] == [0, 1]
+    for r in rounds:
+        assert r["status"] == "ok" and r["complete"]
+        assert 40 * 4 // 2 <= r["links_received"] == r["links_expected"] < 40 * 39 // 2  # fewer than one a pair
+        assert 0 < r["rmse_raw_m"] < 3.0
