@@ -45,6 +45,8 @@ POLICIES: tuple[tuple[str, str, int, int, str], ...] = (
     ("budget 60 kB", "budget", 8, 60_000, "compact"),
     ("budget 80 kB", "budget", 8, 80_000, "compact"),
     ("budget 100 kB", "budget", 8, 100_000, "compact"),
+    ("budget 100 kB k=12", "budget", 12, 100_000, "compact"),
+    ("budget 120 kB", "budget", 8, 120_000, "compact"),
     ("budget 150 kB", "budget", 8, 150_000, "compact"),
 )
 
