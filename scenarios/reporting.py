@@ -75,6 +75,8 @@ MIN_RIGID_DEGREE = 4
 #: MAVLink 2 header (10) and CRC (2) of every packet; the signature adds 13.
 FRAMING_BYTES = 12
 SIGNATURE_BYTES = 13
+# The sort key of a link of unknown SNR (by = "snr"): after any known SNR (keys -SNR), by range.
+_UNKNOWN_SNR_KEY = 1e6
 
 
 @dataclass(frozen=True)
@@ -163,19 +165,19 @@ def _keys(ranges: np.ndarray, snr_db: np.ndarray, by: str) -> tuple[np.ndarray, 
     np.fill_diagonal(avail, False)
     if by == "range":
         key = np.where(avail, ranges, np.inf)
-    else:  # highest SNR first; a link of unknown SNR after every known one
-        snr = np.where(np.isnan(snr_db), -1e6, snr_db)
-        key = np.where(avail, -snr, np.inf)
+    else:  # highest SNR first; links of unknown SNR after every known one, shortest first
+        key = np.where(np.isnan(snr_db), _UNKNOWN_SNR_KEY + np.where(avail, ranges, 0.0), -snr_db)
+        key = np.where(avail, key, np.inf)
     return avail, key
 
 
 def _best_k(key: np.ndarray, k: int) -> np.ndarray:
-    """(L, L) bool: each row's ``k`` smallest finite keys (ties: lower column)."""
+    """(L, L) bool: each row's ``k`` smallest finite keys (exact ties at the k-th: either)."""
     L = key.shape[0]
     out = np.zeros(key.shape, dtype=bool)
     if k >= L - 1:
         return np.isfinite(key)
-    order = np.argsort(key, axis=1, kind="stable")[:, :k]
+    order = np.argpartition(key, k - 1, axis=1)[:, :k]
     rows = np.repeat(np.arange(L), k)
     cols = order.ravel()
     keep = np.isfinite(key[rows, cols])

@@ -170,3 +170,17 @@ def test_the_message_follows_the_policy_unless_given():
     assert scenario_from_dict({"reporting": {"policy": "nearest"}}).reporting.report_message == "compact"
     assert scenario_from_dict({"reporting": {"policy": "budget", "message": "full"}}).reporting.report_message == "full"
     assert scenario_from_dict({"reporting": {"message": "compact"}}).reporting.report_message == "compact"
+
+
+def test_links_of_unknown_snr_rank_after_known_ones_and_by_range(rng):
+    ranges, snr = _radio_round(rng)
+    unknown = np.full_like(snr, np.nan)
+    np.testing.assert_array_equal(
+        reporting.select_nearest(ranges, unknown, k=6, by="snr"), reporting.select_nearest(ranges, unknown, k=6)
+    )
+    some = snr.copy()
+    some[:, ::2] = np.nan  # even transmitters' SNR unknown
+    mask = reporting.select_nearest(ranges, some, k=3, by="snr")
+    measured_known = (np.isfinite(ranges) & ~np.isnan(some) & ~np.eye(len(ranges), dtype=bool)).sum(axis=1)
+    rows = measured_known >= 3
+    assert not mask[rows][:, ::2].any()  # a known SNR always beats an unknown one
