@@ -393,7 +393,8 @@ def _decode_reports(rec: np.ndarray) -> list[RangeReport | ProtocolError]:
     code = rec["range"]
     checks = _link_checks(count, rx, rec["tx"].astype(np.int64), LINKS_PER_REPORT)
     bad_range = np.any(checks["valid"] & (code > _RANGE_MAX_MM) & (code != _RANGE_MISSING), axis=1)
-    bad = checks["count"] | checks["rx"] | checks["tx"] | checks["self"] | checks["dup"] | bad_range
+    bad_header = checks["count"] | checks["rx"] | checks["tx"] | checks["self"] | checks["dup"]
+    bad = bad_header | bad_range
     range_m = np.where(code == _RANGE_MISSING, np.inf, code / 1000.0)
     doppler = _code_to_saturating(rec["doppler"], 1.0, _DOPPLER_UNKNOWN, _DOPPLER_SAT)
     snr = _code_to_saturating(rec["snr"], 0.5, _SNR_UNKNOWN, _SNR_SAT)
@@ -407,12 +408,14 @@ def _decode_reports(rec: np.ndarray) -> list[RangeReport | ProtocolError]:
     out: list[RangeReport | ProtocolError] = []
     for i in range(n):
         if bad_list[i]:
-            err = _report_error("SWARM_RANGE_REPORT", LINKS_PER_REPORT, i, counts, rxs, flat_tx, checks)
-            out.append(err or _error(
-                "SWARM_RANGE_REPORT", "range",
-                f"must be <= {_RANGE_MAX_MM} mm or {_RANGE_MISSING} (missing); "
-                f"got {describe(code[i, : counts[i]].tolist())}",
-            ))
+            out.append(
+                _report_error("SWARM_RANGE_REPORT", LINKS_PER_REPORT, i, counts, rxs, flat_tx, checks)
+                if bad_header[i] else _error(
+                    "SWARM_RANGE_REPORT", "range",
+                    f"must be <= {_RANGE_MAX_MM} mm or {_RANGE_MISSING} (missing); "
+                    f"got {describe(code[i, : counts[i]].tolist())}",
+                )
+            )
             continue
         lo = i * width
         hi = lo + counts[i]
@@ -445,8 +448,7 @@ def _decode_compact(rec: np.ndarray) -> list[CompactReport | ProtocolError]:
     out: list[CompactReport | ProtocolError] = []
     for i in range(n):
         if bad_list[i]:
-            err = _report_error("SWARM_RANGE_COMPACT", LINKS_PER_COMPACT, i, counts, rxs, flat_tx, checks)
-            out.append(err if err is not None else ProtocolError("SWARM_RANGE_COMPACT: invalid"))
+            out.append(_report_error("SWARM_RANGE_COMPACT", LINKS_PER_COMPACT, i, counts, rxs, flat_tx, checks))
             continue
         lo = i * width
         hi = lo + counts[i]
@@ -462,8 +464,8 @@ def _decode_compact(rec: np.ndarray) -> list[CompactReport | ProtocolError]:
 def _report_error(
     name: str, width: int, i: int, counts: list[int], rxs: list[int], flat_tx: np.ndarray,
     checks: dict[str, np.ndarray],
-) -> ProtocolError | None:
-    """The error naming the first failed header or tx check of bad record ``i`` (None: they passed)."""
+) -> ProtocolError:
+    """The error naming the first failed header or tx check of record ``i`` (one of them failed)."""
     c = counts[i]
     if checks["count"][i]:
         return _error(name, "count", f"must be in [1, {width}]; got {c}")
@@ -474,9 +476,7 @@ def _report_error(
         return _error(name, "tx", f"must hold UAV ids in [0, {MAX_UAV_ID}]; got {ids}")
     if checks["self"][i]:
         return _error(name, "tx", f"must not contain rx={rxs[i]}; got {ids}")
-    if checks["dup"][i]:
-        return _error(name, "tx", f"must not repeat an id; got {ids}")
-    return None
+    return _error(name, "tx", f"must not repeat an id; got {ids}")
 
 
 def _chunk_ids(name: str, rec: np.ndarray, i: int, per_message: int) -> np.ndarray | ProtocolError:
