@@ -24,7 +24,10 @@ from swarmloc.errors import ConfigError
 
 from .ranges import link_sigma
 
-__all__ = ["LOSSES", "OUTLIER_Z", "RefineInfo", "fit_is_plausible", "refine_positions", "refine_robust", "scaled_residuals"]
+__all__ = [
+    "CHI2_SLACK", "LOSSES", "OUTLIER_Z", "SIGMA_SLACK", "RefineInfo", "fit_is_plausible", "refine_positions", "refine_robust",
+    "residual_scale", "scaled_residuals",
+]
 
 LOSSES = ("linear", "huber")
 
@@ -52,16 +55,44 @@ class RefineInfo:
     plausible: bool = True
 
 
-def fit_is_plausible(cost: float, n_links: int, n_nodes: int) -> bool:
+SIGMA_SLACK = 1.25
+"""How much wider than σ the bulk of a fit's residuals may be (:func:`residual_scale`)
+before its χ² test fails. A σ set optimistic scales every residual alike, so the
+residuals' median moves; a fold adds large residuals on a minority of links, and the
+median does not."""
+CHI2_SLACK = 1.25
+"""A large fit's χ² may exceed its degrees of freedom by this factor. The six-sigma
+slack of the χ² distribution is 8.5 % of ν at ν = 10⁴: tighter than a radio's σ is ever
+known, and heavier tails than Gaussian (the OTFS link's p99 is 2.8 σ, not 2.6) fill it.
+Measured: an otfs-abstract swarm-1000 round fitted on σ = 0.5 m has χ² 11 817 on
+ν = 10 538 (1.12 ν) with a median residual of 0.6 σ: without this slack every start of
+the round failed the test, the cold path tried each whole-swarm start in turn (30–50 s)
+and marked all 1000 UAVs ambiguous. Folds sit orders of magnitude above; local ones are
+the per-UAV misfit and mirror tests' (:mod:`localization.verify`)."""
+
+
+def residual_scale(z: ArrayLike, cap: float = SIGMA_SLACK) -> float:
+    """The residuals' robust scale in units of σ, ``1.4826 · median |z|``, clipped to
+    [1, ``cap``]: how much wider than σ the bulk of the residuals is."""
+    a = np.abs(np.asarray(z, dtype=np.float64))
+    a = a[np.isfinite(a)]
+    if not a.size:
+        return 1.0
+    return float(np.clip(1.4826 * np.median(a), 1.0, cap))
+
+
+def fit_is_plausible(cost: float, n_links: int, n_nodes: int, scale: float = 1.0) -> bool:
     """Chi-square test of a converged fit: is it the global minimum, not a fold?
 
     At the maximum-likelihood map 2·cost ~ χ²(ν), ν = E - (3n - 6) (residuals in units
-    of σ). A fit is accepted when 2·cost <= ν + 6·sqrt(2ν) + 10, six standard deviations
-    of slack; local minima (folded maps) sit orders of magnitude above. A wrong σ
-    also fails the test, which only costs the caller extra restarts.
+    of σ). A fit is accepted when 2·cost / scale² <= max(ν + 6·sqrt(2ν) + 10,
+    ``CHI2_SLACK`` · ν): six standard deviations of slack, and on a large fit a χ² a
+    quarter above ν; local minima (folded maps) sit orders of magnitude above.
+    ``scale`` (:func:`residual_scale` of the fit's residuals, at most ``SIGMA_SLACK``)
+    forgives a σ set a little optimistic; a σ wrong by more still fails the test.
     """
     dof = max(n_links - (3 * n_nodes - 6), 1)
-    return bool(2.0 * cost <= dof + 6.0 * np.sqrt(2.0 * dof) + 10.0)
+    return bool(2.0 * cost / scale**2 <= max(dof + 6.0 * np.sqrt(2.0 * dof) + 10.0, CHI2_SLACK * dof))
 
 
 def scaled_residuals(
@@ -154,7 +185,7 @@ def refine_positions(
             cost=cost,
             nfev=nfev,
             status=status,
-            plausible=fit_is_plausible(cost, m, n),
+            plausible=fit_is_plausible(cost, m, n, residual_scale(fun(x.ravel()))),
         )
         return x, info
     res = least_squares(
@@ -177,7 +208,7 @@ def refine_positions(
         cost=float(res.cost),
         nfev=int(res.nfev),
         status=int(res.status),
-        plausible=fit_is_plausible(float(res.cost), m, n),
+        plausible=fit_is_plausible(float(res.cost), m, n, residual_scale(res.fun)),
     )
     return res.x.reshape(n, 3), info
 

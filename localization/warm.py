@@ -80,7 +80,14 @@ from .options import LocalizeOptions
 from .pipeline import LocalizationResult
 from .procrustes import rigid_fit
 from .ranges import as_range_matrix
-from .refine import DENSE_LM_VARS, MIN_INLIER_DEGREE, OUTLIER_Z, fit_is_plausible, lm_direct
+from .refine import (
+    DENSE_LM_VARS,
+    MIN_INLIER_DEGREE,
+    OUTLIER_Z,
+    fit_is_plausible,
+    lm_direct,
+    residual_scale,
+)
 from .rigidity import rigid_components
 from .sync import contradicted, place_leftovers
 from .uniqueness import uniqueness
@@ -414,9 +421,11 @@ def _check_fit(fit: _Fit, n: int) -> None:
     """The whole map must fit its ranges (the cold path's tests); else WarmFallback."""
     kept = int(fit.keep.sum())
     cost = 0.5 * float((fit.z[fit.keep] ** 2).sum())
-    if not fit_is_plausible(cost, kept, n):
+    scale = residual_scale(fit.z[fit.keep])
+    if not fit_is_plausible(cost, kept, n, scale):
         raise WarmFallback(
-            f"the warm fit does not explain the ranges: chi-square {2 * cost:.0f} on {kept} links of {n} UAVs"
+            f"the warm fit does not explain the ranges: chi-square {2 * cost:.0f} on {kept} links of {n} UAVs "
+            f"(residual scale {scale:.2f} sigma)"
         )
     trimmed = fit.keep.size - kept
     if trimmed > MAX_OUTLIER_FRACTION * fit.keep.size:
