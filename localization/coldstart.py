@@ -40,18 +40,30 @@ BRIDGE_MAX = 24
 region gets a cold start of its own."""
 
 
+def _links(d: NDArray[np.float64]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Every measured link (i < j) in row-major order: filtering these by the placed
+    nodes gives the same links, in the same order, as a mask over the (n, n) matrix, at
+    the cost of the links instead of n²."""
+    i, j = np.nonzero(np.triu(np.isfinite(d), k=1))
+    return i, j
+
+
 def _refine_placed(
     pos: NDArray[np.float64],
     d: NDArray[np.float64],
     sigma: NDArray[np.float64],
     free: NDArray[np.bool_] | None = None,
     max_iter: int = 10,
+    links: tuple[NDArray[np.intp], NDArray[np.intp]] | None = None,
 ) -> NDArray[np.float64]:
     """A few damped Gauss–Newton steps on the links between placed nodes; only ``free``
     nodes move (default: all placed). Enough to keep merges and trilateration accurate;
-    the full refinement comes after the cold start."""
+    the full refinement comes after the cold start. ``links``: every measured link
+    (i < j, :func:`_links`), when the caller has them."""
     ok = np.isfinite(pos[:, 0])
-    i, j = np.nonzero(np.triu(np.isfinite(d) & ok[:, None] & ok[None, :], k=1))
+    i, j = _links(d) if links is None else links
+    keep = ok[i] & ok[j]
+    i, j = i[keep], j[keep]
     if free is not None:
         touch = free[i] | free[j]
         i, j = i[touch], j[touch]
@@ -72,6 +84,7 @@ def _settle(
     d: NDArray[np.float64],
     sigma: NDArray[np.float64],
     adj: NDArray[np.bool_],
+    links: tuple[NDArray[np.intp], NDArray[np.intp]] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
     """Let the nodes just added, and the placed nodes they link to, settle; return the
     settled map and the new nodes on a link that then misfits (|z| > MAX_Z), or all of
@@ -82,11 +95,12 @@ def _settle(
     """
     new = np.isfinite(pos[:, 0]) & ~before
     free = new | (adj[new].any(axis=0) & before)
-    pos = _refine_placed(pos, d, sigma, free=free)
+    links = _links(d) if links is None else links
+    pos = _refine_placed(pos, d, sigma, free=free, links=links)
     ok = np.isfinite(pos[:, 0])
-    i, j = np.nonzero(np.triu(adj & ok[:, None] & ok[None, :], k=1))
-    touch = free[i] | free[j]
-    i, j = i[touch], j[touch]
+    i, j = links
+    keep = ok[i] & ok[j] & (free[i] | free[j])
+    i, j = i[keep], j[keep]
     z = (np.linalg.norm(pos[i] - pos[j], axis=1) - d[i, j]) / sigma[i, j]
     wrong = np.abs(z) > MAX_Z
     bad = np.zeros(len(pos), dtype=bool)
@@ -246,7 +260,8 @@ def patch_sync_map(
     pending = [(g, -1) for g in groups[1:]]
     adj = np.isfinite(d)
     np.fill_diagonal(adj, False)
-    pos = _refine_placed(pos, d, sigma)
+    links = _links(d)
+    pos = _refine_placed(pos, d, sigma, links=links)
     rounds = rejected = 0
     bridges = 0
     weak: list[NDArray[np.intp]] = []
@@ -264,7 +279,7 @@ def patch_sync_map(
                 continue
             merged = merge_maps(pos, other, d, sigma, tol_m=10.0 * sigma_m)
             if merged is not None:
-                merged, bad = _settle(merged, placed, d, sigma, adj)
+                merged, bad = _settle(merged, placed, d, sigma, adj, links)
                 if not bad.size:
                     if (inside & placed).sum() < WEAK_JOIN_SHARED:
                         # joined mostly by cross links: the checks will try its mirror
@@ -273,7 +288,7 @@ def patch_sync_map(
                     if np.isfinite(pos[:, 0]).sum() >= GLOBAL_REFIT_GROWTH * refit_at:
                         # local settles keep each join right but let a long chain of
                         # joins bend; a global refit now and then straightens it
-                        pos = _refine_placed(pos, d, sigma)
+                        pos = _refine_placed(pos, d, sigma, links=links)
                         refit_at = int(np.isfinite(pos[:, 0]).sum())
                     continue
                 rejected += 1
@@ -284,7 +299,7 @@ def patch_sync_map(
         for _ in range(3):  # drop the new nodes whose links do not fit, and try again
             if not (np.isfinite(grown[:, 0]) & ~placed).any():
                 break
-            settled, bad = _settle(grown, placed, d, sigma, adj)
+            settled, bad = _settle(grown, placed, d, sigma, adj, links)
             if not bad.size:
                 pos = settled
                 break

@@ -378,6 +378,34 @@ def _local_cost(
     return 2.0 * cost
 
 
+def _drop_duplicates(
+    rot: NDArray[np.float64],
+    t: NDArray[np.float64],
+    flips: NDArray[np.float64],
+    cost: NDArray[np.float64],
+    running: NDArray[np.bool_],
+    alive: NDArray[np.bool_],
+    tol_m: float,
+) -> None:
+    """Drop the starts of :func:`merge_maps` that have reached the motion of a start
+    with a lower cost (same handedness, rotations within 1e-3 Frobenius, translations
+    within 1 % of ``tol_m``): from there they descend into the same minimum, so only the
+    better one is continued and considered (``running``/``alive`` updated in place)."""
+    ks = np.flatnonzero(alive)
+    if ks.size < 2:
+        return
+    ks = ks[np.argsort(cost[ks])]
+    r = rot[ks].reshape(ks.size, 9)
+    close = (
+        (np.linalg.norm(r[:, None] - r[None], axis=2) < 1e-3)
+        & (np.linalg.norm(t[ks][:, None] - t[ks][None], axis=2) < 0.01 * tol_m)
+        & (flips[ks][:, None] == flips[ks][None])
+    )
+    dup = np.triu(close, k=1).any(axis=0)  # a later (costlier) start close to an earlier one
+    running[ks[dup]] = False
+    alive[ks[dup]] = False
+
+
 def merge_maps(
     base: NDArray[np.float64],
     other: NDArray[np.float64],
@@ -399,7 +427,9 @@ def merge_maps(
     in_o = np.isfinite(other[:, 0])
     shared = np.flatnonzero(in_b & in_o)
     new = in_o & ~in_b
-    ib, io = np.nonzero(np.isfinite(d) & in_b[:, None] & new[None, :])
+    rows, cols = np.flatnonzero(in_b), np.flatnonzero(new)
+    ib, io = np.nonzero(np.isfinite(d[np.ix_(rows, cols)]))  # row-major, as over (n, n)
+    ib, io = rows[ib], cols[io]
     # a rigid motion has 6 parameters: ask for redundancy, and >= 3 moving nodes
     if 3 * shared.size + ib.size < 9 or np.unique(np.concatenate([shared, io])).size < 3 or not new.any():
         return None
@@ -432,55 +462,63 @@ def merge_maps(
         n_sh = 3 * shared.size
 
         def evaluate(
-            rr: NDArray[np.float64], tt: NDArray[np.float64], jacobian: bool
-        ) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
-            """Residuals (shared nodes: weight 1/tol², links: 1/σ²) and their Jacobian in
-            (δω, δt), for a motion updated as R ← exp([δω]×) R, t ← t + δt."""
-            ry = ys @ np.swapaxes(rr, 1, 2)  # (S, m, 3): R y
+            ks: NDArray[np.intp], rr: NDArray[np.float64], tt: NDArray[np.float64]
+        ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+            """Residuals of starts ``ks`` (shared nodes: weight 1/tol², links: 1/σ²) and
+            their Jacobian in (δω, δt), for a motion updated as R ← exp([δω]×) R, t ← t + δt."""
+            m = ks.size
+            ry = ys[ks] @ np.swapaxes(rr, 1, 2)  # (m, nodes, 3): R y
             moved_ = ry + tt[:, None, :]
             ps = (moved_[:, k_sh] - base[shared]) / tol_m
             diff = moved_[:, k_io] - base[ib]
             dl = np.linalg.norm(diff, axis=2)
-            res_ = np.concatenate([ps.reshape(ns, -1), (dl - d_link) / s_link], axis=1)
-            if not jacobian:
-                return res_, None
+            res_ = np.concatenate([ps.reshape(m, -1), (dl - d_link) / s_link], axis=1)
             jac_ = np.zeros((*res_.shape, 6))
             # shared: ∂(R y + t)/∂δω = −[R y]×, ∂/∂δt = I
             rs = ry[:, k_sh]
-            cross = np.zeros((ns, shared.size, 3, 3))
+            cross = np.zeros((m, shared.size, 3, 3))
             cross[..., 0, 1], cross[..., 0, 2], cross[..., 1, 2] = rs[..., 2], -rs[..., 1], rs[..., 0]
             cross = cross - np.swapaxes(cross, -1, -2)
-            jac_[:, :n_sh, :3] = cross.reshape(ns, n_sh, 3) / tol_m
-            jac_[:, :n_sh, 3:] = np.tile(np.eye(3), (shared.size, 1))[None] / tol_m
+            jac_[:, :n_sh, :3] = cross.reshape(m, n_sh, 3) / tol_m
+            jac_[:, :n_sh, 3:] = eye_sh
             # links: ∂|p − x|/∂δω = (R y × u), ∂/∂δt = u
             u = diff / np.maximum(dl, 1e-9)[..., None]
             jac_[:, n_sh:, :3] = np.cross(ry[:, k_io], u) / s_link[None, :, None]
             jac_[:, n_sh:, 3:] = u / s_link[None, :, None]
             return res_, jac_
 
-        res, jac = evaluate(rot, t, True)
+        eye_sh = np.tile(np.eye(3), (shared.size, 1))[None] / tol_m
+        every = np.arange(ns)
+        res, jac = evaluate(every, rot, t)
         cost = (res**2).sum(axis=1)
         lam = np.full(ns, 1e-2)
         running = np.ones(ns, dtype=bool)
-        for _ in range(30):
-            h = np.swapaxes(jac, 1, 2) @ jac
-            g = np.einsum("sek,se->sk", jac, res)
-            damp = lam[:, None] * (np.einsum("skk->sk", h) + 1e-9)
+        alive = np.ones(ns, dtype=bool)  # False: a duplicate of a better start, dropped
+        for it in range(30):
+            # only the starts still running are stepped and evaluated
+            ks = np.flatnonzero(running)
+            jk, rk = jac[ks], res[ks]
+            h = np.swapaxes(jk, 1, 2) @ jk
+            g = np.einsum("sek,se->sk", jk, rk)
+            damp = lam[ks, None] * (np.einsum("skk->sk", h) + 1e-9)
             step = -np.linalg.solve(h + damp[:, :, None] * np.eye(6), g[..., None])[..., 0]
-            step[~running] = 0.0
-            rot_t = _rodrigues(step[:, :3]) @ rot
-            t_t = t + step[:, 3:]
-            res_t, jac_t = evaluate(rot_t, t_t, True)
+            rot_t = _rodrigues(step[:, :3]) @ rot[ks]
+            t_t = t[ks] + step[:, 3:]
+            res_t, jac_t = evaluate(ks, rot_t, t_t)
             cost_t = (res_t**2).sum(axis=1)
-            better = (cost_t < cost) & running
-            settled = better & (cost - cost_t <= 1e-6 * cost)
-            rot[better], t[better], res[better], cost[better] = rot_t[better], t_t[better], res_t[better], cost_t[better]
-            jac[better] = jac_t[better]
-            lam = np.where(better, lam / 3.0, lam * 4.0)
-            running &= ~(settled | (lam > 1e8))
+            better = cost_t < cost[ks]
+            settled = better & (cost[ks] - cost_t <= 1e-6 * cost[ks])
+            kb = ks[better]
+            rot[kb], t[kb], res[kb], cost[kb], jac[kb] = (
+                rot_t[better], t_t[better], res_t[better], cost_t[better], jac_t[better]
+            )
+            lam[ks] = np.where(better, lam[ks] / 3.0, lam[ks] * 4.0)
+            running[ks] &= ~(settled | (lam[ks] > 1e8))
+            if it % 3 == 2:
+                _drop_duplicates(rot, t, flips, cost, running, alive, tol_m)
             if not running.any():
                 break
-        order = np.argsort(cost)
+        order = [k for k in np.argsort(cost) if alive[k]]
         all_o = np.flatnonzero(new)
         yall = other[all_o] - centre
         cands: list[NDArray[np.float64]] = []
