@@ -275,6 +275,73 @@ def _complete_once(
     return out, xs2, idx2, rinfo2, outliers, r2
 
 
+SECOND_OPINION_HOPS = 2
+"""A second cold start asked about a few UAVs the first could not place covers them and
+the UAVs within this many links: enough for patches around them to hold them firmly."""
+
+
+def _neighbourhood(sub: NDArray[np.float64], seeds: NDArray[np.bool_], hops: int) -> NDArray[np.intp]:
+    """The nodes within ``hops`` measured links of ``seeds`` (bool, (n,)), sorted."""
+    links = np.isfinite(sub)
+    np.fill_diagonal(links, False)
+    region = np.asarray(seeds, dtype=bool).copy()
+    for _ in range(hops):
+        region |= links[region].any(axis=0)
+    return np.flatnonzero(region)
+
+
+def _second_opinion(
+    sub: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    x: NDArray[np.float64],
+    nodes: NDArray[np.intp],
+    *,
+    loss: str,
+    huber_cost: Callable[..., float],
+) -> NDArray[np.float64]:
+    """A second cold start of the subgraph on ``nodes`` (other patches: cover 3, at
+    most 16 UAVs), refined on its links and put in the frame of the refined map ``x``
+    (n, 3). Returns (n, 3): NaN where it placed nothing, inf where it is plausible but
+    shares no frame with ``x``; all NaN when it fits the links both place clearly worse
+    than ``x`` (a local minimum of its own, not another realization) or is implausible.
+    """
+    n = sub.shape[0]
+    out = np.full((n, 3), np.nan)
+    d2 = sub[np.ix_(nodes, nodes)]
+    s_full = np.broadcast_to(sigma, sub.shape)
+    x2 = np.full((n, 3), np.nan)
+    x2[nodes], _ = patch_sync_map(d2, s_full[np.ix_(nodes, nodes)], rng=np.random.default_rng(n + 1), cover=3, max_size=16)
+    ok2 = np.isfinite(x2[:, 0])
+    if ok2.sum() < 4:
+        return out
+    i, j, r = edge_list(sub)
+    link_sigma = s_full[i, j]
+    keep = ok2[i] & ok2[j]
+    idx2 = np.flatnonzero(ok2)
+    remap = np.full(n, -1)
+    remap[idx2] = np.arange(idx2.size)
+    xs2, rinfo2 = refine_positions(x2[idx2], remap[i[keep]], remap[j[keep]], r[keep], sigma=link_sigma[keep])
+    both = np.isfinite(x[:, 0]) & ok2
+    y = np.full((n, 3), np.nan)
+    y[idx2] = xs2
+    kb = both[i] & both[j]
+
+    def chi2_on_both(p: NDArray[np.float64]) -> float:
+        args = (p, i[kb], j[kb], r[kb], link_sigma[kb])
+        return 2.0 * huber_cost(*args) if loss == "huber" else float((scaled_residuals(*args) ** 2).sum())
+
+    # a second map that fits the same links clearly worse is a local minimum of its own,
+    # not another realization: it says nothing about this one
+    worse = kb.any() and chi2_on_both(y) > chi2_on_both(x) + DECISIVE_CHI2
+    if rinfo2.plausible and both.sum() >= 4 and not worse:
+        try:
+            tf, _ = robust_rigid_fit(y[both], x[both])
+            out[both] = tf.apply(y[both])
+        except GeometryError:
+            out[both] = np.inf  # no common frame: nothing of it agrees
+    return out
+
+
 def _refine_component(
     sub: NDArray[np.float64],
     local: NDArray[np.float64],
@@ -304,7 +371,9 @@ def _refine_component(
     i, j, r = edge_list(sub)
     link_sigma = np.broadcast_to(sigma, sub.shape)[i, j]
     weak: dict[str, list[NDArray[np.intp]]] = {"method": list(weak_joins)}
-    hard: set[str] = set()
+    # the patch-sync starts: did their growth need bridges or regions (stuck parts)?
+    hard: dict[str, bool] = {"method": hard_method} if method == "patch-sync" else {}
+    left_out: dict[str, NDArray[np.bool_]] = {}  # per start, the nodes it did not place
 
     def rms(x: NDArray[np.float64]) -> float:
         ok = np.isfinite(x[i, 0]) & np.isfinite(x[j, 0])
@@ -327,8 +396,7 @@ def _refine_component(
         with clock("coldstart"):
             pos, cs = patch_sync_map(sub, np.broadcast_to(sigma, sub.shape), rng=rng)
         weak["sync"] = cs.get("weak_joins", [])
-        if cs.get("regions") or cs.get("bridges") or cs.get("placed", n) < n:
-            hard.add("sync")
+        hard["sync"] = bool(cs.get("regions") or cs.get("bridges"))
         return pos
 
     def edm_or_method() -> list[tuple[str, NDArray[np.float64]]]:
@@ -371,6 +439,7 @@ def _refine_component(
             ok = np.isfinite(x0[:, 0])
             if ok.sum() < 4:
                 continue
+            left_out[name] = ~ok
             keep = ok[i] & ok[j]
             idx = np.flatnonzero(ok)
             remap = np.full(n, -1)
@@ -394,40 +463,27 @@ def _refine_component(
     score, name, x, rinfo, outliers = max(tried, key=lambda t: t[0])
     log.debug("refinement from %s start (score %s, %d starts tried)", name, score, len(tried))
     second_map = np.full((n, 3), np.nan)
-    grown_hard = name in hard or (method == "patch-sync" and name == "method" and hard_method)
-    if rinfo.plausible and (score[1] < n or grown_hard):
-        # The start grew with difficulty (UAVs left out, stuck regions): a map that
-        # fits every range can still be folded where the graph is weak. A second cold
-        # start from other patches, refined the same way, must agree: it is returned in
-        # this map's frame, and the checks at the solution compare it with each UAV's
-        # predicted error.
-        with clock("coldstart"):
-            x2, _ = patch_sync_map(sub, np.broadcast_to(sigma, sub.shape), rng=np.random.default_rng(n + 1), cover=3, max_size=16)
-        ok2 = np.isfinite(x2[:, 0])
-        if ok2.sum() >= 4:
-            keep = ok2[i] & ok2[j]
-            idx2 = np.flatnonzero(ok2)
-            remap = np.full(n, -1)
-            remap[idx2] = np.arange(idx2.size)
-            xs2, rinfo2 = refine_positions(x2[idx2], remap[i[keep]], remap[j[keep]], r[keep], sigma=link_sigma[keep])
-            both = np.isfinite(x[:, 0]) & ok2
-            y = np.full((n, 3), np.nan)
-            y[idx2] = xs2
-            kb = both[i] & both[j]
-
-            def chi2_on_both(p: NDArray[np.float64]) -> float:
-                args = (p, i[kb], j[kb], r[kb], link_sigma[kb])
-                return 2.0 * huber_cost(*args) if loss == "huber" else float((scaled_residuals(*args) ** 2).sum())
-
-            # a second map that fits the same links clearly worse is a local minimum of
-            # its own, not another realization: it says nothing about this one
-            worse = kb.any() and chi2_on_both(y) > chi2_on_both(x) + DECISIVE_CHI2
-            if rinfo2.plausible and both.sum() >= 4 and not worse:
-                try:
-                    tf, _ = robust_rigid_fit(y[both], x[both])
-                    second_map[both] = tf.apply(y[both])
-                except GeometryError:
-                    second_map[both] = np.inf  # no common frame: nothing of it agrees
+    asked = 0  # how many nodes the second cold start was asked about
+    if rinfo.plausible and (score[1] < n or name in hard):
+        # The start grew with difficulty: a map that fits every range can still be
+        # folded where the graph is weak, so a second cold start from other patches,
+        # refined the same way, must agree (returned in this map's frame; the checks at
+        # the solution compare it with each UAV's predicted error). Where the patch
+        # start's only difficulty was a few UAVs it could not trilaterate decisively
+        # (placed afterwards from the refined map), the second opinion is asked about
+        # them and their neighbourhood; after bridges, regions or a refinement that
+        # could not place everyone, about the whole component.
+        whole = score[1] < n or hard.get(name, False)
+        if whole:
+            nodes = np.arange(n)
+        else:
+            nodes = _neighbourhood(sub, left_out[name], SECOND_OPINION_HOPS)
+        if nodes.size >= 4:
+            asked = int(nodes.size)
+            with clock("coldstart"):
+                second_map = _second_opinion(
+                    sub, sigma, x, nodes, loss=loss, huber_cost=huber_cost
+                )
     return x, {
         "start": name,
         "starts_tried": [t[1] for t in tried],
@@ -436,6 +492,7 @@ def _refine_component(
         "placed": int(score[1]),
         "weak_joins": weak.get(name, []),
         "second_map": second_map,
+        "second_opinion_nodes": asked,
     }
 
 
@@ -688,7 +745,7 @@ def localize(
                 local, cs = patch_sync_map(sub, np.broadcast_to(sig, d.shape)[np.ix_(comp, comp)], rng=rng)
             info.setdefault("coldstart", []).append({k: v for k, v in cs.items() if k != "weak_joins"})
             method_weak[:] = cs.get("weak_joins", [])
-            method_hard[0] = bool(cs.get("regions") or cs.get("bridges") or cs.get("placed", len(comp)) < len(comp))
+            method_hard[0] = bool(cs.get("regions") or cs.get("bridges"))
             out_clusters.append(comp)
             return local
         if method == "mds-map-p":
@@ -730,7 +787,7 @@ def localize(
         return outcome.positions.copy()
 
     method_weak: list[NDArray[np.intp]] = []  # groups the patch-sync method joined weakly
-    method_hard = [False]  # its growth needed bridges or regions, or left UAVs out
+    method_hard = [False]  # its growth needed bridges or regions
     second = np.full((n, 3), np.nan)  # a second cold start's refined map, in the map's frame
     weak_groups: list[NDArray[np.intp]] = []  # the same, of the kept starts, in L-indices
     threads = nullcontext() if opts.blas_threads is None else _threadpools().limit(limits=opts.blas_threads)
