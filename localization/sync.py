@@ -471,23 +471,28 @@ def merge_maps(
             moved_ = ry + tt[:, None, :]
             ps = (moved_[:, k_sh] - base[shared]) / tol_m
             diff = moved_[:, k_io] - base[ib]
-            dl = np.linalg.norm(diff, axis=2)
+            dl = np.sqrt((diff**2).sum(axis=2))
             res_ = np.concatenate([ps.reshape(m, -1), (dl - d_link) / s_link], axis=1)
-            jac_ = np.zeros((*res_.shape, 6))
+            jac_ = np.empty((*res_.shape, 6))
             # shared: ∂(R y + t)/∂δω = −[R y]×, ∂/∂δt = I
-            rs = ry[:, k_sh]
-            cross = np.zeros((m, shared.size, 3, 3))
-            cross[..., 0, 1], cross[..., 0, 2], cross[..., 1, 2] = rs[..., 2], -rs[..., 1], rs[..., 0]
-            cross = cross - np.swapaxes(cross, -1, -2)
-            jac_[:, :n_sh, :3] = cross.reshape(m, n_sh, 3) / tol_m
-            jac_[:, :n_sh, 3:] = eye_sh
+            q = ry[:, k_sh] / tol_m
+            js = jac_[:, :n_sh].reshape(m, shared.size, 3, 6)
+            js[..., 3:] = eye_sh
+            js[:, :, 0, 0] = js[:, :, 1, 1] = js[:, :, 2, 2] = 0.0
+            js[:, :, 0, 1], js[:, :, 0, 2] = q[..., 2], -q[..., 1]
+            js[:, :, 1, 0], js[:, :, 1, 2] = -q[..., 2], q[..., 0]
+            js[:, :, 2, 0], js[:, :, 2, 1] = q[..., 1], -q[..., 0]
             # links: ∂|p − x|/∂δω = (R y × u), ∂/∂δt = u
-            u = diff / np.maximum(dl, 1e-9)[..., None]
-            jac_[:, n_sh:, :3] = np.cross(ry[:, k_io], u) / s_link[None, :, None]
-            jac_[:, n_sh:, 3:] = u / s_link[None, :, None]
+            u = diff / (np.maximum(dl, 1e-9) * s_link)[..., None]
+            a = ry[:, k_io]
+            jl = jac_[:, n_sh:]
+            jl[..., 0] = a[..., 1] * u[..., 2] - a[..., 2] * u[..., 1]
+            jl[..., 1] = a[..., 2] * u[..., 0] - a[..., 0] * u[..., 2]
+            jl[..., 2] = a[..., 0] * u[..., 1] - a[..., 1] * u[..., 0]
+            jl[..., 3:] = u
             return res_, jac_
 
-        eye_sh = np.tile(np.eye(3), (shared.size, 1))[None] / tol_m
+        eye_sh = np.eye(3) / tol_m
         every = np.arange(ns)
         res, jac = evaluate(every, rot, t)
         cost = (res**2).sum(axis=1)
