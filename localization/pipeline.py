@@ -560,7 +560,7 @@ def _local_refit(
     touch = free[i] | free[j]
     i, j, r = i[touch], j[touch], r[touch]
     s = sigma[np.ix_(idx, idx)][i, j]
-    x, _, _, _ = lm_direct(positions[idx], i, j, r, 1.0 / s, free=free)
+    x, _, _, _ = lm_direct(positions[idx], i, j, r, 1.0 / s, free=free, ftol=1e-6)
     z = np.abs(scaled_residuals(x, i, j, r, s))
     c = opts.huber_scale
     cost = np.where(z <= c, z**2, 2 * c * z - c**2).sum() if opts.loss == "huber" else (z**2).sum()
