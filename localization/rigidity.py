@@ -194,6 +194,18 @@ def _grown_bodies(
     return local
 
 
+def _linked_pieces(adj: NDArray[np.bool_], nodes: NDArray[np.intp]) -> list[NDArray[np.intp]]:
+    """The pieces of ``nodes`` connected by their own links, those of >= ``MIN_COMPONENT``
+    nodes. Bodies are made disjoint by giving a node two bodies share to one of them; the
+    other can then hang together only through nodes it lost, and a component is mapped
+    and refined on its own links."""
+    k, label = connected_components(adj[np.ix_(nodes, nodes)], directed=False)
+    if k == 1:
+        return [nodes]
+    pieces = [nodes[label == c] for c in range(k)]
+    return [p for p in pieces if p.size >= MIN_COMPONENT]
+
+
 def rigid_components(
     adjacency: NDArray[np.bool_], *, rng: np.random.Generator | None = None
 ) -> tuple[list[NDArray[np.intp]], NDArray[np.intp]]:
@@ -209,7 +221,8 @@ def rigid_components(
     Returns
     -------
     components : list of ndarray of int
-        Each rigid with >= 4 nodes, sorted largest first (ties: lowest index first).
+        Each rigid with >= 4 nodes and connected by its own links, sorted largest first
+        (ties: lowest index first).
     unplaced : ndarray of int
         Nodes in no component.
     """
@@ -236,7 +249,7 @@ def rigid_components(
             bodies.extend(_bodies_from_motions(adj, idx, pos, n))
         else:
             bodies.extend(local)
-    comps = [np.flatnonzero(b) for b in bodies]
+    comps = [piece for b in bodies for piece in _linked_pieces(adj, np.flatnonzero(b))]
     comps.sort(key=lambda c: (-c.size, int(c[0])))
     placed = np.zeros(n, dtype=bool)
     for comp in comps:

@@ -104,3 +104,32 @@ def test_generic_test_agrees_with_counting_on_small_graphs():
     assert generically_rigid(k5_minus)
     k5_minus[0, 2] = k5_minus[2, 0] = False  # 8 links: flexible
     assert not generically_rigid(k5_minus)
+
+
+def test_components_hang_together_on_their_own_links() -> None:
+    # A seeded sparse flat swarm (200 UAVs, 2 km x 2 km x 300 m, 8 links per UAV) whose
+    # overlapping rigid bodies, made disjoint, left a 57-UAV component in 4 pieces not
+    # linked to each other: localize raised "mds_map needs a connected range graph".
+    import zlib
+
+    from scipy.sparse.csgraph import connected_components
+
+    from localization import localize
+    from localization.ranges import as_range_matrix, measured_mask
+    from localization.synthetic import box_swarm, measured_ranges
+
+    rng = np.random.default_rng([zlib.crc32(b"sparse"), 8, 3])
+    truth = box_swarm(200, size_m=(2000.0, 2000.0, 300.0), rng=rng)
+    dist = np.linalg.norm(truth[:, None] - truth[None], axis=2)
+    mask = dist <= np.sort(dist[np.triu_indices(200, k=1)])[8 * 200 // 2 - 1]
+    np.fill_diagonal(mask, False)
+    ranges = measured_ranges(truth, mask, sigma_m=1.0, rng=rng)
+    adj = measured_mask(as_range_matrix(ranges))
+    comps, unplaced = rigid_components(adj, rng=np.random.default_rng(3))
+    assert len(comps) >= 2
+    for c in comps:
+        assert c.size >= 4
+        assert connected_components(adj[np.ix_(c, c)], directed=False)[0] == 1
+    assert np.array_equal(np.sort(np.concatenate([*comps, unplaced])), np.arange(200))
+    res = localize(ranges, range_sigma=1.0, random_state=3)
+    assert len(res.components) == len(comps)
