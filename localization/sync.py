@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.linalg
 import scipy.sparse
 import scipy.sparse.linalg
 from numpy.typing import NDArray
@@ -43,6 +44,9 @@ ROTATION_TOL = 0.1
 which the pair is an outlier (a local map is good to ~σ over hundreds of metres:
 rotation errors of ~0.01)."""
 _ROUNDS = 4
+DENSE_EIG_MAX = 900
+"""Up to this size the synchronization's top eigenvectors come from a dense solver (tens
+of ms); ARPACK took ~2000 iterations on the chain-like patch graphs of wide swarms."""
 
 
 def polar(m: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -121,9 +125,9 @@ def synchronize(
     dm = np.repeat(deg, 3)
     s = scipy.sparse.diags(1.0 / np.sqrt(dm))
     a_norm = s @ h @ s
-    if 3 * n_patches <= 60:
-        _, vec = np.linalg.eigh(a_norm.toarray())
-        z = vec[:, -3:]
+    if 3 * n_patches <= DENSE_EIG_MAX:
+        size = 3 * n_patches
+        _, z = scipy.linalg.eigh(a_norm.toarray(), subset_by_index=[size - 3, size - 1], driver="evr")
     else:
         v0 = np.random.default_rng(0).standard_normal(3 * n_patches)
         _lam, z = scipy.sparse.linalg.eigsh(a_norm, k=3, which="LA", v0=v0)
