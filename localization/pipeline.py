@@ -538,14 +538,16 @@ def _refit(
 
 def _local_refit(
     positions: NDArray[np.float64], d: NDArray[np.float64], sigma: NDArray[np.float64], ok: NDArray[np.intp],
-    nodes: NDArray[np.intp], opts: LocalizeOptions, hops: int = 2,
+    nodes: NDArray[np.intp], opts: LocalizeOptions, hops: int = 2, reject_above: float | None = None,
 ) -> tuple[NDArray[np.intp], NDArray[np.float64], float]:
     """Refit the neighbourhood of ``nodes`` (within ``hops`` links, inside ``ok``) with
     the ring of UAVs around it held fixed: what an alternative placement of ``nodes``
     changes, at the cost of a small fit instead of the whole component's.
 
     Returns the freed UAVs, their refitted positions and the χ² of every link touching
-    them (the Huber cost, for the robust loss).
+    them (the Huber cost, for the robust loss). With ``reject_above`` (a χ², Gaussian
+    loss only) the caller asks only whether the χ² ends below it: a fit that cannot get
+    there in its remaining iterations stops early (its χ² is then still above it).
     """
     links = np.isfinite(d[np.ix_(ok, ok)])
     np.fill_diagonal(links, False)
@@ -560,7 +562,8 @@ def _local_refit(
     touch = free[i] | free[j]
     i, j, r = i[touch], j[touch], r[touch]
     s = sigma[np.ix_(idx, idx)][i, j]
-    x, _, _, _ = lm_direct(positions[idx], i, j, r, 1.0 / s, free=free, ftol=1e-6)
+    give_up = None if reject_above is None or opts.loss == "huber" else 0.5 * reject_above
+    x, _, _, _ = lm_direct(positions[idx], i, j, r, 1.0 / s, free=free, ftol=1e-6, give_up_above=give_up)
     z = np.abs(scaled_residuals(x, i, j, r, s))
     c = opts.huber_scale
     cost = np.where(z <= c, z**2, 2 * c * z - c**2).sum() if opts.loss == "huber" else (z**2).sum()
@@ -606,7 +609,7 @@ def _mirror_alternative(
                 continue
             ok = comp[np.isfinite(positions[comp, 0])]
             freed, xa, cost_a = _local_refit(positions, d, sigma, ok, nodes, opts)
-            _, xb, cost_b = _local_refit(alt, d, sigma, ok, nodes, opts)
+            _, xb, cost_b = _local_refit(alt, d, sigma, ok, nodes, opts, reject_above=cost_a + DECISIVE_CHI2)
             if cost_b < cost_a - DECISIVE_CHI2:
                 positions[freed] = xb
                 kept += int(np.isin(nodes, ok).sum())

@@ -201,6 +201,7 @@ def lm_direct(
     max_iter: int = 50,
     ftol: float = 1e-8,
     free: NDArray[np.bool_] | None = None,
+    give_up_above: float | None = None,
 ) -> tuple[NDArray[np.float64], float, int, int]:
     """Levenberg–Marquardt with a sparse direct solve of the damped normal equations.
 
@@ -209,8 +210,13 @@ def lm_direct(
     conditioning — which is what a swarm much wider than it is thick has. The damping
     also keeps the 6 gauge directions (JᵀJ's null space) finite.
     With ``free`` (bool, (n,)) only those nodes move; the others are held fixed.
+    With ``give_up_above`` (a cost ½Σr²) the fit stops as soon as its cost is above it
+    by more than the remaining iterations could remove at the last step's decrease
+    (decreases shrink as a fit converges): for a caller that only asks whether the cost
+    ends below that value.
     Returns positions, final cost ½Σr², evaluations, and a scipy-like status
-    (1 = converged on ``ftol``, 0 = iteration budget, 2 = no step decreased the cost).
+    (1 = converged on ``ftol``, 0 = iteration budget, 2 = no step decreased the cost,
+    3 = given up above ``give_up_above``).
     """
     n = x0.shape[0]
     x = np.asarray(x0, dtype=np.float64).copy()
@@ -243,7 +249,7 @@ def lm_direct(
 
     r, u, cost = evaluate(x)
     nfev, lam, status = 1, 1e-4, 0
-    for _ in range(max_iter):
+    for it in range(max_iter):
         uu = (w[:, None, None] * u[:, :, None] * u[:, None, :]).reshape(-1, 9)
         vals = np.concatenate([uu[fi].ravel(), uu[fj].ravel(), -uu[both].ravel(), -uu[both].ravel()])
         if dense:
@@ -281,10 +287,14 @@ def lm_direct(
             if lam > 1e12:
                 return x, cost, nfev, 2
         converged = cost - cost_t <= ftol * cost
+        decrease = cost - cost_t
         x, r, u, cost = trial, r_t, u_t, cost_t
         lam = max(lam / 10.0, 1e-7)
         if converged:
             status = 1
+            break
+        if give_up_above is not None and cost - give_up_above > (max_iter - it - 1) * decrease:
+            status = 3
             break
     return x, cost, nfev, status
 

@@ -44,3 +44,28 @@ def test_trimmed_fit_is_the_ml_fit_on_clean_links(rng):
     assert keep.all() and info.plausible
     # same minimum, up to the frame and the solver's tolerance (σ = 1 m)
     assert gauge_free_rmse(robust, ml) < 1e-4
+
+
+def test_lm_direct_gives_up_only_where_it_cannot_end_below_the_bound() -> None:
+    # A swarm fitted from a start with a third of its UAVs mirrored (a far, worse basin).
+    # Asked only whether the cost ends below a bound, the fit may stop early, and then
+    # its cost is above the bound, as the full fit's is; a bound above the minimum the
+    # full fit reaches is never given up on.
+    from localization.refine import lm_direct
+
+    rng = np.random.default_rng(4)
+    p = random_swarm(60, rng=rng)
+    d = noisy_ranges(p, sigma_m=1.0, retention=0.4, rng=rng)
+    i, j, r = edge_list(d)
+    x0 = p.copy()
+    x0[:20, 2] = -x0[:20, 2]
+    inv = np.ones(i.size)
+    _, cost_full, n_full, status_full = lm_direct(x0, i, j, r, inv, ftol=1e-6)
+    assert status_full in (0, 1)
+    low = 0.5 * cost_full
+    _, cost_low, n_low, status_low = lm_direct(x0, i, j, r, inv, ftol=1e-6, give_up_above=low)
+    assert status_low == 3 and n_low < n_full
+    assert cost_low > low and cost_full > low
+    high = 1.01 * cost_full
+    _, cost_high, n_high, status_high = lm_direct(x0, i, j, r, inv, ftol=1e-6, give_up_above=high)
+    assert status_high != 3 and cost_high <= high and n_high == n_full
