@@ -382,6 +382,9 @@ def _local_cost(
     return 2.0 * cost
 
 
+_MERGE_ITERS = 30
+
+
 def _drop_duplicates(
     rot: NDArray[np.float64],
     t: NDArray[np.float64],
@@ -502,8 +505,11 @@ def merge_maps(
         cost = (res**2).sum(axis=1)
         lam = np.full(ns, 1e-2)
         running = np.ones(ns, dtype=bool)
-        alive = np.ones(ns, dtype=bool)  # False: a duplicate of a better start, dropped
-        for it in range(30):
+        alive = np.ones(ns, dtype=bool)  # False: dropped (a duplicate of a better start, or hopeless)
+        # the largest cost an acceptable motion can have: every link within tol_m RMS
+        # (residuals in units of the smallest σ at most), shared nodes within tol_m RMS
+        acceptable = (ib.size * (tol_m / float(s_link.min())) ** 2 if ib.size else 0.0) + shared.size
+        for it in range(_MERGE_ITERS):
             # only the starts still running are stepped and evaluated
             ks = np.flatnonzero(running)
             jk, rk = jac[ks], res[ks]
@@ -517,6 +523,10 @@ def merge_maps(
             cost_t = (res_t**2).sum(axis=1)
             better = cost_t < cost[ks]
             settled = better & (cost[ks] - cost_t <= 1e-6 * cost[ks])
+            # a start that cannot get under the acceptable cost in the iterations left
+            # at its last decrease (decreases shrink as it converges) is dropped
+            hopeless = better & (cost_t - acceptable > (_MERGE_ITERS - it - 1) * (cost[ks] - cost_t))
+            running[ks[hopeless]] = alive[ks[hopeless]] = False
             kb = ks[better]
             rot[kb], t[kb], res[kb], cost[kb], jac[kb] = (
                 rot_t[better], t_t[better], res_t[better], cost_t[better], jac_t[better]
