@@ -70,7 +70,9 @@ def test_a_fold_the_patch_start_grows_is_caught_by_the_second_opinion(monkeypatc
     # A seeded sparse flat swarm (200 UAVs, 2 km x 2 km x 300 m, 8 links per UAV) whose
     # patch start needs bridges or regions: its refined map fits the ranges, yet 22 UAVs
     # it would claim are folded away from the truth. The second cold start, asked about
-    # the whole component, is what catches them.
+    # the whole component, is what catches them. (At 8 links per UAV this outcome is
+    # fragile: a 5e-13 m change in the trilateration's rounding made the second start
+    # miss 21 of them. The test pins the case; it does not show the check is robust.)
     rng = np.random.default_rng([zlib.crc32(b"sparse"), 8, 6])
     truth = box_swarm(200, size_m=(2000.0, 2000.0, 300.0), rng=rng)
     ranges = measured_ranges(truth, _disc(truth, 8), sigma_m=1.0, rng=rng)
