@@ -236,7 +236,9 @@ def patch_sync_map(
     -------
     positions : ndarray, shape (n, 3)
     info : dict
-        Patch and stitch counts, grow rounds.
+        Patch and stitch counts, grow rounds; ``late`` (bool, (n,)): the nodes not
+        placed when the growth first got stuck (placed by bridges, region maps or what
+        grew from them, or not at all).
     """
     n = d.shape[0]
     sigma_m = float(np.median(sigma[np.isfinite(d) & ~np.eye(n, dtype=bool)]))
@@ -266,6 +268,7 @@ def patch_sync_map(
     bridges = 0
     weak: list[NDArray[np.intp]] = []
     refit_at = int(np.isfinite(pos[:, 0]).sum())
+    late: NDArray[np.bool_] | None = None  # the nodes not placed when the growth first got stuck
     for rounds in range(1, _GROW_ROUNDS + 1):  # noqa: B007
         before = np.isfinite(pos[:, 0])
         still = []
@@ -306,6 +309,8 @@ def patch_sync_map(
             rejected += int(bad.size)
             grown[bad] = np.nan
         if np.isfinite(pos[:, 0]).sum() == before.sum():
+            if late is None:
+                late = ~np.isfinite(pos[:, 0])
             if bridges >= _MAX_BRIDGES:
                 break
             bridges += 1
@@ -332,4 +337,5 @@ def patch_sync_map(
     info["weak_joins"] = weak
     info["grow_rounds"] = rounds
     info["placed"] = int(np.isfinite(pos[:, 0]).sum())
+    info["late"] = ~np.isfinite(pos[:, 0]) if late is None else late
     return pos, info

@@ -353,7 +353,7 @@ def _refine_component(
     method: str,
     rng: np.random.Generator,
     weak_joins: list[NDArray[np.intp]] = (),  # type: ignore[assignment]
-    hard_method: bool = False,
+    hard_method: NDArray[np.bool_] | None = None,
 ) -> tuple[NDArray[np.float64], dict[str, object]]:
     """Refine one rigid component, restarting from other maps when the fit folds.
 
@@ -371,8 +371,10 @@ def _refine_component(
     i, j, r = edge_list(sub)
     link_sigma = np.broadcast_to(sigma, sub.shape)[i, j]
     weak: dict[str, list[NDArray[np.intp]]] = {"method": list(weak_joins)}
-    # the patch-sync starts: did their growth need bridges or regions (stuck parts)?
-    hard: dict[str, bool] = {"method": hard_method} if method == "patch-sync" else {}
+    # the patch-sync starts: the nodes each had not placed when its growth got stuck
+    hard: dict[str, NDArray[np.bool_]] = {}
+    if method == "patch-sync":
+        hard["method"] = np.zeros(n, dtype=bool) if hard_method is None else hard_method
     left_out: dict[str, NDArray[np.bool_]] = {}  # per start, the nodes it did not place
 
     def rms(x: NDArray[np.float64]) -> float:
@@ -396,7 +398,7 @@ def _refine_component(
         with clock("coldstart"):
             pos, cs = patch_sync_map(sub, np.broadcast_to(sigma, sub.shape), rng=rng)
         weak["sync"] = cs.get("weak_joins", [])
-        hard["sync"] = bool(cs.get("regions") or cs.get("bridges"))
+        hard["sync"] = cs.get("late", ~np.isfinite(pos[:, 0]))
         return pos
 
     def edm_or_method() -> list[tuple[str, NDArray[np.float64]]]:
@@ -468,16 +470,15 @@ def _refine_component(
         # The start grew with difficulty: a map that fits every range can still be
         # folded where the graph is weak, so a second cold start from other patches,
         # refined the same way, must agree (returned in this map's frame; the checks at
-        # the solution compare it with each UAV's predicted error). Where the patch
-        # start's only difficulty was a few UAVs it could not trilaterate decisively
-        # (placed afterwards from the refined map), the second opinion is asked about
-        # them and their neighbourhood; after bridges, regions or a refinement that
-        # could not place everyone, about the whole component.
-        whole = score[1] < n or hard.get(name, False)
-        if whole:
+        # the solution compare it with each UAV's predicted error). It is asked about
+        # where the patch start had difficulty: the UAVs it had not placed when its
+        # growth first got stuck (placed by bridges, stuck-region maps and what grew
+        # from them, or afterwards from the refined map), and their neighbourhood; about
+        # the whole component when the refinement could not place everyone.
+        if score[1] < n:
             nodes = np.arange(n)
         else:
-            nodes = _neighbourhood(sub, left_out[name], SECOND_OPINION_HOPS)
+            nodes = _neighbourhood(sub, hard[name] | left_out[name], SECOND_OPINION_HOPS)
         if nodes.size >= 4:
             asked = int(nodes.size)
             with clock("coldstart"):
@@ -746,9 +747,9 @@ def localize(
         if method == "patch-sync":
             with clock("coldstart"):
                 local, cs = patch_sync_map(sub, np.broadcast_to(sig, d.shape)[np.ix_(comp, comp)], rng=rng)
-            info.setdefault("coldstart", []).append({k: v for k, v in cs.items() if k != "weak_joins"})
+            info.setdefault("coldstart", []).append({k: v for k, v in cs.items() if k not in ("weak_joins", "late")})
             method_weak[:] = cs.get("weak_joins", [])
-            method_hard[0] = bool(cs.get("regions") or cs.get("bridges"))
+            method_hard[0] = cs.get("late")
             out_clusters.append(comp)
             return local
         if method == "mds-map-p":
@@ -790,7 +791,7 @@ def localize(
         return outcome.positions.copy()
 
     method_weak: list[NDArray[np.intp]] = []  # groups the patch-sync method joined weakly
-    method_hard = [False]  # its growth needed bridges or regions
+    method_hard: list[NDArray[np.bool_] | None] = [None]  # the nodes its growth placed late
     second = np.full((n, 3), np.nan)  # a second cold start's refined map, in the map's frame
     weak_groups: list[NDArray[np.intp]] = []  # the same, of the kept starts, in L-indices
     threads = nullcontext() if opts.blas_threads is None else _threadpools().limit(limits=opts.blas_threads)
@@ -800,7 +801,7 @@ def localize(
         for comp in comps:
             sub = d[np.ix_(comp, comp)]
             method_weak.clear()
-            method_hard[0] = False
+            method_hard[0] = None
             local = method_map(sub, comp)
             if opts.refine:
                 with clock("refine"):
