@@ -475,16 +475,22 @@ def _refine_component(
         # growth first got stuck (placed by bridges, stuck-region maps and what grew
         # from them, or afterwards from the refined map), and their neighbourhood; about
         # the whole component when the refinement could not place everyone.
+        # The outermost ring is context: its UAVs have links only inwards in the
+        # subgraph, so a second map may fold them where the full graph would not;
+        # only the UAVs within SECOND_OPINION_HOPS - 1 links are compared.
         if score[1] < n:
-            nodes = np.arange(n)
+            nodes = compared = np.arange(n)
         else:
-            nodes = _neighbourhood(sub, hard[name] | left_out[name], SECOND_OPINION_HOPS)
+            core = hard[name] | left_out[name]
+            nodes = _neighbourhood(sub, core, SECOND_OPINION_HOPS)
+            compared = _neighbourhood(sub, core, SECOND_OPINION_HOPS - 1)
         if nodes.size >= 4:
             asked = int(nodes.size)
             with clock("coldstart"):
-                second_map = _second_opinion(
-                    sub, sigma, x, nodes, loss=loss, huber_cost=huber_cost
-                )
+                second_map = _second_opinion(sub, sigma, x, nodes, loss=loss, huber_cost=huber_cost)
+            outside = np.ones(n, dtype=bool)
+            outside[compared] = False
+            second_map[outside] = np.nan
     return x, {
         "start": name,
         "starts_tried": [t[1] for t in tried],
