@@ -275,6 +275,73 @@ def _complete_once(
     return out, xs2, idx2, rinfo2, outliers, r2
 
 
+SECOND_OPINION_HOPS = 2
+"""A second cold start asked about a few UAVs the first could not place covers them and
+the UAVs within this many links: enough for patches around them to hold them firmly."""
+
+
+def _neighbourhood(sub: NDArray[np.float64], seeds: NDArray[np.bool_], hops: int) -> NDArray[np.intp]:
+    """The nodes within ``hops`` measured links of ``seeds`` (bool, (n,)), sorted."""
+    links = np.isfinite(sub)
+    np.fill_diagonal(links, False)
+    region = np.asarray(seeds, dtype=bool).copy()
+    for _ in range(hops):
+        region |= links[region].any(axis=0)
+    return np.flatnonzero(region)
+
+
+def _second_opinion(
+    sub: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    x: NDArray[np.float64],
+    nodes: NDArray[np.intp],
+    *,
+    loss: str,
+    huber_cost: Callable[..., float],
+) -> NDArray[np.float64]:
+    """A second cold start of the subgraph on ``nodes`` (other patches: cover 3, at
+    most 16 UAVs), refined on its links and put in the frame of the refined map ``x``
+    (n, 3). Returns (n, 3): NaN where it placed nothing, inf where it is plausible but
+    shares no frame with ``x``; all NaN when it fits the links both place clearly worse
+    than ``x`` (a local minimum of its own, not another realization) or is implausible.
+    """
+    n = sub.shape[0]
+    out = np.full((n, 3), np.nan)
+    d2 = sub[np.ix_(nodes, nodes)]
+    s_full = np.broadcast_to(sigma, sub.shape)
+    x2 = np.full((n, 3), np.nan)
+    x2[nodes], _ = patch_sync_map(d2, s_full[np.ix_(nodes, nodes)], rng=np.random.default_rng(n + 1), cover=3, max_size=16)
+    ok2 = np.isfinite(x2[:, 0])
+    if ok2.sum() < 4:
+        return out
+    i, j, r = edge_list(sub)
+    link_sigma = s_full[i, j]
+    keep = ok2[i] & ok2[j]
+    idx2 = np.flatnonzero(ok2)
+    remap = np.full(n, -1)
+    remap[idx2] = np.arange(idx2.size)
+    xs2, rinfo2 = refine_positions(x2[idx2], remap[i[keep]], remap[j[keep]], r[keep], sigma=link_sigma[keep])
+    both = np.isfinite(x[:, 0]) & ok2
+    y = np.full((n, 3), np.nan)
+    y[idx2] = xs2
+    kb = both[i] & both[j]
+
+    def chi2_on_both(p: NDArray[np.float64]) -> float:
+        args = (p, i[kb], j[kb], r[kb], link_sigma[kb])
+        return 2.0 * huber_cost(*args) if loss == "huber" else float((scaled_residuals(*args) ** 2).sum())
+
+    # a second map that fits the same links clearly worse is a local minimum of its own,
+    # not another realization: it says nothing about this one
+    worse = kb.any() and chi2_on_both(y) > chi2_on_both(x) + DECISIVE_CHI2
+    if rinfo2.plausible and both.sum() >= 4 and not worse:
+        try:
+            tf, _ = robust_rigid_fit(y[both], x[both])
+            out[both] = tf.apply(y[both])
+        except GeometryError:
+            out[both] = np.inf  # no common frame: nothing of it agrees
+    return out
+
+
 def _refine_component(
     sub: NDArray[np.float64],
     local: NDArray[np.float64],
@@ -286,7 +353,7 @@ def _refine_component(
     method: str,
     rng: np.random.Generator,
     weak_joins: list[NDArray[np.intp]] = (),  # type: ignore[assignment]
-    hard_method: bool = False,
+    hard_method: NDArray[np.bool_] | None = None,
 ) -> tuple[NDArray[np.float64], dict[str, object]]:
     """Refine one rigid component, restarting from other maps when the fit folds.
 
@@ -304,7 +371,11 @@ def _refine_component(
     i, j, r = edge_list(sub)
     link_sigma = np.broadcast_to(sigma, sub.shape)[i, j]
     weak: dict[str, list[NDArray[np.intp]]] = {"method": list(weak_joins)}
-    hard: set[str] = set()
+    # the patch-sync starts: the nodes each had not placed when its growth got stuck
+    hard: dict[str, NDArray[np.bool_]] = {}
+    if method == "patch-sync":
+        hard["method"] = np.zeros(n, dtype=bool) if hard_method is None else hard_method
+    left_out: dict[str, NDArray[np.bool_]] = {}  # per start, the nodes it did not place
 
     def rms(x: NDArray[np.float64]) -> float:
         ok = np.isfinite(x[i, 0]) & np.isfinite(x[j, 0])
@@ -327,8 +398,7 @@ def _refine_component(
         with clock("coldstart"):
             pos, cs = patch_sync_map(sub, np.broadcast_to(sigma, sub.shape), rng=rng)
         weak["sync"] = cs.get("weak_joins", [])
-        if cs.get("regions") or cs.get("bridges") or cs.get("placed", n) < n:
-            hard.add("sync")
+        hard["sync"] = cs.get("late", ~np.isfinite(pos[:, 0]))
         return pos
 
     def edm_or_method() -> list[tuple[str, NDArray[np.float64]]]:
@@ -371,6 +441,7 @@ def _refine_component(
             ok = np.isfinite(x0[:, 0])
             if ok.sum() < 4:
                 continue
+            left_out[name] = ~ok
             keep = ok[i] & ok[j]
             idx = np.flatnonzero(ok)
             remap = np.full(n, -1)
@@ -394,40 +465,32 @@ def _refine_component(
     score, name, x, rinfo, outliers = max(tried, key=lambda t: t[0])
     log.debug("refinement from %s start (score %s, %d starts tried)", name, score, len(tried))
     second_map = np.full((n, 3), np.nan)
-    grown_hard = name in hard or (method == "patch-sync" and name == "method" and hard_method)
-    if rinfo.plausible and (score[1] < n or grown_hard):
-        # The start grew with difficulty (UAVs left out, stuck regions): a map that
-        # fits every range can still be folded where the graph is weak. A second cold
-        # start from other patches, refined the same way, must agree: it is returned in
-        # this map's frame, and the checks at the solution compare it with each UAV's
-        # predicted error.
-        with clock("coldstart"):
-            x2, _ = patch_sync_map(sub, np.broadcast_to(sigma, sub.shape), rng=np.random.default_rng(n + 1), cover=3, max_size=16)
-        ok2 = np.isfinite(x2[:, 0])
-        if ok2.sum() >= 4:
-            keep = ok2[i] & ok2[j]
-            idx2 = np.flatnonzero(ok2)
-            remap = np.full(n, -1)
-            remap[idx2] = np.arange(idx2.size)
-            xs2, rinfo2 = refine_positions(x2[idx2], remap[i[keep]], remap[j[keep]], r[keep], sigma=link_sigma[keep])
-            both = np.isfinite(x[:, 0]) & ok2
-            y = np.full((n, 3), np.nan)
-            y[idx2] = xs2
-            kb = both[i] & both[j]
-
-            def chi2_on_both(p: NDArray[np.float64]) -> float:
-                args = (p, i[kb], j[kb], r[kb], link_sigma[kb])
-                return 2.0 * huber_cost(*args) if loss == "huber" else float((scaled_residuals(*args) ** 2).sum())
-
-            # a second map that fits the same links clearly worse is a local minimum of
-            # its own, not another realization: it says nothing about this one
-            worse = kb.any() and chi2_on_both(y) > chi2_on_both(x) + DECISIVE_CHI2
-            if rinfo2.plausible and both.sum() >= 4 and not worse:
-                try:
-                    tf, _ = robust_rigid_fit(y[both], x[both])
-                    second_map[both] = tf.apply(y[both])
-                except GeometryError:
-                    second_map[both] = np.inf  # no common frame: nothing of it agrees
+    asked = 0  # how many nodes the second cold start was asked about
+    if rinfo.plausible and (score[1] < n or name in hard):
+        # The start grew with difficulty: a map that fits every range can still be
+        # folded where the graph is weak, so a second cold start from other patches,
+        # refined the same way, must agree (returned in this map's frame; the checks at
+        # the solution compare it with each UAV's predicted error). It is asked about
+        # where the patch start had difficulty: the UAVs it had not placed when its
+        # growth first got stuck (placed by bridges, stuck-region maps and what grew
+        # from them, or afterwards from the refined map), and their neighbourhood; about
+        # the whole component when the refinement could not place everyone.
+        # The outermost ring is context: its UAVs have links only inwards in the
+        # subgraph, so a second map may fold them where the full graph would not;
+        # only the UAVs within SECOND_OPINION_HOPS - 1 links are compared.
+        if score[1] < n:
+            nodes = compared = np.arange(n)
+        else:
+            core = hard[name] | left_out[name]
+            nodes = _neighbourhood(sub, core, SECOND_OPINION_HOPS)
+            compared = _neighbourhood(sub, core, SECOND_OPINION_HOPS - 1)
+        if nodes.size >= 4:
+            asked = int(nodes.size)
+            with clock("coldstart"):
+                second_map = _second_opinion(sub, sigma, x, nodes, loss=loss, huber_cost=huber_cost)
+            outside = np.ones(n, dtype=bool)
+            outside[compared] = False
+            second_map[outside] = np.nan
     return x, {
         "start": name,
         "starts_tried": [t[1] for t in tried],
@@ -436,6 +499,7 @@ def _refine_component(
         "placed": int(score[1]),
         "weak_joins": weak.get(name, []),
         "second_map": second_map,
+        "second_opinion_nodes": asked,
     }
 
 
@@ -481,14 +545,16 @@ def _refit(
 
 def _local_refit(
     positions: NDArray[np.float64], d: NDArray[np.float64], sigma: NDArray[np.float64], ok: NDArray[np.intp],
-    nodes: NDArray[np.intp], opts: LocalizeOptions, hops: int = 2,
+    nodes: NDArray[np.intp], opts: LocalizeOptions, hops: int = 2, reject_above: float | None = None,
 ) -> tuple[NDArray[np.intp], NDArray[np.float64], float]:
     """Refit the neighbourhood of ``nodes`` (within ``hops`` links, inside ``ok``) with
     the ring of UAVs around it held fixed: what an alternative placement of ``nodes``
     changes, at the cost of a small fit instead of the whole component's.
 
     Returns the freed UAVs, their refitted positions and the χ² of every link touching
-    them (the Huber cost, for the robust loss).
+    them (the Huber cost, for the robust loss). With ``reject_above`` (a χ², Gaussian
+    loss only) the caller asks only whether the χ² ends below it: a fit that cannot get
+    there in its remaining iterations stops early (its χ² is then still above it).
     """
     links = np.isfinite(d[np.ix_(ok, ok)])
     np.fill_diagonal(links, False)
@@ -503,7 +569,8 @@ def _local_refit(
     touch = free[i] | free[j]
     i, j, r = i[touch], j[touch], r[touch]
     s = sigma[np.ix_(idx, idx)][i, j]
-    x, _, _, _ = lm_direct(positions[idx], i, j, r, 1.0 / s, free=free)
+    give_up = None if reject_above is None or opts.loss == "huber" else 0.5 * reject_above
+    x, _, _, _ = lm_direct(positions[idx], i, j, r, 1.0 / s, free=free, ftol=1e-6, give_up_above=give_up)
     z = np.abs(scaled_residuals(x, i, j, r, s))
     c = opts.huber_scale
     cost = np.where(z <= c, z**2, 2 * c * z - c**2).sum() if opts.loss == "huber" else (z**2).sum()
@@ -549,7 +616,7 @@ def _mirror_alternative(
                 continue
             ok = comp[np.isfinite(positions[comp, 0])]
             freed, xa, cost_a = _local_refit(positions, d, sigma, ok, nodes, opts)
-            _, xb, cost_b = _local_refit(alt, d, sigma, ok, nodes, opts)
+            _, xb, cost_b = _local_refit(alt, d, sigma, ok, nodes, opts, reject_above=cost_a + DECISIVE_CHI2)
             if cost_b < cost_a - DECISIVE_CHI2:
                 positions[freed] = xb
                 kept += int(np.isin(nodes, ok).sum())
@@ -686,9 +753,9 @@ def localize(
         if method == "patch-sync":
             with clock("coldstart"):
                 local, cs = patch_sync_map(sub, np.broadcast_to(sig, d.shape)[np.ix_(comp, comp)], rng=rng)
-            info.setdefault("coldstart", []).append({k: v for k, v in cs.items() if k != "weak_joins"})
+            info.setdefault("coldstart", []).append({k: v for k, v in cs.items() if k not in ("weak_joins", "late")})
             method_weak[:] = cs.get("weak_joins", [])
-            method_hard[0] = bool(cs.get("regions") or cs.get("bridges") or cs.get("placed", len(comp)) < len(comp))
+            method_hard[0] = cs.get("late")
             out_clusters.append(comp)
             return local
         if method == "mds-map-p":
@@ -730,7 +797,7 @@ def localize(
         return outcome.positions.copy()
 
     method_weak: list[NDArray[np.intp]] = []  # groups the patch-sync method joined weakly
-    method_hard = [False]  # its growth needed bridges or regions, or left UAVs out
+    method_hard: list[NDArray[np.bool_] | None] = [None]  # the nodes its growth placed late
     second = np.full((n, 3), np.nan)  # a second cold start's refined map, in the map's frame
     weak_groups: list[NDArray[np.intp]] = []  # the same, of the kept starts, in L-indices
     threads = nullcontext() if opts.blas_threads is None else _threadpools().limit(limits=opts.blas_threads)
@@ -740,7 +807,7 @@ def localize(
         for comp in comps:
             sub = d[np.ix_(comp, comp)]
             method_weak.clear()
-            method_hard[0] = False
+            method_hard[0] = None
             local = method_map(sub, comp)
             if opts.refine:
                 with clock("refine"):
