@@ -648,6 +648,7 @@ def warm_localize(
         raise WarmFallback(f"{off.size} UAV(s)' links contradict the prediction: the prediction is folded")
     x0[off] = np.nan  # placed again from the fitted others, like new UAVs
     replaced = int(off.size)
+    misfit = np.zeros(0, dtype=np.intp)
     for attempt in range(ATTEMPTS):
         fitted = np.flatnonzero(np.isfinite(x0[:, 0]))
         i, j, use = _edges(lk.i, lk.j, fitted, n)
@@ -659,11 +660,16 @@ def warm_localize(
         timings["fit"] = timings.get("fit", 0.0) + time.perf_counter() - t1
         _check_fit(fit, fitted.size)
         bad = _misfits(fit, i, j, fitted.size, opts.loss == "huber")
-        if bad.size and (attempt == ATTEMPTS - 1 or bad.size > max(MAX_REPLACED, REPLACED_FRACTION * fitted.size)):
+        if bad.size > max(MAX_REPLACED, REPLACED_FRACTION * fitted.size):
             raise WarmFallback(
                 f"{bad.size} UAV(s)' links misfit at the warm fit{' after re-placing' if attempt else ''}: "
                 "the prediction is folded there"
             )
+        if bad.size and attempt == ATTEMPTS - 1:
+            # a few UAVs still misfit after being placed again: they are not localized
+            # this round (as the cold path's misfit UAVs), the rest of the map stands
+            misfit = fitted[bad]
+            break
         replaced += int(bad.size)
         # new UAVs, and those whose track was wrong, trilaterated onto the fitted map
         # (decisively: a UAV whose mirror fits as well waits), then everything refitted
@@ -683,6 +689,8 @@ def warm_localize(
     positions = np.full((n, 3), np.nan)
     positions[fitted] = fit.x
     v = _verdict(n, fitted, fit.x, i, j, r, s, fit.keep, rng, cache)
+    v.status[misfit] = "ambiguous"
+    v.reason[misfit] = "its links misfit at the warm fit, placed again (a fold or an outlier)"
     placed = np.isfinite(positions[:, 0])
     to_map = np.bincount(lk.i[placed[lk.j]], minlength=n) + np.bincount(lk.j[placed[lk.i]], minlength=n)
     against = contradicted(positions, *lk.dense()) if (~placed & (to_map >= 4)).any() else np.zeros(0, np.intp)

@@ -25,7 +25,7 @@ def test_large_fit_with_heavy_tailed_ranges_is_plausible_and_a_fold_is_not():
     # the RMS σ is 0.55 m and the bulk narrower — the χ² lands ~20 % above ν, the median at 1.0 σ
     true_sigma = rng.uniform(0.25, 0.8, dist.size)
     d = dist + true_sigma * rng.standard_normal(dist.size)
-    x, info = refine_positions(p + rng.normal(0.0, 0.3, p.shape), i, j, d, sigma=0.5)
+    _, info = refine_positions(p + rng.normal(0.0, 0.3, p.shape), i, j, d, sigma=0.5)
     dof = i.size - (3 * len(p) - 6)
     assert 2 * info.cost > dof + 6 * np.sqrt(2 * dof) + 10  # the old test would have failed it
     assert 2 * info.cost <= CHI2_SLACK * dof

@@ -156,3 +156,21 @@ def test_nlos_links_are_trimmed_as_on_the_cold_path(rng: np.random.Generator) ->
     assert warm.localized.sum() >= cold.localized.sum() - 1
     assert _rmse(warm, p) <= 1.05 * _rmse(cold, p)
     assert _rmse(warm, p) < 2 * SIGMA
+
+
+def test_a_uav_whose_links_stay_wrong_does_not_send_the_round_cold(rng: np.random.Generator) -> None:
+    p, _ = _flat(rng)
+    d = _ranges(p, rng)
+    bad = 7
+    nb = np.flatnonzero(np.isfinite(d[bad]) & (np.arange(len(p)) != bad))
+    # half of its links 25 m long, half 25 m short: no position explains them, wherever it is placed
+    shift = np.where(np.arange(nb.size) % 2 == 0, 25.0, -25.0)
+    d[bad, nb] += shift
+    d[nb, bad] += shift
+    res = warm_localize(d, _prediction(p, rng), OPTS, range_sigma=SIGMA)  # no WarmFallback
+    cold = localize(d, OPTS, range_sigma=SIGMA)
+    assert not res.localized[bad] and res.status[bad] != "unique"
+    # the verdict is the cold path's: the UAV and the neighbours its links contradict
+    np.testing.assert_array_equal(res.localized, cold.localized)
+    assert res.localized.sum() >= len(p) // 2
+    assert _rmse(res, p) < 3 * SIGMA
