@@ -168,19 +168,19 @@ def ranges_at_epoch(
             f"got {describe(slot_s)}, {describe(positions)}, {describe(velocities)}"
         )
     sv = np.broadcast_to(np.asarray(velocity_std_mps, dtype=np.float64), (n,))
-    dp = p[:, None, :] - p[None, :, :]
-    dist = np.linalg.norm(dp, axis=-1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        rate = np.einsum("ijk,ijk->ij", dp, v[:, None, :] - v[None, :, :]) / dist
-    dt = np.broadcast_to(t[None, :], (n, n))
     seen = np.isfinite(d)
     np.fill_diagonal(seen, False)
-    ok = seen & np.isfinite(rate) & (dist > 0)
+    rx, tx = np.nonzero(seen)  # the measured links only: a 1000-UAV round has ~2 % of the pairs
+    dp = p[rx] - p[tx]
+    dist = np.linalg.norm(dp, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rate = np.einsum("ij,ij->i", dp, v[rx] - v[tx]) / dist
+    dt = t[tx]
+    ok = np.isfinite(rate) & (dist > 0)
     out = d.copy()
-    out[ok] = d[ok] - rate[ok] * dt[ok]
+    out[rx[ok], tx[ok]] = d[rx[ok], tx[ok]] - rate[ok] * dt[ok]
     sig = np.array(np.broadcast_to(np.asarray(sigma, dtype=np.float64), d.shape))
-    extra = (sv[:, None] ** 2 + sv[None, :] ** 2) * dt**2
-    sig[seen] = np.sqrt(sig[seen] ** 2 + extra[seen])
+    sig[rx, tx] = np.sqrt(sig[rx, tx] ** 2 + (sv[rx] ** 2 + sv[tx] ** 2) * dt**2)
     return out, sig
 
 

@@ -102,8 +102,7 @@ def measure_case(case: StationCase, *, rounds: int, workdir: Path) -> CaseResult
     stages: dict[str, list[float]] = {name: [] for name in STAGES}
     paths: list[str] = []
     localized: list[int] = []
-    rmse: list[float] = []
-    crlb: list[float] = []
+    outcomes: list[Any] = []
     try:
         for r in range(rounds):
             wire = encoder.encode(node.make_round(r).packets)
@@ -132,9 +131,9 @@ def measure_case(case: StationCase, *, rounds: int, workdir: Path) -> CaseResult
             stages["total"].append(t_decode + lat["total"] + up)
             paths.append("failed" if out.status != "ok" else out.path.split(":")[0])
             localized.append(int(out.localized))
-            rmse.append(float(out.rmse_raw_m))
-            crlb.append(float(out.crlb_m))
+            outcomes.append(out)
     finally:
+        processor.finish()
         recorder.close()
     return CaseResult(
         label=case.label,
@@ -144,8 +143,8 @@ def measure_case(case: StationCase, *, rounds: int, workdir: Path) -> CaseResult
         stages=stages,
         paths=paths,
         localized=localized,
-        rmse_m=rmse,
-        crlb_m=crlb,
+        rmse_m=[float(o.rmse_raw_m) for o in outcomes],
+        crlb_m=[float(o.crlb_m) for o in outcomes],  # read at the end: a large swarm's is filled in late
     )
 
 

@@ -269,6 +269,7 @@ def run_station(opts: StationOptions) -> int:
     reason = "error"
 
     def write_summary() -> None:
+        processor.finish()  # a score still being computed beside the station fills its round
         processor.summary.link = endpoint.stats.as_dict()
         processor.summary.stop_reason = reason
         if opts.summary:

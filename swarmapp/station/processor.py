@@ -51,11 +51,11 @@ CRLB_MAX_UAVS = 1500
 
 CRLB_REUSE_ABOVE = 250
 CRLB_MAX_AGE = 5
-"""Above ``CRLB_REUSE_ABOVE`` UAVs (the banded Fisher route: ~0.2 s a round at L = 1000)
-the score's CRLB is recomputed every ``CRLB_MAX_AGE`` rounds, or sooner when the localized
-count changes by more than 1 %; in between the last value is used (the swarm's geometry
-changes by a few % of its links a round). A recompute due in a round whose warm map
-computed its covariance (as costly) waits up to two rounds, so the two do not add up."""
+"""Above ``CRLB_REUSE_ABOVE`` UAVs (the banded Fisher route: 0.2–0.3 s a round at L = 1000)
+the score's CRLB is computed in a worker process beside the station
+(:mod:`swarmapp.station.bound`), anew every ``CRLB_MAX_AGE`` rounds or sooner when the
+localized count changes by more than 1 %; in between, and while one is computed, the
+last value is used (the swarm's geometry changes by a few % of its links a round)."""
 
 MAX_UAVS_FACTOR = 2
 """A round may hold up to this many times the scenario's swarm size (a swarm that grew)."""
@@ -244,6 +244,9 @@ class RoundProcessor:
         self._warm_cache = WarmCache()  # the warm rounds' covariance, reused (localization.warm)
         self._path_latency: dict[str, float] = {}
         self._crlb_last: tuple[int, int, int, float] | None = None  # (round, L, localized, CRLB)
+        from swarmapp.station.bound import BoundWorker
+
+        self._bounds = BoundWorker()  # a large swarm's score CRLB, beside the station
         self.range_sigma = float(scenario.localization.range_sigma_m)
         self.period_s = float(scenario.rounds.period_s)
         # links measured at their transmit slots: brought to the round's start (issue 17)
@@ -680,15 +683,22 @@ class RoundProcessor:
                 pass
         if rnd.num_uavs <= CRLB_MAX_UAVS and known.all() and loc.sum() >= 4:
             # the bound of the same UAVs, on the links the map used, same gauge (two-way pairs: σ/√2)
+            self._harvest_bound()
             last = self._crlb_last
-            # not in the round the warm map computed its own covariance (the same cost): later
-            busy = isinstance(res.info.get("warm"), dict) and res.info["warm"].get("covariance") == "computed"
-            if (
-                rnd.num_uavs > CRLB_REUSE_ABOVE and last is not None and last[1] == rnd.num_uavs
-                and 0 <= rnd.round - last[0] < CRLB_MAX_AGE + (2 if busy else 0)
+            large = rnd.num_uavs > CRLB_REUSE_ABOVE
+            fresh = (
+                last is not None and last[1] == rnd.num_uavs and 0 <= rnd.round - last[0] < CRLB_MAX_AGE
                 and abs(int(loc.sum()) - last[2]) <= 0.01 * loc.sum()
-            ):
-                out.crlb_m = last[3]
+            )
+            if large and not self._bounds.failed:
+                # a large swarm's bound is computed beside the station (swarmapp.station.bound):
+                # this round is scored against the latest one, and a new one is started when
+                # that is old or the localized set moved
+                if last is not None and last[1] == rnd.num_uavs:
+                    out.crlb_m = last[3]
+                if not fresh and not self._bounds.busy:
+                    key = (rnd.round, rnd.num_uavs, int(loc.sum()))
+                    self._bounds.submit(out, key, truth, np.isfinite(rnd.ranges), res.positions, loc, self._sigma(rnd))
             else:
                 try:
                     out.crlb_m = localized_bound(truth, np.isfinite(rnd.ranges), res.positions, loc, self._sigma(rnd))
@@ -698,6 +708,17 @@ class RoundProcessor:
         if res.frame == "ned" and loc.any():
             self._score_ned(out, rnd, res, loc, known)
         out.latency_s["score"] = time.perf_counter() - t0
+
+    def _harvest_bound(self, *, wait: bool = False) -> None:
+        done = self._bounds.close() if wait else self._bounds.harvest()
+        if done is not None:
+            (r, n, nloc), value = done
+            self._crlb_last = (r, n, nloc, value)
+
+    def finish(self) -> None:
+        """End of the run: the score's CRLB still being computed is waited for (it fills
+        its round's outcome in the summary), and its worker stopped."""
+        self._harvest_bound(wait=True)
 
     def _sigma(self, rnd: AssembledRound) -> np.ndarray:
         """Each symmetrized range's σ as this round was localized (for its CRLB)."""

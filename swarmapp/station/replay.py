@@ -72,6 +72,7 @@ def replay(
     if batch_ts is not None:
         handle(assembler.poll(batch_ts / 1e6), batch_ts / 1e6)
     handle(assembler.flush(), None)
+    processor.finish()
     processor.summary.link = source.stats.as_dict()
     processor.summary.stop_reason = "end of log"
     ts = source.tlog_stats
