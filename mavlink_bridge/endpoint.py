@@ -6,6 +6,12 @@ require_signing=True, system_id=255, tlog_path="gs.tlog")`` and the swarm relay
 take typed messages or pymavlink message objects; ``recv`` / ``recv_many`` return validated
 typed messages; what is not accepted is counted in ``stats``, never raised.
 
+Sending can be paced to a link rate (``pacer``, :class:`mavlink_bridge.pacing.LinkPacer`):
+:meth:`MavlinkEndpoint.send_paced` reports a batch's bytes and airtime and, given a
+deadline, sends only the datagrams that are off the link by then. Receiving counts the
+bytes of the datagrams that carried each round's link messages (reports, baro, round
+end; the simulation-only truth is not on the simulated link): :meth:`MavlinkEndpoint.take_round_bytes`.
+
 Addresses follow pymavlink: ``udpin:HOST:PORT`` binds and answers whoever last sent an
 authenticated packet; ``udpout:HOST:PORT`` sends there (from an ephemeral port bound at
 once) and receives the answers. Port 0 with ``udpin`` picks a free port
@@ -16,21 +22,79 @@ from __future__ import annotations
 
 import collections
 import ipaddress
+import math
 import os
 import select
 import socket
 import time
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from typing import Any
 
 from mavlink_bridge import messages
 from mavlink_bridge.framing import PacketDecoder, PacketEncoder
 from mavlink_bridge.keystore import KeyRing
+from mavlink_bridge.pacing import LinkPacer
 from mavlink_bridge.tlog import TlogWriter
-from mavlink_bridge.wire import UDP_MAX
+from mavlink_bridge.wire import MAX_PACKET, UDP_MAX
 from swarmloc.errors import ConfigError
 
-__all__ = ["MavlinkEndpoint", "is_loopback", "parse_address"]
+__all__ = ["DEFAULT_MTU", "MavlinkEndpoint", "SendReport", "is_loopback", "parse_address"]
+
+DEFAULT_MTU = 1472
+"""Datagram payload the sender coalesces packets into: a 1500-byte Ethernet MTU less the
+IPv4 and UDP headers."""
+
+MAX_UDP_PAYLOAD = 65507
+"""The largest UDP payload over IPv4."""
+
+ROUND_BYTES_KEPT = 64
+"""Rounds whose received bytes the endpoint holds until :meth:`MavlinkEndpoint.take_round_bytes`."""
+
+_LINK_MESSAGES = (messages.RangeReport, messages.Baro, messages.RoundEnd)
+"""What a round puts on the link (the simulation-only truth travels beside it)."""
+
+
+@dataclass(frozen=True)
+class SendReport:
+    """What one :meth:`MavlinkEndpoint.send_paced` put on the link.
+
+    Attributes
+    ----------
+    packets, datagrams, bytes : int
+        Sent: MAVLink packets, datagrams, and their bytes as on the wire (whole
+        frames: header, payload, CRC, signature).
+    cut_packets, cut_bytes : int
+        Not sent because they would not have been off the link by the deadline.
+    airtime_s : float
+        Link time of what was sent: (bytes + overhead per datagram) · 8 / rate;
+        0 without a pacer.
+    link_start, link_end : float
+        Pacer clock when the first datagram started on the link and when the last
+        was off it (NaN without a pacer or when nothing was sent).
+    """
+
+    packets: int = 0
+    datagrams: int = 0
+    bytes: int = 0
+    cut_packets: int = 0
+    cut_bytes: int = 0
+    airtime_s: float = 0.0
+    link_start: float = float("nan")
+    link_end: float = float("nan")
+
+
+def _datagrams(packets: list[bytes], mtu: int) -> list[list[bytes]]:
+    """Consecutive packets grouped into datagrams of at most ``mtu`` bytes (0: one packet each)."""
+    groups: list[list[bytes]] = []
+    size = mtu + 1
+    for p in packets:
+        if size + len(p) > mtu:
+            groups.append([])
+            size = 0
+        groups[-1].append(p)
+        size += len(p)
+    return groups
 
 
 def parse_address(address: str) -> tuple[str, str, int]:
@@ -89,9 +153,12 @@ class MavlinkEndpoint:
         ``MAV_TYPE`` announced by :meth:`heartbeat` (6 = GCS, 18 = onboard controller).
     rcvbuf_bytes : int
         Requested socket receive buffer (Linux caps it at ``net.core.rmem_max``).
-    send_rate_limit : float, optional
-        Pace sending to about this many bytes per second (``send_many`` sleeps), so that
-        a large round does not overflow the receiver's socket buffer.
+    pacer : LinkPacer, optional
+        Pace sending to a link rate (``send_many`` sleeps); also keeps a large round from
+        overflowing the receiver's socket buffer.
+    mtu_bytes : int
+        Largest datagram payload packets are coalesced into, in [``MAX_PACKET`` (280, one
+        MAVLink 2 frame), 65507].
     clock : callable
         Unix time in seconds (signing timestamps and ``.tlog`` stamps).
 
@@ -120,14 +187,19 @@ class MavlinkEndpoint:
         replay_window: int = 256,
         mav_type: int = 6,
         rcvbuf_bytes: int = 4 << 20,
-        send_rate_limit: float | None = None,
+        pacer: LinkPacer | None = None,
+        mtu_bytes: int = DEFAULT_MTU,
         clock: Callable[[], float] = time.time,
     ) -> None:
         mode, host, port = parse_address(address)
-        if send_rate_limit is not None and not send_rate_limit > 0:
-            raise ConfigError(f"MavlinkEndpoint.send_rate_limit must be > 0 bytes/s or None; got {send_rate_limit!r}")
-        self.send_rate_limit = send_rate_limit
-        self._send_budget_t = time.monotonic()
+        if isinstance(mtu_bytes, bool) or not isinstance(mtu_bytes, int) or not MAX_PACKET <= mtu_bytes <= MAX_UDP_PAYLOAD:
+            raise ConfigError(
+                f"MavlinkEndpoint.mtu_bytes must be an int in [{MAX_PACKET}, {MAX_UDP_PAYLOAD}] "
+                f"(one MAVLink 2 frame .. one UDP payload); got {mtu_bytes!r}"
+            )
+        self.pacer = pacer
+        self.mtu_bytes = mtu_bytes
+        self.round_bytes: dict[int, list[int]] = {}
         self.address = address
         self.mode = mode
         self.mav_type = mav_type
@@ -171,54 +243,79 @@ class MavlinkEndpoint:
         """Send one typed message (or pymavlink message); ``False`` if there is no peer yet."""
         return self.send_many((obj,), coalesce=False) == 1
 
-    def send_many(self, objs: Iterable[messages.Message | Any], *, coalesce: bool = True, max_datagram: int = 1472) -> int:
-        """Send messages in order; return how many packets left the socket.
+    def send_many(self, objs: Iterable[messages.Message | Any], *, coalesce: bool = True) -> int:
+        """Send messages in order (paced if there is a pacer); return how many packets left the socket.
 
-        With ``coalesce`` consecutive packets share datagrams of at most ``max_datagram``
-        bytes (fewer system calls and far less receive-buffer overhead; pymavlink and
+        With ``coalesce`` consecutive packets share datagrams of at most ``mtu_bytes``
+        (fewer system calls and far less receive-buffer overhead; pymavlink and
         MAVLink routers parse several packets per datagram).
+        """
+        return self.send_paced(objs, coalesce=coalesce).packets
+
+    def send_paced(
+        self, objs: Iterable[messages.Message | Any], *, coalesce: bool = True, deadline: float | None = None,
+        paced: bool = True,
+    ) -> SendReport:
+        """Send messages in order through the pacer; report what went on the link.
+
+        ``deadline`` (pacer clock): a datagram that would not be off the link by then is
+        not sent, nor is anything after it (``cut_*``). Without a pacer nothing is cut.
+        ``paced=False`` sends beside the link (not paced, not charged: the simulation-only truth).
         """
         packets = self.encoder.encode(objs)
         if self._tlog is not None and self.tlog_sent and packets:
             self._tlog.write_many(packets, timestamp_us=int(self._clock() * 1e6))
         if self.peer is None:
             self.stats.send_no_peer += len(packets)
-            return 0
-        groups: list[list[bytes]] = []
-        size = max_datagram + 1
-        for p in packets:
-            if not coalesce or size + len(p) > max_datagram:
-                groups.append([])
-                size = 0
-            groups[-1].append(p)
-            size += len(p)
-        sent = 0
-        for g in groups:
+            return SendReport()
+        groups = _datagrams(packets, self.mtu_bytes if coalesce else 0)
+        pacer = self.pacer if paced else None
+        sent = datagrams = nbytes = 0
+        start = end = math.nan
+        for k, g in enumerate(groups):
             data = b"".join(g)
-            if self.send_rate_limit is not None:
-                # Each datagram moves the earliest next send; sleep only once 5 ms ahead,
-                # since shorter sleeps overshoot by more than they last.
-                now = time.monotonic()
-                self._send_budget_t = max(now, self._send_budget_t) + len(data) / self.send_rate_limit
-                if self._send_budget_t - now > 0.005:
-                    time.sleep(self._send_budget_t - now)
-            try:
-                self._sock.sendto(data, self.peer)
-            except BlockingIOError:
-                select.select([], [self._sock], [], 1.0)
-                try:
-                    self._sock.sendto(data, self.peer)
-                except OSError:
-                    self.stats.send_errors += len(g)
-                    continue
-            except OSError:
-                self.stats.send_errors += len(g)
+            if pacer is not None:
+                if deadline is not None and not pacer.fits(len(data), deadline):
+                    rest = groups[k:]
+                    cut = SendReport(cut_packets=sum(map(len, rest)), cut_bytes=sum(len(p) for r in rest for p in r))
+                    return self._sent(sent, datagrams, nbytes, start, end, cut, pacer)
+                if datagrams == 0:
+                    start = pacer.start()
+                end = pacer.take(len(data))
+            if not self._sendto(data, len(g)):
                 continue
             sent += len(g)
-            self.stats.sent_datagrams += 1
-            self.stats.sent_bytes += len(data)
-        self.stats.sent_packets += sent
-        return sent
+            datagrams += 1
+            nbytes += len(data)
+        return self._sent(sent, datagrams, nbytes, start, end, SendReport(), pacer)
+
+    def _sendto(self, data: bytes, npackets: int) -> bool:
+        try:
+            self._sock.sendto(data, self.peer)
+        except BlockingIOError:
+            select.select([], [self._sock], [], 1.0)
+            try:
+                self._sock.sendto(data, self.peer)
+            except OSError:
+                self.stats.send_errors += npackets
+                return False
+        except OSError:
+            self.stats.send_errors += npackets
+            return False
+        self.stats.sent_datagrams += 1
+        self.stats.sent_bytes += len(data)
+        return True
+
+    def _sent(
+        self, packets: int, datagrams: int, nbytes: int, start: float, end: float, cut: SendReport,
+        pacer: LinkPacer | None,
+    ) -> SendReport:
+        self.stats.sent_packets += packets
+        airtime = pacer.airtime_s(nbytes, datagrams) if pacer is not None else 0.0
+        return SendReport(
+            packets=packets, datagrams=datagrams, bytes=nbytes, cut_packets=cut.cut_packets, cut_bytes=cut.cut_bytes,
+            airtime_s=airtime, link_start=start, link_end=end,
+        )
 
     def heartbeat(self, *, system_status: int = messages.MAV_STATE_ACTIVE) -> bool:
         """Send a standard HEARTBEAT (``MAV_AUTOPILOT_INVALID``, our ``mav_type``)."""
@@ -241,13 +338,36 @@ class MavlinkEndpoint:
             senders.append(addr)
         if not datagrams:
             return
-        messages, owners = self.decoder.feed_indexed(datagrams)
+        msgs, owners = self.decoder.feed_indexed(datagrams)
         if self.mode == "udpin" and owners:
             self.peer = senders[owners[-1]]
-        self._pending.extend(messages)
+        self._count_round_bytes(datagrams, msgs, owners)
+        self._pending.extend(msgs)
         if self._tlog is not None and self._tlog_batch:
             self._tlog.write_many(self._tlog_batch, timestamp_us=int(self._clock() * 1e6))
             self._tlog_batch.clear()
+
+    def _count_round_bytes(self, datagrams: list[bytes], msgs: list[messages.Message], owners: list[int]) -> None:
+        """Each datagram's bytes to the round of its first link message (the relay sends a
+        round's link messages in datagrams of their own)."""
+        counted: set[int] = set()
+        for msg, k in zip(msgs, owners, strict=True):
+            if k in counted or not isinstance(msg, _LINK_MESSAGES):
+                continue
+            counted.add(k)
+            entry = self.round_bytes.get(msg.round)
+            if entry is None:
+                if len(self.round_bytes) >= ROUND_BYTES_KEPT:  # rounds nobody took: the oldest goes
+                    del self.round_bytes[next(iter(self.round_bytes))]
+                entry = self.round_bytes[msg.round] = [0, 0]
+            entry[0] += len(datagrams[k])
+            entry[1] += 1
+
+    def take_round_bytes(self, round_idx: int) -> tuple[int, int]:
+        """``(bytes, datagrams)`` received so far carrying round ``round_idx``'s link messages;
+        forgets them (a later copy counts afresh)."""
+        entry = self.round_bytes.pop(round_idx, None)
+        return (entry[0], entry[1]) if entry is not None else (0, 0)
 
     def recv_many(self, timeout_s: float, *, max_datagrams: int = 4096) -> list[messages.Message]:
         """All typed messages available, waiting up to ``timeout_s`` for the first."""
