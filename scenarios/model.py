@@ -3,7 +3,7 @@
 A scenario describes the simulated world and how the ground station treats it:
 the swarm and its volume, the initial formation, the motion model, the air side's
 ranging physics (OTFS or Gaussian ranging, retention, range limit, NLoS outliers),
-the network (packet loss, signing, assembly timeout), the polling rounds, the
+the network (packet loss, signing, assembly timeout, the link's rate), the polling rounds, the
 localization options and the tracker. Every section of the file is optional;
 every missing key takes the default documented on its dataclass field, and those
 defaults *are* the embedded default scenario (``scenarios/default.toml`` spells
@@ -20,7 +20,8 @@ Schema (section → keys; see the section classes for units, ranges and defaults
     [otfs]          M, N, delta_f_hz, carrier_hz, pilot_snr_db, data_to_pilot_db
     [otfs.link_budget]  tx_power_dbm, tx_antenna_gain_dbi, rx_antenna_gain_dbi,
                     noise_figure_db, bandwidth_hz      (optional: present = on)
-    [network]       packet_loss, burst_length, signing, assembly_timeout_s
+    [network]       packet_loss, burst_length, signing, assembly_timeout_s, link_rate_bps,
+                    mtu_bytes, datagram_overhead_bytes, overflow
     [rounds]        count, period_s
     [localization]  method, refine, loss, clusters, min_cluster_size, completion,
                     range_sigma_m
@@ -343,6 +344,20 @@ class OtfsSpec(Section):
             raise ScenarioError(f"[otfs]: {exc}") from exc
 
 
+MAX_MAVLINK_FRAME = 280
+"""A signed MAVLink 2 frame at most: 10 header + 255 payload + 2 CRC + 13 signature
+(``mavlink_bridge.wire.MAX_PACKET``; scenarios do not import the wire layer)."""
+
+
+def _mtu(section: str, key: str, value: object) -> int:
+    requirement = (
+        f"an int in [{MAX_MAVLINK_FRAME}, 65507] (at least one signed MAVLink 2 frame, at most one UDP payload)"
+    )
+    if not isinstance(value, int | np.integer) or isinstance(value, bool) or not MAX_MAVLINK_FRAME <= value <= 65507:
+        raise bad(section, key, requirement, value)
+    return int(value)
+
+
 @dataclass(frozen=True)
 class NetworkSpec(Section):
     """``[network]``: the relay → ground-station link (applied by the swarm node).
@@ -360,6 +375,24 @@ class NetworkSpec(Section):
         MAVLink 2 message signing on the link.
     assembly_timeout_s : float
         The ground station closes an incomplete round after this long (> 0).
+    link_rate_bps : float
+        The relay → station data link's rate in bits per second (finite, > 0). The relay
+        paces each round's datagrams to it (:class:`mavlink_bridge.pacing.LinkPacer`):
+        a round occupies the link for (bytes + overhead) · 8 / rate. Default 64e6
+        (8 MB/s: the pacing that keeps a large round from overflowing the station's
+        socket buffer on loopback); a swarm radio is 1e6–10e6.
+    mtu_bytes : int
+        Largest datagram payload the relay coalesces MAVLink packets into, in
+        [280, 65507] (one MAVLink 2 frame with signature .. one UDP payload). Default
+        1472 (Ethernet MTU less IPv4 + UDP headers).
+    datagram_overhead_bytes : int
+        Bytes each datagram adds on the link beyond its MAVLink frames (>= 0): 0 = the
+        link carries the frames only; 28 = IPv4 + UDP headers.
+    overflow : str
+        A round whose airtime does not fit its period: ``"late"`` (it is sent whole and
+        the next round starts once the link is free: rounds slip) or ``"drop"`` (the
+        relay stops sending it when it has held the link for one period: the rest is
+        lost and the station sees an incomplete round).
     """
 
     SECTION: ClassVar[str] = "network"
@@ -367,6 +400,10 @@ class NetworkSpec(Section):
     burst_length: float = real(1.0, lo=1)
     signing: bool = flag(True)
     assembly_timeout_s: float = real(1.0, lo=0, lo_open=True)
+    link_rate_bps: float = real(64e6, lo=0, lo_open=True)
+    mtu_bytes: int = checked(1472, _mtu)
+    datagram_overhead_bytes: int = int_field(0, lo=0, hi=65535)
+    overflow: str = one_of("late", ("late", "drop"))
 
     def _validate(self) -> None:
         independent_run = 1.0 / (1.0 - self.packet_loss)
