@@ -6,7 +6,11 @@ then sends the round to the ground station as ``SWARM_RANGE_REPORT`` chunks, the
 simulation-only ``SWARM_TRUTH_SIM_ONLY`` chunks and one ``SWARM_ROUND_END``.
 The scenario's ``[network]`` packet loss drops packets of the round (reports,
 truth and the round end alike) before they reach the socket; HEARTBEATs are not
-subject to it.
+subject to it. The link has a rate (``[network].link_rate_bps``): the relay paces a
+round's packets to it (:class:`mavlink_bridge.pacing.LinkPacer`), so a round takes the
+airtime its bytes need, and one that does not fit its period is late or cut
+(``[network].overflow``, :func:`run_swarm`). The simulation-only truth travels beside
+the simulated link: sent first, unpaced, never cut.
 
 Round trigger: by default the swarm free-runs, one round every
 ``[rounds].period_s`` of wall time (simulated time = round × period). With
@@ -46,16 +50,13 @@ from swarmapp.lifecycle import stop_on_signals
 from swarmloc.errors import ConfigError
 from swarmloc.validate import check_int
 
-__all__ = ["SwarmFaults", "SwarmNode", "SwarmOptions", "run_node", "run_swarm"]
+__all__ = ["RoundLink", "SwarmFaults", "SwarmNode", "SwarmOptions", "link_summary", "run_node", "run_swarm"]
 
 log = logging.getLogger(__name__)
 
 SWARM_SYSID = 1
 RELAY_COMPID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER: the relay
 MAV_TYPE_ONBOARD_CONTROLLER = 18
-SEND_RATE_BPS = 8e6
-"""Pacing of a round's packets, so that a large round does not overflow the station's
-socket buffer (docs/results.md)."""
 
 
 @dataclass(frozen=True)
@@ -209,6 +210,74 @@ def _wait_for_peer(endpoint: Any, stop: threading.Event, timeout_s: float) -> bo
     return False
 
 
+@dataclass(frozen=True)
+class RoundLink:
+    """One round on the relay → station link (``[network]`` rate, overflow).
+
+    Attributes
+    ----------
+    round : int
+    packets, datagrams, bytes : int
+        What the relay put on the link (whole MAVLink frames; the simulation-only truth
+        travels beside the link and is not counted).
+    cut_packets, cut_bytes : int
+        Not sent: beyond the period's airtime (``overflow = "drop"``).
+    airtime_s : float
+        (bytes + overhead per datagram) · 8 / link rate.
+    utilisation : float
+        airtime / period (> 1: the round does not fit its period).
+    late_s : float
+        How long after its nominal start (first round + index × period) the round started
+        (rounds slip with ``overflow = "late"``; the simulation's own lag counts too).
+    """
+
+    round: int
+    packets: int
+    datagrams: int
+    bytes: int
+    cut_packets: int
+    cut_bytes: int
+    airtime_s: float
+    utilisation: float
+    late_s: float
+
+    @classmethod
+    def of(cls, round_idx: int, report: Any, period_s: float, late_s: float) -> RoundLink:
+        return cls(
+            round=round_idx, packets=report.packets, datagrams=report.datagrams, bytes=report.bytes,
+            cut_packets=report.cut_packets, cut_bytes=report.cut_bytes, airtime_s=report.airtime_s,
+            utilisation=report.airtime_s / period_s, late_s=late_s,
+        )
+
+
+def link_summary(links: list[RoundLink], *, rate_bps: float, period_s: float) -> str:
+    """The relay's end-of-run line on its link: bytes, airtime and utilisation per round."""
+    if not links:
+        return "link: no rounds sent"
+    nbytes = np.array([x.bytes for x in links], dtype=float)
+    airtime = np.array([x.airtime_s for x in links])
+    late = sum(x.late_s > 0.5 * period_s for x in links)
+    cut = [x for x in links if x.cut_packets]
+    return (
+        f"link {rate_bps / 1e6:g} Mbit/s: {len(links)} rounds, {int(nbytes.sum())} bytes; per round median "
+        f"{np.median(nbytes):.0f} bytes, airtime {1e3 * np.median(airtime):.2f} ms (max {1e3 * airtime.max():.2f}), "
+        f"utilisation {100 * np.median(airtime) / period_s:.1f} % (max {100 * airtime.max() / period_s:.1f} %); "
+        f"{late} rounds started over half a period late; {len(cut)} cut at the period "
+        f"({sum(x.cut_packets for x in cut)} packets not sent)"
+    )
+
+
+def _send_round(endpoint: Any, packets: list[Any], *, period_s: float, drop: bool) -> Any:
+    """Truth beside the link, then the round's link packets paced (cut at one period with ``drop``)."""
+    truth = [p for p in packets if isinstance(p, messages.Truth)]
+    link = [p for p in packets if not isinstance(p, messages.Truth)]
+    if truth:
+        endpoint.send_paced(truth, paced=False)
+    pacer = getattr(endpoint, "pacer", None)
+    deadline = pacer.start() + period_s if drop and pacer is not None else None
+    return endpoint.send_paced(link, deadline=deadline)
+
+
 def run_swarm(
     scenario: Any,
     endpoint: Any,
@@ -231,6 +300,13 @@ def run_swarm(
     round whether the key store was rotated; a new generation signs from the first round
     boundary ``ROTATION_DELAY_S`` after it was seen. ``on_uplink(msg, swarm_time_s)`` gets
     every authenticated ``SWARM_NAV_ESTIMATE`` (the companions, :mod:`swarmapp.swarm.companion`).
+
+    The round's link packets go through the endpoint's pacer (``endpoint.pacer``, the
+    scenario's ``[network].link_rate_bps``); a round that needs more airtime than its
+    period is late (``[network].overflow = "late"``: the next round starts once the
+    link is free) or cut (``"drop"``: what is not off the link one period after the
+    round's first byte is never sent). Simulated time stays round × period either way.
+    ``on_round(sent, link)`` gets each :class:`SentRound` and its :class:`RoundLink`.
     """
     node = node or SwarmNode(scenario, faults=faults)
     nodes_run.append(node)
@@ -240,6 +316,9 @@ def run_swarm(
     last_heartbeat = -math.inf
     last_heard = time.monotonic()
     next_round = start_round
+    due = start  # free-running: when the next round starts (slips when the link is late)
+    drop = scenario.network.overflow == "drop"
+    overflowed = 0
     round_wall = time.monotonic()  # wall time of the latest round made
     reason = f"{rounds - start_round} rounds sent"
     while not stop.is_set():
@@ -272,24 +351,39 @@ def run_swarm(
         else:
             if next_round >= rounds:
                 break
-            due = start + (next_round - start_round) * node.period_s
             if now < due:
                 stop.wait(min(0.05, due - now))
                 continue
             round_idx = next_round
         if rotation is not None:
             rotation.at_round_boundary(endpoint, round_idx)
+        late_s = max(0.0, time.monotonic() - (start + (round_idx - start_round) * node.period_s))
         sent = node.make_round(round_idx)
         round_wall = time.monotonic()
         if round_idx == node.faults.die_mid_round:
-            endpoint.send_many(sent.packets[: len(sent.packets) // 2])
+            _send_round(endpoint, sent.packets[: len(sent.packets) // 2], period_s=node.period_s, drop=drop)
             log.warning("swarm: fault injected: the relay dies in the middle of round %d", round_idx)
             os.kill(os.getpid(), signal.SIGKILL)
-        endpoint.send_many(sent.packets)
+        link = RoundLink.of(round_idx, _send_round(endpoint, sent.packets, period_s=node.period_s, drop=drop),
+                            node.period_s, late_s)
+        if link.utilisation > 1.0:
+            overflowed += 1
+            if overflowed == 1:
+                log.warning(
+                    "swarm: round %d needs %.0f ms of link for %d bytes at %g Mbit/s, more than its period "
+                    "%g s: %s", round_idx, 1e3 * link.airtime_s, link.bytes + link.cut_bytes,
+                    scenario.network.link_rate_bps / 1e6, node.period_s,
+                    "the rest of such rounds is cut (overflow = 'drop')" if drop else "rounds slip (overflow = 'late')",
+                )
+        elif link.cut_packets and overflowed == 0:
+            overflowed += 1
+            log.warning("swarm: round %d: %d packets did not fit the period and were cut", round_idx, link.cut_packets)
         next_round = max(next_round, round_idx + 1)
+        # late: the next round once the link is free (rounds slip); drop: on schedule
+        due = due + node.period_s if drop else max(due + node.period_s, _link_free(endpoint))
         if on_round is not None:
-            on_round(sent)
-        if not poll and time.monotonic() > start + (next_round - start_round) * node.period_s:
+            on_round(sent, link)
+        if not poll and time.monotonic() > due:
             log.info("swarm: round %d took longer than the round period", round_idx)
     if stop.is_set():
         reason = "stopped by signal"
@@ -297,6 +391,12 @@ def run_swarm(
         endpoint.heartbeat(system_status=MAV_STATE_POWEROFF)
         time.sleep(0.02)
     return reason
+
+
+def _link_free(endpoint: Any) -> float:
+    """When the endpoint's link has sent everything handed to it (-inf without a pacer)."""
+    pacer = getattr(endpoint, "pacer", None)
+    return pacer.free_at if pacer is not None else -math.inf
 
 
 ROTATION_DELAY_S = 2.0
@@ -351,10 +451,12 @@ class SwarmOptions:
 def run_node(opts: SwarmOptions) -> int:
     """``swarmloc swarm SCENARIO --connect ...``."""
     from mavlink_bridge.endpoint import MavlinkEndpoint
+    from mavlink_bridge.pacing import LinkPacer
     from mavlink_bridge.signing import read_key_file
     from scenarios.model import load_scenario
 
     scenario = load_scenario(opts.scenario)
+    net = scenario.network
     rounds = scenario.rounds.count if opts.rounds is None else opts.rounds
     check_int("--rounds", rounds, lo=1)
     start_round = check_int("--start-round", opts.start_round, lo=0, hi=rounds - 1)
@@ -380,6 +482,17 @@ def run_node(opts: SwarmOptions) -> int:
     loop = open_loop(scenario, opts, authenticated=key is not None or verify is not None)
     stop = threading.Event()
     stop_on_signals(stop)
+    links: list[RoundLink] = []
+
+    def on_round(sent: SentRound, link: RoundLink) -> None:
+        links.append(link)
+        log.info(
+            "round %d: %d packets sent (%d bytes, %.1f ms of link, %.0f %% of the period), %d cut at the period, "
+            "%d dropped by the network model, %d links",
+            sent.round, link.packets, link.bytes, 1e3 * link.airtime_s, 100 * link.utilisation, link.cut_packets,
+            sent.dropped, sent.links,
+        )
+
     with MavlinkEndpoint(
         opts.connect,
         key=key,
@@ -388,7 +501,8 @@ def run_node(opts: SwarmOptions) -> int:
         system_id=SWARM_SYSID,
         component_id=RELAY_COMPID,
         mav_type=MAV_TYPE_ONBOARD_CONTROLLER,
-        send_rate_limit=SEND_RATE_BPS,
+        pacer=LinkPacer(net.link_rate_bps, overhead_bytes=net.datagram_overhead_bytes),
+        mtu_bytes=net.mtu_bytes,
     ) as endpoint:
         reason = run_swarm(
             scenario,
@@ -402,15 +516,13 @@ def run_node(opts: SwarmOptions) -> int:
             keys=watcher,
             node=SwarmNode(scenario, faults=opts.faults, flight=loop.flight),
             on_uplink=loop.on_uplink,
-            on_round=lambda s: log.info(
-                "round %d: %d packets sent, %d dropped by the network model, %d links",
-                s.round, len(s.packets), s.dropped, s.links,
-            ),
+            on_round=on_round,
         )
         stats = endpoint.stats
         print(
             f"swarm stopped: {reason}; sent {stats.sent_packets} packets "
-            f"({stats.sent_bytes / 1e6:.2f} MB)",
+            f"({stats.sent_bytes / 1e6:.2f} MB)\n"
+            + link_summary(links, rate_bps=net.link_rate_bps, period_s=scenario.rounds.period_s),
             flush=True,
         )
         loop.finish(nodes_run[-1] if nodes_run else None, link=stats)

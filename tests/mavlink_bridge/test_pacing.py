@@ -92,7 +92,7 @@ def test_a_seeded_round_takes_the_airtime_its_bytes_need(pair, rng, key, rate_bp
 
 
 def test_a_busy_link_delays_the_next_batch_by_the_backlog(pair, rng):
-    _, relay, clock = pair
+    _, relay, _ = pair
     msgs = _round(rng)
     with relay(2e6) as ep:
         first = ep.send_paced(msgs)
