@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -30,7 +31,7 @@ from swarmapp.station.processor import RoundProcessor, max_uavs
 from swarmloc.errors import ConfigError
 from swarmloc.validate import check_int, check_real
 
-__all__ = ["RECV_WAIT_S", "ServeOptions", "StationOptions", "run_station", "serve"]
+__all__ = ["RECV_WAIT_S", "ServeOptions", "StationOptions", "rss_mb", "run_station", "serve"]
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +82,9 @@ class ServeOptions:
     ready: Callable[[tuple[str, int]], None] | None = None
     on_tick: Callable[[], None] | None = None
     """Called once per loop turn, between batches (the key store's rotation check)."""
+    link_rate_bps: float | None = None
+    """The scenario's link rate: each round's received bytes as airtime (None: not accounted)."""
+    datagram_overhead_bytes: int = 0
 
 
 def serve(
@@ -102,10 +106,13 @@ def serve(
     reason = "stopped"
     now = time.monotonic()
 
+    first: list[float] = []  # (wall, sim time) of the first round processed
+
     def handle(rounds: list[AssembledRound]) -> None:
         nonlocal done, next_poll_round, poll_sent_at
         for rnd in rounds:
-            processor.process(rnd, link_stats=endpoint.stats.as_dict(), now_s=now)
+            out = processor.process(rnd, link_stats=endpoint.stats.as_dict(), now_s=now)
+            _account(out, endpoint, options, processor.period_s, first)
             done += 1
             if rnd.round >= next_poll_round:
                 next_poll_round = rnd.round + 1
@@ -158,6 +165,32 @@ def serve(
             break
     handle(assembler.flush())
     return reason
+
+
+def _account(out: Any, endpoint: Any, options: ServeOptions, period_s: float, first: list[float]) -> None:
+    """A processed round's link bytes and airtime, how far behind schedule it was, the station's RSS."""
+    if options.link_rate_bps is not None and hasattr(endpoint, "take_round_bytes"):
+        out.account_link(
+            *endpoint.take_round_bytes(out.round), rate_bps=options.link_rate_bps,
+            overhead_bytes=options.datagram_overhead_bytes, period_s=period_s,
+        )
+    wall = time.monotonic()
+    if not first:
+        first.extend((wall, out.sim_time_s))
+    out.lag_s = (wall - first[0]) - (out.sim_time_s - first[1])
+    out.rss_mb = rss_mb()
+
+
+def rss_mb() -> float:
+    """This process's resident memory in MB (``/proc/self/statm``; NaN where there is none)."""
+    try:
+        with open("/proc/self/statm", "rb") as f:
+            return int(f.read().split()[1]) * _PAGE / 1e6
+    except (OSError, ValueError, IndexError):
+        return math.nan
+
+
+_PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
 
 
 def _warm_up() -> None:
@@ -298,7 +331,14 @@ def run_station(opts: StationOptions) -> int:
             poll_message=_poll_factory(scenario) if opts.poll else None,
             ready=lambda addr: print(f"listening udp {addr[0]}:{addr[1]}", flush=True),
             on_tick=_key_rotation(opts.key_store, store, endpoint, processor) if store else None,
+            link_rate_bps=scenario.network.link_rate_bps,
+            datagram_overhead_bytes=scenario.network.datagram_overhead_bytes,
         )
+        processor.summary.network = {
+            "link_rate_bps": scenario.network.link_rate_bps,
+            "datagram_overhead_bytes": scenario.network.datagram_overhead_bytes,
+            "period_s": scenario.rounds.period_s,
+        }
         reason = serve(endpoint, assembler, processor, options=options, stop=stop)
         processor.summary.assembler = {
             "rejected": dict(assembler.rejected),

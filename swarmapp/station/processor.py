@@ -71,6 +71,12 @@ class RoundOutcome:
     (:class:`localization.clocks.ClockEstimate`: every node's offset and skew at the
     round's start, mean-zero gauge, and their σ), the RMS of its offset σ (ns) and skew σ
     (ppm), and the two-way pairs it used; NaN / None / 0 with ideal clocks.
+    ``bytes_received`` / ``datagrams_received`` are the datagrams that carried the round's
+    link messages (the live endpoint counts them; 0 in a replay), ``airtime_s`` and
+    ``link_utilisation`` those at the scenario's link rate (:meth:`account_link`).
+    ``lag_s`` is how far behind the swarm's schedule the station finished the round
+    (wall time since the first round minus sim time since it), ``rss_mb`` the station's
+    resident memory then (the soak, issue 18).
     """
 
     round: int
@@ -110,9 +116,22 @@ class RoundOutcome:
     clock_pairs: int = 0
     clocks: Any = None
     uplink_uavs: int = 0
+    bytes_received: int = 0
+    datagrams_received: int = 0
+    airtime_s: float = math.nan
+    link_utilisation: float = math.nan
+    lag_s: float = math.nan
+    rss_mb: float = math.nan
     latency_s: dict[str, float] = field(default_factory=dict)
     positions: np.ndarray | None = None
     tracks: np.ndarray | None = None
+
+    def account_link(self, nbytes: int, datagrams: int, *, rate_bps: float, overhead_bytes: int, period_s: float) -> None:
+        """The round's received link bytes (``[network]``): airtime = (bytes + overhead · datagrams) · 8 / rate,
+        utilisation = airtime / period."""
+        self.bytes_received, self.datagrams_received = int(nbytes), int(datagrams)
+        self.airtime_s = (nbytes + overhead_bytes * datagrams) * 8.0 / rate_bps
+        self.link_utilisation = self.airtime_s / period_s
 
     def progress_line(self) -> str:
         """The one line per round the station prints."""
@@ -155,6 +174,8 @@ class StationSummary:
     tlog_path: str | None = None
     stop_reason: str = ""
     security: dict[str, Any] = field(default_factory=dict)
+    network: dict[str, Any] = field(default_factory=dict)
+    """The scenario's link: ``link_rate_bps``, ``datagram_overhead_bytes``, ``period_s``."""
 
     def write(self, path: str | Path, *, with_positions: bool = True) -> None:
         data = {
@@ -166,6 +187,7 @@ class StationSummary:
             "tlog_path": self.tlog_path,
             "stop_reason": self.stop_reason,
             "security": self.security,
+            "network": self.network,
         }
         tmp = Path(f"{path}.tmp")
         tmp.write_text(json.dumps(data, indent=1, default=_json_default))

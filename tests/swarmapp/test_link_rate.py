@@ -10,6 +10,7 @@ import itertools
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from mavlink_bridge import messages
@@ -144,3 +145,54 @@ def test_bad_link_keys_are_one_line_scenario_errors(changes, match):
     with pytest.raises(ScenarioError, match=match) as info:
         scenario_from_dict({"network": changes})
     assert "\n" not in str(info.value)
+
+
+def test_the_station_accounts_each_rounds_bytes_and_airtime_at_the_scenarios_rate(key, tmp_path):
+    """serve() + the real processor: bytes received ≤ sent, airtime = (bytes + overhead) · 8 / rate."""
+    from swarmapp.run.soak import link_totals
+    from swarmapp.station.live import ServeOptions, serve
+    from swarmapp.station.processor import RoundProcessor, max_uavs
+
+    overhead = 28
+    scenario = load_scenario("tiny").updated({
+        "rounds.period_s": PERIOD_S, "network.overflow": "drop", "network.datagram_overhead_bytes": overhead,
+    })
+    rate = _round_bytes(scenario) * 8 / (1.5 * PERIOD_S)  # the round end is cut: rounds arrive incomplete
+    scenario = scenario.updated({"network.link_rate_bps": rate})
+    station = MavlinkEndpoint("udpin:127.0.0.1:0", key=key, system_id=255)
+    processor = RoundProcessor(scenario)
+    assembler = RoundAssembler(timeout_s=0.5, max_uavs=max_uavs(scenario))
+    options = ServeOptions(
+        exit_on_silence_s=10.0, link_rate_bps=rate, datagram_overhead_bytes=overhead,
+    )
+    stop = threading.Event()
+    thread = threading.Thread(target=serve, args=(station, assembler, processor), kwargs={"options": options, "stop": stop})
+    thread.start()
+    links = {}
+    try:
+        with MavlinkEndpoint(
+            f"udpout:127.0.0.1:{station.local_address[1]}", key=key, system_id=1, component_id=191, mav_type=18,
+            pacer=LinkPacer(rate, overhead_bytes=overhead),
+        ) as ep:
+            run_swarm(scenario, ep, rounds=3, poll=False, stop=threading.Event(), connect_timeout_s=5.0,
+                      on_round=lambda sent, link: links.__setitem__(link.round, link))
+        thread.join(30.0)
+    finally:
+        stop.set()
+        thread.join(10.0)
+        station.close()
+    outcomes = processor.summary.rounds
+    assert [o.round for o in outcomes] == [0, 1, 2]
+    for o in outcomes:
+        sent = links[o.round]
+        assert sent.cut_packets > 0 and not o.complete
+        assert 0 < o.bytes_received <= sent.bytes
+        assert 0 < o.datagrams_received <= sent.datagrams
+        assert o.airtime_s == pytest.approx((o.bytes_received + overhead * o.datagrams_received) * 8 / rate, rel=1e-12)
+        assert o.airtime_s <= sent.airtime_s + 1e-12 <= PERIOD_S + 1e-12
+        assert o.link_utilisation == pytest.approx(o.airtime_s / PERIOD_S, rel=1e-12)
+        assert o.rss_mb > 1.0 and np.isfinite(o.lag_s)
+    totals = link_totals([o.to_json(with_positions=False) for o in outcomes], {"link_rate_bps": rate})
+    assert totals["bytes_received"] == sum(o.bytes_received for o in outcomes)
+    assert totals["airtime_total_s"] == pytest.approx(sum(o.airtime_s for o in outcomes), rel=1e-12)
+    assert totals["rounds_over_period"] == 0  # drop: nothing held the link longer than a period
