@@ -37,7 +37,7 @@ def _run(args: argparse.Namespace) -> int:
 
     return run(RunOptions(
         scenario=args.scenario, rounds=args.rounds, tlog=args.tlog, summary=args.summary,
-        viewer=_viewer(args),
+        viewer=_viewer(args), period_s=args.period,
     ))
 
 
@@ -168,6 +168,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser("run", help="run a scenario end to end (swarm + ground station)")
     sp.add_argument("scenario", nargs="?", default=None, help="scenario TOML (default: embedded)")
     sp.add_argument("--rounds", type=int, default=None, help="override the number of rounds")
+    sp.add_argument("--period", type=float, default=None, metavar="S",
+                    help="override the round period [rounds].period_s (e.g. a soak: --rounds 2000 --period 0.15)")
     sp.add_argument("--summary", metavar="FILE.json", help="also keep the station's per-round JSON")
     live_options(sp)
 

@@ -32,8 +32,9 @@ import numpy as np
 
 from swarmapp.report import fmt, median
 from swarmapp.run.processes import Children, RunStopped, start_station, start_swarm
+from swarmapp.run.soak import SOAK_MIN_ROUNDS, link_totals, soak_verdict, soak_windows
 from swarmapp.station.outputs import ViewerOptions, check_writable
-from swarmloc.validate import check_int
+from swarmloc.validate import check_int, check_real
 
 __all__ = ["RunOptions", "RunPaths", "print_summary", "run", "start_processes"]
 
@@ -117,8 +118,18 @@ def start_processes(
     return gs, swarm, lines
 
 
-def print_summary(summary: dict[str, Any], *, paths: RunPaths | None, out: TextIO) -> dict[str, float]:
-    """Print the per-round table and the totals; return the headline numbers."""
+TABLE_ROUNDS = 40
+"""A longer run's per-round table shows its first and last ``TABLE_ROUNDS // 2`` rounds."""
+
+
+def print_summary(
+    summary: dict[str, Any], *, paths: RunPaths | None, out: TextIO, expected_rounds: int | None = None,
+) -> dict[str, float]:
+    """Print the per-round table and the totals; return the headline numbers.
+
+    ``expected_rounds`` (what the swarm was to send) counts the rounds that never arrived
+    in the soak table, printed from ``SOAK_MIN_ROUNDS`` rounds on.
+    """
     from rich.console import Console
     from rich.table import Table
 
@@ -126,10 +137,15 @@ def print_summary(summary: dict[str, Any], *, paths: RunPaths | None, out: TextI
     table = Table(title="swarmloc run — per round", show_lines=False)
     for col in (
         "round", "links", "loss", "localized", "raw RMSE", "tracked", "raw 4-anchor", "tracked 4-anchor",
-        "CRLB", "localize ms", "track ms", "total ms", "status",
+        "CRLB", "localize ms", "track ms", "total ms", "link kB", "airtime ms", "status",
     ):
         table.add_column(col, justify="right")
-    for r in rounds:
+    half = TABLE_ROUNDS // 2
+    for i, r in enumerate(rounds):
+        if len(rounds) > TABLE_ROUNDS and half <= i < len(rounds) - half:
+            if i == half:
+                table.add_row("…", f"{len(rounds) - TABLE_ROUNDS} rounds", *[""] * 13)
+            continue
         lat = r.get("latency_s", {})
         table.add_row(
             str(r["round"]),
@@ -144,6 +160,8 @@ def print_summary(summary: dict[str, Any], *, paths: RunPaths | None, out: TextI
             fmt(lat.get("localize"), 1, scale=1e3),
             fmt(lat.get("track"), 1, scale=1e3),
             fmt(lat.get("total"), 1, scale=1e3),
+            fmt(r.get("bytes_received"), 1, scale=1e-3),
+            fmt(r.get("airtime_s"), 2, scale=1e3),
             r["status"] if r["status"] == "ok" else f"failed: {r['error'][:40]}",
         )
     console = Console(file=out, width=160)
@@ -198,6 +216,17 @@ def print_summary(summary: dict[str, Any], *, paths: RunPaths | None, out: TextI
         ))
     else:
         lines.insert(4, "frame: relative (no anchors): maps and tracks in an arbitrary rigid frame")
+    link_head = link_totals(rounds, summary.get("network", {}))
+    head |= {f"link_{k}" if not k.startswith("link_") else k: v for k, v in link_head.items()}
+    if math.isfinite(link_head["link_rate_bps"]):
+        lines.append(
+            f"link {link_head['link_rate_bps'] / 1e6:g} Mbit/s: {link_head['bytes_received'] / 1e6:.3f} MB received, "
+            f"airtime {link_head['airtime_total_s']:.3f} s; per round median {fmt(link_head['bytes_per_round_median'], 0)} "
+            f"bytes, airtime {fmt(link_head['airtime_median_s'], 2, scale=1e3)} ms (max "
+            f"{fmt(link_head['airtime_max_s'], 2, scale=1e3)}), utilisation {fmt(link_head['utilisation_median'], 1, scale=100)} % "
+            f"of the period (max {fmt(link_head['utilisation_max'], 1, scale=100)} %; "
+            f"{int(link_head['rounds_over_period'])} rounds over it)"
+        )
     if paths is not None:
         lines.append(f"recording: {paths.rrd}   (view: rerun {paths.rrd})")
         lines.append(
@@ -206,8 +235,36 @@ def print_summary(summary: dict[str, Any], *, paths: RunPaths | None, out: TextI
         )
     for line in lines:
         console.print(line, highlight=False)
+    if len(rounds) >= SOAK_MIN_ROUNDS:
+        head |= _print_soak(rounds, expected_rounds, console)
     head["tracked_over_raw"] = ratio
     return head
+
+
+def _print_soak(rounds: list[dict[str, Any]], expected: int | None, console: Any) -> dict[str, float]:
+    """The soak table (windows of 10 % of the rounds) and its verdict; return the verdict."""
+    from rich.table import Table
+
+    windows = soak_windows(rounds, expected)
+    table = Table(title="swarmloc run — soak (windows of 10 % of the rounds)", show_lines=False)
+    for col in ("rounds", "RSS MB", "p50 ms", "p99 ms", "lag p99 ms", "lost", "failed", "incomplete"):
+        table.add_column(col, justify="right")
+    for w in windows:
+        table.add_row(
+            f"{int(w['first'])}–{int(w['last'])}", fmt(w["rss_mb"], 1), fmt(w["p50_ms"], 1), fmt(w["p99_ms"], 1),
+            fmt(w["lag_p99_ms"], 1), f"{int(w['lost'])}", f"{int(w['failed'])}", f"{int(w['incomplete'])}",
+        )
+    console.print(table)
+    verdict = soak_verdict(windows, rounds)
+    console.print(
+        f"soak: RSS {fmt(verdict['rss_first_round_mb'], 1)} MB at the first round, growth "
+        f"{fmt(verdict['rss_growth_mb'], 1)} MB from the first window to the last "
+        f"({fmt(verdict['rss_growth_since_first_round_mb'], 1)} MB since the first round); p99 latency last/first window "
+        f"{fmt(verdict['p99_last_over_first'], 2)}; rounds lost {int(verdict['rounds_lost'])}, failed "
+        f"{int(verdict['rounds_failed'])}, incomplete {int(verdict['rounds_incomplete'])}",
+        highlight=False,
+    )
+    return {f"soak_{k}": v for k, v in verdict.items()}
 
 
 def _wait_for_summary(gs: subprocess.Popen[str], paths: RunPaths) -> bool:
@@ -229,10 +286,14 @@ class RunOptions:
     tlog: str | None = None
     summary: str | None = None
     viewer: ViewerOptions = field(default_factory=ViewerOptions)
+    period_s: float | None = None
+    """Overrides the scenario's ``[rounds].period_s`` (both processes get the changed scenario)."""
 
     def __post_init__(self) -> None:
         if self.rounds is not None:
             check_int("--rounds", self.rounds, lo=1)
+        if self.period_s is not None:
+            check_real("--period", self.period_s, lo=0, lo_open=True)
 
 
 def run(opts: RunOptions) -> int:
@@ -251,7 +312,14 @@ def run(opts: RunOptions) -> int:
     paths = RunPaths(scenario.name, rrd=opts.viewer.rrd, tlog=opts.tlog, signing=scenario.network.signing)
     paths.make_keys(scenario.nodes)  # the beacons report like UAVs: a key each
     # A copy of the scenario beside the log: `swarmloc replay RUN.tlog` then needs nothing else.
-    shutil.copyfile(scenario_arg, paths.scenario)
+    if opts.period_s is not None:  # --period: the changed scenario, which both processes then read
+        import tomli_w
+
+        scenario = scenario.updated({"rounds.period_s": opts.period_s})
+        paths.scenario.write_text(tomli_w.dumps(scenario.to_dict()))
+        scenario_arg = str(paths.scenario)
+    else:
+        shutil.copyfile(scenario_arg, paths.scenario)
     silence = max(5.0, 3.0 * scenario.rounds.period_s + 2.0)
     t0 = time.monotonic()
     print(
@@ -298,7 +366,7 @@ def run(opts: RunOptions) -> int:
     if opts.summary:
         shutil.copyfile(paths.summary, opts.summary)
     if not served:  # with --serve it was printed while the viewer stayed up
-        print_summary(summary, paths=paths, out=sys.stdout)
+        print_summary(summary, paths=paths, out=sys.stdout, expected_rounds=opts.rounds or scenario.rounds.count)
     print(f"wall time {time.monotonic() - t0:.1f} s; exit status {code}", flush=True)
     paths.cleanup()
     return code
