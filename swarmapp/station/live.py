@@ -108,6 +108,13 @@ def serve(
 
     first: list[float] = []  # (wall, sim time) of the first round processed
 
+    def beat() -> None:
+        nonlocal last_heartbeat
+        t = time.monotonic()
+        if t - last_heartbeat >= options.heartbeat_period_s:
+            endpoint.heartbeat(system_status=MAV_STATE_ACTIVE)
+            last_heartbeat = t
+
     def handle(rounds: list[AssembledRound]) -> None:
         nonlocal done, next_poll_round, poll_sent_at
         for rnd in rounds:
@@ -117,14 +124,15 @@ def serve(
             if rnd.round >= next_poll_round:
                 next_poll_round = rnd.round + 1
                 poll_sent_at = -math.inf
+            # between rounds too: a station working through a backlog is busy, not silent
+            # (the swarm stops when it hears nothing for its peer timeout)
+            beat()
 
     while not stop.is_set():
         now = time.monotonic()
         if options.on_tick is not None:
             options.on_tick()
-        if now - last_heartbeat >= options.heartbeat_period_s:
-            endpoint.heartbeat(system_status=MAV_STATE_ACTIVE)
-            last_heartbeat = now
+        beat()
         if (
             options.poll_message is not None
             and endpoint.peer is not None

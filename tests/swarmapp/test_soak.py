@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from mavlink_bridge import messages
 from swarmapp.run.runner import print_summary
 from swarmapp.run.soak import soak_verdict, soak_windows
 from swarmapp.station.processor import RoundOutcome
@@ -72,3 +73,54 @@ def test_a_long_run_prints_the_soak_table_and_a_shortened_round_table(rng):
     assert head["link_bytes_received"] == 149 * 3000
     assert head["link_airtime_total_s"] == pytest.approx(149 * 3000 * 8 / 1e6)
     assert head["link_utilisation_median"] == pytest.approx(3000 * 8 / 1e6 / 0.1)
+
+
+class _BacklogEndpoint:
+    """A fake endpoint: one batch holding several whole rounds (a backlog), then the swarm's goodbye."""
+
+    def __init__(self, batch: list) -> None:
+        from mavlink_bridge.framing import LinkStats
+
+        self.stats = LinkStats()
+        self.local_address = ("127.0.0.1", 0)
+        self.peer = ("127.0.0.1", 1)
+        self.batches = [batch, [messages.Heartbeat(system_id=1, component_id=191, system_status=messages.MAV_STATE_POWEROFF)]]
+        self.heartbeats = 0
+
+    def heartbeat(self, **_: object) -> bool:
+        self.heartbeats += 1
+        return True
+
+    def recv_many(self, timeout_s: float) -> list:
+        self.stats.datagrams += 1
+        return self.batches.pop(0) if self.batches else []
+
+
+def test_a_station_working_through_a_backlog_keeps_sending_heartbeats(rng):
+    """The swarm stops when its station is silent for its peer timeout: a busy station must not look silent."""
+    import threading
+
+    from localization.synthetic import noisy_ranges, random_swarm
+    from mavlink_bridge.assembler import RoundAssembler
+    from scenarios.model import load_scenario
+    from swarmapp.station.live import ServeOptions, serve
+    from swarmapp.station.processor import RoundProcessor
+
+    batch = []
+    for k in range(4):
+        truth = random_swarm(12, rng=rng)
+        ranges = noisy_ranges(truth, sigma_m=0.5, retention=1.0, rng=rng)
+        reports = messages.encode_round(k, ranges, np.zeros((12, 12)), np.full((12, 12), 20.0))
+        tr = messages.encode_truth(k, truth, np.zeros((12, 3)), 0.2 * k)
+        batch += [*reports, *tr, messages.round_end(k, 12, reports, tr, sim_time_s=0.2 * k)]
+    endpoint = _BacklogEndpoint(batch)
+    processor = RoundProcessor(load_scenario("tiny"))
+    reason = serve(
+        endpoint, RoundAssembler(timeout_s=1.0), processor,
+        options=ServeOptions(heartbeat_period_s=1e-6), stop=threading.Event(),
+    )
+    assert reason == "the swarm ended its run"
+    assert [o.round for o in processor.summary.rounds] == [0, 1, 2, 3]  # all four from one batch
+    # one per loop turn (2) and one after each round of the backlog (4)
+    assert endpoint.heartbeats >= 2 + 4
+    assert all(o.rss_mb > 1.0 for o in processor.summary.rounds)
