@@ -57,10 +57,6 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-BATCH_FLUSH_BYTES = 64 << 10
-"""The Rerun chunk batcher flushes at this many bytes (its default is 1 MiB): with the
-default the station's memory grew with every round of a long run (docs/results.md, soak)."""
-
 UNCLUSTERED_CLASS_ID = 65535
 """Class id of a placed UAV that belongs to no cluster (class id k = cluster k)."""
 
@@ -468,7 +464,6 @@ class SwarmRecorder:
             recording_id=recording_id,
             default_enabled=bool(sinks),
             send_properties=True,
-            batcher_config=rr.ChunkBatcherConfig(flush_num_bytes=BATCH_FLUSH_BYTES),
         )
         if not sinks:
             logger.warning("no Rerun sink could be opened; the recorder records nothing")
