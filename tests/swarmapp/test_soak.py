@@ -124,3 +124,12 @@ def test_a_station_working_through_a_backlog_keeps_sending_heartbeats(rng):
     # one per loop turn (2) and one after each round of the backlog (4)
     assert endpoint.heartbeats >= 2 + 4
     assert all(o.rss_mb > 1.0 for o in processor.summary.rounds)
+
+
+@pytest.mark.parametrize("period", [0.0, -0.5, math.nan, math.inf])
+def test_run_period_must_be_a_positive_number(period):
+    from swarmapp.run.runner import RunOptions
+    from swarmloc.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="--period must be a finite number > 0"):
+        RunOptions(period_s=period)
