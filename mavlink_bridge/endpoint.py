@@ -51,7 +51,7 @@ MAX_UDP_PAYLOAD = 65507
 ROUND_BYTES_KEPT = 64
 """Rounds whose received bytes the endpoint holds until :meth:`MavlinkEndpoint.take_round_bytes`."""
 
-_LINK_MESSAGES = (messages.RangeReport, messages.Baro, messages.RoundEnd)
+_LINK_MESSAGES = (messages.RangeReport, messages.CompactReport, messages.Baro, messages.RoundEnd)
 """What a round puts on the link (the simulation-only truth travels beside it)."""
 
 

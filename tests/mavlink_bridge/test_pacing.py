@@ -30,11 +30,13 @@ class FakeClock:
         self.slept += dt
 
 
-def _round(rng: np.random.Generator, L: int = 30) -> list[messages.Message]:
+def _round(rng: np.random.Generator, L: int = 30, message: str = "full") -> list[messages.Message]:
     """A seeded round's link messages: the reports and the round end (no truth)."""
     ranges = rng.uniform(1.0, 1500.0, (L, L))
     ranges[rng.random((L, L)) < 0.2] = np.inf
-    reports = messages.encode_round(0, ranges, rng.normal(0, 300, (L, L)), rng.normal(20, 3, (L, L)))
+    reports = messages.encode_round(
+        0, ranges, rng.normal(0, 300, (L, L)), rng.normal(20, 3, (L, L)), message=message
+    )
     truth = messages.encode_truth(0, rng.normal(0, 100, (L, 3)), np.zeros((L, 3)), 1.0)
     return [*reports, messages.round_end(0, L, reports, truth, sim_time_s=1.0)]
 
@@ -63,10 +65,10 @@ def _receive_all(station: MavlinkEndpoint, n: int) -> list[messages.Message]:
     return got
 
 
-@pytest.mark.parametrize("rate_bps, overhead", [(1e6, 0), (250e3, 28)])
-def test_a_seeded_round_takes_the_airtime_its_bytes_need(pair, rng, key, rate_bps, overhead):
+@pytest.mark.parametrize("rate_bps, overhead, message", [(1e6, 0, "full"), (250e3, 28, "full"), (1e6, 0, "compact")])
+def test_a_seeded_round_takes_the_airtime_its_bytes_need(pair, rng, key, rate_bps, overhead, message):
     station, relay, clock = pair
-    msgs = _round(rng)
+    msgs = _round(rng, message=message)
     wire = PacketEncoder(system_id=1, component_id=1, key=key).encode(msgs)  # the same frames, signed: lengths as sent
     with relay(rate_bps, overhead=overhead) as ep:
         t0 = clock()
