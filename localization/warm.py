@@ -157,6 +157,24 @@ class WarmCache:
     rounds: int = 0
     mirror_tested: int = 0
 
+    def seed(self, result: LocalizationResult, ranges: ArrayLike) -> None:
+        """Start from a cold round's map (the station's first rounds, a fallback): its
+        covariance is what the next warm round reuses, rotated into its frame, under the
+        same rules as a warm round's own (a newly localized UAV, churn, age) — instead of
+        computing it again one round later (0.3–0.7 s at L = 1000)."""
+        loc = np.asarray(result.localized, dtype=bool)
+        cov = result.position_cov
+        if loc.sum() < 4 or cov is None or not np.isfinite(cov[loc]).all():
+            return
+        n = loc.size
+        d = np.asarray(ranges, dtype=np.float64)
+        placed = np.isfinite(result.positions[:, 0])
+        both = (np.isfinite(d) | np.isfinite(d.T)) & placed[:, None] & placed[None, :]
+        a, b = np.nonzero(np.triu(both, k=1))
+        self.positions, self.cov, self.gauge = result.positions.copy(), cov.copy(), loc.copy()
+        self.weak = np.zeros(n, dtype=bool)  # the cold path's weak UAVs are not localized already
+        self.links, self.age = np.sort(a.astype(np.int64) * n + b), 0
+
 
 @dataclass
 class _Fit:

@@ -57,6 +57,11 @@ the score's CRLB is computed in a worker process beside the station
 localized count changes by more than 1 %; in between, and while one is computed, the
 last value is used (the swarm's geometry changes by a few % of its links a round)."""
 
+WARM_REACH_M = 15.0
+"""A warm start from the tracks' last positions alone (no velocity yet) when no UAV can be
+farther than this from them: the sparse refinement converges from ~30 m of error, not
+from ~100 m (issue 11's measurement), so half of that, with margin."""
+
 MAX_UAVS_FACTOR = 2
 """A round may hold up to this many times the scenario's swarm size (a swarm that grew)."""
 
@@ -444,9 +449,11 @@ class RoundProcessor:
         if vstd is not None:
             t0 = time.perf_counter()
             try:
-                # a track that never got a velocity (seen once) predicts no better than a new UAV
+                # a track that never got a velocity (seen once) predicts no better than a new
+                # UAV — unless the UAV cannot have gone far since (WARM_REACH_M)
                 pred = tracker.predicted(t)
-                pred[~(vstd < 0.5 * tracker.init_velocity_std_mps)] = np.nan
+                if not self._near_enough(t):
+                    pred[~(vstd < 0.5 * tracker.init_velocity_std_mps)] = np.nan
                 res = warm_localize(
                     ranges, pred, self.options, range_sigma=sigma, cache=self._warm_cache, random_state=rnd.round,
                 )
@@ -461,6 +468,8 @@ class RoundProcessor:
         t0 = time.perf_counter()
         res = localize(ranges, self.options, range_sigma=sigma, random_state=rnd.round, **world)
         self._path_latency["localize.cold"] = time.perf_counter() - t0
+        if self.warm and not world:
+            self._warm_cache.seed(res, ranges)  # the next warm round reuses its covariance
         out.path = f"fallback: {reason}" if reason else "cold"
         return res
 
@@ -472,7 +481,15 @@ class RoundProcessor:
         if tracker is None or tracker.t_s is None or t < tracker.t_s or len(tracker.track_ids) < 4:
             return None
         vstd = tracker.velocity_std_mps
-        return vstd if np.nanmedian(vstd) < 0.5 * tracker.init_velocity_std_mps else None
+        return vstd if np.nanmedian(vstd) < 0.5 * tracker.init_velocity_std_mps or self._near_enough(t) else None
+
+    def _near_enough(self, t: float) -> bool:
+        """Since the tracks' last update no UAV can have moved more than ``WARM_REACH_M``
+        (the scenario's speed × the time): their last positions are a warm start even
+        without velocities (the second round of a run)."""
+        return self.tracker is not None and self.tracker.t_s is not None and (
+            self.prior_speed * (t - self.tracker.t_s) <= WARM_REACH_M
+        )
 
     def _at_epoch(self, rnd: AssembledRound, t: float) -> tuple[np.ndarray, Any]:
         """The round's ranges at its start and their σ (issue 17).

@@ -21,7 +21,7 @@ def _scenario(*, warm: bool = True):
     return dataclasses.replace(sc, localization=loc, ranging=dataclasses.replace(sc.ranging, timing="snapshot"))
 
 
-def _assembled(r: int, truth: np.ndarray, rng: np.random.Generator) -> AssembledRound:
+def _assembled(r: int, truth: np.ndarray, rng: np.random.Generator, t: float | None = None) -> AssembledRound:
     n = len(truth)
     ranges = measured_ranges(truth, knn_graph(truth, 12), sigma_m=SIGMA, rng=rng)
     nan = np.full((n, n), np.nan)
@@ -31,7 +31,7 @@ def _assembled(r: int, truth: np.ndarray, rng: np.random.Generator) -> Assembled
         reports_expected=n, reports_received=n, links_expected=links, links_received=links,
         duplicates=0, complete=True, timed_out=False, truth_positions=truth,
         truth_velocities=np.zeros_like(truth), truth_expected=None, truth_received=0,
-        sim_time_s=float(r), first_seen_s=0.0, last_seen_s=0.0,
+        sim_time_s=float(r) if t is None else t, first_seen_s=0.0, last_seen_s=0.0,
     )
 
 
@@ -45,12 +45,22 @@ def test_rounds_after_the_tracks_move_go_warm(rng: np.random.Generator) -> None:
     p, v = _swarm(rng)
     proc = RoundProcessor(_scenario())
     outs = [proc.process(_assembled(r, p + v * r, rng)) for r in range(6)]
-    # round 0 opens the tracks, round 1 gives them velocities: from round 2 on, warm
-    assert [o.path for o in outs] == ["cold", "cold", "warm", "warm", "warm", "warm"]
-    assert proc.summary.paths["warm"] == 4 and proc.summary.paths["fallback"] == 0
+    # round 0 opens the tracks; a second later no UAV can be more than 10.5 m from them
+    # (WARM_REACH_M): round 1 starts warm from their positions, later rounds from the motion
+    assert [o.path for o in outs] == ["cold", "warm", "warm", "warm", "warm", "warm"]
+    assert proc.summary.paths["warm"] == 5 and proc.summary.paths["fallback"] == 0
     assert "warm" in outs[-1].progress_line() and "localize.warm" in outs[-1].latency_s
-    for o in outs[2:]:  # the warm maps are as good as the bound says
+    for o in outs[1:]:  # the warm maps are as good as the bound says
         assert o.localized >= 36 and o.rmse_raw_m < 1.5 * o.crlb_m
+
+
+def test_tracks_without_velocities_wait_when_the_uavs_may_have_gone_far(rng: np.random.Generator) -> None:
+    p, v = _swarm(rng)
+    proc = RoundProcessor(_scenario())
+    # rounds 3 s apart: 31.5 m at the scenario's speed, beyond WARM_REACH_M — round 1 is cold,
+    # and round 2 (velocities known) warm
+    outs = [proc.process(_assembled(r, p + v * 3.0 * r, rng, t=3.0 * r)) for r in range(3)]
+    assert [o.path for o in outs] == ["cold", "cold", "warm"]
 
 
 def test_warm_false_keeps_every_round_cold(rng: np.random.Generator) -> None:
