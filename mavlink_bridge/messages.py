@@ -215,6 +215,24 @@ class Poll:
         set_(self, "data_to_pilot_db", _check_real(o, "data_to_pilot_db", self.data_to_pilot_db, f32=True))
 
 
+def _check_links(report: Any, o: str, max_n: int) -> tuple[np.ndarray, np.ndarray]:
+    """A report's header (round, rx, chunk: set on it) and its tx ids and ranges, checked
+    alike for every report message; returns (tx, range_m)."""
+    set_ = object.__setattr__
+    set_(report, "round", _check_int(o, "round", report.round, 0, MAX_ROUND))
+    set_(report, "rx", _check_int(o, "rx", report.rx, 0, MAX_UAV_ID))
+    set_(report, "chunk", _check_int(o, "chunk", report.chunk, 0, 65535))
+    tx = _check_ids(o, "tx", report.tx, max_n=max_n)
+    if np.any(tx == report.rx):
+        raise ProtocolError(f"{o}.tx must not contain rx={report.rx}; got {describe(tx)}")
+    rng = _check_float_array(o, "range_m", report.range_m, (tx.shape[0],))
+    if np.any(np.isnan(rng)) or np.any(rng < 0.0) or np.any(np.isfinite(rng) & (rng > MAX_RANGE_M)):
+        raise ProtocolError(
+            f"{o}.range_m must hold ranges in [0, {MAX_RANGE_M:g}] m or inf (missing); got {describe(rng)}"
+        )
+    return tx, rng
+
+
 @dataclass(frozen=True, eq=False)
 class RangeReport:
     """Links measured by one receiver in one round (``SWARM_RANGE_REPORT``).
@@ -252,19 +270,8 @@ class RangeReport:
     def __post_init__(self) -> None:
         o = "RangeReport"
         set_ = object.__setattr__
-        set_(self, "round", _check_int(o, "round", self.round, 0, MAX_ROUND))
-        set_(self, "rx", _check_int(o, "rx", self.rx, 0, MAX_UAV_ID))
-        set_(self, "chunk", _check_int(o, "chunk", self.chunk, 0, 65535))
-        tx = _check_ids(o, "tx", self.tx, max_n=LINKS_PER_REPORT)
-        if np.any(tx == self.rx):
-            raise ProtocolError(f"{o}.tx must not contain rx={self.rx}; got {describe(tx)}")
+        tx, rng = _check_links(self, o, LINKS_PER_REPORT)
         n = tx.shape[0]
-        rng = _check_float_array(o, "range_m", self.range_m, (n,))
-        if np.any(np.isnan(rng)) or np.any(rng < 0.0) or np.any(np.isfinite(rng) & (rng > MAX_RANGE_M)):
-            raise ProtocolError(
-                f"{o}.range_m must hold ranges in [0, {MAX_RANGE_M:g}] m or inf (missing); "
-                f"got {describe(rng)}"
-            )
         quality = np.asarray(self.quality)
         if quality.shape != (n,) or quality.dtype.kind not in "iu" or (
             n and (quality.min() < 0 or quality.max() > 255)
@@ -315,19 +322,8 @@ class CompactReport:
     def __post_init__(self) -> None:
         o = "CompactReport"
         set_ = object.__setattr__
-        set_(self, "round", _check_int(o, "round", self.round, 0, MAX_ROUND))
-        set_(self, "rx", _check_int(o, "rx", self.rx, 0, MAX_UAV_ID))
-        set_(self, "chunk", _check_int(o, "chunk", self.chunk, 0, 65535))
-        tx = _check_ids(o, "tx", self.tx, max_n=LINKS_PER_COMPACT)
-        if np.any(tx == self.rx):
-            raise ProtocolError(f"{o}.tx must not contain rx={self.rx}; got {describe(tx)}")
+        tx, rng = _check_links(self, o, LINKS_PER_COMPACT)
         n = tx.shape[0]
-        rng = _check_float_array(o, "range_m", self.range_m, (n,))
-        if np.any(np.isnan(rng)) or np.any(rng < 0.0) or np.any(np.isfinite(rng) & (rng > MAX_RANGE_M)):
-            raise ProtocolError(
-                f"{o}.range_m must hold ranges in [0, {MAX_RANGE_M:g}] m or inf (missing); "
-                f"got {describe(rng)}"
-            )
         set_(self, "tx", tx)
         set_(self, "range_m", rng)
         set_(self, "snr_db", _check_float_array(o, "snr_db", self.snr_db, (n,)))
