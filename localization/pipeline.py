@@ -57,6 +57,11 @@ FIX_K = 6
 # A start whose RMS residual is within this many σ is refined first, as is.
 GOOD_START_RMS = 10.0
 ENOUGH_PLACED = 0.95
+COLDSTART_RETRIES = 2
+"""A patch cold start that placed fewer than ``ENOUGH_PLACED`` of its component is run
+again with other random draws, up to this many times, and the one that placed most
+kept. Measured on a station round of `flat-knn` (200 UAVs, the motion-corrected ranges
+of round 2): 2 of 6 seeds placed 53 UAVs and stalled, the others all 200."""
 SMALL_SWARM = 100
 """Up to this many UAVs the EDM start is tried before the patch start (it is cheaper)."""
 
@@ -751,8 +756,17 @@ def localize(
             out_clusters.append(comp)
             return local
         if method == "patch-sync":
+            sub_sigma = np.broadcast_to(sig, d.shape)[np.ix_(comp, comp)]
             with clock("coldstart"):
-                local, cs = patch_sync_map(sub, np.broadcast_to(sig, d.shape)[np.ix_(comp, comp)], rng=rng)
+                local, cs = patch_sync_map(sub, sub_sigma, rng=rng)
+                for retry in range(1, COLDSTART_RETRIES + 1):
+                    if cs.get("placed", len(comp)) >= ENOUGH_PLACED * len(comp):
+                        break
+                    # stuck: the patches' random rigidity draws decide which weak patch is
+                    # kept, and one kept can stall the growth — other draws, the best kept
+                    again, cs2 = patch_sync_map(sub, sub_sigma, rng=np.random.default_rng([seed, retry]))
+                    if cs2.get("placed", 0) > cs.get("placed", 0):
+                        local, cs = again, {**cs2, "retries": retry}
             info.setdefault("coldstart", []).append({k: v for k, v in cs.items() if k not in ("weak_joins", "late")})
             method_weak[:] = cs.get("weak_joins", [])
             method_hard[0] = cs.get("late")
