@@ -85,7 +85,7 @@ import numpy as np
 
 from otfs.budget import pilot_snr_db
 from otfs.config import SPEED_OF_LIGHT, OtfsConfig
-from otfs.link import LinkResults, simulate_links
+from otfs.link import LinkResults, check_link_inputs, simulate_links
 from swarmloc.errors import ConfigError, describe
 
 __all__ = [
@@ -564,20 +564,10 @@ def sample_links(
     cfg = OtfsConfig() if cfg is None else cfg
     if not isinstance(cfg, OtfsConfig):
         raise ConfigError(f"sample_links: cfg must be an OtfsConfig; got {describe(cfg)}")
-    if not isinstance(rng, np.random.Generator):
-        raise ConfigError(f"sample_links: rng must be a numpy.random.Generator; got {describe(rng)}")
     tables = default_tables() if tables is None else tables
     check_config(cfg, tables)
-    d = _check_1d("sample_links: distances_m", distances_m)
-    v = _check_1d("sample_links: radial_speeds_mps", radial_speeds_mps, d.shape[0])
-    if np.any(d < 0):
-        raise ConfigError(f"sample_links: distances_m must be >= 0; got min {d.min()!r}")
+    d, v = check_link_inputs("sample_links", distances_m, radial_speeds_mps, cfg, rng)
     vmax = cfg.max_speed_mps
-    if np.any(np.abs(v) > vmax):
-        raise ConfigError(
-            f"sample_links: |radial_speeds_mps| must be <= {vmax:.0f} m/s (Doppler window "
-            f"of ±{cfg.doppler_window_bins} bins); got max {np.abs(v).max():.1f}"
-        )
     sl = _slice(tables, float(cfg.data_to_pilot_db))
     n = d.shape[0]
 
@@ -631,16 +621,6 @@ def _bit_errors(sl: _Slice, cell: np.ndarray, j: np.ndarray, lut: tuple[np.ndarr
     jt = np.clip(tail * np.float32(_U_SCALE), 0, _U_SCALE - 1).astype(np.int32)
     errors = np.maximum(np.rint(_draw(sl.bits_q, cell, jt, lut)), 1.0)
     return np.where(clean, 0, errors).astype(np.int64)
-
-
-def _check_1d(name: str, arr: object, n: int | None = None) -> np.ndarray:
-    a = np.asarray(arr, dtype=float)
-    if a.ndim != 1 or (n is not None and a.shape[0] != n):
-        want = "a 1-D array" if n is None else f"a 1-D array of length {n}"
-        raise ConfigError(f"{name} must be {want}; got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ConfigError(f"{name} must be finite; got {describe(a)}")
-    return a
 
 
 # ---- regeneration: `swarmloc calibrate`, or `python -m otfs.abstract` ----------------------

@@ -205,6 +205,28 @@ def _check_1d(name: str, arr: np.ndarray, n: int | None = None) -> np.ndarray:
     return a
 
 
+def check_link_inputs(
+    caller: str, distances_m: object, radial_speeds_mps: object, cfg: object, rng: object
+) -> tuple[np.ndarray, np.ndarray]:
+    """The checks every link model makes of its inputs (``simulate_links`` and the
+    abstraction, ``otfs.abstract.sample_links``); returns the distances and speeds."""
+    if not isinstance(cfg, OtfsConfig):
+        raise ConfigError(f"{caller}: cfg must be an OtfsConfig; got {describe(cfg)}")
+    if not isinstance(rng, np.random.Generator):
+        raise ConfigError(f"{caller}: rng must be a numpy.random.Generator; got {describe(rng)}")
+    d = _check_1d(f"{caller}: distances_m", distances_m)
+    v = _check_1d(f"{caller}: radial_speeds_mps", radial_speeds_mps, d.shape[0])
+    if np.any(d < 0):
+        raise ConfigError(f"{caller}: distances_m must be >= 0; got min {d.min()!r}")
+    vmax = cfg.max_speed_mps
+    if np.any(np.abs(v) > vmax):
+        raise ConfigError(
+            f"{caller}: |radial_speeds_mps| must be <= {vmax:.0f} m/s (Doppler window "
+            f"of ±{cfg.doppler_window_bins} bins); got max {np.abs(v).max():.1f}"
+        )
+    return d, v
+
+
 def simulate_frames(
     residual_bins: np.ndarray,
     doppler_bins: np.ndarray,
@@ -319,22 +341,7 @@ def simulate_links(
     LinkResults
     """
     cfg = OtfsConfig() if cfg is None else cfg
-    if not isinstance(cfg, OtfsConfig):
-        raise ConfigError(f"simulate_links: cfg must be an OtfsConfig; got {describe(cfg)}")
-    if not isinstance(rng, np.random.Generator):
-        raise ConfigError(
-            f"simulate_links: rng must be a numpy.random.Generator; got {describe(rng)}"
-        )
-    d = _check_1d("simulate_links: distances_m", distances_m)
-    v = _check_1d("simulate_links: radial_speeds_mps", radial_speeds_mps, d.shape[0])
-    if np.any(d < 0):
-        raise ConfigError(f"simulate_links: distances_m must be >= 0; got min {d.min()!r}")
-    vmax = cfg.max_speed_mps
-    if np.any(np.abs(v) > vmax):
-        raise ConfigError(
-            f"simulate_links: |radial_speeds_mps| must be <= {vmax:.0f} m/s (Doppler window "
-            f"of ±{cfg.doppler_window_bins} bins); got max {np.abs(v).max():.1f}"
-        )
+    d, v = check_link_inputs("simulate_links", distances_m, radial_speeds_mps, cfg, rng)
     _check_chunk(chunk_size)
     if workers is None:
         workers = min(2, os.cpu_count() or 1)
