@@ -112,6 +112,35 @@ class AssembledRound:
     superseded: bool = False
     baro_altitude_m: np.ndarray | None = None
 
+    @classmethod
+    def from_ranges(
+        cls,
+        round_idx: int,
+        ranges: np.ndarray,
+        *,
+        truth_positions: np.ndarray | None = None,
+        sim_time_s: float | None = None,
+        links: int | None = None,
+    ) -> AssembledRound:
+        """A round as if every report of an (L, L) ``[rx, tx]`` range matrix had arrived
+        (one per receiver, no Doppler or SNR, quality 1), for feeding
+        :class:`~swarmapp.station.processor.RoundProcessor` without a wire (studies,
+        tests). ``links`` (default: the finite off-diagonal entries) is what ``RoundEnd``
+        announced and what arrived; without ``sim_time_s`` the round has no ``RoundEnd``
+        (incomplete, timed out), as when it was lost."""
+        n = ranges.shape[0]
+        nan = np.full((n, n), np.nan)
+        count = int(np.isfinite(ranges).sum() - np.isfinite(np.diag(ranges)).sum()) if links is None else links
+        ended = sim_time_s is not None
+        return cls(
+            round=round_idx, num_uavs=n, ranges=ranges, doppler_hz=nan, snr_db=nan,
+            quality=np.ones((n, n), np.uint8), reports_expected=n, reports_received=n,
+            links_expected=count, links_received=count, duplicates=0, complete=ended, timed_out=not ended,
+            truth_positions=truth_positions,
+            truth_velocities=None if truth_positions is None else np.zeros_like(truth_positions),
+            truth_expected=None, truth_received=0, sim_time_s=sim_time_s, first_seen_s=0.0, last_seen_s=0.0,
+        )
+
     @property
     def reports_lost(self) -> int | None:
         """Reports announced but not received (``None`` without ``RoundEnd``)."""

@@ -36,14 +36,7 @@ def _rounds(n: int, rng: np.random.Generator, *, L: int = 12) -> list[tuple[np.n
 
 def _assembled(r: int, ranges: np.ndarray, truth: np.ndarray | None, *, sim_time: float | None) -> AssembledRound:
     L = ranges.shape[0]
-    nan = np.full((L, L), np.nan)
-    return AssembledRound(
-        round=r, num_uavs=L, ranges=ranges, doppler_hz=nan, snr_db=nan, quality=np.ones((L, L), np.uint8),
-        reports_expected=L, reports_received=L, links_expected=L * (L - 1), links_received=L * (L - 1),
-        duplicates=0, complete=sim_time is not None, timed_out=sim_time is None,
-        truth_positions=truth, truth_velocities=None if truth is None else np.zeros_like(truth),
-        truth_expected=None, truth_received=0, sim_time_s=sim_time, first_seen_s=0.0, last_seen_s=0.0,
-    )
+    return AssembledRound.from_ranges(r, ranges, truth_positions=truth, sim_time_s=sim_time, links=L * (L - 1))
 
 
 def _lone(r: int, L: int = 12) -> AssembledRound:

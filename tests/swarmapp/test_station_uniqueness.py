@@ -15,16 +15,7 @@ PERIOD = SCENARIO.rounds.period_s
 
 
 def _assembled(r: int, ranges: np.ndarray, truth: np.ndarray) -> AssembledRound:
-    n = ranges.shape[0]
-    nan = np.full((n, n), np.nan)
-    links = int(np.isfinite(ranges).sum() - n)
-    return AssembledRound(
-        round=r, num_uavs=n, ranges=ranges, doppler_hz=nan, snr_db=nan, quality=np.ones((n, n), np.uint8),
-        reports_expected=n, reports_received=n, links_expected=links, links_received=links,
-        duplicates=0, complete=True, timed_out=False, truth_positions=truth,
-        truth_velocities=np.zeros_like(truth), truth_expected=None, truth_received=0,
-        sim_time_s=r * PERIOD, first_seen_s=0.0, last_seen_s=0.0,
-    )
+    return AssembledRound.from_ranges(r, ranges, truth_positions=truth, sim_time_s=r * PERIOD)
 
 
 def _on_three_links(ranges: np.ndarray, uav: int) -> np.ndarray:

@@ -22,17 +22,8 @@ def _scenario(*, warm: bool = True):
 
 
 def _assembled(r: int, truth: np.ndarray, rng: np.random.Generator, t: float | None = None) -> AssembledRound:
-    n = len(truth)
     ranges = measured_ranges(truth, knn_graph(truth, 12), sigma_m=SIGMA, rng=rng)
-    nan = np.full((n, n), np.nan)
-    links = int(np.isfinite(ranges).sum() - n)
-    return AssembledRound(
-        round=r, num_uavs=n, ranges=ranges, doppler_hz=nan, snr_db=nan, quality=np.ones((n, n), np.uint8),
-        reports_expected=n, reports_received=n, links_expected=links, links_received=links,
-        duplicates=0, complete=True, timed_out=False, truth_positions=truth,
-        truth_velocities=np.zeros_like(truth), truth_expected=None, truth_received=0,
-        sim_time_s=float(r) if t is None else t, first_seen_s=0.0, last_seen_s=0.0,
-    )
+    return AssembledRound.from_ranges(r, ranges, truth_positions=truth, sim_time_s=float(r) if t is None else t)
 
 
 def _swarm(rng: np.random.Generator, n: int = 40) -> tuple[np.ndarray, np.ndarray]:
