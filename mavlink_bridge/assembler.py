@@ -119,6 +119,7 @@ class AssembledRound:
         ranges: np.ndarray,
         *,
         truth_positions: np.ndarray | None = None,
+        truth_velocities: np.ndarray | None = None,
         sim_time_s: float | None = None,
         links: int | None = None,
     ) -> AssembledRound:
@@ -127,7 +128,8 @@ class AssembledRound:
         :class:`~swarmapp.station.processor.RoundProcessor` without a wire (studies,
         tests). ``links`` (default: the finite off-diagonal entries) is what ``RoundEnd``
         announced and what arrived; without ``sim_time_s`` the round has no ``RoundEnd``
-        (incomplete, timed out), as when it was lost."""
+        (incomplete, timed out), as when it was lost. ``truth_velocities`` defaults to
+        zeros where there is truth."""
         n = ranges.shape[0]
         nan = np.full((n, n), np.nan)
         count = int(np.isfinite(ranges).sum() - np.isfinite(np.diag(ranges)).sum()) if links is None else links
@@ -137,7 +139,10 @@ class AssembledRound:
             quality=np.ones((n, n), np.uint8), reports_expected=n, reports_received=n,
             links_expected=count, links_received=count, duplicates=0, complete=ended, timed_out=not ended,
             truth_positions=truth_positions,
-            truth_velocities=None if truth_positions is None else np.zeros_like(truth_positions),
+            truth_velocities=(
+                truth_velocities if truth_velocities is not None
+                else None if truth_positions is None else np.zeros_like(truth_positions)
+            ),
             truth_expected=None, truth_received=0, sim_time_s=sim_time_s, first_seen_s=0.0, last_seen_s=0.0,
         )
 

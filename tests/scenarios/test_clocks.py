@@ -144,7 +144,6 @@ def test_the_station_removes_the_clocks_before_localizing() -> None:
     vel = np.zeros_like(truth)
     clocks, air = ClockModel.from_scenario(sc), sc.rng("air")
     station, unaware = RoundProcessor(sc), RoundProcessor(base)
-    nan = np.full((n, n), np.nan)
     for r in range(6):
         clocks.advance(r * period)
         slot = slot_times(r, n, 57.9e-6)
@@ -152,12 +151,8 @@ def test_the_station_removes_the_clocks_before_localizing() -> None:
         links = int(np.isfinite(m.ranges).sum() - n)
 
         def rnd(r=r, m=m, links=links):
-            return AssembledRound(
-                round=r, num_uavs=n, ranges=m.ranges, doppler_hz=nan, snr_db=nan,
-                quality=np.ones((n, n), np.uint8), reports_expected=n, reports_received=n,
-                links_expected=links, links_received=links, duplicates=0, complete=True,
-                timed_out=False, truth_positions=truth, truth_velocities=vel, truth_expected=None,
-                truth_received=0, sim_time_s=r * period, first_seen_s=0.0, last_seen_s=0.0,
+            return AssembledRound.from_ranges(
+                r, m.ranges, truth_positions=truth, truth_velocities=vel, sim_time_s=r * period, links=links
             )
 
         out, blind = station.process(rnd()), unaware.process(rnd())

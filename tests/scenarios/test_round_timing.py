@@ -66,16 +66,7 @@ def test_bad_slots_and_shapes_are_one_clear_error() -> None:
 
 
 def _round(r: int, ranges: np.ndarray, truth: np.ndarray, vel: np.ndarray, period: float) -> AssembledRound:
-    n = ranges.shape[0]
-    nan = np.full((n, n), np.nan)
-    links = int(np.isfinite(ranges).sum() - n)
-    return AssembledRound(
-        round=r, num_uavs=n, ranges=ranges, doppler_hz=nan, snr_db=nan, quality=np.ones((n, n), np.uint8),
-        reports_expected=n, reports_received=n, links_expected=links, links_received=links,
-        duplicates=0, complete=True, timed_out=False, truth_positions=truth,
-        truth_velocities=vel, truth_expected=None, truth_received=0,
-        sim_time_s=r * period, first_seen_s=0.0, last_seen_s=0.0,
-    )
+    return AssembledRound.from_ranges(r, ranges, truth_positions=truth, truth_velocities=vel, sim_time_s=r * period)
 
 
 @pytest.mark.parametrize("compensate", [True, False])
