@@ -49,15 +49,22 @@ def error_scale(scenario: Any) -> float:
     few thousandths of a kilometre-wide swarm: drawn true to scale it hides under the
     UAV's dot. Magnified so that σ spans ~4 % of the volume's diagonal, a shell and
     an arrow are a few dots wide; rounded down to 1-2-5 so the title reads plainly.
+    A dense swarm caps it: a 3σ shell at most as wide as the UAVs' typical spacing
+    ((volume / L)^(1/3)), so that 1000 UAVs 95 m apart are not drawn under 300 m rings.
     """
     try:
-        diagonal = math.dist((0.0, 0.0, 0.0), tuple(scenario.volume.box_m))
-        raw = 0.04 * diagonal / float(scenario.localization.range_sigma_m)
+        box = tuple(float(x) for x in scenario.volume.box_m)
+        sigma = float(scenario.localization.range_sigma_m)
+        raw = 0.04 * math.dist((0.0, 0.0, 0.0), box) / sigma
+        spacing = (math.prod(box) / max(int(scenario.size), 1)) ** (1.0 / 3.0)
+        raw = min(raw, spacing / (3.0 * sigma))
     except (AttributeError, TypeError, ValueError, ZeroDivisionError):
         return 1.0
     if not math.isfinite(raw) or raw <= 1.0:
         return 1.0
     decade = 10.0 ** math.floor(math.log10(raw))
+    if decade > raw:  # log10 rounded up across a power of ten
+        decade /= 10.0
     return max(m * decade for m in (1.0, 2.0, 5.0) if m * decade <= raw)
 
 

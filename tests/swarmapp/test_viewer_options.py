@@ -40,3 +40,7 @@ def test_error_scale_is_1_2_5_and_grows_with_the_swarm_over_the_ranging_sigma() 
     assert default == 100.0
     assert error_scale(load_scenario("tiny")) in {1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0}
     assert error_scale(object()) == 1.0  # nothing to go by: true scale
+    # 1000 UAVs ~95 m apart (sigma 0.5 m): the volume alone says 200, the spacing caps it at 50
+    big = load_scenario("swarm-1000")
+    assert error_scale(big) == 50.0
+    assert 3 * big.localization.range_sigma_m * error_scale(big) <= (3000 * 3000 * 300 / 1000) ** (1 / 3)
