@@ -73,7 +73,8 @@ the per-UAV misfit and mirror tests' (:mod:`localization.verify`)."""
 
 def residual_scale(z: ArrayLike, cap: float = SIGMA_SLACK) -> float:
     """The residuals' robust scale in units of σ, ``1.4826 · median |z|``, clipped to
-    [1, ``cap``]: how much wider than σ the bulk of the residuals is."""
+    [1, ``cap``]: how much wider than σ the bulk of the residuals is (``cap=np.inf``:
+    the scale the misfit and mirror tests judge residuals on)."""
     a = np.abs(np.asarray(z, dtype=np.float64))
     a = a[np.isfinite(a)]
     if not a.size:

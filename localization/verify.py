@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .crlb import position_covariance
-from .refine import OUTLIER_Z, fit_is_plausible
+from .refine import OUTLIER_Z, fit_is_plausible, residual_scale
 from .rigidity import rigid_components
 from .sync import contradicted
 from .uniqueness import uniqueness
@@ -273,7 +273,7 @@ def check_solution(
         s = sigma[main[i], main[j]]
         z = (np.linalg.norm(x[i] - x[j], axis=1) - r) / s
         # σ may be set a little optimistic: judge misfits on the robust residual scale
-        scale = max(1.0, 1.4826 * float(np.median(np.abs(z))))
+        scale = residual_scale(z, cap=np.inf)
         bad = np.abs(z) > OUTLIER_Z * scale
         nbad = np.bincount(i[bad], minlength=main.size) + np.bincount(j[bad], minlength=main.size)
         deg = sub.sum(axis=1)

@@ -410,7 +410,7 @@ def _misfits(fit: _Fit, i: NDArray[np.intp], j: NDArray[np.intp], n: int, robust
     deg = np.bincount(i[fit.keep], minlength=n) + np.bincount(j[fit.keep], minlength=n)
     chi = np.bincount(i, z2, n) + np.bincount(j, z2, n)
     bad_chi = (deg > 0) & (chi > chi2.isf(PER_UAV_QUANTILE, np.maximum(deg, 1)))
-    scale = max(1.0, 1.4826 * float(np.median(np.abs(fit.z[fit.keep]))))
+    scale = residual_scale(fit.z[fit.keep], cap=np.inf)
     bad = np.abs(fit.z) > OUTLIER_Z * scale
     nbad = np.bincount(i[bad], minlength=n) + np.bincount(j[bad], minlength=n)
     alldeg = np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
@@ -427,7 +427,7 @@ def _off_prediction(x0: NDArray[np.float64], links: _Links) -> NDArray[np.intp]:
         return np.zeros(0, dtype=np.intp)
     a, b = links.i[use], links.j[use]
     z = np.abs((np.linalg.norm(x0[a] - x0[b], axis=1) - links.r[use]) / links.s[use])
-    scale = max(1.0, 1.4826 * float(np.median(z)))  # the prediction's own error, in σ
+    scale = residual_scale(z, cap=np.inf)  # the prediction's own error, in σ
     gross = z > 2.0 * OUTLIER_Z * scale
     n = len(x0)
     deg = np.bincount(a, minlength=n) + np.bincount(b, minlength=n)
@@ -512,7 +512,7 @@ def _verdict(
         comps = [fitted[c] for c in local]
     main = np.flatnonzero(status[fitted] == "unique")
     zk = (np.linalg.norm(x[ik] - x[jk], axis=1) - r[keep]) / s[keep]
-    scale = max(1.0, 1.4826 * float(np.median(np.abs(zk))))  # as the cold checks judge it
+    scale = residual_scale(zk, cap=np.inf)  # as the cold checks judge it
     deg = np.bincount(ik, minlength=fitted.size) + np.bincount(jk, minlength=fitted.size)
     gap = _mirror_gaps(cache, n, fitted, x, ik, jk, r[keep], s[keep], main) / scale**2
     twin = (gap < DECISIVE_CHI2) & (deg[main] >= 4)

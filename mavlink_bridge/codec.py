@@ -210,7 +210,9 @@ def _time_code(seconds: float) -> int:
 # --------------------------------------------------------------------------- bulk payloads
 
 
-def _fill_reports(rec: np.ndarray, objs: Sequence[RangeReport]) -> None:
+def _fill_report_header(rec: np.ndarray, objs: Sequence[RangeReport | CompactReport]) -> tuple[np.ndarray, np.ndarray]:
+    """Round, rx, chunk and count of each report; returns the (message, slot) index of
+    every link, in the order of the reports' concatenated arrays."""
     n = len(objs)
     counts = np.fromiter((o.tx.shape[0] for o in objs), dtype=np.int64, count=n)
     rec["round"] = [o.round for o in objs]
@@ -219,6 +221,11 @@ def _fill_reports(rec: np.ndarray, objs: Sequence[RangeReport]) -> None:
     rec["count"] = counts
     rows = np.repeat(np.arange(n), counts)
     cols = np.arange(rows.shape[0]) - np.repeat(np.cumsum(counts) - counts, counts)
+    return rows, cols
+
+
+def _fill_reports(rec: np.ndarray, objs: Sequence[RangeReport]) -> None:
+    rows, cols = _fill_report_header(rec, objs)
     rec["tx"][rows, cols] = np.concatenate([o.tx for o in objs])
     rec["range"][rows, cols] = _range_to_code(np.concatenate([o.range_m for o in objs]))
     rec["doppler"][rows, cols] = _saturating_code(
@@ -231,15 +238,8 @@ def _fill_reports(rec: np.ndarray, objs: Sequence[RangeReport]) -> None:
 
 
 def _fill_compact(rec: np.ndarray, objs: Sequence[CompactReport]) -> None:
-    n = len(objs)
-    counts = np.fromiter((o.tx.shape[0] for o in objs), dtype=np.int64, count=n)
-    rec["round"] = [o.round for o in objs]
-    rec["rx"] = [o.rx for o in objs]
-    rec["chunk"] = [o.chunk for o in objs]
-    rec["count"] = counts
+    rows, cols = _fill_report_header(rec, objs)
     links = rec["links"].view(COMPACT_LINK)  # (n, 49): the packed links, in place
-    rows = np.repeat(np.arange(n), counts)
-    cols = np.arange(rows.shape[0]) - np.repeat(np.cumsum(counts) - counts, counts)
     links["tx"][rows, cols] = np.concatenate([o.tx for o in objs])
     links["range"][rows, cols] = _compact_range_code(np.concatenate([o.range_m for o in objs]))
     links["snr"][rows, cols] = _saturating_code(
