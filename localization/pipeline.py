@@ -64,6 +64,14 @@ kept. Measured on a station round of `flat-knn` (200 UAVs, the motion-corrected 
 of round 2): 2 of 6 seeds placed 53 UAVs and stalled, the others all 200."""
 SMALL_SWARM = 100
 """Up to this many UAVs the EDM start is tried before the patch start (it is cheaper)."""
+SPARSE_DENSITY = 0.2
+"""Above ``SMALL_SWARM`` UAVs, a component with fewer than this fraction of its pairs
+measured gets the clustered methods' map ("proposed", "proposed-fix") only if the patch
+cold start fails: on such graphs (radio-limited or k-nearest, 0.03–0.17 of the pairs in
+``swarmloc bench geometry``) it was never a good start, and its completions and merges
+were ~20 % of ``localize``. The clusters are still found and reported; the merge's
+public nodes are reported only when the map is built. The compact-cube bench (retention
+≥ 0.3) is above it."""
 
 
 @dataclass(frozen=True)
@@ -359,6 +367,7 @@ def _refine_component(
     rng: np.random.Generator,
     weak_joins: list[NDArray[np.intp]] = (),  # type: ignore[assignment]
     hard_method: NDArray[np.bool_] | None = None,
+    method_later: Callable[[], NDArray[np.float64]] | None = None,
 ) -> tuple[NDArray[np.float64], dict[str, object]]:
     """Refine one rigid component, restarting from other maps when the fit folds.
 
@@ -370,7 +379,9 @@ def _refine_component(
     completion + MDS; then MDS-MAP. A start may leave nodes unplaced (NaN): it is then
     refined on the nodes it placed. The first fit that places every node and passes
     :func:`fit_is_plausible` is kept; else the plausible one that places most, else
-    the lowest cost per link.
+    the lowest cost per link. ``method_later`` (``local`` is then NaN): the method's map
+    is built only when a start after the patch cold start asks for it
+    (:data:`SPARSE_DENSITY`).
     """
     n = sub.shape[0]
     i, j, r = edge_list(sub)
@@ -407,6 +418,9 @@ def _refine_component(
         return pos
 
     def edm_or_method() -> list[tuple[str, NDArray[np.float64]]]:
+        nonlocal local
+        if method_later is not None:
+            local = method_later()
         cands = [("edm", edm_map())]
         if np.isfinite(local).all() and method != "patch-sync":
             cands.append(("method", local))
@@ -749,7 +763,11 @@ def localize(
         with clock("mds"):
             return [classical_mds(f) for f in full]
 
-    def method_map(sub: NDArray[np.float64], comp: NDArray[np.intp]) -> NDArray[np.float64]:
+    def method_map(
+        sub: NDArray[np.float64], comp: NDArray[np.intp], *, lazy: bool = False
+    ) -> NDArray[np.float64] | Callable[[], NDArray[np.float64]]:
+        """The method's map of one component; ``lazy`` (clustered methods only): the
+        clusters now, the map as a callable that builds it."""
         if method == "mds-map":
             with clock("mds"):
                 local = mds_map(sub)
@@ -795,20 +813,24 @@ def localize(
             labels = complement_membership(labels, sub, min_cluster_size=opts.min_cluster_size)
             tree = merge_tree(labels, w)
         info["k"].append(int(cinfo["k"]))
-        with clock("merge"):
-            outcome = merge_cluster_maps(
-                sub,
-                labels,
-                tree,
-                lambda sets: cluster_maps(sub, sets),
-                per_side=opts.public_per_side,
-                planarity_tol=opts.planarity_tol,
-                reflection=opts.allow_reflection,
-            )
-        info["degenerate_merges"] = int(info["degenerate_merges"]) + outcome.degenerate
         out_clusters.extend(comp[labels == c] for c in range(int(labels.max()) + 1))
-        out_public.extend(comp[s] for s in outcome.public_nodes)
-        return outcome.positions.copy()
+
+        def merged() -> NDArray[np.float64]:
+            with clock("merge"):
+                outcome = merge_cluster_maps(
+                    sub,
+                    labels,
+                    tree,
+                    lambda sets: cluster_maps(sub, sets),
+                    per_side=opts.public_per_side,
+                    planarity_tol=opts.planarity_tol,
+                    reflection=opts.allow_reflection,
+                )
+            info["degenerate_merges"] = int(info["degenerate_merges"]) + outcome.degenerate
+            out_public.extend(comp[s] for s in outcome.public_nodes)
+            return outcome.positions.copy()
+
+        return merged if lazy else merged()
 
     method_weak: list[NDArray[np.intp]] = []  # groups the patch-sync method joined weakly
     method_hard: list[NDArray[np.bool_] | None] = [None]  # the nodes its growth placed late
@@ -822,7 +844,16 @@ def localize(
             sub = d[np.ix_(comp, comp)]
             method_weak.clear()
             method_hard[0] = None
-            local = method_map(sub, comp)
+            n_comp = comp.size
+            lazy = (
+                opts.refine
+                and method in ("proposed", "proposed-fix")
+                and n_comp > SMALL_SWARM
+                and np.isfinite(sub).sum() - n_comp < SPARSE_DENSITY * n_comp * (n_comp - 1)
+            )
+            made = method_map(sub, comp, lazy=lazy)
+            later = made if callable(made) else None
+            local = np.full((n_comp, 3), np.nan) if later is not None else made
             if opts.refine:
                 with clock("refine"):
                     local, rinfo = _refine_component(
@@ -836,6 +867,7 @@ def localize(
                         rng=rng,
                         weak_joins=list(method_weak),
                         hard_method=method_hard[0],
+                        method_later=later,
                     )
                     weak_groups.extend(comp[g] for g in rinfo.pop("weak_joins", []))
                     second[comp] = rinfo.pop("second_map")
