@@ -32,6 +32,7 @@ from threadpoolctl import ThreadpoolController
 
 from swarmloc.errors import ConfigError, GeometryError, describe
 
+from .alternatives import MAX_WEAK_LINKS, second_positions
 from .anchored import Anchors, with_anchors
 from .baselines import mds_map, mds_map_p
 from .clustering import complement_membership, gaussian_similarity, merge_tree, spectral_clusters
@@ -613,21 +614,35 @@ def _mirror_alternative(
     pins the frame). If the alternative fits decisively better, it is kept (and
     counted); if about as well, the UAVs that moved more than twice their links' σ
     between the two fits depend on a choice the ranges cannot make: returned as
-    ``dependent``.
+    ``dependent``. A weakly held UAV's second minimum (:mod:`localization.alternatives`)
+    is only ever a doubt: as good or better, the UAVs it moves are dependent.
     """
     twins, mirror = mirror_twins_at(positions, d, sigma)
     alternatives: list[tuple[NDArray[np.intp], NDArray[np.float64]]] = []
+    doubts: list[tuple[NDArray[np.intp], NDArray[np.float64]]] = []
     if twins.size:
         alternatives.append((twins, mirror))
     for group in weak_groups:  # a weakly joined group mirrored through its interface
         flipped = _group_mirror(positions, d, group)
         if flipped is not None:
             alternatives.append((group, flipped))
-    if not alternatives:
+    for comp in comps:  # weakly held UAVs' second minima (not mirrors: alternatives.py)
+        ok = comp[np.isfinite(positions[comp, 0])]
+        if ok.size < 5:
+            continue
+        i, j, r = edge_list(d[np.ix_(ok, ok)])
+        links = np.bincount(i, minlength=ok.size) + np.bincount(j, minlength=ok.size)
+        weakly = np.flatnonzero((links >= 3) & (links <= MAX_WEAK_LINKS))
+        found, where, _ = second_positions(positions[ok], i, j, r, sigma[np.ix_(ok, ok)][i, j], weakly)
+        # only ever a doubt: taking a better second minimum (as for mirrors) let folded
+        # maps of 8-links graphs pass the checks (20 false localizations in a trial)
+        doubts.extend((ok[[u]], x[None]) for u, x in zip(found, where, strict=True))
+    if not alternatives and not doubts:
         return None, 0
     dependent = np.zeros(len(positions), dtype=bool)
     kept = 0
-    for nodes, other in alternatives:
+    for k, (nodes, other) in enumerate(alternatives + doubts):
+        doubt = k >= len(alternatives)
         alt = positions.copy()
         alt[nodes] = other
         for comp in comps:
@@ -636,13 +651,14 @@ def _mirror_alternative(
             ok = comp[np.isfinite(positions[comp, 0])]
             freed, xa, cost_a = _local_refit(positions, d, sigma, ok, nodes, opts)
             _, xb, cost_b = _local_refit(alt, d, sigma, ok, nodes, opts, reject_above=cost_a + DECISIVE_CHI2)
-            if cost_b < cost_a - DECISIVE_CHI2:
+            if cost_b < cost_a - DECISIVE_CHI2 and not doubt:
                 positions[freed] = xb
                 kept += int(np.isin(nodes, ok).sum())
                 continue
             if cost_b > cost_a + DECISIVE_CHI2:
                 continue  # the ranges reject the alternative
-            # two equally good fits, in one frame (the fixed ring): see who moved
+            # two equally good fits, in one frame (the fixed ring), or a doubt's better
+            # one (the map is not at its best there, so it is not claimed): who moved
             moved = np.linalg.norm(xb - xa, axis=1)
             typical = float(np.median(sigma[np.ix_(ok, ok)][np.isfinite(d[np.ix_(ok, ok)])]))
             dependent[freed] |= moved > 2.0 * typical
