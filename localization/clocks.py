@@ -23,8 +23,15 @@ d_rx,tx = D + c·(θ_rx + s_rx·t_tx − θ_tx − s_tx·t_tx). For a pair measu
   covariance is kept across rounds: a sparse swarm's long-wavelength offset errors
   are strongly correlated between neighbours, and a filter that kept only per-node
   marginals would take them as independent and stop averaging them down (measured:
-  0.76 ns after ten rounds at L = 1000 against a claimed 0.13 ns). Cost: two dense
-  2N × 2N inversions a round (≈ 1 s at N = 1000 here).
+  0.76 ns after ten rounds at L = 1000 against a claimed 0.13 ns).
+* **cost**: the prediction is O(N²), in place. The update inverts the predicted
+  covariance by Cholesky (LAPACK ``potrf`` + ``potri``), adds the pairs' HᵀWH (built
+  with ``scipy.sparse``, 4 nonzeros a pair), factors the sum once and solves with that
+  factor, the gate's re-solve included (a Woodbury downdate of the same factor); the
+  posterior covariance is ``potri`` of it, once. About 2·(2N)³ flops a round: two
+  SPD inverses of 2N × 2N, where the first version had four general ones and more
+  (``swarmloc bench clocks``; docs/clocks.md). Both inverses are needed by an exact
+  filter: the process noise adds to the covariance, the pairs to its inverse.
 * **gauge**: only differences are observable. The solution is held at mean zero over
   the nodes the round measured, offsets and skews alike (the priors shifted to that
   gauge first, a hard constraint in the solve, the covariance projected), so compare
@@ -40,9 +47,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
+from scipy.linalg import LinAlgError, cho_factor, cho_solve, lapack
 
-from swarmloc.errors import ConfigError, describe
+from swarmloc.errors import ConfigError, GeometryError, describe
 
 __all__ = [
     "SPEED_OF_LIGHT",
@@ -172,6 +181,7 @@ class ClockTracker:
         self.C = C
 
     def _predict(self, t_s: float) -> None:
+        """θ += s·Δt for every node, C ← F C Fᵀ + Q in place (O(N²))."""
         if self.t_s is None:
             self.t_s = float(t_s)
             return
@@ -181,25 +191,27 @@ class ClockTracker:
         n = self.nodes
         a = 1e3 * dt  # ns of offset per ppm of skew over dt seconds
         self.x = self.x @ np.array([[1.0, 0.0], [a, 1.0]])  # θ += a·s
+        # F = [[I, aI], [0, I]]: C_θθ += a(C_θs + C_sθ) + a²C_ss, C_θs += a·C_ss, C_sθ += a·C_ss
         C = self.C
-        tt, ts, ss = C[:n, :n], C[:n, n:], C[n:, n:]
-        out = np.empty_like(C)
-        out[:n, :n] = tt + a * (ts + ts.T) + a * a * ss
-        out[:n, n:] = ts + a * ss
-        out[n:, :n] = out[:n, n:].T
-        out[n:, n:] = ss
+        ss = C[n:, n:]
+        C[:n, :n] += a * (C[:n, n:] + C[n:, :n]) + (a * a) * ss
+        C[:n, n:] += a * ss
+        C[n:, :n] += a * ss
         d = np.arange(n)
-        out[d, d] += self.q_offset * dt + self.q_skew * a * a * dt / 3
-        out[d, n + d] += self.q_skew * a * dt / 2
-        out[n + d, d] += self.q_skew * a * dt / 2
-        out[n + d, n + d] += self.q_skew * dt
-        self.C = out
+        C[d, d] += self.q_offset * dt + self.q_skew * a * a * dt / 3
+        C[d, n + d] += self.q_skew * a * dt / 2
+        C[n + d, d] += self.q_skew * a * dt / 2
+        C[n + d, n + d] += self.q_skew * dt
         self.t_s = float(t_s)
 
     def update(
         self, t_s: float, ranges: ArrayLike, slot_s: ArrayLike, sigma: float | ArrayLike
     ) -> ClockEstimate:
         """One round: predict every node to ``t_s``, solve with the round's two-way pairs.
+
+        The pairs whose residual exceeds ``gate_sigma`` σ after the first solve are
+        dropped and the solve repeated once (with the first solve's Cholesky factor and a
+        low-rank downdate when few pairs went and every node kept one; else refactored).
 
         Parameters
         ----------
@@ -217,28 +229,28 @@ class ClockTracker:
         self._grow(np.asarray(ranges).shape[0])
         self._predict(t_s)
         n = self.nodes
-        keep = np.isfinite(y) & (s > 0)
-        rejected = 0
-        for _ in range(2):
-            x, C = self._solve(n, i[keep], j[keep], y[keep], mid[keep], s[keep])
-            r = (y - (x[i, 0] - x[j, 0]) - (x[i, 1] - x[j, 1]) * mid) / np.where(s > 0, s, 1.0)
+        ok = np.isfinite(y) & (s > 0)
+        w = 1.0 / np.where(ok, s, 1.0) ** 2
+        solve = _JointSolve(self.x, self.C, i, j, np.where(ok, y, 0.0), mid, w)
+        keep = ok
+        x = solve.solve(keep)
+        if x is not None:
+            r = (y - (x[i, 0] - x[j, 0]) - (x[i, 1] - x[j, 1]) * mid) * np.sqrt(w)
             new = keep & (np.abs(r) <= self.gate)
-            if new.sum() == keep.sum():
-                break
-            rejected = int(keep.sum() - new.sum())
-            keep = new
-        self.x, self.C = x, C
-        seen = np.zeros(n, dtype=bool)
-        seen[i[keep]] = seen[j[keep]] = True
-        var = self._gauge_free_variances(C, seen)
+            if new.sum() != keep.sum():
+                x = solve.resolve(new)
+                keep = new
+            self.x, self.C = x, solve.covariance()
+        seen = solve.seen
+        var = self._gauge_free_variances(self.C, seen)
         self.estimate = ClockEstimate(
             t_s=float(t_s),
-            offsets_s=x[:, 0] * _NS,
-            skews=x[:, 1] * _PPM,
+            offsets_s=self.x[:, 0] * _NS,
+            skews=self.x[:, 1] * _PPM,
             offset_std_s=np.sqrt(var[:n]) * _NS,
             skew_std=np.sqrt(var[n:]) * _PPM,
-            pairs=int(keep.sum()),
-            rejected=rejected,
+            pairs=int(keep.sum()) if x is not None else 0,
+            rejected=int(ok.sum() - keep.sum()),
         )
         return self.estimate
 
@@ -257,40 +269,6 @@ class ClockTracker:
                 out[blk] = np.diag(sub)
         return out
 
-    def _solve(
-        self, n: int, i: np.ndarray, j: np.ndarray, y: np.ndarray, mid: np.ndarray, s: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Joint WLS over all n nodes: the joint prior + the pairs, mean zero over the
-        measured nodes. Unknowns [θ (n); s (n)]. Returns the state and its covariance."""
-        seen = np.zeros(n, dtype=bool)
-        seen[i] = seen[j] = True
-        if not seen.any():
-            return self.x.copy(), self.C.copy()
-        x0 = self.x - self.x[seen].mean(axis=0)  # the prior in this round's gauge
-        prior = np.concatenate([x0[:, 0], x0[:, 1]])
-        lam = np.linalg.inv(self.C)
-        eta = lam @ prior
-        # pairs: row with +1 at θ_i, −1 at θ_j, +mid at s_i, −mid at s_j
-        w = 1.0 / s**2
-        cols = np.stack([i, j, n + i, n + j], axis=1)
-        vals = np.stack([np.ones_like(mid), -np.ones_like(mid), mid, -mid], axis=1)
-        for a in range(4):
-            np.add.at(eta, cols[:, a], w * vals[:, a] * y)
-            for b in range(4):
-                np.add.at(lam, (cols[:, a], cols[:, b]), w * vals[:, a] * vals[:, b])
-        # gauge: mean zero over the measured nodes, θ and s alike (the common mode is not
-        # observable); the penalty makes it hard, the kept covariance stays invertible
-        m = int(seen.sum())
-        g = np.zeros((2, 2 * n))
-        g[0, :n][seen] = g[1, n:][seen] = 1.0 / m
-        lam += float(np.max(np.diag(lam))) * m * (g.T @ g)
-        C = np.linalg.inv(lam)
-        C = 0.5 * (C + C.T)
-        sol = C @ eta
-        sol[:n] -= sol[:n][seen].mean()
-        sol[n:] -= sol[n:][seen].mean()
-        return np.stack([sol[:n], sol[n:]], axis=1), C
-
     def correct(self, ranges: ArrayLike, slot_s: ArrayLike) -> NDArray[np.float64]:
         """:func:`correct_ranges` with the last estimate (ranges unchanged before any)."""
         if self.estimate is None:
@@ -298,6 +276,150 @@ class ClockTracker:
         e = self.estimate
         n = np.asarray(ranges).shape[0]
         return correct_ranges(ranges, slot_s, e.offsets_s[:n], e.skews[:n])
+
+
+_DOWNDATE_MAX = 64
+"""At most this many gated pairs are removed by a low-rank downdate of the first solve's
+factor (Woodbury); more, or a node that lost all its pairs, and the system is refactored."""
+
+
+class _JointSolve:
+    """One round's joint weighted least squares over all nodes, in information form.
+
+    Unknowns [θ (n) ns; s (n) ppm]. Λ = C⁻¹ (the predicted prior, computed once) +
+    HᵀWH (the pairs: a row with +1 at θ_i, −1 at θ_j, +mid at s_i, −mid at s_j; built
+    sparse) + a penalty that holds θ and s at mean zero over the measured nodes. Λ is
+    Cholesky-factored (LAPACK ``potrf``); the posterior covariance is ``potri`` of that
+    factor, computed once after the gate.
+    """
+
+    def __init__(self, x: np.ndarray, C: np.ndarray, i: np.ndarray, j: np.ndarray,
+                 y: np.ndarray, mid: np.ndarray, w: np.ndarray) -> None:
+        self.x, self.C = x, C
+        self.n = x.shape[0]
+        self.i, self.j, self.y, self.mid, self.w = i, j, y, mid, w
+        self.seen = np.zeros(self.n, dtype=bool)
+        self._lam_prior: np.ndarray | None = None
+        self._factor: np.ndarray | None = None
+        self._update: tuple[np.ndarray, np.ndarray] | None = None  # Woodbury (Z, S⁻¹): C += Z S⁻¹ Zᵀ
+        self._eta = np.zeros(0)
+        self._keep = np.zeros(0, dtype=bool)
+
+    def _rows(self, sel: np.ndarray) -> sp.csr_matrix:
+        """H of the selected pairs, (pairs, 2n), 4 nonzeros a row."""
+        i, j, mid, n = self.i[sel], self.j[sel], self.mid[sel], self.n
+        m = int(i.size)
+        cols = np.stack([i, j, n + i, n + j], axis=1).ravel()
+        vals = np.stack([np.ones(m), -np.ones(m), mid, -mid], axis=1).ravel()
+        return sp.csr_matrix((vals, (np.repeat(np.arange(m), 4), cols)), shape=(m, 2 * n))
+
+    def solve(self, keep: np.ndarray) -> np.ndarray | None:
+        """The state with the pairs ``keep``, shape (n, 2); None if they measure no node."""
+        n = self.n
+        self.seen = np.zeros(n, dtype=bool)
+        self.seen[self.i[keep]] = self.seen[self.j[keep]] = True
+        seen = self.seen
+        if not seen.any():
+            return None
+        if self._lam_prior is None:
+            self._lam_prior = _spd_inverse(self.C, "predicted covariance")
+        x0 = self.x - self.x[seen].mean(axis=0)  # the prior in this round's gauge
+        prior = np.concatenate([x0[:, 0], x0[:, 1]])
+        lam = self._lam_prior.copy()
+        eta = lam @ prior
+        H = self._rows(keep)
+        w = self.w[keep]
+        M = (H.T @ sp.diags(w) @ H).tocoo()
+        lam[M.row, M.col] += M.data
+        eta += H.T @ (w * self.y[keep])
+        # gauge: mean zero over the measured nodes, θ and s alike (the common mode is not
+        # observable); the penalty makes it hard, the kept covariance stays invertible
+        m = int(seen.sum())
+        idx = np.flatnonzero(seen)
+        pen = float(np.max(np.diag(lam))) / m  # = max diag(Λ)·m·gᵀg with g = 1/m on the seen
+        for blk in (idx, n + idx):
+            lam[np.ix_(blk, blk)] += pen
+        self._factor = _cholesky(lam, "clock information matrix", overwrite=True)
+        self._eta, self._keep, self._update = eta, keep, None
+        return self._state(lapack.dpotrs(self._factor, eta, lower=1)[0])
+
+    def resolve(self, keep: np.ndarray) -> np.ndarray:
+        """The state after the gate dropped pairs from the last :meth:`solve`'s ``keep``.
+
+        Woodbury on the same factor when at most ``_DOWNDATE_MAX`` pairs went and every
+        node kept one (the prior, its gauge and the penalty are then unchanged):
+        (Λ − UᵀWU)⁻¹ = Λ⁻¹ + Λ⁻¹Uᵀ (W⁻¹ − UΛ⁻¹Uᵀ)⁻¹ UΛ⁻¹. Otherwise a new :meth:`solve`.
+        """
+        seen = np.zeros(self.n, dtype=bool)
+        seen[self.i[keep]] = seen[self.j[keep]] = True
+        gone = self._keep & ~keep
+        if int(gone.sum()) > _DOWNDATE_MAX or not np.array_equal(seen, self.seen) or self._update is not None:
+            return self.solve(keep)
+        U = self._rows(gone).toarray()  # (r, 2n)
+        w = self.w[gone]
+        Z = lapack.dpotrs(self._factor, U.T, lower=1)[0]  # Λ⁻¹Uᵀ
+        try:  # W⁻¹ − UΛ⁻¹Uᵀ is positive definite iff the downdated Λ is
+            cs = cho_factor(np.diag(1.0 / w) - U @ Z, lower=True)
+        except LinAlgError:
+            return self.solve(keep)
+        self._eta = self._eta - U.T @ (w * self.y[gone])
+        b = lapack.dpotrs(self._factor, self._eta, lower=1)[0]
+        self._update = (Z, cho_solve(cs, np.eye(len(w))))
+        self._keep = keep
+        return self._state(b + Z @ cho_solve(cs, U @ b))
+
+    def _state(self, sol: np.ndarray) -> np.ndarray:
+        n, seen = self.n, self.seen
+        sol[:n] -= sol[:n][seen].mean()
+        sol[n:] -= sol[n:][seen].mean()
+        return np.stack([sol[:n], sol[n:]], axis=1)
+
+    def covariance(self) -> np.ndarray:
+        """The posterior covariance Λ⁻¹ of the last solve."""
+        assert self._factor is not None
+        C = _potri(self._factor, overwrite=True)
+        self._factor = None
+        if self._update is not None:
+            Z, S_inv = self._update
+            C += Z @ S_inv @ Z.T
+        return C
+
+
+def _cholesky(a: np.ndarray, what: str, *, overwrite: bool = False) -> np.ndarray:
+    """The lower Cholesky factor of the symmetric positive definite ``a`` (LAPACK potrf).
+
+    ``a.T`` is handed over (the same matrix, Fortran-ordered: no transposing copy);
+    with ``overwrite`` the factor is computed in ``a``'s memory.
+    """
+    c, info = lapack.dpotrf(a.T, lower=1, clean=0, overwrite_a=int(overwrite))
+    if info != 0:
+        raise GeometryError(f"{what} must be positive definite; potrf failed at column {info} of {a.shape[0]}")
+    return c
+
+
+def _potri(c: np.ndarray, *, overwrite: bool = False) -> np.ndarray:
+    """(L Lᵀ)⁻¹ from the lower factor L, both triangles filled (in ``c`` with ``overwrite``)."""
+    inv, info = lapack.dpotri(c, lower=1, overwrite_c=int(overwrite))
+    if info != 0:
+        raise GeometryError(f"clock information matrix is singular; potri failed at column {info}")
+    _fill_upper(inv)
+    return inv
+
+
+def _spd_inverse(a: np.ndarray, what: str) -> np.ndarray:
+    """a⁻¹ of a symmetric positive definite matrix by Cholesky (potrf + potri)."""
+    return _potri(_cholesky(a, what), overwrite=True)
+
+
+def _fill_upper(a: np.ndarray, block: int = 256) -> None:
+    """Copy the lower triangle onto the upper one, in place, a block of columns at a time."""
+    n = a.shape[0]
+    for k in range(0, n, block):
+        e = min(n, k + block)
+        a[k:e, e:] = a[e:, k:e].T
+        sub = a[k:e, k:e]
+        iu = np.triu_indices(e - k, 1)
+        sub[iu] = sub.T[iu]
 
 
 def correct_ranges(

@@ -113,6 +113,8 @@ def _bench(args: argparse.Namespace) -> int:
         from viz import bench
     elif args.target == "station":
         from swarmapp.proving import station_bench as bench
+    elif args.target == "clocks":
+        from scenarios import clock_bench as bench
     else:
         from swarmapp.proving import bench
     bench.run(quick=args.quick, out=sys.stdout)
@@ -264,7 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--jobs", type=int, default=1, help="cases run at once after the clean reference")
 
     sp = sub.add_parser("bench", help="benchmarks (print tables)")
-    sp.add_argument("target", choices=["localization", "geometry", "otfs", "mavlink", "viz", "station"])
+    sp.add_argument("target", choices=["localization", "geometry", "otfs", "mavlink", "viz", "station", "clocks"])
     sp.add_argument("--quick", action="store_true", help="a small, fast version")
 
     sp = sub.add_parser(

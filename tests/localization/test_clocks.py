@@ -88,3 +88,100 @@ def test_tracker_options_are_checked() -> None:
         ClockTracker(gate_sigma=0)
     with pytest.raises(ConfigError, match="slot_s must be 4 finite times"):
         ClockTracker().update(0.0, np.zeros((4, 4)), np.zeros(3), SIGMA)
+
+
+def _dense_reference(rounds, gate=6.0):
+    """The estimator as first written: dense inverses, the pairs scattered with np.add.at."""
+    from localization.clocks import two_way_pairs
+
+    x = C = None
+    t_last = None
+    out = []
+    for t, d, slot in rounds:
+        i, j, y, mid, s = two_way_pairs(d, slot, SIGMA)
+        n = d.shape[0]
+        if x is None:
+            x, C = np.zeros((n, 2)), np.diag(np.r_[np.full(n, 1e5**2), np.full(n, 4.0)])
+        else:
+            a, dt = 1e3 * (t - t_last), t - t_last
+            F = np.block([[np.eye(n), a * np.eye(n)], [np.zeros((n, n)), np.eye(n)]])
+            q = np.array([[1e-2 * dt + 1e-8 * a * a * dt / 3, 1e-8 * a * dt / 2], [1e-8 * a * dt / 2, 1e-8 * dt]])
+            C = F @ C @ F.T + np.kron(q, np.eye(n))
+            x = x @ np.array([[1.0, 0.0], [a, 1.0]])
+        t_last = t
+        keep = np.ones(len(y), dtype=bool)
+        for _ in range(2):
+            seen = np.zeros(n, dtype=bool)
+            seen[i[keep]] = seen[j[keep]] = True
+            x0 = x - x[seen].mean(axis=0)
+            H = np.zeros((keep.sum(), 2 * n))
+            k = np.arange(keep.sum())
+            H[k, i[keep]], H[k, j[keep]] = 1.0, -1.0
+            H[k, n + i[keep]], H[k, n + j[keep]] = mid[keep], -mid[keep]
+            W = np.diag(1.0 / s[keep] ** 2)
+            lam = np.linalg.inv(C) + H.T @ W @ H
+            eta = np.linalg.inv(C) @ np.r_[x0[:, 0], x0[:, 1]] + H.T @ W @ y[keep]
+            g = np.zeros((2, 2 * n))
+            g[0, :n][seen] = g[1, n:][seen] = 1.0 / seen.sum()
+            lam += lam.diagonal().max() * seen.sum() * (g.T @ g)
+            Cn = np.linalg.inv(lam)
+            sol = Cn @ eta
+            sol[:n] -= sol[:n][seen].mean()
+            sol[n:] -= sol[n:][seen].mean()
+            xn = np.stack([sol[:n], sol[n:]], axis=1)
+            r = (y - (xn[i, 0] - xn[j, 0]) - (xn[i, 1] - xn[j, 1]) * mid) / s
+            new = keep & (np.abs(r) <= gate)
+            if new.sum() == keep.sum():
+                break
+            keep = new
+        x, C = xn, Cn
+        out.append((x.copy(), np.sqrt(np.diag(C)), int(keep.sum())))
+    return out
+
+
+@pytest.mark.parametrize("fault", ["none", "one report", "a liar"])
+def test_the_cholesky_filter_is_the_dense_one(fault, monkeypatch) -> None:
+    """Cholesky, sparse HᵀWH and the gate's downdate give the plain dense filter's numbers.
+
+    One bad report of a well-linked UAV is gated by a downdate of the first solve's
+    factor (one factorization in the round); a UAV whose every pair is dropped by the
+    refactored system."""
+    import localization.clocks as clocks_mod
+
+    n = 30
+    sc = scenario_from_dict({
+        "swarm": {"size": n}, "ranging": {"model": "gaussian", "sigma_m": SIGMA, "max_range_m": 350.0},
+        "clocks": {"model": "tcxo"},
+    })
+    rng = np.random.default_rng(11)
+    p, v = rng.uniform(0, 600, (n, 3)), np.zeros((n, 3))
+    clocks, air = ClockModel.from_scenario(sc), sc.rng("air")
+    rounds = []
+    for r in range(5):
+        clocks.advance(0.5 * r)
+        slot = slot_times(r, n, 57.9e-6)
+        d = poll_round(sc, p, v, air, slot_s=slot, clock_offsets_s=clocks.offsets_s, clock_skews=clocks.skews).ranges
+        heard = np.isfinite(d) & ~np.eye(n, dtype=bool)
+        if r == 3 and fault != "none":
+            d = d.copy()
+            if fault == "one report":  # 10 m (33 ns, ~40 σ) on the best-linked UAV's first report
+                k = int(np.argmax(heard.sum(axis=1)))
+                d[k, np.flatnonzero(heard[k])[0]] += 10.0
+            else:  # UAV 7's reports 40 m off: every pair of it goes
+                d[7, heard[7]] += 40.0
+        rounds.append((0.5 * r, d, slot))
+    solves = []
+    real_solve = clocks_mod._JointSolve.solve
+    monkeypatch.setattr(clocks_mod._JointSolve, "solve", lambda self, keep: solves.append(1) or real_solve(self, keep))
+    tracker = ClockTracker(offset_walk_s_per_sqrt_s=1e-10, skew_walk_ppm_per_sqrt_s=1e-4)
+    rejected = []
+    for (t, d, slot), (x, std, pairs) in zip(rounds, _dense_reference(rounds), strict=True):
+        est = tracker.update(t, d, slot, SIGMA)
+        np.testing.assert_allclose(est.offsets_s * 1e9, x[:, 0], atol=1e-6)
+        np.testing.assert_allclose(est.skews * 1e6, x[:, 1], atol=1e-9)
+        np.testing.assert_allclose(np.sqrt(np.diag(tracker.C)), std, rtol=1e-6)  # before the gauge
+        assert est.pairs == pairs
+        rejected.append(est.rejected)
+    assert rejected[:3] == [0, 0, 0] and rejected[4] == 0
+    assert (rejected[3] > 0) == (fault != "none")
+    assert len(solves) == 5 + (fault == "a liar")  # the downdate refactors nothing
