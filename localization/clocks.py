@@ -59,6 +59,7 @@ __all__ = [
     "ClockTracker",
     "correct_doppler",
     "correct_ranges",
+    "doppler_range_rate",
     "gauge_free_rms",
     "two_way_pairs",
 ]
@@ -451,6 +452,12 @@ def correct_doppler(doppler_hz: ArrayLike, skews: ArrayLike, carrier_hz: float) 
     nu = np.array(doppler_hz, dtype=np.float64)
     s = np.asarray(skews, dtype=np.float64)
     return nu - float(carrier_hz) * (s[None, :] - s[:, None])
+
+
+def doppler_range_rate(doppler_hz: ArrayLike, carrier_hz: float) -> NDArray[np.float64]:
+    """The range-rate ṙ = −c·ν/f_c (m/s, positive = receding: ``scenarios.air.link_geometry``'s
+    radial speed) of each link's Doppler ν ``[rx, tx]`` (positive = approaching)."""
+    return -SPEED_OF_LIGHT * np.asarray(doppler_hz, dtype=np.float64) / float(carrier_hz)
 
 
 def gauge_free_rms(estimate: ArrayLike, truth: ArrayLike) -> float:

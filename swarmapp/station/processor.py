@@ -91,6 +91,11 @@ class RoundOutcome:
     (:class:`localization.clocks.ClockEstimate`: every node's offset and skew at the
     round's start, mean-zero gauge, and their σ), the RMS of its offset σ (ns) and skew σ
     (ppm), and the two-way pairs it used; NaN / None / 0 with ideal clocks.
+    ``range_rate_mps`` (``[clocks]`` not ideal, links that carried a Doppler): each link's
+    Doppler ``[rx, tx]`` as range-rate (m/s, positive = receding) with the carrier offset
+    of the estimated skews, f_c·(ŝ_tx − ŝ_rx), removed (at 5.1 GHz 1 ppm is 5.1 kHz, i.e.
+    294 m/s); ``range_rate_rmse_mps`` / ``range_rate_rmse_raw_mps`` its RMS error against
+    the truth's radial speeds, corrected and as reported, over ``range_rate_links`` links.
     ``path`` is how the round was localized (issue 18): ``"warm"`` (from the tracks'
     prediction, :func:`localization.warm.warm_localize`), ``"cold"`` (``localize``: no
     live tracks, ``[localization] warm = false``, anchors) or ``"fallback: <reason>"``
@@ -139,6 +144,10 @@ class RoundOutcome:
     clock_skew_std_ppm: float = math.nan
     clock_pairs: int = 0
     clocks: Any = None
+    range_rate_mps: np.ndarray | None = None
+    range_rate_rmse_mps: float = math.nan
+    range_rate_rmse_raw_mps: float = math.nan
+    range_rate_links: int = 0
     uplink_uavs: int = 0
     path: str = ""
     bytes_received: int = 0
@@ -178,7 +187,7 @@ class RoundOutcome:
 
     def to_json(self, *, with_positions: bool) -> dict[str, Any]:
         out = asdict(self)
-        for key in ("positions", "tracks"):
+        for key in ("positions", "tracks", "range_rate_mps"):
             value = out.pop(key)
             if with_positions and value is not None:
                 out[key] = np.asarray(value).tolist()
@@ -285,6 +294,7 @@ class RoundProcessor:
         self.prior_speed = float(scenario.motion.speed_mps + scenario.motion.jitter_mps)
         self._epoch: tuple[np.ndarray, Any] | None = None  # this round's (ranges, σ) as localized
         self.clocks = self._clock_tracker(scenario)
+        self.carrier_hz = float(scenario.otfs.carrier_hz)
         # the world frame: beacons (nodes L .. L + B - 1) and the baro the UAVs report
         self.anchors = scenario.anchors_model()
         self.altitude_sigma = float(scenario.baro.noise_m) if scenario.baro.enabled else None
@@ -550,12 +560,36 @@ class RoundProcessor:
         last = self.clocks.estimate
         if last is not None and t < last.t_s:  # a late round: the last estimate, taken back to it
             out.clocks = last
+            self._range_rates(out, rnd, slots, last.skews[:n])
             return correct_ranges(ranges, slots, (last.offsets_s + last.skews * (t - last.t_s))[:n], last.skews[:n]), sigma
         est = self.clocks.update(t, ranges, slots, sigma)
+        self._range_rates(out, rnd, slots, est.skews[:n])
         out.clocks, out.clock_pairs = est, est.pairs
         out.clock_offset_std_ns = float(np.sqrt(np.mean(est.offset_std_s[:n] ** 2))) * 1e9
         out.clock_skew_std_ppm = float(np.sqrt(np.mean(est.skew_std[:n] ** 2))) * 1e6
         return correct_ranges(ranges, slots, est.offsets_s[:n], est.skews[:n]), sigma
+
+    def _range_rates(self, out: RoundOutcome, rnd: AssembledRound, slots: np.ndarray, skews: np.ndarray) -> None:
+        """The round's Doppler as range-rate without the clocks' carrier offset (issue 15),
+        scored against the truth's radial speeds at each link's slot where truth came."""
+        from localization.clocks import correct_doppler, doppler_range_rate
+
+        nu = rnd.doppler_hz
+        if nu is None or not np.isfinite(nu).any():
+            return  # no Doppler (Gaussian ranging, compact reports)
+        out.range_rate_mps = doppler_range_rate(correct_doppler(nu, skews, self.carrier_hz), self.carrier_hz)
+        p, v = rnd.truth_positions, rnd.truth_velocities
+        if p is None or v is None:
+            return
+        from scenarios.air import link_geometry
+
+        true_rate = link_geometry(p, v, slots)[1]
+        ok = np.isfinite(out.range_rate_mps) & np.isfinite(true_rate) & ~np.eye(len(p), dtype=bool)
+        if ok.any():
+            raw = doppler_range_rate(nu, self.carrier_hz)
+            out.range_rate_links = int(ok.sum())
+            out.range_rate_rmse_mps = float(np.sqrt(np.mean((out.range_rate_mps - true_rate)[ok] ** 2)))
+            out.range_rate_rmse_raw_mps = float(np.sqrt(np.mean((raw - true_rate)[ok] ** 2)))
 
     def _drop_contradicted(self, rnd: AssembledRound, ranges: np.ndarray, sigma: Any) -> tuple[np.ndarray, Any]:
         """The round without the reports of UAVs that most of their two-way peers

@@ -172,3 +172,37 @@ def test_a_live_swarm_refuses_clocks_the_wire_cannot_carry() -> None:
     with pytest.raises(ConfigError, match=r"\[clocks\]\.model must be 'ideal' in a live run.*got 'tcxo'"):
         SwarmNode(sc)
     SwarmNode(TINY)  # ideal clocks: as before
+
+
+def test_the_station_takes_the_clocks_out_of_the_doppler() -> None:
+    """The reported Doppler is mostly clock (1 ppm = 5.1 kHz = 294 m/s at 5.1 GHz): the
+    station's range-rates, corrected with its skews, are the truth's to the Doppler noise."""
+    from mavlink_bridge.assembler import AssembledRound
+    from swarmapp.station.processor import RoundProcessor
+
+    sc = scenario_from_dict({
+        **TINY.to_dict(), "ranging": {**TINY.to_dict()["ranging"], "model": "otfs-abstract", "retention": 1.0},
+        "clocks": {"model": "tcxo", "skew_std_ppm": 1.0},
+    })
+    n, period = sc.size, sc.rounds.period_s
+    rng = np.random.default_rng(4)
+    truth, vel = rng.uniform(0, 300, (n, 3)), rng.normal(0, 8, (n, 3))
+    clocks, air, station = ClockModel.from_scenario(sc), sc.rng("air"), RoundProcessor(sc)
+    for r in range(4):
+        clocks.advance(r * period)
+        p = truth + vel * r * period
+        slot = slot_times(r, n, 57.9e-6)
+        m = poll_round(sc, p, vel, air, slot_s=slot, clock_offsets_s=clocks.offsets_s, clock_skews=clocks.skews)
+        rnd = dataclasses.replace(
+            AssembledRound.from_ranges(r, m.ranges, truth_positions=p, truth_velocities=vel, sim_time_s=r * period),
+            doppler_hz=m.doppler_hz,
+        )
+        out = station.process(rnd)
+    heard = np.isfinite(m.doppler_hz)
+    assert out.range_rate_links == heard.sum() > n
+    assert np.isfinite(out.range_rate_mps[heard]).all() and not np.isfinite(out.range_rate_mps[~heard]).any()
+    # as reported: the relative skews' carrier offset, hundreds of m/s; corrected: Doppler noise
+    assert out.range_rate_rmse_raw_mps > 150.0
+    assert out.range_rate_rmse_mps < 0.25 * out.range_rate_rmse_raw_mps and out.range_rate_rmse_mps < 60.0
+    assert "range_rate_mps" in out.to_json(with_positions=True)
+    assert "range_rate_mps" not in out.to_json(with_positions=False)
