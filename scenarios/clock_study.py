@@ -19,10 +19,19 @@ round is localized three ways on the same noise draws:
 Scored: gauge-free RMSE of the localized UAVs and their CRLB (ideal σ), and the clock
 estimate's gauge-free RMS error, offsets (ns) and skews (ppm), after round 1 and after
 the last round, with its claimed σ.
+
+With ``ranging="otfs"`` (``--ranging otfs``) the links are OTFS frames
+(:func:`otfs.simulate_links`) and their Doppler is measured from the frame, the clocks'
+carrier offset f_c·(s_tx − s_rx) in it (issue 15 part 4). The last round's range-rate
+error (the UAVs hold still: the truth is 0 m/s) is scored three ways on the same noise
+draws: ``ideal`` (the round polled again without clocks), ``two-way`` (the TCXO Doppler
+as reported) and ``estimated`` (corrected with the tracker's skews,
+:func:`localization.clocks.correct_doppler`); :func:`range_rate_table`.
 """
 
 from __future__ import annotations
 
+import copy
 import time
 import warnings
 from pathlib import Path
@@ -30,9 +39,11 @@ from typing import Any
 
 import numpy as np
 
+from swarmloc.errors import ConfigError
+
 from .trials import StudyOutput, run_parallel, trial_rng, write_csv
 
-__all__ = ["CLOCK_CASES", "clock_study", "clock_table"]
+__all__ = ["CLOCK_CASES", "clock_study", "clock_table", "range_rate_table"]
 
 SIGMA_M = 0.37
 ROUNDS = 10
@@ -56,9 +67,15 @@ def _two_way(d: np.ndarray) -> np.ndarray:
     return out
 
 
-def _clock_trial(point: int, trial: int, seed: int, n_uavs: int) -> list[dict[str, Any]]:
+def _clock_trial(point: int, trial: int, seed: int, n_uavs: int, ranging: str = "gaussian") -> list[dict[str, Any]]:
     from localization import localize
-    from localization.clocks import ClockTracker, correct_ranges, gauge_free_rms
+    from localization.clocks import (
+        ClockTracker,
+        correct_doppler,
+        correct_ranges,
+        doppler_range_rate,
+        gauge_free_rms,
+    )
     from localization.crlb import localized_bound
     from localization.metrics import localized_errors
     from localization.synthetic import box_swarm
@@ -72,7 +89,7 @@ def _clock_trial(point: int, trial: int, seed: int, n_uavs: int) -> list[dict[st
     sc = scenario_from_dict({
         "seed": int(rng.integers(2**31)),
         "swarm": {"size": n_uavs},
-        "ranging": {"model": "gaussian", "sigma_m": SIGMA_M, "retention": 1.0, "max_range_m": case["radio"]},
+        "ranging": {"model": ranging, "sigma_m": SIGMA_M, "retention": 1.0, "max_range_m": case["radio"]},
         "clocks": {"model": "tcxo", "offset_std_s": OFFSET_STD_S, "skew_std_ppm": SKEW_STD_PPM},
     })
     c = sc.clocks
@@ -85,9 +102,12 @@ def _clock_trial(point: int, trial: int, seed: int, n_uavs: int) -> list[dict[st
     vel = np.zeros_like(truth)
     first: tuple[float, float] = (np.nan, np.nan)
     t_clock = 0.0
+    ideal_meas = None  # OTFS: the last round without the clocks (its Doppler)
     for r in range(ROUNDS):
         clocks.advance(r * PERIOD_S)
         slot = slot_times(r, n_uavs, frame)
+        if r == ROUNDS - 1 and ranging != "gaussian":  # the last round again, same draws, common time
+            ideal_meas = poll_round(sc, truth, vel, copy.deepcopy(air), slot_s=slot)
         meas = poll_round(sc, truth, vel, air, slot_s=slot, clock_offsets_s=clocks.offsets_s, clock_skews=clocks.skews)
         t0 = time.perf_counter()
         est = tracker.update(r * PERIOD_S, meas.ranges, slot, SIGMA_M)
@@ -104,6 +124,12 @@ def _clock_trial(point: int, trial: int, seed: int, n_uavs: int) -> list[dict[st
         "clock_update_s": t_clock,
     }
     ideal = meas.ranges - np.where(np.isfinite(meas.ranges), meas.clock_range_m, 0.0)
+    fc = sc.otfs.carrier_hz
+    doppler = {} if ranging == "gaussian" else {
+        "ideal": ideal_meas.doppler_hz,
+        "two-way": meas.doppler_hz,
+        "estimated": correct_doppler(meas.doppler_hz, est.skews, fc),
+    }
     inputs = {
         "ideal": _two_way(ideal),
         "two-way": _two_way(meas.ranges),
@@ -133,9 +159,17 @@ def _clock_trial(point: int, trial: int, seed: int, n_uavs: int) -> list[dict[st
             "rmse_m": rmse,
             "crlb_m": bound,
             "latency_s": wall,
+            "range_rate_rms_mps": _rms(doppler_range_rate(doppler[variant], fc)) if doppler else float("nan"),
+            "ranging": ranging,
             **clock_row,
         })
     return rows
+
+
+def _rms(rate: np.ndarray) -> float:
+    """RMS of the finite off-diagonal range-rates against a still swarm's 0 m/s."""
+    ok = np.isfinite(rate) & ~np.eye(rate.shape[0], dtype=bool)
+    return float(np.sqrt(np.mean(rate[ok] ** 2))) if ok.any() else float("nan")
 
 
 def clock_study(
@@ -152,18 +186,26 @@ def clock_study(
 ) -> StudyOutput:
     """Ideal vs two-way vs estimated clocks at L = 50, 200 (1000 unless quick); CSV + figure.
 
-    ``ranging`` is accepted for the CLI's uniformity; the ranges are Gaussian.
+    ``ranging``: ``"gaussian"`` (σ = ``SIGMA_M``, no Doppler) or ``"otfs"`` (OTFS frames,
+    their Doppler scored as range-rate too; L = 50 only unless ``sizes`` says otherwise:
+    the frames of L = 1000 would take hours). Also writes ``clocks.md``, the tables.
     """
-    del ranging
-    sizes = sizes or ((50,) if quick else tuple(CLOCK_CASES))
+    if ranging not in ("gaussian", "otfs"):
+        raise ConfigError(f"clock study ranging must be one of 'gaussian', 'otfs'; got {ranging!r}")
+    sizes = sizes or ((50,) if quick or ranging == "otfs" else tuple(CLOCK_CASES))
     reps = trials if trials is not None else (1 if quick else 4)
-    tasks = [(point, t, seed, n) for point, n in enumerate(sizes) for t in range(reps)]
+    tasks = [(point, t, seed, n, ranging) for point, n in enumerate(sizes) for t in range(reps)]
     rows = run_parallel(_clock_trial, tasks, n_jobs=n_jobs, description="clocks", progress=progress, scheduler=scheduler)
     out_dir.mkdir(parents=True, exist_ok=True)
     csv_path = write_csv(out_dir / "clocks.csv", rows)
     png_path = out_dir / "clocks.png"
     _plot(rows, png_path)
-    return StudyOutput(csv_path=csv_path, png_path=png_path, rows=rows)
+    md_path = out_dir / "clocks.md"
+    tables = [clock_table(rows)]
+    if ranging != "gaussian":
+        tables.append(range_rate_table(rows))
+    md_path.write_text("\n\n".join(tables) + "\n")
+    return StudyOutput(csv_path=csv_path, png_path=png_path, rows=rows, extra=(md_path,))
 
 
 def _median(rows: list[dict[str, Any]], key: str) -> float:
@@ -223,5 +265,21 @@ def clock_table(rows: list[dict[str, Any]]) -> str:
             f"({_median(ideal, 'offset_std_ns'):.3f}) | "
             f"{_median(ideal, 'skew_rms_ppm_round1'):.3f} → {_median(ideal, 'skew_rms_ppm'):.5f} ppm "
             f"({_median(ideal, 'skew_std_ppm'):.5f}) |"
+        )
+    return "\n".join(lines)
+
+
+def range_rate_table(rows: list[dict[str, Any]]) -> str:
+    """Median range-rate error RMS per L (m/s): ideal clocks, TCXO as reported, TCXO corrected."""
+    lines = [
+        "| L | ranging | ideal clocks | TCXO, Doppler as reported | TCXO, corrected with the estimated skews "
+        "| skew RMS after the last round |",
+        "|---:|---|---:|---:|---:|---:|",
+    ]
+    for n in sorted({r["L"] for r in rows}):
+        sel = {v: [r for r in rows if r["L"] == n and r["variant"] == v] for v in VARIANTS}
+        cells = " | ".join(f"{_median(sel[v], 'range_rate_rms_mps'):.1f} m/s" for v in VARIANTS)
+        lines.append(
+            f"| {n:g} | {sel['ideal'][0]['ranging']} | {cells} | {_median(sel['ideal'], 'skew_rms_ppm'):.5f} ppm |"
         )
     return "\n".join(lines)
