@@ -7,6 +7,7 @@
     │  Spatial3DView origin=world  │ Latency, ms          (latency)   │
     │  (world/links hidden)        │ Residual, m │ Count  (residuals, network)
     │                              │ Fraction             (fractions) │
+    │                              │ Clock ns │ ppm │ per UAV (clocks=True) │
     │                              │ Events (TextLogView)             │
     └──────────────────────────────┴──────────────────────────────────┘
        column shares 3 : 2; time panel collapsed, following the last round
@@ -71,12 +72,20 @@ def _series_title(title: str, names: tuple[str, ...]) -> str:
     return f"{title} — " + " · ".join(names) if names else title
 
 
+def _clock_series(origin: str, title: str, legend: rrb.PlotLegend) -> rrb.TimeSeriesView:
+    """One clock plot: the estimate's RMS σ over the nodes and, with truth, its RMS error."""
+    return rrb.TimeSeriesView(
+        name=_series_title(title, ("σ blue", "error red")), origin=origin, plot_legend=legend,
+    )
+
+
 def default_blueprint(
     *,
     scene_bounds_m: tuple[np.ndarray, np.ndarray] | None = None,
     error_scale: float = 1.0,
     track_history: int = 20,
     frame: str = "relative",
+    clocks: bool = False,
 ) -> rrb.Blueprint:
     """The default layout: the swarm beside one plot per unit and the event log.
 
@@ -94,6 +103,9 @@ def default_blueprint(
     frame : str
         ``"ned"``: the accuracy plot holds errors in NED against the anchored CRLB
         (no fit), and is titled so; ``"relative"``: gauge-free errors.
+    clocks : bool
+        Add a row with the clock estimate (issue 15): offset σ and error in ns beside
+        skew σ and error in ppm (``clocks/...``, :meth:`viz.recording.SwarmRecorder.log_clocks`).
 
     Returns
     -------
@@ -165,6 +177,14 @@ def default_blueprint(
             ("UAVs localized (green)", "UAVs ambiguous (orange)", "reports lost (red)"),
             axis_y=rrb.ScalarAxis(range=(-0.02, 1.05)),
         ),
+        *(
+            [rrb.Horizontal(
+                _clock_series(paths.CLOCKS_OFFSET, "Clock offset, ns", no_legend),
+                _clock_series(paths.CLOCKS_SKEW, "Clock skew, ppm", no_legend),
+                rrb.BarChartView(name="Clock offset per UAV, ns (by index)", origin=paths.CLOCKS_UAV_OFFSET),
+            )]
+            if clocks else []
+        ),
         rrb.TextLogView(
             name="Events",
             origin=paths.EVENTS,
@@ -177,7 +197,7 @@ def default_blueprint(
                 ]
             ),
         ),
-        row_shares=[3, 2, 2, 2, 3],
+        row_shares=[3, 2, 2, 2, *([2] if clocks else []), 3],
     )
     return rrb.Blueprint(
         rrb.Horizontal(swarm, right, column_shares=[3, 2]),

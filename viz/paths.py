@@ -32,6 +32,12 @@ import re
 from swarmloc.errors import SwarmlocError, describe
 
 __all__ = [
+    "CLOCKS",
+    "CLOCKS_OFFSET",
+    "CLOCKS_PAIRS",
+    "CLOCKS_SKEW",
+    "CLOCKS_UAV_OFFSET",
+    "CLOCKS_UAV_SKEW",
     "EVENTS",
     "EVENTS_LEGEND",
     "METRICS",
@@ -71,6 +77,15 @@ WORLD_UNCERTAINTY = "world/uncertainty"
 WORLD_ANCHORS = "world/anchors"
 WORLD_AXES = "world/axes"
 METRICS = "metrics"
+CLOCKS = "clocks"
+CLOCKS_OFFSET = "clocks/offset_ns"
+"""Time series: the clock estimate's offset σ (``std``) and, with truth, its error (``error``), ns."""
+CLOCKS_SKEW = "clocks/skew_ppm"
+"""Time series: the skew σ (``std``) and error (``error``), ppm."""
+CLOCKS_PAIRS = "clocks/pairs"
+CLOCKS_UAV_OFFSET = "clocks/uavs/offset_ns"
+"""Bar chart per round: every UAV's estimated offset, ns (mean-zero gauge), by UAV index."""
+CLOCKS_UAV_SKEW = "clocks/uavs/skew_ppm"
 EVENTS = "events"
 EVENTS_LEGEND = "events/legend"
 """Apart from ``events``: a static row would shadow every temporal row of its entity."""

@@ -334,6 +334,8 @@ class SwarmRecorder:
     frame : str
         ``"relative"`` (an arbitrary rigid frame, drawn Z up) or ``"ned"``
         (local north-east-down: Z down, with N/E/D axes drawn).
+    clocks : bool
+        The layout gets the clock estimate's row (:meth:`log_clocks`; ``[clocks]`` not ideal).
     viewer_port, grpc_port, web_port : int
         Ports of the native viewer, the served gRPC stream and the web viewer;
         0 = a free port (the URLs in ``live`` say which).
@@ -382,6 +384,7 @@ class SwarmRecorder:
         residual_scale_m: float = 5.0,
         error_scale: float = 1.0,
         frame: str = "relative",
+        clocks: bool = False,
         viewer_port: int = 9876,
         grpc_port: int = 9877,
         web_port: int = 9090,
@@ -409,6 +412,7 @@ class SwarmRecorder:
         self._residual_scale_m = float(residual_scale_m)
         self._error_scale = float(error_scale)
         self._frame = frame
+        self._clocks_styled = False
         self._axes_logged = False
         self._last_track: np.ndarray | None = None
         self._jobs: queue.Queue[Any] = queue.Queue(maxsize=2)
@@ -476,6 +480,7 @@ class SwarmRecorder:
                 error_scale=self._error_scale,
                 track_history=int(track_history),
                 frame=frame,
+                clocks=bool(clocks),
             ),
         )
         if recording_name:
@@ -1005,6 +1010,66 @@ class SwarmRecorder:
             self._style_metric(entity, key)
             if math.isfinite(v):
                 self._rec.log(entity, rr.Scalars(v))
+
+    def log_clocks(
+        self,
+        round_idx: int,
+        sim_time_s: float | None,
+        *,
+        offsets_s: np.ndarray,
+        skews: np.ndarray,
+        offset_std_ns: float,
+        skew_std_ppm: float,
+        pairs: int,
+        offset_error_ns: float | None = None,
+        skew_error_ppm: float | None = None,
+    ) -> None:
+        """The round's clock estimate (issue 15): σ and error as time series, every UAV's clock as bars.
+
+        The layout shows them when the recorder was opened with ``clocks=True``
+        (:func:`viz.blueprint.default_blueprint`'s clocks row); else they are in the
+        recording only.
+
+        Parameters
+        ----------
+        round_idx, sim_time_s
+            The round and its time, as for :meth:`log_round`.
+        offsets_s, skews : ndarray, shape (L,)
+            Each UAV's estimated offset (s) and skew (1e-6 = 1 ppm), mean-zero gauge;
+            drawn in ns and ppm by UAV index (``clocks/uavs/...``).
+        offset_std_ns, skew_std_ppm : float
+            RMS over the nodes of their σ (``clocks/offset_ns/std``, ``clocks/skew_ppm/std``).
+        pairs : int
+            Two-way pairs the round's estimate used (``clocks/pairs``).
+        offset_error_ns, skew_error_ppm : float, optional
+            Gauge-free RMS error against the simulation's clocks, where it has them
+            (``clocks/offset_ns/error``, ``clocks/skew_ppm/error``).
+        """
+        th = np.asarray(offsets_s, dtype=np.float64)
+        sk = np.asarray(skews, dtype=np.float64)
+        if th.ndim != 1 or sk.shape != th.shape:
+            raise SwarmlocError(
+                f"log_clocks offsets_s and skews must be two (L,) arrays; got {describe(offsets_s)}, {describe(skews)}"
+            )
+        with self._lock:
+            if self._closed:
+                return
+            if not self._clocks_styled:
+                for base in (paths.CLOCKS_OFFSET, paths.CLOCKS_SKEW):
+                    for name, rgb in (("std", colors.SERIES_RGB["rmse_raw_m"]), ("error", (214, 39, 40))):
+                        self._rec.log(f"{base}/{name}", rr.SeriesLines(names=name, colors=rgb, widths=2.0), static=True)
+                self._clocks_styled = True
+            self._set_time(round_idx, sim_time_s)
+            values = {
+                f"{paths.CLOCKS_OFFSET}/std": offset_std_ns, f"{paths.CLOCKS_SKEW}/std": skew_std_ppm,
+                f"{paths.CLOCKS_OFFSET}/error": offset_error_ns, f"{paths.CLOCKS_SKEW}/error": skew_error_ppm,
+                paths.CLOCKS_PAIRS: float(pairs),
+            }
+            for entity, value in values.items():
+                if value is not None and math.isfinite(float(value)):
+                    self._rec.log(entity, rr.Scalars(float(value)))
+            self._rec.log(paths.CLOCKS_UAV_OFFSET, rr.BarChart(np.nan_to_num(th * 1e9)))
+            self._rec.log(paths.CLOCKS_UAV_SKEW, rr.BarChart(np.nan_to_num(sk * 1e6)))
 
     # ------------------------------------------------------------ conveniences
     def log_metrics(

@@ -85,6 +85,7 @@ def open_recorder(viewer: ViewerOptions, scenario: Any) -> Any:
         num_uavs=int(scenario.size),
         error_scale=error_scale(scenario),
         frame="ned" if scenario.anchors_model() is not None else "relative",
+        clocks=scenario.clocks.model != "ideal",  # the clock estimate's row (issue 15)
         viewer_port=grpc,
         grpc_port=grpc,
         web_port=DEFAULT_PORTS["web"] if viewer.web_port is None else viewer.web_port,

@@ -91,6 +91,9 @@ class RoundOutcome:
     (:class:`localization.clocks.ClockEstimate`: every node's offset and skew at the
     round's start, mean-zero gauge, and their σ), the RMS of its offset σ (ns) and skew σ
     (ppm), and the two-way pairs it used; NaN / None / 0 with ideal clocks.
+    ``clock_offset_error_ns`` / ``clock_skew_error_ppm``: its gauge-free RMS error, where the
+    process running the station has the simulation's clocks (``RoundProcessor.clock_truth``;
+    the wire does not carry them).
     ``range_rate_mps`` (``[clocks]`` not ideal, links that carried a Doppler): each link's
     Doppler ``[rx, tx]`` as range-rate (m/s, positive = receding) with the carrier offset
     of the estimated skews, f_c·(ŝ_tx − ŝ_rx), removed (at 5.1 GHz 1 ppm is 5.1 kHz, i.e.
@@ -144,6 +147,8 @@ class RoundOutcome:
     clock_skew_std_ppm: float = math.nan
     clock_pairs: int = 0
     clocks: Any = None
+    clock_offset_error_ns: float = math.nan
+    clock_skew_error_ppm: float = math.nan
     range_rate_mps: np.ndarray | None = None
     range_rate_rmse_mps: float = math.nan
     range_rate_rmse_raw_mps: float = math.nan
@@ -295,6 +300,9 @@ class RoundProcessor:
         self._epoch: tuple[np.ndarray, Any] | None = None  # this round's (ranges, σ) as localized
         self.clocks = self._clock_tracker(scenario)
         self.carrier_hz = float(scenario.otfs.carrier_hz)
+        self.clock_truth: Callable[[AssembledRound], tuple[np.ndarray, np.ndarray] | None] | None = None
+        """The simulation's (offsets_s, skews) of a round, for scoring the clock estimate, when
+        the station runs beside the simulation (studies, in-process runs); None on the wire."""
         # the world frame: beacons (nodes L .. L + B - 1) and the baro the UAVs report
         self.anchors = scenario.anchors_model()
         self.altitude_sigma = float(scenario.baro.noise_m) if scenario.baro.enabled else None
@@ -564,6 +572,12 @@ class RoundProcessor:
             return correct_ranges(ranges, slots, (last.offsets_s + last.skews * (t - last.t_s))[:n], last.skews[:n]), sigma
         est = self.clocks.update(t, ranges, slots, sigma)
         self._range_rates(out, rnd, slots, est.skews[:n])
+        truth = self.clock_truth(rnd) if self.clock_truth is not None else None
+        if truth is not None:
+            from localization.clocks import gauge_free_rms
+
+            out.clock_offset_error_ns = gauge_free_rms(est.offsets_s[:n], truth[0][:n]) * 1e9
+            out.clock_skew_error_ppm = gauge_free_rms(est.skews[:n], truth[1][:n]) * 1e6
         out.clocks, out.clock_pairs = est, est.pairs
         out.clock_offset_std_ns = float(np.sqrt(np.mean(est.offset_std_s[:n] ** 2))) * 1e9
         out.clock_skew_std_ppm = float(np.sqrt(np.mean(est.skew_std[:n] ** 2))) * 1e6
@@ -901,6 +915,13 @@ class RoundProcessor:
             position_cov=rows(cov),
             anchors=self.anchors.positions if self.anchors is not None and out.frame == "ned" else None,
         )
+        if out.clocks is not None and out.clock_pairs:  # this round's clock estimate (issue 15)
+            self.recorder.log_clocks(
+                rnd.round, out.sim_time_s, offsets_s=out.clocks.offsets_s[: rnd.num_uavs][uav],
+                skews=out.clocks.skews[: rnd.num_uavs][uav], offset_std_ns=out.clock_offset_std_ns,
+                skew_std_ppm=out.clock_skew_std_ppm, pairs=out.clock_pairs,
+                offset_error_ns=out.clock_offset_error_ns, skew_error_ppm=out.clock_skew_error_ppm,
+            )
         self._record_events(out, rnd, res, link_stats)
 
     def _record_events(self, out: RoundOutcome, rnd: AssembledRound, res: Any, link_stats: dict[str, Any]) -> None:

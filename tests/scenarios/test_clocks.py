@@ -174,11 +174,14 @@ def test_a_live_swarm_refuses_clocks_the_wire_cannot_carry() -> None:
     SwarmNode(TINY)  # ideal clocks: as before
 
 
-def test_the_station_takes_the_clocks_out_of_the_doppler() -> None:
+def test_the_station_takes_the_clocks_out_of_the_doppler(tmp_path: Path) -> None:
     """The reported Doppler is mostly clock (1 ppm = 5.1 kHz = 294 m/s at 5.1 GHz): the
-    station's range-rates, corrected with its skews, are the truth's to the Doppler noise."""
+    station's range-rates, corrected with its skews, are the truth's to the Doppler noise.
+    Its clock estimate, scored against the simulation's clocks, goes to the recording."""
     from mavlink_bridge.assembler import AssembledRound
     from swarmapp.station.processor import RoundProcessor
+    from viz import SwarmRecorder
+    from viz.rrd import summarize_rrd
 
     sc = scenario_from_dict({
         **TINY.to_dict(), "ranging": {**TINY.to_dict()["ranging"], "model": "otfs-abstract", "retention": 1.0},
@@ -187,7 +190,10 @@ def test_the_station_takes_the_clocks_out_of_the_doppler() -> None:
     n, period = sc.size, sc.rounds.period_s
     rng = np.random.default_rng(4)
     truth, vel = rng.uniform(0, 300, (n, 3)), rng.normal(0, 8, (n, 3))
-    clocks, air, station = ClockModel.from_scenario(sc), sc.rng("air"), RoundProcessor(sc)
+    clocks, air = ClockModel.from_scenario(sc), sc.rng("air")
+    recorder = SwarmRecorder(rrd_path=tmp_path / "clocks.rrd", num_uavs=n, clocks=True)
+    station = RoundProcessor(sc, recorder=recorder)
+    station.clock_truth = lambda rnd: (clocks.offsets_s, clocks.skews)
     for r in range(4):
         clocks.advance(r * period)
         p = truth + vel * r * period
@@ -206,3 +212,8 @@ def test_the_station_takes_the_clocks_out_of_the_doppler() -> None:
     assert out.range_rate_rmse_mps < 0.25 * out.range_rate_rmse_raw_mps and out.range_rate_rmse_mps < 60.0
     assert "range_rate_mps" in out.to_json(with_positions=True)
     assert "range_rate_mps" not in out.to_json(with_positions=False)
+    assert out.clock_offset_error_ns < 1.0 and out.clock_skew_error_ppm < 0.01
+    recorder.close()
+    rows = summarize_rrd(tmp_path / "clocks.rrd").rows
+    assert rows["clocks/offset_ns/error"] == rows["clocks/skew_ppm/std"] == 1 + 4  # style + 4 rounds
+    assert rows["clocks/uavs/offset_ns"] == 4

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -9,7 +10,7 @@ import pytest
 
 from swarmloc.errors import ConfigError, RangeMatrixError, SwarmlocError
 from viz import SwarmRecorder
-from viz.rrd import entity_timelines, summarize_rrd, verify_rrd
+from viz.rrd import blueprint_components, entity_timelines, summarize_rrd, verify_rrd
 
 WORLD = {
     "world/estimate",
@@ -157,3 +158,39 @@ def test_event_without_sim_time_does_not_inherit_the_last_rounds_time(
         rec.log_event(0, "uav3 silent for 3 rounds")
     assert entity_timelines(path, "events") == {"log_time", "round"}
     assert {"round", "sim_time"} <= entity_timelines(path, "world/estimate")
+
+
+def test_the_clock_estimate_is_recorded_with_its_row_in_the_layout(tmp_path: Path, swarm) -> None:
+    """log_clocks (issue 15): σ and error series, each UAV's clock as bars, and their row
+    in the layout of a recorder opened with ``clocks=True``."""
+    path = tmp_path / "clocks.rrd"
+    n = len(swarm.truth)
+    with SwarmRecorder(rrd_path=path, num_uavs=n, clocks=True) as rec:
+        for k in range(3):
+            rec.log_round(k, 0.5 * k, estimate=swarm.estimate, truth=swarm.truth)
+            rec.log_clocks(
+                k, 0.5 * k, offsets_s=np.linspace(-1e-6, 1e-6, n), skews=np.linspace(-1e-6, 1e-6, n),
+                offset_std_ns=0.3 / (k + 1), skew_std_ppm=0.1 / (k + 1), pairs=40,
+                offset_error_ns=0.25 / (k + 1) if k else None, skew_error_ppm=math.nan,
+            )
+        with pytest.raises(SwarmlocError, match="log_clocks offsets_s and skews must be two"):
+            rec.log_clocks(3, 1.5, offsets_s=np.zeros(n), skews=np.zeros(n - 1), offset_std_ns=0.1,
+                           skew_std_ppm=0.1, pairs=1)
+    verify_rrd(path)
+    summary = summarize_rrd(path)
+    for entity, rows in (("clocks/offset_ns/std", 4), ("clocks/skew_ppm/std", 4), ("clocks/offset_ns/error", 3),
+                         ("clocks/pairs", 3)):
+        assert "Scalars:scalars" in summary.entities[entity] and summary.rows[entity] == rows, entity
+    assert summary.rows["clocks/skew_ppm/error"] == 1  # its style only: NaN is not drawn
+    assert summary.rows["clocks/uavs/offset_ns"] == summary.rows["clocks/uavs/skew_ppm"] == 3
+    assert "BarChart:values" in summary.entities["clocks/uavs/offset_ns"]
+    origins = {v.get("ViewBlueprint:space_origin") for v in blueprint_components(path).values()}
+    assert {"clocks/offset_ns", "clocks/skew_ppm", "clocks/uavs/offset_ns"} <= origins
+
+
+def test_without_clocks_the_layout_has_no_clock_row(tmp_path: Path, swarm) -> None:
+    path = tmp_path / "ideal.rrd"
+    with SwarmRecorder(rrd_path=path, num_uavs=len(swarm.truth)) as rec:
+        rec.log_round(0, 0.0, estimate=swarm.estimate, truth=swarm.truth)
+    origins = {v.get("ViewBlueprint:space_origin") for v in blueprint_components(path).values()}
+    assert "world" in origins and not {o for o in origins if o and o.startswith("clocks")}
