@@ -7,8 +7,8 @@
     │  Spatial3DView origin=world  │ Latency, ms          (latency)   │
     │  (world/links hidden)        │ Residual, m │ Count  (residuals, network)
     │                              │ Fraction             (fractions) │
-    │                              │ Clock ns │ ppm │ per UAV (clocks=True) │
-    │                              │ Events (TextLogView)             │
+    │                              │ Clock offset, ns │ skew, ppm     │  (clocks=True)
+    │                              │ Events | Clock per UAV (tabs)    │
     └──────────────────────────────┴──────────────────────────────────┘
        column shares 3 : 2; time panel collapsed, following the last round
 
@@ -72,10 +72,22 @@ def _series_title(title: str, names: tuple[str, ...]) -> str:
     return f"{title} — " + " · ".join(names) if names else title
 
 
+CLOCK_WINDOW_ROUNDS = 20
+"""The clock plots show the last rounds only: the first round's σ (the a-priori skew,
+~0.5 ppm) is thousands of times the settled one (~1e-4 ppm) and would flatten the rest."""
+
+
 def _clock_series(origin: str, title: str, legend: rrb.PlotLegend) -> rrb.TimeSeriesView:
     """One clock plot: the estimate's RMS σ over the nodes and, with truth, its RMS error."""
     return rrb.TimeSeriesView(
-        name=_series_title(title, ("σ blue", "error red")), origin=origin, plot_legend=legend,
+        name=_series_title(title, ("σ blue", "error red")),
+        origin=origin,
+        plot_legend=legend,
+        time_ranges=rrb.VisibleTimeRanges(
+            timeline=paths.ROUND_TIMELINE,
+            start=rrb.TimeRangeBoundary.cursor_relative(seq=-(CLOCK_WINDOW_ROUNDS - 1)),
+            end=rrb.TimeRangeBoundary.cursor_relative(),
+        ),
     )
 
 
@@ -105,7 +117,9 @@ def default_blueprint(
         (no fit), and is titled so; ``"relative"``: gauge-free errors.
     clocks : bool
         Add a row with the clock estimate (issue 15): offset σ and error in ns beside
-        skew σ and error in ppm (``clocks/...``, :meth:`viz.recording.SwarmRecorder.log_clocks`).
+        skew σ and error in ppm over the last ``CLOCK_WINDOW_ROUNDS`` rounds, and a tab
+        beside the events with every UAV's offset as bars (``clocks/...``,
+        :meth:`viz.recording.SwarmRecorder.log_clocks`).
 
     Returns
     -------
@@ -160,6 +174,18 @@ def default_blueprint(
             **kw,  # type: ignore[arg-type]
         )
 
+    events = rrb.TextLogView(
+        name="Events",
+        origin=paths.EVENTS,
+        # the entity path says nothing here (all are events): its width goes to the text
+        columns=TextLogColumns(
+            text_log_columns=[
+                TextLogColumn("LogLevel"),
+                TextLogColumn("Body"),
+                TextLogColumn("EntityPath", visible=False),
+            ]
+        ),
+    )
     right = rrb.Vertical(
         series(
             "accuracy",
@@ -180,22 +206,14 @@ def default_blueprint(
         *(
             [rrb.Horizontal(
                 _clock_series(paths.CLOCKS_OFFSET, "Clock offset, ns", no_legend),
-                _clock_series(paths.CLOCKS_SKEW, "Clock skew, ppm", no_legend),
-                rrb.BarChartView(name="Clock offset per UAV, ns (by index)", origin=paths.CLOCKS_UAV_OFFSET),
+                _clock_series(paths.CLOCKS_SKEW, "skew, ppm", no_legend),
             )]
             if clocks else []
         ),
-        rrb.TextLogView(
-            name="Events",
-            origin=paths.EVENTS,
-            # the entity path says nothing here (all are events): its width goes to the text
-            columns=TextLogColumns(
-                text_log_columns=[
-                    TextLogColumn("LogLevel"),
-                    TextLogColumn("Body"),
-                    TextLogColumn("EntityPath", visible=False),
-                ]
-            ),
+        events if not clocks else rrb.Tabs(
+            events,
+            rrb.BarChartView(name="Clock offset per UAV, ns", origin=paths.CLOCKS_UAV_OFFSET, plot_legend=no_legend),
+            active_tab=0,
         ),
         row_shares=[3, 2, 2, 2, *([2] if clocks else []), 3],
     )
