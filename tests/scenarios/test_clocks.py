@@ -217,3 +217,14 @@ def test_the_station_takes_the_clocks_out_of_the_doppler(tmp_path: Path) -> None
     rows = summarize_rrd(tmp_path / "clocks.rrd").rows
     assert rows["clocks/offset_ns/error"] == rows["clocks/skew_ppm/std"] == 1 + 4  # style + 4 rounds
     assert rows["clocks/uavs/offset_ns"] == 4
+
+
+def test_the_recorded_clock_run_verifies(tmp_path: Path) -> None:
+    from swarmapp.proving.clock_run import record_clock_run
+    from viz.rrd import summarize_rrd, verify_rrd
+
+    outs = record_clock_run(tmp_path / "clocks.rrd", rounds=3)
+    assert [o.status for o in outs] == ["ok"] * 3 and outs[-1].clock_offset_error_ns < 1.0
+    assert outs[-1].range_rate_rmse_mps < 0.5 * outs[-1].range_rate_rmse_raw_mps
+    verify_rrd(tmp_path / "clocks.rrd")
+    assert summarize_rrd(tmp_path / "clocks.rrd").rows["clocks/uavs/skew_ppm"] == 3
