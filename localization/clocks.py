@@ -161,6 +161,7 @@ class ClockTracker:
         self.t_s: float | None = None
         self.x = np.zeros((0, 2))  # (θ ns, s ppm) per node
         self.C = np.zeros((0, 0))  # joint covariance, order [θ (N); s (N)]
+        self._uncoupled = True  # C is 2 × 2 per node (no pairs solved yet): inverted in closed form
         self.estimate: ClockEstimate | None = None
 
     # ------------------------------------------------------------------ filter
@@ -232,7 +233,7 @@ class ClockTracker:
         n = self.nodes
         ok = np.isfinite(y) & (s > 0)
         w = 1.0 / np.where(ok, s, 1.0) ** 2
-        solve = _JointSolve(self.x, self.C, i, j, np.where(ok, y, 0.0), mid, w)
+        solve = _JointSolve(self.x, self.C, i, j, np.where(ok, y, 0.0), mid, w, uncoupled=self._uncoupled)
         keep = ok
         x = solve.solve(keep)
         if x is not None:
@@ -242,6 +243,7 @@ class ClockTracker:
                 x = solve.resolve(new)
                 keep = new
             self.x, self.C = x, solve.covariance()
+            self._uncoupled = False
         seen = solve.seen
         var = self._gauge_free_variances(self.C, seen)
         self.estimate = ClockEstimate(
@@ -295,8 +297,8 @@ class _JointSolve:
     """
 
     def __init__(self, x: np.ndarray, C: np.ndarray, i: np.ndarray, j: np.ndarray,
-                 y: np.ndarray, mid: np.ndarray, w: np.ndarray) -> None:
-        self.x, self.C = x, C
+                 y: np.ndarray, mid: np.ndarray, w: np.ndarray, *, uncoupled: bool = False) -> None:
+        self.x, self.C, self.uncoupled = x, C, uncoupled
         self.n = x.shape[0]
         self.i, self.j, self.y, self.mid, self.w = i, j, y, mid, w
         self.seen = np.zeros(self.n, dtype=bool)
@@ -323,7 +325,9 @@ class _JointSolve:
         if not seen.any():
             return None
         if self._lam_prior is None:
-            self._lam_prior = _spd_inverse(self.C, "predicted covariance")
+            self._lam_prior = (
+                _blockwise_inverse(self.C) if self.uncoupled else _spd_inverse(self.C, "predicted covariance")
+            )
         x0 = self.x - self.x[seen].mean(axis=0)  # the prior in this round's gauge
         prior = np.concatenate([x0[:, 0], x0[:, 1]])
         lam = self._lam_prior.copy()
@@ -410,6 +414,20 @@ def _potri(c: np.ndarray, *, overwrite: bool = False) -> np.ndarray:
 def _spd_inverse(a: np.ndarray, what: str) -> np.ndarray:
     """a⁻¹ of a symmetric positive definite matrix by Cholesky (potrf + potri)."""
     return _potri(_cholesky(a, what), overwrite=True)
+
+
+def _blockwise_inverse(C: np.ndarray) -> np.ndarray:
+    """C⁻¹ of a covariance that is 2 × 2 per node ([θ_k, s_k] only correlated with each other)."""
+    n = C.shape[0] // 2
+    d = np.arange(n)
+    a, b, c = C[d, d], C[d, n + d], C[n + d, n + d]
+    det = a * c - b * b
+    if not (det > 0).all() or not (a > 0).all():
+        raise GeometryError("predicted covariance must be positive definite; a node's 2 x 2 block is not")
+    out = np.zeros_like(C)
+    out[d, d], out[n + d, n + d] = c / det, a / det
+    out[d, n + d] = out[n + d, d] = -b / det
+    return out
 
 
 def _fill_upper(a: np.ndarray, block: int = 256) -> None:
