@@ -240,8 +240,9 @@ class ClockTracker:
             r = (y - (x[i, 0] - x[j, 0]) - (x[i, 1] - x[j, 1]) * mid) * np.sqrt(w)
             new = keep & (np.abs(r) <= self.gate)
             if new.sum() != keep.sum():
-                x = solve.resolve(new)
+                x = solve.resolve(new)  # None if the gate left no pair: the prediction stays
                 keep = new
+        if x is not None:
             self.x, self.C = x, solve.covariance()
             self._uncoupled = False
         seen = solve.seen
@@ -252,7 +253,7 @@ class ClockTracker:
             skews=self.x[:, 1] * _PPM,
             offset_std_s=np.sqrt(var[:n]) * _NS,
             skew_std=np.sqrt(var[n:]) * _PPM,
-            pairs=int(keep.sum()) if x is not None else 0,
+            pairs=int(keep.sum()),
             rejected=int(ok.sum() - keep.sum()),
         )
         return self.estimate
@@ -348,7 +349,7 @@ class _JointSolve:
         self._eta, self._keep, self._update = eta, keep, None
         return self._state(lapack.dpotrs(self._factor, eta, lower=1)[0])
 
-    def resolve(self, keep: np.ndarray) -> np.ndarray:
+    def resolve(self, keep: np.ndarray) -> np.ndarray | None:
         """The state after the gate dropped pairs from the last :meth:`solve`'s ``keep``.
 
         Woodbury on the same factor when at most ``_DOWNDATE_MAX`` pairs went and every

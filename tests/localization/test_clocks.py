@@ -83,6 +83,20 @@ def test_corrections_and_their_sign() -> None:
     assert nu[0, 1] == pytest.approx(-5100.0) and nu[1, 0] == pytest.approx(5100.0)
 
 
+def test_a_round_the_gate_empties_keeps_the_prediction() -> None:
+    n = 8
+    rng = np.random.default_rng(2)
+    d = rng.uniform(50, 400, (n, n))
+    d = (d + d.T) / 2 + rng.normal(0, SIGMA, (n, n))
+    np.fill_diagonal(d, 0.0)
+    tracker = ClockTracker(gate_sigma=1e-9)  # every residual is beyond it
+    est = tracker.update(0.0, d, np.arange(n) * 57.9e-6, SIGMA)
+    assert est.pairs == 0 and est.rejected == n * (n - 1) // 2
+    assert not est.offsets_s.any() and np.allclose(est.offset_std_s, 1e-4)  # the a-priori
+    est = tracker.update(0.5, d, np.arange(n) * 57.9e-6, SIGMA)  # and the next round runs
+    assert est.pairs == 0 and np.isfinite(est.offset_std_s).all()
+
+
 def test_tracker_options_are_checked() -> None:
     with pytest.raises(ConfigError, match="ClockTracker gate_sigma must be a finite number > 0; got"):
         ClockTracker(gate_sigma=0)
