@@ -290,7 +290,8 @@ factor (Woodbury); more, or a node that lost all its pairs, and the system is re
 class _JointSolve:
     """One round's joint weighted least squares over all nodes, in information form.
 
-    Unknowns [θ (n) ns; s (n) ppm]. Λ = C⁻¹ (the predicted prior, computed once) +
+    Unknowns [θ (n) ns; s (n) ppm]. Λ = C⁻¹ (the predicted prior; a refactoring after
+    the gate computes it again) +
     HᵀWH (the pairs: a row with +1 at θ_i, −1 at θ_j, +mid at s_i, −mid at s_j; built
     sparse) + a penalty that holds θ and s at mean zero over the measured nodes. Λ is
     Cholesky-factored (LAPACK ``potrf``); the posterior covariance is ``potri`` of that
@@ -331,7 +332,7 @@ class _JointSolve:
             )
         x0 = self.x - self.x[seen].mean(axis=0)  # the prior in this round's gauge
         prior = np.concatenate([x0[:, 0], x0[:, 1]])
-        lam = self._lam_prior.copy()
+        lam, self._lam_prior = self._lam_prior, None  # used up: factored in place below
         eta = lam @ prior
         H = self._rows(keep)
         w = self.w[keep]
@@ -343,8 +344,12 @@ class _JointSolve:
         m = int(seen.sum())
         idx = np.flatnonzero(seen)
         pen = float(np.max(np.diag(lam))) / m  # = max diag(Λ)·m·gᵀg with g = 1/m on the seen
-        for blk in (idx, n + idx):
-            lam[np.ix_(blk, blk)] += pen
+        if m == n:  # every node measured (the usual round): two blocks, no fancy indexing
+            lam[:n, :n] += pen
+            lam[n:, n:] += pen
+        else:
+            for blk in (idx, n + idx):
+                lam[np.ix_(blk, blk)] += pen
         self._factor = _cholesky(lam, "clock information matrix", overwrite=True)
         self._eta, self._keep, self._update = eta, keep, None
         return self._state(lapack.dpotrs(self._factor, eta, lower=1)[0])
