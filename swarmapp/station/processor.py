@@ -568,20 +568,30 @@ class RoundProcessor:
         last = self.clocks.estimate
         if last is not None and t < last.t_s:  # a late round: the last estimate, taken back to it
             out.clocks = last
-            self._range_rates(out, rnd, slots, last.skews[:n])
+            self._score_clocks(out, rnd, slots, last, truth=False)
             return correct_ranges(ranges, slots, (last.offsets_s + last.skews * (t - last.t_s))[:n], last.skews[:n]), sigma
         est = self.clocks.update(t, ranges, slots, sigma)
-        self._range_rates(out, rnd, slots, est.skews[:n])
-        truth = self.clock_truth(rnd) if self.clock_truth is not None else None
-        if truth is not None:
-            from localization.clocks import gauge_free_rms
-
-            out.clock_offset_error_ns = gauge_free_rms(est.offsets_s[:n], truth[0][:n]) * 1e9
-            out.clock_skew_error_ppm = gauge_free_rms(est.skews[:n], truth[1][:n]) * 1e6
+        self._score_clocks(out, rnd, slots, est, truth=True)
         out.clocks, out.clock_pairs = est, est.pairs
         out.clock_offset_std_ns = float(np.sqrt(np.mean(est.offset_std_s[:n] ** 2))) * 1e9
         out.clock_skew_std_ppm = float(np.sqrt(np.mean(est.skew_std[:n] ** 2))) * 1e6
         return correct_ranges(ranges, slots, est.offsets_s[:n], est.skews[:n]), sigma
+
+    def _score_clocks(self, out: RoundOutcome, rnd: AssembledRound, slots: np.ndarray, est: Any, *, truth: bool) -> None:
+        """The range-rates and, with ``truth`` and ``clock_truth``, the estimate's error; never
+        fatal to the round (an event says what could not be scored)."""
+        n = rnd.num_uavs
+        try:
+            self._range_rates(out, rnd, slots, est.skews[:n])
+            clocks = self.clock_truth(rnd) if truth and self.clock_truth is not None else None
+            if clocks is not None:
+                from localization.clocks import gauge_free_rms
+
+                errors = (gauge_free_rms(est.offsets_s[:n], clocks[0][:n]) * 1e9,
+                          gauge_free_rms(est.skews[:n], clocks[1][:n]) * 1e6)
+                out.clock_offset_error_ns, out.clock_skew_error_ppm = errors
+        except ValueError as exc:  # SwarmlocError, or numpy's on a truth of the wrong shape
+            self.event(rnd.round, f"clocks not scored: {exc}")
 
     def _range_rates(self, out: RoundOutcome, rnd: AssembledRound, slots: np.ndarray, skews: np.ndarray) -> None:
         """The round's Doppler as range-rate without the clocks' carrier offset (issue 15),

@@ -228,3 +228,21 @@ def test_the_recorded_clock_run_verifies(tmp_path: Path) -> None:
     assert outs[-1].range_rate_rmse_mps < 0.5 * outs[-1].range_rate_rmse_raw_mps
     verify_rrd(tmp_path / "clocks.rrd")
     assert summarize_rrd(tmp_path / "clocks.rrd").rows["clocks/uavs/skew_ppm"] == 3
+
+
+def test_a_clock_truth_of_the_wrong_shape_is_not_scored_and_the_round_goes_on() -> None:
+    from mavlink_bridge.assembler import AssembledRound
+    from swarmapp.station.processor import RoundProcessor
+
+    sc = scenario_from_dict({**_gaussian(TINY, 0.05).to_dict(), "clocks": {"model": "tcxo"}})
+    n = sc.size
+    truth, vel = _swarm(n, seed=5)
+    clocks = ClockModel.from_scenario(sc)
+    clocks.advance(0.0)
+    m = poll_round(sc, truth, np.zeros_like(vel), sc.rng("air"), slot_s=slot_times(0, n, 57.9e-6),
+                   clock_offsets_s=clocks.offsets_s, clock_skews=clocks.skews)
+    station = RoundProcessor(sc)
+    station.clock_truth = lambda rnd: (np.zeros(n), np.zeros(2))  # a broken hook: 2 skews
+    out = station.process(AssembledRound.from_ranges(0, m.ranges, truth_positions=truth, sim_time_s=0.0))
+    assert out.status == "ok" and out.clock_pairs > 0 and np.isnan(out.clock_offset_error_ns)
+    assert any("clocks not scored" in e for e in station.summary.events)
