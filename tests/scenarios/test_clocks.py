@@ -172,3 +172,77 @@ def test_a_live_swarm_refuses_clocks_the_wire_cannot_carry() -> None:
     with pytest.raises(ConfigError, match=r"\[clocks\]\.model must be 'ideal' in a live run.*got 'tcxo'"):
         SwarmNode(sc)
     SwarmNode(TINY)  # ideal clocks: as before
+
+
+def test_the_station_takes_the_clocks_out_of_the_doppler(tmp_path: Path) -> None:
+    """The reported Doppler is mostly clock (1 ppm = 5.1 kHz = 294 m/s at 5.1 GHz): the
+    station's range-rates, corrected with its skews, are the truth's to the Doppler noise.
+    Its clock estimate, scored against the simulation's clocks, goes to the recording."""
+    from mavlink_bridge.assembler import AssembledRound
+    from swarmapp.station.processor import RoundProcessor
+    from viz import SwarmRecorder
+    from viz.rrd import summarize_rrd
+
+    sc = scenario_from_dict({
+        **TINY.to_dict(), "ranging": {**TINY.to_dict()["ranging"], "model": "otfs-abstract", "retention": 1.0},
+        "clocks": {"model": "tcxo", "skew_std_ppm": 1.0},
+    })
+    n, period = sc.size, sc.rounds.period_s
+    rng = np.random.default_rng(4)
+    truth, vel = rng.uniform(0, 300, (n, 3)), rng.normal(0, 8, (n, 3))
+    clocks, air = ClockModel.from_scenario(sc), sc.rng("air")
+    recorder = SwarmRecorder(rrd_path=tmp_path / "clocks.rrd", num_uavs=n, clocks=True)
+    station = RoundProcessor(sc, recorder=recorder)
+    station.clock_truth = lambda rnd: (clocks.offsets_s, clocks.skews)
+    for r in range(4):
+        clocks.advance(r * period)
+        p = truth + vel * r * period
+        slot = slot_times(r, n, 57.9e-6)
+        m = poll_round(sc, p, vel, air, slot_s=slot, clock_offsets_s=clocks.offsets_s, clock_skews=clocks.skews)
+        rnd = dataclasses.replace(
+            AssembledRound.from_ranges(r, m.ranges, truth_positions=p, truth_velocities=vel, sim_time_s=r * period),
+            doppler_hz=m.doppler_hz,
+        )
+        out = station.process(rnd)
+    heard = np.isfinite(m.doppler_hz)
+    assert out.range_rate_links == heard.sum() > n
+    assert np.isfinite(out.range_rate_mps[heard]).all() and not np.isfinite(out.range_rate_mps[~heard]).any()
+    # as reported: the relative skews' carrier offset, hundreds of m/s; corrected: Doppler noise
+    assert out.range_rate_rmse_raw_mps > 150.0
+    assert out.range_rate_rmse_mps < 0.25 * out.range_rate_rmse_raw_mps and out.range_rate_rmse_mps < 60.0
+    assert "range_rate_mps" in out.to_json(with_positions=True)
+    assert "range_rate_mps" not in out.to_json(with_positions=False)
+    assert out.clock_offset_error_ns < 1.0 and out.clock_skew_error_ppm < 0.01
+    recorder.close()
+    rows = summarize_rrd(tmp_path / "clocks.rrd").rows
+    assert rows["clocks/offset_ns/error"] == rows["clocks/skew_ppm/std"] == 1 + 4  # style + 4 rounds
+    assert rows["clocks/uavs/offset_ns"] == 4
+
+
+def test_the_recorded_clock_run_verifies(tmp_path: Path) -> None:
+    from swarmapp.proving.clock_run import record_clock_run
+    from viz.rrd import summarize_rrd, verify_rrd
+
+    outs = record_clock_run(tmp_path / "clocks.rrd", rounds=3)
+    assert [o.status for o in outs] == ["ok"] * 3 and outs[-1].clock_offset_error_ns < 1.0
+    assert outs[-1].range_rate_rmse_mps < 0.5 * outs[-1].range_rate_rmse_raw_mps
+    verify_rrd(tmp_path / "clocks.rrd")
+    assert summarize_rrd(tmp_path / "clocks.rrd").rows["clocks/uavs/skew_ppm"] == 3
+
+
+def test_a_clock_truth_of_the_wrong_shape_is_not_scored_and_the_round_goes_on() -> None:
+    from mavlink_bridge.assembler import AssembledRound
+    from swarmapp.station.processor import RoundProcessor
+
+    sc = scenario_from_dict({**_gaussian(TINY, 0.05).to_dict(), "clocks": {"model": "tcxo"}})
+    n = sc.size
+    truth, vel = _swarm(n, seed=5)
+    clocks = ClockModel.from_scenario(sc)
+    clocks.advance(0.0)
+    m = poll_round(sc, truth, np.zeros_like(vel), sc.rng("air"), slot_s=slot_times(0, n, 57.9e-6),
+                   clock_offsets_s=clocks.offsets_s, clock_skews=clocks.skews)
+    station = RoundProcessor(sc)
+    station.clock_truth = lambda rnd: (np.zeros(n), np.zeros(2))  # a broken hook: 2 skews
+    out = station.process(AssembledRound.from_ranges(0, m.ranges, truth_positions=truth, sim_time_s=0.0))
+    assert out.status == "ok" and out.clock_pairs > 0 and np.isnan(out.clock_offset_error_ns)
+    assert any("clocks not scored" in e for e in station.summary.events)
