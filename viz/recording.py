@@ -16,12 +16,18 @@ How wrong and how sure: errors of a good map are centimetres in a kilometre, so
 the error arrows and 3σ ellipsoids are drawn magnified by ``error_scale`` about
 each estimate (named in the swarm view's title); positions are never scaled.
 
-A recording is valid (``rerun rrd verify`` passes) only once its stream is
-closed. The recorder closes on ``close()``, on leaving its ``with`` block
-(exception or not) and at interpreter exit; a caller with SIGINT/SIGTERM
-handlers calls ``close()`` from them. A process killed without running any of
-these (SIGKILL, default SIGTERM) leaves a file without its footer: ``rerun rrd
-verify`` rejects it, ``rerun rrd verify --check-footers false`` still reads it.
+The ``.rrd`` is streamed without a footer (``rrd_footer="close"``): the SDK's
+file sink would otherwise keep every chunk's manifest in memory until the file
+is closed, and a station logs a few dozen chunks a round (rerun-sdk 0.41: RSS
++112 MB over 2000 rounds of L = 50, flat without). At ``close()`` the file
+gets its footer from ``rerun rrd optimize`` in a child process
+(:func:`viz.rrd.write_footer`), so the file at ``rrd_path`` is then complete:
+``rerun rrd verify`` passes. The recorder closes on ``close()``, on leaving
+its ``with`` block (exception or not) and at interpreter exit; a caller with
+SIGINT/SIGTERM handlers calls ``close()`` from them. A process killed without
+running any of these (SIGKILL, default SIGTERM), or a failed footer step,
+leaves a file without its footer: ``rerun rrd verify`` rejects it, ``rerun rrd
+verify --check-footers false`` and the viewer still read it.
 """
 
 from __future__ import annotations
@@ -43,10 +49,11 @@ from scipy.spatial.transform import Rotation
 
 from swarmloc.errors import ConfigError, RangeMatrixError, SwarmlocError, describe
 from swarmloc.validate import check_int, check_real
-from viz import colors, live, paths
+from viz import colors, live, paths, rrd
 from viz.blueprint import default_blueprint
 
 __all__ = [
+    "RRD_FOOTERS",
     "UNCLUSTERED_CLASS_ID",
     "MeasuredLinks",
     "SwarmRecorder",
@@ -85,6 +92,9 @@ _R_SHELL = -0.6
 _SIGMAS = 3.0  # ellipsoid half-axes in standard deviations
 _MAX_STATUS_LABELS = 20  # above this many marked UAVs, labels on hover only
 FRAMES = ("relative", "ned")
+RRD_FOOTERS = ("close", "sdk", "none")
+"""How the ``.rrd`` gets its footer: at close by ``rerun rrd optimize`` (bounded memory),
+by the SDK (every chunk's manifest held in memory until close), or never."""
 _WORKER_LOCK_TIMEOUT_S = 5.0
 _WORKER_JOIN_TIMEOUT_S = 30.0
 _CLASS_BLOCK = 32  # annotation context grows in blocks of this many clusters
@@ -303,6 +313,12 @@ class SwarmRecorder:
         Rerun application id (groups recordings in the viewer).
     rrd_path : str or Path or None
         File to write (parent directories are created). None = live only.
+    rrd_footer : str
+        How the file gets its footer (the chunk manifests ``rerun rrd verify`` wants):
+        ``"close"`` streams without one and adds it at :meth:`close` with ``rerun rrd
+        optimize`` (which also compacts the chunks; the recorder's memory stays flat
+        over a long run); ``"sdk"`` lets the SDK write it, holding every chunk's
+        manifest in memory until then (grows ~1 KB a chunk); ``"none"`` writes none.
     spawn : bool
         Stream to a native viewer on ``127.0.0.1:viewer_port``, starting one if
         none listens there. Without a display this is skipped with a warning.
@@ -370,6 +386,7 @@ class SwarmRecorder:
         application_id: str = "swarmloc",
         *,
         rrd_path: str | Path | None,
+        rrd_footer: str = "close",
         spawn: bool = False,
         serve: bool = False,
         num_uavs: int | None = None,
@@ -391,6 +408,7 @@ class SwarmRecorder:
         self._validate_options(
             application_id=application_id,
             rrd_path=rrd_path,
+            rrd_footer=rrd_footer,
             spawn=spawn,
             serve=serve,
             num_uavs=num_uavs,
@@ -416,6 +434,7 @@ class SwarmRecorder:
         self._lock = threading.RLock()
         self._closed = False
         self._rrd_path = Path(rrd_path) if rrd_path is not None else None
+        self._rrd_footer = rrd_footer
         self._logged: set[str] = set()  # entities holding data that a later round may need to clear
         self._styled: dict[str, str] = {}  # metric entity path -> first key that mapped to it
         self._num_classes = 0
@@ -427,7 +446,7 @@ class SwarmRecorder:
         viewer_pid = None
         if self._rrd_path is not None:
             self._rrd_path.parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(str(self._rrd_path)))
+            sinks.append(rr.FileSink(str(self._rrd_path), write_footer=rrd_footer == "sdk"))
         if spawn:
             viewer_url, problem, viewer_pid = live.connect_native_viewer(
                 port=viewer_port, timeout_s=spawn_timeout_s
@@ -489,6 +508,7 @@ class SwarmRecorder:
         *,
         application_id: str,
         rrd_path: str | Path | None,
+        rrd_footer: str,
         spawn: bool,
         serve: bool,
         num_uavs: int | None,
@@ -508,6 +528,10 @@ class SwarmRecorder:
         if rrd_path is None and not spawn and not serve:
             raise ConfigError(
                 "SwarmRecorder needs rrd_path, spawn=True or serve=True; got none of them"
+            )
+        if rrd_footer not in RRD_FOOTERS:
+            raise ConfigError(
+                f"SwarmRecorder.rrd_footer must be one of {list(RRD_FOOTERS)}; got {describe(rrd_footer)}"
             )
         if num_uavs is not None and (not isinstance(num_uavs, int | np.integer) or num_uavs < 1):
             raise ConfigError(
@@ -1059,11 +1083,14 @@ class SwarmRecorder:
                 self._rec.flush()
 
     def close(self) -> None:
-        """Finish the recording: flush, write the file footer, stop the gRPC server.
+        """Finish the recording: flush, close the sinks, write the file footer.
 
         Idempotent and safe to call from a signal handler, ``atexit`` or another
         thread. May take up to ~5 s when a connected viewer has vanished (Rerun
-        waits for it before dropping the pending messages).
+        waits for it before dropping the pending messages). With
+        ``rrd_footer="close"`` the footer step reads the file again in a child
+        process (seconds for a long run); if it fails the file stays valid
+        without a footer and a warning says why.
         """
         if not self._closed:
             self._stop_worker()  # its last rounds first: outside the lock, which it needs
@@ -1075,8 +1102,17 @@ class SwarmRecorder:
                 self._rec.disconnect()
             except Exception:  # a failing sink must not stop the caller's shutdown
                 logger.exception("closing the Rerun recording failed")
+            if self._rrd_path is not None and self._rrd_footer == "close":
+                self._write_footer(self._rrd_path)
             atexit.unregister(self.close)
             logger.info("Rerun recording closed%s", f": {self._rrd_path}" if self._rrd_path else "")
+
+    @staticmethod
+    def _write_footer(path: Path) -> None:
+        try:
+            rrd.write_footer(path)
+        except SwarmlocError as exc:  # the data is all there; only random access suffers
+            logger.warning("%s", exc)
 
     def __enter__(self) -> SwarmRecorder:
         return self

@@ -1,4 +1,9 @@
-"""Reading a ``.rrd`` back through the ``rerun rrd`` CLI (for tests and checks).
+"""A ``.rrd`` through the ``rerun rrd`` CLI: its footer written after the fact, and read back.
+
+:func:`write_footer` gives a recording streamed without a footer (the recorder's
+default: the SDK would otherwise hold every chunk's manifest in memory until the
+file is closed, ~1 KB a chunk) its footer once the stream is closed.
+The rest reads a file back for tests and checks.
 
 Rerun 0.41's Python reader (``rerun.chunk.RrdReader``) needs the ``catalog``
 extra; the CLI ships with rerun-sdk, so this module parses its text output.
@@ -30,7 +35,11 @@ __all__ = [
     "parse_rrd_print",
     "summarize_rrd",
     "verify_rrd",
+    "write_footer",
 ]
+
+FOOTER_TIMEOUT_S = 600.0
+"""Longest :func:`write_footer` may take (a 2000-round L = 50 recording takes seconds)."""
 
 _CHUNK = re.compile(
     r"^Chunk\((?P<id>[^)]*)\) with (?P<rows>\d+) rows \([^)]*\) - (?P<path>/\S*) - data columns: \[(?P<cols>[^\]]*)\]"
@@ -69,6 +78,45 @@ def _run(args: list[str], timeout_s: float) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [exe, *args], capture_output=True, text=True, timeout=timeout_s, check=False, env=env
     )
+
+
+def write_footer(path: str | Path, *, timeout_s: float = FOOTER_TIMEOUT_S) -> None:
+    """Rewrite the closed ``.rrd`` at ``path`` in place with its footer (chunk manifests).
+
+    ``rerun rrd optimize --profile live`` reads the file, compacts its chunks (a round's
+    many small chunks into a few large ones: the file shrinks and loads faster; every row
+    is kept) and writes it with a footer to a hidden file beside it, which then replaces
+    ``path`` (``os.replace``: a reader never sees half a file). The work and its memory
+    are the child process's, not the caller's. The blueprint becomes the active one when
+    the file is opened (the SDK's stream only made it the default).
+
+    Raises
+    ------
+    SwarmlocError
+        No ``rerun`` CLI, the CLI failed or took longer than ``timeout_s``; ``path`` is
+        then left as it was (valid without a footer: ``rerun rrd verify --check-footers
+        false`` reads it, and the viewer opens it).
+    """
+    src = Path(path)
+    tmp = src.with_name(f".{src.name}.footer-{os.getpid()}.rrd")
+    args = ["rrd", "optimize", "--profile", "live", str(src), "-o", str(tmp)]
+    try:
+        proc = _run(args, timeout_s)
+        if proc.returncode != 0:
+            detail = _last_lines(proc.stderr or proc.stdout)
+            raise SwarmlocError(f"rerun rrd optimize could not add the footer to {src}: {detail}")
+        os.replace(tmp, src)
+    except subprocess.TimeoutExpired:
+        raise SwarmlocError(
+            f"rerun rrd optimize took over {timeout_s:g} s on {src}; it is left without its footer"
+        ) from None
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _last_lines(text: str, n: int = 3) -> str:
+    lines = [ln.strip() for ln in text.strip().splitlines() if ln.strip()]
+    return " | ".join(lines[-n:]) or "no output"
 
 
 def verify_rrd(path: str | Path, *, check_footers: bool = True, timeout_s: float = 60.0) -> None:
