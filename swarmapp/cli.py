@@ -16,7 +16,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from swarmapp.station.outputs import ViewerOptions
-from swarmloc.entry import limit_blas_threads, restore_default_sigint
+from swarmloc.entry import limit_blas_threads, quiet_rerun_footer_notice, restore_default_sigint
 from swarmloc.errors import ConfigError, SwarmlocError
 
 log = logging.getLogger(__name__)
@@ -306,6 +306,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     restore_default_sigint()
+    quiet_rerun_footer_notice()
     parser = build_parser()
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)

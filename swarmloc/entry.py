@@ -1,10 +1,15 @@
-"""Process-wide settings an entry point makes once: the BLAS thread limit, default SIGINT."""
+"""Process-wide settings an entry point makes once: the BLAS thread limit, default SIGINT,
+Rerun's log filter."""
 
 from __future__ import annotations
 
+import os
 import signal
 
-__all__ = ["limit_blas_threads", "restore_default_sigint"]
+__all__ = ["limit_blas_threads", "quiet_rerun_footer_notice", "restore_default_sigint"]
+
+RERUN_LOG_FILTER = "warn,re_log_encoding::rrd::file_sink=error"
+"""Rerun's warnings, less the file sink's notice that a stream has no footer yet."""
 
 _applied: int | None = None
 
@@ -35,3 +40,14 @@ def restore_default_sigint() -> None:
     keeps it so: such a process would never stop on Ctrl-C or on a forwarded SIGINT.
     """
     signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def quiet_rerun_footer_notice() -> None:
+    """Silence the SDK's warning that an ``.rrd`` is streamed without a footer.
+
+    The recorder streams without one on purpose and writes it at close
+    (:mod:`viz.recording`); the SDK says so in a ``WARN`` line on every run. Rerun's
+    Rust logger reads ``RUST_LOG`` once, when ``rerun`` is imported, so this must run
+    before that; a ``RUST_LOG`` the user set is kept as it is.
+    """
+    os.environ.setdefault("RUST_LOG", RERUN_LOG_FILTER)

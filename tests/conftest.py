@@ -3,10 +3,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from swarmloc.entry import limit_blas_threads
+from swarmloc.entry import limit_blas_threads, quiet_rerun_footer_notice
 
-# The test session is an entry point like the CLI: one BLAS thread (see swarmloc.entry).
+# The test session is an entry point like the CLI: one BLAS thread, Rerun's log filter
+# (see swarmloc.entry).
 limit_blas_threads(1)
+quiet_rerun_footer_notice()
 
 
 @pytest.fixture
