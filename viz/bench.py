@@ -9,10 +9,18 @@ and 90th percentile: what the station's round waits for), the links worker's
 time per round (measured links, residuals and their drawing, computed off the
 caller's thread), the final ``close()`` (which drains the worker) and the file
 size per round.
+
+Then the recorder's memory over a long run, per ``rrd_footer`` mode: L = 50
+rounds, each flushed (its own chunks, as at a live run's pace), each mode in a
+fresh process; the RSS after the first and the last tenth of the rounds, the
+``close()`` (with the footer step) and the file size.
 """
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -20,7 +28,7 @@ from typing import TextIO
 
 import numpy as np
 
-from viz.recording import SwarmRecorder, measured_links
+from viz.recording import RRD_FOOTERS, SwarmRecorder, measured_links
 
 __all__ = ["run"]
 
@@ -113,6 +121,43 @@ def _measure(
     }
 
 
+def _rss_mb() -> float:
+    with open("/proc/self/statm", "rb") as f:
+        return int(f.read().split()[1]) * 4096 / 1e6
+
+
+def memory_child(mode: str, rounds: int, path: str) -> None:
+    """One long recording in this process; prints its RSS and close cost as one JSON line."""
+    rng = np.random.default_rng(0)
+    base = _round_inputs(50, rng)
+    truth = base["truth"]
+    tenth = max(1, rounds // 10)
+    rss = []
+    rec = SwarmRecorder(rrd_path=path, num_uavs=50, error_scale=50.0, rrd_footer=mode)
+    for k in range(rounds):
+        est = truth + rng.normal(0.0, 2.0, truth.shape)
+        rec.log_round(
+            k, 0.35 * k, estimate=est, clusters=base["clusters"], public_nodes=base["public_nodes"],
+            truth=truth, tracks=est, ranges=base["ranges"], status=base["status"],
+            position_cov=base["position_cov"], metrics={key: float(rng.random()) for key in _METRICS},
+        )
+        rec.flush()
+        if k + 1 in (tenth, rounds):
+            rss.append(_rss_mb())
+    t0 = time.perf_counter()
+    rec.close()
+    close_s = time.perf_counter() - t0
+    print(json.dumps({"first_mb": rss[0], "last_mb": rss[-1], "close_s": close_s,
+                      "file_mb": Path(path).stat().st_size / 1e6}))
+
+
+def _memory(mode: str, rounds: int, directory: Path) -> dict[str, float]:
+    path = directory / f"memory_{mode}.rrd"
+    code = f"from viz.bench import memory_child; memory_child({mode!r}, {rounds}, {str(path)!r})"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 def run(*, quick: bool = False, out: TextIO) -> None:
     """Print the per-round recording cost at L = 50, 200 and 1000."""
     rounds = 20 if quick else 100
@@ -130,4 +175,16 @@ def run(*, quick: bool = False, out: TextIO) -> None:
             out.write(
                 f"{num_uavs:>5} {r['links']:>7} {r['median_ms']:>10.2f} {r['p90_ms']:>8.2f} "
                 f"{r['worker_ms']:>10.2f} {r['close_ms']:>9.1f} {r['kib_per_round']:>10.1f}\n"
+            )
+        long_rounds = 300 if quick else 2000
+        out.write(
+            f"\nviz: recorder memory over {long_rounds} rounds at L = 50 (each round flushed), "
+            "per rrd_footer mode, a fresh process each\n"
+        )
+        out.write(f"{'rrd_footer':>10} {'RSS 10% MB':>11} {'RSS end MB':>11} {'growth MB':>10} {'close s':>8} {'file MB':>8}\n")
+        for mode in RRD_FOOTERS:
+            m = _memory(mode, long_rounds, Path(tmp))
+            out.write(
+                f"{mode:>10} {m['first_mb']:>11.1f} {m['last_mb']:>11.1f} {m['last_mb'] - m['first_mb']:>10.1f} "
+                f"{m['close_s']:>8.2f} {m['file_mb']:>8.1f}\n"
             )

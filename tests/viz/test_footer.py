@@ -100,3 +100,13 @@ def test_without_the_rerun_cli_the_file_stays_readable_and_a_warning_says_so(
         verify_rrd(path)
     verify_rrd(path, check_footers=False)
     assert summarize_rrd(path).rows["world/estimate"] == ROUNDS
+
+
+def test_memory_bench_child_reports_a_complete_recording(tmp_path: Path) -> None:
+    from viz.bench import _memory
+
+    m = _memory("close", 20, tmp_path)
+    assert set(m) == {"first_mb", "last_mb", "close_s", "file_mb"}
+    assert m["first_mb"] > 0 and m["last_mb"] > 0 and m["file_mb"] > 0
+    verify_rrd(tmp_path / "memory_close.rrd")
+    assert summarize_rrd(tmp_path / "memory_close.rrd").rows["world/estimate"] == 20
