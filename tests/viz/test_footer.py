@@ -9,6 +9,7 @@ a readable file.
 
 from __future__ import annotations
 
+import json
 import logging
 import re
 from pathlib import Path
@@ -102,11 +103,16 @@ def test_without_the_rerun_cli_the_file_stays_readable_and_a_warning_says_so(
     assert summarize_rrd(path).rows["world/estimate"] == ROUNDS
 
 
-def test_memory_bench_child_reports_a_complete_recording(tmp_path: Path) -> None:
-    from viz.bench import _memory
+def test_memory_bench_child_reports_a_complete_recording(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from viz.bench import memory_child
 
-    m = _memory("close", 20, tmp_path)
+    path = tmp_path / "memory.rrd"
+    memory_child("close", 20, str(path))  # in process: the bench runs it in a fresh one
+    m = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(m) == {"first_mb", "last_mb", "close_s", "file_mb"}
-    assert m["first_mb"] > 0 and m["last_mb"] > 0 and m["file_mb"] > 0
-    verify_rrd(tmp_path / "memory_close.rrd")
-    assert summarize_rrd(tmp_path / "memory_close.rrd").rows["world/estimate"] == 20
+    assert m["first_mb"] > 0 and m["last_mb"] >= 0.5 * m["first_mb"]
+    assert m["file_mb"] == pytest.approx(path.stat().st_size / 1e6)
+    verify_rrd(path)
+    assert summarize_rrd(path).rows["world/estimate"] == 20
