@@ -8,7 +8,7 @@ and imports nothing of ours but ``swarmloc.errors``.
 - :mod:`viz.paths`: timelines, entity tree, metric naming.
 - :func:`default_blueprint` (:mod:`viz.blueprint`): the viewer layout.
 - :mod:`viz.live`: native-viewer spawn and web-viewer serving.
-- :mod:`viz.rrd`: verify / summarize a ``.rrd`` through the ``rerun`` CLI.
+- :mod:`viz.rrd`: a ``.rrd``'s footer written at close; verify / summarize it through the ``rerun`` CLI.
 - :mod:`viz.figures`: PNG figures (imported on demand: ``from viz import figures``).
 """
 
