@@ -18,8 +18,8 @@ each estimate (named in the swarm view's title); positions are never scaled.
 
 The ``.rrd`` is streamed without a footer (``rrd_footer="close"``): the SDK's
 file sink would otherwise keep every chunk's manifest in memory until the file
-is closed, and a station logs a few dozen chunks a round (rerun-sdk 0.41: RSS
-+112 MB over 2000 rounds of L = 50, flat without). At ``close()`` the file
+is closed, and a station logs a few dozen chunks a round (rerun-sdk 0.41; the
+numbers are in docs/results.md, "Soak"). At ``close()`` the file
 gets its footer from ``rerun rrd optimize`` in a child process
 (:func:`viz.rrd.write_footer`), so the file at ``rrd_path`` is then complete:
 ``rerun rrd verify`` passes. The recorder closes on ``close()``, on leaving
@@ -318,7 +318,7 @@ class SwarmRecorder:
         ``"close"`` streams without one and adds it at :meth:`close` with ``rerun rrd
         optimize`` (which also compacts the chunks; the recorder's memory stays flat
         over a long run); ``"sdk"`` lets the SDK write it, holding every chunk's
-        manifest in memory until then (grows ~1 KB a chunk); ``"none"`` writes none.
+        manifest in memory until then (grows with the run); ``"none"`` writes none.
     spawn : bool
         Stream to a native viewer on ``127.0.0.1:viewer_port``, starting one if
         none listens there. Without a display this is skipped with a warning.

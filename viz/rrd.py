@@ -2,7 +2,7 @@
 
 :func:`write_footer` gives a recording streamed without a footer (the recorder's
 default: the SDK would otherwise hold every chunk's manifest in memory until the
-file is closed, ~1 KB a chunk) its footer once the stream is closed.
+file is closed) its footer once the stream is closed.
 The rest reads a file back for tests and checks.
 
 Rerun 0.41's Python reader (``rerun.chunk.RrdReader``) needs the ``catalog``
@@ -39,7 +39,7 @@ __all__ = [
 ]
 
 FOOTER_TIMEOUT_S = 600.0
-"""Longest :func:`write_footer` may take (a 2000-round L = 50 recording takes seconds)."""
+"""Longest :func:`write_footer` may take before the file is left without its footer."""
 
 _CHUNK = re.compile(
     r"^Chunk\((?P<id>[^)]*)\) with (?P<rows>\d+) rows \([^)]*\) - (?P<path>/\S*) - data columns: \[(?P<cols>[^\]]*)\]"
