@@ -27,6 +27,11 @@ __all__ = ["Children", "RunStopped", "cli_command", "start_station", "start_swar
 
 GRACE_S = 10.0
 """How long a child may take to stop after a forwarded signal before it is killed."""
+RECORDING_GRACE_S = 120.0
+"""The same for a station writing a recording: its close writes the ``.rrd``'s footer
+(``viz.rrd.write_footer``, a ``rerun rrd optimize`` child), measured at 4.5 s for a
+100 MB recording on a quiet machine and 38 s under a load of 12; killed before it is
+done, the file stays readable but without a footer (docs/viewer.md)."""
 
 
 def cli_command() -> list[str]:
@@ -51,10 +56,13 @@ class Children:
 
     def __init__(self) -> None:
         self.procs: list[subprocess.Popen[str]] = []
+        self.grace: list[float] = []
         self.signalled: int | None = None
 
-    def add(self, proc: subprocess.Popen[str]) -> subprocess.Popen[str]:
+    def add(self, proc: subprocess.Popen[str], *, grace_s: float = GRACE_S) -> subprocess.Popen[str]:
+        """Track ``proc``; it may take ``grace_s`` to stop once reaped."""
         self.procs.append(proc)
+        self.grace.append(float(grace_s))
         return proc
 
     def forward(self, signum: int) -> None:
@@ -83,10 +91,12 @@ class Children:
                 for sig, handler in previous.items():
                     signal.signal(sig, handler)
 
-    def reap(self, grace_s: float = GRACE_S) -> None:
-        """Wait for every child; kill those still running after ``grace_s``."""
-        deadline = time.monotonic() + grace_s
-        for p in self.procs:
+    def reap(self, grace_s: float | None = None) -> None:
+        """Wait for every child; kill those still running after ``grace_s`` (default:
+        each child's own, from :meth:`add`)."""
+        start = time.monotonic()
+        for p, own in zip(self.procs, self.grace, strict=True):
+            deadline = start + (own if grace_s is None else grace_s)
             try:
                 p.wait(timeout=max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:

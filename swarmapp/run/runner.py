@@ -31,7 +31,14 @@ from typing import Any, TextIO
 import numpy as np
 
 from swarmapp.report import fmt, median
-from swarmapp.run.processes import Children, RunStopped, start_station, start_swarm
+from swarmapp.run.processes import (
+    GRACE_S,
+    RECORDING_GRACE_S,
+    Children,
+    RunStopped,
+    start_station,
+    start_swarm,
+)
 from swarmapp.run.soak import SOAK_MIN_ROUNDS, link_totals, soak_verdict, soak_windows
 from swarmapp.station.outputs import ViewerOptions, check_writable
 from swarmloc.validate import check_int, check_real
@@ -108,7 +115,7 @@ def start_processes(
                     *viewer_args],
     )
     if children is not None:
-        children.add(gs)
+        children.add(gs, grace_s=RECORDING_GRACE_S if paths.rrd else GRACE_S)
     swarm = start_swarm(
         scenario_arg, port, key=None, key_store=paths.key_store, rounds=rounds, peer_timeout_s=exit_on_silence_s,
         extra_args=["--poll"] if poll else [],

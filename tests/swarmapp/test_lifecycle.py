@@ -93,3 +93,21 @@ def test_ctrl_c_mid_run_stops_both_children_even_if_started_with_sigint_ignored(
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_each_child_gets_its_own_grace_to_stop() -> None:
+    """A station closing a recording (its footer step) may take longer to stop than the
+    swarm: the one given the long grace finishes, the one given a short one is killed."""
+    from swarmapp.run.processes import Children
+
+    slow_close = "import signal, time; signal.signal(signal.SIGTERM, lambda *a: None); print('up', flush=True); time.sleep(1.5)"
+    children = Children()
+    procs = []
+    for grace in (0.3, 6.0):
+        p = subprocess.Popen([sys.executable, "-c", slow_close], stdout=subprocess.PIPE, text=True)
+        assert p.stdout is not None and p.stdout.readline().strip() == "up"  # its handler is set
+        procs.append(children.add(p, grace_s=grace))
+    children.forward(signal.SIGTERM)
+    children.reap()
+    assert procs[0].returncode == -signal.SIGKILL
+    assert procs[1].returncode == 0  # it finished closing
