@@ -61,6 +61,7 @@ __all__ = [
     "correct_ranges",
     "doppler_range_rate",
     "gauge_free_rms",
+    "propagate",
     "two_way_pairs",
 ]
 
@@ -85,6 +86,14 @@ class ClockEstimate:
         Two-way pairs used this round.
     rejected : int
         Pairs dropped by the residual gate.
+    offset_skew_cov_s : ndarray, shape (N,), optional
+        Each node's cov(θ_k, s_k) (seconds; gauge projected), what :func:`propagate` needs
+        to grow the offset's σ exactly; None = taken as 0.
+    kind : str
+        ``"sync"``: solved with the round's own pairs (:meth:`ClockTracker.update`);
+        ``"propagated"``: an earlier round's estimate carried to ``t_s`` (:func:`propagate`).
+    source_t_s : float
+        The time of the round whose pairs were solved last (``t_s`` for ``"sync"``).
     """
 
     t_s: float
@@ -94,6 +103,9 @@ class ClockEstimate:
     skew_std: NDArray[np.float64]
     pairs: int
     rejected: int
+    offset_skew_cov_s: NDArray[np.float64] | None = None
+    kind: str = "sync"
+    source_t_s: float = math.nan
 
 
 def two_way_pairs(
@@ -252,25 +264,50 @@ class ClockTracker:
             offsets_s=self.x[:, 0] * _NS,
             skews=self.x[:, 1] * _PPM,
             offset_std_s=np.sqrt(var[:n]) * _NS,
-            skew_std=np.sqrt(var[n:]) * _PPM,
+            skew_std=np.sqrt(var[n:2 * n]) * _PPM,
             pairs=int(keep.sum()),
             rejected=int(ok.sum() - keep.sum()),
+            offset_skew_cov_s=var[2 * n:] * _NS * _PPM,
+            source_t_s=float(t_s),
         )
         return self.estimate
 
+    @classmethod
+    def from_estimate(cls, estimate: ClockEstimate, **options: float) -> ClockTracker:
+        """A tracker that starts from ``estimate``'s per-node marginals (a restart).
+
+        The joint correlations between nodes are not in a :class:`ClockEstimate`, so the
+        restarted covariance is 2 × 2 per node: its marginals are the estimate's, the
+        long-wavelength modes are held tighter than they were, and the next rounds'
+        pairs rebuild the correlations (the station's fallback when its clock worker
+        died, :mod:`swarmapp.station.clockworker`). ``options`` as for the constructor.
+        """
+        tracker = cls(**options)
+        n = estimate.offsets_s.size
+        cov = np.zeros(n) if estimate.offset_skew_cov_s is None else estimate.offset_skew_cov_s / (_NS * _PPM)
+        d = np.arange(n)
+        C = np.zeros((2 * n, 2 * n))
+        C[d, d] = (estimate.offset_std_s / _NS) ** 2
+        C[n + d, n + d] = (estimate.skew_std / _PPM) ** 2
+        C[d, n + d] = C[n + d, d] = cov
+        tracker.x = np.stack([estimate.offsets_s / _NS, estimate.skews / _PPM], axis=1)
+        tracker.C, tracker.t_s, tracker.estimate = C, float(estimate.t_s), estimate
+        return tracker
+
     @staticmethod
     def _gauge_free_variances(C: np.ndarray, seen: np.ndarray) -> np.ndarray:
-        """diag(J C Jᵀ): the variances of every θ and s minus their mean over ``seen``."""
+        """diag(J C Jᵀ): the variances of every θ and s minus their mean over ``seen``, then
+        each node's θ–s covariance in the same gauge; shape (3n,)."""
         n = seen.size
-        out = np.empty(2 * n)
-        for blk in (slice(0, n), slice(n, 2 * n)):
-            sub = C[blk, blk]
-            if seen.any():
-                g = seen / seen.sum()
-                cg = sub @ g
-                out[blk] = np.diag(sub) - 2 * cg + g @ cg
-            else:
-                out[blk] = np.diag(sub)
+        out = np.empty(3 * n)
+        g = seen / seen.sum() if seen.any() else np.zeros(n)
+        for k, (rows, cols) in enumerate(((slice(0, n), slice(0, n)), (slice(n, 2 * n), slice(n, 2 * n)),
+                                          (slice(0, n), slice(n, 2 * n)))):
+            sub = C[rows, cols]
+            cg = sub @ g
+            # the diagonal of (I − 1gᵀ) sub (I − g1ᵀ); sub is symmetric but for the θ–s block
+            two = 2 * cg if k < 2 else cg + g @ sub
+            out[k * n:(k + 1) * n] = np.diag(sub) - two + g @ cg
         return out
 
     def correct(self, ranges: ArrayLike, slot_s: ArrayLike) -> NDArray[np.float64]:
@@ -280,6 +317,45 @@ class ClockTracker:
         e = self.estimate
         n = np.asarray(ranges).shape[0]
         return correct_ranges(ranges, slot_s, e.offsets_s[:n], e.skews[:n])
+
+
+def propagate(
+    estimate: ClockEstimate,
+    t_s: float,
+    *,
+    offset_walk_s_per_sqrt_s: float = 1e-10,
+    skew_walk_ppm_per_sqrt_s: float = 1e-4,
+) -> ClockEstimate:
+    """``estimate`` carried to ``t_s`` without new pairs: θ + s·Δt, σ grown (``kind="propagated"``).
+
+    Each node's marginal is predicted as :class:`ClockTracker` predicts it:
+    var θ' = var θ + 2Δt·cov(θ, s) + Δt²·var s + q_θ·Δt + q_s·Δt³/3, var s' = var s + q_s·Δt
+    (q the random walks squared, |Δt| for a time before the estimate's). The extra
+    error is the skew's error times Δt plus the walks: at the defaults after ten rounds
+    (skew σ ≈ 1.3e-4 ppm, walks 1e-10 s/√s and 1e-4 ppm/√s) one second adds
+    1.3e-4 ppm × 1 s = 0.13 ns (4 cm of one-way range), the offset walk 0.1 ns and the
+    skew walk 0.06 ns, in quadrature 0.17 ns: the 0.15 ns of a fresh L = 1000 estimate
+    becomes ≈ 0.23 ns. The two-way average cancels the offsets, so a pair measured both
+    ways keeps only the skew's part, c·δs·(t_j − t_i)/2: 2 mm across a 58 ms round.
+    """
+    dt = float(t_s) - float(estimate.t_s)
+    h = abs(dt)
+    q_th = float(offset_walk_s_per_sqrt_s) ** 2  # s²/s
+    q_s = (float(skew_walk_ppm_per_sqrt_s) * _PPM) ** 2  # 1/s
+    cov = np.zeros_like(estimate.offsets_s) if estimate.offset_skew_cov_s is None else estimate.offset_skew_cov_s
+    var_th = estimate.offset_std_s**2 + 2 * dt * cov + dt * dt * estimate.skew_std**2 + q_th * h + q_s * h**3 / 3
+    return ClockEstimate(
+        t_s=float(t_s),
+        offsets_s=estimate.offsets_s + estimate.skews * dt,
+        skews=estimate.skews.copy(),
+        offset_std_s=np.sqrt(np.maximum(var_th, 0.0)),
+        skew_std=np.sqrt(estimate.skew_std**2 + q_s * h),
+        pairs=estimate.pairs,
+        rejected=estimate.rejected,
+        offset_skew_cov_s=cov + dt * estimate.skew_std**2 + np.sign(dt) * q_s * h * h / 2,
+        kind="propagated",
+        source_t_s=estimate.source_t_s,
+    )
 
 
 _DOWNDATE_MAX = 64
