@@ -33,7 +33,7 @@ Schema (section → keys; see the section classes for units, ranges and defaults
     [anchors]       beacons_ned_m = [[x, y, z], ...], above_ground
     [baro]          enabled, noise_m, offset_m, drift_m_per_sqrt_s
     [clocks]        model, offset_std_s, skew_std_ppm, offset_walk_s_per_sqrt_s,
-                    skew_walk_ppm_per_sqrt_s
+                    skew_walk_ppm_per_sqrt_s, background
     [autopilot]     guidance, imu_rate_hz, accel_noise_mps2, accel_bias_mps2, kp, kd,
                     uplink_loss, max_age_s, jump_gate_m, station_dies_at_s
 
@@ -719,6 +719,12 @@ class BaroSpec(Section):
     drift_m_per_sqrt_s: float = real(0.05, lo=0, hi=100)
 
 
+def _background(section: str, key: str, value: object) -> bool | str:
+    if value == "auto" or isinstance(value, bool | np.bool_):
+        return value if isinstance(value, str) else bool(value)
+    raise bad(section, key, "true, false or 'auto'", value)
+
+
 @dataclass(frozen=True)
 class ClocksSpec(Section):
     """``[clocks]``: every node's (UAV's and beacon's) own clock (issue 15, :mod:`scenarios.clocks`).
@@ -743,6 +749,12 @@ class ClocksSpec(Section):
         White frequency noise: the offset's random walk, seconds per √s (>= 0, <= 1e-6).
     skew_walk_ppm_per_sqrt_s : float
         Random-walk frequency noise: the skew's random walk, ppm per √s (>= 0, <= 0.1).
+    background : bool or str
+        Where the station updates its clock filter: ``true`` in a worker process beside it,
+        each round corrected with the last finished estimate propagated to it
+        (:mod:`swarmapp.station.clockworker`); ``false`` on the round's critical path, every
+        round solved with its own pairs; ``"auto"`` (the default): in the worker from
+        ``swarmapp.station.processor.CLOCK_BACKGROUND_ABOVE`` (300) nodes on.
     """
 
     SECTION: ClassVar[str] = "clocks"
@@ -751,6 +763,7 @@ class ClocksSpec(Section):
     skew_std_ppm: float = real(0.5, lo=0, hi=2)
     offset_walk_s_per_sqrt_s: float = real(1e-10, lo=0, hi=1e-6)
     skew_walk_ppm_per_sqrt_s: float = real(1e-4, lo=0, hi=0.1)
+    background: bool | str = checked("auto", _background)
 
 
 GUIDANCE = ("truth", "onboard")
