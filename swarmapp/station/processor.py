@@ -62,6 +62,12 @@ WARM_REACH_M = 15.0
 farther than this from them: the sparse refinement converges from ~30 m of error, not
 from ~100 m (issue 11's measurement), so half of that, with margin."""
 
+CLOCK_BACKGROUND_ABOVE = 300
+"""``[clocks] background = "auto"``: the clock filter is updated in a worker process
+(:mod:`swarmapp.station.clockworker`) from this many nodes on. Below, one update costs
+< 50 ms (18 ms at L = 200 under load, ``swarmloc bench clocks``; it grows as N³) and a
+propagated estimate would only add error (docs/clocks.md)."""
+
 MAX_UAVS_FACTOR = 2
 """A round may hold up to this many times the scenario's swarm size (a swarm that grew)."""
 
@@ -91,6 +97,9 @@ class RoundOutcome:
     (:class:`localization.clocks.ClockEstimate`: every node's offset and skew at the
     round's start, mean-zero gauge, and their σ), the RMS of its offset σ (ns) and skew σ
     (ppm), and the two-way pairs it used; NaN / None / 0 with ideal clocks.
+    ``clocks.kind`` is ``"sync"`` (solved with this round's pairs) or ``"propagated"`` (the
+    clock worker's last finished estimate carried to this round, :mod:`swarmapp.station.clockworker`);
+    ``clock_reason`` says why a background station solved the round synchronously.
     ``clock_offset_error_ns`` / ``clock_skew_error_ppm``: its gauge-free RMS error, where the
     process running the station has the simulation's clocks (``RoundProcessor.clock_truth``;
     the wire does not carry them).
@@ -149,6 +158,7 @@ class RoundOutcome:
     clocks: Any = None
     clock_offset_error_ns: float = math.nan
     clock_skew_error_ppm: float = math.nan
+    clock_reason: str = ""
     range_rate_mps: np.ndarray | None = None
     range_rate_rmse_mps: float = math.nan
     range_rate_rmse_raw_mps: float = math.nan
@@ -543,15 +553,19 @@ class RoundProcessor:
     @staticmethod
     def _clock_tracker(scenario: Any) -> Any:
         """Every node's own clock (issue 15): estimated from the two-way pairs when the
-        scenario's clocks are not ideal; None (nothing done) with ideal clocks."""
+        scenario's clocks are not ideal (:class:`~swarmapp.station.clockworker.StationClocks`,
+        in a worker process per ``[clocks] background``); None (nothing done) with ideal clocks."""
         c = scenario.clocks
         if c.model == "ideal":
             return None
-        from localization.clocks import ClockTracker
+        from swarmapp.station.clockworker import StationClocks
 
-        return ClockTracker(
-            offset_walk_s_per_sqrt_s=c.offset_walk_s_per_sqrt_s, skew_walk_ppm_per_sqrt_s=c.skew_walk_ppm_per_sqrt_s
-        )
+        background = getattr(c, "background", False)
+        if background == "auto":
+            background = scenario.nodes >= CLOCK_BACKGROUND_ABOVE
+        options = {"offset_walk_s_per_sqrt_s": c.offset_walk_s_per_sqrt_s,
+                   "skew_walk_ppm_per_sqrt_s": c.skew_walk_ppm_per_sqrt_s}
+        return StationClocks(options, background=bool(background), period_s=float(scenario.rounds.period_s))
 
     def _clocks_removed(
         self, out: RoundOutcome, rnd: AssembledRound, t: float, ranges: np.ndarray, sigma: Any
@@ -565,14 +579,20 @@ class RoundProcessor:
 
         n = rnd.num_uavs
         slots = slot_times(rnd.round, n, self.frame_s) if self._timed else np.zeros(n)
-        last = self.clocks.estimate
-        if last is not None and t < last.t_s:  # a late round: the last estimate, taken back to it
-            out.clocks = last
-            self._score_clocks(out, rnd, slots, last, truth=False)
-            return correct_ranges(ranges, slots, (last.offsets_s + last.skews * (t - last.t_s))[:n], last.skews[:n]), sigma
-        est = self.clocks.update(t, ranges, slots, sigma)
+        t0 = time.perf_counter()
+        try:
+            sol = self.clocks.solve(rnd.round, t, ranges, slots, sigma)
+        finally:
+            out.latency_s["clocks"] = time.perf_counter() - t0
+            for text in self.clocks.take_events():
+                self.event(rnd.round, text)
+        est = sol.estimate
+        out.clocks, out.clock_reason = est, sol.reason
+        if sol.late:  # a late round: the last estimate, taken back to it (not filtered, not scored)
+            self._score_clocks(out, rnd, slots, est, truth=False)
+            return correct_ranges(ranges, slots, est.offsets_s[:n], est.skews[:n]), sigma
         self._score_clocks(out, rnd, slots, est, truth=True)
-        out.clocks, out.clock_pairs = est, est.pairs
+        out.clock_pairs = est.pairs
         out.clock_offset_std_ns = float(np.sqrt(np.mean(est.offset_std_s[:n] ** 2))) * 1e9
         out.clock_skew_std_ppm = float(np.sqrt(np.mean(est.skew_std[:n] ** 2))) * 1e6
         return correct_ranges(ranges, slots, est.offsets_s[:n], est.skews[:n]), sigma
@@ -814,8 +834,10 @@ class RoundProcessor:
 
     def finish(self) -> None:
         """End of the run: the score's CRLB still being computed is waited for (it fills
-        its round's outcome in the summary), and its worker stopped."""
+        its round's outcome in the summary), and its worker stopped; so is the clock worker."""
         self._harvest_bound(wait=True)
+        if self.clocks is not None:
+            self.clocks.close()
 
     def _sigma(self, rnd: AssembledRound) -> np.ndarray:
         """Each symmetrized range's σ as this round was localized (for its CRLB)."""
