@@ -11,11 +11,22 @@ The station is given the simulation's clocks (``RoundProcessor.clock_truth``) so
 the recording holds the estimate's error too::
 
     python -m swarmapp.proving.clock_run out/clocks.rrd 30
+    python -m swarmapp.proving.clock_run out/clocks-1000.rrd 12 --scenario swarm-1000 --background true
+    python -m swarmapp.proving.clock_run out/ideal-1000.rrd 12 --scenario swarm-1000 --clocks ideal
+
+``--scenario`` takes any scenario (its size, box, ranging, localization and period; the
+UAVs fly straight lines through its box instead of its motion model, every measured link
+is handed over: no reporting budget), ``--clocks`` its ``[clocks] model`` (default tcxo)
+and ``--background`` its ``[clocks] background`` (true | false | auto; default: the
+scenario's). Each round prints its clock path (``sync`` / ``propagated``), the station's
+ms for the clocks, localization and the whole round, and at the end the medians from
+round 2 on with the clock errors after ``--after`` rounds (10).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -25,8 +36,13 @@ import numpy as np
 __all__ = ["record_clock_run"]
 
 
-def record_clock_run(rrd: str | Path, *, rounds: int = 30, seed: int = 7) -> list[Any]:
-    """Fly ``rounds`` rounds through the station into ``rrd``; the outcomes."""
+def record_clock_run(
+    rrd: str | Path, *, rounds: int = 30, seed: int = 7, scenario: str = "default", clocks: str = "tcxo",
+    background: bool | str | None = None,
+) -> list[Any]:
+    """Fly ``rounds`` rounds of ``scenario`` (name or path) through the station into ``rrd``;
+    the outcomes. ``clocks`` / ``background`` set ``[clocks] model`` / ``background``
+    (None: the scenario's). The default scenario is given ``otfs-abstract`` ranging."""
     from mavlink_bridge.assembler import AssembledRound
     from scenarios.air import frame_seconds, poll_round, slot_times
     from scenarios.clocks import ClockModel
@@ -34,24 +50,33 @@ def record_clock_run(rrd: str | Path, *, rounds: int = 30, seed: int = 7) -> lis
     from swarmapp.station.outputs import ViewerOptions, open_recorder
     from swarmapp.station.processor import RoundProcessor
 
-    sc = load_scenario("default").updated({"clocks.model": "tcxo", "ranging.model": "otfs-abstract"})
+    changes: dict[str, object] = {"clocks.model": clocks}
+    if scenario == "default":
+        changes["ranging.model"] = "otfs-abstract"
+    if background is not None:
+        changes["clocks.background"] = background
+    sc = load_scenario(scenario).updated(changes)
     n, period, frame = sc.size, sc.rounds.period_s, frame_seconds(sc)
     rng = np.random.default_rng(seed)
-    p0 = rng.uniform(0.0, 1.0, (n, 3)) * np.array([1000.0, 1000.0, 300.0])
+    p0 = rng.uniform(0.0, 1.0, (n, 3)) * np.asarray(sc.volume.box_m)
     heading = rng.normal(0.0, 1.0, (n, 3)) * np.array([1.0, 1.0, 0.2])
     vel = 10.0 * heading / np.linalg.norm(heading, axis=1, keepdims=True)
-    clocks, air = ClockModel.from_scenario(sc), sc.rng("air")
+    model, air = ClockModel.from_scenario(sc), sc.rng("air")
+    offsets, skews = (model.offsets_s, model.skews) if model is not None else (None, None)
     recorder = open_recorder(ViewerOptions(rrd=str(rrd)), sc)
     station = RoundProcessor(sc, recorder=recorder)
-    station.clock_truth = lambda rnd: (clocks.offsets_s, clocks.skews)
+    if model is not None:
+        station.clock_truth = lambda rnd: (model.offsets_s, model.skews)
     outcomes = []
     try:
         for r in range(int(rounds)):
             t = r * period
-            clocks.advance(t)
+            if model is not None:
+                model.advance(t)
+                offsets, skews = model.offsets_s, model.skews
             p = p0 + vel * t
             slot = slot_times(r, n, frame)
-            m = poll_round(sc, p, vel, air, slot_s=slot, clock_offsets_s=clocks.offsets_s, clock_skews=clocks.skews)
+            m = poll_round(sc, p, vel, air, slot_s=slot, clock_offsets_s=offsets, clock_skews=skews)
             rnd = dataclasses.replace(
                 AssembledRound.from_ranges(r, m.ranges, truth_positions=p, truth_velocities=vel, sim_time_s=t),
                 doppler_hz=m.doppler_hz,
@@ -63,18 +88,60 @@ def record_clock_run(rrd: str | Path, *, rounds: int = 30, seed: int = 7) -> lis
     return outcomes
 
 
+def _line(o: Any) -> str:
+    lat = o.latency_s
+    kind = getattr(o.clocks, "kind", "-") if o.clocks is not None else "-"
+    text = (
+        f"round {o.round:3d} {o.status}  rmse {o.rmse_raw_m:.3f} m  clocks {kind:10s} "
+        f"offset σ {o.clock_offset_std_ns:.3f} error {o.clock_offset_error_ns:.3f} ns  "
+        f"skew σ {o.clock_skew_std_ppm:.5f} error {o.clock_skew_error_ppm:.5f} ppm  "
+        f"range-rate {o.range_rate_rmse_raw_mps:.1f} -> {o.range_rate_rmse_mps:.1f} m/s  "
+        f"ms: clocks {1e3 * lat.get('clocks', math.nan):.0f} localize {1e3 * lat.get('localize', math.nan):.0f} "
+        f"total {1e3 * lat.get('total', math.nan):.0f}"
+    )
+    return text + (f"  ({o.clock_reason})" if o.clock_reason else "")
+
+
+def summary(outcomes: list[Any], *, after: int = 10) -> str:
+    """Medians from round 2 on (round 1 has no tracks) and the clock errors at round ``after``."""
+    rest = outcomes[1:] or outcomes
+
+    def med(key: str) -> float:
+        return 1e3 * float(np.median([o.latency_s.get(key, math.nan) for o in rest]))
+
+    k = min(after, len(outcomes)) - 1
+    o = outcomes[k]
+    kinds = [getattr(x.clocks, "kind", "-") if x.clocks is not None else "-" for x in outcomes]
+    return (
+        f"median ms over rounds 2-{len(outcomes)}: clocks {med('clocks'):.0f}  localize {med('localize'):.0f}  "
+        f"total {med('total'):.0f};  rmse median {np.nanmedian([x.rmse_raw_m for x in rest]):.3f} m;  "
+        f"round {o.round + 1}: offset error {o.clock_offset_error_ns:.3f} ns (σ {o.clock_offset_std_ns:.3f}), "
+        f"skew error {o.clock_skew_error_ppm:.5f} ppm;  paths: "
+        + ", ".join(f"{kinds.count(x)} {x}" for x in sorted(set(kinds)))
+    )
+
+
 def main(argv: list[str]) -> int:
+    import argparse
+
     from swarmloc.entry import limit_blas_threads
 
+    parser = argparse.ArgumentParser(prog="python -m swarmapp.proving.clock_run", description=__doc__.split("\n")[0])
+    parser.add_argument("rrd")
+    parser.add_argument("rounds", nargs="?", type=int, default=30)
+    parser.add_argument("--scenario", default="default")
+    parser.add_argument("--clocks", default="tcxo", choices=("tcxo", "ideal"))
+    parser.add_argument("--background", choices=("true", "false", "auto"))
+    parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--after", type=int, default=10)
+    args = parser.parse_args(argv)
     limit_blas_threads(1)
-    rounds = int(argv[1]) if len(argv) > 1 else 30
-    for o in record_clock_run(argv[0], rounds=rounds):
-        print(
-            f"round {o.round:3d} {o.status}  rmse {o.rmse_raw_m:.3f} m  offset σ {o.clock_offset_std_ns:.3f} "
-            f"error {o.clock_offset_error_ns:.3f} ns  skew σ {o.clock_skew_std_ppm:.5f} error "
-            f"{o.clock_skew_error_ppm:.5f} ppm  range-rate {o.range_rate_rmse_raw_mps:.1f} -> "
-            f"{o.range_rate_rmse_mps:.1f} m/s"
-        )
+    background = None if args.background is None else {"true": True, "false": False}.get(args.background, "auto")
+    outcomes = record_clock_run(args.rrd, rounds=args.rounds, seed=args.seed, scenario=args.scenario,
+                                clocks=args.clocks, background=background)
+    for o in outcomes:
+        print(_line(o))
+    print(summary(outcomes, after=args.after))
     return 0
 
 
