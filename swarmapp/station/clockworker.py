@@ -90,15 +90,17 @@ class ClockSolution:
 def _serve(conn: Any, options: dict[str, float], delay_s: float) -> None:
     """The worker: one tracker, one update per message, results in the order received.
 
-    ``("update", round, t_s, n, rows, cols, ranges, sigmas, slots)`` → ``("ok", round,
-    ClockEstimate)`` or ``("error", round, exception)``; ``("stop",)`` or a closed pipe
-    ends it. ``delay_s`` slows every update (tests: a slow worker).
+    ``("ready", -1, None)`` once imported; then ``("load", tracker)`` replaces the tracker
+    (the station's, handed over), ``("update", round, t_s, n, rows, cols, ranges, sigmas,
+    slots)`` → ``("ok", round, ClockEstimate)`` or ``("error", round, exception)``;
+    ``("stop",)`` or a closed pipe ends it. ``delay_s`` slows every update (tests: a slow worker).
     """
     from localization.clocks import ClockTracker
     from swarmloc.entry import limit_blas_threads
 
     limit_blas_threads(1)
     tracker = ClockTracker(**options)
+    conn.send(("ready", -1, None))
     while True:
         try:
             msg = conn.recv()
@@ -106,6 +108,9 @@ def _serve(conn: Any, options: dict[str, float], delay_s: float) -> None:
             return
         if msg[0] == "stop":
             return
+        if msg[0] == "load":
+            tracker = msg[1]
+            continue
         _, rnd, t_s, n, rows, cols, vals, sig, slots = msg
         ranges = np.full((n, n), np.inf)
         ranges[rows, cols] = vals
@@ -134,6 +139,7 @@ class _Worker:
         )
         self.process.start()
         child.close()
+        self.ready = False  # its imports done (the localization package: seconds under load)
 
     @property
     def pid(self) -> int | None:
@@ -149,14 +155,29 @@ class _Worker:
         except (OSError, ValueError) as exc:
             raise WorkerGone(f"clock worker died (send: {exc})") from exc
 
-    def take(self, timeout_s: float) -> tuple[str, int, Any] | None:
-        """The next result, waiting up to ``timeout_s`` (0 = only if ready); None if none."""
+    def load(self, tracker: Any) -> None:
+        """Hand the station's tracker (its joint state) over to the worker."""
         try:
-            if not self.conn.poll(timeout_s):
-                if not self.process.is_alive():
-                    raise WorkerGone(f"clock worker died (exit code {self.process.exitcode})")
-                return None
-            return self.conn.recv()
+            self.conn.send(("load", tracker))
+        except (OSError, ValueError) as exc:
+            raise WorkerGone(f"clock worker died (load: {exc})") from exc
+
+    def take(self, timeout_s: float, *, ready: bool = False) -> tuple[str, int, Any] | None:
+        """The next result, waiting up to ``timeout_s`` (0 = only if there is one); None if none.
+        The worker's "ready" is noted (:attr:`ready`), not returned; with ``ready`` it ends the wait."""
+        deadline = time.monotonic() + timeout_s
+        try:
+            while True:
+                if not self.conn.poll(max(0.0, deadline - time.monotonic())):
+                    if not self.process.is_alive():
+                        raise WorkerGone(f"clock worker died (exit code {self.process.exitcode})")
+                    return None
+                msg = self.conn.recv()
+                if msg[0] != "ready":
+                    return msg
+                self.ready = True
+                if ready:
+                    return None
         except (EOFError, OSError) as exc:
             raise WorkerGone(f"clock worker died (exit code {self.process.exitcode})") from exc
 
@@ -209,7 +230,8 @@ class StationClocks:
         self.period_s = float(period_s)
         self.timeout_s = float(timeout_s)
         self.max_std_s = float(max_offset_std_s)
-        self.tracker: ClockTracker | None = None if background else ClockTracker(**self.options)
+        # in line until the worker is ready and the estimate may be propagated: then handed over
+        self.tracker: ClockTracker | None = ClockTracker(**self.options)
         self.worker: _Worker | None = None
         self.finished: Any = None  # the worker's last finished estimate (ClockEstimate)
         self.in_flight: list[int] = []  # rounds sent, not yet answered, in order
@@ -225,8 +247,20 @@ class StationClocks:
 
     @property
     def background(self) -> bool:
-        """True while the updates run in the worker."""
-        return self.worker is not None
+        """True while the updates run in the worker (the tracker handed over to it)."""
+        return self.worker is not None and self.tracker is None
+
+    def wait_ready(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for the worker to be started (before it has the tracker)."""
+        if self.worker is None or self.tracker is None:
+            return self.worker is not None
+        try:
+            if not self.worker.ready:
+                self.worker.take(timeout_s, ready=True)
+        except WorkerGone as exc:
+            self._fall_back(str(exc))
+            return False
+        return self.worker.ready
 
     @property
     def estimate(self) -> Any:
@@ -247,8 +281,8 @@ class StationClocks:
         if last is not None and t_s < (self._last_sent[1] if self._last_sent is not None else last.t_s):
             self._resync = True
             return ClockSolution(self._propagated(last, t_s), "late round: corrected, not filtered", late=True)
-        if self.worker is None:
-            return self._inline(rnd, t_s, ranges, slots, sigma, "")
+        if self.tracker is not None:
+            return self._inline(rnd, t_s, ranges, slots, sigma, self._inline_reason(t_s))
         try:
             self._harvest(0.0)
             reason = self._sync_reason(rnd, t_s)
@@ -265,6 +299,38 @@ class StationClocks:
         except WorkerGone as exc:
             self._fall_back(str(exc))
             return self._inline(rnd, t_s, ranges, slots, sigma, f"{exc}: in line from now on")
+
+    def _inline_reason(self, t_s: float) -> str:
+        """Why a round is solved on the station's thread ("" without a worker)."""
+        if self.worker is None:
+            return ""
+        if not self.worker.ready:
+            return "first rounds: the clock worker is starting"
+        last = self.tracker.estimate if self.tracker is not None else None
+        if last is None:
+            return "first round: no estimate yet"
+        std = float(np.sqrt(np.mean(self._propagated(last, t_s).offset_std_s ** 2)))
+        return f"first rounds: propagated offset σ {std * 1e9:.3g} ns > {self.max_std_s * 1e9:.3g} ns"
+
+    def _hand_over(self, rnd: int, t_s: float) -> None:
+        """After an in-line round: give the tracker to the worker if it is ready and this
+        estimate, propagated by one period, is good enough to correct the next round with."""
+        assert self.worker is not None and self.tracker is not None
+        try:
+            if not self.worker.ready:
+                self.worker.take(0.0, ready=True)
+            est = self.tracker.estimate
+            if not self.worker.ready or est is None or est.t_s != t_s:
+                return
+            nxt = self._propagated(est, t_s + self.period_s)
+            if not float(np.sqrt(np.mean(nxt.offset_std_s**2))) <= self.max_std_s:
+                return
+            self.worker.load(self.tracker)
+        except WorkerGone as exc:
+            self._fall_back(str(exc))
+            return
+        self.finished, self.tracker = est, None
+        self._last_sent, self._resync = (rnd, float(t_s)), False
 
     def _sync_reason(self, rnd: int, t_s: float) -> str:
         """Why this round must wait for its own update ("" = it need not)."""
@@ -331,7 +397,10 @@ class StationClocks:
     def _inline(self, rnd: int, t_s: float, ranges: np.ndarray, slots: np.ndarray, sigma: Any,
                 reason: str) -> ClockSolution:
         assert self.tracker is not None
-        return ClockSolution(self.tracker.update(t_s, ranges, slots, sigma), reason)
+        sol = ClockSolution(self.tracker.update(t_s, ranges, slots, sigma), reason)
+        if self.worker is not None:
+            self._hand_over(rnd, t_s)
+        return sol
 
     def _fall_back(self, why: str) -> None:
         """The worker is given up: stop it, continue in line from its last finished estimate."""
@@ -343,17 +412,18 @@ class StationClocks:
             self.worker.stop(wait_s=1.0)
             self.worker = None
         self.in_flight.clear()
-        last = self.finished
-        self.tracker = ClockTracker.from_estimate(last, **self.options) if last is not None else ClockTracker(
-            **self.options
-        )
+        if self.tracker is None:  # it had the tracker: restart from its last finished estimate
+            last = self.finished
+            self.tracker = ClockTracker.from_estimate(last, **self.options) if last is not None else ClockTracker(
+                **self.options
+            )
 
     def close(self) -> None:
         """Wait (up to ``timeout_s``) for the rounds still being solved, then stop the worker."""
         if self.worker is None:
             return
         try:
-            if self.in_flight:
+            if self.in_flight and self.tracker is None:
                 self._harvest(self.timeout_s, until=self.in_flight[-1])
         except (WorkerGone, SwarmlocError) as exc:
             log.warning("clock worker at the end of the run: %s", exc)
