@@ -19,8 +19,10 @@ UAVs fly straight lines through its box instead of its motion model, every measu
 is handed over: no reporting budget), ``--clocks`` its ``[clocks] model`` (default tcxo)
 and ``--background`` its ``[clocks] background`` (true | false | auto; default: the
 scenario's). Each round prints its clock path (``sync`` / ``propagated``), the station's
-ms for the clocks, localization and the whole round, and at the end the medians from
-round 2 on with the clock errors after ``--after`` rounds (10).
+ms for the clocks, localization (``localize`` includes the clocks: both are before the
+map) and the whole round, the station process's CPU ms (the clock worker's not counted),
+and at the end the medians from round 2 on with the clock errors after ``--after``
+rounds (10).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -81,7 +84,10 @@ def record_clock_run(
                 AssembledRound.from_ranges(r, m.ranges, truth_positions=p, truth_velocities=vel, sim_time_s=t),
                 doppler_hz=m.doppler_hz,
             )
+            cpu = time.process_time()
             outcomes.append(station.process(rnd))
+            # the station process's own CPU (not the clock worker's): what the round cost its thread
+            outcomes[-1].latency_s["station_cpu"] = time.process_time() - cpu
     finally:
         station.finish()
         recorder.close()
@@ -97,7 +103,7 @@ def _line(o: Any) -> str:
         f"skew σ {o.clock_skew_std_ppm:.5f} error {o.clock_skew_error_ppm:.5f} ppm  "
         f"range-rate {o.range_rate_rmse_raw_mps:.1f} -> {o.range_rate_rmse_mps:.1f} m/s  "
         f"ms: clocks {1e3 * lat.get('clocks', math.nan):.0f} localize {1e3 * lat.get('localize', math.nan):.0f} "
-        f"total {1e3 * lat.get('total', math.nan):.0f}"
+        f"total {1e3 * lat.get('total', math.nan):.0f} (CPU {1e3 * lat.get('station_cpu', math.nan):.0f})"
     )
     return text + (f"  ({o.clock_reason})" if o.clock_reason else "")
 
@@ -114,7 +120,7 @@ def summary(outcomes: list[Any], *, after: int = 10) -> str:
     kinds = [getattr(x.clocks, "kind", "-") if x.clocks is not None else "-" for x in outcomes]
     return (
         f"median ms over rounds 2-{len(outcomes)}: clocks {med('clocks'):.0f}  localize {med('localize'):.0f}  "
-        f"total {med('total'):.0f};  rmse median {np.nanmedian([x.rmse_raw_m for x in rest]):.3f} m;  "
+        f"total {med('total'):.0f}  station CPU {med('station_cpu'):.0f};  rmse median {np.nanmedian([x.rmse_raw_m for x in rest]):.3f} m;  "
         f"round {o.round + 1}: offset error {o.clock_offset_error_ns:.3f} ns (σ {o.clock_offset_std_ns:.3f}), "
         f"skew error {o.clock_skew_error_ppm:.5f} ppm;  paths: "
         + ", ".join(f"{kinds.count(x)} {x}" for x in sorted(set(kinds)))
