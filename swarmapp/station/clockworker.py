@@ -12,12 +12,18 @@ random walks; ≈ 0.15 → 0.23 ns at the defaults and Δt = 1 s), and the worke
 becomes the next round's start. Its results come back in round order (one pipe, one
 worker, rounds solved one after the other).
 
-A round is **synchronous** (sent to the worker and waited for, ``kind = "sync"``) when:
+The **first rounds** are solved in line, on the station's thread, as without a worker:
+until the worker has started (spawning it imports the localization package: 1–5 s) and
+the round's estimate, propagated by one period, has an offset σ (RMS over the nodes)
+within :data:`PROPAGATED_MAX_OFFSET_STD_S` (round 1's skew σ of 0.03–0.5 ppm is tens
+to hundreds of ns after one second; at L = 1000 the estimate qualifies from round 3 or
+4). Then the tracker (its joint state) is handed over to the worker once, by pickle.
 
-* the propagated estimate's offset σ (RMS over the round's nodes) exceeds
-  :data:`PROPAGATED_MAX_OFFSET_STD_S` — the first rounds (no estimate yet, or round 1's
-  skew σ of 0.03–0.2 ppm, which is 30–200 ns after one second) and whenever the worker's
-  last result is too old;
+After that a round is **synchronous** (sent to the worker and waited for,
+``kind = "sync"``) when:
+
+* the last finished estimate, propagated to the round, has an offset σ above
+  :data:`PROPAGATED_MAX_OFFSET_STD_S` (its result is too old);
 * it follows a gap (rounds that never arrived, or more than 1.5 periods since the last
   round sent) or a late round;
 * the worker is behind by more than one round (two rounds still being solved): at most
