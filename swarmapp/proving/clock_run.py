@@ -129,27 +129,48 @@ def summary(outcomes: list[Any], *, after: int = 10) -> str:
     )
 
 
+_OPTIONS = {"--scenario": "default", "--clocks": "tcxo", "--background": None, "--seed": "7", "--after": "10"}
+
+
+def _parse(argv: list[str]) -> tuple[list[str], dict[str, str | None]]:
+    """``RRD [ROUNDS]`` and the ``--name value`` options (the CLI's parser is ``swarmapp.cli``'s only)."""
+    from swarmloc.errors import ConfigError
+
+    pos, opts, it = [], dict(_OPTIONS), iter(argv)
+    for a in it:
+        if a in opts:
+            value = next(it, None)
+            if value is None:
+                raise ConfigError(f"clock_run {a} needs a value")
+            opts[a] = value
+        elif a.startswith("--"):
+            raise ConfigError(f"clock_run option must be one of {', '.join(_OPTIONS)}; got {a!r}")
+        else:
+            pos.append(a)
+    if not 1 <= len(pos) <= 2:
+        raise ConfigError(f"clock_run takes RRD [ROUNDS]; got {pos}")
+    if opts["--background"] not in (None, "true", "false", "auto"):
+        raise ConfigError(f"clock_run --background must be true, false or auto; got {opts['--background']!r}")
+    return pos, opts
+
+
 def main(argv: list[str]) -> int:
-    import argparse
-
     from swarmloc.entry import limit_blas_threads
+    from swarmloc.errors import SwarmlocError
 
-    parser = argparse.ArgumentParser(prog="python -m swarmapp.proving.clock_run", description=__doc__.split("\n")[0])
-    parser.add_argument("rrd")
-    parser.add_argument("rounds", nargs="?", type=int, default=30)
-    parser.add_argument("--scenario", default="default")
-    parser.add_argument("--clocks", default="tcxo", choices=("tcxo", "ideal"))
-    parser.add_argument("--background", choices=("true", "false", "auto"))
-    parser.add_argument("--seed", type=int, default=7)
-    parser.add_argument("--after", type=int, default=10)
-    args = parser.parse_args(argv)
+    try:
+        pos, opts = _parse(argv)
+    except SwarmlocError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     limit_blas_threads(1)
-    background = None if args.background is None else {"true": True, "false": False}.get(args.background, "auto")
-    outcomes = record_clock_run(args.rrd, rounds=args.rounds, seed=args.seed, scenario=args.scenario,
-                                clocks=args.clocks, background=background)
+    bg = opts["--background"]
+    background = None if bg is None else {"true": True, "false": False}.get(bg, "auto")
+    outcomes = record_clock_run(pos[0], rounds=int(pos[1]) if len(pos) > 1 else 30, seed=int(opts["--seed"]),
+                                scenario=str(opts["--scenario"]), clocks=str(opts["--clocks"]), background=background)
     for o in outcomes:
         print(_line(o))
-    print(summary(outcomes, after=args.after))
+    print(summary(outcomes, after=int(opts["--after"])))
     return 0
 
 
