@@ -126,7 +126,7 @@ def test_a_worker_that_dies_loses_no_round() -> None:
         bg.close()
 
 
-def test_a_slow_worker_makes_rounds_wait_and_a_hung_one_is_given_up() -> None:
+def test_a_slow_worker_makes_the_third_round_wait() -> None:
     rounds = _rounds(7)
     # 0.25 s an update, rounds handed over at once: two in flight, the third round waits
     slow = StationClocks(OPTIONS, background=True, period_s=PERIOD, max_offset_std_s=0.5e-9, worker_delay_s=0.25)
@@ -137,6 +137,10 @@ def test_a_slow_worker_makes_rounds_wait_and_a_hung_one_is_given_up() -> None:
         assert len(slow.in_flight) <= 2 and slow.background
     finally:
         slow.close()
+
+
+def test_a_hung_worker_is_given_up_after_the_timeout_and_no_round_is_lost() -> None:
+    rounds = _rounds(7)
     hung = StationClocks(OPTIONS, background=True, period_s=PERIOD, max_offset_std_s=0.5e-9, timeout_s=0.3,
                          worker_delay_s=30.0)
     try:
@@ -165,16 +169,22 @@ def test_the_station_reports_the_estimate_it_used_and_scores_it() -> None:
     rng = np.random.default_rng(3)
     p = rng.uniform(0, 500, (N, 3))
     try:
-        for r, t, d, _, clocks in _rounds(8, frame=frame_seconds(sc)):
+        for r, t, d, _, clocks in _rounds(10, frame=frame_seconds(sc)):
             truth[r] = clocks
             rnd = AssembledRound.from_ranges(r, d, truth_positions=p, truth_velocities=np.zeros((N, 3)), sim_time_s=t)
+            if r == 8:  # the worker dies between two rounds: round 8 is solved in line, said as an event
+                assert station.clocks.background
+                os.kill(station.clocks.worker.pid, signal.SIGKILL)
+                station.clocks.worker.process.join(5.0)
             station.process(rnd)
     finally:
         station.finish()
     outs = station.summary.rounds
-    assert [o.status for o in outs] == ["ok"] * 8
+    assert [o.status for o in outs] == ["ok"] * 10
     kinds = [o.clocks.kind for o in outs]
-    assert kinds[0] == "sync" and "propagated" in kinds
-    assert all(bool(o.clock_reason) == (o.clocks.kind == "sync") for o in outs)
+    assert kinds[0] == "sync" and "propagated" in kinds[:8] and kinds[8:] == ["sync", "sync"]
+    assert "clock worker died" in outs[8].clock_reason and outs[9].clock_reason == ""
+    assert any(e.startswith("round 8: clock worker died") for e in station.summary.events)
+    assert all(bool(o.clock_reason) == (o.clocks.kind == "sync") for o in outs[:8])
     assert all(o.clock_offset_error_ns < 1.0 for o in outs[3:]), [(o.clocks.kind, o.clock_offset_error_ns, o.clock_reason) for o in outs]
     assert station.clocks.worker is None  # finish() stopped it
