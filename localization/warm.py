@@ -12,8 +12,9 @@ should be. :func:`warm_localize` starts there:
    leaving a UAV under ``MIN_INLIER_DEGREE`` links), then the Gaussian ML fit on the
    rest (trimmed links that fit it are taken back); with ``loss="linear"`` the Gaussian
    fit on every link. Solved by Gauss–Newton steps, each by conjugate gradients on JᵀWJ
-   (3 × 3 blocks per link, scipy.sparse) preconditioned with the sparse LU (SuperLU) of
-   the normal matrix at the start: one factorization a round, 3–4 steps from starts
+   (3 × 3 blocks per link, scipy.sparse) preconditioned with a factor of the normal
+   matrix at the start — banded Cholesky (LAPACK) with the UAVs in reverse Cuthill–McKee
+   order, SuperLU where the band is wide: one factorization a fit, 3–4 steps from starts
    0.3–3 m off at L = 1000 (measured); where they do not converge, the cold
    refinement's damped LM (:func:`localization.refine.lm_direct`) from there. The gauge
    (rigid motions, no curvature) gets a floor of 1e-6 of the mean curvature in the
@@ -71,6 +72,7 @@ import scipy.linalg
 import scipy.sparse
 import scipy.sparse.linalg
 from numpy.typing import ArrayLike, NDArray
+from scipy.sparse.csgraph import reverse_cuthill_mckee
 from scipy.stats import chi2
 
 from swarmloc.errors import ConfigError, GeometryError, SwarmlocError
@@ -130,6 +132,9 @@ COV_GAUGE_SLACK = 0.01
 """A cached covariance whose gauge held up to this fraction more UAVs is still reused."""
 COV_ALWAYS_BELOW = 250
 """Below this many localized UAVs the covariance is recomputed every round (dense, cheap)."""
+BAND_FRACTION = 0.25
+"""The normal matrix is factored in band storage when its half-bandwidth (UAVs in reverse
+Cuthill–McKee order) is at most this fraction of its order; a wider one by SuperLU."""
 _FLOOR = 1e-6
 """Diagonal floor of the normal matrix, relative to its mean curvature (holds the gauge)."""
 
@@ -247,21 +252,81 @@ def _edges(
 
 
 def _normal_factor(x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], inv: NDArray[np.float64]) -> tuple:
-    """SuperLU factor of JᵀJ + floor at x (a marker for a small problem), and the
-    orthonormal gauge basis at x (the normal matrix's null space)."""
-    n, m = x.shape[0], i.size
+    """A factor of JᵀJ + floor at x (a marker for a small problem), and the orthonormal
+    gauge basis at x (the normal matrix's null space).
+
+    Banded Cholesky (:class:`_BandFactor`) when the UAVs in reverse Cuthill–McKee order
+    give a narrow band (a swarm's local graph); SuperLU for a wide one."""
+    n = x.shape[0]
     # the mean curvature: each link adds |∂r/∂p|² = 1/σ² at both of its ends
     floor = _FLOOR * max(2.0 * float((inv**2).sum()) / (3 * n), 1e-300)
     if 3 * n <= DENSE_LM_VARS:  # small: dense exact steps are cheaper than a sparse LU and CG
         return _DenseFactor(floor), gauge_basis(x)
     diff = x[i] - x[j]
-    u = diff / np.maximum(np.linalg.norm(diff, axis=1), 1e-12)[:, None]
-    g = u * inv[:, None]
+    g = diff / np.maximum(np.linalg.norm(diff, axis=1), 1e-12)[:, None] * inv[:, None]
+    band = _BandFactor.build(n, i, j, g, floor)
+    if band is not None:
+        return band, gauge_basis(x)
+    m = i.size
     cols = np.concatenate([3 * i[:, None] + np.arange(3), 3 * j[:, None] + np.arange(3)], axis=1).ravel()
     jac = scipy.sparse.csr_matrix((np.concatenate([g, -g], axis=1).ravel(), cols, np.arange(0, 6 * m + 1, 6)), shape=(m, 3 * n))
     h = (jac.T @ jac).tocsc() + scipy.sparse.diags(np.full(3 * n, floor))
     lu = scipy.sparse.linalg.splu(h.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
     return lu, gauge_basis(x)
+
+
+class _BandFactor:
+    """Cholesky factor of JᵀJ + floor in band storage (LAPACK ``pbtrf``), the UAVs in
+    reverse Cuthill–McKee order (:func:`scipy.sparse.csgraph.reverse_cuthill_mckee`).
+
+    A swarm's range graph is local: at L = 1000 (swarm-1000, 13 500 links) the half-band
+    is ~450 of 3000 coordinates and the factor costs ~30 ms, a solve ~1 ms — SuperLU's
+    LU of the same matrix (minimum degree on AᵀA + A) ~55 ms and ~1.6 ms (measured)."""
+
+    def __init__(self, cb: NDArray[np.float64], dof: NDArray[np.intp]) -> None:
+        self.cb, self.dof = cb, dof  # the band factor; dof[k] = the coordinate at band row k
+
+    @classmethod
+    def build(
+        cls, n: int, i: NDArray[np.intp], j: NDArray[np.intp], g: NDArray[np.float64], floor: float
+    ) -> _BandFactor | None:
+        """The factor of Σ_links g gᵀ at (ii), (jj), −g gᵀ at (ij), plus ``floor`` on the
+        diagonal; None when the band is wider than ``BAND_FRACTION`` of the order (or the
+        matrix is not positive definite: the caller factors it otherwise)."""
+        adj = scipy.sparse.coo_matrix((np.ones(i.size), (i, j)), shape=(n, n)).tocsr()
+        order = reverse_cuthill_mckee((adj + adj.T).tocsr(), symmetric_mode=True)
+        rank = np.empty(n, dtype=np.intp)
+        rank[order] = np.arange(n)
+        lo, hi = np.minimum(rank[i], rank[j]), np.maximum(rank[i], rank[j])
+        size = 3 * n
+        bw = 3 * int((hi - lo).max(initial=0)) + 2
+        if bw > BAND_FRACTION * size:
+            return None
+        blk = (g[:, :, None] * g[:, None, :]).reshape(-1, 9)  # g gᵀ, row-major (a, b)
+        a, b = np.divmod(np.arange(9), 3)
+        rows, cols, vals = [], [], []
+        for node in (lo, hi):  # the two diagonal blocks: their lower triangles
+            low = a >= b
+            rows.append((3 * node[:, None] + a[low]).ravel())
+            cols.append((3 * node[:, None] + b[low]).ravel())
+            vals.append(blk[:, low].ravel())
+        # the off-diagonal block at (hi, lo), below the diagonal: −g gᵀ (symmetric)
+        rows.append((3 * hi[:, None] + a).ravel())
+        cols.append((3 * lo[:, None] + b).ravel())
+        vals.append(-blk.ravel())
+        r, c = np.concatenate(rows), np.concatenate(cols)
+        ab = np.bincount((r - c) * size + c, np.concatenate(vals), (bw + 1) * size).reshape(bw + 1, size)
+        ab[0] += floor
+        try:
+            cb = scipy.linalg.cholesky_banded(ab, lower=True, check_finite=False)
+        except np.linalg.LinAlgError:
+            return None
+        return cls(cb, (3 * order[:, None] + np.arange(3)).ravel())
+
+    def solve(self, v: NDArray[np.float64]) -> NDArray[np.float64]:
+        out = np.empty_like(v)
+        out[self.dof] = scipy.linalg.cho_solve_banded((self.cb, True), v[self.dof], check_finite=False)
+        return out
 
 
 @dataclass(frozen=True)
@@ -278,7 +343,7 @@ def _gauss_newton(
 ) -> tuple[NDArray[np.float64], int, bool]:
     """Gauss–Newton steps on the kept links, each solved by conjugate gradients
     (scipy.sparse.linalg.cg) on JᵀWJ at the current point, preconditioned by the start's
-    factor: a few CG iterations a step, one sparse LU a round. ``huber`` = Huber scale in σ
+    factor: a few CG iterations a step, one factorization a fit. ``huber`` = Huber scale in σ
     (IRLS weights W), None = Gaussian (W = I). Returns x, steps, converged."""
     n = x.shape[0]
     lu, basis = factor

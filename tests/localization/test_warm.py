@@ -174,3 +174,40 @@ def test_a_uav_whose_links_stay_wrong_does_not_send_the_round_cold(rng: np.rando
     np.testing.assert_array_equal(res.localized, cold.localized)
     assert res.localized.sum() >= len(p) // 2
     assert _rmse(res, p) < 3 * SIGMA
+
+
+def _normal_matrix(x: np.ndarray, i: np.ndarray, j: np.ndarray, inv: np.ndarray, floor: float):
+    """JᵀJ + floor·I of a range graph, assembled by scipy.sparse (the reference)."""
+    import scipy.sparse
+
+    n, m = len(x), i.size
+    diff = x[i] - x[j]
+    g = diff / np.linalg.norm(diff, axis=1, keepdims=True) * inv[:, None]
+    cols = np.concatenate([3 * i[:, None] + np.arange(3), 3 * j[:, None] + np.arange(3)], axis=1).ravel()
+    jac = scipy.sparse.csr_matrix((np.concatenate([g, -g], axis=1).ravel(), cols, np.arange(0, 6 * m + 1, 6)), shape=(m, 3 * n))
+    return (jac.T @ jac + floor * scipy.sparse.identity(3 * n)).tocsc(), g
+
+
+def test_the_banded_normal_factor_solves_the_sparse_normal_equations(rng: np.random.Generator) -> None:
+    import scipy.sparse.linalg
+
+    from localization.warm import _BandFactor, _normal_factor
+
+    p = box_swarm(300, size_m=(1700.0, 1700.0, 300.0), rng=rng)
+    i, j = np.nonzero(np.triu(np.isfinite(_ranges(p, rng)), 1))
+    inv = 1.0 / rng.uniform(0.3, 0.6, i.size)
+    factor, basis = _normal_factor(p, i, j, inv)
+    assert isinstance(factor, _BandFactor)  # a local graph: a narrow band
+    h, _ = _normal_matrix(p, i, j, inv, 1e-6 * 2.0 * float((inv**2).sum()) / (3 * len(p)))
+    b = rng.normal(size=3 * len(p))
+    b -= basis @ (basis.T @ b)  # as the warm steps use it: no part along the gauge
+    np.testing.assert_allclose(factor.solve(b), scipy.sparse.linalg.spsolve(h, b), rtol=1e-8, atol=1e-10)
+
+
+def test_a_wide_band_is_left_to_the_sparse_lu(rng: np.random.Generator) -> None:
+    from localization.warm import _BandFactor
+
+    p = box_swarm(200, size_m=(500.0, 500.0, 300.0), rng=rng)
+    i, j = np.triu_indices(len(p), 1)  # every pair: no ordering gives a narrow band
+    _, g = _normal_matrix(p, i, j, np.ones(i.size), 1.0)
+    assert _BandFactor.build(len(p), i, j, g, 1e-6) is None
