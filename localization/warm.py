@@ -66,6 +66,7 @@ from __future__ import annotations
 import inspect
 import time
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 import scipy.linalg
@@ -95,7 +96,7 @@ from .sync import contradicted, place_leftovers
 from .uniqueness import uniqueness
 from .verify import DECISIVE_CHI2, MAX_OUTLIER_FRACTION, WEAK_STD_FRACTION, mirror_test
 
-__all__ = ["WarmCache", "WarmFallback", "warm_localize"]
+__all__ = ["CovarianceService", "WarmCache", "WarmFallback", "link_covariance", "warm_localize"]
 
 MAX_STEPS = 10
 """Gauss–Newton steps per stage at most (a good start converges in 2–4)."""
@@ -132,6 +133,10 @@ COV_GAUGE_SLACK = 0.01
 """A cached covariance whose gauge held up to this fraction more UAVs is still reused."""
 COV_ALWAYS_BELOW = 250
 """Below this many localized UAVs the covariance is recomputed every round (dense, cheap)."""
+COV_STALE_AGE = 10
+"""With a :class:`CovarianceService` (``WarmCache.background``): from ``COV_MAX_AGE`` rounds
+on the recompute runs beside the caller and the cached covariance is used until it is
+in, up to this many rounds; an older one is computed inline."""
 BAND_FRACTION = 0.25
 """The normal matrix is factored in band storage when its half-bandwidth (UAVs in reverse
 Cuthill–McKee order) is at most this fraction of its order; a wider one by SuperLU."""
@@ -143,16 +148,63 @@ class WarmFallback(SwarmlocError):
     """The warm fit does not explain the ranges: run the cold path. ``str()`` is why."""
 
 
+class CovarianceService(Protocol):
+    """Computes :func:`link_covariance` beside the caller, one at a time
+    (:class:`swarmapp.station.covariance.CovarianceWorker`: a worker process)."""
+
+    @property
+    def busy(self) -> bool:
+        """A covariance is being computed."""
+
+    @property
+    def failed(self) -> bool:
+        """The service cannot compute (no worker, or it broke): compute inline."""
+
+    def submit(
+        self, positions: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], s: NDArray[np.float64],
+        gauge: NDArray[np.bool_],
+    ) -> bool:
+        """Start ``link_covariance(positions, i, j, s, gauge)``; False if it could not."""
+
+    def harvest(self) -> NDArray[np.float64] | None:
+        """The finished (L, 3, 3) covariance, once; None while it runs (or none is)."""
+
+
+@dataclass
+class _Pending:
+    """What a covariance computed beside the round was submitted with (its round's map)."""
+
+    positions: NDArray[np.float64]
+    gauge: NDArray[np.bool_]
+    links: NDArray[np.int64]
+    i: NDArray[np.intp]
+    j: NDArray[np.intp]
+    round: int
+
+
 @dataclass
 class WarmCache:
     """What one warm round hands the next: the covariance last computed, the map, the
     localized set (its gauge) and the links it was computed on, and the UAVs its weak-std
-    rule took out; each UAV's last mirror-test Δχ² and the links it was tested on. Counters: covariance ``computed`` / ``reused``, UAVs ``mirror_tested``."""
+    rule took out (``soft``: those the Fisher information does not determine); each UAV's
+    last mirror-test Δχ² and the links it was tested on. Counters: covariance
+    ``computed`` / ``reused`` (``computed_beside`` of the computed ones by ``background``),
+    UAVs ``mirror_tested``.
+
+    ``background`` (optional): a :class:`CovarianceService`. A recompute due by age is
+    then run by it while the round uses the cached covariance (up to ``COV_STALE_AGE``
+    rounds old), and a UAV localized for the first time since the cached one is not
+    localized until its block is in (one to two rounds): the round never waits for the
+    banded Fisher route (0.3–0.6 s at L = 1000)."""
 
     positions: NDArray[np.float64] | None = None
     cov: NDArray[np.float64] | None = None
     gauge: NDArray[np.bool_] | None = None
     weak: NDArray[np.bool_] | None = None
+    soft: NDArray[np.bool_] | None = None
+    background: CovarianceService | None = None
+    pending: _Pending | None = None
+    computed_beside: int = 0
     links: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     age: int = 0
     reused: int = 0
@@ -178,7 +230,9 @@ class WarmCache:
         a, b = np.nonzero(np.triu(both, k=1))
         self.positions, self.cov, self.gauge = result.positions.copy(), cov.copy(), loc.copy()
         self.weak = np.zeros(n, dtype=bool)  # the cold path's weak UAVs are not localized already
+        self.soft = np.zeros(n, dtype=bool)
         self.links, self.age = np.sort(a.astype(np.int64) * n + b), 0
+        self.pending = None  # a covariance still computed beside is of an older map: dropped
 
 
 @dataclass
@@ -617,54 +671,117 @@ def _mirror_gaps(
     return cache.mirror_gap[ids].copy()
 
 
+def link_covariance(
+    positions: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], s: NDArray[np.float64],
+    gauge: NDArray[np.bool_],
+) -> NDArray[np.float64]:
+    """(L, 3, 3) covariance of the placed UAVs (NaN rows elsewhere) from the links ``i``–``j``
+    (each once) of std ``s``, in the rigid fit's gauge on ``gauge``
+    (:func:`localization.crlb.position_covariance`, banded above 250 UAVs)."""
+    n = len(positions)
+    idx = np.flatnonzero(np.isfinite(positions[:, 0]))
+    meas = np.zeros((n, n), dtype=bool)
+    sig = np.ones((n, n))
+    meas[i, j] = meas[j, i] = True
+    sig[i, j] = sig[j, i] = s
+    cov = np.full((n, 3, 3), np.nan)
+    cov[idx] = position_covariance(positions[idx], meas[np.ix_(idx, idx)], sig[np.ix_(idx, idx)], gauge=gauge[idx])
+    return cov
+
+
+def _install(
+    cache: WarmCache, positions: NDArray[np.float64], cov: NDArray[np.float64], gauge: NDArray[np.bool_],
+    links: NDArray[np.int64], i: NDArray[np.intp], j: NDArray[np.intp], age: int,
+) -> None:
+    """Cache a covariance computed at ``positions`` on ``gauge``, with the UAVs it does not
+    determine (``soft``) and those whose std exceeds ``WEAK_STD_FRACTION`` of their links'
+    lengths (``weak``, ``i``–``j`` the fitted links)."""
+    n = len(positions)
+    soft = gauge & ~np.isfinite(cov).all(axis=(1, 2))
+    length = np.linalg.norm(positions[i] - positions[j], axis=1)
+    deg = np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
+    typical = (np.bincount(i, length, n) + np.bincount(j, length, n)) / np.maximum(deg, 1)
+    std = np.sqrt(np.trace(np.where(np.isfinite(cov), cov, 0.0), axis1=1, axis2=2))
+    cache.weak = gauge & ~soft & (std > WEAK_STD_FRACTION * typical)
+    cache.positions, cache.cov, cache.gauge, cache.soft = positions.copy(), cov, gauge.copy(), soft
+    cache.links, cache.age = links, age
+    cache.computed += 1
+
+
+def _collect(cache: WarmCache, n: int) -> None:
+    """Install the covariance the background service finished, if it is of this swarm's map."""
+    service = cache.background
+    if service is None or not service.busy:
+        return
+    cov = service.harvest()
+    if cov is None and not service.failed:
+        return  # still running
+    job, cache.pending = cache.pending, None
+    if cov is None or job is None or len(job.positions) != n or cov.shape != (n, 3, 3):
+        return  # failed, or of a map a cold round or an inline recompute replaced
+    _install(cache, job.positions, cov, job.gauge, job.links, job.i, job.j, cache.rounds - job.round)
+    cache.computed_beside += 1
+
+
 def _covariance(
     cache: WarmCache, positions: NDArray[np.float64], round_links: _Links,
     status: NDArray[np.str_], reason: NDArray[np.str_], links: NDArray[np.int64], i: NDArray[np.intp],
     j: NDArray[np.intp],
 ) -> tuple[NDArray[np.float64], str]:
-    """(L, 3, 3) covariance of the localized UAVs, computed or reused (module docstring);
-    ``status``/``reason`` updated for the UAVs it does not determine or finds weak.
-    ``links`` are this round's as sorted keys a·L + b, ``i``, ``j`` its endpoints (L-indices)."""
+    """(L, 3, 3) covariance of the localized UAVs, computed, reused, or reused while its
+    recompute runs beside (module docstring, :class:`WarmCache`); ``status``/``reason``
+    updated for the UAVs it does not determine or finds weak. ``links`` are this round's
+    as sorted keys a·L + b, ``i``, ``j`` its endpoints (L-indices)."""
     n = len(positions)
     loc = status == "unique"
     cov = np.full((n, 3, 3), np.nan)
     if loc.sum() < 4:
         return cov, "none"
+    _collect(cache, n)
     # the cached gauge may hold a few more UAVs (those that left the localized set): the
     # rigid fit over ~all the same UAVs hardly moves; a newly localized UAV has no block
-    same = (
-        cache.gauge is not None and len(cache.gauge) == n and not (loc & ~cache.gauge).any()
-        and (cache.gauge & ~loc).sum() <= COV_GAUGE_SLACK * loc.sum()
-    )
+    known = cache.gauge is not None and len(cache.gauge) == n and cache.cov is not None
+    new = loc & ~cache.gauge if known else loc
+    slack = known and (cache.gauge & ~loc).sum() <= COV_GAUGE_SLACK * loc.sum()
     churn = np.setxor1d(links, cache.links, assume_unique=True).size / max(links.size, 1)
-    if same and loc.sum() >= COV_ALWAYS_BELOW and cache.age < COV_MAX_AGE and churn <= COV_MAX_CHURN:
-        tf = rigid_fit(cache.positions[loc], positions[loc], planarity_tol=0.0)
-        cov[loc] = tf.rotation @ cache.cov[loc] @ tf.rotation.T
+    large = loc.sum() >= COV_ALWAYS_BELOW and churn <= COV_MAX_CHURN and slack
+    service = cache.background
+    beside = service is not None and not service.failed and large
+    if beside and (cache.age >= COV_MAX_AGE or new.any()) and cache.pending is None:
+        if service.submit(positions, *_placed_links(round_links, positions), loc):
+            cache.pending = _Pending(positions.copy(), loc.copy(), links, i, j, cache.rounds)
+    if large and cache.age < (COV_STALE_AGE if beside else COV_MAX_AGE) and (not new.any() or beside):
+        # a newly localized UAV waits for its block (computed beside); the others' are rotated in
+        status[new] = "ambiguous"
+        reason[new] = "newly localized: its covariance is computed beside the round, localized once it is in"
+        use = loc & ~new
+        tf = rigid_fit(cache.positions[use], positions[use], planarity_tol=0.0)
+        cov[use] = tf.rotation @ cache.cov[use] @ tf.rotation.T
         how = "reused"
         cache.age += 1
         cache.reused += 1
     else:
-        idx = np.flatnonzero(np.isfinite(positions[:, 0]))
-        d, sig = round_links.dense()
-        meas = np.isfinite(d[np.ix_(idx, idx)])
-        cov[idx] = position_covariance(positions[idx], meas, sig[np.ix_(idx, idx)], gauge=loc[idx])
-        soft = loc & ~np.isfinite(cov).all(axis=(1, 2))
-        length = np.linalg.norm(positions[i] - positions[j], axis=1)
-        deg = np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
-        typical = (np.bincount(i, length, n) + np.bincount(j, length, n)) / np.maximum(deg, 1)
-        std = np.sqrt(np.trace(np.where(np.isfinite(cov), cov, 0.0), axis1=1, axis2=2))
-        weak = loc & ~soft & (std > WEAK_STD_FRACTION * typical)
-        status[soft] = "ambiguous"
-        reason[soft] = "the Fisher information at the estimate does not determine it"
-        cache.positions, cache.cov, cache.gauge, cache.weak = positions.copy(), cov.copy(), loc.copy(), weak | soft
-        cache.links, cache.age = links, 0
-        cache.computed += 1
+        cov = link_covariance(positions, *_placed_links(round_links, positions), loc)
+        _install(cache, positions, cov.copy(), loc, links, i, j, 0)
+        cache.pending = None  # a covariance still computed beside would be older than this one
         how = "computed"
-    weak = cache.weak & loc & (status == "unique")
+    soft = cache.soft & (status == "unique")
+    status[soft] = "ambiguous"
+    reason[soft] = "the Fisher information at the estimate does not determine it"
+    weak = cache.weak & (status == "unique")
     status[weak] = "ambiguous"
     reason[weak] = "std over 5 % of its link lengths: the linear error bound does not hold"
     cov[status != "unique"] = np.nan
     return cov, how
+
+
+def _placed_links(
+    links: _Links, positions: NDArray[np.float64]
+) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]:
+    """The round's links between placed UAVs (each once, L-indices) and their σ."""
+    placed = np.isfinite(positions[:, 0])
+    use = placed[links.i] & placed[links.j]
+    return links.i[use], links.j[use], links.s[use]
 
 
 def warm_localize(
@@ -699,7 +816,8 @@ def warm_localize(
     -------
     LocalizationResult
         In the prediction's frame (``frame = "relative"``); ``info["warm"]`` has the
-        steps, trimmed links, re-placed UAVs and whether the covariance was reused.
+        steps, trimmed links, re-placed UAVs, whether the covariance was reused and
+        how many rounds old it is (``covariance_age``, 0 when computed this round).
 
     Raises
     ------
@@ -802,7 +920,7 @@ def warm_localize(
                 "misfit_nodes": 0,
                 "warm": {
                     "steps": fit.steps, "trimmed": int((~fit.keep).sum()), "new": new, "replaced": replaced,
-                    "covariance": cov_how,
+                    "covariance": cov_how, "covariance_age": cache.age if cov_how == "reused" else 0,
                 },
             },
             status=v.status,

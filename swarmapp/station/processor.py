@@ -264,11 +264,10 @@ class RoundProcessor:
         on_uplink: Callable[[list[Any]], None] | None = None,
     ) -> None:
         from localization.tracking import SwarmTracker
-        from localization.warm import WarmCache
 
         self.options = scenario.localization.options()
         self.warm = bool(getattr(scenario.localization, "warm", True))
-        self._warm_cache = WarmCache()  # the warm rounds' covariance, reused (localization.warm)
+        self._warm_cache = self._warm_covariance_cache(scenario)
         self._path_latency: dict[str, float] = {}
         self._crlb_last: tuple[int, int, int, float] | None = None  # (round, L, localized, CRLB)
         from swarmapp.station.bound import BoundWorker
@@ -756,8 +755,26 @@ class RoundProcessor:
 
     def finish(self) -> None:
         """End of the run: the score's CRLB still being computed is waited for (it fills
-        its round's outcome in the summary), and its worker stopped."""
+        its round's outcome in the summary), and its worker stopped; so is the warm
+        covariance's."""
         self._harvest_bound(wait=True)
+        if self._warm_cache.background is not None:
+            self._warm_cache.background.close()
+
+    def _warm_covariance_cache(self, scenario: Any) -> Any:
+        """The warm rounds' covariance cache (localization.warm); for a swarm whose warm
+        covariance takes the banded route, with its recompute in a worker process beside
+        the station (:mod:`swarmapp.station.covariance`), started now so that it is ready
+        when the first recompute is due (5 rounds after the cold start's)."""
+        from localization.warm import COV_ALWAYS_BELOW, WarmCache
+
+        if not self.warm or int(scenario.size) < COV_ALWAYS_BELOW or scenario.anchors_model() is not None:  # anchored: cold
+            return WarmCache()
+        from swarmapp.station.covariance import CovarianceWorker
+
+        worker = CovarianceWorker()
+        worker.start()
+        return WarmCache(background=worker)
 
     def _sigma(self, rnd: AssembledRound) -> np.ndarray:
         """Each symmetrized range's σ as this round was localized (for its CRLB)."""
