@@ -110,7 +110,7 @@ def mirror_test(
     cnt = np.maximum(valid.sum(axis=1), 1)[:, None]
     c = (q * valid[..., None]).sum(axis=1) / cnt
     dq = (q - c[:, None, :]) * valid[..., None]
-    normal = np.linalg.eigh(np.einsum("mka,mkb->mab", dq, dq))[1][:, :, 0]
+    normal = np.linalg.eigh(dq.transpose(0, 2, 1) @ dq)[1][:, :, 0]
 
     def chi2(x: NDArray[np.float64]) -> NDArray[np.float64]:
         dist = np.linalg.norm(x[:, None, :] - q, axis=2)
@@ -119,19 +119,22 @@ def mirror_test(
     x = pos[nodes]
     here = chi2(x)
     y = x - 2.0 * ((x - c) * normal).sum(axis=1)[:, None] * normal
+    act = np.arange(nodes.size)  # the mirrors still moving: a converged one is left alone
     for _ in range(10):  # Gauss–Newton on each mirror position, neighbours fixed
-        diff = y[:, None, :] - q
-        dist = np.maximum(np.linalg.norm(diff, axis=2), 1e-9)
-        jac = diff / dist[..., None] * w[..., None]
-        res = (dist - rr) * w
-        h = np.einsum("mka,mkb->mab", jac, jac) + 1e-9 * np.eye(3)
-        step = np.linalg.solve(h, -np.einsum("mka,mk->ma", jac, res)[..., None])[..., 0]
-        y = y + step
-        if np.abs(step).max() < 1e-6:
+        diff = y[act, None, :] - q[act]
+        dist = np.maximum(np.sqrt((diff**2).sum(axis=2)), 1e-9)
+        wa = w[act]
+        jac = diff * (wa / dist)[..., None]
+        jt = jac.transpose(0, 2, 1)
+        h = jt @ jac + 1e-9 * np.eye(3)
+        step = np.linalg.solve(h, -(jt @ ((dist - rr[act]) * wa)[..., None]))[..., 0]
+        y[act] += step
+        act = act[np.abs(step).max(axis=1) >= 1e-6]
+        if not act.size:
             break
     diff = x[:, None, :] - q
     jac = diff / np.maximum(np.linalg.norm(diff, axis=2), 1e-9)[..., None] * w[..., None]
-    h = np.einsum("mka,mkb->mab", jac, jac) + 1e-12 * np.eye(3)
+    h = jac.transpose(0, 2, 1) @ jac + 1e-12 * np.eye(3)
     own_std = np.sqrt(np.trace(np.linalg.inv(h), axis1=1, axis2=2))
     # a node with fewer than 3 links has no mirror test (and no finite own std)
     # a second fit exists when the mirror start did not run back to where it came from
