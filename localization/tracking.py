@@ -323,6 +323,7 @@ class SwarmTracker:
         self._R = self.meas_std_m**2 * np.eye(_DIM)
         self._fixed_frame = False  # the tracks are in a world frame (anchored maps)
         self._Rs: np.ndarray | None = None  # this round's per-UAV measurement covariances
+        self._stack: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # see _arrays
 
     # ------------------------------------------------------------------ state
 
@@ -357,12 +358,24 @@ class SwarmTracker:
         return self._std(_DIM)
 
     def _arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The live tracks' ids, states (m, 6) and covariances (m, 6, 6), stacked once."""
-        ids = np.fromiter(self._tracks, dtype=int, count=len(self._tracks))
-        tracks = self._tracks.values()
-        x = np.array([t.kf.x[:, 0] for t in tracks]).reshape(-1, 2 * _DIM)
-        p = np.array([t.kf.P for t in tracks]).reshape(-1, 2 * _DIM, 2 * _DIM)
-        return ids, x, p
+        """The live tracks' ids, states (m, 6) and covariances (m, 6, 6), read-only.
+
+        Stacked once per state: every getter and the next :meth:`update` read the same
+        stack (at L = 1000 a stacking is ~4 ms of Python, and a station round reads the
+        tracks 6–8 times); whatever changes a track drops it (:meth:`_changed`)."""
+        if self._stack is None:
+            ids = np.fromiter(self._tracks, dtype=int, count=len(self._tracks))
+            tracks = self._tracks.values()
+            x = np.array([t.kf.x[:, 0] for t in tracks]).reshape(-1, 2 * _DIM)
+            p = np.array([t.kf.P for t in tracks]).reshape(-1, 2 * _DIM, 2 * _DIM)
+            for a in (ids, x, p):
+                a.setflags(write=False)
+            self._stack = (ids, x, p)
+        return self._stack
+
+    def _changed(self) -> None:
+        """The tracks changed: the next read stacks them again."""
+        self._stack = None
 
     def _state(self) -> dict[str, np.ndarray]:
         """Positions, velocities, position std and covariance, (L, …) NaN without a track,
@@ -469,6 +482,7 @@ class SwarmTracker:
         p = F @ p @ F.T + Q
         for t, xi, pi in zip(tracks, x, p, strict=True):
             t.kf.x, t.kf.P = xi, pi
+        self._changed()
 
     def _result(
         self,
@@ -489,6 +503,7 @@ class SwarmTracker:
         gated = fit(np.zeros(0, bool) if gated is None else gated, False)
         outliers = fit(np.zeros(0, bool) if outliers is None else outliers, False)
         aligned = fit(aligned, np.nan)
+        self._changed()  # the update's last step: the stack of its final state serves the getters
         state = self._state()
         positions = state["positions"]
         # A gated node is in doubt this round: a manoeuvre (the measurement is right)
@@ -516,6 +531,7 @@ class SwarmTracker:
     def reset(self) -> None:
         """Drop every track; the next map defines the frame anew."""
         self._tracks.clear()
+        self._changed()
         self._fixed_frame = False
 
     def restart(self) -> None:
@@ -525,6 +541,7 @@ class SwarmTracker:
         which :meth:`update` refuses.
         """
         self._tracks.clear()
+        self._changed()
         self._fixed_frame = False
         self._t = None
         self._last_dt = 0.0
@@ -616,13 +633,16 @@ class SwarmTracker:
             identity = RigidTransform(rotation=np.eye(_DIM), translation=np.zeros(_DIM))
             aligned[groups[0]] = z[groups[0]]
             fits.append((groups[0], identity))
+        track_ids, states, covs = self._arrays()  # the predicted tracks (after _advance)
+        row = np.full(max(n, int(track_ids.max(initial=-1)) + 1), -1)
+        row[track_ids] = np.arange(track_ids.size)
         for group in groups if self._tracks and not in_frame else []:
-            common = np.array([i for i in group if int(i) in self._tracks], dtype=int)
+            common = group[row[group] >= 0].astype(int)
             if not _centred_rank_ok(z[common]):
                 continue
-            predicted = np.array([self._tracks[i].kf.x[:_DIM, 0] for i in common])
+            predicted = states[row[common], :_DIM]
             # Tracks known better weigh more in the frame fit.
-            var = np.array([np.trace(self._tracks[i].kf.P[:_DIM, :_DIM]) / _DIM for i in common])
+            var = np.trace(covs[row[common], :_DIM, :_DIM], axis1=1, axis2=2) / _DIM
             transform, _ = robust_rigid_fit(
                 z[common], predicted, weights=1.0 / (var + self.meas_std_m**2)
             )

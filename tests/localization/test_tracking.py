@@ -363,3 +363,21 @@ def test_a_world_frame_map_is_not_moved():
     np.testing.assert_allclose(up.positions, z)
     up = trk.update(0.5, z + 1.0, in_frame=True)
     assert (np.abs(up.positions - z) > 0.1).all()
+
+
+def test_every_read_of_the_tracks_follows_their_updates(rng: np.random.Generator) -> None:
+    # the stacked tracks are shared by the getters between updates: each change must show
+    truth, v = moving_swarm(rng, size=20)
+    trk = tracker(meas_std_m=0.5)
+    for k in range(4):
+        before = (trk.positions.copy(), trk.velocity_std_mps.copy()) if k else None
+        u = trk.update(0.5 * k, truth + v * 0.5 * k)
+        np.testing.assert_array_equal(trk.positions, u.positions)
+        np.testing.assert_array_equal(trk.position_std_m, u.position_std_m)
+        np.testing.assert_allclose(trk.predicted(0.5 * k + 1.0), u.positions + 1.0 * u.velocities)
+        if before is not None:
+            assert not np.array_equal(before[0], trk.positions) and not np.array_equal(before[1], trk.velocity_std_mps)
+    trk.restart()
+    assert trk.track_ids.size == 0 and np.isnan(trk.positions).all()
+    with pytest.raises(ValueError, match="read-only"):
+        trk._arrays()[1][0, 0] = 1.0  # a reader cannot change the shared stack
