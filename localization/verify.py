@@ -140,8 +140,13 @@ def mirror_test(
     # a second fit exists when the mirror start did not run back to where it came from
     # (whatever the node's own-links std: a node held only weakly along its neighbours'
     # normal is exactly the one whose two positions both fit)
-    typical = np.where(valid, np.where(valid, s[link], 0.0), np.nan)
-    apart = np.linalg.norm(y - x, axis=1) > np.maximum(3.0 * np.nanmedian(typical, axis=1), 0.3 * own_std)
+    # each node's median link σ (NaN without links): its valid slots sorted first (NaN last)
+    typical = np.sort(np.where(valid, s[link], np.nan), axis=1)
+    cnt = valid.sum(axis=1)
+    row = np.arange(nodes.size)
+    lo, hi = np.maximum(cnt - 1, 0) // 2, np.minimum(cnt // 2, max(typical.shape[1] - 1, 0))
+    med = np.where(cnt > 0, 0.5 * (typical[row, lo] + typical[row, hi]), np.nan) if typical.shape[1] else np.full(nodes.size, np.nan)
+    apart = np.linalg.norm(y - x, axis=1) > np.maximum(3.0 * med, 0.3 * own_std)
     there = np.where(apart & (valid.sum(axis=1) >= 3), chi2(y), np.inf)
     return here, there, y
 

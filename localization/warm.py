@@ -435,13 +435,9 @@ def _gauss_newton(
     cost, z, w, u = evaluate(x)
     for step_no in range(1, max_steps + 1):
         g = u * inv[:, None]
-        vals = np.concatenate([g, -g], axis=1).ravel()
         if small:
-            ge = (w * z)[:, None] * g
-            grad = np.zeros((n, 3))
-            for k in range(3):
-                grad[:, k] = np.bincount(ik, ge[:, k], n) - np.bincount(jk, ge[:, k], n)
-            grad = grad.ravel()
+            ge = (w * z)[:, None] * g  # Jᵀ W z, each link's ±ge at its two ends' coordinates
+            grad = np.bincount(cols, np.concatenate([ge, -ge], axis=1).ravel(), 3 * n)
             blk = ((w * inv**2)[:, None, None] * u[:, :, None] * u[:, None, :]).reshape(m, 9)
             h = np.bincount(where, np.concatenate([blk, blk, -blk, -blk], axis=1).ravel(), (3 * n) ** 2)
             h[diag] += lu.floor
@@ -450,6 +446,7 @@ def _gauss_newton(
             # no projection (the start's basis would put a part of it there, 1/floor-amplified)
             step = -scipy.linalg.cho_solve(scipy.linalg.cho_factor(h, check_finite=False), grad, check_finite=False)
         else:
+            vals = np.concatenate([g, -g], axis=1).ravel()
             jac = scipy.sparse.csr_matrix((vals, cols, indptr), shape=(m, 3 * n))
             jt = jac.T.tocsr()
             grad = jt @ (w * z)
