@@ -14,8 +14,9 @@ should be. :func:`warm_localize` starts there:
    fit on every link. Solved by Gauss–Newton steps, each by conjugate gradients on JᵀWJ
    (3 × 3 blocks per link, scipy.sparse) preconditioned with a factor of the normal
    matrix at the start — banded Cholesky (LAPACK) with the UAVs in reverse Cuthill–McKee
-   order, SuperLU where the band is wide: one factorization a fit, 3–4 steps from starts
-   0.3–3 m off at L = 1000 (measured); where they do not converge, the cold
+   order, SuperLU where the band is wide: one factorization a fit, or the last round's
+   (the same UAVs, ``FACTOR_MAX_USES``), 3–4 steps from starts 0.3–3 m off at L = 1000
+   (measured); where they do not converge, the cold
    refinement's damped LM (:func:`localization.refine.lm_direct`) from there. The gauge
    (rigid motions, no curvature) gets a floor of 1e-6 of the mean curvature in the
    factor and is projected out of its input: the map stays in the prediction's frame,
@@ -137,6 +138,15 @@ COV_STALE_AGE = 10
 """With a :class:`CovarianceService` (``WarmCache.background``): from ``COV_MAX_AGE`` rounds
 on the recompute runs beside the caller and the cached covariance is used until it is
 in, up to this many rounds; an older one is computed inline."""
+FACTOR_MAX_USES = 1
+FACTOR_MAX_SOLVES = 8.0
+"""A normal-matrix factor serves the next round's fit of the same UAVs as its
+preconditioner (their links and positions change a few % a round): at most this many
+times, and only while its last fit took at most ``FACTOR_MAX_SOLVES`` preconditioner
+solves per Gauss–Newton step. At L = 1000 (swarm-1000, CPU, loaded machine) a fresh
+factor takes 2–3 solves a step, one a round old ~4.5 (the fit 15 % cheaper: no ~35 ms
+factorization), two rounds old ~7 (no cheaper than a fresh one): every other round
+factors anew."""
 BAND_FRACTION = 0.25
 """The normal matrix is factored in band storage when its half-bandwidth (UAVs in reverse
 Cuthill–McKee order) is at most this fraction of its order; a wider one by SuperLU."""
@@ -189,7 +199,8 @@ class WarmCache:
     rule took out (``soft``: those the Fisher information does not determine); each UAV's
     last mirror-test Δχ² and the links it was tested on. Counters: covariance
     ``computed`` / ``reused`` (``computed_beside`` of the computed ones by ``background``),
-    UAVs ``mirror_tested``.
+    UAVs ``mirror_tested``, normal-matrix ``factors`` (``factor``: the last one, which the
+    next fits of the same UAVs use as their preconditioner, ``FACTOR_MAX_USES``).
 
     ``background`` (optional): a :class:`CovarianceService`. A recompute due by age is
     then run by it while the round uses the cached covariance (up to ``COV_STALE_AGE``
@@ -205,6 +216,8 @@ class WarmCache:
     background: CovarianceService | None = None
     pending: _Pending | None = None
     computed_beside: int = 0
+    factor: _Precond | None = None
+    factors: int = 0
     links: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     age: int = 0
     reused: int = 0
@@ -233,6 +246,7 @@ class WarmCache:
         self.soft = np.zeros(n, dtype=bool)
         self.links, self.age = np.sort(a.astype(np.int64) * n + b), 0
         self.pending = None  # a covariance still computed beside is of an older map: dropped
+        self.factor = None  # nor does an earlier warm round's factor serve after a cold one
 
 
 @dataclass
@@ -318,15 +332,16 @@ def _normal_factor(x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.in
         return _DenseFactor(floor), gauge_basis(x)
     diff = x[i] - x[j]
     g = diff / np.maximum(np.linalg.norm(diff, axis=1), 1e-12)[:, None] * inv[:, None]
+    basis = gauge_basis(x)
     band = _BandFactor.build(n, i, j, g, floor)
     if band is not None:
-        return band, gauge_basis(x)
+        return _Precond(band, basis, floor / _FLOOR, np.zeros(0, dtype=np.intp)), basis
     m = i.size
     cols = np.concatenate([3 * i[:, None] + np.arange(3), 3 * j[:, None] + np.arange(3)], axis=1).ravel()
     jac = scipy.sparse.csr_matrix((np.concatenate([g, -g], axis=1).ravel(), cols, np.arange(0, 6 * m + 1, 6)), shape=(m, 3 * n))
     h = (jac.T @ jac).tocsc() + scipy.sparse.diags(np.full(3 * n, floor))
     lu = scipy.sparse.linalg.splu(h.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
-    return lu, gauge_basis(x)
+    return _Precond(lu, basis, floor / _FLOOR, np.zeros(0, dtype=np.intp)), basis
 
 
 class _BandFactor:
@@ -391,13 +406,52 @@ class _DenseFactor:
     floor: float
 
 
+@dataclass
+class _Precond:
+    """A factor of JᵀJ + floor (``solver``: :class:`_BandFactor` or SuperLU) at its own
+    point, the orthonormal gauge basis there, and its mean curvature; ``nodes`` are the
+    fitted UAVs (L-indices) it was built for, ``uses`` the fits it served since, and
+    ``solves`` / ``steps`` its last fit's preconditioner solves and Gauss–Newton steps."""
+
+    solver: object
+    basis: NDArray[np.float64]
+    curvature: float
+    nodes: NDArray[np.intp]
+    uses: int = 0
+    solves: int = 0
+    steps: int = 0
+
+    def operator(self, basis: NDArray[np.float64]) -> scipy.sparse.linalg.LinearOperator:
+        """The preconditioner for JᵀWJ at a point whose gauge basis is ``basis``.
+
+        The factor's null space is the rigid motions at its own point: a vector's part
+        along them would come back amplified by 1/floor, so it is taken out first and
+        scaled by the mean curvature instead, (JᵀJ + c N₀N₀ᵀ)⁻¹; at another point (a
+        factor of an earlier round) input and output are then projected onto that
+        point's non-rigid motions: symmetric, positive definite there (what CG needs)."""
+        n0, c = self.basis, self.curvature
+        same = basis is n0
+
+        def solve(v: NDArray[np.float64]) -> NDArray[np.float64]:
+            self.solves += 1
+            if same:
+                return self.solver.solve(v - n0 @ (n0.T @ v))
+            v = v - basis @ (basis.T @ v)
+            g = n0.T @ v
+            out = self.solver.solve(v - n0 @ g) + n0 @ g / c
+            return out - basis @ (basis.T @ out)
+
+        size = n0.shape[0]
+        return scipy.sparse.linalg.LinearOperator((size, size), matvec=solve, dtype=np.float64)
+
+
 def _gauss_newton(
     x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], r: NDArray[np.float64], s: NDArray[np.float64],
     keep: NDArray[np.bool_], factor: tuple, huber: float | None, tol: float, max_steps: int = MAX_STEPS,
 ) -> tuple[NDArray[np.float64], int, bool]:
     """Gauss–Newton steps on the kept links, each solved by conjugate gradients
     (scipy.sparse.linalg.cg) on JᵀWJ at the current point, preconditioned by the start's
-    factor: a few CG iterations a step, one factorization a fit. ``huber`` = Huber scale in σ
+    factor (:class:`_Precond`): a few CG iterations a step. ``huber`` = Huber scale in σ
     (IRLS weights W), None = Gaussian (W = I). Returns x, steps, converged."""
     n = x.shape[0]
     lu, basis = factor
@@ -405,11 +459,8 @@ def _gauss_newton(
     m = ik.size
     cols = np.concatenate([3 * ik[:, None] + np.arange(3), 3 * jk[:, None] + np.arange(3)], axis=1).ravel()
     indptr = np.arange(0, 6 * m + 1, 6)
-    # the factor's null space is the rigid motions at its own point: a vector's (tiny) part
-    # along them would come back amplified by 1/floor, so it is taken out first
-    precond = scipy.sparse.linalg.LinearOperator(
-        (3 * n, 3 * n), matvec=lambda v: lu.solve(v - basis @ (basis.T @ v)), dtype=np.float64
-    )
+    small = isinstance(lu, _DenseFactor)  # a few hundred unknowns: exact steps, dense
+    precond = None if small else lu.operator(basis)
 
     def evaluate(p: NDArray[np.float64]) -> tuple[float, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         diff = p[ik] - p[jk]
@@ -423,7 +474,6 @@ def _gauss_newton(
             cost = 0.5 * float(np.where(a <= huber, z**2, 2 * huber * a - huber**2).sum())
         return cost, z, w, diff / dist[:, None]
 
-    small = isinstance(lu, _DenseFactor)  # a few hundred unknowns: exact steps, dense
     if small:  # where each link's four 3 × 3 blocks land in the flat (3n)² normal matrix
         a3, b3 = 3 * ik[:, None] + np.arange(3), 3 * jk[:, None] + np.arange(3)
 
@@ -455,6 +505,8 @@ def _gauss_newton(
             )
             step, _ = scipy.sparse.linalg.cg(normal, -grad, M=precond, maxiter=CG_ITER, **{_CG_TOL: CG_RTOL})
         step = step.reshape(n, 3)
+        if not small:
+            lu.steps += 1
         if float(np.abs(step).max()) < tol:  # at the minimum: the cost change is round-off
             return x + step, step_no, True
         for _ in range(4):  # halve a step that does not decrease the cost
@@ -486,13 +538,36 @@ def _gaussian(
     return x, steps + nfev, status == 1
 
 
+def _factor(
+    cache: WarmCache, nodes: NDArray[np.intp], x0: NDArray[np.float64], i: NDArray[np.intp],
+    j: NDArray[np.intp], s: NDArray[np.float64],
+) -> tuple:
+    """The fit's preconditioner: the cached factor of the same UAVs while it serves
+    (``FACTOR_MAX_USES``, ``FACTOR_MAX_SOLVES``), applied at x0's gauge; else a new one."""
+    last = cache.factor
+    if (
+        last is not None and last.uses < FACTOR_MAX_USES and np.array_equal(last.nodes, nodes)
+        and last.solves <= FACTOR_MAX_SOLVES * max(last.steps, 1)
+    ):
+        last.uses += 1
+        last.solves = last.steps = 0
+        return last, gauge_basis(x0)
+    factor = _normal_factor(x0, i, j, 1.0 / s)
+    if isinstance(factor[0], _Precond):
+        factor[0].nodes = nodes.copy()
+        cache.factor = factor[0]
+        cache.factors += 1
+    return factor
+
+
 def _fit(
     x0: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], r: NDArray[np.float64],
-    s: NDArray[np.float64], opts: LocalizeOptions,
+    s: NDArray[np.float64], opts: LocalizeOptions, factor: tuple,
 ) -> _Fit:
-    """The cold refinement's objective from a warm start (see the module docstring, step 2)."""
+    """The cold refinement's objective from a warm start (see the module docstring, step 2);
+    ``factor`` from :func:`_factor`."""
     tol = STEP_TOL * float(np.median(s))
-    lu = _normal_factor(x0, i, j, 1.0 / s)
+    lu = factor
     keep = np.ones(i.size, dtype=bool)
     x, steps = x0, 0
     if opts.loss == "huber":
@@ -854,7 +929,14 @@ def warm_localize(
             raise WarmFallback(f"{fitted.size} predicted UAVs with {i.size} links: nothing to fit")
         r, s = lk.r[use], lk.s[use]
         t1 = time.perf_counter()
-        fit = _fit(x0[fitted], i, j, r, s, opts)
+        factor = _factor(cache, fitted, x0[fitted], i, j, s)
+        try:
+            fit = _fit(x0[fitted], i, j, r, s, opts, factor)
+        except WarmFallback:
+            if factor[1] is factor[0].basis if isinstance(factor[0], _Precond) else True:
+                raise  # a fresh factor's fit: its verdict stands
+            cache.factor = None  # an earlier round's factor did not serve: fitted again on a fresh one
+            fit = _fit(x0[fitted], i, j, r, s, opts, _factor(cache, fitted, x0[fitted], i, j, s))
         timings["fit"] = timings.get("fit", 0.0) + time.perf_counter() - t1
         _check_fit(fit, fitted.size)
         bad = _misfits(fit, i, j, fitted.size, opts.loss == "huber")

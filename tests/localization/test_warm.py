@@ -197,11 +197,11 @@ def test_the_banded_normal_factor_solves_the_sparse_normal_equations(rng: np.ran
     i, j = np.nonzero(np.triu(np.isfinite(_ranges(p, rng)), 1))
     inv = 1.0 / rng.uniform(0.3, 0.6, i.size)
     factor, basis = _normal_factor(p, i, j, inv)
-    assert isinstance(factor, _BandFactor)  # a local graph: a narrow band
+    assert isinstance(factor.solver, _BandFactor)  # a local graph: a narrow band
     h, _ = _normal_matrix(p, i, j, inv, 1e-6 * 2.0 * float((inv**2).sum()) / (3 * len(p)))
     b = rng.normal(size=3 * len(p))
     b -= basis @ (basis.T @ b)  # as the warm steps use it: no part along the gauge
-    np.testing.assert_allclose(factor.solve(b), scipy.sparse.linalg.spsolve(h, b), rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(factor.solver.solve(b), scipy.sparse.linalg.spsolve(h, b), rtol=1e-8, atol=1e-10)
 
 
 def test_a_wide_band_is_left_to_the_sparse_lu(rng: np.random.Generator) -> None:
@@ -211,3 +211,24 @@ def test_a_wide_band_is_left_to_the_sparse_lu(rng: np.random.Generator) -> None:
     i, j = np.triu_indices(len(p), 1)  # every pair: no ordering gives a narrow band
     _, g = _normal_matrix(p, i, j, np.ones(i.size), 1.0)
     assert _BandFactor.build(len(p), i, j, g, 1e-6) is None
+
+
+def test_the_next_round_reuses_the_factor_and_fits_the_same_map(rng: np.random.Generator) -> None:
+    from localization import warm
+
+    p = box_swarm(300, size_m=(1700.0, 1700.0, 300.0), rng=rng)
+    v = 10.0 * rng.normal(size=p.shape) * np.array([1.0, 1.0, 0.1])
+    cache = WarmCache()
+    warm_localize(_ranges(p, rng), p + 0.5 * rng.normal(size=p.shape), OPTS, range_sigma=SIGMA, cache=cache)
+    assert cache.factors == 1
+    moved = p + v  # a second later: new positions, new k-nearest links
+    d, pred = _ranges(moved, rng), moved + 0.5 * rng.normal(size=p.shape)
+    again = warm_localize(d, pred, OPTS, range_sigma=SIGMA, cache=cache)
+    assert cache.factors == 1 and cache.factor.uses == 1  # last round's factor preconditioned it
+    fresh = warm_localize(d, pred, OPTS, range_sigma=SIGMA, cache=WarmCache())
+    # the preconditioner changes the CG iterations, not the minimum: the same map to the
+    # steps' tolerance (1e-3 of the median sigma)
+    np.testing.assert_allclose(again.positions, fresh.positions, atol=warm.STEP_TOL * SIGMA * 10)
+    np.testing.assert_array_equal(again.localized, fresh.localized)
+    warm_localize(_ranges(moved + v, rng), moved + v, OPTS, range_sigma=SIGMA, cache=cache)
+    assert cache.factors == 2  # used FACTOR_MAX_USES times: factored anew
