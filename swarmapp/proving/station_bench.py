@@ -16,8 +16,8 @@ Each stage is reported as the median and the maximum over the rounds after the
 first (the station's steady state), the first round apart (a cold start, no
 tracks), and the station's time per round against two yardsticks: the ranging air
 time of one polling round, L × the OTFS frame time (57.9 µs at the paper's
-numerics), and the round period. Wall-clock milliseconds: on a shared machine,
-run it quiet.
+numerics), and the round period. Wall-clock milliseconds — on a shared machine, run it quiet — and
+the station process's CPU time per round (``cpu``), which waiting for a core does not add to.
 """
 
 from __future__ import annotations
@@ -33,7 +33,11 @@ import numpy as np
 
 __all__ = ["StationCase", "measure_case", "run"]
 
-STAGES = ("decode", "localize", "track", "score", "record", "uplink", "other", "total")
+STAGES = ("decode", "localize", "track", "score", "record", "uplink", "other", "total", "cpu")
+"""Wall-clock stages, then ``cpu``: the station process's CPU time for the round, all its threads
+(decode + process + uplink, ``time.process_time``; worker processes beside it — the score's
+CRLB, the warm covariance's recompute — not counted): on a shared machine the wall
+stages include the time the station waited for a core, its CPU time does not."""
 
 
 @dataclass(frozen=True)
@@ -107,7 +111,7 @@ def measure_case(case: StationCase, *, rounds: int, workdir: Path) -> CaseResult
         for r in range(rounds):
             wire = encoder.encode(node.make_round(r).packets)
             now = float(r) * scenario.rounds.period_s
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             done = []
             for msg in decoder.feed_many(wire):
                 if not isinstance(msg, messages.Heartbeat | messages.Poll):
@@ -129,6 +133,7 @@ def measure_case(case: StationCase, *, rounds: int, workdir: Path) -> CaseResult
             named = sum(v for k, v in lat.items() if k in ("localize", "track", "score", "record"))
             stages["other"].append(lat["total"] - named)
             stages["total"].append(t_decode + lat["total"] + up)
+            stages["cpu"].append(time.process_time() - c0)
             paths.append("failed" if out.status != "ok" else out.path.split(":")[0])
             localized.append(int(out.localized))
             outcomes.append(out)
@@ -173,7 +178,8 @@ def write_table(results: list[CaseResult], out: TextIO) -> None:
         " round. decode = framing + CRC + signature + validation + assembly; localize = the processor's\n"
         " localize stage (warm or cold as the round went); uplink = framing + signing the SWARM_NAV_ESTIMATEs\n"
         " ('-': no world frame, no uplink); air = L x the OTFS frame time, one ranging round's air time;\n"
-        " tot/air and tot/period: median station time per round over the air time and the round period)\n\n"
+        " tot/air and tot/period: median station time per round over the air time and the round period;\n"
+        " cpu = the station process's CPU time for the round, decode to uplink, without its worker processes)\n\n"
     )
     out.write(f"{'case':<20} {'localize paths (rounds)':<40} {'localized':>10} {'RMSE m':>8} {'RMSE/CRLB':>10}\n")
     for res in results:

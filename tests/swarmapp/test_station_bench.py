@@ -17,6 +17,8 @@ def test_station_bench_runs_every_round_through_decode_localize_track_record(tmp
     for stage in ("decode", "localize", "track", "record", "other", "total"):
         assert len(res.stages[stage]) == 3 and np.all(np.isfinite(res.stages[stage])), stage
     assert np.all(np.isnan(res.stages["uplink"]))  # a relative frame: no uplink
+    cpu = np.asarray(res.stages["cpu"])
+    assert len(cpu) == 3 and np.all(cpu > 0)  # the station's own CPU time, beside the wall stages
     total = np.asarray(res.stages["total"])
     parts = sum(np.asarray(res.stages[s]) for s in ("decode", "localize", "track", "record"))
     assert np.all(total >= parts * 0.999)  # the total covers its stages
