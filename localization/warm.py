@@ -130,6 +130,11 @@ COV_MAX_AGE = 5
 """Rounds a cached covariance is reused at most."""
 COV_MAX_CHURN = 0.5
 """Fraction of links changed since the cached covariance beyond which it is recomputed."""
+COV_MAX_SIGMA_CHANGE = 0.1
+"""Relative change of the links' median σ since the cached covariance beyond which it is
+recomputed: the first rounds' σ is widened for the motion not yet tracked (issue 17), a
+covariance seeded there is ~30 % too wide once the tracks have velocities (measured,
+swarm-1000)."""
 COV_GAUGE_SLACK = 0.01
 """A cached covariance whose gauge held up to this fraction more UAVs is still reused."""
 COV_ALWAYS_BELOW = 250
@@ -190,6 +195,7 @@ class _Pending:
     i: NDArray[np.intp]
     j: NDArray[np.intp]
     round: int
+    sigma: float
 
 
 @dataclass
@@ -213,6 +219,7 @@ class WarmCache:
     gauge: NDArray[np.bool_] | None = None
     weak: NDArray[np.bool_] | None = None
     soft: NDArray[np.bool_] | None = None
+    sigma: float = float("nan")
     background: CovarianceService | None = None
     pending: _Pending | None = None
     computed_beside: int = 0
@@ -227,11 +234,12 @@ class WarmCache:
     rounds: int = 0
     mirror_tested: int = 0
 
-    def seed(self, result: LocalizationResult, ranges: ArrayLike) -> None:
+    def seed(self, result: LocalizationResult, ranges: ArrayLike, range_sigma: float | ArrayLike = 1.0) -> None:
         """Start from a cold round's map (the station's first rounds, a fallback): its
         covariance is what the next warm round reuses, rotated into its frame, under the
         same rules as a warm round's own (a newly localized UAV, churn, age) — instead of
-        computing it again one round later (0.3–0.7 s at L = 1000)."""
+        computing it again one round later (0.3–0.7 s at L = 1000). ``range_sigma`` as the
+        round was localized with (the links' median σ is kept: ``COV_MAX_SIGMA_CHANGE``)."""
         loc = np.asarray(result.localized, dtype=bool)
         cov = result.position_cov
         if loc.sum() < 4 or cov is None or not np.isfinite(cov[loc]).all():
@@ -245,6 +253,8 @@ class WarmCache:
         self.weak = np.zeros(n, dtype=bool)  # the cold path's weak UAVs are not localized already
         self.soft = np.zeros(n, dtype=bool)
         self.links, self.age = np.sort(a.astype(np.int64) * n + b), 0
+        lk = _Links(d, range_sigma)
+        self.sigma = float(np.median(_placed_links(lk, result.positions)[2]))
         self.pending = None  # a covariance still computed beside is of an older map: dropped
         self.factor = None  # nor does an earlier warm round's factor serve after a cold one
 
@@ -763,7 +773,7 @@ def link_covariance(
 
 def _install(
     cache: WarmCache, positions: NDArray[np.float64], cov: NDArray[np.float64], gauge: NDArray[np.bool_],
-    links: NDArray[np.int64], i: NDArray[np.intp], j: NDArray[np.intp], age: int,
+    links: NDArray[np.int64], i: NDArray[np.intp], j: NDArray[np.intp], age: int, sigma: float,
 ) -> None:
     """Cache a covariance computed at ``positions`` on ``gauge``, with the UAVs it does not
     determine (``soft``) and those whose std exceeds ``WEAK_STD_FRACTION`` of their links'
@@ -776,7 +786,7 @@ def _install(
     std = np.sqrt(np.trace(np.where(np.isfinite(cov), cov, 0.0), axis1=1, axis2=2))
     cache.weak = gauge & ~soft & (std > WEAK_STD_FRACTION * typical)
     cache.positions, cache.cov, cache.gauge, cache.soft = positions.copy(), cov, gauge.copy(), soft
-    cache.links, cache.age = links, age
+    cache.links, cache.age, cache.sigma = links, age, sigma
     cache.computed += 1
 
 
@@ -791,7 +801,7 @@ def _collect(cache: WarmCache, n: int) -> None:
     job, cache.pending = cache.pending, None
     if cov is None or job is None or len(job.positions) != n or cov.shape != (n, 3, 3):
         return  # failed, or of a map a cold round or an inline recompute replaced
-    _install(cache, job.positions, cov, job.gauge, job.links, job.i, job.j, cache.rounds - job.round)
+    _install(cache, job.positions, cov, job.gauge, job.links, job.i, job.j, cache.rounds - job.round, job.sigma)
     cache.computed_beside += 1
 
 
@@ -816,13 +826,18 @@ def _covariance(
     new = loc & ~cache.gauge if known else loc
     slack = known and (cache.gauge & ~loc).sum() <= COV_GAUGE_SLACK * loc.sum()
     churn = np.setxor1d(links, cache.links, assume_unique=True).size / max(links.size, 1)
+    placed = _placed_links(round_links, positions)
+    sigma = float(np.median(placed[2])) if placed[2].size else float("nan")
+    shifted = not abs(sigma / cache.sigma - 1.0) <= COV_MAX_SIGMA_CHANGE  # NaN (unknown): shifted
     large = loc.sum() >= COV_ALWAYS_BELOW and churn <= COV_MAX_CHURN and slack
     service = cache.background
     beside = service is not None and not service.failed and large
-    if beside and (cache.age >= COV_MAX_AGE or new.any()) and cache.pending is None:
-        if service.submit(positions, *_placed_links(round_links, positions), loc):
-            cache.pending = _Pending(positions.copy(), loc.copy(), links, i, j, cache.rounds)
-    if large and cache.age < (COV_STALE_AGE if beside else COV_MAX_AGE) and (not new.any() or beside):
+    if beside and (cache.age >= COV_MAX_AGE or new.any() or shifted) and cache.pending is None:
+        if service.submit(positions, *placed, loc):
+            cache.pending = _Pending(positions.copy(), loc.copy(), links, i, j, cache.rounds, sigma)
+    if large and (cache.age < COV_STALE_AGE if beside else cache.age < COV_MAX_AGE and not shifted) and (
+        not new.any() or beside
+    ):
         # a newly localized UAV waits for its block (computed beside); the others' are rotated in
         status[new] = "ambiguous"
         reason[new] = "newly localized: its covariance is computed beside the round, localized once it is in"
@@ -833,8 +848,8 @@ def _covariance(
         cache.age += 1
         cache.reused += 1
     else:
-        cov = link_covariance(positions, *_placed_links(round_links, positions), loc)
-        _install(cache, positions, cov.copy(), loc, links, i, j, 0)
+        cov = link_covariance(positions, *placed, loc)
+        _install(cache, positions, cov.copy(), loc, links, i, j, 0, sigma)
         cache.pending = None  # a covariance still computed beside would be older than this one
         how = "computed"
     soft = cache.soft & (status == "unique")

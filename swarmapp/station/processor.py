@@ -468,7 +468,7 @@ class RoundProcessor:
         res = localize(ranges, self.options, range_sigma=sigma, random_state=rnd.round, **world)
         self._path_latency["localize.cold"] = time.perf_counter() - t0
         if self.warm and not world:
-            self._warm_cache.seed(res, ranges)  # the next warm round reuses its covariance
+            self._warm_cache.seed(res, ranges, sigma)  # the next warm round reuses its covariance
         out.path = f"fallback: {reason}" if reason else "cold"
         return res
 

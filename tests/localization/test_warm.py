@@ -232,3 +232,19 @@ def test_the_next_round_reuses_the_factor_and_fits_the_same_map(rng: np.random.G
     np.testing.assert_array_equal(again.localized, fresh.localized)
     warm_localize(_ranges(moved + v, rng), moved + v, OPTS, range_sigma=SIGMA, cache=cache)
     assert cache.factors == 2  # used FACTOR_MAX_USES times: factored anew
+
+
+def test_a_cached_covariance_is_recomputed_when_the_links_sigma_changes(rng: np.random.Generator) -> None:
+    # the station's first rounds widen every link's sigma for the motion not yet tracked:
+    # a covariance of those rounds is too wide once the tracks have velocities
+    p = box_swarm(300, size_m=(1700.0, 1700.0, 300.0), rng=rng)
+    graph = knn_graph(p, 12)
+    cache = WarmCache()
+    wide = 1.5 * SIGMA
+    first = warm_localize(measured_ranges(p, graph, sigma_m=SIGMA, rng=rng), p, OPTS, range_sigma=wide, cache=cache)
+    same = warm_localize(measured_ranges(p, graph, sigma_m=SIGMA, rng=rng), p, OPTS, range_sigma=wide, cache=cache)
+    narrow = warm_localize(measured_ranges(p, graph, sigma_m=SIGMA, rng=rng), p, OPTS, range_sigma=SIGMA, cache=cache)
+    assert [r.info["warm"]["covariance"] for r in (first, same, narrow)] == ["computed", "reused", "computed"]
+    both = first.localized & narrow.localized
+    ratio = np.median(narrow.position_std_m[both] / first.position_std_m[both])
+    assert ratio == pytest.approx(SIGMA / wide, rel=0.02)  # std scales with sigma: the new one is honest
