@@ -56,7 +56,9 @@ should be. :func:`warm_localize` starts there:
    route costs a few ms); otherwise the cached blocks rotated into this map's frame
    (Σ' = R Σ Rᵀ, R from the rigid fit of the two maps on the localized UAVs). Measured on
    a moving L = 1000 k-nearest swarm: a 5-round-old covariance's RMS std within 2.2 % of
-   the fresh one, per UAV within 0.91–1.09 (5–95 %). The UAVs whose std exceeds
+   the fresh one, per UAV within 0.91–1.09 (5–95 %). With a :class:`CovarianceService`
+   (the station's worker process) the recompute runs beside the round, which goes on with
+   the cached one (:class:`WarmCache`). The UAVs whose std exceeds
    ``WEAK_STD_FRACTION`` of their link lengths are not localized, as on the cold path.
 
 The anchored (NED) path is not warm yet: with anchors the station stays cold.
@@ -139,10 +141,14 @@ COV_GAUGE_SLACK = 0.01
 """A cached covariance whose gauge held up to this fraction more UAVs is still reused."""
 COV_ALWAYS_BELOW = 250
 """Below this many localized UAVs the covariance is recomputed every round (dense, cheap)."""
-COV_STALE_AGE = 10
-"""With a :class:`CovarianceService` (``WarmCache.background``): from ``COV_MAX_AGE`` rounds
-on the recompute runs beside the caller and the cached covariance is used until it is
-in, up to this many rounds; an older one is computed inline."""
+COV_BESIDE_AGE = 3
+COV_STALE_AGE = 8
+"""With a :class:`CovarianceService` (``WarmCache.background``): from ``COV_BESIDE_AGE``
+rounds on the recompute runs beside the caller — it lands 1–2 rounds later, by about
+``COV_MAX_AGE`` as inline — and the cached covariance is used until it is in, up to
+``COV_STALE_AGE`` rounds; an older one is computed inline. Measured on swarm-1000 (the
+cached one rotated into each round's frame, against a fresh one): RMS std 0.8 % low
+after 1 round, 2.7 % after 5, 4.3 % after 7 (per UAV 5–95 %: 0.90–1.02 at 7)."""
 FACTOR_MAX_USES = 1
 FACTOR_MAX_SOLVES = 8.0
 """A normal-matrix factor serves the next round's fit of the same UAVs as its
@@ -208,9 +214,9 @@ class WarmCache:
     UAVs ``mirror_tested``, normal-matrix ``factors`` (``factor``: the last one, which the
     next fits of the same UAVs use as their preconditioner, ``FACTOR_MAX_USES``).
 
-    ``background`` (optional): a :class:`CovarianceService`. A recompute due by age is
-    then run by it while the round uses the cached covariance (up to ``COV_STALE_AGE``
-    rounds old), and a UAV localized for the first time since the cached one is not
+    ``background`` (optional): a :class:`CovarianceService`. A recompute due by age
+    (``COV_BESIDE_AGE``) or σ is then run by it while the round uses the cached covariance
+    (up to ``COV_STALE_AGE`` rounds old), and a UAV localized for the first time since the cached one is not
     localized until its block is in (one to two rounds): the round never waits for the
     banded Fisher route (0.3–0.6 s at L = 1000)."""
 
@@ -832,7 +838,7 @@ def _covariance(
     large = loc.sum() >= COV_ALWAYS_BELOW and churn <= COV_MAX_CHURN and slack
     service = cache.background
     beside = service is not None and not service.failed and large
-    if beside and (cache.age >= COV_MAX_AGE or new.any() or shifted) and cache.pending is None:
+    if beside and (cache.age >= COV_BESIDE_AGE or new.any() or shifted) and cache.pending is None:
         if service.submit(positions, *placed, loc):
             cache.pending = _Pending(positions.copy(), loc.copy(), links, i, j, cache.rounds, sigma)
     if large and (cache.age < COV_STALE_AGE if beside else cache.age < COV_MAX_AGE and not shifted) and (

@@ -8,7 +8,7 @@ import numpy as np
 
 from localization import LocalizeOptions, WarmCache, warm_localize
 from localization.synthetic import box_swarm, knn_graph, measured_ranges
-from localization.warm import COV_MAX_AGE
+from localization.warm import COV_BESIDE_AGE
 from swarmapp.station.covariance import CovarianceWorker
 
 SIGMA = 0.4
@@ -44,7 +44,7 @@ def test_warm_rounds_go_on_while_the_covariance_is_recomputed_beside(rng: np.ran
     try:
         first = round_()
         assert first.info["warm"]["covariance"] == "computed" and cache.computed == 1  # nothing cached: inline
-        for _ in range(COV_MAX_AGE + 1):
+        for _ in range(COV_BESIDE_AGE + 1):
             res = round_()
         # due by age: submitted beside (one at a time), the round reused the cached one
         assert res.info["warm"]["covariance"] == "reused" and cache.pending is not None and cache.computed == 1
