@@ -191,7 +191,8 @@ def robust_rigid_fit(
         r = np.linalg.norm(transform.apply(src) - dst, axis=1)
         sigma = max(float(np.median(r)) / _CHI3_MEDIAN, min_scale_m)
         w_new = prior / (1.0 + (r / (_CAUCHY_C * sigma)) ** 2)
-        if not _centred_rank_ok(src[w_new > 1e-3 * w_new.max()]):
+        heavy = w_new > 1e-3 * w_new.max()
+        if not heavy.all() and not _centred_rank_ok(src[heavy]):  # all of src: checked above
             break
         new = _weighted_fit(src, dst, w_new)
         converged = np.allclose(new.rotation, transform.rotation, atol=1e-9) and np.allclose(
