@@ -369,14 +369,18 @@ class SwarmTracker:
             tracks = self._tracks.values()
             x = np.array([t.kf.x[:, 0] for t in tracks]).reshape(-1, 2 * _DIM)
             p = np.array([t.kf.P for t in tracks]).reshape(-1, 2 * _DIM, 2 * _DIM)
-            for a in (ids, x, p):
-                a.setflags(write=False)
-            self._stack = (ids, x, p)
+            self._set_stack(ids, x, p)
         return self._stack
 
     def _changed(self) -> None:
         """The tracks changed: the next read stacks them again."""
         self._stack = None
+
+    def _set_stack(self, ids: np.ndarray, x: np.ndarray, p: np.ndarray) -> None:
+        """The stack of states the tracks were just given, row for row (read-only)."""
+        for a in (ids, x, p):
+            a.setflags(write=False)
+        self._stack = (ids, x, p)
 
     def _state(self) -> dict[str, np.ndarray]:
         """Positions, velocities, position std and covariance, (L, …) NaN without a track,
@@ -476,14 +480,12 @@ class SwarmTracker:
             dim=2, dt=dt, var=self.accel_std_mps2**2, block_size=_DIM, order_by_dim=False
         )
         # filterpy's predict (x ← F x, P ← F P Fᵀ + Q) for every track at once
-        tracks = list(self._tracks.values())
-        x = np.stack([t.kf.x for t in tracks])
-        p = np.stack([t.kf.P for t in tracks])
-        x = F @ x
-        p = F @ p @ F.T + Q
-        for t, xi, pi in zip(tracks, x, p, strict=True):
+        ids, xs, ps = self._arrays()
+        x = F @ xs[:, :, None]
+        p = F @ ps @ F.T + Q
+        for t, xi, pi in zip(self._tracks.values(), x, p, strict=True):
             t.kf.x, t.kf.P = xi, pi
-        self._changed()
+        self._set_stack(ids, x[:, :, 0], p)  # the tracks' new states are these rows
 
     def _result(
         self,
@@ -703,12 +705,13 @@ class SwarmTracker:
     ) -> None:
         """:meth:`_update_track` for many tracks: the gate and filterpy's update (Joseph
         form) batched over the tracks whose measurement passes; the rest one by one."""
-        known = np.array([i in self._tracks for i in ids.tolist()], dtype=bool)
+        track_ids, states, covs = self._arrays()  # the predicted tracks: no change since _advance
+        row = np.full(max(int(ids.max(initial=-1)), int(track_ids.max(initial=-1))) + 1, -1)
+        row[track_ids] = np.arange(track_ids.size)
+        known = row[ids] >= 0
         idx = ids[known]
         if idx.size:
-            tracks = [self._tracks[i] for i in idx.tolist()]
-            x = np.stack([t.kf.x[:, 0] for t in tracks])
-            p = np.stack([t.kf.P for t in tracks])
+            x, p = states[row[idx]], covs[row[idx]]  # copies
             r = np.broadcast_to(self._R, (idx.size, _DIM, _DIM)).copy()
             if self._Rs is not None:
                 inside = idx < len(self._Rs)
