@@ -685,7 +685,7 @@ class SwarmTracker:
         seen: set[int] = set()
         gated = np.zeros(n, dtype=bool)
         outliers = np.zeros(n, dtype=bool)
-        before = {i: t.kf.x[_DIM:, 0].copy() for i, t in self._tracks.items()}
+        before = self._arrays()  # the predicted states (read-only): velocity increments below
         ids = np.concatenate([group for group, _ in fits]).astype(int)
         seen.update(ids.tolist())
         self._update_tracks(ids, aligned, inliers, opened, gated, outliers)
@@ -788,7 +788,7 @@ class SwarmTracker:
         reach = 2.0 * self.max_speed_mps * self._last_dt + self.gate_sigma * math.sqrt(np.trace(S))
         outliers[i] = float(np.linalg.norm(y)) > reach
 
-    def _fix_velocity_gauge(self, updated: np.ndarray, before: dict[int, np.ndarray]) -> None:
+    def _fix_velocity_gauge(self, updated: np.ndarray, before: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
         """Keep the tracks' rigid velocity field from carrying the frame away.
 
         Relative maps cannot observe a common translation or rotation of the whole
@@ -805,10 +805,19 @@ class SwarmTracker:
            sudden kick that subtracting it at once would give every track when one
            re-opened UAV brings in a new velocity.
         """
-        ids = [i for i in self._tracks if i < updated.shape[0] and updated[i] and i in before]
-        if len(ids) < 4:
+        keys = np.fromiter(self._tracks, dtype=int, count=len(self._tracks))
+        tracks = list(self._tracks.values())
+        x = np.array([t.kf.x[:, 0] for t in tracks]).reshape(-1, 2 * _DIM)  # every track, once
+        ids_b, states_b, _ = before
+        row_b = np.full(max(int(keys.max(initial=-1)), int(ids_b.max(initial=-1))) + 1, -1)
+        row_b[ids_b] = np.arange(ids_b.size)
+        inside = keys < updated.shape[0]
+        sel = np.zeros(keys.size, dtype=bool)
+        sel[inside] = updated[keys[inside]]
+        sel &= row_b[keys] >= 0
+        if sel.sum() < 4:
             return
-        p = np.array([self._tracks[i].kf.x[:_DIM, 0] for i in ids])
+        p = x[sel, :_DIM]
         centre = p.mean(axis=0)
         r = p - centre
         inertia = np.sum(r * r) * np.eye(_DIM) - r.T @ r
@@ -820,18 +829,14 @@ class SwarmTracker:
             common = v.mean(axis=0)
             return common, np.linalg.solve(inertia, np.cross(r, v - common).sum(axis=0))
 
-        increments = np.array([self._tracks[i].kf.x[_DIM:, 0] - before[i] for i in ids])
+        increments = x[sel, _DIM:] - states_b[row_b[keys[sel]], _DIM:]
         common, omega = rigid(increments)
-        fix = common + np.cross(omega, r)
-        for i, f in zip(ids, fix, strict=True):
-            self._tracks[i].kf.x[_DIM:, 0] -= f
-        common, omega = rigid(np.array([self._tracks[i].kf.x[_DIM:, 0] for i in ids]))
+        x[sel, _DIM:] -= common + np.cross(omega, r)
+        common, omega = rigid(x[sel, _DIM:])
         bleed = 1.0 - math.exp(-self._last_dt / _GAUGE_TIME_S)
-        tracks = list(self._tracks.values())
-        pos = np.array([t.kf.x[:_DIM, 0] for t in tracks])
-        fix = bleed * (common + np.cross(omega, pos - centre))
-        for track, f in zip(tracks, fix, strict=True):
-            track.kf.x[_DIM:, 0] -= f
+        x[:, _DIM:] -= bleed * (common + np.cross(omega, x[:, :_DIM] - centre))
+        for track, xi in zip(tracks, x, strict=True):
+            track.kf.x = xi[:, None]
 
     def _count_misses(self, seen: set[int]) -> None:
         for i in list(self._tracks):
