@@ -389,21 +389,17 @@ class _BandFactor:
             return None
         blk = (g[:, :, None] * g[:, None, :]).reshape(-1, 9)  # g gᵀ, row-major (a, b)
         a, b = np.divmod(np.arange(9), 3)
-        rows, cols, vals = [], [], []
-        for node in (lo, hi):  # the two diagonal blocks: their lower triangles
-            low = a >= b
-            rows.append((3 * node[:, None] + a[low]).ravel())
-            cols.append((3 * node[:, None] + b[low]).ravel())
-            vals.append(blk[:, low].ravel())
-        # the off-diagonal block at (hi, lo), below the diagonal: −g gᵀ (symmetric)
-        rows.append((3 * hi[:, None] + a).ravel())
-        cols.append((3 * lo[:, None] + b).ravel())
-        vals.append(-blk.ravel())
-        r, c = np.concatenate(rows), np.concatenate(cols)
-        ab = np.bincount((r - c) * size + c, np.concatenate(vals), (bw + 1) * size).reshape(bw + 1, size)
+        low = np.flatnonzero(a >= b)
+        # band storage ab[r − c, c] of the lower triangle: each link's two diagonal blocks
+        # (their lower triangles, at rows and columns 3·node + a, 3·node + b) and its
+        # off-diagonal block −g gᵀ at (hi, lo)
+        diag = 3 * np.concatenate([lo, hi])[:, None] + ((a - b) * size + b)[low]
+        off = (3 * (hi - lo)[:, None] + (a - b)) * size + 3 * lo[:, None] + b
+        vals = np.concatenate([blk[:, low].ravel(), blk[:, low].ravel(), -blk.ravel()])
+        ab = np.bincount(np.concatenate([diag.ravel(), off.ravel()]), vals, (bw + 1) * size).reshape(bw + 1, size)
         ab[0] += floor
         try:
-            cb = scipy.linalg.cholesky_banded(ab, lower=True, check_finite=False)
+            cb = scipy.linalg.cholesky_banded(ab, lower=True, overwrite_ab=True, check_finite=False)
         except np.linalg.LinAlgError:
             return None
         return cls(cb, (3 * order[:, None] + np.arange(3)).ravel())
