@@ -273,6 +273,13 @@ class _Fit:
     steps: int
 
 
+def _unique(keys: NDArray[np.int64]) -> NDArray[np.int64]:
+    """``np.unique`` of integer keys by one sort: numpy 2.4's hash-based unique takes
+    ~5 ms on a round's 27 000 directed link keys, a sort 0.8 ms (measured)."""
+    k = np.sort(keys)
+    return k[np.concatenate([[True], k[1:] != k[:-1]])] if k.size else k
+
+
 class _Links:
     """One round's links, each once (``i < j``), symmetrized as :func:`as_range_matrix` and
     :func:`symmetrized_sigma` do, from the directed (L, L) matrix without its dense copies
@@ -297,7 +304,7 @@ class _Links:
         self.raw, self.sigma, self.n = raw, sig, n
         fi, fj = np.nonzero(np.isfinite(raw))
         off = fi != fj
-        key = np.unique(np.minimum(fi[off], fj[off]).astype(np.int64) * n + np.maximum(fi[off], fj[off]))
+        key = _unique(np.minimum(fi[off], fj[off]).astype(np.int64) * n + np.maximum(fi[off], fj[off]))
         self.i, self.j = (key // n).astype(np.intp), (key % n).astype(np.intp)
         dij, dji = raw[self.i, self.j], raw[self.j, self.i]
         fwd, bwd = np.isfinite(dij), np.isfinite(dji)
@@ -734,7 +741,7 @@ def _mirror_gaps(
     (every UAV at least every ``MIRROR_EVERY`` rounds); the others keep their last gap."""
     ids = fitted[main]
     a, b = fitted[ik], fitted[jk]
-    keys = np.unique(np.minimum(a, b).astype(np.int64) * n + np.maximum(a, b))
+    keys = _unique(np.minimum(a, b).astype(np.int64) * n + np.maximum(a, b))
     cache.rounds += 1
     if cache.mirror_gap is None or len(cache.mirror_gap) != n:
         cache.mirror_gap, cache.mirror_keys = np.full(n, -np.inf), np.zeros(0, dtype=np.int64)
