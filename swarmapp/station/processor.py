@@ -765,7 +765,8 @@ class RoundProcessor:
         """The warm rounds' covariance cache (localization.warm); for a swarm whose warm
         covariance takes the banded route, with its recompute in a worker process beside
         the station (:mod:`swarmapp.station.covariance`), started now so that it is ready
-        when the first recompute is due (5 rounds after the cold start's)."""
+        when the first recompute is due (2–3 rounds after the cold start's: the tracks'
+        velocities narrow the links' σ, ``localization.warm.COV_MAX_SIGMA_CHANGE``)."""
         from localization.warm import COV_ALWAYS_BELOW, WarmCache
 
         if not self.warm or int(scenario.size) < COV_ALWAYS_BELOW or scenario.anchors_model() is not None:  # anchored: cold
