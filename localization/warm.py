@@ -439,6 +439,7 @@ class _Precond:
     uses: int = 0
     solves: int = 0
     steps: int = 0
+    built: int = -1  # the cache's round count when it was factored (that round's attempts share it)
 
     def operator(self, basis: NDArray[np.float64]) -> scipy.sparse.linalg.LinearOperator:
         """The preconditioner for JᵀWJ at a point whose gauge basis is ``basis``.
@@ -562,18 +563,21 @@ def _factor(
     j: NDArray[np.intp], s: NDArray[np.float64],
 ) -> tuple:
     """The fit's preconditioner: the cached factor of the same UAVs while it serves
-    (``FACTOR_MAX_USES``, ``FACTOR_MAX_SOLVES``), applied at x0's gauge; else a new one."""
+    (``FACTOR_MAX_USES`` later rounds, ``FACTOR_MAX_SOLVES``; a round's later attempts — a
+    UAV placed again — share a factor made in that round), applied at x0's gauge; else a
+    new one."""
     last = cache.factor
+    this_round = last is not None and last.built == cache.rounds
     if (
-        last is not None and last.uses < FACTOR_MAX_USES and np.array_equal(last.nodes, nodes)
+        last is not None and (this_round or last.uses < FACTOR_MAX_USES) and np.array_equal(last.nodes, nodes)
         and last.solves <= FACTOR_MAX_SOLVES * max(last.steps, 1)
     ):
-        last.uses += 1
+        last.uses += 0 if this_round else 1
         last.solves = last.steps = 0
         return last, gauge_basis(x0)
     factor = _normal_factor(x0, i, j, 1.0 / s)
     if isinstance(factor[0], _Precond):
-        factor[0].nodes = nodes.copy()
+        factor[0].nodes, factor[0].built = nodes.copy(), cache.rounds
         cache.factor = factor[0]
         cache.factors += 1
     return factor
