@@ -6,13 +6,15 @@ banded Fisher route, 0.3–0.6 s of CPU at L = 1000 — the rounds over the stat
 target. Here the recompute runs in one worker process (spawned once, the round's graph
 sent as an edge list) while the rounds go on with the cached one
 (:class:`localization.warm.WarmCache`, ``background``): one at a time, harvested by the
-first round after it is done. It implements :class:`localization.warm.CovarianceService`.
+first round after it is done, at a lower priority than the station (``NICE``). It
+implements :class:`localization.warm.CovarianceService`.
 """
 
 from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
 
@@ -21,6 +23,17 @@ import numpy as np
 __all__ = ["CovarianceWorker"]
 
 log = logging.getLogger(__name__)
+
+
+NICE = 10
+"""The worker's niceness increment: its recompute may wait (the rounds use the cached
+covariance meanwhile), the station's round and, on this 2-core machine, the swarm's may not."""
+
+
+def _lower_priority() -> None:
+    """The worker's initializer: yield the cores to the station (POSIX ``nice``)."""
+    if hasattr(os, "nice"):
+        os.nice(NICE)
 
 
 def _ready() -> bool:
@@ -81,7 +94,9 @@ class CovarianceWorker:
         try:
             if self._pool is None:
                 # spawn, not fork: the station has threads (the recorder's) a fork would copy mid-state
-                self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+                self._pool = ProcessPoolExecutor(
+                    max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=_lower_priority
+                )
             return self._pool.submit(fn, *args)
         except Exception as exc:  # no worker (e.g. a script without a __main__ guard): the caller computes inline
             log.warning("no worker process for the warm covariance (%s): computed on the station's thread", exc)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -9,7 +10,7 @@ import numpy as np
 from localization import LocalizeOptions, WarmCache, warm_localize
 from localization.synthetic import box_swarm, knn_graph, measured_ranges
 from localization.warm import COV_BESIDE_AGE
-from swarmapp.station.covariance import CovarianceWorker
+from swarmapp.station.covariance import NICE, CovarianceWorker
 
 SIGMA = 0.4
 OPTS = LocalizeOptions(method="patch-sync", loss="huber")
@@ -67,5 +68,7 @@ def test_warm_rounds_go_on_while_the_covariance_is_recomputed_beside(rng: np.ran
         _wait(worker)  # its recompute, submitted by that round
         res = round_(full)
         assert res.localized[new] and np.isfinite(res.position_std_m[new])
+        if hasattr(os, "nice"):  # the worker yields the cores to the station
+            assert worker._run(os.nice, 0).result(timeout=60) >= os.nice(0) + NICE
     finally:
         worker.close()
