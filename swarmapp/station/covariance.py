@@ -25,13 +25,19 @@ __all__ = ["CovarianceWorker"]
 log = logging.getLogger(__name__)
 
 
-NICE = 10
+NICE = 5
 """The worker's niceness increment: its recompute may wait (the rounds use the cached
-covariance meanwhile), the station's round and, on this 2-core machine, the swarm's may not."""
+covariance meanwhile), the station's round and, on this 2-core machine, the swarm's may not.
+Not more: under other load a worker at +10 (a tenth of a busy core) delivered after the
+cached covariance's ``COV_STALE_AGE`` and the round computed it inline (measured)."""
 
 
 def _lower_priority() -> None:
-    """The worker's initializer: yield the cores to the station (POSIX ``nice``)."""
+    """The worker's initializer: import what a recompute needs (seconds of CPU, at the
+    station's priority, while its first rounds are cold), then yield the cores to the
+    station (POSIX ``nice``)."""
+    import localization.warm  # noqa: F401
+
     if hasattr(os, "nice"):
         os.nice(NICE)
 
