@@ -191,7 +191,8 @@ def robust_rigid_fit(
         r = np.linalg.norm(transform.apply(src) - dst, axis=1)
         sigma = max(float(np.median(r)) / _CHI3_MEDIAN, min_scale_m)
         w_new = prior / (1.0 + (r / (_CAUCHY_C * sigma)) ** 2)
-        if not _centred_rank_ok(src[w_new > 1e-3 * w_new.max()]):
+        heavy = w_new > 1e-3 * w_new.max()
+        if not heavy.all() and not _centred_rank_ok(src[heavy]):  # all of src: checked above
             break
         new = _weighted_fit(src, dst, w_new)
         converged = np.allclose(new.rotation, transform.rotation, atol=1e-9) and np.allclose(
@@ -323,6 +324,7 @@ class SwarmTracker:
         self._R = self.meas_std_m**2 * np.eye(_DIM)
         self._fixed_frame = False  # the tracks are in a world frame (anchored maps)
         self._Rs: np.ndarray | None = None  # this round's per-UAV measurement covariances
+        self._stack: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # see _arrays
 
     # ------------------------------------------------------------------ state
 
@@ -357,12 +359,28 @@ class SwarmTracker:
         return self._std(_DIM)
 
     def _arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The live tracks' ids, states (m, 6) and covariances (m, 6, 6), stacked once."""
-        ids = np.fromiter(self._tracks, dtype=int, count=len(self._tracks))
-        tracks = self._tracks.values()
-        x = np.array([t.kf.x[:, 0] for t in tracks]).reshape(-1, 2 * _DIM)
-        p = np.array([t.kf.P for t in tracks]).reshape(-1, 2 * _DIM, 2 * _DIM)
-        return ids, x, p
+        """The live tracks' ids, states (m, 6) and covariances (m, 6, 6), read-only.
+
+        Stacked once per state: every getter and the next :meth:`update` read the same
+        stack (at L = 1000 a stacking is ~4 ms of Python, and a station round reads the
+        tracks 6–8 times); whatever changes a track drops it (:meth:`_changed`)."""
+        if self._stack is None:
+            ids = np.fromiter(self._tracks, dtype=int, count=len(self._tracks))
+            tracks = self._tracks.values()
+            x = np.array([t.kf.x[:, 0] for t in tracks]).reshape(-1, 2 * _DIM)
+            p = np.array([t.kf.P for t in tracks]).reshape(-1, 2 * _DIM, 2 * _DIM)
+            self._set_stack(ids, x, p)
+        return self._stack
+
+    def _changed(self) -> None:
+        """The tracks changed: the next read stacks them again."""
+        self._stack = None
+
+    def _set_stack(self, ids: np.ndarray, x: np.ndarray, p: np.ndarray) -> None:
+        """The stack of states the tracks were just given, row for row (read-only)."""
+        for a in (ids, x, p):
+            a.setflags(write=False)
+        self._stack = (ids, x, p)
 
     def _state(self) -> dict[str, np.ndarray]:
         """Positions, velocities, position std and covariance, (L, …) NaN without a track,
@@ -462,13 +480,12 @@ class SwarmTracker:
             dim=2, dt=dt, var=self.accel_std_mps2**2, block_size=_DIM, order_by_dim=False
         )
         # filterpy's predict (x ← F x, P ← F P Fᵀ + Q) for every track at once
-        tracks = list(self._tracks.values())
-        x = np.stack([t.kf.x for t in tracks])
-        p = np.stack([t.kf.P for t in tracks])
-        x = F @ x
-        p = F @ p @ F.T + Q
-        for t, xi, pi in zip(tracks, x, p, strict=True):
+        ids, xs, ps = self._arrays()
+        x = F @ xs[:, :, None]
+        p = F @ ps @ F.T + Q
+        for t, xi, pi in zip(self._tracks.values(), x, p, strict=True):
             t.kf.x, t.kf.P = xi, pi
+        self._set_stack(ids, x[:, :, 0], p)  # the tracks' new states are these rows
 
     def _result(
         self,
@@ -489,6 +506,7 @@ class SwarmTracker:
         gated = fit(np.zeros(0, bool) if gated is None else gated, False)
         outliers = fit(np.zeros(0, bool) if outliers is None else outliers, False)
         aligned = fit(aligned, np.nan)
+        self._changed()  # the update's last step: the stack of its final state serves the getters
         state = self._state()
         positions = state["positions"]
         # A gated node is in doubt this round: a manoeuvre (the measurement is right)
@@ -516,6 +534,7 @@ class SwarmTracker:
     def reset(self) -> None:
         """Drop every track; the next map defines the frame anew."""
         self._tracks.clear()
+        self._changed()
         self._fixed_frame = False
 
     def restart(self) -> None:
@@ -525,6 +544,7 @@ class SwarmTracker:
         which :meth:`update` refuses.
         """
         self._tracks.clear()
+        self._changed()
         self._fixed_frame = False
         self._t = None
         self._last_dt = 0.0
@@ -616,13 +636,16 @@ class SwarmTracker:
             identity = RigidTransform(rotation=np.eye(_DIM), translation=np.zeros(_DIM))
             aligned[groups[0]] = z[groups[0]]
             fits.append((groups[0], identity))
+        track_ids, states, covs = self._arrays()  # the predicted tracks (after _advance)
+        row = np.full(max(n, int(track_ids.max(initial=-1)) + 1), -1)
+        row[track_ids] = np.arange(track_ids.size)
         for group in groups if self._tracks and not in_frame else []:
-            common = np.array([i for i in group if int(i) in self._tracks], dtype=int)
+            common = group[row[group] >= 0].astype(int)
             if not _centred_rank_ok(z[common]):
                 continue
-            predicted = np.array([self._tracks[i].kf.x[:_DIM, 0] for i in common])
+            predicted = states[row[common], :_DIM]
             # Tracks known better weigh more in the frame fit.
-            var = np.array([np.trace(self._tracks[i].kf.P[:_DIM, :_DIM]) / _DIM for i in common])
+            var = np.trace(covs[row[common], :_DIM, :_DIM], axis1=1, axis2=2) / _DIM
             transform, _ = robust_rigid_fit(
                 z[common], predicted, weights=1.0 / (var + self.meas_std_m**2)
             )
@@ -662,7 +685,7 @@ class SwarmTracker:
         seen: set[int] = set()
         gated = np.zeros(n, dtype=bool)
         outliers = np.zeros(n, dtype=bool)
-        before = {i: t.kf.x[_DIM:, 0].copy() for i, t in self._tracks.items()}
+        before = self._arrays()  # the predicted states (read-only): velocity increments below
         ids = np.concatenate([group for group, _ in fits]).astype(int)
         seen.update(ids.tolist())
         self._update_tracks(ids, aligned, inliers, opened, gated, outliers)
@@ -682,12 +705,13 @@ class SwarmTracker:
     ) -> None:
         """:meth:`_update_track` for many tracks: the gate and filterpy's update (Joseph
         form) batched over the tracks whose measurement passes; the rest one by one."""
-        known = np.array([i in self._tracks for i in ids.tolist()], dtype=bool)
+        track_ids, states, covs = self._arrays()  # the predicted tracks: no change since _advance
+        row = np.full(max(int(ids.max(initial=-1)), int(track_ids.max(initial=-1))) + 1, -1)
+        row[track_ids] = np.arange(track_ids.size)
+        known = row[ids] >= 0
         idx = ids[known]
         if idx.size:
-            tracks = [self._tracks[i] for i in idx.tolist()]
-            x = np.stack([t.kf.x[:, 0] for t in tracks])
-            p = np.stack([t.kf.P for t in tracks])
+            x, p = states[row[idx]], covs[row[idx]]  # copies
             r = np.broadcast_to(self._R, (idx.size, _DIM, _DIM)).copy()
             if self._Rs is not None:
                 inside = idx < len(self._Rs)
@@ -764,7 +788,7 @@ class SwarmTracker:
         reach = 2.0 * self.max_speed_mps * self._last_dt + self.gate_sigma * math.sqrt(np.trace(S))
         outliers[i] = float(np.linalg.norm(y)) > reach
 
-    def _fix_velocity_gauge(self, updated: np.ndarray, before: dict[int, np.ndarray]) -> None:
+    def _fix_velocity_gauge(self, updated: np.ndarray, before: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
         """Keep the tracks' rigid velocity field from carrying the frame away.
 
         Relative maps cannot observe a common translation or rotation of the whole
@@ -781,10 +805,19 @@ class SwarmTracker:
            sudden kick that subtracting it at once would give every track when one
            re-opened UAV brings in a new velocity.
         """
-        ids = [i for i in self._tracks if i < updated.shape[0] and updated[i] and i in before]
-        if len(ids) < 4:
+        keys = np.fromiter(self._tracks, dtype=int, count=len(self._tracks))
+        tracks = list(self._tracks.values())
+        x = np.array([t.kf.x[:, 0] for t in tracks]).reshape(-1, 2 * _DIM)  # every track, once
+        ids_b, states_b, _ = before
+        row_b = np.full(max(int(keys.max(initial=-1)), int(ids_b.max(initial=-1))) + 1, -1)
+        row_b[ids_b] = np.arange(ids_b.size)
+        inside = keys < updated.shape[0]
+        sel = np.zeros(keys.size, dtype=bool)
+        sel[inside] = updated[keys[inside]]
+        sel &= row_b[keys] >= 0
+        if sel.sum() < 4:
             return
-        p = np.array([self._tracks[i].kf.x[:_DIM, 0] for i in ids])
+        p = x[sel, :_DIM]
         centre = p.mean(axis=0)
         r = p - centre
         inertia = np.sum(r * r) * np.eye(_DIM) - r.T @ r
@@ -796,18 +829,14 @@ class SwarmTracker:
             common = v.mean(axis=0)
             return common, np.linalg.solve(inertia, np.cross(r, v - common).sum(axis=0))
 
-        increments = np.array([self._tracks[i].kf.x[_DIM:, 0] - before[i] for i in ids])
+        increments = x[sel, _DIM:] - states_b[row_b[keys[sel]], _DIM:]
         common, omega = rigid(increments)
-        fix = common + np.cross(omega, r)
-        for i, f in zip(ids, fix, strict=True):
-            self._tracks[i].kf.x[_DIM:, 0] -= f
-        common, omega = rigid(np.array([self._tracks[i].kf.x[_DIM:, 0] for i in ids]))
+        x[sel, _DIM:] -= common + np.cross(omega, r)
+        common, omega = rigid(x[sel, _DIM:])
         bleed = 1.0 - math.exp(-self._last_dt / _GAUGE_TIME_S)
-        tracks = list(self._tracks.values())
-        pos = np.array([t.kf.x[:_DIM, 0] for t in tracks])
-        fix = bleed * (common + np.cross(omega, pos - centre))
-        for track, f in zip(tracks, fix, strict=True):
-            track.kf.x[_DIM:, 0] -= f
+        x[:, _DIM:] -= bleed * (common + np.cross(omega, x[:, :_DIM] - centre))
+        for track, xi in zip(tracks, x, strict=True):
+            track.kf.x = xi[:, None]
 
     def _count_misses(self, seen: set[int]) -> None:
         for i in list(self._tracks):

@@ -110,7 +110,7 @@ def mirror_test(
     cnt = np.maximum(valid.sum(axis=1), 1)[:, None]
     c = (q * valid[..., None]).sum(axis=1) / cnt
     dq = (q - c[:, None, :]) * valid[..., None]
-    normal = np.linalg.eigh(np.einsum("mka,mkb->mab", dq, dq))[1][:, :, 0]
+    normal = np.linalg.eigh(dq.transpose(0, 2, 1) @ dq)[1][:, :, 0]
 
     def chi2(x: NDArray[np.float64]) -> NDArray[np.float64]:
         dist = np.linalg.norm(x[:, None, :] - q, axis=2)
@@ -119,26 +119,34 @@ def mirror_test(
     x = pos[nodes]
     here = chi2(x)
     y = x - 2.0 * ((x - c) * normal).sum(axis=1)[:, None] * normal
+    act = np.arange(nodes.size)  # the mirrors still moving: a converged one is left alone
     for _ in range(10):  # Gauss–Newton on each mirror position, neighbours fixed
-        diff = y[:, None, :] - q
-        dist = np.maximum(np.linalg.norm(diff, axis=2), 1e-9)
-        jac = diff / dist[..., None] * w[..., None]
-        res = (dist - rr) * w
-        h = np.einsum("mka,mkb->mab", jac, jac) + 1e-9 * np.eye(3)
-        step = np.linalg.solve(h, -np.einsum("mka,mk->ma", jac, res)[..., None])[..., 0]
-        y = y + step
-        if np.abs(step).max() < 1e-6:
+        diff = y[act, None, :] - q[act]
+        dist = np.maximum(np.sqrt((diff**2).sum(axis=2)), 1e-9)
+        wa = w[act]
+        jac = diff * (wa / dist)[..., None]
+        jt = jac.transpose(0, 2, 1)
+        h = jt @ jac + 1e-9 * np.eye(3)
+        step = np.linalg.solve(h, -(jt @ ((dist - rr[act]) * wa)[..., None]))[..., 0]
+        y[act] += step
+        act = act[np.abs(step).max(axis=1) >= 1e-6]
+        if not act.size:
             break
     diff = x[:, None, :] - q
     jac = diff / np.maximum(np.linalg.norm(diff, axis=2), 1e-9)[..., None] * w[..., None]
-    h = np.einsum("mka,mkb->mab", jac, jac) + 1e-12 * np.eye(3)
+    h = jac.transpose(0, 2, 1) @ jac + 1e-12 * np.eye(3)
     own_std = np.sqrt(np.trace(np.linalg.inv(h), axis1=1, axis2=2))
     # a node with fewer than 3 links has no mirror test (and no finite own std)
     # a second fit exists when the mirror start did not run back to where it came from
     # (whatever the node's own-links std: a node held only weakly along its neighbours'
     # normal is exactly the one whose two positions both fit)
-    typical = np.where(valid, np.where(valid, s[link], 0.0), np.nan)
-    apart = np.linalg.norm(y - x, axis=1) > np.maximum(3.0 * np.nanmedian(typical, axis=1), 0.3 * own_std)
+    # each node's median link σ (NaN without links): its valid slots sorted first (NaN last)
+    typical = np.sort(np.where(valid, s[link], np.nan), axis=1)
+    cnt = valid.sum(axis=1)
+    row = np.arange(nodes.size)
+    lo, hi = np.maximum(cnt - 1, 0) // 2, np.minimum(cnt // 2, max(typical.shape[1] - 1, 0))
+    med = np.where(cnt > 0, 0.5 * (typical[row, lo] + typical[row, hi]), np.nan) if typical.shape[1] else np.full(nodes.size, np.nan)
+    apart = np.linalg.norm(y - x, axis=1) > np.maximum(3.0 * med, 0.3 * own_std)
     there = np.where(apart & (valid.sum(axis=1) >= 3), chi2(y), np.inf)
     return here, there, y
 

@@ -12,9 +12,11 @@ should be. :func:`warm_localize` starts there:
    leaving a UAV under ``MIN_INLIER_DEGREE`` links), then the Gaussian ML fit on the
    rest (trimmed links that fit it are taken back); with ``loss="linear"`` the Gaussian
    fit on every link. Solved by Gauss–Newton steps, each by conjugate gradients on JᵀWJ
-   (3 × 3 blocks per link, scipy.sparse) preconditioned with the sparse LU (SuperLU) of
-   the normal matrix at the start: one factorization a round, 3–4 steps from starts
-   0.3–3 m off at L = 1000 (measured); where they do not converge, the cold
+   (3 × 3 blocks per link, scipy.sparse) preconditioned with a factor of the normal
+   matrix at the start — banded Cholesky (LAPACK) with the UAVs in reverse Cuthill–McKee
+   order, SuperLU where the band is wide: one factorization a fit, or the last round's
+   (the same UAVs, ``FACTOR_MAX_USES``), 3–4 steps from starts 0.3–3 m off at L = 1000
+   (measured); where they do not converge, the cold
    refinement's damped LM (:func:`localization.refine.lm_direct`) from there. The gauge
    (rigid motions, no curvature) gets a floor of 1e-6 of the mean curvature in the
    factor and is projected out of its input: the map stays in the prediction's frame,
@@ -54,7 +56,9 @@ should be. :func:`warm_localize` starts there:
    route costs a few ms); otherwise the cached blocks rotated into this map's frame
    (Σ' = R Σ Rᵀ, R from the rigid fit of the two maps on the localized UAVs). Measured on
    a moving L = 1000 k-nearest swarm: a 5-round-old covariance's RMS std within 2.2 % of
-   the fresh one, per UAV within 0.91–1.09 (5–95 %). The UAVs whose std exceeds
+   the fresh one, per UAV within 0.91–1.09 (5–95 %). With a :class:`CovarianceService`
+   (the station's worker process) the recompute runs beside the round, which goes on with
+   the cached one (:class:`WarmCache`). The UAVs whose std exceeds
    ``WEAK_STD_FRACTION`` of their link lengths are not localized, as on the cold path.
 
 The anchored (NED) path is not warm yet: with anchors the station stays cold.
@@ -65,12 +69,14 @@ from __future__ import annotations
 import inspect
 import time
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 import scipy.linalg
 import scipy.sparse
 import scipy.sparse.linalg
 from numpy.typing import ArrayLike, NDArray
+from scipy.sparse.csgraph import reverse_cuthill_mckee
 from scipy.stats import chi2
 
 from swarmloc.errors import ConfigError, GeometryError, SwarmlocError
@@ -93,7 +99,7 @@ from .sync import contradicted, place_leftovers
 from .uniqueness import uniqueness
 from .verify import DECISIVE_CHI2, MAX_OUTLIER_FRACTION, WEAK_STD_FRACTION, mirror_test
 
-__all__ = ["WarmCache", "WarmFallback", "warm_localize"]
+__all__ = ["CovarianceService", "WarmCache", "WarmFallback", "link_covariance", "warm_localize"]
 
 MAX_STEPS = 10
 """Gauss–Newton steps per stage at most (a good start converges in 2–4)."""
@@ -126,10 +132,35 @@ COV_MAX_AGE = 5
 """Rounds a cached covariance is reused at most."""
 COV_MAX_CHURN = 0.5
 """Fraction of links changed since the cached covariance beyond which it is recomputed."""
+COV_MAX_SIGMA_CHANGE = 0.1
+"""Relative change of the links' median σ since the cached covariance beyond which it is
+recomputed: the first rounds' σ is widened for the motion not yet tracked (issue 17), a
+covariance seeded there is ~30 % too wide once the tracks have velocities (measured,
+swarm-1000)."""
 COV_GAUGE_SLACK = 0.01
 """A cached covariance whose gauge held up to this fraction more UAVs is still reused."""
 COV_ALWAYS_BELOW = 250
 """Below this many localized UAVs the covariance is recomputed every round (dense, cheap)."""
+COV_BESIDE_AGE = 3
+COV_STALE_AGE = 8
+"""With a :class:`CovarianceService` (``WarmCache.background``): from ``COV_BESIDE_AGE``
+rounds on the recompute runs beside the caller — it lands 1–2 rounds later, by about
+``COV_MAX_AGE`` as inline — and the cached covariance is used until it is in, up to
+``COV_STALE_AGE`` rounds; an older one is computed inline. Measured on swarm-1000 (the
+cached one rotated into each round's frame, against a fresh one): RMS std 0.8 % low
+after 1 round, 2.7 % after 5, 4.3 % after 7 (per UAV 5–95 %: 0.90–1.02 at 7)."""
+FACTOR_MAX_USES = 1
+FACTOR_MAX_SOLVES = 8.0
+"""A normal-matrix factor serves the next round's fit of the same UAVs as its
+preconditioner (their links and positions change a few % a round): at most this many
+times, and only while its last fit took at most ``FACTOR_MAX_SOLVES`` preconditioner
+solves per Gauss–Newton step. At L = 1000 (swarm-1000, CPU, loaded machine) a fresh
+factor takes 2–3 solves a step, one a round old ~4.5 (the fit 15 % cheaper: no ~35 ms
+factorization), two rounds old ~7 (no cheaper than a fresh one): every other round
+factors anew."""
+BAND_FRACTION = 0.25
+"""The normal matrix is factored in band storage when its half-bandwidth (UAVs in reverse
+Cuthill–McKee order) is at most this fraction of its order; a wider one by SuperLU."""
 _FLOOR = 1e-6
 """Diagonal floor of the normal matrix, relative to its mean curvature (holds the gauge)."""
 
@@ -138,16 +169,68 @@ class WarmFallback(SwarmlocError):
     """The warm fit does not explain the ranges: run the cold path. ``str()`` is why."""
 
 
+class CovarianceService(Protocol):
+    """Computes :func:`link_covariance` beside the caller, one at a time
+    (:class:`swarmapp.station.covariance.CovarianceWorker`: a worker process)."""
+
+    @property
+    def busy(self) -> bool:
+        """A covariance is being computed."""
+
+    @property
+    def failed(self) -> bool:
+        """The service cannot compute (no worker, or it broke): compute inline."""
+
+    def submit(
+        self, positions: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], s: NDArray[np.float64],
+        gauge: NDArray[np.bool_],
+    ) -> bool:
+        """Start ``link_covariance(positions, i, j, s, gauge)``; False if it could not."""
+
+    def harvest(self) -> NDArray[np.float64] | None:
+        """The finished (L, 3, 3) covariance, once; None while it runs (or none is)."""
+
+
+@dataclass
+class _Pending:
+    """What a covariance computed beside the round was submitted with (its round's map)."""
+
+    positions: NDArray[np.float64]
+    gauge: NDArray[np.bool_]
+    links: NDArray[np.int64]
+    i: NDArray[np.intp]
+    j: NDArray[np.intp]
+    round: int
+    sigma: float
+
+
 @dataclass
 class WarmCache:
     """What one warm round hands the next: the covariance last computed, the map, the
     localized set (its gauge) and the links it was computed on, and the UAVs its weak-std
-    rule took out; each UAV's last mirror-test Δχ² and the links it was tested on. Counters: covariance ``computed`` / ``reused``, UAVs ``mirror_tested``."""
+    rule took out (``soft``: those the Fisher information does not determine); each UAV's
+    last mirror-test Δχ² and the links it was tested on. Counters: covariance
+    ``computed`` / ``reused`` (``computed_beside`` of the computed ones by ``background``),
+    UAVs ``mirror_tested``, normal-matrix ``factors`` (``factor``: the last one, which the
+    next fits of the same UAVs use as their preconditioner, ``FACTOR_MAX_USES``).
+
+    ``background`` (optional): a :class:`CovarianceService`. A recompute due by age
+    (``COV_BESIDE_AGE``) or σ is then run by it while the round uses the cached covariance
+    (up to ``COV_STALE_AGE`` rounds old), and a UAV localized for the first time since the cached one is not
+    localized until its block is in (one to two rounds): the round never waits for the
+    banded Fisher route (0.3–0.6 s at L = 1000)."""
 
     positions: NDArray[np.float64] | None = None
     cov: NDArray[np.float64] | None = None
     gauge: NDArray[np.bool_] | None = None
     weak: NDArray[np.bool_] | None = None
+    soft: NDArray[np.bool_] | None = None
+    sigma: float = float("nan")
+    background: CovarianceService | None = None
+    pending: _Pending | None = None
+    computed_beside: int = 0
+    factor: _Precond | None = None
+    factors: int = 0
     links: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     age: int = 0
     reused: int = 0
@@ -157,11 +240,12 @@ class WarmCache:
     rounds: int = 0
     mirror_tested: int = 0
 
-    def seed(self, result: LocalizationResult, ranges: ArrayLike) -> None:
+    def seed(self, result: LocalizationResult, ranges: ArrayLike, range_sigma: float | ArrayLike = 1.0) -> None:
         """Start from a cold round's map (the station's first rounds, a fallback): its
         covariance is what the next warm round reuses, rotated into its frame, under the
         same rules as a warm round's own (a newly localized UAV, churn, age) — instead of
-        computing it again one round later (0.3–0.7 s at L = 1000)."""
+        computing it again one round later (0.3–0.7 s at L = 1000). ``range_sigma`` as the
+        round was localized with (the links' median σ is kept: ``COV_MAX_SIGMA_CHANGE``)."""
         loc = np.asarray(result.localized, dtype=bool)
         cov = result.position_cov
         if loc.sum() < 4 or cov is None or not np.isfinite(cov[loc]).all():
@@ -173,7 +257,12 @@ class WarmCache:
         a, b = np.nonzero(np.triu(both, k=1))
         self.positions, self.cov, self.gauge = result.positions.copy(), cov.copy(), loc.copy()
         self.weak = np.zeros(n, dtype=bool)  # the cold path's weak UAVs are not localized already
+        self.soft = np.zeros(n, dtype=bool)
         self.links, self.age = np.sort(a.astype(np.int64) * n + b), 0
+        lk = _Links(d, range_sigma)
+        self.sigma = float(np.median(_placed_links(lk, result.positions)[2]))
+        self.pending = None  # a covariance still computed beside is of an older map: dropped
+        self.factor = None  # nor does an earlier warm round's factor serve after a cold one
 
 
 @dataclass
@@ -182,6 +271,13 @@ class _Fit:
     keep: NDArray[np.bool_]
     z: NDArray[np.float64]
     steps: int
+
+
+def _unique(keys: NDArray[np.int64]) -> NDArray[np.int64]:
+    """``np.unique`` of integer keys by one sort: numpy 2.4's hash-based unique takes
+    ~5 ms on a round's 27 000 directed link keys, a sort 0.8 ms (measured)."""
+    k = np.sort(keys)
+    return k[np.concatenate([[True], k[1:] != k[:-1]])] if k.size else k
 
 
 class _Links:
@@ -208,7 +304,7 @@ class _Links:
         self.raw, self.sigma, self.n = raw, sig, n
         fi, fj = np.nonzero(np.isfinite(raw))
         off = fi != fj
-        key = np.unique(np.minimum(fi[off], fj[off]).astype(np.int64) * n + np.maximum(fi[off], fj[off]))
+        key = _unique(np.minimum(fi[off], fj[off]).astype(np.int64) * n + np.maximum(fi[off], fj[off]))
         self.i, self.j = (key // n).astype(np.intp), (key % n).astype(np.intp)
         dij, dji = raw[self.i, self.j], raw[self.j, self.i]
         fwd, bwd = np.isfinite(dij), np.isfinite(dji)
@@ -247,21 +343,78 @@ def _edges(
 
 
 def _normal_factor(x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], inv: NDArray[np.float64]) -> tuple:
-    """SuperLU factor of JᵀJ + floor at x (a marker for a small problem), and the
-    orthonormal gauge basis at x (the normal matrix's null space)."""
-    n, m = x.shape[0], i.size
+    """A factor of JᵀJ + floor at x (a marker for a small problem), and the orthonormal
+    gauge basis at x (the normal matrix's null space).
+
+    Banded Cholesky (:class:`_BandFactor`) when the UAVs in reverse Cuthill–McKee order
+    give a narrow band (a swarm's local graph); SuperLU for a wide one."""
+    n = x.shape[0]
     # the mean curvature: each link adds |∂r/∂p|² = 1/σ² at both of its ends
     floor = _FLOOR * max(2.0 * float((inv**2).sum()) / (3 * n), 1e-300)
     if 3 * n <= DENSE_LM_VARS:  # small: dense exact steps are cheaper than a sparse LU and CG
         return _DenseFactor(floor), gauge_basis(x)
     diff = x[i] - x[j]
-    u = diff / np.maximum(np.linalg.norm(diff, axis=1), 1e-12)[:, None]
-    g = u * inv[:, None]
+    g = diff / np.maximum(np.linalg.norm(diff, axis=1), 1e-12)[:, None] * inv[:, None]
+    basis = gauge_basis(x)
+    band = _BandFactor.build(n, i, j, g, floor)
+    if band is not None:
+        return _Precond(band, basis, floor / _FLOOR, np.zeros(0, dtype=np.intp)), basis
+    m = i.size
     cols = np.concatenate([3 * i[:, None] + np.arange(3), 3 * j[:, None] + np.arange(3)], axis=1).ravel()
     jac = scipy.sparse.csr_matrix((np.concatenate([g, -g], axis=1).ravel(), cols, np.arange(0, 6 * m + 1, 6)), shape=(m, 3 * n))
     h = (jac.T @ jac).tocsc() + scipy.sparse.diags(np.full(3 * n, floor))
     lu = scipy.sparse.linalg.splu(h.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
-    return lu, gauge_basis(x)
+    return _Precond(lu, basis, floor / _FLOOR, np.zeros(0, dtype=np.intp)), basis
+
+
+class _BandFactor:
+    """Cholesky factor of JᵀJ + floor in band storage (LAPACK ``pbtrf``), the UAVs in
+    reverse Cuthill–McKee order (:func:`scipy.sparse.csgraph.reverse_cuthill_mckee`).
+
+    A swarm's range graph is local: at L = 1000 (swarm-1000, 13 500 links) the half-band
+    is ~450 of 3000 coordinates and the factor costs ~30 ms, a solve ~1 ms — SuperLU's
+    LU of the same matrix (minimum degree on AᵀA + A) ~55 ms and ~1.6 ms (measured)."""
+
+    def __init__(self, cb: NDArray[np.float64], dof: NDArray[np.intp]) -> None:
+        self.cb, self.dof = cb, dof  # the band factor; dof[k] = the coordinate at band row k
+
+    @classmethod
+    def build(
+        cls, n: int, i: NDArray[np.intp], j: NDArray[np.intp], g: NDArray[np.float64], floor: float
+    ) -> _BandFactor | None:
+        """The factor of Σ_links g gᵀ at (ii), (jj), −g gᵀ at (ij), plus ``floor`` on the
+        diagonal; None when the band is wider than ``BAND_FRACTION`` of the order (or the
+        matrix is not positive definite: the caller factors it otherwise)."""
+        adj = scipy.sparse.coo_matrix((np.ones(i.size), (i, j)), shape=(n, n)).tocsr()
+        order = reverse_cuthill_mckee((adj + adj.T).tocsr(), symmetric_mode=True)
+        rank = np.empty(n, dtype=np.intp)
+        rank[order] = np.arange(n)
+        lo, hi = np.minimum(rank[i], rank[j]), np.maximum(rank[i], rank[j])
+        size = 3 * n
+        bw = 3 * int((hi - lo).max(initial=0)) + 2
+        if bw > BAND_FRACTION * size:
+            return None
+        blk = (g[:, :, None] * g[:, None, :]).reshape(-1, 9)  # g gᵀ, row-major (a, b)
+        a, b = np.divmod(np.arange(9), 3)
+        low = np.flatnonzero(a >= b)
+        # band storage ab[r − c, c] of the lower triangle: each link's two diagonal blocks
+        # (their lower triangles, at rows and columns 3·node + a, 3·node + b) and its
+        # off-diagonal block −g gᵀ at (hi, lo)
+        diag = 3 * np.concatenate([lo, hi])[:, None] + ((a - b) * size + b)[low]
+        off = (3 * (hi - lo)[:, None] + (a - b)) * size + 3 * lo[:, None] + b
+        vals = np.concatenate([blk[:, low].ravel(), blk[:, low].ravel(), -blk.ravel()])
+        ab = np.bincount(np.concatenate([diag.ravel(), off.ravel()]), vals, (bw + 1) * size).reshape(bw + 1, size)
+        ab[0] += floor
+        try:
+            cb = scipy.linalg.cholesky_banded(ab, lower=True, overwrite_ab=True, check_finite=False)
+        except np.linalg.LinAlgError:
+            return None
+        return cls(cb, (3 * order[:, None] + np.arange(3)).ravel())
+
+    def solve(self, v: NDArray[np.float64]) -> NDArray[np.float64]:
+        out = np.empty_like(v)
+        out[self.dof] = scipy.linalg.cho_solve_banded((self.cb, True), v[self.dof], check_finite=False)
+        return out
 
 
 @dataclass(frozen=True)
@@ -272,13 +425,53 @@ class _DenseFactor:
     floor: float
 
 
+@dataclass
+class _Precond:
+    """A factor of JᵀJ + floor (``solver``: :class:`_BandFactor` or SuperLU) at its own
+    point, the orthonormal gauge basis there, and its mean curvature; ``nodes`` are the
+    fitted UAVs (L-indices) it was built for, ``uses`` the fits it served since, and
+    ``solves`` / ``steps`` its last fit's preconditioner solves and Gauss–Newton steps."""
+
+    solver: object
+    basis: NDArray[np.float64]
+    curvature: float
+    nodes: NDArray[np.intp]
+    uses: int = 0
+    solves: int = 0
+    steps: int = 0
+    built: int = -1  # the cache's round count when it was factored (that round's attempts share it)
+
+    def operator(self, basis: NDArray[np.float64]) -> scipy.sparse.linalg.LinearOperator:
+        """The preconditioner for JᵀWJ at a point whose gauge basis is ``basis``.
+
+        The factor's null space is the rigid motions at its own point: a vector's part
+        along them would come back amplified by 1/floor, so it is taken out first and
+        scaled by the mean curvature instead, (JᵀJ + c N₀N₀ᵀ)⁻¹; at another point (a
+        factor of an earlier round) input and output are then projected onto that
+        point's non-rigid motions: symmetric, positive definite there (what CG needs)."""
+        n0, c = self.basis, self.curvature
+        same = basis is n0
+
+        def solve(v: NDArray[np.float64]) -> NDArray[np.float64]:
+            self.solves += 1
+            if same:
+                return self.solver.solve(v - n0 @ (n0.T @ v))
+            v = v - basis @ (basis.T @ v)
+            g = n0.T @ v
+            out = self.solver.solve(v - n0 @ g) + n0 @ g / c
+            return out - basis @ (basis.T @ out)
+
+        size = n0.shape[0]
+        return scipy.sparse.linalg.LinearOperator((size, size), matvec=solve, dtype=np.float64)
+
+
 def _gauss_newton(
     x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], r: NDArray[np.float64], s: NDArray[np.float64],
     keep: NDArray[np.bool_], factor: tuple, huber: float | None, tol: float, max_steps: int = MAX_STEPS,
 ) -> tuple[NDArray[np.float64], int, bool]:
     """Gauss–Newton steps on the kept links, each solved by conjugate gradients
     (scipy.sparse.linalg.cg) on JᵀWJ at the current point, preconditioned by the start's
-    factor: a few CG iterations a step, one sparse LU a round. ``huber`` = Huber scale in σ
+    factor (:class:`_Precond`): a few CG iterations a step. ``huber`` = Huber scale in σ
     (IRLS weights W), None = Gaussian (W = I). Returns x, steps, converged."""
     n = x.shape[0]
     lu, basis = factor
@@ -286,11 +479,8 @@ def _gauss_newton(
     m = ik.size
     cols = np.concatenate([3 * ik[:, None] + np.arange(3), 3 * jk[:, None] + np.arange(3)], axis=1).ravel()
     indptr = np.arange(0, 6 * m + 1, 6)
-    # the factor's null space is the rigid motions at its own point: a vector's (tiny) part
-    # along them would come back amplified by 1/floor, so it is taken out first
-    precond = scipy.sparse.linalg.LinearOperator(
-        (3 * n, 3 * n), matvec=lambda v: lu.solve(v - basis @ (basis.T @ v)), dtype=np.float64
-    )
+    small = isinstance(lu, _DenseFactor)  # a few hundred unknowns: exact steps, dense
+    precond = None if small else lu.operator(basis)
 
     def evaluate(p: NDArray[np.float64]) -> tuple[float, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         diff = p[ik] - p[jk]
@@ -304,7 +494,6 @@ def _gauss_newton(
             cost = 0.5 * float(np.where(a <= huber, z**2, 2 * huber * a - huber**2).sum())
         return cost, z, w, diff / dist[:, None]
 
-    small = isinstance(lu, _DenseFactor)  # a few hundred unknowns: exact steps, dense
     if small:  # where each link's four 3 × 3 blocks land in the flat (3n)² normal matrix
         a3, b3 = 3 * ik[:, None] + np.arange(3), 3 * jk[:, None] + np.arange(3)
 
@@ -316,13 +505,9 @@ def _gauss_newton(
     cost, z, w, u = evaluate(x)
     for step_no in range(1, max_steps + 1):
         g = u * inv[:, None]
-        vals = np.concatenate([g, -g], axis=1).ravel()
         if small:
-            ge = (w * z)[:, None] * g
-            grad = np.zeros((n, 3))
-            for k in range(3):
-                grad[:, k] = np.bincount(ik, ge[:, k], n) - np.bincount(jk, ge[:, k], n)
-            grad = grad.ravel()
+            ge = (w * z)[:, None] * g  # Jᵀ W z, each link's ±ge at its two ends' coordinates
+            grad = np.bincount(cols, np.concatenate([ge, -ge], axis=1).ravel(), 3 * n)
             blk = ((w * inv**2)[:, None, None] * u[:, :, None] * u[:, None, :]).reshape(m, 9)
             h = np.bincount(where, np.concatenate([blk, blk, -blk, -blk], axis=1).ravel(), (3 * n) ** 2)
             h[diag] += lu.floor
@@ -331,6 +516,7 @@ def _gauss_newton(
             # no projection (the start's basis would put a part of it there, 1/floor-amplified)
             step = -scipy.linalg.cho_solve(scipy.linalg.cho_factor(h, check_finite=False), grad, check_finite=False)
         else:
+            vals = np.concatenate([g, -g], axis=1).ravel()
             jac = scipy.sparse.csr_matrix((vals, cols, indptr), shape=(m, 3 * n))
             jt = jac.T.tocsr()
             grad = jt @ (w * z)
@@ -339,6 +525,8 @@ def _gauss_newton(
             )
             step, _ = scipy.sparse.linalg.cg(normal, -grad, M=precond, maxiter=CG_ITER, **{_CG_TOL: CG_RTOL})
         step = step.reshape(n, 3)
+        if not small:
+            lu.steps += 1
         if float(np.abs(step).max()) < tol:  # at the minimum: the cost change is round-off
             return x + step, step_no, True
         for _ in range(4):  # halve a step that does not decrease the cost
@@ -370,13 +558,39 @@ def _gaussian(
     return x, steps + nfev, status == 1
 
 
+def _factor(
+    cache: WarmCache, nodes: NDArray[np.intp], x0: NDArray[np.float64], i: NDArray[np.intp],
+    j: NDArray[np.intp], s: NDArray[np.float64],
+) -> tuple:
+    """The fit's preconditioner: the cached factor of the same UAVs while it serves
+    (``FACTOR_MAX_USES`` later rounds, ``FACTOR_MAX_SOLVES``; a round's later attempts — a
+    UAV placed again — share a factor made in that round), applied at x0's gauge; else a
+    new one."""
+    last = cache.factor
+    this_round = last is not None and last.built == cache.rounds
+    if (
+        last is not None and (this_round or last.uses < FACTOR_MAX_USES) and np.array_equal(last.nodes, nodes)
+        and last.solves <= FACTOR_MAX_SOLVES * max(last.steps, 1)
+    ):
+        last.uses += 0 if this_round else 1
+        last.solves = last.steps = 0
+        return last, gauge_basis(x0)
+    factor = _normal_factor(x0, i, j, 1.0 / s)
+    if isinstance(factor[0], _Precond):
+        factor[0].nodes, factor[0].built = nodes.copy(), cache.rounds
+        cache.factor = factor[0]
+        cache.factors += 1
+    return factor
+
+
 def _fit(
     x0: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], r: NDArray[np.float64],
-    s: NDArray[np.float64], opts: LocalizeOptions,
+    s: NDArray[np.float64], opts: LocalizeOptions, factor: tuple,
 ) -> _Fit:
-    """The cold refinement's objective from a warm start (see the module docstring, step 2)."""
+    """The cold refinement's objective from a warm start (see the module docstring, step 2);
+    ``factor`` from :func:`_factor`."""
     tol = STEP_TOL * float(np.median(s))
-    lu = _normal_factor(x0, i, j, 1.0 / s)
+    lu = factor
     keep = np.ones(i.size, dtype=bool)
     x, steps = x0, 0
     if opts.loss == "huber":
@@ -531,7 +745,7 @@ def _mirror_gaps(
     (every UAV at least every ``MIRROR_EVERY`` rounds); the others keep their last gap."""
     ids = fitted[main]
     a, b = fitted[ik], fitted[jk]
-    keys = np.unique(np.minimum(a, b).astype(np.int64) * n + np.maximum(a, b))
+    keys = _unique(np.minimum(a, b).astype(np.int64) * n + np.maximum(a, b))
     cache.rounds += 1
     if cache.mirror_gap is None or len(cache.mirror_gap) != n:
         cache.mirror_gap, cache.mirror_keys = np.full(n, -np.inf), np.zeros(0, dtype=np.int64)
@@ -552,54 +766,122 @@ def _mirror_gaps(
     return cache.mirror_gap[ids].copy()
 
 
+def link_covariance(
+    positions: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], s: NDArray[np.float64],
+    gauge: NDArray[np.bool_],
+) -> NDArray[np.float64]:
+    """(L, 3, 3) covariance of the placed UAVs (NaN rows elsewhere) from the links ``i``–``j``
+    (each once) of std ``s``, in the rigid fit's gauge on ``gauge``
+    (:func:`localization.crlb.position_covariance`, banded above 250 UAVs)."""
+    n = len(positions)
+    idx = np.flatnonzero(np.isfinite(positions[:, 0]))
+    meas = np.zeros((n, n), dtype=bool)
+    sig = np.ones((n, n))
+    meas[i, j] = meas[j, i] = True
+    sig[i, j] = sig[j, i] = s
+    cov = np.full((n, 3, 3), np.nan)
+    cov[idx] = position_covariance(positions[idx], meas[np.ix_(idx, idx)], sig[np.ix_(idx, idx)], gauge=gauge[idx])
+    return cov
+
+
+def _install(
+    cache: WarmCache, positions: NDArray[np.float64], cov: NDArray[np.float64], gauge: NDArray[np.bool_],
+    links: NDArray[np.int64], i: NDArray[np.intp], j: NDArray[np.intp], age: int, sigma: float,
+) -> None:
+    """Cache a covariance computed at ``positions`` on ``gauge``, with the UAVs it does not
+    determine (``soft``) and those whose std exceeds ``WEAK_STD_FRACTION`` of their links'
+    lengths (``weak``, ``i``–``j`` the fitted links)."""
+    n = len(positions)
+    soft = gauge & ~np.isfinite(cov).all(axis=(1, 2))
+    length = np.linalg.norm(positions[i] - positions[j], axis=1)
+    deg = np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
+    typical = (np.bincount(i, length, n) + np.bincount(j, length, n)) / np.maximum(deg, 1)
+    std = np.sqrt(np.trace(np.where(np.isfinite(cov), cov, 0.0), axis1=1, axis2=2))
+    cache.weak = gauge & ~soft & (std > WEAK_STD_FRACTION * typical)
+    cache.positions, cache.cov, cache.gauge, cache.soft = positions.copy(), cov, gauge.copy(), soft
+    cache.links, cache.age, cache.sigma = links, age, sigma
+    cache.computed += 1
+
+
+def _collect(cache: WarmCache, n: int) -> None:
+    """Install the covariance the background service finished, if it is of this swarm's map."""
+    service = cache.background
+    if service is None or not service.busy:
+        return
+    cov = service.harvest()
+    if cov is None and not service.failed:
+        return  # still running
+    job, cache.pending = cache.pending, None
+    if cov is None or job is None or len(job.positions) != n or cov.shape != (n, 3, 3):
+        return  # failed, or of a map a cold round or an inline recompute replaced
+    _install(cache, job.positions, cov, job.gauge, job.links, job.i, job.j, cache.rounds - job.round, job.sigma)
+    cache.computed_beside += 1
+
+
 def _covariance(
     cache: WarmCache, positions: NDArray[np.float64], round_links: _Links,
     status: NDArray[np.str_], reason: NDArray[np.str_], links: NDArray[np.int64], i: NDArray[np.intp],
     j: NDArray[np.intp],
 ) -> tuple[NDArray[np.float64], str]:
-    """(L, 3, 3) covariance of the localized UAVs, computed or reused (module docstring);
-    ``status``/``reason`` updated for the UAVs it does not determine or finds weak.
-    ``links`` are this round's as sorted keys a·L + b, ``i``, ``j`` its endpoints (L-indices)."""
+    """(L, 3, 3) covariance of the localized UAVs, computed, reused, or reused while its
+    recompute runs beside (module docstring, :class:`WarmCache`); ``status``/``reason``
+    updated for the UAVs it does not determine or finds weak. ``links`` are this round's
+    as sorted keys a·L + b, ``i``, ``j`` its endpoints (L-indices)."""
     n = len(positions)
     loc = status == "unique"
     cov = np.full((n, 3, 3), np.nan)
     if loc.sum() < 4:
         return cov, "none"
+    _collect(cache, n)
     # the cached gauge may hold a few more UAVs (those that left the localized set): the
     # rigid fit over ~all the same UAVs hardly moves; a newly localized UAV has no block
-    same = (
-        cache.gauge is not None and len(cache.gauge) == n and not (loc & ~cache.gauge).any()
-        and (cache.gauge & ~loc).sum() <= COV_GAUGE_SLACK * loc.sum()
-    )
+    known = cache.gauge is not None and len(cache.gauge) == n and cache.cov is not None
+    new = loc & ~cache.gauge if known else loc
+    slack = known and (cache.gauge & ~loc).sum() <= COV_GAUGE_SLACK * loc.sum()
     churn = np.setxor1d(links, cache.links, assume_unique=True).size / max(links.size, 1)
-    if same and loc.sum() >= COV_ALWAYS_BELOW and cache.age < COV_MAX_AGE and churn <= COV_MAX_CHURN:
-        tf = rigid_fit(cache.positions[loc], positions[loc], planarity_tol=0.0)
-        cov[loc] = tf.rotation @ cache.cov[loc] @ tf.rotation.T
+    placed = _placed_links(round_links, positions)
+    sigma = float(np.median(placed[2])) if placed[2].size else float("nan")
+    shifted = not abs(sigma / cache.sigma - 1.0) <= COV_MAX_SIGMA_CHANGE  # NaN (unknown): shifted
+    large = loc.sum() >= COV_ALWAYS_BELOW and churn <= COV_MAX_CHURN and slack
+    service = cache.background
+    beside = service is not None and not service.failed and large
+    if beside and (cache.age >= COV_BESIDE_AGE or new.any() or shifted) and cache.pending is None:
+        if service.submit(positions, *placed, loc):
+            cache.pending = _Pending(positions.copy(), loc.copy(), links, i, j, cache.rounds, sigma)
+    if large and (cache.age < COV_STALE_AGE if beside else cache.age < COV_MAX_AGE and not shifted) and (
+        not new.any() or beside
+    ):
+        # a newly localized UAV waits for its block (computed beside); the others' are rotated in
+        status[new] = "ambiguous"
+        reason[new] = "newly localized: its covariance is computed beside the round, localized once it is in"
+        use = loc & ~new
+        tf = rigid_fit(cache.positions[use], positions[use], planarity_tol=0.0)
+        cov[use] = tf.rotation @ cache.cov[use] @ tf.rotation.T
         how = "reused"
         cache.age += 1
         cache.reused += 1
     else:
-        idx = np.flatnonzero(np.isfinite(positions[:, 0]))
-        d, sig = round_links.dense()
-        meas = np.isfinite(d[np.ix_(idx, idx)])
-        cov[idx] = position_covariance(positions[idx], meas, sig[np.ix_(idx, idx)], gauge=loc[idx])
-        soft = loc & ~np.isfinite(cov).all(axis=(1, 2))
-        length = np.linalg.norm(positions[i] - positions[j], axis=1)
-        deg = np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
-        typical = (np.bincount(i, length, n) + np.bincount(j, length, n)) / np.maximum(deg, 1)
-        std = np.sqrt(np.trace(np.where(np.isfinite(cov), cov, 0.0), axis1=1, axis2=2))
-        weak = loc & ~soft & (std > WEAK_STD_FRACTION * typical)
-        status[soft] = "ambiguous"
-        reason[soft] = "the Fisher information at the estimate does not determine it"
-        cache.positions, cache.cov, cache.gauge, cache.weak = positions.copy(), cov.copy(), loc.copy(), weak | soft
-        cache.links, cache.age = links, 0
-        cache.computed += 1
+        cov = link_covariance(positions, *placed, loc)
+        _install(cache, positions, cov.copy(), loc, links, i, j, 0, sigma)
+        cache.pending = None  # a covariance still computed beside would be older than this one
         how = "computed"
-    weak = cache.weak & loc & (status == "unique")
+    soft = cache.soft & (status == "unique")
+    status[soft] = "ambiguous"
+    reason[soft] = "the Fisher information at the estimate does not determine it"
+    weak = cache.weak & (status == "unique")
     status[weak] = "ambiguous"
     reason[weak] = "std over 5 % of its link lengths: the linear error bound does not hold"
     cov[status != "unique"] = np.nan
     return cov, how
+
+
+def _placed_links(
+    links: _Links, positions: NDArray[np.float64]
+) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]:
+    """The round's links between placed UAVs (each once, L-indices) and their σ."""
+    placed = np.isfinite(positions[:, 0])
+    use = placed[links.i] & placed[links.j]
+    return links.i[use], links.j[use], links.s[use]
 
 
 def warm_localize(
@@ -634,7 +916,8 @@ def warm_localize(
     -------
     LocalizationResult
         In the prediction's frame (``frame = "relative"``); ``info["warm"]`` has the
-        steps, trimmed links, re-placed UAVs and whether the covariance was reused.
+        steps, trimmed links, re-placed UAVs, whether the covariance was reused and
+        how many rounds old it is (``covariance_age``, 0 when computed this round).
 
     Raises
     ------
@@ -674,7 +957,14 @@ def warm_localize(
             raise WarmFallback(f"{fitted.size} predicted UAVs with {i.size} links: nothing to fit")
         r, s = lk.r[use], lk.s[use]
         t1 = time.perf_counter()
-        fit = _fit(x0[fitted], i, j, r, s, opts)
+        factor = _factor(cache, fitted, x0[fitted], i, j, s)
+        try:
+            fit = _fit(x0[fitted], i, j, r, s, opts, factor)
+        except WarmFallback:
+            if factor[1] is factor[0].basis if isinstance(factor[0], _Precond) else True:
+                raise  # a fresh factor's fit: its verdict stands
+            cache.factor = None  # an earlier round's factor did not serve: fitted again on a fresh one
+            fit = _fit(x0[fitted], i, j, r, s, opts, _factor(cache, fitted, x0[fitted], i, j, s))
         timings["fit"] = timings.get("fit", 0.0) + time.perf_counter() - t1
         _check_fit(fit, fitted.size)
         bad = _misfits(fit, i, j, fitted.size, opts.loss == "huber")
@@ -737,7 +1027,7 @@ def warm_localize(
                 "misfit_nodes": 0,
                 "warm": {
                     "steps": fit.steps, "trimmed": int((~fit.keep).sum()), "new": new, "replaced": replaced,
-                    "covariance": cov_how,
+                    "covariance": cov_how, "covariance_age": cache.age if cov_how == "reused" else 0,
                 },
             },
             status=v.status,
