@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from swarmapp.station.workers import exit_with_parent
+
 __all__ = ["BoundWorker"]
 
 log = logging.getLogger(__name__)
@@ -70,7 +72,9 @@ class BoundWorker:
         try:
             if self._pool is None:
                 # spawn, not fork: the station has threads (the recorder's) a fork would copy mid-state
-                self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+                self._pool = ProcessPoolExecutor(
+                    max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=exit_with_parent
+                )
             fut = self._pool.submit(
                 _bound, np.asarray(truth, dtype=np.float64), i, j, s_ij, placed, np.asarray(loc, dtype=bool)
             )

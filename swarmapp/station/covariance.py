@@ -20,6 +20,8 @@ from concurrent.futures import Future, ProcessPoolExecutor
 
 import numpy as np
 
+from swarmapp.station.workers import exit_with_parent
+
 __all__ = ["CovarianceWorker"]
 
 log = logging.getLogger(__name__)
@@ -35,7 +37,8 @@ cached covariance's ``COV_STALE_AGE`` and the round computed it inline (measured
 def _lower_priority() -> None:
     """The worker's initializer: import what a recompute needs (seconds of CPU, at the
     station's priority, while its first rounds are cold), then yield the cores to the
-    station (POSIX ``nice``)."""
+    station (POSIX ``nice``). It ends with the station (:func:`exit_with_parent`)."""
+    exit_with_parent()
     import localization.warm  # noqa: F401
 
     if hasattr(os, "nice"):
