@@ -2,16 +2,25 @@
 
 Quantization (the XML descriptions say the same):
 
-- range: uint32 millimetres, round to nearest (error <= 0.5 mm); ``np.inf`` (heard, no
-  valid range) is UINT32_MAX; NaN, negative and above ``MAX_RANGE_M`` are rejected.
-  Links not measured at all are not listed.
+- range: uint32 millimetres above the message's ``range_base`` (int32 mm, a MAVLink 2
+  extension field), round to nearest (error <= 0.5 mm); ``np.inf`` (heard, no valid
+  range) is UINT32_MAX; NaN and beyond ``+-MAX_RANGE_M`` are rejected. The base is 0
+  (trimmed off the wire: the packet is the one without the field) when every range of
+  the message is >= 0, else the floor of its smallest range in mm, so one-way
+  pseudo-ranges (clock offsets, issue 15) may be negative. Links not measured at all
+  are not listed.
 - Doppler: int16 hertz; NaN (unknown) <-> INT16_MIN; ``|f| >= 32766.5`` -> +-32767 -> +-inf.
 - SNR: int8 half-decibels; NaN <-> INT8_MIN; ``|snr| >= 63.25`` -> +-127 -> +-inf.
 - quality: uint8 flags, passed through; truth: float32; times: uint64 microseconds.
-- compact report (``SWARM_RANGE_COMPACT``): 5 packed bytes per link in its ``links``
-  field: tx uint16; range uint16 in steps of ``COMPACT_RANGE_STEP_M`` = 3 cm, round to
-  nearest (error <= 1.5 cm) over 0 .. ``COMPACT_RANGE_SPAN_M`` (1966 m), 65534 = beyond
-  the span (decoded ``inf``), 65535 = missing (``inf``); SNR int8 half-decibels as above.
+- compact report (``SWARM_RANGE_COMPACT``): an int32 ``range_base`` [mm] (0 when the
+  message's ranges all lie in 0 .. 1966 m, else the floor of the smallest in mm), then
+  5 packed bytes per link in its ``links`` field: tx uint16; range uint16 in steps of
+  ``COMPACT_RANGE_STEP_M`` = 3 cm above the base, round to nearest (error <= 1.5 cm)
+  over 0 .. ``COMPACT_RANGE_SPAN_M`` (1966 m), 65534 = beyond the span (decoded
+  ``inf``), 65535 = missing (``inf``); SNR int8 half-decibels as above.
+- clocks (``SWARM_CLOCK_TRUTH_SIM_ONLY``, ``SWARM_CLOCK_ESTIMATE``): offsets int64
+  picoseconds (round to nearest, within +-1e12); skews float32 ppm; σ float32 (offset
+  in s, skew in ppm), NaN = unknown.
 - uplink (``SWARM_NAV_ESTIMATE``): position int32 mm (NaN <-> INT32_MIN); velocity int16
   cm/s (saturating like Doppler); standard deviations uint16 mm (mm/s), rounded *up* so a
   quantized covariance never claims more than the station knows (65535 = unknown);
@@ -26,6 +35,7 @@ messages themselves are in :mod:`mavlink_bridge.messages`.
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -39,9 +49,13 @@ from mavlink_bridge.messages import (
     LINKS_PER_REPORT,
     MAX_UAV_ID,
     UAVS_PER_BARO,
+    UAVS_PER_CLOCK_ESTIMATE,
+    UAVS_PER_CLOCK_TRUTH,
     UAVS_PER_NAV,
     UAVS_PER_TRUTH,
     Baro,
+    ClockEstimate,
+    ClockTruth,
     CompactReport,
     Heartbeat,
     Message,
@@ -50,6 +64,7 @@ from mavlink_bridge.messages import (
     RangeReport,
     RoundEnd,
     Truth,
+    compact_base_mm,
     make_unchecked,
 )
 from swarmloc.errors import ProtocolError, describe
@@ -58,6 +73,8 @@ __all__ = [
     "COMPACT_LINK",
     "CUSTOM_IDS",
     "ID_BARO",
+    "ID_CLOCK_ESTIMATE",
+    "ID_CLOCK_TRUTH",
     "ID_HEARTBEAT",
     "ID_NAV",
     "ID_POLL",
@@ -80,10 +97,13 @@ ID_TRUTH = 61003
 ID_BARO = 61004
 ID_NAV = 61005
 ID_RANGE_COMPACT = 61006
+ID_CLOCK_TRUTH = 61007
+ID_CLOCK_ESTIMATE = 61008
 ID_HEARTBEAT = 0
 
 _RANGE_MISSING = 2**32 - 1
-_RANGE_MAX_MM = 10**9
+_RANGE_MAX_MM = 10**9  # |range_base| and |range_base + range| on the wire, mm
+_OFFSET_MAX_PS = 10**12
 _DOPPLER_UNKNOWN = -32768
 _DOPPLER_SAT = 32767
 _SNR_UNKNOWN = -128
@@ -145,7 +165,7 @@ def _wire_dtype(msgid: int) -> np.dtype:
 COMPACT_LINK = np.dtype([("tx", "<u2"), ("range", "<u2"), ("snr", "i1")])
 
 
-def report_payload_bytes(message: str, links: int) -> int:
+def report_payload_bytes(message: str, links: int, *, based: bool = False) -> int:
     """Payload bytes on the wire of a range report carrying ``links`` links, at most.
 
     Through the last byte of the last valid link (MAVLink 2 trims trailing zero bytes;
@@ -157,6 +177,10 @@ def report_payload_bytes(message: str, links: int) -> int:
         ``SWARM_RANGE_REPORT`` or ``SWARM_RANGE_COMPACT``.
     links : int
         1 .. the message's capacity.
+    based : bool
+        Whether the message's ``range_base`` is not 0. It changes nothing for a compact
+        report (a core field); a full report then carries its whole payload, unused slots
+        included, up to the extension field.
     """
     msgid, cap, last = (ID_RANGE_REPORT, LINKS_PER_REPORT, "quality") if message == "full" else (
         ID_RANGE_COMPACT, LINKS_PER_COMPACT, "links"
@@ -165,6 +189,8 @@ def report_payload_bytes(message: str, links: int) -> int:
         raise ProtocolError(f"report_payload_bytes: message must be full or compact, links in [1, {cap}]; "
                             f"got {message!r}, {links!r}")
     dt = _wire_dtype(msgid)
+    if based and message == "full":
+        return dt.itemsize
     per_slot = 1 if message == "full" else COMPACT_LINK.itemsize
     return dt.fields[last][1] + per_slot * links
 
@@ -172,16 +198,25 @@ def report_payload_bytes(message: str, links: int) -> int:
 # --------------------------------------------------------------------------- SI <-> wire codes
 
 
-def _range_to_code(range_m: np.ndarray) -> np.ndarray:
+def _range_to_code(range_m: np.ndarray, base_mm: np.ndarray) -> np.ndarray:
+    """uint32 mm above each link's message base (``base_mm`` per link, <= its rounded range)."""
     finite = np.isfinite(range_m)
-    mm = np.rint(np.where(finite, range_m, 0.0) * 1e3)
+    mm = np.rint(np.where(finite, range_m, 0.0) * 1e3) - base_mm
     return np.where(finite, mm, _RANGE_MISSING).astype(np.uint32)
 
 
-def _compact_range_code(range_m: np.ndarray) -> np.ndarray:
+def _full_base_mm(range_m: np.ndarray) -> int:
+    """A full report's ``range_base``: 0 if its finite ranges are all >= 0 (the field is
+    trimmed), else the floor of the smallest in mm."""
+    fin = range_m[np.isfinite(range_m)]
+    return math.floor(float(fin.min()) * 1e3) if fin.size and fin.min() < 0.0 else 0
+
+
+def _compact_range_code(range_m: np.ndarray, base_mm: np.ndarray) -> np.ndarray:
     finite = np.isfinite(range_m)
-    beyond = finite & (range_m >= COMPACT_RANGE_SPAN_M)
-    code = np.rint(np.where(finite & ~beyond, range_m, 0.0) / COMPACT_RANGE_STEP_M)
+    above = np.where(finite, range_m, 0.0) - base_mm / 1e3
+    beyond = finite & (above >= COMPACT_RANGE_SPAN_M)
+    code = np.rint(np.where(finite & ~beyond, above, 0.0) / COMPACT_RANGE_STEP_M)
     return np.where(finite, np.where(beyond, _COMPACT_BEYOND, code), _COMPACT_MISSING).astype(np.uint16)
 
 
@@ -226,8 +261,10 @@ def _fill_report_header(rec: np.ndarray, objs: Sequence[RangeReport | CompactRep
 
 def _fill_reports(rec: np.ndarray, objs: Sequence[RangeReport]) -> None:
     rows, cols = _fill_report_header(rec, objs)
+    base = np.fromiter((_full_base_mm(o.range_m) for o in objs), dtype=np.int64, count=len(objs))
+    rec["range_base"] = base
     rec["tx"][rows, cols] = np.concatenate([o.tx for o in objs])
-    rec["range"][rows, cols] = _range_to_code(np.concatenate([o.range_m for o in objs]))
+    rec["range"][rows, cols] = _range_to_code(np.concatenate([o.range_m for o in objs]), base[rows])
     rec["doppler"][rows, cols] = _saturating_code(
         np.concatenate([o.doppler_hz for o in objs]), 1.0, _DOPPLER_UNKNOWN, _DOPPLER_SAT, np.int16
     )
@@ -241,7 +278,9 @@ def _fill_compact(rec: np.ndarray, objs: Sequence[CompactReport]) -> None:
     rows, cols = _fill_report_header(rec, objs)
     links = rec["links"].view(COMPACT_LINK)  # (n, 49): the packed links, in place
     links["tx"][rows, cols] = np.concatenate([o.tx for o in objs])
-    links["range"][rows, cols] = _compact_range_code(np.concatenate([o.range_m for o in objs]))
+    base = np.fromiter((compact_base_mm(o.range_m) for o in objs), dtype=np.int64, count=len(objs))
+    rec["range_base"] = base
+    links["range"][rows, cols] = _compact_range_code(np.concatenate([o.range_m for o in objs]), base[rows])
     links["snr"][rows, cols] = _saturating_code(
         np.concatenate([o.snr_db for o in objs]), 2.0, _SNR_UNKNOWN, _SNR_SAT, np.int8
     )
@@ -267,6 +306,35 @@ def _fill_baro(rec: np.ndarray, objs: Sequence[Baro]) -> None:
         rec["count"][i] = n
         rec["ids"][i, :n] = o.ids
         rec["altitude"][i, :n] = o.altitude_m
+
+
+def _offset_code(offsets_s: np.ndarray) -> np.ndarray:
+    return np.rint(offsets_s * 1e12).astype(np.int64)
+
+
+def _fill_clock_truth(rec: np.ndarray, objs: Sequence[ClockTruth]) -> None:
+    for i, o in enumerate(objs):
+        n = o.ids.shape[0]
+        rec["round"][i] = o.round
+        rec["chunk"][i] = o.chunk
+        rec["count"][i] = n
+        rec["ids"][i, :n] = o.ids
+        rec["offset"][i, :n] = _offset_code(o.offsets_s)
+        rec["skew"][i, :n] = o.skews * 1e6
+
+
+def _fill_clock_estimate(rec: np.ndarray, objs: Sequence[ClockEstimate]) -> None:
+    for i, o in enumerate(objs):
+        n = o.ids.shape[0]
+        rec["time_usec"][i] = _time_code(o.time_s)
+        rec["round"][i] = o.round
+        rec["chunk"][i] = o.chunk
+        rec["count"][i] = n
+        rec["ids"][i, :n] = o.ids
+        rec["offset"][i, :n] = _offset_code(o.offsets_s)
+        rec["offset_std"][i, :n] = o.offset_std_s
+        rec["skew"][i, :n] = o.skews * 1e6
+        rec["skew_std"][i, :n] = o.skew_std * 1e6
 
 
 def _std_code(std: np.ndarray) -> np.ndarray:
@@ -328,6 +396,8 @@ _FILLERS = {
     Truth: (ID_TRUTH, _fill_truth),
     Baro: (ID_BARO, _fill_baro),
     NavEstimate: (ID_NAV, _fill_nav),
+    ClockTruth: (ID_CLOCK_TRUTH, _fill_clock_truth),
+    ClockEstimate: (ID_CLOCK_ESTIMATE, _fill_clock_estimate),
     Poll: (ID_POLL, _fill_scalars),
     RoundEnd: (ID_ROUND_END, _fill_scalars),
 }
@@ -391,11 +461,14 @@ def _decode_reports(rec: np.ndarray) -> list[RangeReport | ProtocolError]:
     count = rec["count"].astype(np.int64)
     rx = rec["rx"].astype(np.int64)
     code = rec["range"]
+    base = rec["range_base"].astype(np.int64)
+    value = base[:, None] + code.astype(np.int64)
     checks = _link_checks(count, rx, rec["tx"].astype(np.int64), LINKS_PER_REPORT)
-    bad_range = np.any(checks["valid"] & (code > _RANGE_MAX_MM) & (code != _RANGE_MISSING), axis=1)
+    bad_base = np.abs(base) > _RANGE_MAX_MM
+    bad_range = np.any(checks["valid"] & (np.abs(value) > _RANGE_MAX_MM) & (code != _RANGE_MISSING), axis=1)
     bad_header = checks["count"] | checks["rx"] | checks["tx"] | checks["self"] | checks["dup"]
-    bad = bad_header | bad_range
-    range_m = np.where(code == _RANGE_MISSING, np.inf, code / 1000.0)
+    bad = bad_header | bad_base | bad_range
+    range_m = np.where(code == _RANGE_MISSING, np.inf, value / 1000.0)
     doppler = _code_to_saturating(rec["doppler"], 1.0, _DOPPLER_UNKNOWN, _DOPPLER_SAT)
     snr = _code_to_saturating(rec["snr"], 0.5, _SNR_UNKNOWN, _SNR_SAT)
     # Contiguous flat copies: slicing a 1-D array is the cheapest per-record step.
@@ -410,10 +483,11 @@ def _decode_reports(rec: np.ndarray) -> list[RangeReport | ProtocolError]:
         if bad_list[i]:
             out.append(
                 _report_error("SWARM_RANGE_REPORT", LINKS_PER_REPORT, i, counts, rxs, flat_tx, checks)
-                if bad_header[i] else _error(
+                if bad_header[i] else _base_error("SWARM_RANGE_REPORT", int(base[i]))
+                if bad_base[i] else _error(
                     "SWARM_RANGE_REPORT", "range",
-                    f"must be <= {_RANGE_MAX_MM} mm or {_RANGE_MISSING} (missing); "
-                    f"got {describe(code[i, : counts[i]].tolist())}",
+                    f"must give range_base + range within +-{_RANGE_MAX_MM} mm, or be {_RANGE_MISSING} (missing); "
+                    f"got range_base {int(base[i])} and {describe(code[i, : counts[i]].tolist())}",
                 )
             )
             continue
@@ -435,10 +509,16 @@ def _decode_compact(rec: np.ndarray) -> list[CompactReport | ProtocolError]:
     rx = rec["rx"].astype(np.int64)
     links = np.ascontiguousarray(rec["links"]).view(COMPACT_LINK)  # (n, 49)
     checks = _link_checks(count, rx, links["tx"].astype(np.int64), LINKS_PER_COMPACT)
-    bad = checks["count"] | checks["rx"] | checks["tx"] | checks["self"] | checks["dup"]
+    bad_header = checks["count"] | checks["rx"] | checks["tx"] | checks["self"] | checks["dup"]
+    base = rec["range_base"].astype(np.int64)
+    bad_base = np.abs(base) > _RANGE_MAX_MM
     code = links["range"]
-    # every range code is valid: 65534 (beyond the span) and 65535 (missing) both mean inf
-    range_m = np.where(code >= _COMPACT_BEYOND, np.inf, code * COMPACT_RANGE_STEP_M)
+    # codes 65534 (beyond the span) and 65535 (missing) both mean inf; any other code is a
+    # range above the base, which must stay within +-MAX_RANGE_M
+    value = base[:, None] / 1e3 + code * COMPACT_RANGE_STEP_M
+    bad_range = np.any(checks["valid"] & (code < _COMPACT_BEYOND) & (np.abs(value) > _RANGE_MAX_MM / 1e3), axis=1)
+    bad = bad_header | bad_base | bad_range
+    range_m = np.where(code >= _COMPACT_BEYOND, np.inf, value)
     snr = _code_to_saturating(links["snr"], 0.5, _SNR_UNKNOWN, _SNR_SAT)
     flat_tx = np.array(links["tx"]).ravel()
     flat_range, flat_snr = range_m.ravel(), snr.ravel()
@@ -448,7 +528,15 @@ def _decode_compact(rec: np.ndarray) -> list[CompactReport | ProtocolError]:
     out: list[CompactReport | ProtocolError] = []
     for i in range(n):
         if bad_list[i]:
-            out.append(_report_error("SWARM_RANGE_COMPACT", LINKS_PER_COMPACT, i, counts, rxs, flat_tx, checks))
+            out.append(
+                _report_error("SWARM_RANGE_COMPACT", LINKS_PER_COMPACT, i, counts, rxs, flat_tx, checks)
+                if bad_header[i] else _base_error("SWARM_RANGE_COMPACT", int(base[i]))
+                if bad_base[i] else _error(
+                    "SWARM_RANGE_COMPACT", "links",
+                    f"ranges must decode within +-{_RANGE_MAX_MM / 1e3:g} m above range_base {int(base[i])} mm; "
+                    f"got codes {describe(code[i, : counts[i]].tolist())}",
+                )
+            )
             continue
         lo = i * width
         hi = lo + counts[i]
@@ -459,6 +547,10 @@ def _decode_compact(rec: np.ndarray) -> list[CompactReport | ProtocolError]:
         })
         out.append(obj)
     return out
+
+
+def _base_error(name: str, base: int) -> ProtocolError:
+    return _error(name, "range_base", f"must be within +-{_RANGE_MAX_MM} mm; got {base}")
 
 
 def _report_error(
@@ -566,6 +658,69 @@ def _decode_nav(rec: np.ndarray) -> list[NavEstimate | ProtocolError]:
     return out
 
 
+def _decode_offsets(name: str, field: str, rec: np.ndarray, i: int, c: int) -> np.ndarray | ProtocolError:
+    code = rec[field][i, :c].astype(np.int64)
+    if np.any(np.abs(code) > _OFFSET_MAX_PS):
+        return _error(name, field, f"must be within +-{_OFFSET_MAX_PS} ps; got {describe(code.tolist())}")
+    return code / 1e12
+
+
+def _decode_ppm(
+    name: str, field: str, rec: np.ndarray, i: int, c: int, *, std: bool, unit: str = "ppm"
+) -> np.ndarray | ProtocolError:
+    with np.errstate(invalid="ignore"):
+        ppm = rec[field][i, :c].astype(np.float64)
+    bad = np.isinf(ppm) | (ppm < 0.0) if std else ~np.isfinite(ppm)
+    if np.any(bad):
+        what = "standard deviations >= 0 or NaN" if std else "finite skews"
+        return _error(name, field, f"must hold {what} ({unit}); got {describe(ppm.tolist())}")
+    return ppm * 1e-6
+
+
+def _decode_clock_truth(rec: np.ndarray) -> list[ClockTruth | ProtocolError]:
+    name = "SWARM_CLOCK_TRUTH_SIM_ONLY"
+    out: list[ClockTruth | ProtocolError] = []
+    for i in range(rec.shape[0]):
+        ids = _chunk_ids(name, rec, i, UAVS_PER_CLOCK_TRUTH)
+        if isinstance(ids, ProtocolError):
+            out.append(ids)
+            continue
+        c = ids.shape[0]
+        offsets = _decode_offsets(name, "offset", rec, i, c)
+        skews = _decode_ppm(name, "skew", rec, i, c, std=False)
+        err = next((x for x in (offsets, skews) if isinstance(x, ProtocolError)), None)
+        out.append(err if err is not None else make_unchecked(
+            ClockTruth, round=int(rec["round"][i]), chunk=int(rec["chunk"][i]), ids=ids, offsets_s=offsets,
+            skews=skews,
+        ))
+    return out
+
+
+def _decode_clock_estimate(rec: np.ndarray) -> list[ClockEstimate | ProtocolError]:
+    name = "SWARM_CLOCK_ESTIMATE"
+    out: list[ClockEstimate | ProtocolError] = []
+    for i in range(rec.shape[0]):
+        ids = _chunk_ids(name, rec, i, UAVS_PER_CLOCK_ESTIMATE)
+        if isinstance(ids, ProtocolError):
+            out.append(ids)
+            continue
+        c = ids.shape[0]
+        offsets = _decode_offsets(name, "offset", rec, i, c)
+        offset_std = _decode_ppm(name, "offset_std", rec, i, c, std=True, unit="s")  # the same checks
+        skews = _decode_ppm(name, "skew", rec, i, c, std=False)
+        skew_std = _decode_ppm(name, "skew_std", rec, i, c, std=True)
+        err = next((x for x in (offsets, offset_std, skews, skew_std) if isinstance(x, ProtocolError)), None)
+        if err is not None:
+            out.append(err)
+            continue
+        out.append(make_unchecked(
+            ClockEstimate, round=int(rec["round"][i]), chunk=int(rec["chunk"][i]),
+            time_s=int(rec["time_usec"][i]) / 1e6, ids=ids, offsets_s=offsets,
+            offset_std_s=offset_std * 1e6, skews=skews, skew_std=skew_std,
+        ))
+    return out
+
+
 def _decode_scalars(cls: type, rec: np.ndarray) -> list[Any]:
     msgname, fields = _SCALAR_FIELDS[cls]
     out: list[Any] = []
@@ -585,6 +740,8 @@ _DECODERS = {
     ID_TRUTH: _decode_truth,
     ID_BARO: _decode_baro,
     ID_NAV: _decode_nav,
+    ID_CLOCK_TRUTH: _decode_clock_truth,
+    ID_CLOCK_ESTIMATE: _decode_clock_estimate,
     ID_POLL: functools.partial(_decode_scalars, Poll),
     ID_ROUND_END: functools.partial(_decode_scalars, RoundEnd),
 }

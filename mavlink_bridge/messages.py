@@ -10,16 +10,22 @@ class                     MAVLink message           fields
                                                     doppler_hz (n,), snr_db (n,), quality (n,),
                                                     chunk; 1 <= n <= 24
 :class:`CompactReport`    ``SWARM_RANGE_COMPACT``   round, rx, tx (n,), range_m (n,), snr_db (n,),
-                                                    chunk; 1 <= n <= 49 (3 cm, 0 .. 1966 m)
+                                                    chunk; 1 <= n <= 48 (3 cm, a span of 1966 m
+                                                    above the message's base)
 :class:`RoundEnd`         ``SWARM_ROUND_END``       round, num_uavs, reports_sent, links_sent,
                                                     truth_sent, sim_time_s
 :class:`Truth`            ``SWARM_TRUTH_SIM_ONLY``  round, ids (n,), positions (n, 3),
                                                     velocities (n, 3), sim_time_s, chunk; n <= 9
+:class:`ClockTruth`       ``SWARM_CLOCK_TRUTH_      round, ids (n,), offsets_s (n,), skews (n,),
+                          SIM_ONLY``                chunk; n <= 17
 :class:`Baro`             ``SWARM_BARO``            round, ids (n,), altitude_m (n,), chunk; n <= 40
 :class:`NavEstimate`      ``SWARM_NAV_ESTIMATE``    round, time_s, ids (n,), positions (n, 3),
                                                     velocities (n, 3), position_cov (n, 3, 3),
                                                     velocity_std (n,), status (n,), epoch,
                                                     chunk; n <= 7 (station -> swarm)
+:class:`ClockEstimate`    ``SWARM_CLOCK_ESTIMATE``  round, time_s, ids (n,), offsets_s (n,),
+                                                    offset_std_s (n,), skews (n,), skew_std (n,),
+                                                    chunk; n <= 10 (station -> swarm)
 :class:`Heartbeat`        ``HEARTBEAT``             system_id, component_id, mav_type,
                                                     autopilot, system_status
 ========================  ========================  ==========================================
@@ -30,6 +36,13 @@ Frozen dataclasses validated in ``__post_init__`` (a bad field raises
 :func:`encode_truth` split a round's ``(L, L)`` matrices into messages (``encode_round``
 in full or compact reports); :func:`assemble` puts reports of both kinds back into the
 matrices, indexed ``[rx, tx]``, that ``localize`` expects.
+
+Ranges are one-way *pseudo*-ranges: with the nodes' own clocks (``[clocks]``, issue 15)
+a range is the distance plus c·(θ_rx − θ_tx), which may be negative or far beyond the
+distance (1 µs of offset is 300 m). Reports carry values in ``[-MAX_RANGE_M,
+MAX_RANGE_M]``; on the wire each message counts its ranges from a base
+(:mod:`mavlink_bridge.codec`), and :func:`encode_round` splits a receiver's links so
+that every compact message's ranges fit its span.
 """
 
 from __future__ import annotations
@@ -59,9 +72,13 @@ __all__ = [
     "NO_UAV",
     "REPORT_KINDS",
     "UAVS_PER_BARO",
+    "UAVS_PER_CLOCK_ESTIMATE",
+    "UAVS_PER_CLOCK_TRUTH",
     "UAVS_PER_NAV",
     "UAVS_PER_TRUTH",
     "Baro",
+    "ClockEstimate",
+    "ClockTruth",
     "CompactReport",
     "Heartbeat",
     "Message",
@@ -73,6 +90,8 @@ __all__ = [
     "Truth",
     "assemble",
     "encode_baro",
+    "encode_clock_estimate",
+    "encode_clock_truth",
     "encode_nav",
     "encode_round",
     "encode_truth",
@@ -83,17 +102,25 @@ _F32_MAX = float(np.finfo(np.float32).max)
 
 #: Links carried by one SWARM_RANGE_REPORT (the largest that fits 255 payload bytes).
 LINKS_PER_REPORT = 24
-#: Links carried by one SWARM_RANGE_COMPACT (5 bytes each in its 245-byte ``links`` field).
-LINKS_PER_COMPACT = 49
+#: Links carried by one SWARM_RANGE_COMPACT (5 bytes each in its 240-byte ``links`` field;
+#: 48, not 49, since the message carries its 4-byte ``range_base``).
+LINKS_PER_COMPACT = 48
 #: Range step of SWARM_RANGE_COMPACT [m]: the quantization error is at most half of it.
 COMPACT_RANGE_STEP_M = 0.03
-#: Ranges up to this [m] fit SWARM_RANGE_COMPACT (codes 0 .. 65533, round to nearest);
-#: longer ones travel saturated and arrive as missing (``inf``).
+#: Ranges up to this [m] above the message's base fit SWARM_RANGE_COMPACT (codes 0 .. 65533,
+#: round to nearest); longer ones travel saturated and arrive as missing (``inf``), but
+#: :func:`encode_round` never makes one (it splits a receiver's links by their span).
 COMPACT_RANGE_SPAN_M = 65533.5 * COMPACT_RANGE_STEP_M
 #: The two report messages ``encode_round`` can make.
 REPORT_KINDS = ("full", "compact")
 #: UAVs carried by one SWARM_TRUTH_SIM_ONLY.
 UAVS_PER_TRUTH = 9
+#: Nodes carried by one SWARM_CLOCK_TRUTH_SIM_ONLY.
+UAVS_PER_CLOCK_TRUTH = 17
+#: Nodes carried by one SWARM_CLOCK_ESTIMATE (the uplink).
+UAVS_PER_CLOCK_ESTIMATE = 10
+#: Largest clock offset either clock message carries [s] (1e12 ps on the wire).
+MAX_CLOCK_OFFSET_S = 1.0
 #: UAVs carried by one SWARM_BARO.
 UAVS_PER_BARO = 40
 #: UAVs carried by one SWARM_NAV_ESTIMATE (the uplink).
@@ -104,7 +131,8 @@ NAV_STATUS = {"localized": 0, "ambiguous": 1, "coasting": 2, "lost": 3}
 MAX_UAV_ID = 65534
 NO_UAV = 65535
 MAX_ROUND = 2**32 - 1
-#: Largest range accepted on either side of the wire (anything above is a bug upstream).
+#: Largest range magnitude accepted on either side of the wire (anything above is a bug
+#: upstream); a pseudo-range may be as negative.
 MAX_RANGE_M = 1.0e6
 
 MAV_STATE_ACTIVE = 4
@@ -226,9 +254,10 @@ def _check_links(report: Any, o: str, max_n: int) -> tuple[np.ndarray, np.ndarra
     if np.any(tx == report.rx):
         raise ProtocolError(f"{o}.tx must not contain rx={report.rx}; got {describe(tx)}")
     rng = _check_float_array(o, "range_m", report.range_m, (tx.shape[0],))
-    if np.any(np.isnan(rng)) or np.any(rng < 0.0) or np.any(np.isfinite(rng) & (rng > MAX_RANGE_M)):
+    if np.any(np.isnan(rng)) or np.any(rng == -np.inf) or np.any(np.isfinite(rng) & (np.abs(rng) > MAX_RANGE_M)):
         raise ProtocolError(
-            f"{o}.range_m must hold ranges in [0, {MAX_RANGE_M:g}] m or inf (missing); got {describe(rng)}"
+            f"{o}.range_m must hold (pseudo-)ranges in [-{MAX_RANGE_M:g}, {MAX_RANGE_M:g}] m or inf (missing); "
+            f"got {describe(rng)}"
         )
     return tx, rng
 
@@ -246,8 +275,8 @@ class RangeReport:
     tx : ndarray of uint16, shape (n,)
         Transmitting UAV ids, unique, none equal to ``rx``; 1 <= n <= 24.
     range_m : ndarray of float64, shape (n,)
-        One-way ranges [m]; ``np.inf`` = link heard without a valid range. Finite values
-        must lie in ``[0, MAX_RANGE_M]``; NaN is rejected.
+        One-way (pseudo-)ranges [m]; ``np.inf`` = link heard without a valid range. Finite
+        values must lie in ``[-MAX_RANGE_M, MAX_RANGE_M]``; NaN is rejected.
     doppler_hz : ndarray of float64, shape (n,)
         Doppler shift [Hz]; NaN = unknown, +-inf = beyond +-32766.5 Hz.
     snr_db : ndarray of float64, shape (n,)
@@ -291,8 +320,8 @@ class CompactReport:
     """Links measured by one receiver in one round, compactly (``SWARM_RANGE_COMPACT``).
 
     The same links as :class:`RangeReport` in about half the bytes: ranges in steps of
-    ``COMPACT_RANGE_STEP_M`` (3 cm, error <= 1.5 cm) up to ``COMPACT_RANGE_SPAN_M``
-    (1966 m), SNR in 0.5 dB steps, no Doppler and no quality flags.
+    ``COMPACT_RANGE_STEP_M`` (3 cm, error <= 1.5 cm) over ``COMPACT_RANGE_SPAN_M``
+    (1966 m) above the message's base, SNR in 0.5 dB steps, no Doppler and no quality flags.
 
     Attributes
     ----------
@@ -301,11 +330,13 @@ class CompactReport:
     rx : int
         Receiving UAV id, 0..65534.
     tx : ndarray of uint16, shape (n,)
-        Transmitting UAV ids, unique, none equal to ``rx``; 1 <= n <= 49.
+        Transmitting UAV ids, unique, none equal to ``rx``; 1 <= n <= 48.
     range_m : ndarray of float64, shape (n,)
-        One-way ranges [m]; ``np.inf`` = heard without a valid range. Finite values must
-        lie in ``[0, MAX_RANGE_M]``; those beyond ``COMPACT_RANGE_SPAN_M`` are sent
-        saturated and decode as ``inf``. NaN is rejected.
+        One-way (pseudo-)ranges [m]; ``np.inf`` = heard without a valid range. Finite
+        values must lie in ``[-MAX_RANGE_M, MAX_RANGE_M]``; the message's base is 0 if
+        they all lie in ``[0, COMPACT_RANGE_SPAN_M)``, else the floor of the smallest
+        (in mm), and those beyond ``COMPACT_RANGE_SPAN_M`` above it are sent saturated
+        and decode as ``inf``. NaN is rejected.
     snr_db : ndarray of float64, shape (n,)
         Post-detection SNR [dB]; NaN = unknown, +-inf = beyond +-63.25 dB.
     chunk : int
@@ -448,6 +479,121 @@ class Baro:
         set_(self, "altitude_m", alt)
 
 
+def _check_offsets(owner: str, name: str, value: Any, n: int) -> np.ndarray:
+    arr = _check_float_array(owner, name, value, (n,))
+    if not np.all(np.isfinite(arr)) or np.any(np.abs(arr) > MAX_CLOCK_OFFSET_S):
+        raise ProtocolError(
+            f"{owner}.{name} must hold finite clock offsets within +-{MAX_CLOCK_OFFSET_S:g} s; got {describe(arr)}"
+        )
+    return arr
+
+
+def _check_skews(owner: str, name: str, value: Any, n: int, *, std: bool = False) -> np.ndarray:
+    arr = _check_float_array(owner, name, value, (n,))
+    ppm = arr * 1e6
+    bad = np.isinf(arr) | (np.abs(ppm) > _F32_MAX) if std else ~np.isfinite(arr) | (np.abs(ppm) > _F32_MAX)
+    if std:
+        bad |= arr < 0.0
+    if np.any(bad):
+        what = "standard deviations >= 0 or NaN (unknown)" if std else "finite skews"
+        raise ProtocolError(f"{owner}.{name} must hold {what} (float32 ppm on the wire); got {describe(arr)}")
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class ClockTruth:
+    """SIMULATION ONLY: the true clocks of up to 17 nodes (``SWARM_CLOCK_TRUTH_SIM_ONLY``).
+
+    Used for scoring the station's clock estimate, never for estimation.
+
+    Attributes
+    ----------
+    round : int
+        Round number (uint32); the clocks are those at its start (its ``sim_time``).
+    ids : ndarray of uint16, shape (n,)
+        Node ids (UAVs, then beacons), unique; 1 <= n <= 17.
+    offsets_s : ndarray of float64, shape (n,)
+        θ_k: the node's clock minus true time [s], within +-1 s (1 ps on the wire).
+    skews : ndarray of float64, shape (n,)
+        s_k: fractional frequency error (1e-6 = 1 ppm; float32 ppm on the wire).
+    chunk : int
+        Index of this message among the round's clock truth messages (uint16).
+    """
+
+    round: int
+    ids: np.ndarray
+    offsets_s: np.ndarray
+    skews: np.ndarray
+    chunk: int = 0
+
+    def __post_init__(self) -> None:
+        o = "ClockTruth"
+        set_ = object.__setattr__
+        set_(self, "round", _check_int(o, "round", self.round, 0, MAX_ROUND))
+        set_(self, "chunk", _check_int(o, "chunk", self.chunk, 0, 65535))
+        ids = _check_ids(o, "ids", self.ids, max_n=UAVS_PER_CLOCK_TRUTH)
+        n = ids.shape[0]
+        set_(self, "ids", ids)
+        set_(self, "offsets_s", _check_offsets(o, "offsets_s", self.offsets_s, n))
+        set_(self, "skews", _check_skews(o, "skews", self.skews, n))
+
+
+@dataclass(frozen=True, eq=False)
+class ClockEstimate:
+    """Ground station -> swarm: estimated clocks of up to 10 nodes (``SWARM_CLOCK_ESTIMATE``).
+
+    The swarm's shared time base, a by-product of the two-way ranges: node k's shared
+    time is its own clock minus ``offsets_s[k] + skews[k]·(t − time_s)``. Only
+    differences between nodes are observable (mean-zero gauge over the nodes measured).
+
+    Attributes
+    ----------
+    round : int
+        Round the estimate comes from (uint32).
+    time_s : float
+        Swarm clock time of the estimate [s] (the round's ``sim_time``; us on the wire).
+    ids : ndarray of uint16, shape (n,)
+        Node ids, unique; 1 <= n <= 10.
+    offsets_s : ndarray of float64, shape (n,)
+        Offsets [s] within +-1 s (1 ps on the wire).
+    offset_std_s : ndarray of float64, shape (n,)
+        Their σ [s] (float32); NaN = unknown.
+    skews, skew_std : ndarray of float64, shape (n,)
+        Skews (fractional, 1e-6 = 1 ppm) and their σ (float32 ppm on the wire; σ NaN = unknown).
+    chunk : int
+        Index of this message among the round's clock estimate messages (uint16).
+    """
+
+    round: int
+    time_s: float
+    ids: np.ndarray
+    offsets_s: np.ndarray
+    offset_std_s: np.ndarray
+    skews: np.ndarray
+    skew_std: np.ndarray
+    chunk: int = 0
+
+    def __post_init__(self) -> None:
+        o = "ClockEstimate"
+        set_ = object.__setattr__
+        set_(self, "round", _check_int(o, "round", self.round, 0, MAX_ROUND))
+        set_(self, "chunk", _check_int(o, "chunk", self.chunk, 0, 65535))
+        t = _check_real(o, "time_s", self.time_s)
+        if t < 0.0 or t * 1e6 >= 2.0**64:
+            raise ProtocolError(f"{o}.time_s must be >= 0 and < 1.8e13 s; got {describe(self.time_s)}")
+        set_(self, "time_s", t)
+        ids = _check_ids(o, "ids", self.ids, max_n=UAVS_PER_CLOCK_ESTIMATE)
+        n = ids.shape[0]
+        set_(self, "ids", ids)
+        set_(self, "offsets_s", _check_offsets(o, "offsets_s", self.offsets_s, n))
+        std = _check_float_array(o, "offset_std_s", self.offset_std_s, (n,))
+        if np.any(np.isinf(std)) or np.any(std < 0.0) or np.any(std > _F32_MAX):
+            raise ProtocolError(f"{o}.offset_std_s must hold standard deviations >= 0 or NaN; got {describe(std)}")
+        set_(self, "offset_std_s", std)
+        set_(self, "skews", _check_skews(o, "skews", self.skews, n))
+        set_(self, "skew_std", _check_skews(o, "skew_std", self.skew_std, n, std=True))
+
+
 @dataclass(frozen=True, eq=False)
 class NavEstimate:
     """Ground station -> swarm: tracked NED estimates of up to 7 UAVs (``SWARM_NAV_ESTIMATE``).
@@ -540,9 +686,11 @@ class Heartbeat:
         _check_int(o, "system_status", self.system_status, 0, 255)
 
 
-Message: TypeAlias = Poll | RangeReport | CompactReport | RoundEnd | Truth | Baro | NavEstimate | Heartbeat
+Message: TypeAlias = (
+    Poll | RangeReport | CompactReport | RoundEnd | Truth | Baro | NavEstimate | ClockTruth | ClockEstimate | Heartbeat
+)
 #: The typed messages of our dialect (packed in bulk by :mod:`mavlink_bridge.codec`).
-CUSTOM_TYPES = (Poll, RangeReport, CompactReport, RoundEnd, Truth, Baro, NavEstimate)
+CUSTOM_TYPES = (Poll, RangeReport, CompactReport, RoundEnd, Truth, Baro, NavEstimate, ClockTruth, ClockEstimate)
 #: A receiver's report of its links, in either form.
 Report: TypeAlias = RangeReport | CompactReport
 
@@ -574,22 +722,29 @@ def encode_round(
     round : int
         Round number.
     ranges : ndarray, shape (L, L)
-        ``ranges[rx, tx]`` in metres; ``np.inf`` = not measured (not sent). The diagonal
-        is ignored. NaN, negative values and values above ``MAX_RANGE_M`` are rejected.
+        ``ranges[rx, tx]`` one-way (pseudo-)ranges in metres; ``np.inf`` = not measured
+        (not sent). The diagonal is ignored. NaN and values beyond ``+-MAX_RANGE_M`` are
+        rejected.
     doppler_hz, snr_db : ndarray, shape (L, L), optional
         Per-link Doppler [Hz] and SNR [dB]; NaN (or ``None`` for all) = unknown.
     quality : ndarray of ints in [0, 255], shape (L, L), optional
         Per-link quality flags; ``None`` = 0.
     message : {"full", "compact"}
         ``"full"``: :class:`RangeReport`, 24 links each. ``"compact"``:
-        :class:`CompactReport`, 49 links each; Doppler and quality are not carried.
+        :class:`CompactReport`, 48 links each; Doppler and quality are not carried.
 
     Returns
     -------
     list of RangeReport or CompactReport
-        Receiver by receiver in increasing id, each receiver's measured links in
-        increasing transmitter id, ``chunk`` counting from 0 per receiver.
-        Receivers that measured nothing get no report.
+        Receiver by receiver in increasing id, ``chunk`` counting from 0 per receiver.
+        Receivers that measured nothing get no report. A receiver whose ranges all fit
+        the message's span from 0 (full: all >= 0; compact: all in ``[0,
+        COMPACT_RANGE_SPAN_M)``, every range with ideal clocks and a radio range under
+        1966 m) has its links in increasing transmitter id, ``width`` a message, as
+        before pseudo-ranges. Any other receiver (:func:`pack_links`) has its links
+        sorted by range; full reports take them 24 at a time, compact ones as many as
+        fit 48 links and ``COMPACT_RANGE_SPAN_M`` above the message's base, so that no
+        link travels saturated.
     """
     if message not in REPORT_KINDS:
         raise ProtocolError(f"encode_round: message must be one of {', '.join(REPORT_KINDS)}; got {message!r}")
@@ -608,11 +763,12 @@ def encode_round(
             raise ProtocolError(f"encode_round: quality must be (L, L) ints in [0, 255]; got {describe(q)}")
         qual = q.astype(np.uint8)
     offdiag = ~np.eye(L, dtype=bool)
-    bad = offdiag & (np.isnan(rng) | (rng < 0.0) | (np.isfinite(rng) & (rng > MAX_RANGE_M)))
+    bad = offdiag & (np.isnan(rng) | (rng == -np.inf) | (np.isfinite(rng) & (np.abs(rng) > MAX_RANGE_M)))
     if np.any(bad):
         i, j = np.argwhere(bad)[0]
         raise ProtocolError(
-            f"encode_round: ranges[{i}, {j}] must be in [0, {MAX_RANGE_M:g}] m or inf; got {rng[i, j]!r}"
+            f"encode_round: ranges[{i}, {j}] must be in [-{MAX_RANGE_M:g}, {MAX_RANGE_M:g}] m or inf; "
+            f"got {rng[i, j]!r}"
         )
     measured = offdiag & np.isfinite(rng)
     rx_idx, tx_idx = np.nonzero(measured)  # row-major: receivers in order, tx sorted
@@ -623,10 +779,19 @@ def encode_round(
     compact = message == "compact"
     width = LINKS_PER_COMPACT if compact else LINKS_PER_REPORT
     reports: list[Report] = []
+    sorted_rows = _rows_to_sort(rng_all, counts, message).tolist()
     start = 0
     for rx, n in enumerate(counts.tolist()):
-        for chunk, lo in enumerate(range(start, start + n, width)):
-            hi = min(lo + width, start + n)
+        seg = rng_all[start : start + n]
+        if sorted_rows[rx]:  # pseudo-ranges: sorted, split by span
+            order = start + np.argsort(seg, kind="stable")
+            tx_all[start : start + n], rng_all[start : start + n] = tx_all[order], rng_all[order]
+            dop_all[start : start + n], snr_all[start : start + n] = dop_all[order], snr_all[order]
+            q_all[start : start + n] = q_all[order]
+            bounds = start + pack_links(rng_all[start : start + n], message)
+        else:
+            bounds = np.append(np.arange(start, start + n, width), start + n)
+        for chunk, (lo, hi) in enumerate(zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True)):
             if compact:
                 rep: Report = make_unchecked(
                     CompactReport, round=r, rx=rx, chunk=chunk, tx=tx_all[lo:hi], range_m=rng_all[lo:hi],
@@ -640,6 +805,71 @@ def encode_round(
             reports.append(rep)
         start += n
     return reports
+
+
+def _rows_to_sort(rng_all: np.ndarray, counts: np.ndarray, message: str) -> np.ndarray:
+    """Per receiver (its ``counts[rx]`` finite ranges, concatenated in ``rng_all``): whether
+    its ranges do not all travel from base 0 (full: some < 0; compact: some outside
+    ``[0, COMPACT_RANGE_SPAN_M)``), so :func:`encode_round` sorts and packs them."""
+    out = np.zeros(counts.shape[0], dtype=bool)
+    some = counts > 0
+    if not some.any():
+        return out
+    starts = (np.cumsum(counts) - counts)[some]
+    low = np.minimum.reduceat(rng_all, starts) < 0.0
+    if message == "compact":
+        low |= np.maximum.reduceat(rng_all, starts) >= COMPACT_RANGE_SPAN_M
+    out[some] = low
+    return out
+
+
+def compact_base_mm(range_m: np.ndarray) -> int:
+    """The ``range_base`` [mm] of a compact (or full) message of ``range_m``: 0 when its
+    finite ranges all lie in ``[0, COMPACT_RANGE_SPAN_M)`` (full: all >= 0), else the floor
+    of the smallest in mm."""
+    fin = range_m[np.isfinite(range_m)]
+    if not fin.size or (fin.min() >= 0.0 and fin.max() < COMPACT_RANGE_SPAN_M):
+        return 0
+    return math.floor(float(fin.min()) * 1e3)
+
+
+def pack_links(sorted_m: np.ndarray, message: str) -> np.ndarray:
+    """Message boundaries of a receiver's links sorted by (pseudo-)range.
+
+    Parameters
+    ----------
+    sorted_m : ndarray, shape (n,)
+        The receiver's ranges [m], ascending (``inf`` last), n >= 1.
+    message : {"full", "compact"}
+        Full: 24 links a message (any span fits one). Compact: at most 48 links, and every
+        finite range less than ``COMPACT_RANGE_SPAN_M`` above the message's base
+        (:func:`compact_base_mm` of the message: the floor of its first range in mm).
+
+    Returns
+    -------
+    ndarray of int, shape (messages + 1,)
+        ``0 = b_0 < b_1 < ... = n``: message k carries ``sorted_m[b_k:b_k+1]``.
+    """
+    n = sorted_m.shape[0]
+    if message == "full":
+        return np.unique(np.append(np.arange(0, n, LINKS_PER_REPORT), n))
+    bounds = [0]
+    lo = 0
+    while lo < n:
+        first = float(sorted_m[lo])
+        if not math.isfinite(first):
+            hi = min(lo + LINKS_PER_COMPACT, n)  # missing ranges: any base
+        else:
+            base = math.floor(first * 1e3) / 1e3
+            limit = base + COMPACT_RANGE_SPAN_M
+            hi = lo + int(np.searchsorted(sorted_m[lo : lo + LINKS_PER_COMPACT], limit, side="left"))
+            # inf (missing) fits any base: the ones right after this span ride along
+            while hi < min(lo + LINKS_PER_COMPACT, n) and not math.isfinite(float(sorted_m[hi])):
+                hi += 1
+            hi = max(hi, lo + 1)
+        bounds.append(hi)
+        lo = hi
+    return np.asarray(bounds, dtype=np.int64)
 
 
 def encode_truth(
@@ -702,6 +932,56 @@ def encode_baro(round: int, altitude_m: np.ndarray, *, ids: np.ndarray | None = 
     ]
 
 
+def encode_clock_truth(
+    round: int, offsets_s: np.ndarray, skews: np.ndarray, *, ids: np.ndarray | None = None
+) -> list[ClockTruth]:
+    """Split a round's true clocks (offsets [s] and skews, shape (n,), at the round's start;
+    ``ids`` default ``0 .. n-1``) into :class:`ClockTruth` chunks of 17, in row order."""
+    off = np.asarray(offsets_s, dtype=np.float64)
+    skew = np.asarray(skews, dtype=np.float64)
+    id_arr = np.arange(off.shape[0]) if ids is None else np.asarray(ids)
+    if off.ndim != 1 or skew.shape != off.shape or id_arr.shape != off.shape:
+        raise ProtocolError(
+            f"encode_clock_truth: offsets_s, skews and ids must all be (n,); got {off.shape}, {skew.shape}, {id_arr.shape}"
+        )
+    k = UAVS_PER_CLOCK_TRUTH
+    return [
+        ClockTruth(round=round, ids=id_arr[lo : lo + k], offsets_s=off[lo : lo + k], skews=skew[lo : lo + k], chunk=c)
+        for c, lo in enumerate(range(0, off.shape[0], k))
+    ]
+
+
+def encode_clock_estimate(
+    round: int,
+    time_s: float,
+    offsets_s: np.ndarray,
+    offset_std_s: np.ndarray,
+    skews: np.ndarray,
+    skew_std: np.ndarray,
+    *,
+    ids: np.ndarray | None = None,
+) -> list[ClockEstimate]:
+    """Split a round's clock estimate (rows of shape (n,), ids default ``0 .. n-1``) into
+    :class:`ClockEstimate` chunks of 10, in row order."""
+    off = np.asarray(offsets_s, dtype=np.float64)
+    n = off.shape[0] if off.ndim == 1 else -1
+    id_arr = np.arange(n) if ids is None else np.asarray(ids)
+    cols = [np.asarray(a, dtype=np.float64) for a in (offset_std_s, skews, skew_std)]
+    if off.ndim != 1 or id_arr.shape != off.shape or any(c.shape != off.shape for c in cols):
+        raise ProtocolError(
+            f"encode_clock_estimate: offsets_s, offset_std_s, skews, skew_std and ids must all be (n,); "
+            f"got {off.shape}, {', '.join(str(c.shape) for c in cols)}, {id_arr.shape}"
+        )
+    k = UAVS_PER_CLOCK_ESTIMATE
+    return [
+        ClockEstimate(
+            round=round, time_s=time_s, ids=id_arr[lo : lo + k], offsets_s=off[lo : lo + k],
+            offset_std_s=cols[0][lo : lo + k], skews=cols[1][lo : lo + k], skew_std=cols[2][lo : lo + k], chunk=c,
+        )
+        for c, lo in enumerate(range(0, n, k))
+    ]
+
+
 def encode_nav(
     round: int,
     time_s: float,
@@ -737,12 +1017,13 @@ def round_end(
     round: int,
     num_uavs: int,
     reports: Sequence[Report],
-    truth: Sequence[Truth] = (),
+    truth: Sequence[Truth | ClockTruth] = (),
     *,
     sim_time_s: float = 0.0,
 ) -> RoundEnd:
     """The :class:`RoundEnd` that closes a round made of ``reports`` (full and compact
-    alike: both count in ``reports_sent`` and ``links_sent``) and ``truth``."""
+    alike: both count in ``reports_sent`` and ``links_sent``) and ``truth`` (the
+    simulation-only :class:`Truth` and :class:`ClockTruth` together: ``truth_sent``)."""
     return RoundEnd(
         round=round, num_uavs=num_uavs, reports_sent=len(reports),
         links_sent=sum(len(r.tx) for r in reports), truth_sent=len(truth), sim_time_s=sim_time_s,

@@ -36,7 +36,12 @@ with the numbers is logged (once per :class:`LinkReporter`); the round is still 
 Packet sizes (:data:`REPORT_FORMATS`) restate the wire layout of ``SWARM_RANGE_REPORT``
 and ``SWARM_RANGE_COMPACT`` (``mavlink_bridge/dialect/swarm_ranging.xml``; scenarios sit
 below mavlink_bridge); ``tests/scenarios/test_reporting.py`` checks them against the
-encoder's real packets.
+encoder's real packets. With the nodes' own clocks (``[clocks]``, issue 15) a one-way
+pseudo-range may be negative or long: the encoder then sorts a receiver's links and
+splits them by span (compact), and a full report whose ranges are not all >= 0 carries
+its ``range_base`` extension (its whole 253-byte payload). :func:`report_bytes` given
+the ranges counts that packing (:func:`packets_of`); the budget policy counts it too,
+and drops its last-taken links until the real packets fit.
 """
 
 from __future__ import annotations
@@ -97,23 +102,82 @@ class ReportFormat:
     links_per_packet: int
     fixed_bytes: int
     per_link_bytes: int
+    span_m: float = np.inf
+    step_m: float = 1e-3
+    based_payload_bytes: int = 0
 
-    def packet_bytes(self, links: int, *, signed: bool) -> int:
-        """Bytes on the wire of one packet of ``links`` links (at most: a zero last byte is trimmed too)."""
-        return FRAMING_BYTES + (SIGNATURE_BYTES if signed else 0) + self.fixed_bytes + self.per_link_bytes * links
+    def packet_bytes(self, links: int, *, signed: bool, based: bool = False) -> int:
+        """Bytes on the wire of one packet of ``links`` links (at most: a zero last byte is trimmed too);
+        ``based``: its ``range_base`` is not 0 (a full report then sends its whole payload)."""
+        payload = self.based_payload_bytes if based and self.based_payload_bytes else (
+            self.fixed_bytes + self.per_link_bytes * links
+        )
+        return FRAMING_BYTES + (SIGNATURE_BYTES if signed else 0) + payload
 
 
 #: ``SWARM_RANGE_REPORT``: u32 round, u32 range[24], u16 rx, chunk, tx[24], i16 doppler[24],
-#: u8 count, i8 snr[24], then u8 quality[24] (the trimmed tail); ``SWARM_RANGE_COMPACT``:
-#: u32 round, u16 rx, chunk, u8 count, then 5 bytes a link.
+#: u8 count, i8 snr[24], then u8 quality[24] (the trimmed tail), then the extension i32
+#: range_base (sent only when not 0: 253 bytes); ``SWARM_RANGE_COMPACT``: u32 round,
+#: i32 range_base, u16 rx, chunk, u8 count, then 5 bytes a link (3 cm steps over 1966 m
+#: above the base).
 REPORT_FORMATS = {
-    "full": ReportFormat(links_per_packet=24, fixed_bytes=225, per_link_bytes=1),
-    "compact": ReportFormat(links_per_packet=49, fixed_bytes=9, per_link_bytes=5),
+    "full": ReportFormat(links_per_packet=24, fixed_bytes=225, per_link_bytes=1, based_payload_bytes=253),
+    "compact": ReportFormat(links_per_packet=48, fixed_bytes=13, per_link_bytes=5, span_m=65533.5 * 0.03,
+                            step_m=0.03),
 }
 
 
-def report_bytes(mask: np.ndarray, fmt: ReportFormat, *, signed: bool) -> int:
-    """Bytes of report packets that send the links ``mask`` ((L, L) bool, ``[rx, tx]``)."""
+def _message_links(sorted_m: np.ndarray, fmt: ReportFormat) -> list[tuple[int, bool]]:
+    """(links, based) of each message of one receiver's links sorted by range, packed as
+    the encoder packs them (``mavlink_bridge.messages.pack_links``): full reports 24 at a
+    time, compact ones as many as fit ``span_m`` above the floor (mm) of their first."""
+    n, cap = sorted_m.shape[0], fmt.links_per_packet
+    out: list[tuple[int, bool]] = []
+    lo = 0
+    while lo < n:
+        first = float(sorted_m[lo])
+        if not np.isfinite(fmt.span_m) or not np.isfinite(first):
+            hi = min(lo + cap, n)
+        else:
+            limit = np.floor(first * 1e3) / 1e3 + fmt.span_m
+            hi = max(lo + 1, lo + int(np.searchsorted(sorted_m[lo : lo + cap], limit, side="left")))
+        seg = sorted_m[lo:hi]
+        fin = seg[np.isfinite(seg)]
+        based = bool(fin.size and (fin.min() < 0.0 or fin.max() >= fmt.span_m))
+        out.append((hi - lo, based))
+        lo = hi
+    return out
+
+
+def packets_of(mask: np.ndarray, ranges: np.ndarray, fmt: ReportFormat) -> list[list[tuple[int, bool]]]:
+    """Per receiver, (links, based) of each report message that sends ``mask``'s links of
+    ``ranges`` ((L, L), ``[rx, tx]``), as the encoder splits them: in transmitter order and
+    ``links_per_packet`` at a time when the receiver's ranges all lie in ``[0, span_m)``,
+    else sorted and packed by span (:func:`_message_links`)."""
+    out: list[list[tuple[int, bool]]] = []
+    cap = fmt.links_per_packet
+    for row, sent in zip(ranges, mask, strict=True):
+        r = row[sent & np.isfinite(row)]
+        if r.size == 0:
+            out.append([])
+        elif r.min() >= 0.0 and r.max() < fmt.span_m:
+            out.append([(min(cap, r.size - lo), False) for lo in range(0, r.size, cap)])
+        else:
+            out.append(_message_links(np.sort(r), fmt))
+    return out
+
+
+def report_bytes(mask: np.ndarray, fmt: ReportFormat, *, signed: bool, ranges: np.ndarray | None = None) -> int:
+    """Bytes of report packets that send the links ``mask`` ((L, L) bool, ``[rx, tx]``).
+
+    Without ``ranges``, as if every range lay in ``[0, span_m)`` (ideal clocks); with
+    them, the encoder's real packing of (pseudo-)ranges (:func:`packets_of`).
+    """
+    if ranges is not None:
+        return sum(
+            fmt.packet_bytes(n, signed=signed, based=based)
+            for msgs in packets_of(mask, ranges, fmt) for n, based in msgs
+        )
     n = np.count_nonzero(mask, axis=1)
     cap = fmt.links_per_packet
     packets = -(-n // cap)
@@ -258,7 +322,8 @@ def select_budget(
     Returns
     -------
     ndarray of bool, shape (L, L)
-        The links to report, ``[rx, tx]``; their :func:`report_bytes` <= ``budget_bytes``.
+        The links to report, ``[rx, tx]``; their :func:`report_bytes` (of ``ranges``, the
+        encoder's real packets) <= ``budget_bytes``.
     """
     avail, key = _keys(ranges, snr_db, by)
     L = avail.shape[0]
@@ -269,6 +334,7 @@ def select_budget(
     cap, per = fmt.links_per_packet, fmt.per_link_bytes
     opening = FRAMING_BYTES + (SIGNATURE_BYTES if signed else 0) + fmt.fixed_bytes + per
     count = [0] * L
+    taken: list[tuple[int, int]] = []  # in the order taken: the budget's last are dropped first
     left = int(budget_bytes)
     avail_l = avail.tolist()
 
@@ -289,6 +355,7 @@ def select_budget(
         if c <= left:
             tx = j if rx == i else i
             chosen[rx, tx] = True
+            taken.append((rx, tx))
             count[rx] += 1
             left -= c
     for i, j in zip(pi.tolist(), pj.tolist(), strict=True):  # tier 4: the other directions
@@ -298,7 +365,31 @@ def select_budget(
             if avail_l[rx][tx] and not chosen[rx, tx] and chosen[tx, rx] and cost(rx) <= left:
                 left -= cost(rx)
                 chosen[rx, tx] = True
+                taken.append((rx, tx))
                 count[rx] += 1
+    return _fit_real_packets(chosen, taken, ranges, budget_bytes, fmt, signed)
+
+
+def _fit_real_packets(
+    chosen: np.ndarray, taken: list[tuple[int, int]], ranges: np.ndarray, budget_bytes: int, fmt: ReportFormat,
+    signed: bool,
+) -> np.ndarray:
+    """``chosen`` without its last-taken links until the encoder's real packets fit the budget.
+
+    The greedy counts a packet per ``links_per_packet`` links of a receiver, exact when
+    every range lies in ``[0, span_m)``; pseudo-ranges (clock offsets) may need more
+    packets (split by span) or bigger ones (a full report's ``range_base``).
+    """
+    fin = ranges[chosen]
+    if not fin.size or (fin.min() >= 0.0 and fin.max() < fmt.span_m):
+        return chosen
+    excess = report_bytes(chosen, fmt, signed=signed, ranges=ranges) - budget_bytes
+    while excess > 0 and taken:
+        drop = max(1, -(-excess // max(fmt.per_link_bytes, 1)))
+        for rx, tx in taken[-drop:]:
+            chosen[rx, tx] = False
+        del taken[-drop:]
+        excess = report_bytes(chosen, fmt, signed=signed, ranges=ranges) - budget_bytes
     return chosen
 
 

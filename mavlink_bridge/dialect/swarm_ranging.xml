@@ -3,7 +3,7 @@
   swarm_ranging: the MAVLink 2 dialect between the simulated UAV swarm (its relay)
   and the swarmloc ground station.
 
-  Message ids 61000-61006: no public dialect shipped with pymavlink uses 61000-61999
+  Message ids 61000-61008: no public dialect shipped with pymavlink uses 61000-61999
   (the highest ones in use are 60000-60047, storm32; 52000 is csAirLink).
 
   UAV ids are uint16 payload fields, independent of the MAVLink system id, so a swarm
@@ -38,10 +38,12 @@
       <field type="uint16_t" name="chunk">Index of this message among the reports of receiver rx in this round (0-based).</field>
       <field type="uint8_t" name="count">Number of valid links in the arrays below (1 .. 24).</field>
       <field type="uint16_t[24]" name="tx">Ids of the transmitting UAVs (each != rx, unique within the message).</field>
-      <field type="uint32_t[24]" name="range" units="mm">One-way range, quantized to 1 mm (round to nearest). 4294967295 (UINT32_MAX): link heard but no valid range (missing). Values above 1e9 (1000 km) other than UINT32_MAX are invalid.</field>
+      <field type="uint32_t[24]" name="range" units="mm">One-way (pseudo-)range above range_base, quantized to 1 mm (round to nearest). 4294967295 (UINT32_MAX): link heard but no valid range (missing). A range_base + range outside -1e9 .. 1e9 (+-1000 km), other than UINT32_MAX, is invalid.</field>
       <field type="int16_t[24]" name="doppler" units="Hz">Doppler shift, quantized to 1 Hz. -32768 (INT16_MIN): unknown. +32767 / -32767: out of range (|Doppler| &gt;= 32766.5 Hz).</field>
       <field type="int8_t[24]" name="snr">Post-detection SNR in steps of 0.5 dB (value 2 = 1 dB). -128 (INT8_MIN): unknown. +127 / -127: out of range (|SNR| &gt;= 63.25 dB).</field>
       <field type="uint8_t[24]" name="quality">Quality flags of each link, set by the producer and passed through unchanged (0 = none).</field>
+      <extensions/>
+      <field type="int32_t" name="range_base" units="mm">Base of this message's ranges: link k's one-way (pseudo-)range is range_base + range[k] mm. 0 (trimmed off the wire, so a message without it is unchanged) whenever every range of the message is &gt;= 0; else the floor of its smallest range in mm. A receiver's clock offset makes a one-way pseudo-range negative or far beyond the true range (1 us = 300 m). Must lie in -1e9 .. 1e9, and so must every range_base + range[k] (other than the missing code).</field>
     </message>
     <message id="61002" name="SWARM_ROUND_END">
       <description>Relay to ground station: all reports of round "round" have been sent. The ground station compares the counts with what it received to account for loss.</description>
@@ -86,12 +88,34 @@
       <field type="uint8_t[7]" name="status">Estimate status per UAV: 0 localized (the track was updated from this round's map), 1 ambiguous (the map could not tell the UAV from a mirror twin; track predicted), 2 coasting (no usable measurement this round; track predicted), 3 lost (no track: position unknown).</field>
     </message>
     <message id="61006" name="SWARM_RANGE_COMPACT">
-      <description>Relay to ground station: the compact form of SWARM_RANGE_REPORT, up to 49 links measured by receiver "rx" in round "round", 5 bytes per link, for reporting policies that fit a byte budget. A receiver's links are split over chunks 0, 1, ... (its own chunk numbering, apart from SWARM_RANGE_REPORT's). Links absent from every chunk were not reported. Doppler and the quality flags are not carried.</description>
+      <description>Relay to ground station: the compact form of SWARM_RANGE_REPORT, up to 48 links measured by receiver "rx" in round "round", 5 bytes per link, for reporting policies that fit a byte budget. A receiver's links are split over chunks 0, 1, ... (its own chunk numbering, apart from SWARM_RANGE_REPORT's). Links absent from every chunk were not reported. Doppler and the quality flags are not carried. The ranges are counted from range_base: when a receiver's ranges do not all lie in 0 .. 1966 m (clock offsets make one-way pseudo-ranges negative or long), the relay sorts them and splits them so that every message's ranges span less than 1966 m above its base.</description>
       <field type="uint32_t" name="round">Polling round number.</field>
+      <field type="int32_t" name="range_base" units="mm">Base of this message's ranges: link k's one-way (pseudo-)range is range_base / 1000 + 0.03 code_k m. 0 when the message's ranges all lie in 0 .. 1966 m; else the floor of its smallest range in mm. Must lie in -1e9 .. 1e9, and every decoded range within +-1e6 m.</field>
       <field type="uint16_t" name="rx">Id of the receiving UAV.</field>
       <field type="uint16_t" name="chunk">Index of this message among the compact reports of receiver rx in this round (0-based).</field>
-      <field type="uint8_t" name="count">Number of valid links in "links" (1 .. 49).</field>
-      <field type="uint8_t[245]" name="links">count packed links of 5 bytes each, little-endian, link k at bytes 5k .. 5k+4: tx (uint16: id of the transmitting UAV, != rx, unique within the message); range (uint16: one-way range in steps of 0.03 m, round to nearest, so codes 0 .. 65533 span 0 .. 1965.99 m with an error of at most 0.015 m; 65534: beyond the span, a range of 1966.005 m or more (saturated: the receiver decodes it as missing); 65535: link heard but no valid range (missing)); snr (int8: post-detection SNR in steps of 0.5 dB, as in SWARM_RANGE_REPORT: -128 unknown, +127 / -127 out of range). A byte array rather than three arrays so that MAVLink 2 trims the unused tail: a message of n links has a payload of at most 9 + 5 n bytes.</field>
+      <field type="uint8_t" name="count">Number of valid links in "links" (1 .. 48).</field>
+      <field type="uint8_t[240]" name="links">count packed links of 5 bytes each, little-endian, link k at bytes 5k .. 5k+4: tx (uint16: id of the transmitting UAV, != rx, unique within the message); range (uint16 code_k: one-way range above range_base in steps of 0.03 m, round to nearest, so codes 0 .. 65533 span range_base + 0 .. 1965.99 m with an error of at most 0.015 m; 65534: beyond the span, 1966.005 m or more above the base (saturated: the receiver decodes it as missing); 65535: link heard but no valid range (missing)); snr (int8: post-detection SNR in steps of 0.5 dB, as in SWARM_RANGE_REPORT: -128 unknown, +127 / -127 out of range). A byte array rather than three arrays so that MAVLink 2 trims the unused tail: a message of n links has a payload of at most 13 + 5 n bytes.</field>
+    </message>
+    <message id="61007" name="SWARM_CLOCK_TRUTH_SIM_ONLY">
+      <description>SIMULATION ONLY. The true clocks of up to 17 nodes (UAVs, then beacons) at the start of round "round" (its SWARM_ROUND_END sim_time), for scoring the ground station's clock estimate; never used for estimation. Node k reads t + offset_k + skew_k (t - sim_time) near the round. Sent only when the clocks are not ideal; a round's clock truth is split over chunks 0, 1, ... (numbered apart from SWARM_TRUTH_SIM_ONLY's) and counted in SWARM_ROUND_END.truth_sent with the other truth.</description>
+      <field type="uint32_t" name="round">Polling round number.</field>
+      <field type="uint16_t" name="chunk">Index of this message among the clock truth messages of this round (0-based).</field>
+      <field type="uint8_t" name="count">Number of valid nodes in the arrays below (1 .. 17).</field>
+      <field type="uint16_t[17]" name="ids">Node ids (unique within the message).</field>
+      <field type="int64_t[17]" name="offset" units="ps">Clock offset: the node's clock minus true time, in picoseconds (round to nearest). Must lie within +-1e12 ps (1 s).</field>
+      <field type="float[17]" name="skew">Clock skew (fractional frequency error) in ppm (float32: 1e-7 relative).</field>
+    </message>
+    <message id="61008" name="SWARM_CLOCK_ESTIMATE">
+      <description>Ground station to swarm (the uplink): the station's estimate of the clocks of up to 10 nodes at time time_usec, from the two-way ranges: the swarm's shared time base as a by-product of localization. Only differences between nodes are observable: the estimate is held at mean zero over the nodes the round measured, and so are its standard deviations. A node's shared time is its own clock minus offset - skew (t - time_usec). A round's estimates are split over chunks 0, 1, ...; each chunk stands alone. Signed with the link's key like SWARM_NAV_ESTIMATE.</description>
+      <field type="uint64_t" name="time_usec" units="us">Swarm clock time of the estimate: the sim_time of round "round" (SWARM_ROUND_END).</field>
+      <field type="uint32_t" name="round">Polling round the estimate was made from.</field>
+      <field type="uint16_t" name="chunk">Index of this message among the round's clock estimate messages (0-based).</field>
+      <field type="uint8_t" name="count">Number of valid nodes in the arrays below (1 .. 10).</field>
+      <field type="uint16_t[10]" name="ids">Node ids (unique within the message).</field>
+      <field type="int64_t[10]" name="offset" units="ps">Estimated clock offset (the node's clock minus the shared time), picoseconds (round to nearest). Must lie within +-1e12 ps.</field>
+      <field type="float[10]" name="offset_std" units="s">Standard deviation of the offset (in the mean-zero gauge). NaN: unknown.</field>
+      <field type="float[10]" name="skew">Estimated clock skew (fractional frequency error), ppm.</field>
+      <field type="float[10]" name="skew_std">Standard deviation of the skew, ppm. NaN: unknown.</field>
     </message>
   </messages>
 </mavlink>

@@ -235,7 +235,7 @@ def test_from_mavlink_rejects_bad_truth(mavmod):
     ("changes", "match"),
     [
         ({"range_m": [np.nan]}, r"RangeReport\.range_m"),
-        ({"range_m": [-1.0]}, r"RangeReport\.range_m"),
+        ({"range_m": [-2e6]}, r"RangeReport\.range_m"),
         ({"range_m": [2e6]}, r"RangeReport\.range_m"),
         ({"tx": [5]}, r"RangeReport\.tx must not contain rx=5"),
         ({"tx": [1.0]}, r"RangeReport\.tx must hold integer"),

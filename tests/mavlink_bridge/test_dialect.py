@@ -116,8 +116,8 @@ def test_oversized_payload_is_rejected():
 def _largest_messages() -> list[messages.Message]:
     """The biggest instance of each custom message, with no trailing zero bytes to trim."""
     n, m = messages.LINKS_PER_REPORT, messages.UAVS_PER_TRUTH
-    report = messages.RangeReport(
-        round=2**32 - 1, rx=65534, tx=np.arange(n), range_m=np.full(n, 1e6), doppler_hz=np.full(n, -1e5),
+    report = messages.RangeReport(  # negative pseudo-ranges: the range_base extension is sent
+        round=2**32 - 1, rx=65534, tx=np.arange(n), range_m=np.full(n, -1e6), doppler_hz=np.full(n, -1e5),
         snr_db=np.full(n, 99.0), quality=np.full(n, 255), chunk=65535,
     )
     truth = messages.Truth(
@@ -138,7 +138,15 @@ def _largest_messages() -> list[messages.Message]:
     compact = messages.CompactReport(
         round=2**32 - 1, rx=65534, tx=np.arange(c), range_m=np.full(c, 1e3), snr_db=np.full(c, 9.0), chunk=65535,
     )
-    return [report, truth, poll, end, baro, compact]
+    k = messages.UAVS_PER_CLOCK_TRUTH
+    clock_truth = messages.ClockTruth(round=2**32 - 1, ids=np.arange(65534 - k, 65534), offsets_s=np.full(k, -1.0),
+                                      skews=np.full(k, 2e-6), chunk=65535)
+    e = messages.UAVS_PER_CLOCK_ESTIMATE
+    clock_est = messages.ClockEstimate(
+        round=2**32 - 1, time_s=1.8e13, ids=np.arange(65534 - e, 65534), offsets_s=np.full(e, 1.0),
+        offset_std_s=np.full(e, 1e-9), skews=np.full(e, -2e-6), skew_std=np.full(e, 1e-10), chunk=65535,
+    )
+    return [report, truth, poll, end, baro, compact, clock_truth, clock_est]
 
 
 def test_every_custom_message_fits_mavlink_limits(mavmod, key):

@@ -84,7 +84,7 @@ def test_budget_fits_its_bytes_and_keeps_the_graph_rigid_and_connected(rng):
         previous = stats.links
     mask = reporting.select_budget(ranges, snr, budget_bytes=everything, fmt=fmt, signed=True, k=8)
     np.testing.assert_array_equal(mask, measured)  # a budget that holds all takes all
-    tight = reporting.select_budget(ranges, snr, budget_bytes=3_200, fmt=fmt, signed=True, k=8)
+    tight = reporting.select_budget(ranges, snr, budget_bytes=3_600, fmt=fmt, signed=True, k=8)
     stats = graph_stats(tight)
     assert stats.components == 1 and stats.min_degree < 4  # the spanning tree comes first
 
@@ -154,7 +154,7 @@ def test_a_k_or_budget_that_cannot_hold_a_rigid_graph_warns_once_with_the_number
         ({"by": "distance"}, r"\[reporting\]\.by must be one of 'range', 'snr'; got 'distance'"),
         ({"message": "short"}, r"\[reporting\]\.message must be one of 'auto', 'full', 'compact'; got 'short'"),
         ({"k": 0}, r"\[reporting\]\.k must be an int >= 1; got 0"),
-        ({"policy": "budget", "budget_bytes": 38}, r"\[reporting\]\.budget_bytes must be an int >= 39 \(one signed compact"),
+        ({"policy": "budget", "budget_bytes": 42}, r"\[reporting\]\.budget_bytes must be an int >= 43 \(one signed compact"),
         ({"budget_bytes": 250, "message": "full"}, r"\[reporting\]\.budget_bytes must be an int >= 251 \(one signed full"),
         ({"nearest": 3}, r"unknown key"),
     ],
@@ -184,3 +184,39 @@ def test_links_of_unknown_snr_rank_after_known_ones_and_by_range(rng):
     measured_known = (np.isfinite(ranges) & ~np.isnan(some) & ~np.eye(len(ranges), dtype=bool)).sum(axis=1)
     rows = measured_known >= 3
     assert not mask[rows][:, ::2].any()  # a known SNR always beats an unknown one
+
+
+def _pseudo_round(rng: np.random.Generator, L: int = 60):
+    """A radio round's ranges plus every link's clock term c·(θ_rx − θ_tx), θ ~ 1 µs: one-way
+    pseudo-ranges, negative and long ones among them."""
+    ranges, snr = _radio_round(rng, L=L, radio_m=900.0)
+    theta = rng.normal(0.0, 1e-6, L)
+    pseudo = ranges + 299_792_458.0 * (theta[:, None] - theta[None, :])
+    np.fill_diagonal(pseudo, 0.0)
+    return pseudo, snr
+
+
+@pytest.mark.parametrize("message", ["full", "compact"])
+def test_report_bytes_count_the_encoders_packets_of_pseudo_ranges(message, rng, key):
+    pseudo, _ = _pseudo_round(rng)
+    fin = pseudo[np.isfinite(pseudo)]
+    assert fin.min() < -100.0 and fin.max() - fin.min() > 2000.0  # the premise: negative, and wider than a span
+    reps = messages.encode_round(0, pseudo, None, np.full(pseudo.shape, 20.0), np.full(pseudo.shape, 9),
+                                 message=message)
+    packets = framing.PacketEncoder(system_id=1, component_id=1, key=key).encode(reps)
+    mask = np.isfinite(pseudo) & ~np.eye(len(pseudo), dtype=bool)
+    fmt = REPORT_FORMATS[message]
+    real = sum(len(p) for p in packets)
+    assert report_bytes(mask, fmt, signed=True, ranges=pseudo) == real
+    assert sum(len(m) for m in reporting.packets_of(mask, pseudo, fmt)) == len(reps)
+    assert report_bytes(mask, fmt, signed=True) < real  # the ideal-clock count would undercount them
+
+
+def test_the_budget_fits_the_real_packets_of_pseudo_ranges(rng, key):
+    pseudo, snr = _pseudo_round(rng)
+    fmt = REPORT_FORMATS["compact"]
+    for budget in (3_000, 6_000):
+        mask = reporting.select_budget(pseudo, snr, budget_bytes=budget, fmt=fmt, signed=True, k=8)
+        reps = messages.encode_round(0, np.where(mask, pseudo, np.inf), None, snr, message="compact")
+        packets = framing.PacketEncoder(system_id=1, component_id=1, key=key).encode(reps)
+        assert budget - 60 < sum(len(p) for p in packets) <= budget
