@@ -1,8 +1,8 @@
 """Reassemble polling rounds from typed messages that arrive late, twice, or never.
 
 :class:`RoundAssembler` collects ``RangeReport`` and ``CompactReport`` (the two forms of
-a receiver's report, merged into the same matrices), ``Truth`` and ``RoundEnd`` messages by
-round and hands out an :class:`AssembledRound` once the round is
+a receiver's report, merged into the same matrices), ``Truth``, ``ClockTruth`` (the true
+clocks, issue 15) and ``RoundEnd`` messages by round and hands out an :class:`AssembledRound` once the round is
 
 - **complete**: its ``RoundEnd`` and as many distinct reports and truth chunks as it
   announced have arrived (returned by the :meth:`~RoundAssembler.add` that completed it);
@@ -14,7 +14,7 @@ round and hands out an :class:`AssembledRound` once the round is
 - **flushed**: :meth:`~RoundAssembler.flush` at the end of a stream or replay.
 
 Rounds leave in increasing order. A report is identified by its form, ``rx`` and
-``chunk`` (each form numbers its chunks apart), a truth message by ``chunk``: copies count in ``duplicates``, never twice in a range. The
+``chunk`` (each form numbers its chunks apart), a truth message by its kind and ``chunk``: copies count in ``duplicates``, never twice in a range. The
 assembler reads no clock: the caller passes ``now_s`` (monotonic live, the ``.tlog``
 stamp in a replay). Rejections are counted by reason in ``rejected``:
 ``round_already_done``, ``round_too_old`` (beyond ``history``), ``round_too_far_ahead``
@@ -74,9 +74,9 @@ class AssembledRound:
         Simulation truth, NaN rows for UAVs whose truth did not arrive (or arrived
         with a NaN or inf in it); ``None`` if no truth arrived at all.
     truth_expected : int or None
-        From ``RoundEnd``.
+        From ``RoundEnd``: ``SWARM_TRUTH_SIM_ONLY`` and ``SWARM_CLOCK_TRUTH_SIM_ONLY`` together.
     truth_received : int
-        Distinct truth chunks received.
+        Distinct truth chunks received (of both).
     sim_time_s : float or None
         From ``RoundEnd`` (else from a truth message).
     first_seen_s, last_seen_s : float
@@ -87,6 +87,10 @@ class AssembledRound:
         Each UAV's barometric altitude (``SWARM_BARO``), NaN where none arrived; ``None``
         if the round carried no baro at all. Baro chunks are not announced by
         ``RoundEnd``: a lost one leaves NaN, it does not hold the round open.
+    truth_clock_offsets_s, truth_clock_skews : ndarray of float64, shape (L,), or None
+        SIMULATION ONLY (``SWARM_CLOCK_TRUTH_SIM_ONLY``, issue 15): every node's true clock
+        offset [s] and skew at the round's start, NaN where none arrived; ``None`` if the
+        round carried no clock truth (ideal clocks).
     """
 
     round: int
@@ -111,6 +115,8 @@ class AssembledRound:
     last_seen_s: float
     superseded: bool = False
     baro_altitude_m: np.ndarray | None = None
+    truth_clock_offsets_s: np.ndarray | None = None
+    truth_clock_skews: np.ndarray | None = None
 
     @classmethod
     def from_ranges(
@@ -160,6 +166,7 @@ class _OpenRound:
     last_seen_s: float
     reports: dict[tuple[bool, int, int], messages.Report] = field(default_factory=dict)
     truth: dict[int, messages.Truth] = field(default_factory=dict)
+    clock_truth: dict[int, messages.ClockTruth] = field(default_factory=dict)
     baro: dict[int, messages.Baro] = field(default_factory=dict)
     end: messages.RoundEnd | None = None
     poll_num_uavs: int | None = None
@@ -170,7 +177,7 @@ class _OpenRound:
         return (
             self.end is not None
             and len(self.reports) >= self.end.reports_sent
-            and len(self.truth) >= self.end.truth_sent
+            and len(self.truth) + len(self.clock_truth) >= self.end.truth_sent
         )
 
 
@@ -254,7 +261,7 @@ class RoundAssembler:
         Heartbeats and uplink estimates are ignored; a :class:`~mavlink_bridge.messages.Poll` only records the
         round's ``num_uavs``.
         """
-        if isinstance(msg, messages.Heartbeat | messages.NavEstimate):  # the uplink is not a round's
+        if isinstance(msg, messages.Heartbeat | messages.NavEstimate | messages.ClockEstimate):  # the uplink is not a round's
             return []
         r = msg.round
         if r in self._done:
@@ -267,7 +274,7 @@ class RoundAssembler:
         top = -1
         if isinstance(msg, messages.RangeReport | messages.CompactReport):
             top = max(msg.rx, int(msg.tx.max()))
-        elif isinstance(msg, messages.Truth | messages.Baro):
+        elif isinstance(msg, messages.Truth | messages.Baro | messages.ClockTruth):
             top = int(msg.ids.max())
         if top >= self.max_uavs:
             return self._reject("uav_id_out_of_range")
@@ -299,6 +306,13 @@ class RoundAssembler:
             else:
                 st.truth[msg.chunk] = msg
                 st.max_id = max(st.max_id, top)
+        elif isinstance(msg, messages.ClockTruth):
+            if msg.chunk in st.clock_truth:
+                st.duplicates += 1
+                self.duplicates += 1
+            else:
+                st.clock_truth[msg.chunk] = msg
+                st.max_id = max(st.max_id, top)
         elif isinstance(msg, messages.Baro):
             if msg.chunk in st.baro:
                 st.duplicates += 1
@@ -318,7 +332,7 @@ class RoundAssembler:
                 self.duplicates += 1
         elif isinstance(msg, messages.Poll):
             st.poll_num_uavs = msg.num_uavs
-        started = len(st.reports) + len(st.truth) + (st.end is not None) >= 2
+        started = len(st.reports) + len(st.truth) + len(st.clock_truth) + (st.end is not None) >= 2
         if started and (self._newest_started is None or r > self._newest_started):
             self._newest_started = r
         if st.is_complete():
@@ -406,6 +420,13 @@ class RoundAssembler:
             for b in st.baro.values():
                 keep = b.ids < L
                 baro[b.ids[keep]] = np.where(np.isfinite(b.altitude_m[keep]), b.altitude_m[keep], np.nan)
+        clock_off = clock_skew = None
+        if st.clock_truth:
+            clock_off, clock_skew = np.full(L, np.nan), np.full(L, np.nan)
+            for c in st.clock_truth.values():
+                keep = c.ids < L
+                clock_off[c.ids[keep]] = c.offsets_s[keep]
+                clock_skew[c.ids[keep]] = c.skews[keep]
         complete = st.is_complete() and len(reports) == len(st.reports)
         if not complete:
             log.info(
@@ -422,7 +443,8 @@ class RoundAssembler:
             duplicates=st.duplicates, complete=complete, timed_out=timed_out and not complete,
             truth_positions=truth_pos, truth_velocities=truth_vel,
             truth_expected=end.truth_sent if end is not None else None,
-            truth_received=len(st.truth), sim_time_s=sim_time,
+            truth_received=len(st.truth) + len(st.clock_truth), sim_time_s=sim_time,
             first_seen_s=st.first_seen_s, last_seen_s=st.last_seen_s,
             superseded=superseded and not complete, baro_altitude_m=baro,
+            truth_clock_offsets_s=clock_off, truth_clock_skews=clock_skew,
         )

@@ -216,6 +216,14 @@ def print_summary(
         ))
     else:
         lines.insert(4, "frame: relative (no anchors): maps and tracks in an arbitrary rigid frame")
+    clocks = summary.get("clocks") or {}
+    if clocks.get("rounds_scored"):  # [clocks] not ideal: the station's estimate against the true clocks
+        head |= {f"clock_{k}": v for k, v in clocks.items()}
+        lines.append(
+            f"clocks (gauge-free RMS over the nodes, {int(clocks['rounds_scored'])} rounds scored): offset error median "
+            f"{fmt(clocks['offset_err_median_ns'])} ns, round 10 {fmt(clocks['offset_err_round10_ns'])} ns; skew error "
+            f"median {fmt(clocks['skew_err_median_ppm'], 5)} ppm, round 10 {fmt(clocks['skew_err_round10_ppm'], 5)} ppm"
+        )
     link_head = link_totals(rounds, summary.get("network", {}))
     head |= {f"link_{k}" if not k.startswith("link_") else k: v for k, v in link_head.items()}
     if math.isfinite(link_head["link_rate_bps"]):

@@ -90,7 +90,10 @@ class RoundOutcome:
     ``clock_*`` (``[clocks]`` not ideal, issue 15): the round's clock estimate
     (:class:`localization.clocks.ClockEstimate`: every node's offset and skew at the
     round's start, mean-zero gauge, and their σ), the RMS of its offset σ (ns) and skew σ
-    (ppm), and the two-way pairs it used; NaN / None / 0 with ideal clocks.
+    (ppm), and the two-way pairs it used; NaN / None / 0 with ideal clocks. Scored against
+    the simulation-only clock truth (``SWARM_CLOCK_TRUTH_SIM_ONLY``), gauge-free over the
+    nodes: ``clock_offset_err_ns`` (RMS) and ``clock_skew_err_ppm`` (:func:`clock_scores`
+    sums them up over a run).
     ``path`` is how the round was localized (issue 18): ``"warm"`` (from the tracks'
     prediction, :func:`localization.warm.warm_localize`), ``"cold"`` (``localize``: no
     live tracks, ``[localization] warm = false``, anchors) or ``"fallback: <reason>"``
@@ -138,6 +141,8 @@ class RoundOutcome:
     clock_offset_std_ns: float = math.nan
     clock_skew_std_ppm: float = math.nan
     clock_pairs: int = 0
+    clock_offset_err_ns: float = math.nan
+    clock_skew_err_ppm: float = math.nan
     clocks: Any = None
     uplink_uavs: int = 0
     path: str = ""
@@ -172,6 +177,8 @@ class RoundOutcome:
                 rmse += f"  tracked {self.rmse_track_m:7.3f} m"
         if self.frame == "ned" and math.isfinite(self.rmse_ned_m):
             rmse += f"  NED rmse {self.rmse_ned_m:6.3f} m crlb {self.crlb_ned_m:6.3f} m"
+        if math.isfinite(self.clock_offset_err_ns):
+            rmse += f"  clock {self.clock_offset_err_ns:6.3f} ns {self.clock_skew_err_ppm:.5f} ppm"
         late = "" if self.complete else ("  (timed out)" if self.timed_out else "  (incomplete)")
         path = f"  {self.path.split(':')[0]}" if self.path else ""
         return f"{head}{counts}{rmse}  latency {1e3 * self.latency_s.get('total', math.nan):7.1f} ms{path}{late}"
@@ -224,10 +231,39 @@ class StationSummary:
             "security": self.security,
             "paths": self.paths,
             "network": self.network,
+            "clocks": clock_scores([
+                {"clock_offset_err_ns": r.clock_offset_err_ns, "clock_skew_err_ppm": r.clock_skew_err_ppm}
+                for r in self.rounds
+            ]),
         }
         tmp = Path(f"{path}.tmp")
         tmp.write_text(json.dumps(data, indent=1, default=_json_default))
         tmp.replace(path)
+
+
+def clock_scores(rounds: list[dict[str, Any]], *, at_round: int = 10) -> dict[str, float]:
+    """The clock estimate's errors over a run's rounds (``RoundOutcome`` dicts): median over
+    the scored rounds, and at the ``at_round``-th scored round (NaN if fewer; issue 15)."""
+    scored = [r for r in rounds if math.isfinite(r.get("clock_offset_err_ns", math.nan))]
+    nth = scored[at_round - 1] if len(scored) >= at_round else None
+    return {
+        "rounds_scored": float(len(scored)),
+        "offset_err_median_ns": float(np.median([r["clock_offset_err_ns"] for r in scored])) if scored else math.nan,
+        "skew_err_median_ppm": float(np.median([r["clock_skew_err_ppm"] for r in scored])) if scored else math.nan,
+        f"offset_err_round{at_round}_ns": nth["clock_offset_err_ns"] if nth else math.nan,
+        f"skew_err_round{at_round}_ppm": nth["clock_skew_err_ppm"] if nth else math.nan,
+    }
+
+
+def _score_clocks(out: RoundOutcome, rnd: AssembledRound, est: Any) -> None:
+    """The round's clock estimate against the simulation-only true clocks, gauge-free."""
+    from localization.clocks import gauge_free_rms
+
+    if rnd.truth_clock_offsets_s is None:
+        return
+    n = min(len(est.offsets_s), len(rnd.truth_clock_offsets_s))
+    out.clock_offset_err_ns = gauge_free_rms(est.offsets_s[:n], rnd.truth_clock_offsets_s[:n]) * 1e9
+    out.clock_skew_err_ppm = gauge_free_rms(est.skews[:n], rnd.truth_clock_skews[:n]) * 1e6
 
 
 def _json_default(obj: Any) -> Any:
@@ -411,6 +447,8 @@ class RoundProcessor:
         out.latency_s["track"] = time.perf_counter() - t_loc
         if self.on_uplink is not None and self.tracker is not None:
             self._uplink(out, rnd, res, update)
+        if self.on_uplink is not None and out.clocks is not None and out.clock_pairs:
+            self._uplink_clocks(out, rnd)
         # Scoring and recording use the truth, which a peer sends too: never fatal.
         try:
             self._score(out, rnd, res)
@@ -553,6 +591,7 @@ class RoundProcessor:
             return correct_ranges(ranges, slots, (last.offsets_s + last.skews * (t - last.t_s))[:n], last.skews[:n]), sigma
         est = self.clocks.update(t, ranges, slots, sigma)
         out.clocks, out.clock_pairs = est, est.pairs
+        _score_clocks(out, rnd, est)
         out.clock_offset_std_ns = float(np.sqrt(np.mean(est.offset_std_s[:n] ** 2))) * 1e9
         out.clock_skew_std_ppm = float(np.sqrt(np.mean(est.skew_std[:n] ** 2))) * 1e6
         return correct_ranges(ranges, slots, est.offsets_s[:n], est.skews[:n]), sigma
@@ -658,6 +697,21 @@ class RoundProcessor:
                 self.event(rnd.round, "frame relative (no anchors): no positions sent to the swarm", level="info")
             return
         out.uplink_uavs = int(sum(int((m.status != 3).sum()) for m in msgs))
+        self.on_uplink(msgs)
+
+    def _uplink_clocks(self, out: RoundOutcome, rnd: AssembledRound) -> None:
+        """Send the round's clock estimate to the swarm (``SWARM_CLOCK_ESTIMATE``): its shared
+        time base, in either frame (issue 15)."""
+        from mavlink_bridge.messages import encode_clock_estimate
+
+        est = out.clocks
+        try:
+            msgs = encode_clock_estimate(
+                rnd.round, out.sim_time_s, est.offsets_s, est.offset_std_s, est.skews, est.skew_std,
+            )
+        except SwarmlocError as exc:
+            self.event(rnd.round, f"clock uplink: {exc}")
+            return
         self.on_uplink(msgs)
 
     def _resolve(self, res: Any, rnd: AssembledRound, t: float) -> tuple[np.ndarray, np.ndarray] | None:

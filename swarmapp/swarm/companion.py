@@ -17,6 +17,13 @@ only if it is also
   epoch changes;
 - **placed**: status not ``lost`` — ``lost``.
 
+Time as a by-product (issue 15): the station also sends every node's clock estimate
+(``SWARM_CLOCK_ESTIMATE``, signed like the positions). :class:`SharedTime` keeps each
+UAV's latest one and turns the UAV's own clock into the swarm's shared time: its clock
+minus the estimated offset, carried forward with the estimated skew. In simulation it
+scores that against the true clocks: only differences are observable, so the error is
+gauge-free (relative between the UAVs).
+
 Keys: :func:`station_key` reads the link key from the key file given to the swarm; it is
 the one place to plug in a key store with per-UAV keys.
 """
@@ -35,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from mavlink_bridge.autopilot import MODES, AutopilotLink, NavFix, encode_fix
-from mavlink_bridge.messages import NAV_STATUS, NavEstimate
+from mavlink_bridge.messages import NAV_STATUS, ClockEstimate, NavEstimate
 from swarmloc.errors import ConfigError
 
 __all__ = [
@@ -43,6 +50,7 @@ __all__ = [
     "Companion",
     "CompanionOptions",
     "Companions",
+    "SharedTime",
     "check_tlog_dir",
     "parse_autopilot",
     "station_key",
@@ -234,6 +242,58 @@ class Companions:
             c.link.close()
 
 
+class SharedTime:
+    """Each UAV's share of the swarm's time base, from ``SWARM_CLOCK_ESTIMATE`` (module docstring).
+
+    Parameters
+    ----------
+    uavs : int
+        UAVs 0 .. uavs-1 (the estimate's beacons are not kept).
+    """
+
+    def __init__(self, uavs: int) -> None:
+        self.uavs = int(uavs)
+        self.latest: dict[int, tuple[float, float, float]] = {}  # uav -> (time_s, offset_s, skew)
+        self.errors: dict[int, dict[int, float]] = {}  # round -> uav -> shared time − true time [s]
+        self.received = 0
+
+    def shared_time(self, uav: int, local_s: float) -> float:
+        """UAV ``uav``'s shared time when its own clock reads ``local_s``: with the estimate
+        θ(t) = offset + skew·(t − t0), local = t + θ(t) solved for t."""
+        t0, off, skew = self.latest[uav]
+        return (local_s - off + skew * t0) / (1.0 + skew)
+
+    def take(self, est: ClockEstimate, now_s: float, true_offsets_s: np.ndarray | None = None) -> None:
+        """Keep ``est``'s entries (newer than the ones held); with the nodes' true offsets at
+        ``now_s`` (simulation), score each UAV's shared time then."""
+        self.received += 1
+        for k, uav in enumerate(est.ids.tolist()):
+            if uav >= self.uavs or (uav in self.latest and self.latest[uav][0] > est.time_s):
+                continue
+            self.latest[uav] = (est.time_s, float(est.offsets_s[k]), float(est.skews[k]))
+            if true_offsets_s is not None and uav < len(true_offsets_s):
+                local = now_s + float(true_offsets_s[uav])
+                self.errors.setdefault(est.round, {})[uav] = self.shared_time(uav, local) - now_s
+
+    def report(self, *, at_round: int = 10) -> dict[str, Any]:
+        """Per round the gauge-free RMS of the UAVs' shared-time errors [ns]; their median,
+        the ``at_round``-th round's and the last's."""
+        rms = []
+        for r in sorted(self.errors):
+            e = np.array(list(self.errors[r].values()))
+            if e.size >= 2:
+                rms.append((r, float(np.sqrt(np.mean((e - e.mean()) ** 2))) * 1e9, e.size))
+        out: dict[str, Any] = {"estimates_received": self.received, "uavs": len(self.latest), "rounds_scored": len(rms)}
+        if rms:
+            out |= {
+                "error_median_ns": float(np.median([x for _, x, _ in rms])),
+                f"error_round{at_round}_ns": rms[at_round - 1][1] if len(rms) >= at_round else math.nan,
+                "error_last_ns": rms[-1][1],
+                "per_round": [{"round": r, "error_ns": x, "uavs": n} for r, x, n in rms],
+            }
+        return out
+
+
 class ClosedLoop:
     """The swarm process's side of the loop: uplink → companions → (simulated) autopilots.
 
@@ -258,6 +318,7 @@ class ClosedLoop:
         self.uplink: Counter[str] = Counter()
         self.ages_s: list[float] = []  # uplink latency: arrival on the swarm clock − estimate time
         self.last_uplink_s: float | None = None
+        self.shared_time = SharedTime(scenario.size)
 
     def sink(self, uav: int) -> Callable[[bytes], None]:
         """The simulated autopilot's serial port: bytes → decoded ODOMETRY → its filter."""
@@ -286,9 +347,19 @@ class ClosedLoop:
         if self.companions is not None:
             self.companions.handle(msg, now_s)
 
+    def on_clock(self, msg: ClockEstimate, now_s: float, true_offsets_s: np.ndarray | None = None) -> None:
+        """An authenticated ``SWARM_CLOCK_ESTIMATE`` at swarm time ``now_s`` (and, in simulation,
+        every node's true clock offset then): each UAV's shared time (:class:`SharedTime`)."""
+        self.uplink["clock_received"] += 1
+        if now_s >= self.dies_at:
+            return
+        self.shared_time.take(msg, now_s, true_offsets_s)
+
     def report(self, node: Any, link: Any = None) -> dict[str, Any]:
-        """Onboard and flight errors over the run, and what the companions did."""
+        """Onboard and flight errors over the run, the shared time, and what the companions did."""
         out: dict[str, Any] = {"uplink": dict(self.uplink)}
+        if self.shared_time.received:
+            out["shared_time"] = self.shared_time.report()
         if link is not None:
             out["link"] = {k: getattr(link, k) for k in ("accepted", "bad_signature", "replayed", "unsigned", "stale", "invalid")}
         if self.ages_s:
@@ -350,6 +421,14 @@ class ClosedLoop:
             print(f"uplink: {dict(self.uplink)}{age}; companions: {rep.get('companions', {})}", flush=True)
         if "coasting" in rep:
             print(f"status: {rep['coasting']}", flush=True)
+        shared = rep.get("shared_time", {})
+        if shared.get("rounds_scored"):
+            print(
+                f"shared time (SWARM_CLOCK_ESTIMATE, {shared['rounds_scored']} rounds, {shared['uavs']} UAVs): "
+                f"gauge-free RMS error between the UAVs' clocks median {shared['error_median_ns']:.3f} ns, "
+                f"round 10 {shared['error_round10_ns']:.3f} ns, last {shared['error_last_ns']:.3f} ns",
+                flush=True,
+            )
         if self.summary_path:
             Path(self.summary_path).write_text(json.dumps(rep, indent=1))
 

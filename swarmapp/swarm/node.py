@@ -4,7 +4,11 @@ Every polling round the swarm moves to the round's time, every UAV transmits one
 OTFS frame and the others range it (:func:`scenarios.air.poll_round`); the relay
 then sends the links its ``[reporting]`` policy chooses (:mod:`scenarios.reporting`;
 default all) to the ground station as ``SWARM_RANGE_REPORT`` (or ``SWARM_RANGE_COMPACT``) chunks, the
-simulation-only ``SWARM_TRUTH_SIM_ONLY`` chunks and one ``SWARM_ROUND_END``.
+simulation-only ``SWARM_TRUTH_SIM_ONLY`` chunks (with ``[clocks]`` not ideal, also the
+true clocks in ``SWARM_CLOCK_TRUTH_SIM_ONLY``) and one ``SWARM_ROUND_END``. With
+``[clocks] model = "tcxo"`` every node keeps its own clock (:class:`scenarios.clocks.ClockModel`,
+advanced to each round's time) and the reported ranges are one-way pseudo-ranges
+(docs/clocks.md).
 The scenario's ``[network]`` packet loss drops packets of the round (reports,
 truth and the round end alike) before they reach the socket; HEARTBEATs are not
 subject to it. The link has a rate (``[network].link_rate_bps``): the relay paces a
@@ -127,15 +131,10 @@ class SwarmNode:
 
     def __init__(self, scenario: Any, *, faults: SwarmFaults | None = None, flight: Any = None) -> None:
         from scenarios.air import BaroModel, PacketLossModel
+        from scenarios.clocks import ClockModel
         from scenarios.motion import SwarmMotion
         from scenarios.reporting import LinkReporter
 
-        if scenario.clocks.model != "ideal":  # issue 15: the wire has no signed pseudo-range yet
-            raise ConfigError(
-                "[clocks].model must be 'ideal' in a live run: SWARM_RANGE.range (uint32 mm >= 0) cannot "
-                f"carry the negative one-way pseudo-ranges clock offsets give; got {scenario.clocks.model!r} "
-                "(experiment clocks runs it; docs/clocks.md)"
-            )
         self.scenario = scenario
         self.faults = faults or SwarmFaults()
         for uav, _, _ in self.faults.silent:
@@ -146,6 +145,8 @@ class SwarmNode:
         self.loss = PacketLossModel.from_scenario(scenario)
         self.baro = BaroModel.from_scenario(scenario)
         self.reporter = LinkReporter.from_scenario(scenario)  # [reporting]: which links are sent
+        # [clocks]: every node's own clock (issue 15); None with ideal clocks (nothing changes)
+        self.clocks = ClockModel.from_scenario(scenario)
         self.period_s = float(scenario.rounds.period_s)
         self._cache: dict[int, SentRound] = {}
         self.flight = flight  # scenarios.autopilot.FlightSim: the UAVs' autopilots (None: none)
@@ -176,10 +177,15 @@ class SwarmNode:
         pos, vel = world_state(self.scenario, box_p, box_v)
         # each link at its transmitter's slot in the order SWARM_POLL announced
         timed = self.scenario.ranging.timing == "timed"
+        clock: dict[str, Any] = {}
+        if self.clocks is not None:  # each link time-stamped on its receiver's clock: pseudo-ranges
+            self.clocks.advance(t_round)
+            clock = {"clock_offsets_s": self.clocks.offsets_s, "clock_skews": self.clocks.skews}
         meas = poll_round(
             self.scenario, pos, vel, self.air_rng,
             silent=self.faults.silent_mask(round_idx, self.scenario.nodes),
             slot_s=slot_times(round_idx, len(pos), frame_seconds(self.scenario)) if timed else None,
+            **clock,
         )
         ranging_s = time.perf_counter() - t0
         ranges = meas.ranges
@@ -190,7 +196,9 @@ class SwarmNode:
             round_idx, ranges, meas.doppler_hz, meas.snr_db, meas.quality.astype(np.uint8),
             message=self.reporter.message,
         )
-        truth = messages.encode_truth(round_idx, pos, vel, t_round)
+        truth: list[Any] = messages.encode_truth(round_idx, pos, vel, t_round)
+        if self.clocks is not None:  # the true clocks at the round's start, for scoring only
+            truth += messages.encode_clock_truth(round_idx, self.clocks.offsets_s, self.clocks.skews)
         size = self.scenario.size
         baro = [] if self.baro is None else messages.encode_baro(round_idx, self.baro.read(t_round, pos[:size]))
         end = messages.round_end(round_idx, meas.size, reports, truth, sim_time_s=t_round)
@@ -278,8 +286,9 @@ def link_summary(links: list[RoundLink], *, rate_bps: float, period_s: float) ->
 
 def _send_round(endpoint: Any, packets: list[Any], *, period_s: float, drop: bool) -> Any:
     """Truth beside the link, then the round's link packets paced (cut at one period with ``drop``)."""
-    truth = [p for p in packets if isinstance(p, messages.Truth)]
-    link = [p for p in packets if not isinstance(p, messages.Truth)]
+    sim_only = messages.Truth | messages.ClockTruth
+    truth = [p for p in packets if isinstance(p, sim_only)]
+    link = [p for p in packets if not isinstance(p, sim_only)]
     if truth:
         endpoint.send_paced(truth, paced=False)
     pacer = getattr(endpoint, "pacer", None)
@@ -302,13 +311,16 @@ def run_swarm(
     keys: Any = None,
     node: SwarmNode | None = None,
     on_uplink: Any = None,
+    on_clock: Any = None,
 ) -> str:
     """Run rounds ``start_round`` .. ``rounds - 1`` over ``endpoint``; return why it stopped.
 
     ``keys`` (a :class:`mavlink_bridge.keystore.StoreWatcher`) is asked before every
     round whether the key store was rotated; a new generation signs from the first round
     boundary ``ROTATION_DELAY_S`` after it was seen. ``on_uplink(msg, swarm_time_s)`` gets
-    every authenticated ``SWARM_NAV_ESTIMATE`` (the companions, :mod:`swarmapp.swarm.companion`).
+    every authenticated ``SWARM_NAV_ESTIMATE`` (the companions, :mod:`swarmapp.swarm.companion`),
+    ``on_clock(msg, swarm_time_s, true_offsets_s)`` every ``SWARM_CLOCK_ESTIMATE`` (with the
+    nodes' true clock offsets then; None with ideal clocks).
 
     The round's link packets go through the endpoint's pacer (``endpoint.pacer``, the
     scenario's ``[network].link_rate_bps``); a round that needs more airtime than its
@@ -345,6 +357,10 @@ def run_swarm(
                 # the swarm clock: the latest round's sim time, run on by the wall clock
                 # up to the next round's (a swarm running late does not outrun its rounds)
                 on_uplink(msg, node.motion.t_s + min(node.period_s, time.monotonic() - round_wall))
+            elif isinstance(msg, messages.ClockEstimate) and on_clock is not None:
+                now_s = node.motion.t_s + min(node.period_s, time.monotonic() - round_wall)
+                clocks = node.clocks
+                on_clock(msg, now_s, None if clocks is None else clocks.offsets_at(now_s - clocks.t_s))
         if heard_station and time.monotonic() - last_heard > peer_timeout_s:
             reason = f"the ground station went silent (nothing for {peer_timeout_s:g} s)"
             log.warning("swarm: %s; stopping", reason)
@@ -525,6 +541,7 @@ def run_node(opts: SwarmOptions) -> int:
             keys=watcher,
             node=SwarmNode(scenario, faults=opts.faults, flight=loop.flight),
             on_uplink=loop.on_uplink,
+            on_clock=loop.on_clock,
             on_round=on_round,
         )
         stats = endpoint.stats
