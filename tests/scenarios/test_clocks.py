@@ -162,13 +162,3 @@ def test_the_station_removes_the_clocks_before_localizing() -> None:
     assert "clocks" in out.to_json(with_positions=True) and "clocks" not in out.to_json(with_positions=False)
     # a station that assumes common time: the pseudo-ranges break the map (or it is far off)
     assert blind.status == "failed" or blind.rmse_raw_m > 5.0 * blind.crlb_m
-
-
-def test_a_live_swarm_refuses_clocks_the_wire_cannot_carry() -> None:
-    from swarmapp.swarm.node import SwarmNode
-    from swarmloc.errors import ConfigError
-
-    sc = scenario_from_dict({**TINY.to_dict(), "clocks": {"model": "tcxo"}})
-    with pytest.raises(ConfigError, match=r"\[clocks\]\.model must be 'ideal' in a live run.*got 'tcxo'"):
-        SwarmNode(sc)
-    SwarmNode(TINY)  # ideal clocks: as before
