@@ -276,7 +276,7 @@ def _fill_reports(rec: np.ndarray, objs: Sequence[RangeReport]) -> None:
 
 def _fill_compact(rec: np.ndarray, objs: Sequence[CompactReport]) -> None:
     rows, cols = _fill_report_header(rec, objs)
-    links = rec["links"].view(COMPACT_LINK)  # (n, 49): the packed links, in place
+    links = rec["links"].view(COMPACT_LINK)  # (n, 48): the packed links, in place
     links["tx"][rows, cols] = np.concatenate([o.tx for o in objs])
     base = np.fromiter((compact_base_mm(o.range_m) for o in objs), dtype=np.int64, count=len(objs))
     rec["range_base"] = base
@@ -507,7 +507,7 @@ def _decode_compact(rec: np.ndarray) -> list[CompactReport | ProtocolError]:
     n = rec.shape[0]
     count = rec["count"].astype(np.int64)
     rx = rec["rx"].astype(np.int64)
-    links = np.ascontiguousarray(rec["links"]).view(COMPACT_LINK)  # (n, 49)
+    links = np.ascontiguousarray(rec["links"]).view(COMPACT_LINK)  # (n, 48)
     checks = _link_checks(count, rx, links["tx"].astype(np.int64), LINKS_PER_COMPACT)
     bad_header = checks["count"] | checks["rx"] | checks["tx"] | checks["self"] | checks["dup"]
     base = rec["range_base"].astype(np.int64)

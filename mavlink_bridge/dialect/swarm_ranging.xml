@@ -9,8 +9,14 @@
   UAV ids are uint16 payload fields, independent of the MAVLink system id, so a swarm
   may have up to 65535 members (id 65535 is reserved as "no UAV").
 
-  Every custom payload is at most 254 bytes (limit 255), so a signed packet is at most
-  10 (header) + 254 + 2 (CRC) + 13 (signature) = 279 bytes.
+  Every custom payload is at most 253 bytes (limit 255), so a signed packet is at most
+  10 (header) + 253 + 2 (CRC) + 13 (signature) = 278 bytes.
+
+  Ranges are one-way pseudo-ranges: without a common clock (issue 15) a range is the
+  distance plus c (offset_rx - offset_tx), negative or far beyond the distance (1 us =
+  300 m). Both range reports therefore count their ranges from a signed per-message
+  range_base; SWARM_CLOCK_TRUTH_SIM_ONLY carries the true clocks (simulation only) and
+  SWARM_CLOCK_ESTIMATE the station's estimate back to the swarm (its shared time base).
 
   Array fields are used as variable-length lists: "count" says how many leading
   entries are valid; the rest are zero and MAVLink 2 trims trailing zero bytes off
