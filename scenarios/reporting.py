@@ -23,6 +23,10 @@ The relay measures every link in radio range (:class:`scenarios.air.RoundMeasure
     3. every other measured pair;
     4. the second direction of the pairs taken.
 
+    With the nodes' own clocks (``[clocks]`` not ideal) a pair measured both ways is
+    taken with both directions or not at all: the clocks show only in the difference of
+    a pair's two directions, so one-way pairs would leave the station blind to them.
+
     A link is taken if its bytes still fit: one link costs ``per_link`` bytes in a
     receiver's open packet, a new packet's overhead when it opens one. A pair's direction
     is the one that costs less (an open packet), else the receiver with fewer links: never
@@ -301,6 +305,7 @@ def select_budget(
     signed: bool,
     k: int,
     by: str = "range",
+    two_way: bool = False,
 ) -> np.ndarray:
     """The links that fit ``budget_bytes`` of report packets, rigid first (module docstring).
 
@@ -318,6 +323,11 @@ def select_budget(
         Each UAV's best pairs taken before the rest (tier 2).
     by : {"range", "snr"}
         What "best" means.
+    two_way : bool
+        Take both directions of a pair measured both ways together (tiers 0-3), never one
+        alone: the nodes' own clocks (``[clocks]`` not ideal) are seen only in the
+        difference of a pair's two directions (docs/clocks.md), so a one-way pair would
+        leave them unobservable. Pairs measured one way only are still taken.
 
     Returns
     -------
@@ -345,6 +355,15 @@ def select_budget(
         if left < per:
             break
         ij, ji = avail_l[i][j], avail_l[j][i]  # (rx = i, tx = j) and (rx = j, tx = i)
+        if two_way and ij and ji:  # both directions or neither
+            both = cost(i) + cost(j)  # two receivers: each its own packet
+            if both <= left:
+                chosen[i, j] = chosen[j, i] = True
+                taken += [(i, j), (j, i)]
+                count[i] += 1
+                count[j] += 1
+                left -= both
+            continue
         if ij and ji:
             # the cheaper direction, else the receiver with fewer links; never the shorter
             # range of the two (that would report min(r_ij, r_ji), biased by -σ/√π)
@@ -408,21 +427,29 @@ class LinkReporter:
         The report message the relay sends (the budget is counted in its packets).
     signed : bool
         Whether the packets are signed (13 bytes each, counted in the budget).
+    two_way : bool
+        ``budget`` only: both directions of a pair together (:func:`select_budget`); the
+        scenario's reporter sets it when its clocks are not ideal.
     """
 
-    def __init__(self, *, policy: str, k: int, by: str, budget_bytes: int, message: str, signed: bool) -> None:
+    def __init__(
+        self, *, policy: str, k: int, by: str, budget_bytes: int, message: str, signed: bool, two_way: bool = False,
+    ) -> None:
         self.policy, self.k, self.by = policy, int(k), by
         self.budget_bytes, self.message, self.signed = int(budget_bytes), message, bool(signed)
+        self.two_way = bool(two_way)
         self.fmt = REPORT_FORMATS[message]
         self.warned = False
 
     @classmethod
     def from_scenario(cls, scenario: object) -> LinkReporter:
-        """The reporter of ``scenario.reporting``, signed as ``scenario.network.signing``."""
+        """The reporter of ``scenario.reporting``, signed as ``scenario.network.signing``, both
+        directions of a pair together when ``scenario.clocks`` are not ideal."""
         spec = scenario.reporting  # type: ignore[attr-defined]
         return cls(
             policy=spec.policy, k=spec.k, by=spec.by, budget_bytes=spec.budget_bytes,
             message=spec.report_message, signed=scenario.network.signing,  # type: ignore[attr-defined]
+            two_way=scenario.clocks.model != "ideal",  # type: ignore[attr-defined]
         )
 
     def select(self, ranges: np.ndarray, snr_db: np.ndarray) -> np.ndarray | None:
@@ -434,7 +461,7 @@ class LinkReporter:
         else:
             mask = select_budget(
                 ranges, snr_db, budget_bytes=self.budget_bytes, fmt=self.fmt, signed=self.signed,
-                k=self.k, by=self.by,
+                k=self.k, by=self.by, two_way=self.two_way,
             )
         if not self.warned:
             self._check_rigid(ranges, mask)

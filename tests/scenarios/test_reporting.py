@@ -220,3 +220,19 @@ def test_the_budget_fits_the_real_packets_of_pseudo_ranges(rng, key):
         reps = messages.encode_round(0, np.where(mask, pseudo, np.inf), None, snr, message="compact")
         packets = framing.PacketEncoder(system_id=1, component_id=1, key=key).encode(reps)
         assert budget - 60 < sum(len(p) for p in packets) <= budget
+
+
+def test_with_clocks_the_budget_takes_pairs_both_ways(rng):
+    pseudo, snr = _pseudo_round(rng, L=120)
+    measured = np.isfinite(pseudo) & ~np.eye(len(pseudo), dtype=bool)
+    fmt = REPORT_FORMATS["compact"]
+    one = reporting.select_budget(pseudo, snr, budget_bytes=7_000, fmt=fmt, signed=True, k=8)
+    two = reporting.select_budget(pseudo, snr, budget_bytes=7_000, fmt=fmt, signed=True, k=8, two_way=True)
+    both_measured = measured & measured.T
+    assert (one & one.T).sum() < 0.1 * one.sum()  # without clocks: one direction first
+    assert np.array_equal(two[both_measured], two.T[both_measured])  # with them: both, or neither
+    assert (two & two.T).sum() > 0.9 * two.sum()
+    assert report_bytes(two, fmt, signed=True, ranges=pseudo) <= 7_000
+    assert graph_stats(two).components == 1
+    sc = scenario_from_dict({"reporting": {"policy": "budget"}, "clocks": {"model": "tcxo"}})
+    assert LinkReporter.from_scenario(sc).two_way and not LinkReporter.from_scenario(scenario_from_dict({})).two_way
