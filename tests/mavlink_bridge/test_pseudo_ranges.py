@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import itertools
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
+import pymavlink
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -216,3 +221,94 @@ def test_a_clock_offset_beyond_a_second_on_the_wire_is_rejected(mavmod):
     )
     with pytest.raises(ProtocolError, match=r"SWARM_CLOCK_TRUTH_SIM_ONLY\.offset must be within \+-1000000000000 ps"):
         codec.from_mavlink(msg)
+
+
+C_PROGRAM = r"""
+#include <stdio.h>
+#include <inttypes.h>
+#include "swarm_ranging/mavlink.h"
+/* Decode every SWARM_RANGE_REPORT and SWARM_CLOCK_TRUTH_SIM_ONLY on stdin, print their fields,
+   and send each back re-encoded (unsigned) by the C library, hex, one packet a line. */
+static void send(mavlink_message_t *out) {
+    uint8_t wire[MAVLINK_MAX_PACKET_LEN];
+    uint16_t len = mavlink_msg_to_send_buffer(wire, out);
+    printf("P ");
+    for (int b = 0; b < len; b++) printf("%02x", wire[b]);
+    printf("\n");
+}
+int main(void) {
+    static unsigned char buf[1 << 16];
+    size_t n = fread(buf, 1, sizeof buf, stdin);
+    mavlink_message_t msg, out;
+    mavlink_status_t status;
+    int seen = 0;
+    for (size_t i = 0; i < n; i++) {
+        if (!mavlink_parse_char(MAVLINK_COMM_0, buf[i], &msg, &status)) continue;
+        if (msg.msgid == MAVLINK_MSG_ID_SWARM_RANGE_REPORT) {
+            mavlink_swarm_range_report_t r;
+            mavlink_msg_swarm_range_report_decode(&msg, &r);
+            printf("R %u %u %u %d", r.rx, r.chunk, r.count, r.range_base);
+            for (int k = 0; k < r.count; k++) printf(" %u:%u", r.tx[k], r.range[k]);
+            printf("\n");
+            mavlink_msg_swarm_range_report_encode(7, 3, &out, &r);
+        } else if (msg.msgid == MAVLINK_MSG_ID_SWARM_CLOCK_TRUTH_SIM_ONLY) {
+            mavlink_swarm_clock_truth_sim_only_t c;
+            mavlink_msg_swarm_clock_truth_sim_only_decode(&msg, &c);
+            printf("T %u %u", c.chunk, c.count);
+            for (int k = 0; k < c.count; k++) printf(" %u:%" PRId64, c.ids[k], c.offset[k]);
+            printf("\n");
+            mavlink_msg_swarm_clock_truth_sim_only_encode(7, 3, &out, &c);
+        } else continue;
+        send(&out);
+        seen++;
+    }
+    return seen ? 0 : 1;
+}
+"""
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
+def test_the_c_library_reads_and_writes_range_bases_and_clock_truth(tmp_path, rng, key):
+    xml_dir = tmp_path / "xml"
+    xml_dir.mkdir()
+    shutil.copyfile(dialect.XML_PATH, xml_dir / dialect.XML_PATH.name)
+    for name in ("common.xml", "standard.xml", "minimal.xml"):
+        shutil.copyfile(Path(pymavlink.__file__).parent / "dialects" / "v20" / name, xml_dir / name)
+    gen = subprocess.run(
+        [sys.executable, "-m", "pymavlink.tools.mavgen", "--lang=C", "--wire-protocol=2.0",
+         f"--output={tmp_path / 'c'}", str(xml_dir / dialect.XML_PATH.name)],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert gen.returncode == 0, gen.stderr[-2000:]
+    (tmp_path / "prog.c").write_text(C_PROGRAM)
+    cc = subprocess.run(["cc", "-O0", "-I", str(tmp_path / "c"), "-o", str(tmp_path / "prog"), str(tmp_path / "prog.c")],
+                        capture_output=True, text=True, timeout=300)
+    assert cc.returncode == 0, cc.stderr[-2000:]
+    L = 30
+    theta = rng.normal(0.0, 1e-6, L)
+    pseudo = rng.uniform(0.0, 900.0, (L, L)) + C * (theta[:, None] - theta[None, :])
+    reps = [r for r in messages.encode_round(2, pseudo, None, np.full((L, L), 9.0)) if r.rx in (0, 5)]
+    reps.append(messages.encode_round(2, np.abs(pseudo))[1])  # ranges >= 0: base 0, the extension trimmed
+    truth = messages.encode_clock_truth(2, theta, np.zeros(L))[:1]
+    packets = framing.PacketEncoder(system_id=1, component_id=191, key=key).encode([*reps, *truth])
+    run = subprocess.run([str(tmp_path / "prog")], input=b"".join(packets), capture_output=True, timeout=30)
+    assert run.returncode == 0, run.stderr
+    lines = run.stdout.decode().splitlines()
+    decoded = [ln.split() for ln in lines if ln[0] in "RT"]
+    back = [bytes.fromhex(ln[2:]) for ln in lines if ln.startswith("P ")]
+    assert len(decoded) == len(back) == len(reps) + 1
+    for fields, rep in zip(decoded[: len(reps)], reps, strict=True):
+        base = int(fields[4])
+        fin = rep.range_m[np.isfinite(rep.range_m)]
+        assert base == (int(np.floor(fin.min() * 1e3)) if fin.min() < 0 else 0)
+        links = np.array([[int(v) for v in f.split(":")] for f in fields[5:]])
+        assert links[:, 0].tolist() == rep.tx.tolist()
+        np.testing.assert_allclose((base + links[:, 1]) / 1e3, rep.range_m, atol=5e-4 + 1e-9, rtol=0)
+    assert [f.split(":")[1] for f in decoded[-1][3:]] == [str(round(t * 1e12)) for t in truth[0].offsets_s]
+    # what the C library wrote, our decoder reads as the same messages (and the trimmed one as trimmed)
+    ours = framing.PacketDecoder().feed_many(back)
+    assert len(ours) == len(reps) + 1
+    for a, b in zip(ours[: len(reps)], reps, strict=True):
+        assert np.array_equal(a.tx, b.tx) and np.abs(a.range_m - b.range_m).max() <= 5e-4 + 1e-9
+    assert len(back[len(reps) - 1]) <= 10 + codec.report_payload_bytes("full", len(reps[-1].tx)) + 2  # no base sent
+    assert np.abs(ours[-1].offsets_s - truth[0].offsets_s).max() <= 0.5e-12 + 1e-18
