@@ -266,6 +266,18 @@ def _score_clocks(out: RoundOutcome, rnd: AssembledRound, est: Any) -> None:
     out.clock_skew_err_ppm = gauge_free_rms(est.skews[:n], rnd.truth_clock_skews[:n]) * 1e6
 
 
+def _with_clock_sigma(sigma: Any, offset_std_s: np.ndarray, n: int) -> np.ndarray:
+    """A corrected link's σ widened by its clock correction's: c·√(σθ_rx² + σθ_tx²), the
+    marginals' sum (an upper bound: neighbours' errors are positively correlated). Some
+    ns in a round-0 estimate of a sparse swarm (a metre); ~0.15 ns (< 1 % of a 0.5 m
+    σ) once the clocks have converged."""
+    from otfs import SPEED_OF_LIGHT
+
+    var = np.where(np.isfinite(offset_std_s), offset_std_s, 0.0) ** 2
+    clock_m2 = SPEED_OF_LIGHT**2 * (var[:, None] + var[None, :])
+    return np.sqrt(np.broadcast_to(np.asarray(sigma, dtype=np.float64) ** 2, (n, n)) + clock_m2)
+
+
 def _json_default(obj: Any) -> Any:
     if isinstance(obj, np.integer):
         return int(obj)
@@ -594,7 +606,8 @@ class RoundProcessor:
         _score_clocks(out, rnd, est)
         out.clock_offset_std_ns = float(np.sqrt(np.mean(est.offset_std_s[:n] ** 2))) * 1e9
         out.clock_skew_std_ppm = float(np.sqrt(np.mean(est.skew_std[:n] ** 2))) * 1e6
-        return correct_ranges(ranges, slots, est.offsets_s[:n], est.skews[:n]), sigma
+        corrected = correct_ranges(ranges, slots, est.offsets_s[:n], est.skews[:n])
+        return corrected, _with_clock_sigma(sigma, est.offset_std_s[:n], n)
 
     def _drop_contradicted(self, rnd: AssembledRound, ranges: np.ndarray, sigma: Any) -> tuple[np.ndarray, Any]:
         """The round without the reports of UAVs that most of their two-way peers
