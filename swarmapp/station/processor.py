@@ -600,13 +600,16 @@ class RoundProcessor:
         last = self.clocks.estimate
         if last is not None and t < last.t_s:  # a late round: the last estimate, taken back to it
             out.clocks = last
-            return correct_ranges(ranges, slots, (last.offsets_s + last.skews * (t - last.t_s))[:n], last.skews[:n]), sigma
+            corrected = correct_ranges(ranges, slots, (last.offsets_s + last.skews * (t - last.t_s))[:n], last.skews[:n])
+            self._corrected = (rnd.round, corrected)
+            return corrected, sigma
         est = self.clocks.update(t, ranges, slots, sigma)
         out.clocks, out.clock_pairs = est, est.pairs
         _score_clocks(out, rnd, est)
         out.clock_offset_std_ns = float(np.sqrt(np.mean(est.offset_std_s[:n] ** 2))) * 1e9
         out.clock_skew_std_ppm = float(np.sqrt(np.mean(est.skew_std[:n] ** 2))) * 1e6
         corrected = correct_ranges(ranges, slots, est.offsets_s[:n], est.skews[:n])
+        self._corrected = (rnd.round, corrected)  # for the recording and the mirror resolution
         return corrected, _with_clock_sigma(sigma, est.offset_std_s[:n], n)
 
     def _drop_contradicted(self, rnd: AssembledRound, ranges: np.ndarray, sigma: Any) -> tuple[np.ndarray, Any]:
@@ -753,9 +756,17 @@ class RoundProcessor:
         except SwarmlocError:
             return None
         spread = np.sqrt(std**2 + float(np.nanmedian(res.position_std_m[res.localized])) ** 2)
-        d = as_range_matrix(rnd.ranges)
-        sigma = symmetrized_sigma(rnd.ranges, self.range_sigma)
+        raw = self._clock_free(rnd)
+        d = as_range_matrix(raw)
+        sigma = symmetrized_sigma(raw, self.range_sigma)
         return resolve_with_prior(res.positions, twins, d, sigma, prior, spread)
+
+    def _clock_free(self, rnd: AssembledRound) -> np.ndarray:
+        """The round's ranges, without the clocks' term when ``[clocks]`` is not ideal (the
+        epoch's corrected ranges: raw one-way pseudo-ranges may be negative); else as
+        received."""
+        done = getattr(self, "_corrected", None)
+        return done[1] if done is not None and done[0] == rnd.round else rnd.ranges
 
     @staticmethod
     def _silent_nodes(rnd: AssembledRound) -> np.ndarray:
@@ -927,7 +938,7 @@ class RoundProcessor:
             public_nodes=nodes(res.public_nodes) if res is not None else None,
             truth=rows(truth),
             tracks=rows(tracks),
-            ranges=rnd.ranges[np.ix_(uav, uav)],
+            ranges=self._clock_free(rnd)[np.ix_(uav, uav)],
             metrics=metrics,
             status=rows(res.status) if res is not None else None,
             status_positions=rows(where),

@@ -155,3 +155,15 @@ def test_the_packaged_clock_scenario_is_the_default_swarm_on_tcxo(name):
     assert sc.seed == default.seed and sc.size == default.size and sc.rounds == default.rounds
     assert dataclasses.replace(sc, clocks=default.clocks, name=default.name, description=default.description,
                                source=default.source) == default
+
+
+def test_a_corrected_range_s_sigma_grows_by_its_clock_correction():
+    from swarmapp.station.processor import _with_clock_sigma
+
+    std = np.array([1e-9, 2e-9, np.nan])
+    out = _with_clock_sigma(0.5, std, 3)
+    assert out.shape == (3, 3)
+    np.testing.assert_allclose(out[0, 1], np.hypot(0.5, SPEED_OF_LIGHT * np.hypot(1e-9, 2e-9)))
+    assert out[0, 2] == pytest.approx(np.hypot(0.5, SPEED_OF_LIGHT * 1e-9)) and out[2, 2] == 0.5  # unknown: no widening
+    matrix = np.full((3, 3), 0.4)
+    assert np.all(_with_clock_sigma(matrix, np.zeros(3), 3) == matrix)
