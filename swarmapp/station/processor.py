@@ -332,6 +332,7 @@ class RoundProcessor:
         self.frame_s = frame_seconds(scenario)
         self.prior_speed = float(scenario.motion.speed_mps + scenario.motion.jitter_mps)
         self._epoch: tuple[np.ndarray, Any] | None = None  # this round's (ranges, σ) as localized
+        self._corrected: tuple[int, np.ndarray] | None = None  # (round, its clock-corrected ranges)
         self.clocks = self._clock_tracker(scenario)
         # the world frame: beacons (nodes L .. L + B - 1) and the baro the UAVs report
         self.anchors = scenario.anchors_model()
@@ -765,7 +766,7 @@ class RoundProcessor:
         """The round's ranges, without the clocks' term when ``[clocks]`` is not ideal (the
         epoch's corrected ranges: raw one-way pseudo-ranges may be negative); else as
         received."""
-        done = getattr(self, "_corrected", None)
+        done = self._corrected
         return done[1] if done is not None and done[0] == rnd.round else rnd.ranges
 
     @staticmethod
