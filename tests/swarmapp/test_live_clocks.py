@@ -132,19 +132,20 @@ def test_a_live_two_process_run_with_tcxo_clocks_localizes_at_its_bound(tmp_path
     scenario.write_text(src + '\n[clocks]\nmodel = "tcxo"\n')
     summary = tmp_path / "s.json"
     proc = subprocess.run(
-        [sys.executable, "-m", "swarmapp", "run", str(scenario), "--rounds", "4", "--summary", str(summary),
+        # 0.5 s rounds: the swarm is still flying when the station's clock estimates come back
+        [sys.executable, "-m", "swarmapp", "run", str(scenario), "--rounds", "5", "--period", "0.5", "--summary", str(summary),
          "--rrd", str(tmp_path / "r.rrd"), "--tlog", str(tmp_path / "r.tlog")],
         capture_output=True, text=True, timeout=240,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     data = json.loads(summary.read_text())
     rounds = data["rounds"]
-    assert [r["round"] for r in rounds] == [0, 1, 2, 3]
+    assert [r["round"] for r in rounds] == [0, 1, 2, 3, 4]
     for r in rounds:
         assert r["status"] == "ok" and r["complete"] and r["links_received"] == 12 * 11
         assert r["rmse_raw_m"] < 2.0 * r["crlb_m"]  # the clocks removed: at the bound, as with ideal clocks
         assert r["clock_offset_err_ns"] < 1.0 and r["clock_pairs"] == 12 * 11 // 2
-    assert data["clocks"]["rounds_scored"] == 4
+    assert data["clocks"]["rounds_scored"] == 5
     assert "shared time (SWARM_CLOCK_ESTIMATE" in proc.stdout and "clocks (gauge-free RMS" in proc.stdout
 
 
