@@ -35,7 +35,6 @@ messages themselves are in :mod:`mavlink_bridge.messages`.
 from __future__ import annotations
 
 import functools
-import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -64,7 +63,6 @@ from mavlink_bridge.messages import (
     RangeReport,
     RoundEnd,
     Truth,
-    compact_base_mm,
     make_unchecked,
 )
 from swarmloc.errors import ProtocolError, describe
@@ -205,11 +203,17 @@ def _range_to_code(range_m: np.ndarray, base_mm: np.ndarray) -> np.ndarray:
     return np.where(finite, mm, _RANGE_MISSING).astype(np.uint32)
 
 
-def _full_base_mm(range_m: np.ndarray) -> int:
-    """A full report's ``range_base``: 0 if its finite ranges are all >= 0 (the field is
-    trimmed), else the floor of the smallest in mm."""
-    fin = range_m[np.isfinite(range_m)]
-    return math.floor(float(fin.min()) * 1e3) if fin.size and fin.min() < 0.0 else 0
+def _bases_mm(range_m: np.ndarray, counts: np.ndarray, span_m: float) -> np.ndarray:
+    """Every message's ``range_base`` [mm] at once (``range_m``: the messages' ranges
+    concatenated, ``counts`` >= 1 each): 0 when its finite ranges all lie in
+    ``[0, span_m)`` (or it has none), else the floor of the smallest in mm — as
+    :func:`mavlink_bridge.messages.compact_base_mm` (``span_m`` inf: a full report)."""
+    finite = np.isfinite(range_m)
+    starts = np.cumsum(counts) - counts
+    low = np.minimum.reduceat(np.where(finite, range_m, np.inf), starts)
+    high = np.maximum.reduceat(np.where(finite, range_m, -np.inf), starts)
+    from_zero = ~np.isfinite(low) | ((low >= 0.0) & (high < span_m))
+    return np.where(from_zero, 0, np.floor(np.where(from_zero, 0.0, low) * 1e3)).astype(np.int64)
 
 
 def _compact_range_code(range_m: np.ndarray, base_mm: np.ndarray) -> np.ndarray:
@@ -261,10 +265,11 @@ def _fill_report_header(rec: np.ndarray, objs: Sequence[RangeReport | CompactRep
 
 def _fill_reports(rec: np.ndarray, objs: Sequence[RangeReport]) -> None:
     rows, cols = _fill_report_header(rec, objs)
-    base = np.fromiter((_full_base_mm(o.range_m) for o in objs), dtype=np.int64, count=len(objs))
+    range_m = np.concatenate([o.range_m for o in objs])
+    base = _bases_mm(range_m, rec["count"].astype(np.int64), np.inf)
     rec["range_base"] = base
     rec["tx"][rows, cols] = np.concatenate([o.tx for o in objs])
-    rec["range"][rows, cols] = _range_to_code(np.concatenate([o.range_m for o in objs]), base[rows])
+    rec["range"][rows, cols] = _range_to_code(range_m, base[rows])
     rec["doppler"][rows, cols] = _saturating_code(
         np.concatenate([o.doppler_hz for o in objs]), 1.0, _DOPPLER_UNKNOWN, _DOPPLER_SAT, np.int16
     )
@@ -278,9 +283,10 @@ def _fill_compact(rec: np.ndarray, objs: Sequence[CompactReport]) -> None:
     rows, cols = _fill_report_header(rec, objs)
     links = rec["links"].view(COMPACT_LINK)  # (n, 48): the packed links, in place
     links["tx"][rows, cols] = np.concatenate([o.tx for o in objs])
-    base = np.fromiter((compact_base_mm(o.range_m) for o in objs), dtype=np.int64, count=len(objs))
+    range_m = np.concatenate([o.range_m for o in objs])
+    base = _bases_mm(range_m, rec["count"].astype(np.int64), COMPACT_RANGE_SPAN_M)
     rec["range_base"] = base
-    links["range"][rows, cols] = _compact_range_code(np.concatenate([o.range_m for o in objs]), base[rows])
+    links["range"][rows, cols] = _compact_range_code(range_m, base[rows])
     links["snr"][rows, cols] = _saturating_code(
         np.concatenate([o.snr_db for o in objs]), 2.0, _SNR_UNKNOWN, _SNR_SAT, np.int8
     )
