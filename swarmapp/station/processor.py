@@ -719,13 +719,10 @@ class RoundProcessor:
     def _uplink_clocks(self, out: RoundOutcome, rnd: AssembledRound) -> None:
         """Send the round's clock estimate to the swarm (``SWARM_CLOCK_ESTIMATE``): its shared
         time base, in either frame (issue 15)."""
-        from mavlink_bridge.messages import encode_clock_estimate
+        from swarmapp.station.uplink import clock_estimates
 
-        est = out.clocks
         try:
-            msgs = encode_clock_estimate(
-                rnd.round, out.sim_time_s, est.offsets_s, est.offset_std_s, est.skews, est.skew_std,
-            )
+            msgs = clock_estimates(rnd.round, out.sim_time_s, out.clocks)
         except SwarmlocError as exc:
             self.event(rnd.round, f"clock uplink: {exc}")
             return

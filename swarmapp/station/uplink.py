@@ -11,6 +11,11 @@ Status (:data:`mavlink_bridge.messages.NAV_STATUS`): ``localized`` — this roun
 updated the track; ``ambiguous`` — the map placed the UAV but could not tell it from its
 mirror twin, the track is predicted; ``coasting`` — a track without a measurement this
 round; ``lost`` — no track (sent with unknown position, so the UAV knows it is on its own).
+
+Beside them, with ``[clocks]`` not ideal (issue 15), every node's clock estimate as
+``SWARM_CLOCK_ESTIMATE`` chunks of 10 (:func:`clock_estimates`), in either frame: the
+swarm's shared time base, a by-product of the two-way ranges (the companions turn it
+into each UAV's shared time, :class:`swarmapp.swarm.companion.SharedTime`).
 """
 
 from __future__ import annotations
@@ -20,9 +25,34 @@ from typing import Any
 import numpy as np
 
 from mavlink_bridge import messages
-from mavlink_bridge.messages import NAV_STATUS, NavEstimate
+from mavlink_bridge.messages import NAV_STATUS, ClockEstimate, NavEstimate
 
-__all__ = ["round_estimates", "uplink_bytes_per_round"]
+__all__ = ["clock_estimates", "clock_uplink_bytes_per_round", "round_estimates", "uplink_bytes_per_round"]
+
+
+def clock_estimates(round_idx: int, t_s: float, estimate: Any) -> list[ClockEstimate]:
+    """The round's ``SWARM_CLOCK_ESTIMATE`` chunks: every node's offset, skew and their σ
+    (``estimate``: a :class:`localization.clocks.ClockEstimate`, mean-zero gauge) at the
+    round's swarm-clock time ``t_s``, nodes ``0 .. N-1`` (UAVs, then beacons)."""
+    return messages.encode_clock_estimate(
+        round_idx, t_s, estimate.offsets_s, estimate.offset_std_s, estimate.skews, estimate.skew_std,
+    )
+
+
+def clock_uplink_bytes_per_round(num_nodes: int, *, signed: bool = True) -> tuple[int, int]:
+    """(packets, bytes on the wire) of one round's clock uplink for ``num_nodes`` nodes,
+    framed with the real encoder: every message is its whole 235-byte payload (its last
+    field, ``count``, is never 0, so MAVLink 2 trims nothing), 260 bytes signed."""
+    from mavlink_bridge.framing import PacketEncoder
+
+    rng = np.random.default_rng(0)
+    n = num_nodes
+    msgs = messages.encode_clock_estimate(
+        1000, 500.0, rng.normal(0.0, 1e-6, n), np.full(n, 1.5e-10), rng.normal(0.0, 5e-7, n), np.full(n, 1e-10),
+    )
+    enc = PacketEncoder(system_id=255, component_id=190, key=bytes(32) if signed else None)
+    packets = enc.encode(msgs)
+    return len(packets), sum(len(p) for p in packets)
 
 
 def round_estimates(

@@ -168,3 +168,13 @@ def test_a_corrected_range_s_sigma_grows_by_its_clock_correction():
     assert out[0, 2] == pytest.approx(np.hypot(0.5, SPEED_OF_LIGHT * 1e-9)) and out[2, 2] == 0.5  # unknown: no widening
     matrix = np.full((3, 3), 0.4)
     assert np.all(_with_clock_sigma(matrix, np.zeros(3), 3) == matrix)
+
+
+def test_the_clock_uplink_s_payloads_fit_and_cost_what_the_encoder_sends():
+    from swarmapp.station.uplink import clock_uplink_bytes_per_round
+
+    for n, packets in ((50, 5), (1000, 100), (7, 1)):
+        got, nbytes = clock_uplink_bytes_per_round(n)
+        assert got == packets and nbytes <= packets * (10 + 235 + 2 + 13)
+    assert codec.wire_dtype(codec.ID_CLOCK_ESTIMATE).itemsize == 235
+    assert clock_uplink_bytes_per_round(50) == (5, 5 * (10 + 235 + 2 + 13))  # 10 nodes a message, nothing trimmed
