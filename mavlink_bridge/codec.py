@@ -12,9 +12,10 @@ Quantization (the XML descriptions say the same):
 - Doppler: int16 hertz; NaN (unknown) <-> INT16_MIN; ``|f| >= 32766.5`` -> +-32767 -> +-inf.
 - SNR: int8 half-decibels; NaN <-> INT8_MIN; ``|snr| >= 63.25`` -> +-127 -> +-inf.
 - quality: uint8 flags, passed through; truth: float32; times: uint64 microseconds.
-- compact report (``SWARM_RANGE_COMPACT``): an int32 ``range_base`` [mm] (0 when the
-  message's ranges all lie in 0 .. 1966 m, else the floor of the smallest in mm), then
-  5 packed bytes per link in its ``links`` field: tx uint16; range uint16 in steps of
+- compact report (``SWARM_RANGE_COMPACT``, 49 links): 5 packed bytes per link in its
+  ``links`` field; when the message's ranges do not all lie in 0 .. 1966 m it travels as
+  ``SWARM_RANGE_COMPACT_BASED`` (48 links) with an int32 ``range_base`` [mm], the floor
+  of its smallest range (an ideal-clock round sends the packets of before). A link: tx uint16; range uint16 in steps of
   ``COMPACT_RANGE_STEP_M`` = 3 cm above the base, round to nearest (error <= 1.5 cm)
   over 0 .. ``COMPACT_RANGE_SPAN_M`` (1966 m), 65534 = beyond the span (decoded
   ``inf``), 65535 = missing (``inf``); SNR int8 half-decibels as above.
@@ -45,6 +46,7 @@ from mavlink_bridge.messages import (
     COMPACT_RANGE_SPAN_M,
     COMPACT_RANGE_STEP_M,
     LINKS_PER_COMPACT,
+    LINKS_PER_COMPACT_BASED,
     LINKS_PER_REPORT,
     MAX_UAV_ID,
     UAVS_PER_BARO,
@@ -77,6 +79,7 @@ __all__ = [
     "ID_NAV",
     "ID_POLL",
     "ID_RANGE_COMPACT",
+    "ID_RANGE_COMPACT_BASED",
     "ID_RANGE_REPORT",
     "ID_ROUND_END",
     "ID_TRUTH",
@@ -97,6 +100,7 @@ ID_NAV = 61005
 ID_RANGE_COMPACT = 61006
 ID_CLOCK_TRUTH = 61007
 ID_CLOCK_ESTIMATE = 61008
+ID_RANGE_COMPACT_BASED = 61009
 ID_HEARTBEAT = 0
 
 _RANGE_MISSING = 2**32 - 1
@@ -176,12 +180,12 @@ def report_payload_bytes(message: str, links: int, *, based: bool = False) -> in
     links : int
         1 .. the message's capacity.
     based : bool
-        Whether the message's ``range_base`` is not 0. It changes nothing for a compact
-        report (a core field); a full report then carries its whole payload, unused slots
-        included, up to the extension field.
+        Whether the message's ``range_base`` is not 0: a full report then carries its whole
+        payload, unused slots included, up to the extension field; a compact one is a
+        ``SWARM_RANGE_COMPACT_BASED`` (4 more bytes, 48 links).
     """
     msgid, cap, last = (ID_RANGE_REPORT, LINKS_PER_REPORT, "quality") if message == "full" else (
-        ID_RANGE_COMPACT, LINKS_PER_COMPACT, "links"
+        (ID_RANGE_COMPACT_BASED, LINKS_PER_COMPACT_BASED, "links") if based else (ID_RANGE_COMPACT, LINKS_PER_COMPACT, "links")
     )
     if message not in ("full", "compact") or not 1 <= links <= cap:
         raise ProtocolError(f"report_payload_bytes: message must be full or compact, links in [1, {cap}]; "
@@ -281,11 +285,12 @@ def _fill_reports(rec: np.ndarray, objs: Sequence[RangeReport]) -> None:
 
 def _fill_compact(rec: np.ndarray, objs: Sequence[CompactReport]) -> None:
     rows, cols = _fill_report_header(rec, objs)
-    links = rec["links"].view(COMPACT_LINK)  # (n, 48): the packed links, in place
+    links = rec["links"].view(COMPACT_LINK)  # (n, 49 or 48): the packed links, in place
     links["tx"][rows, cols] = np.concatenate([o.tx for o in objs])
     range_m = np.concatenate([o.range_m for o in objs])
     base = _bases_mm(range_m, rec["count"].astype(np.int64), COMPACT_RANGE_SPAN_M)
-    rec["range_base"] = base
+    if "range_base" in rec.dtype.names:  # SWARM_RANGE_COMPACT_BASED (pack_payloads sorted them)
+        rec["range_base"] = base
     links["range"][rows, cols] = _compact_range_code(range_m, base[rows])
     links["snr"][rows, cols] = _saturating_code(
         np.concatenate([o.snr_db for o in objs]), 2.0, _SNR_UNKNOWN, _SNR_SAT, np.int8
@@ -396,17 +401,35 @@ def _fill_scalars(rec: np.ndarray, objs: Sequence[Poll | RoundEnd]) -> None:
         rec[wire] = [_time_code(v) for v in values] if wire == "sim_time" else values
 
 
-_FILLERS = {
+_BASED = "compact_based"  # the pack_payloads group of SWARM_RANGE_COMPACT_BASED
+_FILLERS: dict[Any, tuple[int, Any]] = {
     RangeReport: (ID_RANGE_REPORT, _fill_reports),
     CompactReport: (ID_RANGE_COMPACT, _fill_compact),
     Truth: (ID_TRUTH, _fill_truth),
     Baro: (ID_BARO, _fill_baro),
     NavEstimate: (ID_NAV, _fill_nav),
+    _BASED: (ID_RANGE_COMPACT_BASED, _fill_compact),
     ClockTruth: (ID_CLOCK_TRUTH, _fill_clock_truth),
     ClockEstimate: (ID_CLOCK_ESTIMATE, _fill_clock_estimate),
     Poll: (ID_POLL, _fill_scalars),
     RoundEnd: (ID_ROUND_END, _fill_scalars),
 }
+
+
+def _compact_needs_base(objs: Sequence[CompactReport]) -> np.ndarray:
+    """Per compact report: whether its ranges need a base (not all in the span from 0);
+    such a report carries at most ``LINKS_PER_COMPACT_BASED`` links."""
+    counts = np.fromiter((o.tx.shape[0] for o in objs), dtype=np.int64, count=len(objs))
+    based = _bases_mm(np.concatenate([o.range_m for o in objs]), counts, COMPACT_RANGE_SPAN_M) != 0
+    too_many = based & (counts > LINKS_PER_COMPACT_BASED)
+    if too_many.any():
+        k = int(np.argmax(too_many))
+        raise ProtocolError(
+            f"CompactReport of rx={objs[k].rx}: pseudo-ranges outside 0 .. {COMPACT_RANGE_SPAN_M:g} m travel in "
+            f"SWARM_RANGE_COMPACT_BASED, at most {LINKS_PER_COMPACT_BASED} links; got {int(counts[k])} "
+            f"(encode_round splits them)"
+        )
+    return based
 
 
 def pack_payloads(objs: Sequence[Poll | RangeReport | RoundEnd | Truth]) -> list[tuple[int, bytes]]:
@@ -423,11 +446,17 @@ def pack_payloads(objs: Sequence[Poll | RangeReport | RoundEnd | Truth]) -> list
         In input order; ``payload`` is ``wire_dtype(msgid).itemsize`` bytes (the framer
         trims trailing zeros as MAVLink 2 prescribes).
     """
-    groups: dict[type, list[int]] = {}
+    groups: dict[Any, list[int]] = {}
     for i, o in enumerate(objs):
         if type(o) not in _FILLERS:
             raise ProtocolError(f"pack_payloads: cannot pack a {type(o).__name__}")
         groups.setdefault(type(o), []).append(i)
+    if CompactReport in groups:  # the ones whose ranges need a base: SWARM_RANGE_COMPACT_BASED
+        idx = groups.pop(CompactReport)
+        based = _compact_needs_base([objs[i] for i in idx])
+        for key, pick in ((CompactReport, ~based), (_BASED, based)):
+            if pick.any():
+                groups[key] = [i for i, b in zip(idx, pick.tolist(), strict=True) if b]
     out: list[tuple[int, bytes]] = [(0, b"")] * len(objs)
     for typ, idx in groups.items():
         msgid, fill = _FILLERS[typ]
@@ -509,14 +538,18 @@ def _decode_reports(rec: np.ndarray) -> list[RangeReport | ProtocolError]:
     return out
 
 
-def _decode_compact(rec: np.ndarray) -> list[CompactReport | ProtocolError]:
+def _decode_compact(rec: np.ndarray, *, based: bool = False) -> list[CompactReport | ProtocolError]:
+    """``SWARM_RANGE_COMPACT`` (49 links from 0) or, ``based``, ``SWARM_RANGE_COMPACT_BASED``."""
+    name, width = ("SWARM_RANGE_COMPACT_BASED", LINKS_PER_COMPACT_BASED) if based else (
+        "SWARM_RANGE_COMPACT", LINKS_PER_COMPACT
+    )
     n = rec.shape[0]
     count = rec["count"].astype(np.int64)
     rx = rec["rx"].astype(np.int64)
-    links = np.ascontiguousarray(rec["links"]).view(COMPACT_LINK)  # (n, 48)
-    checks = _link_checks(count, rx, links["tx"].astype(np.int64), LINKS_PER_COMPACT)
+    links = np.ascontiguousarray(rec["links"]).view(COMPACT_LINK)  # (n, width)
+    checks = _link_checks(count, rx, links["tx"].astype(np.int64), width)
     bad_header = checks["count"] | checks["rx"] | checks["tx"] | checks["self"] | checks["dup"]
-    base = rec["range_base"].astype(np.int64)
+    base = rec["range_base"].astype(np.int64) if based else np.zeros(n, dtype=np.int64)
     bad_base = np.abs(base) > _RANGE_MAX_MM
     code = links["range"]
     # codes 65534 (beyond the span) and 65535 (missing) both mean inf; any other code is a
@@ -530,15 +563,15 @@ def _decode_compact(rec: np.ndarray) -> list[CompactReport | ProtocolError]:
     flat_range, flat_snr = range_m.ravel(), snr.ravel()
     bad_list = bad.tolist()
     rounds, rxs, chunks, counts = rec["round"].tolist(), rx.tolist(), rec["chunk"].tolist(), count.tolist()
-    new, set_dict, width = object.__new__, object.__setattr__, LINKS_PER_COMPACT
+    new, set_dict = object.__new__, object.__setattr__
     out: list[CompactReport | ProtocolError] = []
     for i in range(n):
         if bad_list[i]:
             out.append(
-                _report_error("SWARM_RANGE_COMPACT", LINKS_PER_COMPACT, i, counts, rxs, flat_tx, checks)
-                if bad_header[i] else _base_error("SWARM_RANGE_COMPACT", int(base[i]))
+                _report_error(name, width, i, counts, rxs, flat_tx, checks)
+                if bad_header[i] else _base_error(name, int(base[i]))
                 if bad_base[i] else _error(
-                    "SWARM_RANGE_COMPACT", "links",
+                    name, "links",
                     f"ranges must decode within +-{_RANGE_MAX_MM / 1e3:g} m above range_base {int(base[i])} mm; "
                     f"got codes {describe(code[i, : counts[i]].tolist())}",
                 )
@@ -743,6 +776,7 @@ def _decode_scalars(cls: type, rec: np.ndarray) -> list[Any]:
 _DECODERS = {
     ID_RANGE_REPORT: _decode_reports,
     ID_RANGE_COMPACT: _decode_compact,
+    ID_RANGE_COMPACT_BASED: functools.partial(_decode_compact, based=True),
     ID_TRUTH: _decode_truth,
     ID_BARO: _decode_baro,
     ID_NAV: _decode_nav,

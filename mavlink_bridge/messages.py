@@ -10,8 +10,8 @@ class                     MAVLink message           fields
                                                     doppler_hz (n,), snr_db (n,), quality (n,),
                                                     chunk; 1 <= n <= 24
 :class:`CompactReport`    ``SWARM_RANGE_COMPACT``   round, rx, tx (n,), range_m (n,), snr_db (n,),
-                                                    chunk; 1 <= n <= 48 (3 cm, a span of 1966 m
-                                                    above the message's base)
+                          (``_BASED`` for           chunk; 1 <= n <= 49 (3 cm, 0 .. 1966 m; based:
+                          pseudo-ranges)            n <= 48, 1966 m above the message's base)
 :class:`RoundEnd`         ``SWARM_ROUND_END``       round, num_uavs, reports_sent, links_sent,
                                                     truth_sent, sim_time_s
 :class:`Truth`            ``SWARM_TRUTH_SIM_ONLY``  round, ids (n,), positions (n, 3),
@@ -40,9 +40,10 @@ matrices, indexed ``[rx, tx]``, that ``localize`` expects.
 Ranges are one-way *pseudo*-ranges: with the nodes' own clocks (``[clocks]``, issue 15)
 a range is the distance plus c·(θ_rx − θ_tx), which may be negative or far beyond the
 distance (1 µs of offset is 300 m). Reports carry values in ``[-MAX_RANGE_M,
-MAX_RANGE_M]``; on the wire each message counts its ranges from a base
-(:mod:`mavlink_bridge.codec`), and :func:`encode_round` splits a receiver's links so
-that every compact message's ranges fit its span.
+MAX_RANGE_M]``; on the wire a full report counts its ranges from a base, and a compact
+one whose ranges do not all lie in the span from 0 travels as ``SWARM_RANGE_COMPACT_BASED``
+(:mod:`mavlink_bridge.codec`); :func:`encode_round` splits a receiver's links so that
+every compact message's ranges fit its span.
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ __all__ = [
     "COMPACT_RANGE_STEP_M",
     "CUSTOM_TYPES",
     "LINKS_PER_COMPACT",
+    "LINKS_PER_COMPACT_BASED",
     "LINKS_PER_REPORT",
     "MAV_STATE_ACTIVE",
     "MAV_STATE_POWEROFF",
@@ -102,9 +104,11 @@ _F32_MAX = float(np.finfo(np.float32).max)
 
 #: Links carried by one SWARM_RANGE_REPORT (the largest that fits 255 payload bytes).
 LINKS_PER_REPORT = 24
-#: Links carried by one SWARM_RANGE_COMPACT (5 bytes each in its 240-byte ``links`` field;
-#: 48, not 49, since the message carries its 4-byte ``range_base``).
-LINKS_PER_COMPACT = 48
+#: Links carried by one SWARM_RANGE_COMPACT (5 bytes each in its 245-byte ``links`` field).
+LINKS_PER_COMPACT = 49
+#: Links carried by one SWARM_RANGE_COMPACT_BASED (240 bytes of links beside its 4-byte
+#: ``range_base``): the compact report of pseudo-ranges.
+LINKS_PER_COMPACT_BASED = 48
 #: Range step of SWARM_RANGE_COMPACT [m]: the quantization error is at most half of it.
 COMPACT_RANGE_STEP_M = 0.03
 #: Ranges up to this [m] above the message's base fit SWARM_RANGE_COMPACT (codes 0 .. 65533,
@@ -330,13 +334,14 @@ class CompactReport:
     rx : int
         Receiving UAV id, 0..65534.
     tx : ndarray of uint16, shape (n,)
-        Transmitting UAV ids, unique, none equal to ``rx``; 1 <= n <= 48.
+        Transmitting UAV ids, unique, none equal to ``rx``; 1 <= n <= 49 (48 if based).
     range_m : ndarray of float64, shape (n,)
         One-way (pseudo-)ranges [m]; ``np.inf`` = heard without a valid range. Finite
-        values must lie in ``[-MAX_RANGE_M, MAX_RANGE_M]``; the message's base is 0 if
-        they all lie in ``[0, COMPACT_RANGE_SPAN_M)``, else the floor of the smallest
-        (in mm), and those beyond ``COMPACT_RANGE_SPAN_M`` above it are sent saturated
-        and decode as ``inf``. NaN is rejected.
+        values must lie in ``[-MAX_RANGE_M, MAX_RANGE_M]``. If they all lie in
+        ``[0, COMPACT_RANGE_SPAN_M)`` the report is a ``SWARM_RANGE_COMPACT``; else it is
+        a ``SWARM_RANGE_COMPACT_BASED`` (at most 48 links) whose base is the floor of the
+        smallest (in mm), and those beyond ``COMPACT_RANGE_SPAN_M`` above it are sent
+        saturated and decode as ``inf``. NaN is rejected.
     snr_db : ndarray of float64, shape (n,)
         Post-detection SNR [dB]; NaN = unknown, +-inf = beyond +-63.25 dB.
     chunk : int
@@ -731,7 +736,7 @@ def encode_round(
         Per-link quality flags; ``None`` = 0.
     message : {"full", "compact"}
         ``"full"``: :class:`RangeReport`, 24 links each. ``"compact"``:
-        :class:`CompactReport`, 48 links each; Doppler and quality are not carried.
+        :class:`CompactReport`, 49 links each (48 based); Doppler and quality are not carried.
 
     Returns
     -------
@@ -743,8 +748,8 @@ def encode_round(
         1966 m) has its links in increasing transmitter id, ``width`` a message, as
         before pseudo-ranges. Any other receiver (:func:`pack_links`) has its links
         sorted by range; full reports take them 24 at a time, compact ones as many as
-        fit 48 links and ``COMPACT_RANGE_SPAN_M`` above the message's base, so that no
-        link travels saturated.
+        fit 48 links and ``COMPACT_RANGE_SPAN_M`` above the message's base
+        (``SWARM_RANGE_COMPACT_BASED``), so that no link travels saturated.
     """
     if message not in REPORT_KINDS:
         raise ProtocolError(f"encode_round: message must be one of {', '.join(REPORT_KINDS)}; got {message!r}")
@@ -841,7 +846,7 @@ def pack_links(sorted_m: np.ndarray, message: str) -> np.ndarray:
     sorted_m : ndarray, shape (n,)
         The receiver's ranges [m], ascending (``inf`` last), n >= 1.
     message : {"full", "compact"}
-        Full: 24 links a message (any span fits one). Compact: at most 48 links, and every
+        Full: 24 links a message (any span fits one). Compact (based): at most 48 links, and every
         finite range less than ``COMPACT_RANGE_SPAN_M`` above the message's base
         (:func:`compact_base_mm` of the message: the floor of its first range in mm).
 
@@ -858,13 +863,13 @@ def pack_links(sorted_m: np.ndarray, message: str) -> np.ndarray:
     while lo < n:
         first = float(sorted_m[lo])
         if not math.isfinite(first):
-            hi = min(lo + LINKS_PER_COMPACT, n)  # missing ranges: any base
+            hi = min(lo + LINKS_PER_COMPACT_BASED, n)  # missing ranges: any base
         else:
             base = math.floor(first * 1e3) / 1e3
             limit = base + COMPACT_RANGE_SPAN_M
-            hi = lo + int(np.searchsorted(sorted_m[lo : lo + LINKS_PER_COMPACT], limit, side="left"))
+            hi = lo + int(np.searchsorted(sorted_m[lo : lo + LINKS_PER_COMPACT_BASED], limit, side="left"))
             # inf (missing) fits any base: the ones right after this span ride along
-            while hi < min(lo + LINKS_PER_COMPACT, n) and not math.isfinite(float(sorted_m[hi])):
+            while hi < min(lo + LINKS_PER_COMPACT_BASED, n) and not math.isfinite(float(sorted_m[hi])):
                 hi += 1
             hi = max(hi, lo + 1)
         bounds.append(hi)

@@ -42,8 +42,9 @@ and ``SWARM_RANGE_COMPACT`` (``mavlink_bridge/dialect/swarm_ranging.xml``; scena
 below mavlink_bridge); ``tests/scenarios/test_reporting.py`` checks them against the
 encoder's real packets. With the nodes' own clocks (``[clocks]``, issue 15) a one-way
 pseudo-range may be negative or long: the encoder then sorts a receiver's links and
-splits them by span (compact), and a full report whose ranges are not all >= 0 carries
-its ``range_base`` extension (its whole 253-byte payload). :func:`report_bytes` given
+splits them by span (compact: ``SWARM_RANGE_COMPACT_BASED``, 48 links and a 13-byte
+header, for a message that needs a base), and a full report whose ranges are not all
+>= 0 carries its ``range_base`` extension (its whole 253-byte payload). :func:`report_bytes` given
 the ranges counts that packing (:func:`packets_of`); the budget policy counts it too,
 and drops its last-taken links until the real packets fit.
 """
@@ -109,25 +110,31 @@ class ReportFormat:
     span_m: float = np.inf
     step_m: float = 1e-3
     based_payload_bytes: int = 0
+    based_fixed_bytes: int = 0
+    based_links_per_packet: int = 0
 
     def packet_bytes(self, links: int, *, signed: bool, based: bool = False) -> int:
         """Bytes on the wire of one packet of ``links`` links (at most: a zero last byte is trimmed too);
-        ``based``: its ``range_base`` is not 0 (a full report then sends its whole payload)."""
-        payload = self.based_payload_bytes if based and self.based_payload_bytes else (
-            self.fixed_bytes + self.per_link_bytes * links
-        )
+        ``based``: its ``range_base`` is not 0 (a full report then sends its whole payload, a
+        compact one is a ``SWARM_RANGE_COMPACT_BASED``)."""
+        if based and self.based_payload_bytes:
+            payload = self.based_payload_bytes
+        elif based and self.based_fixed_bytes:
+            payload = self.based_fixed_bytes + self.per_link_bytes * links
+        else:
+            payload = self.fixed_bytes + self.per_link_bytes * links
         return FRAMING_BYTES + (SIGNATURE_BYTES if signed else 0) + payload
 
 
 #: ``SWARM_RANGE_REPORT``: u32 round, u32 range[24], u16 rx, chunk, tx[24], i16 doppler[24],
 #: u8 count, i8 snr[24], then u8 quality[24] (the trimmed tail), then the extension i32
 #: range_base (sent only when not 0: 253 bytes); ``SWARM_RANGE_COMPACT``: u32 round,
-#: i32 range_base, u16 rx, chunk, u8 count, then 5 bytes a link (3 cm steps over 1966 m
-#: above the base).
+#: u16 rx, chunk, u8 count, then 5 bytes a link (3 cm steps over 0 .. 1966 m);
+#: ``SWARM_RANGE_COMPACT_BASED``: the same with an i32 range_base after the round, 48 links.
 REPORT_FORMATS = {
     "full": ReportFormat(links_per_packet=24, fixed_bytes=225, per_link_bytes=1, based_payload_bytes=253),
-    "compact": ReportFormat(links_per_packet=48, fixed_bytes=13, per_link_bytes=5, span_m=65533.5 * 0.03,
-                            step_m=0.03),
+    "compact": ReportFormat(links_per_packet=49, fixed_bytes=9, per_link_bytes=5, span_m=65533.5 * 0.03,
+                            step_m=0.03, based_fixed_bytes=13, based_links_per_packet=48),
 }
 
 
@@ -135,7 +142,7 @@ def _message_links(sorted_m: np.ndarray, fmt: ReportFormat) -> list[tuple[int, b
     """(links, based) of each message of one receiver's links sorted by range, packed as
     the encoder packs them (``mavlink_bridge.messages.pack_links``): full reports 24 at a
     time, compact ones as many as fit ``span_m`` above the floor (mm) of their first."""
-    n, cap = sorted_m.shape[0], fmt.links_per_packet
+    n, cap = sorted_m.shape[0], fmt.based_links_per_packet or fmt.links_per_packet
     out: list[tuple[int, bool]] = []
     lo = 0
     while lo < n:
@@ -344,7 +351,7 @@ def select_budget(
     cap, per = fmt.links_per_packet, fmt.per_link_bytes
     opening = FRAMING_BYTES + (SIGNATURE_BYTES if signed else 0) + fmt.fixed_bytes + per
     count = [0] * L
-    taken: list[tuple[int, int]] = []  # in the order taken: the budget's last are dropped first
+    taken: list[tuple[tuple[int, int], ...]] = []  # links in the order taken (a two-way pair as one): dropped last first
     left = int(budget_bytes)
     avail_l = avail.tolist()
 
@@ -359,7 +366,7 @@ def select_budget(
             both = cost(i) + cost(j)  # two receivers: each its own packet
             if both <= left:
                 chosen[i, j] = chosen[j, i] = True
-                taken += [(i, j), (j, i)]
+                taken.append(((i, j), (j, i)))
                 count[i] += 1
                 count[j] += 1
                 left -= both
@@ -374,7 +381,7 @@ def select_budget(
         if c <= left:
             tx = j if rx == i else i
             chosen[rx, tx] = True
-            taken.append((rx, tx))
+            taken.append(((rx, tx),))
             count[rx] += 1
             left -= c
     for i, j in zip(pi.tolist(), pj.tolist(), strict=True):  # tier 4: the other directions
@@ -384,14 +391,14 @@ def select_budget(
             if avail_l[rx][tx] and not chosen[rx, tx] and chosen[tx, rx] and cost(rx) <= left:
                 left -= cost(rx)
                 chosen[rx, tx] = True
-                taken.append((rx, tx))
+                taken.append(((rx, tx),))
                 count[rx] += 1
     return _fit_real_packets(chosen, taken, ranges, budget_bytes, fmt, signed)
 
 
 def _fit_real_packets(
-    chosen: np.ndarray, taken: list[tuple[int, int]], ranges: np.ndarray, budget_bytes: int, fmt: ReportFormat,
-    signed: bool,
+    chosen: np.ndarray, taken: list[tuple[tuple[int, int], ...]], ranges: np.ndarray, budget_bytes: int,
+    fmt: ReportFormat, signed: bool,
 ) -> np.ndarray:
     """``chosen`` without its last-taken links until the encoder's real packets fit the budget.
 
@@ -404,9 +411,10 @@ def _fit_real_packets(
         return chosen
     excess = report_bytes(chosen, fmt, signed=signed, ranges=ranges) - budget_bytes
     while excess > 0 and taken:
-        drop = max(1, -(-excess // max(fmt.per_link_bytes, 1)))
-        for rx, tx in taken[-drop:]:
-            chosen[rx, tx] = False
+        drop = max(1, -(-excess // max(fmt.per_link_bytes, 1)))  # entries: a link, or a pair's two
+        for links in taken[-drop:]:
+            for rx, tx in links:
+                chosen[rx, tx] = False
         del taken[-drop:]
         excess = report_bytes(chosen, fmt, signed=signed, ranges=ranges) - budget_bytes
     return chosen

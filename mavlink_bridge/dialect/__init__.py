@@ -1,7 +1,7 @@
 """The swarm_ranging MAVLink dialect: XML and its generated pymavlink module.
 
 ``swarm_ranging.xml`` (beside this file) includes pymavlink's ``common.xml`` and adds
-nine messages, ids in the otherwise unused block 61000-61999:
+ten messages, ids in the otherwise unused block 61000-61999:
 
 ======  =======================  ==========================  ===============
 id      name                     direction                   max payload [B]
@@ -13,10 +13,12 @@ id      name                     direction                   max payload [B]
 61003   ``SWARM_TRUTH_SIM_ONLY`` relay -> ground station     249 (9 UAVs)
 61004   ``SWARM_BARO``           relay -> ground station     247 (40 UAVs)
 61005   ``SWARM_NAV_ESTIMATE``   ground station -> swarm     240 (7 UAVs)
-61006   ``SWARM_RANGE_COMPACT``  relay -> ground station     253 (48 links)
+61006   ``SWARM_RANGE_COMPACT``  relay -> ground station     254 (49 links)
 61007   ``SWARM_CLOCK_TRUTH_     relay -> ground station     245 (17 nodes)
         SIM_ONLY``
 61008   ``SWARM_CLOCK_ESTIMATE`` ground station -> swarm     235 (10 nodes)
+61009   ``SWARM_RANGE_COMPACT_   relay -> ground station     253 (48 links)
+        BASED``
 ======  =======================  ==========================  ===============
 
 Units and quantization are in the XML descriptions; :mod:`mavlink_bridge.messages`
@@ -80,6 +82,7 @@ CUSTOM_MESSAGES = {
     "SWARM_RANGE_COMPACT": 61006,
     "SWARM_CLOCK_TRUTH_SIM_ONLY": 61007,
     "SWARM_CLOCK_ESTIMATE": 61008,
+    "SWARM_RANGE_COMPACT_BASED": 61009,
 }
 #: MAVLink's payload limit; mavgen itself does not enforce it.
 MAX_PAYLOAD_LEN = 255

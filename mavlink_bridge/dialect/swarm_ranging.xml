@@ -3,19 +3,19 @@
   swarm_ranging: the MAVLink 2 dialect between the simulated UAV swarm (its relay)
   and the swarmloc ground station.
 
-  Message ids 61000-61008: no public dialect shipped with pymavlink uses 61000-61999
+  Message ids 61000-61009: no public dialect shipped with pymavlink uses 61000-61999
   (the highest ones in use are 60000-60047, storm32; 52000 is csAirLink).
 
   UAV ids are uint16 payload fields, independent of the MAVLink system id, so a swarm
   may have up to 65535 members (id 65535 is reserved as "no UAV").
 
-  Every custom payload is at most 253 bytes (limit 255), so a signed packet is at most
-  10 (header) + 253 + 2 (CRC) + 13 (signature) = 278 bytes.
+  Every custom payload is at most 254 bytes (limit 255), so a signed packet is at most
+  10 (header) + 254 + 2 (CRC) + 13 (signature) = 279 bytes.
 
   Ranges are one-way pseudo-ranges: without a common clock (issue 15) a range is the
   distance plus c (offset_rx - offset_tx), negative or far beyond the distance (1 us =
-  300 m). Both range reports therefore count their ranges from a signed per-message
-  range_base; SWARM_CLOCK_TRUTH_SIM_ONLY carries the true clocks (simulation only) and
+  300 m). SWARM_RANGE_REPORT therefore counts its ranges from a signed per-message range_base
+  (an extension, trimmed at 0) and SWARM_RANGE_COMPACT_BASED is the compact report with one; SWARM_CLOCK_TRUTH_SIM_ONLY carries the true clocks (simulation only) and
   SWARM_CLOCK_ESTIMATE the station's estimate back to the swarm (its shared time base).
 
   Array fields are used as variable-length lists: "count" says how many leading
@@ -94,14 +94,14 @@
       <field type="uint8_t[7]" name="status">Estimate status per UAV: 0 localized (the track was updated from this round's map), 1 ambiguous (the map could not tell the UAV from a mirror twin; track predicted), 2 coasting (no usable measurement this round; track predicted), 3 lost (no track: position unknown).</field>
     </message>
     <message id="61006" name="SWARM_RANGE_COMPACT">
-      <description>Relay to ground station: the compact form of SWARM_RANGE_REPORT, up to 48 links measured by receiver "rx" in round "round", 5 bytes per link, for reporting policies that fit a byte budget. A receiver's links are split over chunks 0, 1, ... (its own chunk numbering, apart from SWARM_RANGE_REPORT's). Links absent from every chunk were not reported. Doppler and the quality flags are not carried. The ranges are counted from range_base: when a receiver's ranges do not all lie in 0 .. 1966 m (clock offsets make one-way pseudo-ranges negative or long), the relay sorts them and splits them so that every message's ranges span less than 1966 m above its base.</description>
+      <description>Relay to ground station: the compact form of SWARM_RANGE_REPORT, up to 49 links measured by receiver "rx" in round "round", 5 bytes per link, for reporting policies that fit a byte budget. A receiver's links are split over chunks 0, 1, ... (its own chunk numbering, apart from SWARM_RANGE_REPORT's). Links absent from every chunk were not reported. Doppler and the quality flags are not carried.</description>
       <field type="uint32_t" name="round">Polling round number.</field>
-      <field type="int32_t" name="range_base" units="mm">Base of this message's ranges: link k's one-way (pseudo-)range is range_base / 1000 + 0.03 code_k m. 0 when the message's ranges all lie in 0 .. 1966 m; else the floor of its smallest range in mm. Must lie in -1e9 .. 1e9, and every decoded range within +-1e6 m.</field>
       <field type="uint16_t" name="rx">Id of the receiving UAV.</field>
       <field type="uint16_t" name="chunk">Index of this message among the compact reports of receiver rx in this round (0-based).</field>
-      <field type="uint8_t" name="count">Number of valid links in "links" (1 .. 48).</field>
-      <field type="uint8_t[240]" name="links">count packed links of 5 bytes each, little-endian, link k at bytes 5k .. 5k+4: tx (uint16: id of the transmitting UAV, != rx, unique within the message); range (uint16 code_k: one-way range above range_base in steps of 0.03 m, round to nearest, so codes 0 .. 65533 span range_base + 0 .. 1965.99 m with an error of at most 0.015 m; 65534: beyond the span, 1966.005 m or more above the base (saturated: the receiver decodes it as missing); 65535: link heard but no valid range (missing)); snr (int8: post-detection SNR in steps of 0.5 dB, as in SWARM_RANGE_REPORT: -128 unknown, +127 / -127 out of range). A byte array rather than three arrays so that MAVLink 2 trims the unused tail: a message of n links has a payload of at most 13 + 5 n bytes.</field>
+      <field type="uint8_t" name="count">Number of valid links in "links" (1 .. 49).</field>
+      <field type="uint8_t[245]" name="links">count packed links of 5 bytes each, little-endian, link k at bytes 5k .. 5k+4: tx (uint16: id of the transmitting UAV, != rx, unique within the message); range (uint16: one-way range in steps of 0.03 m, round to nearest, so codes 0 .. 65533 span 0 .. 1965.99 m with an error of at most 0.015 m; 65534: beyond the span, a range of 1966.005 m or more (saturated: the receiver decodes it as missing); 65535: link heard but no valid range (missing)); snr (int8: post-detection SNR in steps of 0.5 dB, as in SWARM_RANGE_REPORT: -128 unknown, +127 / -127 out of range). A byte array rather than three arrays so that MAVLink 2 trims the unused tail: a message of n links has a payload of at most 9 + 5 n bytes.</field>
     </message>
+
     <message id="61007" name="SWARM_CLOCK_TRUTH_SIM_ONLY">
       <description>SIMULATION ONLY. The true clocks of up to 17 nodes (UAVs, then beacons) at the start of round "round" (its SWARM_ROUND_END sim_time), for scoring the ground station's clock estimate; never used for estimation. Node k reads t + offset_k + skew_k (t - sim_time) near the round. Sent only when the clocks are not ideal; a round's clock truth is split over chunks 0, 1, ... (numbered apart from SWARM_TRUTH_SIM_ONLY's) and counted in SWARM_ROUND_END.truth_sent with the other truth.</description>
       <field type="uint32_t" name="round">Polling round number.</field>
@@ -122,6 +122,15 @@
       <field type="float[10]" name="offset_std" units="s">Standard deviation of the offset (in the mean-zero gauge). NaN: unknown.</field>
       <field type="float[10]" name="skew">Estimated clock skew (fractional frequency error), ppm.</field>
       <field type="float[10]" name="skew_std">Standard deviation of the skew, ppm. NaN: unknown.</field>
+    </message>
+    <message id="61009" name="SWARM_RANGE_COMPACT_BASED">
+      <description>Relay to ground station: SWARM_RANGE_COMPACT with its ranges counted from a signed base, for one-way pseudo-ranges (issue 15: without a common clock a range is the distance plus c (offset_rx - offset_tx), negative or far beyond the distance). Sent instead of SWARM_RANGE_COMPACT for the links of a receiver whose ranges do not all lie in 0 .. 1966 m: the relay sorts them and splits them so that every message's ranges span less than 1966 m above its base. Up to 48 links; chunks numbered with the receiver's SWARM_RANGE_COMPACT chunks (one numbering for both).</description>
+      <field type="uint32_t" name="round">Polling round number.</field>
+      <field type="int32_t" name="range_base" units="mm">Base of this message's ranges: link k's one-way (pseudo-)range is range_base / 1000 + 0.03 code_k m. 0 when the message's ranges all lie in 0 .. 1966 m; else the floor of its smallest range in mm. Must lie in -1e9 .. 1e9, and every decoded range within +-1e6 m.</field>
+      <field type="uint16_t" name="rx">Id of the receiving UAV.</field>
+      <field type="uint16_t" name="chunk">Index of this message among the compact reports of receiver rx in this round (0-based).</field>
+      <field type="uint8_t" name="count">Number of valid links in "links" (1 .. 48).</field>
+      <field type="uint8_t[240]" name="links">count packed links of 5 bytes each, little-endian, link k at bytes 5k .. 5k+4: tx (uint16: id of the transmitting UAV, != rx, unique within the message); range (uint16 code_k: one-way range above range_base in steps of 0.03 m, round to nearest, so codes 0 .. 65533 span range_base + 0 .. 1965.99 m with an error of at most 0.015 m; 65534: beyond the span, 1966.005 m or more above the base (saturated: the receiver decodes it as missing); 65535: link heard but no valid range (missing)); snr (int8: post-detection SNR in steps of 0.5 dB, as in SWARM_RANGE_REPORT: -128 unknown, +127 / -127 out of range). A byte array rather than three arrays so that MAVLink 2 trims the unused tail: a message of n links has a payload of at most 13 + 5 n bytes.</field>
     </message>
   </messages>
 </mavlink>

@@ -35,9 +35,13 @@ def compact_reports(draw: st.DrawFn) -> messages.CompactReport:
     n = draw(st.integers(1, messages.LINKS_PER_COMPACT))
     rx = draw(uav_ids)
     tx = draw(st.lists(uav_ids.filter(lambda t: t != rx), min_size=n, max_size=n, unique=True))
+    range_m = np.array(draw(st.lists(ranges, min_size=n, max_size=n)))
+    if messages.compact_base_mm(range_m) != 0:  # a based (pseudo-range) report holds 48 links
+        n = min(n, messages.LINKS_PER_COMPACT_BASED)
+        tx, range_m = tx[:n], range_m[:n]
     return messages.CompactReport(
         round=draw(st.integers(0, 2**32 - 1)), rx=rx, tx=np.array(tx),
-        range_m=np.array(draw(st.lists(ranges, min_size=n, max_size=n))),
+        range_m=range_m,
         snr_db=np.array(draw(st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=n, max_size=n))),
         chunk=draw(st.integers(0, 65535)),
     )
@@ -146,7 +150,7 @@ def _compact_msg(mavmod, links, **overrides):
     packed = np.zeros(messages.LINKS_PER_COMPACT, dtype=codec.COMPACT_LINK)
     for k, (tx, code) in enumerate(links):
         packed[k] = (tx, code, 0)
-    fields = dict(round=1, rx=3, chunk=0, count=len(links), links=list(packed.view(np.uint8)), range_base=0)
+    fields = dict(round=1, rx=3, chunk=0, count=len(links), links=list(packed.view(np.uint8)))
     fields.update(overrides)
     return mavmod.MAVLink_swarm_range_compact_message(**fields)
 
@@ -154,12 +158,8 @@ def _compact_msg(mavmod, links, **overrides):
 @pytest.mark.parametrize(
     ("links", "overrides", "match"),
     [
-        ([(1, 100), (2, 200)], {"count": 0}, r"SWARM_RANGE_COMPACT\.count must be in \[1, 48\]; got 0"),
-        ([(1, 100), (2, 200)], {"count": 49}, r"SWARM_RANGE_COMPACT\.count must be in \[1, 48\]; got 49"),
-        ([(1, 100), (2, 200)], {"range_base": 10**9 + 1},
-         r"SWARM_RANGE_COMPACT\.range_base must be within \+-1000000000 mm; got 1000000001"),
-        ([(1, 100), (2, 65000)], {"range_base": 10**9 - 1000},
-         r"SWARM_RANGE_COMPACT\.links ranges must decode within \+-1e\+06 m above range_base 999999000 mm"),
+        ([(1, 100), (2, 200)], {"count": 0}, r"SWARM_RANGE_COMPACT\.count must be in \[1, 49\]; got 0"),
+        ([(1, 100), (2, 200)], {"count": 50}, r"SWARM_RANGE_COMPACT\.count must be in \[1, 49\]; got 50"),
         ([(1, 100), (2, 200)], {"rx": 65535}, r"SWARM_RANGE_COMPACT\.rx must be a UAV id"),
         ([(1, 100), (65535, 200)], {}, r"SWARM_RANGE_COMPACT\.tx must hold UAV ids in \[0, 65534\]"),
         ([(1, 100), (3, 200)], {}, r"SWARM_RANGE_COMPACT\.tx must not contain rx=3"),
@@ -180,7 +180,7 @@ def test_the_constructor_validates():
     ok = dict(round=0, rx=1, tx=np.array([2]), range_m=np.array([3.0]), snr_db=np.array([0.0]))
     messages.CompactReport(**ok)
     for change, match in (
-        ({"tx": np.arange(2, 51), "range_m": np.ones(49), "snr_db": np.ones(49)}, r"CompactReport\.tx must be a 1-D array of 1\.\.48"),
+        ({"tx": np.arange(2, 52), "range_m": np.ones(50), "snr_db": np.ones(50)}, r"CompactReport\.tx must be a 1-D array of 1\.\.49"),
         ({"tx": np.array([1])}, r"CompactReport\.tx must not contain rx=1"),
         ({"range_m": np.array([np.nan])}, r"CompactReport\.range_m must hold \(pseudo-\)ranges"),
         ({"range_m": np.array([-1.1e6])}, r"CompactReport\.range_m must hold \(pseudo-\)ranges"),
@@ -268,7 +268,7 @@ int main(void) {
             continue;
         mavlink_swarm_range_compact_t c;
         mavlink_msg_swarm_range_compact_decode(&msg, &c);
-        printf("R %u %u %u %u %d", c.round, c.rx, c.chunk, c.count, c.range_base);
+        printf("R %u %u %u %u", c.round, c.rx, c.chunk, c.count);
         for (int k = 0; k < c.count; k++) {
             const uint8_t *l = c.links + 5 * k;  /* tx u16, range u16, snr i8, little-endian */
             printf(" %u:%u:%d", l[0] | (l[1] << 8), l[2] | (l[3] << 8), (int8_t)l[4]);
@@ -309,13 +309,9 @@ def test_the_c_library_mavgen_makes_from_our_xml_reads_and_writes_compact_report
     ranges[rng.random((L, L)) < 0.3] = np.inf
     snr = rng.normal(20.0, 8.0, (L, L))
     reps = [r for r in messages.encode_round(9, ranges, None, snr, message="compact") if r.rx in (0, 1, 7)]
-    # missing, beyond the span, an ordinary range; SNR unknown, saturated, ordinary
-    reps.append(messages.CompactReport(round=9, rx=3, tx=np.array([4, 5, 6]), range_m=np.array([np.inf, 2500.0, 12.34]),
+    # missing, the span's last code, an ordinary range; SNR unknown, saturated, ordinary
+    reps.append(messages.CompactReport(round=9, rx=3, tx=np.array([4, 5, 6]), range_m=np.array([np.inf, 65533 * STEP, 12.34]),
                                        snr_db=np.array([np.nan, 70.0, -3.0])))
-    # pseudo-ranges (clock offsets): negative and long, split by span, each message from its base
-    pseudo = ranges - 900.0
-    pseudo[:, :30] += 1500.0
-    reps += [r for r in messages.encode_round(9, pseudo, None, snr, message="compact") if r.rx == 2]
     packets = framing.PacketEncoder(system_id=1, component_id=191, key=key).encode(reps)
     run = subprocess.run([str(tmp_path / "prog")], input=b"".join(packets), capture_output=True, timeout=30)
     assert run.returncode == 0, run.stderr
@@ -324,13 +320,10 @@ def test_the_c_library_mavgen_makes_from_our_xml_reads_and_writes_compact_report
     back = [bytes.fromhex(ln[2:]) for ln in lines if ln.startswith("P ")]
     assert len(decoded) == len(back) == len(reps)
     for fields, rep in zip(decoded, reps, strict=True):
-        base = messages.compact_base_mm(rep.range_m)
-        assert [int(x) for x in fields[1:6]] == [rep.round, rep.rx, rep.chunk, len(rep.tx), base]
-        links = np.array([[int(v) for v in f.split(":")] for f in fields[6:]])
+        assert [int(x) for x in fields[1:5]] == [rep.round, rep.rx, rep.chunk, len(rep.tx)]
+        links = np.array([[int(v) for v in f.split(":")] for f in fields[5:]])
         assert links[:, 0].tolist() == rep.tx.tolist()
-        above = rep.range_m - base / 1e3
-        want = np.where(np.isinf(rep.range_m), 65535,
-                        np.where(above >= SPAN, 65534, np.rint(np.where(np.isfinite(above), above, 0) / STEP)))
+        want = np.where(np.isinf(rep.range_m), 65535, np.rint(np.where(np.isfinite(rep.range_m), rep.range_m, 0) / STEP))
         assert links[:, 1].tolist() == want.astype(int).tolist()
         snr_code = np.where(np.isnan(rep.snr_db), -128, np.clip(np.rint(np.nan_to_num(rep.snr_db) * 2), -127, 127))
         assert links[:, 2].tolist() == snr_code.astype(int).tolist()
@@ -339,11 +332,7 @@ def test_the_c_library_mavgen_makes_from_our_xml_reads_and_writes_compact_report
     assert len(ours) == len(reps)
     for a, b in zip(ours, reps, strict=True):
         assert (a.round, a.rx, a.chunk) == (b.round, b.rx, b.chunk) and np.array_equal(a.tx, b.tx)
-        inside = np.isfinite(b.range_m) & (b.range_m - messages.compact_base_mm(b.range_m) / 1e3 < SPAN)
+        inside = np.isfinite(b.range_m)
         assert np.all(np.abs(a.range_m[inside] - b.range_m[inside]) <= STEP / 2 + 1e-9)
         assert np.all(np.isinf(a.range_m[~inside]))
-    special = next(d for d, r in zip(decoded, reps, strict=True) if r.rx == 3)
-    # base 12.34 m (the smallest), 2500 m beyond the span above it: the special codes, in C
-    assert special[5:] == ["12340", "4:65535:-128", "5:65534:127", "6:0:-6"]
-    pseudo_back = [d for d, r in zip(decoded, reps, strict=True) if r.rx == 2]
-    assert len(pseudo_back) >= 2 and int(pseudo_back[0][5]) < 0  # split by span; a negative base crossed to C
+    assert decoded[-1][5:] == ["4:65535:-128", "5:65533:127", "6:411:-6"]  # the special codes, in C

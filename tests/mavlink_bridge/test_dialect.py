@@ -146,7 +146,11 @@ def _largest_messages() -> list[messages.Message]:
         round=2**32 - 1, time_s=1.8e13, ids=np.arange(65534 - e, 65534), offsets_s=np.full(e, 1.0),
         offset_std_s=np.full(e, 1e-9), skews=np.full(e, -2e-6), skew_std=np.full(e, 1e-10), chunk=65535,
     )
-    return [report, truth, poll, end, baro, compact, clock_truth, clock_est]
+    cb = messages.LINKS_PER_COMPACT_BASED
+    based = messages.CompactReport(  # pseudo-ranges: SWARM_RANGE_COMPACT_BASED
+        round=2**32 - 1, rx=65534, tx=np.arange(cb), range_m=np.full(cb, -1e3), snr_db=np.full(cb, 9.0), chunk=65535,
+    )
+    return [report, truth, poll, end, baro, compact, clock_truth, clock_est, based]
 
 
 def test_every_custom_message_fits_mavlink_limits(mavmod, key):

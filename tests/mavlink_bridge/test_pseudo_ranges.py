@@ -94,12 +94,16 @@ def test_encode_round_packs_pseudo_ranges_so_every_message_fits(message, rng, ke
     ranges = rng.uniform(0.0, 1500.0, (L, L)) + C * (theta[:, None] - theta[None, :])
     ranges[rng.random((L, L)) < 0.3] = np.inf
     reps = messages.encode_round(4, ranges, None, np.full((L, L), 20.0), message=message)
-    width = messages.LINKS_PER_COMPACT if message == "compact" else messages.LINKS_PER_REPORT
-    for rep in reps:
+    width = messages.LINKS_PER_COMPACT_BASED if message == "compact" else messages.LINKS_PER_REPORT
+    ids = [msgid for msgid, _ in codec.pack_payloads(reps)]
+    for rep, msgid in zip(reps, ids, strict=True):
         assert 1 <= len(rep.tx) <= width
         if message == "compact":  # every range within the span above the message's own base
             base = messages.compact_base_mm(rep.range_m) / 1e3
             assert np.all(rep.range_m - base < SPAN) and np.all(rep.range_m >= base)
+            assert msgid == (codec.ID_RANGE_COMPACT_BASED if base != 0 else codec.ID_RANGE_COMPACT)
+    if message == "compact":
+        assert codec.ID_RANGE_COMPACT_BASED in ids
     assert len({(r.rx, r.chunk) for r in reps}) == len(reps)
     rows = [r.rx for r in reps]
     assert rows == sorted(rows)
@@ -251,6 +255,16 @@ int main(void) {
             for (int k = 0; k < r.count; k++) printf(" %u:%u", r.tx[k], r.range[k]);
             printf("\n");
             mavlink_msg_swarm_range_report_encode(7, 3, &out, &r);
+        } else if (msg.msgid == MAVLINK_MSG_ID_SWARM_RANGE_COMPACT_BASED) {
+            mavlink_swarm_range_compact_based_t c;
+            mavlink_msg_swarm_range_compact_based_decode(&msg, &c);
+            printf("C %u %u %u %d", c.rx, c.chunk, c.count, c.range_base);
+            for (int k = 0; k < c.count; k++) {
+                const uint8_t *l = c.links + 5 * k;
+                printf(" %u:%u", l[0] | (l[1] << 8), l[2] | (l[3] << 8));
+            }
+            printf("\n");
+            mavlink_msg_swarm_range_compact_based_encode(7, 3, &out, &c);
         } else if (msg.msgid == MAVLINK_MSG_ID_SWARM_CLOCK_TRUTH_SIM_ONLY) {
             mavlink_swarm_clock_truth_sim_only_t c;
             mavlink_msg_swarm_clock_truth_sim_only_decode(&msg, &c);
@@ -290,13 +304,20 @@ def test_the_c_library_reads_and_writes_range_bases_and_clock_truth(tmp_path, rn
     reps = [r for r in messages.encode_round(2, pseudo, None, np.full((L, L), 9.0)) if r.rx in (0, 5)]
     reps.append(messages.encode_round(2, np.abs(pseudo))[1])  # ranges >= 0: base 0, the extension trimmed
     truth = messages.encode_clock_truth(2, theta, np.zeros(L))[:1]
-    packets = framing.PacketEncoder(system_id=1, component_id=191, key=key).encode([*reps, *truth])
+    compact = [r for r in messages.encode_round(2, pseudo, None, None, message="compact") if r.rx == 3]
+    packets = framing.PacketEncoder(system_id=1, component_id=191, key=key).encode([*reps, *truth, *compact])
     run = subprocess.run([str(tmp_path / "prog")], input=b"".join(packets), capture_output=True, timeout=30)
     assert run.returncode == 0, run.stderr
     lines = run.stdout.decode().splitlines()
     decoded = [ln.split() for ln in lines if ln[0] in "RT"]
+    based = [ln.split() for ln in lines if ln[0] == "C"]
     back = [bytes.fromhex(ln[2:]) for ln in lines if ln.startswith("P ")]
-    assert len(decoded) == len(back) == len(reps) + 1
+    assert len(decoded) == len(reps) + 1 and len(based) == len(compact) and len(back) == len(decoded) + len(based)
+    for fields, rep in zip(based, compact, strict=True):  # the based compact report, in C
+        base = messages.compact_base_mm(rep.range_m)
+        assert int(fields[4]) == base != 0 and int(fields[3]) == len(rep.tx)
+        codes = np.array([int(f.split(":")[1]) for f in fields[5:]])
+        np.testing.assert_allclose(base / 1e3 + codes * STEP, rep.range_m, atol=STEP / 2 + 1e-6, rtol=0)
     for fields, rep in zip(decoded[: len(reps)], reps, strict=True):
         base = int(fields[4])
         fin = rep.range_m[np.isfinite(rep.range_m)]
@@ -307,8 +328,10 @@ def test_the_c_library_reads_and_writes_range_bases_and_clock_truth(tmp_path, rn
     assert [f.split(":")[1] for f in decoded[-1][3:]] == [str(round(t * 1e12)) for t in truth[0].offsets_s]
     # what the C library wrote, our decoder reads as the same messages (and the trimmed one as trimmed)
     ours = framing.PacketDecoder().feed_many(back)
-    assert len(ours) == len(reps) + 1
+    assert len(ours) == len(reps) + 1 + len(compact)
+    for a, b in zip(ours[len(reps) + 1 :], compact, strict=True):
+        assert np.array_equal(a.tx, b.tx) and np.abs(a.range_m - b.range_m).max() <= STEP / 2 + 1e-6
     for a, b in zip(ours[: len(reps)], reps, strict=True):
         assert np.array_equal(a.tx, b.tx) and np.abs(a.range_m - b.range_m).max() <= 5e-4 + 1e-9
     assert len(back[len(reps) - 1]) <= 10 + codec.report_payload_bytes("full", len(reps[-1].tx)) + 2  # no base sent
-    assert np.abs(ours[-1].offsets_s - truth[0].offsets_s).max() <= 0.5e-12 + 1e-18
+    assert np.abs(ours[len(reps)].offsets_s - truth[0].offsets_s).max() <= 0.5e-12 + 1e-18

@@ -84,7 +84,7 @@ def test_budget_fits_its_bytes_and_keeps_the_graph_rigid_and_connected(rng):
         previous = stats.links
     mask = reporting.select_budget(ranges, snr, budget_bytes=everything, fmt=fmt, signed=True, k=8)
     np.testing.assert_array_equal(mask, measured)  # a budget that holds all takes all
-    tight = reporting.select_budget(ranges, snr, budget_bytes=3_600, fmt=fmt, signed=True, k=8)
+    tight = reporting.select_budget(ranges, snr, budget_bytes=3_200, fmt=fmt, signed=True, k=8)
     stats = graph_stats(tight)
     assert stats.components == 1 and stats.min_degree < 4  # the spanning tree comes first
 
@@ -154,7 +154,7 @@ def test_a_k_or_budget_that_cannot_hold_a_rigid_graph_warns_once_with_the_number
         ({"by": "distance"}, r"\[reporting\]\.by must be one of 'range', 'snr'; got 'distance'"),
         ({"message": "short"}, r"\[reporting\]\.message must be one of 'auto', 'full', 'compact'; got 'short'"),
         ({"k": 0}, r"\[reporting\]\.k must be an int >= 1; got 0"),
-        ({"policy": "budget", "budget_bytes": 42}, r"\[reporting\]\.budget_bytes must be an int >= 43 \(one signed compact"),
+        ({"policy": "budget", "budget_bytes": 38}, r"\[reporting\]\.budget_bytes must be an int >= 39 \(one signed compact"),
         ({"budget_bytes": 250, "message": "full"}, r"\[reporting\]\.budget_bytes must be an int >= 251 \(one signed full"),
         ({"nearest": 3}, r"unknown key"),
     ],
