@@ -348,8 +348,10 @@ def select_budget(
     if not avail.any():
         return chosen
     pi, pj = _pair_order(avail, key, k)
-    cap, per = fmt.links_per_packet, fmt.per_link_bytes
-    opening = FRAMING_BYTES + (SIGNATURE_BYTES if signed else 0) + fmt.fixed_bytes + per
+    cap, per, fixed = fmt.links_per_packet, fmt.per_link_bytes, fmt.fixed_bytes
+    if two_way and fmt.based_fixed_bytes:  # clocks: pseudo-ranges travel in based compact reports
+        cap, fixed = fmt.based_links_per_packet, fmt.based_fixed_bytes
+    opening = FRAMING_BYTES + (SIGNATURE_BYTES if signed else 0) + fixed + per
     count = [0] * L
     taken: list[tuple[tuple[int, int], ...]] = []  # links in the order taken (a two-way pair as one): dropped last first
     left = int(budget_bytes)
@@ -411,7 +413,10 @@ def _fit_real_packets(
         return chosen
     excess = report_bytes(chosen, fmt, signed=signed, ranges=ranges) - budget_bytes
     while excess > 0 and taken:
-        drop = max(1, -(-excess // max(fmt.per_link_bytes, 1)))  # entries: a link, or a pair's two
+        drop, freed = 0, 0  # entries from the end (a link, or a pair's two) worth the excess
+        while drop < len(taken) and freed < excess:
+            drop += 1
+            freed += max(fmt.per_link_bytes, 1) * len(taken[-drop])
         for links in taken[-drop:]:
             for rx, tx in links:
                 chosen[rx, tx] = False
