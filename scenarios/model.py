@@ -446,7 +446,7 @@ class ReportingSpec(Section):
         included; at least one signed packet of one link of ``message``. Default 100000.
     message : str
         The report message: ``"full"`` (``SWARM_RANGE_REPORT``, 24 links, 1 mm, Doppler),
-        ``"compact"`` (``SWARM_RANGE_COMPACT``, 48 links, 3 cm, no Doppler) or ``"auto"``
+        ``"compact"`` (``SWARM_RANGE_COMPACT``, 49 links, 3 cm, no Doppler) or ``"auto"``
         (default: full for ``all``, so today's scenarios are unchanged; compact otherwise).
     """
 
