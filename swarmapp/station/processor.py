@@ -100,9 +100,10 @@ class RoundOutcome:
     ``clocks.kind`` is ``"sync"`` (solved with this round's pairs) or ``"propagated"`` (the
     clock worker's last finished estimate carried to this round, :mod:`swarmapp.station.clockworker`);
     ``clock_reason`` says why a background station solved the round synchronously.
-    ``clock_offset_error_ns`` / ``clock_skew_error_ppm``: its gauge-free RMS error, where the
-    process running the station has the simulation's clocks (``RoundProcessor.clock_truth``;
-    the wire does not carry them).
+    ``clock_offset_error_ns`` / ``clock_skew_error_ppm``: its gauge-free RMS error against the
+    simulation's clocks — those the swarm sends beside the ranges
+    (``SWARM_CLOCK_TRUTH_SIM_ONLY``), or ``RoundProcessor.clock_truth`` in a process that
+    runs the station beside the simulation (:func:`clock_scores` sums them up over a run).
     ``range_rate_mps`` (``[clocks]`` not ideal, links that carried a Doppler): each link's
     Doppler ``[rx, tx]`` as range-rate (m/s, positive = receding) with the carrier offset
     of the estimated skews, f_c·(ŝ_tx − ŝ_rx), removed (at 5.1 GHz 1 ppm is 5.1 kHz, i.e.
@@ -196,6 +197,8 @@ class RoundOutcome:
                 rmse += f"  tracked {self.rmse_track_m:7.3f} m"
         if self.frame == "ned" and math.isfinite(self.rmse_ned_m):
             rmse += f"  NED rmse {self.rmse_ned_m:6.3f} m crlb {self.crlb_ned_m:6.3f} m"
+        if math.isfinite(self.clock_offset_error_ns):
+            rmse += f"  clock {self.clock_offset_error_ns:6.3f} ns {self.clock_skew_error_ppm:.5f} ppm"
         late = "" if self.complete else ("  (timed out)" if self.timed_out else "  (incomplete)")
         path = f"  {self.path.split(':')[0]}" if self.path else ""
         return f"{head}{counts}{rmse}  latency {1e3 * self.latency_s.get('total', math.nan):7.1f} ms{path}{late}"
@@ -248,10 +251,40 @@ class StationSummary:
             "security": self.security,
             "paths": self.paths,
             "network": self.network,
+            "clocks": clock_scores([
+                {"clock_offset_error_ns": r.clock_offset_error_ns, "clock_skew_error_ppm": r.clock_skew_error_ppm}
+                for r in self.rounds
+            ]),
         }
         tmp = Path(f"{path}.tmp")
         tmp.write_text(json.dumps(data, indent=1, default=_json_default))
         tmp.replace(path)
+
+
+def clock_scores(rounds: list[dict[str, Any]], *, at_round: int = 10) -> dict[str, float]:
+    """The clock estimate's errors over a run's rounds (``RoundOutcome`` dicts): median over
+    the scored rounds, and at the ``at_round``-th scored round (NaN if fewer; issue 15)."""
+    scored = [r for r in rounds if math.isfinite(r.get("clock_offset_error_ns", math.nan))]
+    nth = scored[at_round - 1] if len(scored) >= at_round else None
+    return {
+        "rounds_scored": float(len(scored)),
+        "offset_err_median_ns": float(np.median([r["clock_offset_error_ns"] for r in scored])) if scored else math.nan,
+        "skew_err_median_ppm": float(np.median([r["clock_skew_error_ppm"] for r in scored])) if scored else math.nan,
+        f"offset_err_round{at_round}_ns": nth["clock_offset_error_ns"] if nth else math.nan,
+        f"skew_err_round{at_round}_ppm": nth["clock_skew_error_ppm"] if nth else math.nan,
+    }
+
+
+def _with_clock_sigma(sigma: Any, offset_std_s: np.ndarray, n: int) -> np.ndarray:
+    """A corrected link's σ widened by its clock correction's: c·√(σθ_rx² + σθ_tx²), the
+    marginals' sum (an upper bound: neighbours' errors are positively correlated). Some
+    ns in a round-0 estimate of a sparse swarm (a metre); ~0.15 ns (< 1 % of a 0.5 m
+    σ) once the clocks have converged."""
+    from otfs import SPEED_OF_LIGHT
+
+    var = np.where(np.isfinite(offset_std_s), offset_std_s, 0.0) ** 2
+    clock_m2 = SPEED_OF_LIGHT**2 * (var[:, None] + var[None, :])
+    return np.sqrt(np.broadcast_to(np.asarray(sigma, dtype=np.float64) ** 2, (n, n)) + clock_m2)
 
 
 def _json_default(obj: Any) -> Any:
@@ -307,6 +340,7 @@ class RoundProcessor:
         self.frame_s = frame_seconds(scenario)
         self.prior_speed = float(scenario.motion.speed_mps + scenario.motion.jitter_mps)
         self._epoch: tuple[np.ndarray, Any] | None = None  # this round's (ranges, σ) as localized
+        self._corrected: tuple[int, np.ndarray] | None = None  # (round, its clock-corrected ranges)
         self.clocks = self._clock_tracker(scenario)
         self.carrier_hz = float(scenario.otfs.carrier_hz)
         self.clock_truth: Callable[[AssembledRound], tuple[np.ndarray, np.ndarray] | None] | None = None
@@ -438,6 +472,8 @@ class RoundProcessor:
         out.latency_s["track"] = time.perf_counter() - t_loc
         if self.on_uplink is not None and self.tracker is not None:
             self._uplink(out, rnd, res, update)
+        if self.on_uplink is not None and out.clocks is not None and out.clock_pairs:
+            self._uplink_clocks(out, rnd)
         # Scoring and recording use the truth, which a peer sends too: never fatal.
         try:
             self._score(out, rnd, res)
@@ -589,12 +625,16 @@ class RoundProcessor:
         out.clocks, out.clock_reason = est, sol.reason
         if sol.late:  # a late round: the last estimate, taken back to it (not filtered, not scored)
             self._score_clocks(out, rnd, slots, est, truth=False)
-            return correct_ranges(ranges, slots, est.offsets_s[:n], est.skews[:n]), sigma
+            corrected = correct_ranges(ranges, slots, est.offsets_s[:n], est.skews[:n])
+            self._corrected = (rnd.round, corrected)
+            return corrected, sigma
         self._score_clocks(out, rnd, slots, est, truth=True)
         out.clock_pairs = est.pairs
         out.clock_offset_std_ns = float(np.sqrt(np.mean(est.offset_std_s[:n] ** 2))) * 1e9
         out.clock_skew_std_ppm = float(np.sqrt(np.mean(est.skew_std[:n] ** 2))) * 1e6
-        return correct_ranges(ranges, slots, est.offsets_s[:n], est.skews[:n]), sigma
+        corrected = correct_ranges(ranges, slots, est.offsets_s[:n], est.skews[:n])
+        self._corrected = (rnd.round, corrected)  # for the recording and the mirror resolution
+        return corrected, _with_clock_sigma(sigma, est.offset_std_s[:n], n)
 
     def _score_clocks(self, out: RoundOutcome, rnd: AssembledRound, slots: np.ndarray, est: Any, *, truth: bool) -> None:
         """The range-rates and, with ``truth`` and ``clock_truth``, the estimate's error; never
@@ -602,12 +642,17 @@ class RoundProcessor:
         n = rnd.num_uavs
         try:
             self._range_rates(out, rnd, slots, est.skews[:n])
-            clocks = self.clock_truth(rnd) if truth and self.clock_truth is not None else None
+            clocks = None
+            if truth and self.clock_truth is not None:
+                clocks = self.clock_truth(rnd)
+            elif truth and rnd.truth_clock_offsets_s is not None:  # sent beside the ranges (simulation only)
+                clocks = (rnd.truth_clock_offsets_s, rnd.truth_clock_skews)
             if clocks is not None:
                 from localization.clocks import gauge_free_rms
 
-                errors = (gauge_free_rms(est.offsets_s[:n], clocks[0][:n]) * 1e9,
-                          gauge_free_rms(est.skews[:n], clocks[1][:n]) * 1e6)
+                m = min(n, len(clocks[0]))
+                errors = (gauge_free_rms(est.offsets_s[:m], clocks[0][:m]) * 1e9,
+                          gauge_free_rms(est.skews[:m], clocks[1][:m]) * 1e6)
                 out.clock_offset_error_ns, out.clock_skew_error_ppm = errors
         except ValueError as exc:  # SwarmlocError, or numpy's on a truth of the wrong shape
             self.event(rnd.round, f"clocks not scored: {exc}")
@@ -737,6 +782,18 @@ class RoundProcessor:
         out.uplink_uavs = int(sum(int((m.status != 3).sum()) for m in msgs))
         self.on_uplink(msgs)
 
+    def _uplink_clocks(self, out: RoundOutcome, rnd: AssembledRound) -> None:
+        """Send the round's clock estimate to the swarm (``SWARM_CLOCK_ESTIMATE``): its shared
+        time base, in either frame (issue 15)."""
+        from swarmapp.station.uplink import clock_estimates
+
+        try:
+            msgs = clock_estimates(rnd.round, out.sim_time_s, out.clocks)
+        except SwarmlocError as exc:
+            self.event(rnd.round, f"clock uplink: {exc}")
+            return
+        self.on_uplink(msgs)
+
     def _resolve(self, res: Any, rnd: AssembledRound, t: float) -> tuple[np.ndarray, np.ndarray] | None:
         """The map with mirror-ambiguous UAVs settled by the predicted tracks, and which."""
         from localization.metrics import align
@@ -763,9 +820,17 @@ class RoundProcessor:
         except SwarmlocError:
             return None
         spread = np.sqrt(std**2 + float(np.nanmedian(res.position_std_m[res.localized])) ** 2)
-        d = as_range_matrix(rnd.ranges)
-        sigma = symmetrized_sigma(rnd.ranges, self.range_sigma)
+        raw = self._clock_free(rnd)
+        d = as_range_matrix(raw)
+        sigma = symmetrized_sigma(raw, self.range_sigma)
         return resolve_with_prior(res.positions, twins, d, sigma, prior, spread)
+
+    def _clock_free(self, rnd: AssembledRound) -> np.ndarray:
+        """The round's ranges, without the clocks' term when ``[clocks]`` is not ideal (the
+        epoch's corrected ranges: raw one-way pseudo-ranges may be negative); else as
+        received."""
+        done = self._corrected
+        return done[1] if done is not None and done[0] == rnd.round else rnd.ranges
 
     @staticmethod
     def _silent_nodes(rnd: AssembledRound) -> np.ndarray:
@@ -958,7 +1023,7 @@ class RoundProcessor:
             public_nodes=nodes(res.public_nodes) if res is not None else None,
             truth=rows(truth),
             tracks=rows(tracks),
-            ranges=rnd.ranges[np.ix_(uav, uav)],
+            ranges=self._clock_free(rnd)[np.ix_(uav, uav)],
             metrics=metrics,
             status=rows(res.status) if res is not None else None,
             status_positions=rows(where),

@@ -24,8 +24,9 @@ STEP = messages.COMPACT_RANGE_STEP_M
 SPAN = messages.COMPACT_RANGE_SPAN_M
 uav_ids = st.integers(0, messages.MAX_UAV_ID)
 ranges = st.one_of(
-    st.floats(0.0, messages.MAX_RANGE_M), st.floats(0.0, 2000.0), st.just(np.inf),
-    st.sampled_from([0.0, STEP / 2, SPAN - 1e-6, SPAN, 65533 * STEP, messages.MAX_RANGE_M]),
+    st.floats(-messages.MAX_RANGE_M, messages.MAX_RANGE_M), st.floats(0.0, 2000.0), st.floats(-1500.0, 1500.0),
+    st.just(np.inf),
+    st.sampled_from([0.0, STEP / 2, SPAN - 1e-6, SPAN, 65533 * STEP, messages.MAX_RANGE_M, -messages.MAX_RANGE_M]),
 )
 
 
@@ -34,9 +35,13 @@ def compact_reports(draw: st.DrawFn) -> messages.CompactReport:
     n = draw(st.integers(1, messages.LINKS_PER_COMPACT))
     rx = draw(uav_ids)
     tx = draw(st.lists(uav_ids.filter(lambda t: t != rx), min_size=n, max_size=n, unique=True))
+    range_m = np.array(draw(st.lists(ranges, min_size=n, max_size=n)))
+    if messages.compact_base_mm(range_m) != 0:  # a based (pseudo-range) report holds 48 links
+        n = min(n, messages.LINKS_PER_COMPACT_BASED)
+        tx, range_m = tx[:n], range_m[:n]
     return messages.CompactReport(
         round=draw(st.integers(0, 2**32 - 1)), rx=rx, tx=np.array(tx),
-        range_m=np.array(draw(st.lists(ranges, min_size=n, max_size=n))),
+        range_m=range_m,
         snr_db=np.array(draw(st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=n, max_size=n))),
         chunk=draw(st.integers(0, 65535)),
     )
@@ -58,9 +63,10 @@ def test_compact_round_trip_within_half_a_step(report, mavmod, key):
         assert isinstance(back, messages.CompactReport)
         assert (back.round, back.rx, back.chunk) == (report.round, report.rx, report.chunk)
         assert np.array_equal(back.tx, report.tx) and back.tx.dtype == np.uint16
-        inside = np.isfinite(report.range_m) & (report.range_m < SPAN)
-        # in the span: within half a step; beyond it or missing: inf (missing)
-        assert np.all(np.abs(back.range_m[inside] - report.range_m[inside]) <= STEP / 2 + 1e-9)
+        base_m = messages.compact_base_mm(report.range_m) / 1e3
+        inside = np.isfinite(report.range_m) & (report.range_m - base_m < SPAN)
+        # in the span above the message's base: within half a step; beyond it or missing: inf
+        assert np.all(np.abs(back.range_m[inside] - report.range_m[inside]) <= STEP / 2 + 1e-6)
         assert np.all(np.isinf(back.range_m[~inside]))
         nan = np.isnan(report.snr_db)
         assert np.array_equal(np.isnan(back.snr_db), nan)
@@ -176,8 +182,8 @@ def test_the_constructor_validates():
     for change, match in (
         ({"tx": np.arange(2, 52), "range_m": np.ones(50), "snr_db": np.ones(50)}, r"CompactReport\.tx must be a 1-D array of 1\.\.49"),
         ({"tx": np.array([1])}, r"CompactReport\.tx must not contain rx=1"),
-        ({"range_m": np.array([np.nan])}, r"CompactReport\.range_m must hold ranges"),
-        ({"range_m": np.array([-1.0])}, r"CompactReport\.range_m must hold ranges"),
+        ({"range_m": np.array([np.nan])}, r"CompactReport\.range_m must hold \(pseudo-\)ranges"),
+        ({"range_m": np.array([-1.1e6])}, r"CompactReport\.range_m must hold \(pseudo-\)ranges"),
         ({"snr_db": np.zeros(2)}, r"CompactReport\.snr_db must have shape \(1,\)"),
     ):
         with pytest.raises(ProtocolError, match=match):
@@ -303,8 +309,8 @@ def test_the_c_library_mavgen_makes_from_our_xml_reads_and_writes_compact_report
     ranges[rng.random((L, L)) < 0.3] = np.inf
     snr = rng.normal(20.0, 8.0, (L, L))
     reps = [r for r in messages.encode_round(9, ranges, None, snr, message="compact") if r.rx in (0, 1, 7)]
-    # missing, beyond the span, an ordinary range; SNR unknown, saturated, ordinary
-    reps.append(messages.CompactReport(round=9, rx=3, tx=np.array([4, 5, 6]), range_m=np.array([np.inf, 2500.0, 12.34]),
+    # missing, the span's last code, an ordinary range; SNR unknown, saturated, ordinary
+    reps.append(messages.CompactReport(round=9, rx=3, tx=np.array([4, 5, 6]), range_m=np.array([np.inf, 65533 * STEP, 12.34]),
                                        snr_db=np.array([np.nan, 70.0, -3.0])))
     packets = framing.PacketEncoder(system_id=1, component_id=191, key=key).encode(reps)
     run = subprocess.run([str(tmp_path / "prog")], input=b"".join(packets), capture_output=True, timeout=30)
@@ -317,8 +323,7 @@ def test_the_c_library_mavgen_makes_from_our_xml_reads_and_writes_compact_report
         assert [int(x) for x in fields[1:5]] == [rep.round, rep.rx, rep.chunk, len(rep.tx)]
         links = np.array([[int(v) for v in f.split(":")] for f in fields[5:]])
         assert links[:, 0].tolist() == rep.tx.tolist()
-        want = np.where(np.isinf(rep.range_m), 65535,
-                        np.where(rep.range_m >= SPAN, 65534, np.rint(np.where(np.isfinite(rep.range_m), rep.range_m, 0) / STEP)))
+        want = np.where(np.isinf(rep.range_m), 65535, np.rint(np.where(np.isfinite(rep.range_m), rep.range_m, 0) / STEP))
         assert links[:, 1].tolist() == want.astype(int).tolist()
         snr_code = np.where(np.isnan(rep.snr_db), -128, np.clip(np.rint(np.nan_to_num(rep.snr_db) * 2), -127, 127))
         assert links[:, 2].tolist() == snr_code.astype(int).tolist()
@@ -327,7 +332,7 @@ def test_the_c_library_mavgen_makes_from_our_xml_reads_and_writes_compact_report
     assert len(ours) == len(reps)
     for a, b in zip(ours, reps, strict=True):
         assert (a.round, a.rx, a.chunk) == (b.round, b.rx, b.chunk) and np.array_equal(a.tx, b.tx)
-        inside = np.isfinite(b.range_m) & (b.range_m < SPAN)
+        inside = np.isfinite(b.range_m)
         assert np.all(np.abs(a.range_m[inside] - b.range_m[inside]) <= STEP / 2 + 1e-9)
         assert np.all(np.isinf(a.range_m[~inside]))
-    assert decoded[-1][5:] == ["4:65535:-128", "5:65534:127", "6:411:-6"]  # the special codes, in C
+    assert decoded[-1][5:] == ["4:65535:-128", "5:65533:127", "6:411:-6"]  # the special codes, in C

@@ -164,16 +164,6 @@ def test_the_station_removes_the_clocks_before_localizing() -> None:
     assert blind.status == "failed" or blind.rmse_raw_m > 5.0 * blind.crlb_m
 
 
-def test_a_live_swarm_refuses_clocks_the_wire_cannot_carry() -> None:
-    from swarmapp.swarm.node import SwarmNode
-    from swarmloc.errors import ConfigError
-
-    sc = scenario_from_dict({**TINY.to_dict(), "clocks": {"model": "tcxo"}})
-    with pytest.raises(ConfigError, match=r"\[clocks\]\.model must be 'ideal' in a live run.*got 'tcxo'"):
-        SwarmNode(sc)
-    SwarmNode(TINY)  # ideal clocks: as before
-
-
 def test_the_station_takes_the_clocks_out_of_the_doppler(tmp_path: Path) -> None:
     """The reported Doppler is mostly clock (1 ppm = 5.1 kHz = 294 m/s at 5.1 GHz): the
     station's range-rates, corrected with its skews, are the truth's to the Doppler noise.

@@ -184,3 +184,55 @@ def test_links_of_unknown_snr_rank_after_known_ones_and_by_range(rng):
     measured_known = (np.isfinite(ranges) & ~np.isnan(some) & ~np.eye(len(ranges), dtype=bool)).sum(axis=1)
     rows = measured_known >= 3
     assert not mask[rows][:, ::2].any()  # a known SNR always beats an unknown one
+
+
+def _pseudo_round(rng: np.random.Generator, L: int = 60):
+    """A radio round's ranges plus every link's clock term c·(θ_rx − θ_tx), θ ~ 1 µs: one-way
+    pseudo-ranges, negative and long ones among them."""
+    ranges, snr = _radio_round(rng, L=L, radio_m=900.0)
+    theta = rng.normal(0.0, 1e-6, L)
+    pseudo = ranges + 299_792_458.0 * (theta[:, None] - theta[None, :])
+    np.fill_diagonal(pseudo, 0.0)
+    return pseudo, snr
+
+
+@pytest.mark.parametrize("message", ["full", "compact"])
+def test_report_bytes_count_the_encoders_packets_of_pseudo_ranges(message, rng, key):
+    pseudo, _ = _pseudo_round(rng)
+    fin = pseudo[np.isfinite(pseudo)]
+    assert fin.min() < -100.0 and fin.max() - fin.min() > 2000.0  # the premise: negative, and wider than a span
+    reps = messages.encode_round(0, pseudo, None, np.full(pseudo.shape, 20.0), np.full(pseudo.shape, 9),
+                                 message=message)
+    packets = framing.PacketEncoder(system_id=1, component_id=1, key=key).encode(reps)
+    mask = np.isfinite(pseudo) & ~np.eye(len(pseudo), dtype=bool)
+    fmt = REPORT_FORMATS[message]
+    real = sum(len(p) for p in packets)
+    assert report_bytes(mask, fmt, signed=True, ranges=pseudo) == real
+    assert sum(len(m) for m in reporting.packets_of(mask, pseudo, fmt)) == len(reps)
+    assert report_bytes(mask, fmt, signed=True) < real  # the ideal-clock count would undercount them
+
+
+def test_the_budget_fits_the_real_packets_of_pseudo_ranges(rng, key):
+    pseudo, snr = _pseudo_round(rng)
+    fmt = REPORT_FORMATS["compact"]
+    for budget in (3_000, 6_000):
+        mask = reporting.select_budget(pseudo, snr, budget_bytes=budget, fmt=fmt, signed=True, k=8)
+        reps = messages.encode_round(0, np.where(mask, pseudo, np.inf), None, snr, message="compact")
+        packets = framing.PacketEncoder(system_id=1, component_id=1, key=key).encode(reps)
+        assert budget - 60 < sum(len(p) for p in packets) <= budget
+
+
+def test_with_clocks_the_budget_takes_pairs_both_ways(rng):
+    pseudo, snr = _pseudo_round(rng, L=120)
+    measured = np.isfinite(pseudo) & ~np.eye(len(pseudo), dtype=bool)
+    fmt = REPORT_FORMATS["compact"]
+    one = reporting.select_budget(pseudo, snr, budget_bytes=7_000, fmt=fmt, signed=True, k=8)
+    two = reporting.select_budget(pseudo, snr, budget_bytes=7_000, fmt=fmt, signed=True, k=8, two_way=True)
+    both_measured = measured & measured.T
+    assert (one & one.T).sum() < 0.1 * one.sum()  # without clocks: one direction first
+    assert np.array_equal(two[both_measured], two.T[both_measured])  # with them: both, or neither
+    assert (two & two.T).sum() > 0.9 * two.sum()
+    assert report_bytes(two, fmt, signed=True, ranges=pseudo) <= 7_000
+    assert graph_stats(two).components == 1
+    sc = scenario_from_dict({"reporting": {"policy": "budget"}, "clocks": {"model": "tcxo"}})
+    assert LinkReporter.from_scenario(sc).two_way and not LinkReporter.from_scenario(scenario_from_dict({})).two_way
