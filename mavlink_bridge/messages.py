@@ -164,10 +164,11 @@ def _check_real(owner: str, name: str, value: Any, *, positive: bool = False, f3
     return out
 
 
-def _check_time(owner: str, value: Any) -> float:
-    t = _check_real(owner, "sim_time_s", value)
+def _check_time(owner: str, value: Any, name: str = "sim_time_s") -> float:
+    """A time in seconds that the wire carries as uint64 µs."""
+    t = _check_real(owner, name, value)
     if t < 0.0 or t * 1e6 >= 2.0**64:
-        raise ProtocolError(f"{owner}.sim_time_s must be >= 0 and < 1.8e13 s; got {describe(value)}")
+        raise ProtocolError(f"{owner}.{name} must be >= 0 and < 1.8e13 s; got {describe(value)}")
     return t
 
 
@@ -583,10 +584,7 @@ class ClockEstimate:
         set_ = object.__setattr__
         set_(self, "round", _check_int(o, "round", self.round, 0, MAX_ROUND))
         set_(self, "chunk", _check_int(o, "chunk", self.chunk, 0, 65535))
-        t = _check_real(o, "time_s", self.time_s)
-        if t < 0.0 or t * 1e6 >= 2.0**64:
-            raise ProtocolError(f"{o}.time_s must be >= 0 and < 1.8e13 s; got {describe(self.time_s)}")
-        set_(self, "time_s", t)
+        set_(self, "time_s", _check_time(o, self.time_s, "time_s"))
         ids = _check_ids(o, "ids", self.ids, max_n=UAVS_PER_CLOCK_ESTIMATE)
         n = ids.shape[0]
         set_(self, "ids", ids)
@@ -643,10 +641,7 @@ class NavEstimate:
         set_(self, "round", _check_int(o, "round", self.round, 0, MAX_ROUND))
         set_(self, "chunk", _check_int(o, "chunk", self.chunk, 0, 65535))
         set_(self, "epoch", _check_int(o, "epoch", self.epoch, 0, 255))
-        t = _check_real(o, "time_s", self.time_s)
-        if t < 0.0 or t * 1e6 >= 2.0**64:
-            raise ProtocolError(f"{o}.time_s must be >= 0 and < 1.8e13 s; got {describe(self.time_s)}")
-        set_(self, "time_s", t)
+        set_(self, "time_s", _check_time(o, self.time_s, "time_s"))
         ids = _check_ids(o, "ids", self.ids, max_n=UAVS_PER_NAV)
         n = ids.shape[0]
         set_(self, "ids", ids)
