@@ -36,7 +36,7 @@ messages themselves are in :mod:`mavlink_bridge.messages`.
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -624,58 +624,54 @@ def _chunk_ids(name: str, rec: np.ndarray, i: int, per_message: int) -> np.ndarr
     return ids
 
 
+def _per_chunk(
+    name: str, rec: np.ndarray, per_message: int, build: Callable[[int, np.ndarray], Any]
+) -> list[Any]:
+    """Every record of a chunked per-UAV message: its ids (:func:`_chunk_ids`), then
+    ``build(i, ids)`` — the message, or the :class:`ProtocolError` of a bad field."""
+    out: list[Any] = []
+    for i in range(rec.shape[0]):
+        ids = _chunk_ids(name, rec, i, per_message)
+        out.append(ids if isinstance(ids, ProtocolError) else build(i, ids))
+    return out
+
+
 def _decode_truth(rec: np.ndarray) -> list[Truth | ProtocolError]:
-    name = "SWARM_TRUTH_SIM_ONLY"
-    out: list[Truth | ProtocolError] = []
     with np.errstate(invalid="ignore"):  # signalling NaNs from the wire become quiet NaNs
         position = rec["position"].astype(np.float64)
         velocity = rec["velocity"].astype(np.float64)
-    for i in range(rec.shape[0]):
-        ids = _chunk_ids(name, rec, i, UAVS_PER_TRUTH)
-        if isinstance(ids, ProtocolError):
-            out.append(ids)
-            continue
+
+    def build(i: int, ids: np.ndarray) -> Truth:
         c = ids.shape[0]
-        out.append(
-            make_unchecked(
-                Truth, round=int(rec["round"][i]), chunk=int(rec["chunk"][i]), ids=ids,
-                positions=position[i, : 3 * c].reshape(c, 3),
-                velocities=velocity[i, : 3 * c].reshape(c, 3),
-                sim_time_s=int(rec["sim_time"][i]) / 1e6,
-            )
+        return make_unchecked(
+            Truth, round=int(rec["round"][i]), chunk=int(rec["chunk"][i]), ids=ids,
+            positions=position[i, : 3 * c].reshape(c, 3),
+            velocities=velocity[i, : 3 * c].reshape(c, 3),
+            sim_time_s=int(rec["sim_time"][i]) / 1e6,
         )
-    return out
+
+    return _per_chunk("SWARM_TRUTH_SIM_ONLY", rec, UAVS_PER_TRUTH, build)
 
 
 def _decode_baro(rec: np.ndarray) -> list[Baro | ProtocolError]:
-    name = "SWARM_BARO"
-    out: list[Baro | ProtocolError] = []
     with np.errstate(invalid="ignore"):
         altitude = rec["altitude"].astype(np.float64)
-    for i in range(rec.shape[0]):
-        ids = _chunk_ids(name, rec, i, UAVS_PER_BARO)
-        if isinstance(ids, ProtocolError):
-            out.append(ids)
-            continue
-        c = ids.shape[0]
-        out.append(make_unchecked(Baro, round=int(rec["round"][i]), chunk=int(rec["chunk"][i]), ids=ids,
-                                  altitude_m=altitude[i, :c]))
-    return out
+
+    def build(i: int, ids: np.ndarray) -> Baro:
+        return make_unchecked(Baro, round=int(rec["round"][i]), chunk=int(rec["chunk"][i]), ids=ids,
+                              altitude_m=altitude[i, : ids.shape[0]])
+
+    return _per_chunk("SWARM_BARO", rec, UAVS_PER_BARO, build)
 
 
 def _decode_nav(rec: np.ndarray) -> list[NavEstimate | ProtocolError]:
     name = "SWARM_NAV_ESTIMATE"
-    out: list[NavEstimate | ProtocolError] = []
-    for i in range(rec.shape[0]):
-        ids = _chunk_ids(name, rec, i, UAVS_PER_NAV)
-        if isinstance(ids, ProtocolError):
-            out.append(ids)
-            continue
+
+    def build(i: int, ids: np.ndarray) -> NavEstimate | ProtocolError:
         c = ids.shape[0]
         status = rec["status"][i, :c].copy()
         if status.max() > 3:
-            out.append(_error(name, "status", f"must hold codes in [0, 3]; got {describe(status.tolist())}"))
-            continue
+            return _error(name, "status", f"must hold codes in [0, 3]; got {describe(status.tolist())}")
         pcode = rec["position"][i, : 3 * c].astype(np.int64)
         pos = np.where(pcode == _POS_UNKNOWN, np.nan, pcode / 1e3).reshape(c, 3)
         vel = _code_to_saturating(rec["velocity"][i, : 3 * c], 0.01, _VEL_UNKNOWN, _VEL_SAT).reshape(c, 3)
@@ -689,12 +685,13 @@ def _decode_nav(rec: np.ndarray) -> list[NavEstimate | ProtocolError]:
             cov[:, b, a] *= corr[:, k]
         vcode = rec["velocity_std"][i, :c]
         vstd = np.where(vcode == _STD_UNKNOWN, np.nan, vcode / 1e3)
-        out.append(make_unchecked(
+        return make_unchecked(
             NavEstimate, round=int(rec["round"][i]), time_s=int(rec["time_usec"][i]) / 1e6, ids=ids,
             positions=pos, velocities=vel, position_cov=cov, velocity_std=vstd, status=status,
             epoch=int(rec["epoch"][i]), chunk=int(rec["chunk"][i]),
-        ))
-    return out
+        )
+
+    return _per_chunk(name, rec, UAVS_PER_NAV, build)
 
 
 def _decode_offsets(name: str, field: str, rec: np.ndarray, i: int, c: int) -> np.ndarray | ProtocolError:
@@ -716,48 +713,41 @@ def _decode_ppm(
     return ppm * 1e-6
 
 
+def _first_error(*values: Any) -> ProtocolError | None:
+    return next((v for v in values if isinstance(v, ProtocolError)), None)
+
+
 def _decode_clock_truth(rec: np.ndarray) -> list[ClockTruth | ProtocolError]:
     name = "SWARM_CLOCK_TRUTH_SIM_ONLY"
-    out: list[ClockTruth | ProtocolError] = []
-    for i in range(rec.shape[0]):
-        ids = _chunk_ids(name, rec, i, UAVS_PER_CLOCK_TRUTH)
-        if isinstance(ids, ProtocolError):
-            out.append(ids)
-            continue
+
+    def build(i: int, ids: np.ndarray) -> ClockTruth | ProtocolError:
         c = ids.shape[0]
         offsets = _decode_offsets(name, "offset", rec, i, c)
         skews = _decode_ppm(name, "skew", rec, i, c, std=False)
-        err = next((x for x in (offsets, skews) if isinstance(x, ProtocolError)), None)
-        out.append(err if err is not None else make_unchecked(
+        return _first_error(offsets, skews) or make_unchecked(
             ClockTruth, round=int(rec["round"][i]), chunk=int(rec["chunk"][i]), ids=ids, offsets_s=offsets,
             skews=skews,
-        ))
-    return out
+        )
+
+    return _per_chunk(name, rec, UAVS_PER_CLOCK_TRUTH, build)
 
 
 def _decode_clock_estimate(rec: np.ndarray) -> list[ClockEstimate | ProtocolError]:
     name = "SWARM_CLOCK_ESTIMATE"
-    out: list[ClockEstimate | ProtocolError] = []
-    for i in range(rec.shape[0]):
-        ids = _chunk_ids(name, rec, i, UAVS_PER_CLOCK_ESTIMATE)
-        if isinstance(ids, ProtocolError):
-            out.append(ids)
-            continue
+
+    def build(i: int, ids: np.ndarray) -> ClockEstimate | ProtocolError:
         c = ids.shape[0]
         offsets = _decode_offsets(name, "offset", rec, i, c)
         offset_std = _decode_ppm(name, "offset_std", rec, i, c, std=True, unit="s")  # the same checks
         skews = _decode_ppm(name, "skew", rec, i, c, std=False)
         skew_std = _decode_ppm(name, "skew_std", rec, i, c, std=True)
-        err = next((x for x in (offsets, offset_std, skews, skew_std) if isinstance(x, ProtocolError)), None)
-        if err is not None:
-            out.append(err)
-            continue
-        out.append(make_unchecked(
+        return _first_error(offsets, offset_std, skews, skew_std) or make_unchecked(
             ClockEstimate, round=int(rec["round"][i]), chunk=int(rec["chunk"][i]),
             time_s=int(rec["time_usec"][i]) / 1e6, ids=ids, offsets_s=offsets,
             offset_std_s=offset_std * 1e6, skews=skews, skew_std=skew_std,
-        ))
-    return out
+        )
+
+    return _per_chunk(name, rec, UAVS_PER_CLOCK_ESTIMATE, build)
 
 
 def _decode_scalars(cls: type, rec: np.ndarray) -> list[Any]:
