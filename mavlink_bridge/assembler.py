@@ -291,36 +291,23 @@ class RoundAssembler:
             st = self._open[r] = _OpenRound(first_seen_s=now_s, last_seen_s=now_s)
             self._newest = r if self._newest is None else max(self._newest, r)
         st.last_seen_s = max(st.last_seen_s, now_s)
+        store: dict | None = None  # a chunked message's place in the round, and its key
         if isinstance(msg, messages.RangeReport | messages.CompactReport):
-            key = (isinstance(msg, messages.CompactReport), msg.rx, msg.chunk)
-            if key in st.reports:
-                st.duplicates += 1
-                self.duplicates += 1
-            else:
-                st.reports[key] = msg
-                st.max_id = max(st.max_id, top)
+            store, key = st.reports, (isinstance(msg, messages.CompactReport), msg.rx, msg.chunk)
         elif isinstance(msg, messages.Truth):
-            if msg.chunk in st.truth:
-                st.duplicates += 1
-                self.duplicates += 1
-            else:
-                st.truth[msg.chunk] = msg
-                st.max_id = max(st.max_id, top)
+            store, key = st.truth, msg.chunk
         elif isinstance(msg, messages.ClockTruth):
-            if msg.chunk in st.clock_truth:
-                st.duplicates += 1
-                self.duplicates += 1
-            else:
-                st.clock_truth[msg.chunk] = msg
-                st.max_id = max(st.max_id, top)
+            store, key = st.clock_truth, msg.chunk
         elif isinstance(msg, messages.Baro):
-            if msg.chunk in st.baro:
+            store, key = st.baro, msg.chunk
+        if store is not None:
+            if key in store:
                 st.duplicates += 1
                 self.duplicates += 1
             else:
-                st.baro[msg.chunk] = msg
+                store[key] = msg
                 st.max_id = max(st.max_id, top)
-        elif isinstance(msg, messages.RoundEnd):
+        if isinstance(msg, messages.RoundEnd):
             if st.end is None:
                 st.end = msg
             elif (st.end.num_uavs, st.end.reports_sent, st.end.truth_sent) != (
