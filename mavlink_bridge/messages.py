@@ -172,6 +172,19 @@ def _check_time(owner: str, value: Any, name: str = "sim_time_s") -> float:
     return t
 
 
+def _set_round_chunk(owner: str, msg: Any) -> None:
+    """A chunked message's ``round`` (uint32) and ``chunk`` (uint16), checked and set."""
+    object.__setattr__(msg, "round", _check_int(owner, "round", msg.round, 0, MAX_ROUND))
+    object.__setattr__(msg, "chunk", _check_int(owner, "chunk", msg.chunk, 0, 65535))
+
+
+def _set_ids(owner: str, msg: Any, max_n: int) -> int:
+    """A per-UAV message's ``ids``, checked and set; returns their count."""
+    ids = _check_ids(owner, "ids", msg.ids, max_n=max_n)
+    object.__setattr__(msg, "ids", ids)
+    return int(ids.shape[0])
+
+
 def _check_ids(owner: str, name: str, value: Any, *, max_n: int) -> np.ndarray:
     arr = np.asarray(value)
     if arr.ndim != 1 or not 1 <= arr.shape[0] <= max_n:
@@ -435,11 +448,8 @@ class Truth:
     def __post_init__(self) -> None:
         o = "Truth"
         set_ = object.__setattr__
-        set_(self, "round", _check_int(o, "round", self.round, 0, MAX_ROUND))
-        set_(self, "chunk", _check_int(o, "chunk", self.chunk, 0, 65535))
-        ids = _check_ids(o, "ids", self.ids, max_n=UAVS_PER_TRUTH)
-        n = ids.shape[0]
-        set_(self, "ids", ids)
+        _set_round_chunk(o, self)
+        n = _set_ids(o, self, UAVS_PER_TRUTH)
         for name in ("positions", "velocities"):
             arr = _check_float_array(o, name, getattr(self, name), (n, 3))
             if np.any(np.isfinite(arr) & (np.abs(arr) > _F32_MAX)):
@@ -475,11 +485,9 @@ class Baro:
     def __post_init__(self) -> None:
         o = "Baro"
         set_ = object.__setattr__
-        set_(self, "round", _check_int(o, "round", self.round, 0, MAX_ROUND))
-        set_(self, "chunk", _check_int(o, "chunk", self.chunk, 0, 65535))
-        ids = _check_ids(o, "ids", self.ids, max_n=UAVS_PER_BARO)
-        set_(self, "ids", ids)
-        alt = _check_float_array(o, "altitude_m", self.altitude_m, (ids.shape[0],))
+        _set_round_chunk(o, self)
+        n = _set_ids(o, self, UAVS_PER_BARO)
+        alt = _check_float_array(o, "altitude_m", self.altitude_m, (n,))
         if np.any(np.isfinite(alt) & (np.abs(alt) > _F32_MAX)):
             raise ProtocolError(f"{o}.altitude_m must have magnitude <= {_F32_MAX:.4g} (float32); got {describe(alt)}")
         set_(self, "altitude_m", alt)
@@ -535,11 +543,8 @@ class ClockTruth:
     def __post_init__(self) -> None:
         o = "ClockTruth"
         set_ = object.__setattr__
-        set_(self, "round", _check_int(o, "round", self.round, 0, MAX_ROUND))
-        set_(self, "chunk", _check_int(o, "chunk", self.chunk, 0, 65535))
-        ids = _check_ids(o, "ids", self.ids, max_n=UAVS_PER_CLOCK_TRUTH)
-        n = ids.shape[0]
-        set_(self, "ids", ids)
+        _set_round_chunk(o, self)
+        n = _set_ids(o, self, UAVS_PER_CLOCK_TRUTH)
         set_(self, "offsets_s", _check_offsets(o, "offsets_s", self.offsets_s, n))
         set_(self, "skews", _check_skews(o, "skews", self.skews, n))
 
@@ -582,12 +587,9 @@ class ClockEstimate:
     def __post_init__(self) -> None:
         o = "ClockEstimate"
         set_ = object.__setattr__
-        set_(self, "round", _check_int(o, "round", self.round, 0, MAX_ROUND))
-        set_(self, "chunk", _check_int(o, "chunk", self.chunk, 0, 65535))
+        _set_round_chunk(o, self)
         set_(self, "time_s", _check_time(o, self.time_s, "time_s"))
-        ids = _check_ids(o, "ids", self.ids, max_n=UAVS_PER_CLOCK_ESTIMATE)
-        n = ids.shape[0]
-        set_(self, "ids", ids)
+        n = _set_ids(o, self, UAVS_PER_CLOCK_ESTIMATE)
         set_(self, "offsets_s", _check_offsets(o, "offsets_s", self.offsets_s, n))
         std = _check_float_array(o, "offset_std_s", self.offset_std_s, (n,))
         if np.any(np.isinf(std)) or np.any(std < 0.0) or np.any(std > _F32_MAX):
@@ -638,13 +640,10 @@ class NavEstimate:
     def __post_init__(self) -> None:
         o = "NavEstimate"
         set_ = object.__setattr__
-        set_(self, "round", _check_int(o, "round", self.round, 0, MAX_ROUND))
-        set_(self, "chunk", _check_int(o, "chunk", self.chunk, 0, 65535))
+        _set_round_chunk(o, self)
         set_(self, "epoch", _check_int(o, "epoch", self.epoch, 0, 255))
         set_(self, "time_s", _check_time(o, self.time_s, "time_s"))
-        ids = _check_ids(o, "ids", self.ids, max_n=UAVS_PER_NAV)
-        n = ids.shape[0]
-        set_(self, "ids", ids)
+        n = _set_ids(o, self, UAVS_PER_NAV)
         pos = _check_float_array(o, "positions", self.positions, (n, 3))
         if np.any(np.abs(pos[np.isfinite(pos)]) > 2.1e6) or np.any(np.isinf(pos)):
             raise ProtocolError(f"{o}.positions must be within +-2.1e6 m or NaN; got {describe(pos)}")
