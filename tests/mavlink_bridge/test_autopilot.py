@@ -5,7 +5,6 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -151,18 +150,9 @@ int main(void) {
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
-def test_the_c_library_mavgen_makes_from_common_xml_decodes_our_odometry(tmp_path):
-    gen = subprocess.run(
-        [sys.executable, "-m", "pymavlink.tools.mavgen", "--lang=C", "--wire-protocol=2.0",
-         f"--output={tmp_path / 'c'}", str(COMMON_XML)],
-        capture_output=True, text=True, timeout=300,
-    )
-    assert gen.returncode == 0, gen.stderr[-2000:]
-    (tmp_path / "dec.c").write_text(C_DECODER)
-    cc = subprocess.run(["cc", "-O0", "-I", str(tmp_path / "c"), "-o", str(tmp_path / "dec"), str(tmp_path / "dec.c")],
-                        capture_output=True, text=True, timeout=300)
-    assert cc.returncode == 0, cc.stderr[-2000:]
-    run = subprocess.run([str(tmp_path / "dec")], input=_packet(_fix()), capture_output=True, timeout=30)
+def test_the_c_library_mavgen_makes_from_common_xml_decodes_our_odometry(c_program):
+    dec = c_program(C_DECODER, COMMON_XML)
+    run = subprocess.run([str(dec)], input=_packet(_fix()), capture_output=True, timeout=30)
     assert run.returncode == 0, run.stderr
     f = run.stdout.decode().split()
     assert f[:3] == ["12345678", str(common.MAV_FRAME_LOCAL_NED), str(common.MAV_FRAME_BODY_FRD)]

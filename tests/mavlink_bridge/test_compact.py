@@ -5,16 +5,13 @@ from __future__ import annotations
 import dataclasses
 import shutil
 import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
-import pymavlink
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mavlink_bridge import codec, dialect, framing, messages, signing
+from mavlink_bridge import codec, framing, messages, signing
 from mavlink_bridge.assembler import RoundAssembler
 from mavlink_bridge.keystore import KeyStore
 from swarmloc.errors import ProtocolError
@@ -288,22 +285,8 @@ int main(void) {
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
-def test_the_c_library_mavgen_makes_from_our_xml_reads_and_writes_compact_reports(tmp_path, rng, key):
-    xml_dir = tmp_path / "xml"
-    xml_dir.mkdir()
-    shutil.copyfile(dialect.XML_PATH, xml_dir / dialect.XML_PATH.name)
-    for name in ("common.xml", "standard.xml", "minimal.xml"):
-        shutil.copyfile(Path(pymavlink.__file__).parent / "dialects" / "v20" / name, xml_dir / name)
-    gen = subprocess.run(
-        [sys.executable, "-m", "pymavlink.tools.mavgen", "--lang=C", "--wire-protocol=2.0",
-         f"--output={tmp_path / 'c'}", str(xml_dir / dialect.XML_PATH.name)],
-        capture_output=True, text=True, timeout=300,
-    )
-    assert gen.returncode == 0, gen.stderr[-2000:]
-    (tmp_path / "prog.c").write_text(C_PROGRAM)
-    cc = subprocess.run(["cc", "-O0", "-I", str(tmp_path / "c"), "-o", str(tmp_path / "prog"), str(tmp_path / "prog.c")],
-                        capture_output=True, text=True, timeout=300)
-    assert cc.returncode == 0, cc.stderr[-2000:]
+def test_the_c_library_mavgen_makes_from_our_xml_reads_and_writes_compact_reports(c_program, rng, key):
+    prog = c_program(C_PROGRAM)
     L = 60
     ranges = rng.uniform(0.0, 1900.0, (L, L))
     ranges[rng.random((L, L)) < 0.3] = np.inf
@@ -313,7 +296,7 @@ def test_the_c_library_mavgen_makes_from_our_xml_reads_and_writes_compact_report
     reps.append(messages.CompactReport(round=9, rx=3, tx=np.array([4, 5, 6]), range_m=np.array([np.inf, 65533 * STEP, 12.34]),
                                        snr_db=np.array([np.nan, 70.0, -3.0])))
     packets = framing.PacketEncoder(system_id=1, component_id=191, key=key).encode(reps)
-    run = subprocess.run([str(tmp_path / "prog")], input=b"".join(packets), capture_output=True, timeout=30)
+    run = subprocess.run([str(prog)], input=b"".join(packets), capture_output=True, timeout=30)
     assert run.returncode == 0, run.stderr
     lines = run.stdout.decode().splitlines()
     decoded = [ln.split() for ln in lines if ln.startswith("R ")]

@@ -5,11 +5,8 @@ from __future__ import annotations
 import itertools
 import shutil
 import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
-import pymavlink
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -282,22 +279,8 @@ int main(void) {
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
-def test_the_c_library_reads_and_writes_range_bases_and_clock_truth(tmp_path, rng, key):
-    xml_dir = tmp_path / "xml"
-    xml_dir.mkdir()
-    shutil.copyfile(dialect.XML_PATH, xml_dir / dialect.XML_PATH.name)
-    for name in ("common.xml", "standard.xml", "minimal.xml"):
-        shutil.copyfile(Path(pymavlink.__file__).parent / "dialects" / "v20" / name, xml_dir / name)
-    gen = subprocess.run(
-        [sys.executable, "-m", "pymavlink.tools.mavgen", "--lang=C", "--wire-protocol=2.0",
-         f"--output={tmp_path / 'c'}", str(xml_dir / dialect.XML_PATH.name)],
-        capture_output=True, text=True, timeout=300,
-    )
-    assert gen.returncode == 0, gen.stderr[-2000:]
-    (tmp_path / "prog.c").write_text(C_PROGRAM)
-    cc = subprocess.run(["cc", "-O0", "-I", str(tmp_path / "c"), "-o", str(tmp_path / "prog"), str(tmp_path / "prog.c")],
-                        capture_output=True, text=True, timeout=300)
-    assert cc.returncode == 0, cc.stderr[-2000:]
+def test_the_c_library_reads_and_writes_range_bases_and_clock_truth(c_program, rng, key):
+    prog = c_program(C_PROGRAM)
     L = 30
     theta = rng.normal(0.0, 1e-6, L)
     pseudo = rng.uniform(0.0, 900.0, (L, L)) + C * (theta[:, None] - theta[None, :])
@@ -306,7 +289,7 @@ def test_the_c_library_reads_and_writes_range_bases_and_clock_truth(tmp_path, rn
     truth = messages.encode_clock_truth(2, theta, np.zeros(L))[:1]
     compact = [r for r in messages.encode_round(2, pseudo, None, None, message="compact") if r.rx == 3]
     packets = framing.PacketEncoder(system_id=1, component_id=191, key=key).encode([*reps, *truth, *compact])
-    run = subprocess.run([str(tmp_path / "prog")], input=b"".join(packets), capture_output=True, timeout=30)
+    run = subprocess.run([str(prog)], input=b"".join(packets), capture_output=True, timeout=30)
     assert run.returncode == 0, run.stderr
     lines = run.stdout.decode().splitlines()
     decoded = [ln.split() for ln in lines if ln[0] in "RT"]
