@@ -77,7 +77,7 @@ def second_positions(
     rr = np.where(valid, r[link], 0.0)
     cnt = np.maximum(valid.sum(axis=1), 1)
     c = q.sum(axis=1) / cnt[:, None]
-    reach = (rr * valid).sum(axis=1) / cnt  # the mean range: how far from the centroid to start
+    reach = rr.sum(axis=1) / cnt  # the mean range: how far from the centroid to start
     x = positions[nodes]
 
     def chi2(y: NDArray[np.float64]) -> NDArray[np.float64]:  # (m, S, 3) -> (m, S)
@@ -98,7 +98,7 @@ def second_positions(
             break
     here = chi2(x[:, None, :])[:, 0]
     there = chi2(y)
-    typical = np.nanmedian(np.where(valid, np.where(valid, s[link], 0.0), np.nan), axis=1)
+    typical = np.nanmedian(np.where(valid, s[link], np.nan), axis=1)
     far = np.linalg.norm(y - x[:, None, :], axis=2) > 5.0 * typical[:, None]
     there = np.where(far & np.isfinite(there), there, np.inf)
     best = np.argmin(there, axis=1)
