@@ -623,18 +623,15 @@ class RoundProcessor:
                 self.event(rnd.round, text)
         est = sol.estimate
         out.clocks, out.clock_reason = est, sol.reason
-        if sol.late:  # a late round: the last estimate, taken back to it (not filtered, not scored)
-            self._score_clocks(out, rnd, slots, est, truth=False)
-            corrected = correct_ranges(ranges, slots, est.offsets_s[:n], est.skews[:n])
-            self._corrected = (rnd.round, corrected)
-            return corrected, sigma
-        self._score_clocks(out, rnd, slots, est, truth=True)
-        out.clock_pairs = est.pairs
-        out.clock_offset_std_ns = float(np.sqrt(np.mean(est.offset_std_s[:n] ** 2))) * 1e9
-        out.clock_skew_std_ppm = float(np.sqrt(np.mean(est.skew_std[:n] ** 2))) * 1e6
+        # a late round: the last estimate, taken back to it (not filtered, not scored)
+        self._score_clocks(out, rnd, slots, est, truth=not sol.late)
+        if not sol.late:
+            out.clock_pairs = est.pairs
+            out.clock_offset_std_ns = float(np.sqrt(np.mean(est.offset_std_s[:n] ** 2))) * 1e9
+            out.clock_skew_std_ppm = float(np.sqrt(np.mean(est.skew_std[:n] ** 2))) * 1e6
         corrected = correct_ranges(ranges, slots, est.offsets_s[:n], est.skews[:n])
         self._corrected = (rnd.round, corrected)  # for the recording and the mirror resolution
-        return corrected, _with_clock_sigma(sigma, est.offset_std_s[:n], n)
+        return corrected, (sigma if sol.late else _with_clock_sigma(sigma, est.offset_std_s[:n], n))
 
     def _score_clocks(self, out: RoundOutcome, rnd: AssembledRound, slots: np.ndarray, est: Any, *, truth: bool) -> None:
         """The range-rates and, with ``truth`` and ``clock_truth``, the estimate's error; never
