@@ -297,25 +297,27 @@ def _fill_compact(rec: np.ndarray, objs: Sequence[CompactReport]) -> None:
     )
 
 
+def _fill_chunk_head(rec: np.ndarray, i: int, o: Any) -> int:
+    """Record ``i``'s round, chunk, count and ids from a chunked per-UAV message; its count."""
+    n = int(o.ids.shape[0])
+    rec["round"][i] = o.round
+    rec["chunk"][i] = o.chunk
+    rec["count"][i] = n
+    rec["ids"][i, :n] = o.ids
+    return n
+
+
 def _fill_truth(rec: np.ndarray, objs: Sequence[Truth]) -> None:
     for i, o in enumerate(objs):
-        n = o.ids.shape[0]
-        rec["round"][i] = o.round
-        rec["chunk"][i] = o.chunk
-        rec["count"][i] = n
+        n = _fill_chunk_head(rec, i, o)
         rec["sim_time"][i] = _time_code(o.sim_time_s)
-        rec["ids"][i, :n] = o.ids
         rec["position"][i, : 3 * n] = o.positions.ravel()
         rec["velocity"][i, : 3 * n] = o.velocities.ravel()
 
 
 def _fill_baro(rec: np.ndarray, objs: Sequence[Baro]) -> None:
     for i, o in enumerate(objs):
-        n = o.ids.shape[0]
-        rec["round"][i] = o.round
-        rec["chunk"][i] = o.chunk
-        rec["count"][i] = n
-        rec["ids"][i, :n] = o.ids
+        n = _fill_chunk_head(rec, i, o)
         rec["altitude"][i, :n] = o.altitude_m
 
 
@@ -325,23 +327,15 @@ def _offset_code(offsets_s: np.ndarray) -> np.ndarray:
 
 def _fill_clock_truth(rec: np.ndarray, objs: Sequence[ClockTruth]) -> None:
     for i, o in enumerate(objs):
-        n = o.ids.shape[0]
-        rec["round"][i] = o.round
-        rec["chunk"][i] = o.chunk
-        rec["count"][i] = n
-        rec["ids"][i, :n] = o.ids
+        n = _fill_chunk_head(rec, i, o)
         rec["offset"][i, :n] = _offset_code(o.offsets_s)
         rec["skew"][i, :n] = o.skews * 1e6
 
 
 def _fill_clock_estimate(rec: np.ndarray, objs: Sequence[ClockEstimate]) -> None:
     for i, o in enumerate(objs):
-        n = o.ids.shape[0]
+        n = _fill_chunk_head(rec, i, o)
         rec["time_usec"][i] = _time_code(o.time_s)
-        rec["round"][i] = o.round
-        rec["chunk"][i] = o.chunk
-        rec["count"][i] = n
-        rec["ids"][i, :n] = o.ids
         rec["offset"][i, :n] = _offset_code(o.offsets_s)
         rec["offset_std"][i, :n] = o.offset_std_s
         rec["skew"][i, :n] = o.skews * 1e6
@@ -356,13 +350,9 @@ def _std_code(std: np.ndarray) -> np.ndarray:
 
 def _fill_nav(rec: np.ndarray, objs: Sequence[NavEstimate]) -> None:
     for i, o in enumerate(objs):
-        n = o.ids.shape[0]
+        n = _fill_chunk_head(rec, i, o)
         rec["time_usec"][i] = _time_code(o.time_s)
-        rec["round"][i] = o.round
-        rec["chunk"][i] = o.chunk
-        rec["count"][i] = n
         rec["epoch"][i] = o.epoch
-        rec["ids"][i, :n] = o.ids
         pos = o.positions.ravel()
         rec["position"][i, : 3 * n] = np.where(np.isnan(pos), _POS_UNKNOWN, np.rint(np.nan_to_num(pos) * 1e3))
         rec["velocity"][i, : 3 * n] = _saturating_code(o.velocities.ravel(), 100.0, _VEL_UNKNOWN, _VEL_SAT, np.int16)
