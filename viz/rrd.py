@@ -17,6 +17,7 @@ Only those two shapes are relied on; any other line is ignored.
 
 from __future__ import annotations
 
+import glob
 import os
 import re
 import subprocess
@@ -88,7 +89,8 @@ def write_footer(path: str | Path, *, timeout_s: float = FOOTER_TIMEOUT_S) -> No
     is kept) and writes it with a footer to a hidden file beside it, which then replaces
     ``path`` (``os.replace``: a reader never sees half a file). The work and its memory
     are the child process's, not the caller's. The blueprint becomes the active one when
-    the file is opened (the SDK's stream only made it the default).
+    the file is opened (the SDK's stream only made it the default). Hidden files of
+    earlier footer steps whose process is gone (killed mid-step) are deleted first.
 
     Raises
     ------
@@ -98,6 +100,7 @@ def write_footer(path: str | Path, *, timeout_s: float = FOOTER_TIMEOUT_S) -> No
         false`` reads it, and the viewer opens it).
     """
     src = Path(path)
+    _remove_stale_footer_files(src)
     tmp = src.with_name(f".{src.name}.footer-{os.getpid()}.rrd")
     args = ["rrd", "optimize", "--profile", "live", str(src), "-o", str(tmp)]
     try:
@@ -112,6 +115,25 @@ def write_footer(path: str | Path, *, timeout_s: float = FOOTER_TIMEOUT_S) -> No
         ) from None
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _remove_stale_footer_files(src: Path) -> None:
+    """Delete the hidden ``.NAME.footer-PID.rrd`` files beside ``src`` whose process is
+    gone: a station killed during its footer step leaves one (a live one's is its own)."""
+    for leftover in src.parent.glob(f".{glob.escape(src.name)}.footer-*.rrd"):
+        pid = leftover.name[len(src.name) + len(".footer-") + 1 : -len(".rrd")]
+        if pid.isdigit() and not _alive(int(pid)):
+            leftover.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 def _last_lines(text: str, n: int = 3) -> str:

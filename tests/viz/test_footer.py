@@ -11,7 +11,10 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -116,3 +119,18 @@ def test_memory_bench_child_reports_a_complete_recording(
     assert m["file_mb"] == pytest.approx(path.stat().st_size / 1e6)
     verify_rrd(path)
     assert summarize_rrd(path).rows["world/estimate"] == 20
+
+
+def test_a_killed_footer_steps_leftover_is_removed_by_the_next(tmp_path: Path, swarm) -> None:
+    path = tmp_path / "again.rrd"
+    _record(path, swarm, rrd_footer="none")
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead_pid = int(gone.stdout)  # a process that has exited
+    stale = tmp_path / f".again.rrd.footer-{dead_pid}.rrd"
+    live = tmp_path / f".again.rrd.footer-{os.getppid()}.rrd"  # a running process's: not ours to delete
+    other = tmp_path / f".other.rrd.footer-{dead_pid}.rrd"  # another recording's
+    for p in (stale, live, other):
+        p.write_bytes(b"half a file")
+    write_footer(path)
+    verify_rrd(path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["again.rrd", live.name, other.name])
