@@ -7,7 +7,7 @@
     │  Spatial3DView origin=world  │ Latency, ms          (latency)   │
     │  (world/links hidden)        │ Residual, m │ Count  (residuals, network)
     │                              │ Fraction             (fractions) │
-    │                              │ Clock offset, ns │ skew, ppm     │  (clocks=True)
+    │                              │ Clock, ns        │ skew, ppm     │  (clocks=True)
     │                              │ Events | Clock per UAV (tabs)    │
     └──────────────────────────────┴──────────────────────────────────┘
        column shares 3 : 2; time panel collapsed, following the last round
@@ -205,7 +205,7 @@ def default_blueprint(
         ),
         *(
             [rrb.Horizontal(
-                _clock_series(paths.CLOCKS_OFFSET, "Clock offset, ns", no_legend),
+                _clock_series(paths.CLOCKS_OFFSET, "Clock, ns", no_legend),  # the offset: a longer title is cut in half a column
                 _clock_series(paths.CLOCKS_SKEW, "skew, ppm", no_legend),
             )]
             if clocks else []
