@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse
+import scipy.stats
 from numpy.typing import ArrayLike, NDArray
 
 from swarmloc.errors import ConfigError
@@ -53,6 +54,8 @@ TRIM_SIGMAS = 4.0
 """After a robust (Huber) fit, links off by more than this many σ are dropped."""
 MISFIT_SIGMAS = 5.0
 """A link or altitude off by more than this many σ at the joint solution: its UAVs are not claimed."""
+TWIN_FIT_P = 1e-3
+"""A mirror twin is settled only if its links' χ² at its better position has a p-value above this."""
 PLACE_PASSES = 20
 """Rounds of placing UAVs from their claimed neighbours and their altitude."""
 NEIGHBOUR_SPREAD = 0.1
@@ -425,12 +428,18 @@ def solve_anchored(
                            & (np.char.find(np.asarray(reason, dtype=str), "mirror") >= 0))
     if twins.size:
         here, there, mirror = mirror_test(x, i, j, r, s, twins)
+        # the twin's own links must fit where it is settled: two points meet three spheres,
+        # and a position the refinement left between them (a poor local minimum) has a
+        # mirror as poor, which the altitude would "settle" all the same
+        n_links = np.bincount(np.concatenate([i, j]), minlength=n)[twins]
+        links_ok = np.minimum(here, there) <= scipy.stats.chi2.isf(TWIN_FIT_P, np.maximum(n_links, 1))
         if h is not None:
             dz_here = np.where(np.isfinite(h[twins]), ((-x[twins, 2] + b - h[twins]) / s_alt[twins]) ** 2, 0.0)
             dz_there = np.where(np.isfinite(h[twins]), ((-mirror[:, 2] + b - h[twins]) / s_alt[twins]) ** 2, 0.0)
             here, there = here + dz_here, there + dz_there
         better_there = there < here - DECISIVE_CHI2
-        settled = np.abs(there - here) >= DECISIVE_CHI2
+        settled = (np.abs(there - here) >= DECISIVE_CHI2) & links_ok
+        reason[twins[~links_ok]] = "mirror twin whose links misfit at both positions (a poor local fit)"
         if better_there.any():
             x[twins[better_there]] = mirror[better_there]
         status[twins[settled]] = "unique"
@@ -522,7 +531,8 @@ def _grow_with_altitude(
     images through the neighbours' plane; the altitude picks one (unless that plane is
     vertical). So a UAV the relative checks could not claim (not globally rigid on ranges
     alone) is determined once >= 3 of its neighbours are, if its links to them and its
-    altitude fit (<= 5 σ) and its mirror fits them decisively worse (Δχ² >= 25). Grown
+    altitude fit (<= 5 σ each, and the links' χ² at p >= TWIN_FIT_P) and its mirror fits them
+    decisively worse (Δχ² >= 25). Grown
     outwards from the claimed UAVs (and the anchors), pass by pass. Returns how many.
     """
     total = 0
@@ -546,7 +556,8 @@ def _grow_with_altitude(
             nb = np.where(ii[links] == node, jj[links], ii[links])
             z = np.abs(np.linalg.norm(x[nb] - x[node], axis=1) - rr[links]) / ss[links]
             spread = np.linalg.svd(x[nb] - x[nb].mean(axis=0), compute_uv=False)
-            fits = z.max() <= MISFIT_SIGMAS and alt_here[k] <= MISFIT_SIGMAS**2
+            fits = (z.max() <= MISFIT_SIGMAS and alt_here[k] <= MISFIT_SIGMAS**2
+                    and float(np.sum(z**2)) <= scipy.stats.chi2.isf(TWIN_FIT_P, z.size))
             apart = spread[1] > NEIGHBOUR_SPREAD * spread[0]  # not collinear: two points, not a circle
             ok[k] = fits and apart and (there[k] + alt_there[k]) - (here[k] + alt_here[k]) >= DECISIVE_CHI2
         if not ok.any():

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -12,6 +14,7 @@ from localization.metrics import nees
 from localization.synthetic import noisy_ranges, random_swarm, true_ranges
 from swarmloc.errors import ConfigError
 
+DATA = Path(__file__).parent / "data"
 BEACONS = np.array([[0.0, 0.0, 0.0], [800.0, 0.0, 2.0], [0.0, 800.0, -1.0], [800.0, 800.0, 3.0]])
 
 
@@ -211,3 +214,42 @@ def test_baro_growth_is_an_option_and_off_by_default():
     assert LocalizeOptions().baro_growth is False
     with pytest.raises(ConfigError, match="baro_growth"):
         LocalizeOptions(baro_growth="yes")
+
+
+def _twin_case() -> tuple[dict[str, object], np.ndarray]:
+    """A flat 10-links swarm's relative result as `solve_anchored` receives it (geobench's
+    baro trial, seed 7): UAV 125 hangs on three links, left by the refinement at a poor
+    fit between its two mirror positions (χ² ≈ 45 on its 3 links; both twins fit ≈ 0)."""
+    z = np.load(DATA / "flat10-baro-twin.npz")
+    n = len(z["positions"])
+    d = np.full((n, n), np.inf)
+    np.fill_diagonal(d, 0.0)
+    d[z["i"], z["j"]] = d[z["j"], z["i"]] = z["r"]
+    sigma = np.ones((n, n))
+    sigma[z["i"], z["j"]] = sigma[z["j"], z["i"]] = z["sigma"]
+    comps = np.split(z["components"], np.cumsum(z["component_sizes"])[:-1])
+    args = dict(d=d, sigma=sigma, positions=z["positions"], status=z["status"], reason=z["reason"],
+                components=comps, anchors=None, altitudes=z["altitudes"],
+                altitude_sigma=float(z["altitude_sigma"]))
+    return args, z["truth"]
+
+
+@pytest.mark.parametrize("grow", [False, True])
+def test_a_twin_whose_links_misfit_at_both_positions_is_not_settled_by_baro(grow, monkeypatch):
+    import localization.anchored as anchored
+    from localization.anchored import solve_anchored
+    from localization.metrics import localized_errors
+
+    args, truth = _twin_case()
+    lone = 125
+    out = solve_anchored(**args, grow=grow)
+    assert out["status"][lone] != "unique", out["reason"][lone]
+    claimed = out["status"] == "unique"
+    err = localized_errors(out["positions"], truth, claimed)
+    assert np.nanmax(err[claimed]) < 20.0
+    # without the fit test (the behaviour before it) the altitude "settles" the poor fit
+    monkeypatch.setattr(anchored, "TWIN_FIT_P", 0.0)
+    old = solve_anchored(**args, grow=grow)
+    assert old["status"][lone] == "unique"
+    claimed = old["status"] == "unique"
+    assert localized_errors(old["positions"], truth, claimed)[lone] > 100.0
