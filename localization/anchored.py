@@ -203,6 +203,7 @@ class _Problem:
     alt_h: NDArray[np.float64]
     alt_s: NDArray[np.float64]
     offset: bool
+    b_fixed: float = 0.0  # the baro offset when it is not a parameter
 
     def __post_init__(self) -> None:
         n = self.x_fixed.shape[0]
@@ -213,7 +214,7 @@ class _Problem:
     def unpack(self, theta: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
         x = self.x_fixed.copy()
         x[self.free] = theta[: 3 * self.free.size].reshape(-1, 3)
-        return x, float(theta[-1]) if self.offset else 0.0
+        return x, float(theta[-1]) if self.offset else self.b_fixed
 
     def residuals(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
         x, b = self.unpack(theta)
@@ -394,19 +395,24 @@ def solve_anchored(
     b0 = float(np.median(h[use & alt_ok] + x0[use & alt_ok, 2])) if offset else 0.0
     robust = "linear" if loss == "linear" else "huber"
 
-    def fit(x: NDArray[np.float64], b: float) -> tuple[NDArray[np.float64], float, tuple[NDArray, ...], int]:
-        """The joint fit of the free nodes on the links among the used ones (Huber, then
-        Gaussian on the links within TRIM_SIGMAS)."""
-        free = np.flatnonzero(free_mask)
-        ii, jj, rr = edge_list(np.where(use[:, None] & use[None, :], d, np.inf))
-        keep = free_mask[ii] | free_mask[jj]
+    status = np.asarray(status).copy()
+    reason = np.asarray(reason, dtype=object).copy()
+
+    def fit_part(
+        x: NDArray[np.float64], b: float, part: NDArray[np.bool_], among: NDArray[np.bool_], with_offset: bool,
+    ) -> tuple[NDArray[np.float64], float, tuple[NDArray, ...], int]:
+        """The fit of the ``part`` nodes on their links among ``among`` (Huber, then
+        Gaussian on the links within TRIM_SIGMAS); the offset a parameter or held."""
+        free = np.flatnonzero(part)
+        ii, jj, rr = edge_list(np.where(among[:, None] & among[None, :], d, np.inf))
+        keep = part[ii] | part[jj]
         ii, jj, rr = ii[keep], jj[keep], rr[keep]
         ss = sigma[ii, jj]
-        alt_nodes = np.flatnonzero(use & alt_ok)
+        alt_nodes = np.flatnonzero(among & alt_ok)
 
         def problem(i_, j_, r_, s_) -> _Problem:  # type: ignore[no-untyped-def]
             return _Problem(x, free, i_, j_, r_, s_, alt_nodes, h[alt_nodes] if h is not None else np.zeros(0),
-                            s_alt[alt_nodes], offset)
+                            s_alt[alt_nodes], with_offset, b_fixed=b)
 
         x, b = problem(ii, jj, rr, ss).solve(x, b, robust, huber_scale)
         dropped = 0
@@ -416,12 +422,30 @@ def solve_anchored(
             dropped = int((~ok).sum())
             ii, jj, rr, ss = ii[ok], jj[ok], rr[ok], ss[ok]
             x, b = problem(ii, jj, rr, ss).solve(x, b, "linear", 1.0)
-        return x, b, (ii, jj, rr, ss, alt_nodes), dropped
+        return x, b, (ii, jj, rr, ss), dropped
+
+    def fit(x: NDArray[np.float64], b: float) -> tuple[NDArray[np.float64], float, tuple[NDArray, ...], int]:
+        """The joint fit of the free nodes: first the claimed ones (and anchors) on their
+        own links, then the rest with those held. A placed UAV the relative checks did
+        not claim (flexible, or set aside: a fold's) would otherwise pull the claimed map
+        with its links: on a flat 8-links swarm 21 claimed UAVs sat 5-14 m off, std 1 m."""
+        core = use & ((status == "unique") | fixed)
+        stages = [(free_mask & core, core, offset), (free_mask & ~core, use, False)]
+        if not (free_mask & core).any():
+            stages = [(free_mask, use, offset)]
+        links, dropped = [], 0
+        for part, among, with_offset in stages:
+            if part.any():
+                x, b, lk, dr = fit_part(x, b, part, among, with_offset)
+                links.append(lk)
+                dropped += dr
+        if not links:
+            links = [(np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0), np.zeros(0))]
+        ii, jj, rr, ss = (np.concatenate([lk[k] for lk in links]) for k in range(4))
+        return x, b, (ii, jj, rr, ss, np.flatnonzero(use & alt_ok)), dropped
 
     x, b, (i, j, r, s, alt_nodes), trimmed = fit(x0, b0)
 
-    status = np.asarray(status).copy()
-    reason = np.asarray(reason, dtype=object).copy()
     # mirror twins of the relative map: the altitudes (and anchors' links) may choose
     resolved = 0
     twins = np.flatnonzero(free_mask & (status == "ambiguous")
@@ -433,13 +457,17 @@ def solve_anchored(
         # mirror as poor, which the altitude would "settle" all the same
         n_links = np.bincount(np.concatenate([i, j]), minlength=n)[twins]
         links_ok = np.minimum(here, there) <= scipy.stats.chi2.isf(TWIN_FIT_P, np.maximum(n_links, 1))
+        # and it hangs on >= 3 claimed UAVs (or anchors): on unclaimed ones it is no better placed than they
+        claimed = use & ((status == "unique") | fixed)
+        to_claimed = np.bincount(np.concatenate([i[claimed[j]], j[claimed[i]]]), minlength=n)[twins]
+        links_ok &= to_claimed >= 3
         if h is not None:
             dz_here = np.where(np.isfinite(h[twins]), ((-x[twins, 2] + b - h[twins]) / s_alt[twins]) ** 2, 0.0)
             dz_there = np.where(np.isfinite(h[twins]), ((-mirror[:, 2] + b - h[twins]) / s_alt[twins]) ** 2, 0.0)
             here, there = here + dz_here, there + dz_there
         better_there = there < here - DECISIVE_CHI2
         settled = (np.abs(there - here) >= DECISIVE_CHI2) & links_ok
-        reason[twins[~links_ok]] = "mirror twin whose links misfit at both positions (a poor local fit)"
+        reason[twins[~links_ok]] = "mirror twin whose links misfit at both positions, or not on 3 claimed UAVs"
         if better_there.any():
             x[twins[better_there]] = mirror[better_there]
         status[twins[settled]] = "unique"
@@ -482,21 +510,26 @@ def solve_anchored(
     measured[i, j] = measured[j, i] = True
     ss = np.ones((n, n))
     ss[i, j] = ss[j, i] = s
-    sub = np.flatnonzero(use)
-    xs = x[sub]
-    if frame == "ned":
-        cov_sub = anchored_covariance(
-            xs, measured[np.ix_(sub, sub)], ss[np.ix_(sub, sub)], fixed=fixed[sub],
-            altitude_sigma=None if h is None else s_alt[sub],
-            has_altitude=None if h is None else np.isfinite(h[sub]), offset=offset,
-        )
-    else:
-        cov_sub = _relative_vertical_covariance(xs, measured[np.ix_(sub, sub)], ss[np.ix_(sub, sub)],
-                                                s_alt[sub], np.isfinite(h[sub]))
+    def covariance(nodes: NDArray[np.bool_]) -> NDArray[np.float64]:
+        sub = np.flatnonzero(nodes)
+        if frame == "ned":
+            return anchored_covariance(
+                x[sub], measured[np.ix_(sub, sub)], ss[np.ix_(sub, sub)], fixed=fixed[sub],
+                altitude_sigma=None if h is None else s_alt[sub],
+                has_altitude=None if h is None else np.isfinite(h[sub]), offset=offset,
+            )
+        return _relative_vertical_covariance(x[sub], measured[np.ix_(sub, sub)], ss[np.ix_(sub, sub)],
+                                             s_alt[sub], np.isfinite(h[sub]))
+
     cov = np.full((n, 3, 3), np.nan)
-    cov[sub] = cov_sub
+    cov[use] = covariance(use)  # what a UAV not claimed is worth (a twin the tracks settle)
+    # a claimed UAV's error bound: from the claimed UAVs' (and anchors') own links only,
+    # as they were fitted
+    core = use & ((status == "unique") | fixed)
+    if core.any() and not core[use].all():
+        cov[core] = covariance(core)
     out_pos = np.full((n, 3), np.nan)
-    out_pos[sub] = xs
+    out_pos[use] = x[use]
     # what is not tied to the solved component has no position in this frame
     lost = placed & ~use
     if frame == "ned" and anchors is not None:
@@ -507,7 +540,8 @@ def solve_anchored(
         lost[anchors.ids] = False
     status[lost] = "unplaced"
     reason[lost] = "not in the anchored component"
-    singular = ~np.isfinite(cov).all(axis=(1, 2)) & (status == "unique")
+    singular = ~np.isfinite(cov).all(axis=(1, 2)) | (np.diagonal(cov, axis1=1, axis2=2) < 0).any(axis=1)
+    singular &= status == "unique"
     status[singular] = "flexible"
     reason[singular] = "Fisher information singular at the anchored estimate"
     status[np.isnan(out_pos[:, 0])] = "unplaced"

@@ -235,21 +235,39 @@ def _twin_case() -> tuple[dict[str, object], np.ndarray]:
 
 
 @pytest.mark.parametrize("grow", [False, True])
-def test_a_twin_whose_links_misfit_at_both_positions_is_not_settled_by_baro(grow, monkeypatch):
-    import localization.anchored as anchored
+def test_a_twin_whose_links_misfit_at_both_positions_is_not_settled_by_baro(grow):
     from localization.anchored import solve_anchored
-    from localization.metrics import localized_errors
+    from localization.metrics import localized_errors, silent_errors
 
     args, truth = _twin_case()
     lone = 125
     out = solve_anchored(**args, grow=grow)
-    assert out["status"][lone] != "unique", out["reason"][lone]
+    assert out["status"][lone] != "unique"
+    assert "misfit at both positions" in out["reason"][lone]  # before this test: "settled by baro", 267 m off
     claimed = out["status"] == "unique"
-    err = localized_errors(out["positions"], truth, claimed)
-    assert np.nanmax(err[claimed]) < 20.0
-    # without the fit test (the behaviour before it) the altitude "settles" the poor fit
-    monkeypatch.setattr(anchored, "TWIN_FIT_P", 0.0)
-    old = solve_anchored(**args, grow=grow)
-    assert old["status"][lone] == "unique"
-    claimed = old["status"] == "unique"
-    assert localized_errors(old["positions"], truth, claimed)[lone] > 100.0
+    assert claimed.sum() >= 150
+    std = np.sqrt(np.trace(out["position_cov"], axis1=1, axis2=2))
+    assert silent_errors(localized_errors(out["positions"], truth, claimed), std) == 0
+
+
+def test_the_claimed_map_is_not_pulled_by_the_links_of_uavs_it_did_not_claim():
+    """A flat 8-links swarm's relative result (geobench's baro trial, seed 3): 26 UAVs
+    claimed, 68 more placed but flexible or set aside (a fold: their links misfit by
+    hundreds of σ). One joint fit of all of them dragged 21 claimed UAVs 5-14 m off,
+    with a std of 1 m; the claimed ones are fitted first, on their own links."""
+    from localization.anchored import solve_anchored
+    from localization.metrics import localized_errors, silent_errors
+
+    z = np.load(DATA / "flat8-baro-held-map.npz")
+    n = len(z["positions"])
+    d = np.full((n, n), np.inf)
+    np.fill_diagonal(d, 0.0)
+    d[z["i"], z["j"]] = d[z["j"], z["i"]] = z["r"]
+    comps = np.split(z["components"], np.cumsum(z["component_sizes"])[:-1])
+    out = solve_anchored(d, np.ones((n, n)), z["positions"], z["status"], z["reason"], comps, anchors=None,
+                         altitudes=z["altitudes"], altitude_sigma=float(z["altitude_sigma"]))
+    claimed = out["status"] == "unique"
+    assert claimed.sum() >= 20
+    std = np.sqrt(np.trace(out["position_cov"], axis1=1, axis2=2))
+    assert np.isfinite(std[claimed]).all()
+    assert silent_errors(localized_errors(out["positions"], z["truth"], claimed), std) == 0
