@@ -425,6 +425,21 @@ class _DenseFactor:
     floor: float
 
 
+def _cholesky_solve(lower: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """x = A⁻¹ b for A symmetric positive definite given by its lower triangle (the upper
+    one is not read): LAPACK ``potrf`` / ``potrs`` directly, without
+    :func:`scipy.linalg.cho_factor`'s checks and copies (a small fit's step: ~50 µs of
+    its ~200 at 150 unknowns, measured). Raises LinAlgError when A is not positive definite."""
+    # the transpose is Fortran-ordered (no copy); its upper triangle is ``lower``'s lower one
+    c, info = scipy.linalg.lapack.dpotrf(lower.T, lower=0, clean=0, overwrite_a=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"the normal matrix is not positive definite (potrf info {info})")
+    x, info = scipy.linalg.lapack.dpotrs(c, b, lower=0)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"potrs failed (info {info})")
+    return x
+
+
 @dataclass
 class _Precond:
     """A factor of JᵀJ + floor (``solver``: :class:`_BandFactor` or SuperLU) at its own
@@ -494,27 +509,29 @@ def _gauss_newton(
             cost = 0.5 * float(np.where(a <= huber, z**2, 2 * huber * a - huber**2).sum())
         return cost, z, w, diff / dist[:, None]
 
-    if small:  # where each link's four 3 × 3 blocks land in the flat (3n)² normal matrix
-        a3, b3 = 3 * ik[:, None] + np.arange(3), 3 * jk[:, None] + np.arange(3)
-
-        def flat(p: NDArray[np.intp], q: NDArray[np.intp]) -> NDArray[np.intp]:
-            return (p[:, :, None] * (3 * n) + q[:, None, :]).reshape(m, 9)
-
-        where = np.concatenate([flat(a3, a3), flat(b3, b3), flat(a3, b3), flat(b3, a3)], axis=1).ravel()
-        diag = np.arange(3 * n) * (3 * n + 1)
+    if small:
+        # where each link's blocks land in the flat (3n)² normal matrix, its lower triangle
+        # only (LAPACK's Cholesky reads no more): the two diagonal blocks (whole) and the
+        # block (hi, lo); node p's coordinate a is 3p + a
+        size = 3 * n
+        ab = (np.arange(3)[:, None] * size + np.arange(3)).ravel()  # (a, b) → a·size + b
+        lo, hi = np.minimum(ik, jk)[:, None], np.maximum(ik, jk)[:, None]
+        where = np.concatenate(
+            [lo * (3 * size + 3) + ab, hi * (3 * size + 3) + ab, 3 * (hi * size + lo) + ab], axis=1
+        ).ravel()
+        diag = np.arange(size) * (size + 1)
     cost, z, w, u = evaluate(x)
     for step_no in range(1, max_steps + 1):
         g = u * inv[:, None]
         if small:
             ge = (w * z)[:, None] * g  # Jᵀ W z, each link's ±ge at its two ends' coordinates
-            grad = np.bincount(cols, np.concatenate([ge, -ge], axis=1).ravel(), 3 * n)
+            grad = np.bincount(cols, np.concatenate([ge, -ge], axis=1).ravel(), size)
             blk = ((w * inv**2)[:, None, None] * u[:, :, None] * u[:, None, :]).reshape(m, 9)
-            h = np.bincount(where, np.concatenate([blk, blk, -blk, -blk], axis=1).ravel(), (3 * n) ** 2)
+            h = np.bincount(where, np.concatenate([blk, blk, -blk], axis=1).ravel(), size * size)
             h[diag] += lu.floor
-            h = h.reshape(3 * n, 3 * n)
             # the gradient is orthogonal to this point's rigid motions (JᵀWJ's null space here):
             # no projection (the start's basis would put a part of it there, 1/floor-amplified)
-            step = -scipy.linalg.cho_solve(scipy.linalg.cho_factor(h, check_finite=False), grad, check_finite=False)
+            step = -_cholesky_solve(h.reshape(size, size), grad)
         else:
             vals = np.concatenate([g, -g], axis=1).ravel()
             jac = scipy.sparse.csr_matrix((vals, cols, indptr), shape=(m, 3 * n))
