@@ -496,18 +496,28 @@ def _gauss_newton(
     indptr = np.arange(0, 6 * m + 1, 6)
     small = isinstance(lu, _DenseFactor)  # a few hundred unknowns: exact steps, dense
     precond = None if small else lu.operator(basis)
+    ones = np.ones(m)  # the Gaussian weights (never written)
+    if not small:
+        # J and Jᵀ keep their sparsity pattern through the steps: built once, their values
+        # written in place each step (Jᵀ's through the permutation the transpose makes) —
+        # a CSR transpose per step cost ~0.7 ms at 13 500 links, its matvecs as CSC 3 × (measured)
+        jac = scipy.sparse.csr_matrix((np.arange(1.0, 6 * m + 1), cols, indptr), shape=(m, 3 * n))
+        jt = jac.T.tocsr()
+        to_jt = jt.data.astype(np.intp) - 1
 
     def evaluate(p: NDArray[np.float64]) -> tuple[float, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         diff = p[ik] - p[jk]
-        dist = np.maximum(np.linalg.norm(diff, axis=1), 1e-12)
+        dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))  # not linalg.norm: ~half the time at 1000 links
+        np.maximum(dist, 1e-12, out=dist)
         z = (dist - rk) * inv
-        a = np.abs(z)
         if huber is None:
-            w, cost = np.ones_like(z), 0.5 * float((z**2).sum())
+            w, cost = ones, 0.5 * float(z @ z)
         else:
-            w = np.where(a <= huber, 1.0, huber / np.maximum(a, 1e-300))
-            cost = 0.5 * float(np.where(a <= huber, z**2, 2 * huber * a - huber**2).sum())
-        return cost, z, w, diff / dist[:, None]
+            a = np.abs(z)
+            w = np.minimum(1.0, huber / np.maximum(a, 1e-300))
+            cost = 0.5 * float(np.where(a <= huber, z * z, 2 * huber * a - huber**2).sum())
+        diff /= dist[:, None]
+        return cost, z, w, diff
 
     if small:
         # where each link's blocks land in the flat (3n)² normal matrix, its lower triangle
@@ -534,8 +544,8 @@ def _gauss_newton(
             step = -_cholesky_solve(h.reshape(size, size), grad)
         else:
             vals = np.concatenate([g, -g], axis=1).ravel()
-            jac = scipy.sparse.csr_matrix((vals, cols, indptr), shape=(m, 3 * n))
-            jt = jac.T.tocsr()
+            jac.data[:] = vals
+            jt.data[:] = vals[to_jt]
             grad = jt @ (w * z)
             normal = scipy.sparse.linalg.LinearOperator(
                 (3 * n, 3 * n), matvec=lambda v, jac=jac, jt=jt, w=w: jt @ (w * (jac @ v)), dtype=np.float64
