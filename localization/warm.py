@@ -373,7 +373,14 @@ class _BandFactor:
 
     A swarm's range graph is local: at L = 1000 (swarm-1000, 13 500 links) the half-band
     is ~450 of 3000 coordinates and the factor costs ~30 ms, a solve ~1 ms — SuperLU's
-    LU of the same matrix (minimum degree on AᵀA + A) ~55 ms and ~1.6 ms (measured)."""
+    LU of the same matrix (minimum degree on AᵀA + A) ~55 ms and ~1.6 ms (measured).
+
+    The factor is in single precision (``spbtrf``; double where that one is not positive
+    definite): it only preconditions conjugate gradients on the exact (double) normal
+    operator, so its round-off changes neither the minimum nor — measured on swarm-1000
+    rounds — the number of solves a step (3.04 both), and it costs ~19 ms instead of ~32,
+    its solves ~25 % less (half the memory traffic). Its round-off in the gauge directions
+    is projected out of every solve (:meth:`_Precond.operator`)."""
 
     def __init__(self, cb: NDArray[np.float64], dof: NDArray[np.intp]) -> None:
         self.cb, self.dof = cb, dof  # the band factor; dof[k] = the coordinate at band row k
@@ -405,15 +412,18 @@ class _BandFactor:
         vals = np.concatenate([blk[:, low].ravel(), blk[:, low].ravel(), -blk.ravel()])
         ab = np.bincount(np.concatenate([diag.ravel(), off.ravel()]), vals, (bw + 1) * size).reshape(bw + 1, size)
         ab[0] += floor
-        try:
-            cb = scipy.linalg.cholesky_banded(ab, lower=True, overwrite_ab=True, check_finite=False)
-        except np.linalg.LinAlgError:
-            return None
-        return cls(cb, (3 * order[:, None] + np.arange(3)).ravel())
+        for dtype in (np.float32, np.float64):  # single precision first; where it is not positive definite, double
+            try:
+                cb = scipy.linalg.cholesky_banded(ab.astype(dtype), lower=True, overwrite_ab=True, check_finite=False)
+            except np.linalg.LinAlgError:
+                continue
+            return cls(cb, (3 * order[:, None] + np.arange(3)).ravel())
+        return None
 
     def solve(self, v: NDArray[np.float64]) -> NDArray[np.float64]:
         out = np.empty_like(v)
-        out[self.dof] = scipy.linalg.cho_solve_banded((self.cb, True), v[self.dof], check_finite=False)
+        rhs = v[self.dof].astype(self.cb.dtype)
+        out[self.dof] = scipy.linalg.cho_solve_banded((self.cb, True), rhs, check_finite=False)
         return out
 
 
@@ -469,8 +479,9 @@ class _Precond:
 
         def solve(v: NDArray[np.float64]) -> NDArray[np.float64]:
             self.solves += 1
-            if same:
-                return self.solver.solve(v - n0 @ (n0.T @ v))
+            if same:  # output projected too: a float32 factor's round-off would move the frame
+                out = self.solver.solve(v - n0 @ (n0.T @ v))
+                return out - n0 @ (n0.T @ out)
             v = v - basis @ (basis.T @ v)
             g = n0.T @ v
             out = self.solver.solve(v - n0 @ g) + n0 @ g / c

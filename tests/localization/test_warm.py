@@ -201,7 +201,12 @@ def test_the_banded_normal_factor_solves_the_sparse_normal_equations(rng: np.ran
     h, _ = _normal_matrix(p, i, j, inv, 1e-6 * 2.0 * float((inv**2).sum()) / (3 * len(p)))
     b = rng.normal(size=3 * len(p))
     b -= basis @ (basis.T @ b)  # as the warm steps use it: no part along the gauge
-    np.testing.assert_allclose(factor.solver.solve(b), scipy.sparse.linalg.spsolve(h, b), rtol=1e-8, atol=1e-10)
+    exact = scipy.sparse.linalg.spsolve(h, b)
+    # a preconditioner in single precision: its solve to single precision's accuracy on the
+    # normal matrix's condition (the conjugate gradients run on the exact double operator)
+    assert factor.solver.cb.dtype == np.float32
+    solved = factor.operator(basis).matvec(b)  # the gauge projected out of input and output
+    assert np.linalg.norm(solved - exact) <= 1e-4 * np.linalg.norm(exact)
 
 
 def test_a_wide_band_is_left_to_the_sparse_lu(rng: np.random.Generator) -> None:
