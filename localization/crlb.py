@@ -28,6 +28,7 @@ __all__ = [
     "anchored_covariance",
     "fisher_information",
     "gauge_basis",
+    "link_position_covariance",
     "localized_bound",
     "position_covariance",
     "relative_rmse_bound",
@@ -80,19 +81,25 @@ def fisher_information(
     ndarray, shape (3L, 3L)
         Coordinates ordered ``(x_0, y_0, z_0, x_1, ...)``.
     """
-    p, i, j, w = _mask_and_weights(positions, measured, sigma)
+    return _fisher_links(*_mask_and_weights(positions, measured, sigma))
+
+
+def _fisher_links(
+    p: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], w: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """:func:`fisher_information` from the links ``i``–``j`` (each once) of weight 1/σ² ``w``."""
     n = p.shape[0]
     diff = p[i] - p[j]
-    u = diff / np.linalg.norm(diff, axis=1, keepdims=True)
+    u = diff / np.sqrt(np.einsum("ij,ij->i", diff, diff))[:, None]
     blocks = w[:, None, None] * u[:, :, None] * u[:, None, :]
     jj = np.zeros((n, 3, n, 3))
     # g gᵀ puts -uuᵀ on the (i,j) and (j,i) blocks (each pair once, i < j) and +uuᵀ
-    # on the diagonal blocks, which sum over a node's links.
+    # on the diagonal blocks, which sum over a node's links (one bincount: np.add.at is
+    # ~10 × slower)
     jj[i, :, j, :] = -blocks
     jj[j, :, i, :] = -blocks
-    diag = np.zeros((n, 3, 3))
-    np.add.at(diag, i, blocks)
-    np.add.at(diag, j, blocks)
+    flat = (np.concatenate([i, j])[:, None] * 9 + np.arange(9)).ravel()
+    diag = np.bincount(flat, np.concatenate([blocks, blocks]).ravel(), 9 * n).reshape(n, 3, 3)
     idx = np.arange(n)
     jj[idx, :, idx, :] = diag
     return jj.reshape(3 * n, 3 * n)
@@ -206,16 +213,44 @@ def position_covariance(
     ndarray, shape (L, 3, 3)
         ``inf`` everywhere when J has more than the 6 gauge null directions.
     """
-    p = np.asarray(positions, dtype=np.float64)
+    p, i, j, w = _mask_and_weights(positions, measured, sigma)
+    g = np.ones(p.shape[0], dtype=bool) if gauge is None else np.asarray(gauge, dtype=bool)
+    return link_position_covariance(p, i, j, w, g)
+
+
+def link_position_covariance(
+    p: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], w: NDArray[np.float64],
+    gauge: NDArray[np.bool_],
+) -> NDArray[np.float64]:
+    """:func:`position_covariance` from an edge list: the links ``i``–``j`` (each once,
+    node indices of ``p``), their weights 1/σ² ``w``, the rigid fit's ``gauge`` nodes —
+    what the warm path holds, without the (L, L) masks the public form takes.
+
+    Parameters
+    ----------
+    p : ndarray, shape (L, 3)
+        Finite positions where J is evaluated.
+    i, j : ndarray of int, shape (E,)
+    w : ndarray, shape (E,)
+        1/σ² per link (finite, > 0).
+    gauge : ndarray of bool, shape (L,)
+
+    Returns
+    -------
+    ndarray, shape (L, 3, 3)
+        ``inf`` everywhere when J has more than the 6 gauge null directions.
+    """
     n = p.shape[0]
+    if p.ndim != 2 or p.shape[1] != 3 or not np.isfinite(p).all():
+        raise GeometryError(f"positions must be a finite (L, 3) array; got shape {p.shape}")
+    if gauge.shape != (n,):
+        raise GeometryError(f"gauge must be a bool array of shape ({n},); got {gauge.shape}")
+    g = gauge
     basis = gauge_basis(p)
-    g = np.ones(n, dtype=bool) if gauge is None else np.asarray(gauge, dtype=bool)
-    if n > BANDED_ABOVE:
-        _, i, j, w = _mask_and_weights(positions, measured, sigma)
-        if 2 * i.size <= BANDED_MAX_DEGREE * n:  # a dense graph has no narrow band
-            out = node_covariance_banded(p, i, j, w, g, basis)
-            return np.full((n, 3, 3), np.inf) if out is None else out
-    jm = fisher_information(positions, measured, sigma)
+    if n > BANDED_ABOVE and 2 * i.size <= BANDED_MAX_DEGREE * n:  # a dense graph has no narrow band
+        out = node_covariance_banded(p, i, j, w, g, basis)
+        return np.full((n, 3, 3), np.inf) if out is None else out
+    jm = _fisher_links(p, i, j, w)
     scale = float(np.trace(jm)) / jm.shape[0] or 1.0
     a = jm / scale + basis @ basis.T
     # A large dense factorization gains from a second BLAS thread (0.72 s instead of

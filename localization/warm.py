@@ -77,11 +77,11 @@ import scipy.sparse
 import scipy.sparse.linalg
 from numpy.typing import ArrayLike, NDArray
 from scipy.sparse.csgraph import reverse_cuthill_mckee
-from scipy.stats import chi2
+from scipy.special import chdtri
 
 from swarmloc.errors import ConfigError, GeometryError, SwarmlocError
 
-from .crlb import gauge_basis, position_covariance
+from .crlb import gauge_basis, link_position_covariance
 from .options import LocalizeOptions
 from .pipeline import LocalizationResult
 from .procrustes import rigid_fit
@@ -661,7 +661,7 @@ def _misfits(fit: _Fit, i: NDArray[np.intp], j: NDArray[np.intp], n: int, robust
     z2 = np.where(fit.keep, fit.z**2, 0.0)
     deg = np.bincount(i[fit.keep], minlength=n) + np.bincount(j[fit.keep], minlength=n)
     chi = np.bincount(i, z2, n) + np.bincount(j, z2, n)
-    bad_chi = (deg > 0) & (chi > chi2.isf(PER_UAV_QUANTILE, np.maximum(deg, 1)))
+    bad_chi = (deg > 0) & (chi > chdtri(np.maximum(deg, 1), PER_UAV_QUANTILE))  # scipy.stats' chi2.isf, ~30 × cheaper
     scale = residual_scale(fit.z[fit.keep], cap=np.inf)
     bad = np.abs(fit.z) > OUTLIER_Z * scale
     nbad = np.bincount(i[bad], minlength=n) + np.bincount(j[bad], minlength=n)
@@ -810,15 +810,15 @@ def link_covariance(
 ) -> NDArray[np.float64]:
     """(L, 3, 3) covariance of the placed UAVs (NaN rows elsewhere) from the links ``i``–``j``
     (each once) of std ``s``, in the rigid fit's gauge on ``gauge``
-    (:func:`localization.crlb.position_covariance`, banded above 250 UAVs)."""
+    (:func:`localization.crlb.link_position_covariance`, banded above 250 UAVs)."""
     n = len(positions)
     idx = np.flatnonzero(np.isfinite(positions[:, 0]))
-    meas = np.zeros((n, n), dtype=bool)
-    sig = np.ones((n, n))
-    meas[i, j] = meas[j, i] = True
-    sig[i, j] = sig[j, i] = s
+    local = np.full(n, -1)
+    local[idx] = np.arange(idx.size)
+    a, b = local[i], local[j]
+    use = (a >= 0) & (b >= 0)
     cov = np.full((n, 3, 3), np.nan)
-    cov[idx] = position_covariance(positions[idx], meas[np.ix_(idx, idx)], sig[np.ix_(idx, idx)], gauge=gauge[idx])
+    cov[idx] = link_position_covariance(positions[idx], a[use], b[use], 1.0 / s[use] ** 2, gauge[idx])
     return cov
 
 

@@ -73,3 +73,35 @@ def test_bound_equals_pseudo_inverse_trace(rng):
     lam = np.linalg.eigvalsh(fisher_information(p, d, 0.7))
     direct = np.sqrt((1.0 / lam[6:]).sum() / 15)
     assert relative_rmse_bound(p, d, 0.7) == pytest.approx(direct, rel=1e-8)
+
+
+def test_fisher_information_is_jt_j_of_the_range_jacobian(rng):
+    p = random_swarm(12, rng=rng)
+    d = true_ranges(p)
+    d[0, 5] = d[5, 0] = d[3, 7] = d[7, 3] = np.inf  # two links missing
+    sigma = rng.uniform(0.2, 0.8, size=(12, 12))
+    sigma = 0.5 * (sigma + sigma.T)
+    i, j = np.nonzero(np.triu(np.isfinite(d), 1))
+    jac = np.zeros((i.size, 36))
+    u = (p[i] - p[j]) / np.linalg.norm(p[i] - p[j], axis=1)[:, None]
+    for e in range(i.size):  # ∂‖p_i − p_j‖ = u on p_i, −u on p_j, scaled by 1/σ
+        jac[e, 3 * i[e] : 3 * i[e] + 3] = u[e] / sigma[i[e], j[e]]
+        jac[e, 3 * j[e] : 3 * j[e] + 3] = -u[e] / sigma[i[e], j[e]]
+    np.testing.assert_allclose(fisher_information(p, d, sigma), jac.T @ jac, rtol=1e-12, atol=1e-12)
+
+
+def test_the_edge_list_covariance_is_the_masks_one(rng):
+    from localization.crlb import link_position_covariance, position_covariance
+
+    p = random_swarm(20, rng=rng)
+    d = true_ranges(p)
+    d[rng.uniform(size=d.shape) < 0.3] = np.inf
+    d = np.minimum(d, d.T)
+    np.fill_diagonal(d, 0.0)
+    gauge = rng.uniform(size=20) < 0.7
+    i, j = np.nonzero(np.triu(np.isfinite(d), 1))
+    expected = position_covariance(p, d, 0.4, gauge=gauge)
+    assert np.isfinite(expected).all()  # a rigid graph: a finite covariance to compare
+    np.testing.assert_allclose(link_position_covariance(p, i, j, np.full(i.size, 1 / 0.16), gauge), expected, rtol=1e-9, atol=1e-12)
+    with pytest.raises(GeometryError, match="gauge must be a bool array of shape"):
+        link_position_covariance(p, i, j, np.ones(i.size), gauge[:5])
