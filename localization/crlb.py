@@ -270,7 +270,8 @@ def link_position_covariance(
     # (J/s + N Nᵀ)⁻¹ = s J⁺ + N Nᵀ, and (J/s + N Nᵀ)⁻¹ = U⁻¹ U⁻ᵀ
     rows = uinv.reshape(n, 3, 3 * n)
     nb = basis.reshape(n, 3, GAUGE_DIM)
-    blocks = (np.einsum("iak,ibk->iab", rows, rows) - np.einsum("iak,ibk->iab", nb, nb)) / scale
+    # each node's 3 × 3 blocks by batched matmul (BLAS; einsum's loop was ~0.3 ms at L = 50)
+    blocks = (rows @ rows.transpose(0, 2, 1) - nb @ nb.transpose(0, 2, 1)) / scale
     if g.all():
         return blocks
     # K = (N_gᵀ N_g)⁻¹ N_gᵀ S_g (6 × 3L); Q M Qᵀ = M − N K M − (N K M)ᵀ + N (K M Kᵀ) Nᵀ
@@ -279,8 +280,8 @@ def link_position_covariance(
     km = ((k @ uinv) @ uinv.T - (k @ basis) @ basis.T) / scale  # K J⁺, (6, 3L)
     kmk = km @ k.T
     kmb = km.reshape(GAUGE_DIM, n, 3).transpose(1, 0, 2)  # (L, 6, 3): K M restricted to node i
-    cross = np.einsum("iak,ikb->iab", nb, kmb)
-    return blocks - cross - np.transpose(cross, (0, 2, 1)) + np.einsum("iak,kl,ibl->iab", nb, kmk, nb)
+    cross = nb @ kmb
+    return blocks - cross - np.transpose(cross, (0, 2, 1)) + (nb @ kmk) @ nb.transpose(0, 2, 1)
 
 
 def anchored_covariance(
