@@ -108,32 +108,38 @@ def mirror_test(
     q = pos[nb]  # (m, k, 3)
     rr = r[link]
     cnt = np.maximum(valid.sum(axis=1), 1)[:, None]
-    c = (q * valid[..., None]).sum(axis=1) / cnt
+    # sums over the 3 coordinates by einsum: numpy's reduction over a length-3 axis is
+    # several times slower (the mirror tests of 1000 UAVs: 45 → ~20 ms, measured)
+    c = np.einsum("mkc,mk->mc", q, valid.astype(np.float64)) / cnt
     dq = (q - c[:, None, :]) * valid[..., None]
     normal = np.linalg.eigh(dq.transpose(0, 2, 1) @ dq)[1][:, :, 0]
 
+    def norm3(v: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.sqrt(np.einsum("...c,...c->...", v, v))
+
     def chi2(x: NDArray[np.float64]) -> NDArray[np.float64]:
-        dist = np.linalg.norm(x[:, None, :] - q, axis=2)
-        return (((dist - rr) * w) ** 2).sum(axis=1)
+        e = (norm3(x[:, None, :] - q) - rr) * w
+        return np.einsum("mk,mk->m", e, e)
 
     x = pos[nodes]
     here = chi2(x)
-    y = x - 2.0 * ((x - c) * normal).sum(axis=1)[:, None] * normal
+    y = x - 2.0 * np.einsum("mc,mc->m", x - c, normal)[:, None] * normal
     act = np.arange(nodes.size)  # the mirrors still moving: a converged one is left alone
+    eye = 1e-9 * np.eye(3)
     for _ in range(10):  # Gauss–Newton on each mirror position, neighbours fixed
         diff = y[act, None, :] - q[act]
-        dist = np.maximum(np.sqrt((diff**2).sum(axis=2)), 1e-9)
+        dist = np.maximum(norm3(diff), 1e-9)
         wa = w[act]
         jac = diff * (wa / dist)[..., None]
         jt = jac.transpose(0, 2, 1)
-        h = jt @ jac + 1e-9 * np.eye(3)
+        h = jt @ jac + eye
         step = np.linalg.solve(h, -(jt @ ((dist - rr[act]) * wa)[..., None]))[..., 0]
         y[act] += step
         act = act[np.abs(step).max(axis=1) >= 1e-6]
         if not act.size:
             break
     diff = x[:, None, :] - q
-    jac = diff / np.maximum(np.linalg.norm(diff, axis=2), 1e-9)[..., None] * w[..., None]
+    jac = diff / np.maximum(norm3(diff), 1e-9)[..., None] * w[..., None]
     h = jac.transpose(0, 2, 1) @ jac + 1e-12 * np.eye(3)
     own_std = np.sqrt(np.trace(np.linalg.inv(h), axis1=1, axis2=2))
     # a node with fewer than 3 links has no mirror test (and no finite own std)
