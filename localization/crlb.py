@@ -114,11 +114,12 @@ def gauge_basis(positions: ArrayLike) -> NDArray[np.float64]:
     n = p.shape[0]
     c = p - p.mean(axis=0)
     gauge = np.zeros((n, 3, GAUGE_DIM))
-    for a in range(3):
-        gauge[:, a, a] = 1.0
-        w = np.zeros(3)
-        w[a] = 1.0
-        gauge[:, :, 3 + a] = np.cross(w, c)
+    gauge[:, [0, 1, 2], [0, 1, 2]] = 1.0
+    # the rotations e_a × c, written out (np.cross costs ~50 µs a call in its axis handling)
+    x, y, z = c[:, 0], c[:, 1], c[:, 2]
+    gauge[:, 1, 3], gauge[:, 2, 3] = -z, y  # e_x × c = (0, −z, y)
+    gauge[:, 0, 4], gauge[:, 2, 4] = z, -x  # e_y × c = (z, 0, −x)
+    gauge[:, 0, 5], gauge[:, 1, 5] = -y, x  # e_z × c = (−y, x, 0)
     basis, _ = np.linalg.qr(gauge.reshape(3 * n, GAUGE_DIM))
     return basis
 
