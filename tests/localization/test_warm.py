@@ -8,7 +8,7 @@ import pytest
 from localization import LocalizeOptions, WarmCache, WarmFallback, localize, warm_localize
 from localization.metrics import localized_errors
 from localization.synthetic import box_swarm, knn_graph, measured_ranges
-from swarmloc.errors import ConfigError
+from swarmloc.errors import ConfigError, RangeMatrixError
 
 SIGMA = 0.4
 OPTS = LocalizeOptions(method="patch-sync", loss="huber")
@@ -118,6 +118,26 @@ def test_a_malformed_prediction_is_one_clear_error(rng: np.random.Generator) -> 
         warm_localize(_ranges(p, rng), p[:, :2], OPTS, range_sigma=SIGMA)
     with pytest.raises(WarmFallback, match="have a prediction"):
         warm_localize(_ranges(p, rng), np.full((20, 3), np.nan), OPTS, range_sigma=SIGMA)
+
+
+@pytest.mark.parametrize("bad", [np.nan, -1.0, -np.inf])
+def test_a_malformed_range_is_the_range_check_s_error(rng: np.random.Generator, bad: float) -> None:
+    p, _ = _flat(rng, 20)
+    d = _ranges(p, rng)
+    d[3, 7] = bad
+    with pytest.raises(RangeMatrixError):
+        warm_localize(d, p, OPTS, range_sigma=SIGMA)
+
+
+@pytest.mark.parametrize("bad", [np.nan, 0.0, -0.4, np.inf])
+def test_a_malformed_sigma_is_one_clear_error(rng: np.random.Generator, bad: float) -> None:
+    p, _ = _flat(rng, 20)
+    sigma = np.full((20, 20), SIGMA)
+    sigma[2, 5] = bad
+    with pytest.raises(ConfigError, match="range_sigma must be finite metres > 0"):
+        warm_localize(_ranges(p, rng), p, OPTS, range_sigma=sigma)
+    with pytest.raises(ConfigError, match="range_sigma must be finite metres > 0"):
+        warm_localize(_ranges(p, rng), p, OPTS, range_sigma=bad)
 
 
 def test_the_round_links_are_symmetrized_as_the_cold_path_does(rng: np.random.Generator) -> None:
