@@ -406,17 +406,25 @@ class _BandFactor:
         blk = (g[:, :, None] * g[:, None, :]).reshape(-1, 9)  # g gᵀ, row-major (a, b)
         a, b = np.divmod(np.arange(9), 3)
         low = np.flatnonzero(a >= b)
-        # band storage ab[r − c, c] of the lower triangle: each link's two diagonal blocks
-        # (their lower triangles, at rows and columns 3·node + a, 3·node + b) and its
-        # off-diagonal block −g gᵀ at (hi, lo)
-        diag = 3 * np.concatenate([lo, hi])[:, None] + ((a - b) * size + b)[low]
-        off = (3 * (hi - lo)[:, None] + (a - b)) * size + 3 * lo[:, None] + b
-        vals = np.concatenate([blk[:, low].ravel(), blk[:, low].ravel(), -blk.ravel()])
-        ab = np.bincount(np.concatenate([diag.ravel(), off.ravel()]), vals, (bw + 1) * size).reshape(bw + 1, size)
-        ab[0] += floor
+        # band storage ab[r − c, c] of the lower triangle, filled in single precision
+        # (the factor's, below) without a float64 band of (b + 1)·3L (~11 MB at L = 1000):
+        # each link's off-diagonal block −g gᵀ at (hi, lo) written once (the links are
+        # unique, so no two share a place), the diagonal blocks summed per node (a
+        # bincount over 9·L) and their lower triangles written at 3·node + (a, b)
+        rows = (3 * (hi - lo)[:, None] + (a - b)) * size + 3 * lo[:, None] + b
+        node_blk = np.bincount(
+            (np.concatenate([lo, hi])[:, None] * 9 + np.arange(9)).ravel(), np.concatenate([blk, blk]).ravel(), 9 * n
+        ).reshape(n, 9)
+        node_blk[:, [0, 4, 8]] += floor
+        diag = 3 * np.arange(n)[:, None] + ((a - b) * size + b)[low]
         for dtype in (np.float32, np.float64):  # single precision first; where it is not positive definite, double
+            ab = np.zeros((bw + 1) * size, dtype=dtype)
+            ab[rows.ravel()] = -blk.ravel()
+            ab[diag.ravel()] = node_blk[:, low].ravel()
             try:
-                cb = scipy.linalg.cholesky_banded(ab.astype(dtype), lower=True, overwrite_ab=True, check_finite=False)
+                cb = scipy.linalg.cholesky_banded(
+                    ab.reshape(bw + 1, size), lower=True, overwrite_ab=True, check_finite=False
+                )
             except np.linalg.LinAlgError:
                 continue
             return cls(cb, (3 * order[:, None] + np.arange(3)).ravel())
