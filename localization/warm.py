@@ -13,15 +13,17 @@ should be. :func:`warm_localize` starts there:
    rest (trimmed links that fit it are taken back); with ``loss="linear"`` the Gaussian
    fit on every link. Solved by Gauss–Newton steps, each by conjugate gradients on JᵀWJ
    (3 × 3 blocks per link, scipy.sparse) preconditioned with a factor of the normal
-   matrix at the start — banded Cholesky (LAPACK) with the UAVs in reverse Cuthill–McKee
-   order, SuperLU where the band is wide: one factorization a fit, or the last round's
-   (the same UAVs, ``FACTOR_MAX_USES``), 3–4 steps from starts 0.3–3 m off at L = 1000
-   (measured); where they do not converge, the cold
-   refinement's damped LM (:func:`localization.refine.lm_direct`) from there. The gauge
-   (rigid motions, no curvature) gets a floor of 1e-6 of the mean curvature in the
-   factor and is projected out of its input: the map stays in the prediction's frame,
-   and since nothing pulls towards the prediction the result is the ranges' map — no
-   fusion with the prior (the tracker fuses it later, once).
+   matrix at the start — banded Cholesky (LAPACK, in single precision: it only
+   preconditions) with the UAVs in reverse Cuthill–McKee order, SuperLU where the band
+   is wide: one factorization a fit, or the last round's (the same UAVs,
+   ``FACTOR_MAX_USES``), 3–4 steps from starts 0.3–3 m off at L = 1000 (measured);
+   where they do not converge, the cold refinement's damped LM
+   (:func:`localization.refine.lm_direct`) from there. Below ``DENSE_LM_VARS`` unknowns
+   each step is exact instead (the dense normal matrix's lower triangle, LAPACK
+   ``potrf``). The gauge (rigid motions, no curvature) gets a floor of 1e-6 of the mean
+   curvature in the factor and is projected out of its input and output: the map stays
+   in the prediction's frame, and since nothing pulls towards the prediction the result
+   is the ranges' map — no fusion with the prior (the tracker fuses it later, once).
 3. **Residual test.** The fit must explain the ranges: the χ² test of the cold path
    (:func:`localization.refine.fit_is_plausible`) on the kept links, at most
    ``MAX_OUTLIER_FRACTION`` of the links trimmed, and per UAV its links' χ² within
