@@ -348,7 +348,8 @@ def _edges(
 
 def _normal_factor(x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], inv: NDArray[np.float64]) -> tuple:
     """A factor of JᵀJ + floor at x (a marker for a small problem), and the orthonormal
-    gauge basis at x (the normal matrix's null space).
+    gauge basis at x (the normal matrix's null space; None for a small problem, whose
+    exact steps need none).
 
     Banded Cholesky (:class:`_BandFactor`) when the UAVs in reverse Cuthill–McKee order
     give a narrow band (a swarm's local graph); SuperLU for a wide one."""
@@ -356,7 +357,7 @@ def _normal_factor(x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.in
     # the mean curvature: each link adds |∂r/∂p|² = 1/σ² at both of its ends
     floor = _FLOOR * max(2.0 * float((inv**2).sum()) / (3 * n), 1e-300)
     if 3 * n <= DENSE_LM_VARS:  # small: dense exact steps are cheaper than a sparse LU and CG
-        return _DenseFactor(floor), gauge_basis(x)
+        return _DenseFactor(floor), None
     diff = x[i] - x[j]
     g = diff / np.maximum(np.linalg.norm(diff, axis=1), 1e-12)[:, None] * inv[:, None]
     basis = gauge_basis(x)
