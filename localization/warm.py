@@ -13,15 +13,17 @@ should be. :func:`warm_localize` starts there:
    rest (trimmed links that fit it are taken back); with ``loss="linear"`` the Gaussian
    fit on every link. Solved by Gauss–Newton steps, each by conjugate gradients on JᵀWJ
    (3 × 3 blocks per link, scipy.sparse) preconditioned with a factor of the normal
-   matrix at the start — banded Cholesky (LAPACK) with the UAVs in reverse Cuthill–McKee
-   order, SuperLU where the band is wide: one factorization a fit, or the last round's
-   (the same UAVs, ``FACTOR_MAX_USES``), 3–4 steps from starts 0.3–3 m off at L = 1000
-   (measured); where they do not converge, the cold
-   refinement's damped LM (:func:`localization.refine.lm_direct`) from there. The gauge
-   (rigid motions, no curvature) gets a floor of 1e-6 of the mean curvature in the
-   factor and is projected out of its input: the map stays in the prediction's frame,
-   and since nothing pulls towards the prediction the result is the ranges' map — no
-   fusion with the prior (the tracker fuses it later, once).
+   matrix at the start — banded Cholesky (LAPACK, in single precision: it only
+   preconditions) with the UAVs in reverse Cuthill–McKee order, SuperLU where the band
+   is wide: one factorization a fit, or the last round's (the same UAVs,
+   ``FACTOR_MAX_USES``), 3–4 steps from starts 0.3–3 m off at L = 1000 (measured);
+   where they do not converge, the cold refinement's damped LM
+   (:func:`localization.refine.lm_direct`) from there. Below ``DENSE_LM_VARS`` unknowns
+   each step is exact instead (the dense normal matrix's lower triangle, LAPACK
+   ``potrf``). The gauge (rigid motions, no curvature) gets a floor of 1e-6 of the mean
+   curvature in the factor and is projected out of its input and output: the map stays
+   in the prediction's frame, and since nothing pulls towards the prediction the result
+   is the ranges' map — no fusion with the prior (the tracker fuses it later, once).
 3. **Residual test.** The fit must explain the ranges: the χ² test of the cold path
    (:func:`localization.refine.fit_is_plausible`) on the kept links, at most
    ``MAX_OUTLIER_FRACTION`` of the links trimmed, and per UAV its links' χ² within
@@ -77,11 +79,11 @@ import scipy.sparse
 import scipy.sparse.linalg
 from numpy.typing import ArrayLike, NDArray
 from scipy.sparse.csgraph import reverse_cuthill_mckee
-from scipy.stats import chi2
+from scipy.special import chdtri
 
 from swarmloc.errors import ConfigError, GeometryError, SwarmlocError
 
-from .crlb import gauge_basis, position_covariance
+from .crlb import gauge_basis, link_position_covariance
 from .options import LocalizeOptions
 from .pipeline import LocalizationResult
 from .procrustes import rigid_fit
@@ -289,9 +291,11 @@ class _Links:
     def __init__(self, ranges: ArrayLike, sigma: float | ArrayLike) -> None:
         raw = np.asarray(ranges, dtype=np.float64) if isinstance(ranges, np.ndarray) else None
         n = raw.shape[0] if raw is not None and raw.ndim == 2 else 0
+        # one pass each over the (L, L) matrices: a NaN makes min() NaN, and every
+        # comparison with NaN is False (three passes each at L = 1000 cost ~3 ms, measured)
         if (
-            raw is None or raw.ndim != 2 or raw.shape != (n, n) or n < 4 or np.isnan(raw).any()
-            or (raw < 0).any() or (np.diagonal(raw) != 0).any()
+            raw is None or raw.ndim != 2 or raw.shape != (n, n) or n < 4 or not raw.min() >= 0
+            or (np.diagonal(raw) != 0).any()
         ):
             as_range_matrix(ranges)  # its precise error for the malformed matrix
             raw = np.asarray(ranges, dtype=np.float64)
@@ -299,7 +303,7 @@ class _Links:
         sig = np.asarray(sigma, dtype=np.float64)
         if sig.ndim == 2 and sig.shape != raw.shape:
             raise ConfigError(f"range_sigma must be a float or an {raw.shape} array; got shape {sig.shape}")
-        if sig.ndim not in (0, 2) or not np.all(np.isfinite(sig) & (sig > 0)):
+        if sig.ndim not in (0, 2) or not (sig.min() > 0 and sig.max() < np.inf):
             raise ConfigError(f"range_sigma must be finite metres > 0; got shape {sig.shape}")
         self.raw, self.sigma, self.n = raw, sig, n
         fi, fj = np.nonzero(np.isfinite(raw))
@@ -344,7 +348,8 @@ def _edges(
 
 def _normal_factor(x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], inv: NDArray[np.float64]) -> tuple:
     """A factor of JᵀJ + floor at x (a marker for a small problem), and the orthonormal
-    gauge basis at x (the normal matrix's null space).
+    gauge basis at x (the normal matrix's null space; None for a small problem, whose
+    exact steps need none).
 
     Banded Cholesky (:class:`_BandFactor`) when the UAVs in reverse Cuthill–McKee order
     give a narrow band (a swarm's local graph); SuperLU for a wide one."""
@@ -352,7 +357,7 @@ def _normal_factor(x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.in
     # the mean curvature: each link adds |∂r/∂p|² = 1/σ² at both of its ends
     floor = _FLOOR * max(2.0 * float((inv**2).sum()) / (3 * n), 1e-300)
     if 3 * n <= DENSE_LM_VARS:  # small: dense exact steps are cheaper than a sparse LU and CG
-        return _DenseFactor(floor), gauge_basis(x)
+        return _DenseFactor(floor), None
     diff = x[i] - x[j]
     g = diff / np.maximum(np.linalg.norm(diff, axis=1), 1e-12)[:, None] * inv[:, None]
     basis = gauge_basis(x)
@@ -373,7 +378,14 @@ class _BandFactor:
 
     A swarm's range graph is local: at L = 1000 (swarm-1000, 13 500 links) the half-band
     is ~450 of 3000 coordinates and the factor costs ~30 ms, a solve ~1 ms — SuperLU's
-    LU of the same matrix (minimum degree on AᵀA + A) ~55 ms and ~1.6 ms (measured)."""
+    LU of the same matrix (minimum degree on AᵀA + A) ~55 ms and ~1.6 ms (measured).
+
+    The factor is in single precision (``spbtrf``; double where that one is not positive
+    definite): it only preconditions conjugate gradients on the exact (double) normal
+    operator, so its round-off changes neither the minimum nor — measured on swarm-1000
+    rounds — the number of solves a step (3.04 both), and it costs ~19 ms instead of ~32,
+    its solves ~25 % less (half the memory traffic). Its round-off in the gauge directions
+    is projected out of every solve (:meth:`_Precond.operator`)."""
 
     def __init__(self, cb: NDArray[np.float64], dof: NDArray[np.intp]) -> None:
         self.cb, self.dof = cb, dof  # the band factor; dof[k] = the coordinate at band row k
@@ -397,23 +409,34 @@ class _BandFactor:
         blk = (g[:, :, None] * g[:, None, :]).reshape(-1, 9)  # g gᵀ, row-major (a, b)
         a, b = np.divmod(np.arange(9), 3)
         low = np.flatnonzero(a >= b)
-        # band storage ab[r − c, c] of the lower triangle: each link's two diagonal blocks
-        # (their lower triangles, at rows and columns 3·node + a, 3·node + b) and its
-        # off-diagonal block −g gᵀ at (hi, lo)
-        diag = 3 * np.concatenate([lo, hi])[:, None] + ((a - b) * size + b)[low]
-        off = (3 * (hi - lo)[:, None] + (a - b)) * size + 3 * lo[:, None] + b
-        vals = np.concatenate([blk[:, low].ravel(), blk[:, low].ravel(), -blk.ravel()])
-        ab = np.bincount(np.concatenate([diag.ravel(), off.ravel()]), vals, (bw + 1) * size).reshape(bw + 1, size)
-        ab[0] += floor
-        try:
-            cb = scipy.linalg.cholesky_banded(ab, lower=True, overwrite_ab=True, check_finite=False)
-        except np.linalg.LinAlgError:
-            return None
-        return cls(cb, (3 * order[:, None] + np.arange(3)).ravel())
+        # band storage ab[r − c, c] of the lower triangle, filled in single precision
+        # (the factor's, below) without a float64 band of (b + 1)·3L (~11 MB at L = 1000):
+        # each link's off-diagonal block −g gᵀ at (hi, lo) written once (the links are
+        # unique, so no two share a place), the diagonal blocks summed per node (a
+        # bincount over 9·L) and their lower triangles written at 3·node + (a, b)
+        rows = (3 * (hi - lo)[:, None] + (a - b)) * size + 3 * lo[:, None] + b
+        node_blk = np.bincount(
+            (np.concatenate([lo, hi])[:, None] * 9 + np.arange(9)).ravel(), np.concatenate([blk, blk]).ravel(), 9 * n
+        ).reshape(n, 9)
+        node_blk[:, [0, 4, 8]] += floor
+        diag = 3 * np.arange(n)[:, None] + ((a - b) * size + b)[low]
+        for dtype in (np.float32, np.float64):  # single precision first; where it is not positive definite, double
+            ab = np.zeros((bw + 1) * size, dtype=dtype)
+            ab[rows.ravel()] = -blk.ravel()
+            ab[diag.ravel()] = node_blk[:, low].ravel()
+            try:
+                cb = scipy.linalg.cholesky_banded(
+                    ab.reshape(bw + 1, size), lower=True, overwrite_ab=True, check_finite=False
+                )
+            except np.linalg.LinAlgError:
+                continue
+            return cls(cb, (3 * order[:, None] + np.arange(3)).ravel())
+        return None
 
     def solve(self, v: NDArray[np.float64]) -> NDArray[np.float64]:
         out = np.empty_like(v)
-        out[self.dof] = scipy.linalg.cho_solve_banded((self.cb, True), v[self.dof], check_finite=False)
+        rhs = v[self.dof].astype(self.cb.dtype)
+        out[self.dof] = scipy.linalg.cho_solve_banded((self.cb, True), rhs, check_finite=False)
         return out
 
 
@@ -423,6 +446,21 @@ class _DenseFactor:
     steps, the dense normal matrix (plus ``floor``) factored by Cholesky each step."""
 
     floor: float
+
+
+def _cholesky_solve(lower: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """x = A⁻¹ b for A symmetric positive definite given by its lower triangle (the upper
+    one is not read): LAPACK ``potrf`` / ``potrs`` directly, without
+    :func:`scipy.linalg.cho_factor`'s checks and copies (a small fit's step: ~50 µs of
+    its ~200 at 150 unknowns, measured). Raises LinAlgError when A is not positive definite."""
+    # the transpose is Fortran-ordered (no copy); its upper triangle is ``lower``'s lower one
+    c, info = scipy.linalg.lapack.dpotrf(lower.T, lower=0, clean=0, overwrite_a=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"the normal matrix is not positive definite (potrf info {info})")
+    x, info = scipy.linalg.lapack.dpotrs(c, b, lower=0)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"potrs failed (info {info})")
+    return x
 
 
 @dataclass
@@ -454,8 +492,9 @@ class _Precond:
 
         def solve(v: NDArray[np.float64]) -> NDArray[np.float64]:
             self.solves += 1
-            if same:
-                return self.solver.solve(v - n0 @ (n0.T @ v))
+            if same:  # output projected too: a float32 factor's round-off would move the frame
+                out = self.solver.solve(v - n0 @ (n0.T @ v))
+                return out - n0 @ (n0.T @ out)
             v = v - basis @ (basis.T @ v)
             g = n0.T @ v
             out = self.solver.solve(v - n0 @ g) + n0 @ g / c
@@ -481,44 +520,56 @@ def _gauss_newton(
     indptr = np.arange(0, 6 * m + 1, 6)
     small = isinstance(lu, _DenseFactor)  # a few hundred unknowns: exact steps, dense
     precond = None if small else lu.operator(basis)
+    ones = np.ones(m)  # the Gaussian weights (never written)
+    if not small:
+        # J and Jᵀ keep their sparsity pattern through the steps: built once, their values
+        # written in place each step (Jᵀ's through the permutation the transpose makes) —
+        # a CSR transpose per step cost ~0.7 ms at 13 500 links, its matvecs as CSC 3 × (measured)
+        jac = scipy.sparse.csr_matrix((np.arange(1.0, 6 * m + 1), cols, indptr), shape=(m, 3 * n))
+        jt = jac.T.tocsr()
+        to_jt = jt.data.astype(np.intp) - 1
 
     def evaluate(p: NDArray[np.float64]) -> tuple[float, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         diff = p[ik] - p[jk]
-        dist = np.maximum(np.linalg.norm(diff, axis=1), 1e-12)
+        dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))  # not linalg.norm: ~half the time at 1000 links
+        np.maximum(dist, 1e-12, out=dist)
         z = (dist - rk) * inv
-        a = np.abs(z)
         if huber is None:
-            w, cost = np.ones_like(z), 0.5 * float((z**2).sum())
+            w, cost = ones, 0.5 * float(z @ z)
         else:
-            w = np.where(a <= huber, 1.0, huber / np.maximum(a, 1e-300))
-            cost = 0.5 * float(np.where(a <= huber, z**2, 2 * huber * a - huber**2).sum())
-        return cost, z, w, diff / dist[:, None]
+            a = np.abs(z)
+            w = np.minimum(1.0, huber / np.maximum(a, 1e-300))
+            cost = 0.5 * float(np.where(a <= huber, z * z, 2 * huber * a - huber**2).sum())
+        diff /= dist[:, None]
+        return cost, z, w, diff
 
-    if small:  # where each link's four 3 × 3 blocks land in the flat (3n)² normal matrix
-        a3, b3 = 3 * ik[:, None] + np.arange(3), 3 * jk[:, None] + np.arange(3)
-
-        def flat(p: NDArray[np.intp], q: NDArray[np.intp]) -> NDArray[np.intp]:
-            return (p[:, :, None] * (3 * n) + q[:, None, :]).reshape(m, 9)
-
-        where = np.concatenate([flat(a3, a3), flat(b3, b3), flat(a3, b3), flat(b3, a3)], axis=1).ravel()
-        diag = np.arange(3 * n) * (3 * n + 1)
+    if small:
+        # where each link's blocks land in the flat (3n)² normal matrix, its lower triangle
+        # only (LAPACK's Cholesky reads no more): the two diagonal blocks (whole) and the
+        # block (hi, lo); node p's coordinate a is 3p + a
+        size = 3 * n
+        ab = (np.arange(3)[:, None] * size + np.arange(3)).ravel()  # (a, b) → a·size + b
+        lo, hi = np.minimum(ik, jk)[:, None], np.maximum(ik, jk)[:, None]
+        where = np.concatenate(
+            [lo * (3 * size + 3) + ab, hi * (3 * size + 3) + ab, 3 * (hi * size + lo) + ab], axis=1
+        ).ravel()
+        diag = np.arange(size) * (size + 1)
     cost, z, w, u = evaluate(x)
     for step_no in range(1, max_steps + 1):
         g = u * inv[:, None]
         if small:
             ge = (w * z)[:, None] * g  # Jᵀ W z, each link's ±ge at its two ends' coordinates
-            grad = np.bincount(cols, np.concatenate([ge, -ge], axis=1).ravel(), 3 * n)
+            grad = np.bincount(cols, np.concatenate([ge, -ge], axis=1).ravel(), size)
             blk = ((w * inv**2)[:, None, None] * u[:, :, None] * u[:, None, :]).reshape(m, 9)
-            h = np.bincount(where, np.concatenate([blk, blk, -blk, -blk], axis=1).ravel(), (3 * n) ** 2)
+            h = np.bincount(where, np.concatenate([blk, blk, -blk], axis=1).ravel(), size * size)
             h[diag] += lu.floor
-            h = h.reshape(3 * n, 3 * n)
             # the gradient is orthogonal to this point's rigid motions (JᵀWJ's null space here):
             # no projection (the start's basis would put a part of it there, 1/floor-amplified)
-            step = -scipy.linalg.cho_solve(scipy.linalg.cho_factor(h, check_finite=False), grad, check_finite=False)
+            step = -_cholesky_solve(h.reshape(size, size), grad)
         else:
             vals = np.concatenate([g, -g], axis=1).ravel()
-            jac = scipy.sparse.csr_matrix((vals, cols, indptr), shape=(m, 3 * n))
-            jt = jac.T.tocsr()
+            jac.data[:] = vals
+            jt.data[:] = vals[to_jt]
             grad = jt @ (w * z)
             normal = scipy.sparse.linalg.LinearOperator(
                 (3 * n, 3 * n), matvec=lambda v, jac=jac, jt=jt, w=w: jt @ (w * (jac @ v)), dtype=np.float64
@@ -623,7 +674,7 @@ def _misfits(fit: _Fit, i: NDArray[np.intp], j: NDArray[np.intp], n: int, robust
     z2 = np.where(fit.keep, fit.z**2, 0.0)
     deg = np.bincount(i[fit.keep], minlength=n) + np.bincount(j[fit.keep], minlength=n)
     chi = np.bincount(i, z2, n) + np.bincount(j, z2, n)
-    bad_chi = (deg > 0) & (chi > chi2.isf(PER_UAV_QUANTILE, np.maximum(deg, 1)))
+    bad_chi = (deg > 0) & (chi > chdtri(np.maximum(deg, 1), PER_UAV_QUANTILE))  # scipy.stats' chi2.isf, ~30 × cheaper
     scale = residual_scale(fit.z[fit.keep], cap=np.inf)
     bad = np.abs(fit.z) > OUTLIER_Z * scale
     nbad = np.bincount(i[bad], minlength=n) + np.bincount(j[bad], minlength=n)
@@ -772,15 +823,15 @@ def link_covariance(
 ) -> NDArray[np.float64]:
     """(L, 3, 3) covariance of the placed UAVs (NaN rows elsewhere) from the links ``i``–``j``
     (each once) of std ``s``, in the rigid fit's gauge on ``gauge``
-    (:func:`localization.crlb.position_covariance`, banded above 250 UAVs)."""
+    (:func:`localization.crlb.link_position_covariance`, banded above 250 UAVs)."""
     n = len(positions)
     idx = np.flatnonzero(np.isfinite(positions[:, 0]))
-    meas = np.zeros((n, n), dtype=bool)
-    sig = np.ones((n, n))
-    meas[i, j] = meas[j, i] = True
-    sig[i, j] = sig[j, i] = s
+    local = np.full(n, -1)
+    local[idx] = np.arange(idx.size)
+    a, b = local[i], local[j]
+    use = (a >= 0) & (b >= 0)
     cov = np.full((n, 3, 3), np.nan)
-    cov[idx] = position_covariance(positions[idx], meas[np.ix_(idx, idx)], sig[np.ix_(idx, idx)], gauge=gauge[idx])
+    cov[idx] = link_position_covariance(positions[idx], a[use], b[use], 1.0 / s[use] ** 2, gauge[idx])
     return cov
 
 

@@ -8,7 +8,7 @@ import pytest
 from localization import LocalizeOptions, WarmCache, WarmFallback, localize, warm_localize
 from localization.metrics import localized_errors
 from localization.synthetic import box_swarm, knn_graph, measured_ranges
-from swarmloc.errors import ConfigError
+from swarmloc.errors import ConfigError, RangeMatrixError
 
 SIGMA = 0.4
 OPTS = LocalizeOptions(method="patch-sync", loss="huber")
@@ -120,6 +120,26 @@ def test_a_malformed_prediction_is_one_clear_error(rng: np.random.Generator) -> 
         warm_localize(_ranges(p, rng), np.full((20, 3), np.nan), OPTS, range_sigma=SIGMA)
 
 
+@pytest.mark.parametrize("bad", [np.nan, -1.0, -np.inf])
+def test_a_malformed_range_is_the_range_check_s_error(rng: np.random.Generator, bad: float) -> None:
+    p, _ = _flat(rng, 20)
+    d = _ranges(p, rng)
+    d[3, 7] = bad
+    with pytest.raises(RangeMatrixError):
+        warm_localize(d, p, OPTS, range_sigma=SIGMA)
+
+
+@pytest.mark.parametrize("bad", [np.nan, 0.0, -0.4, np.inf])
+def test_a_malformed_sigma_is_one_clear_error(rng: np.random.Generator, bad: float) -> None:
+    p, _ = _flat(rng, 20)
+    sigma = np.full((20, 20), SIGMA)
+    sigma[2, 5] = bad
+    with pytest.raises(ConfigError, match="range_sigma must be finite metres > 0"):
+        warm_localize(_ranges(p, rng), p, OPTS, range_sigma=sigma)
+    with pytest.raises(ConfigError, match="range_sigma must be finite metres > 0"):
+        warm_localize(_ranges(p, rng), p, OPTS, range_sigma=bad)
+
+
 def test_the_round_links_are_symmetrized_as_the_cold_path_does(rng: np.random.Generator) -> None:
     from localization.ranges import as_range_matrix, symmetrized_sigma
     from localization.warm import _Links
@@ -201,7 +221,12 @@ def test_the_banded_normal_factor_solves_the_sparse_normal_equations(rng: np.ran
     h, _ = _normal_matrix(p, i, j, inv, 1e-6 * 2.0 * float((inv**2).sum()) / (3 * len(p)))
     b = rng.normal(size=3 * len(p))
     b -= basis @ (basis.T @ b)  # as the warm steps use it: no part along the gauge
-    np.testing.assert_allclose(factor.solver.solve(b), scipy.sparse.linalg.spsolve(h, b), rtol=1e-8, atol=1e-10)
+    exact = scipy.sparse.linalg.spsolve(h, b)
+    # a preconditioner in single precision: its solve to single precision's accuracy on the
+    # normal matrix's condition (the conjugate gradients run on the exact double operator)
+    assert factor.solver.cb.dtype == np.float32
+    solved = factor.operator(basis).matvec(b)  # the gauge projected out of input and output
+    assert np.linalg.norm(solved - exact) <= 1e-4 * np.linalg.norm(exact)
 
 
 def test_a_wide_band_is_left_to_the_sparse_lu(rng: np.random.Generator) -> None:
