@@ -30,13 +30,14 @@ from .crlb import position_covariance
 from .refine import OUTLIER_Z, fit_is_plausible, residual_scale
 from .rigidity import rigid_components
 from .sync import contradicted
-from .uniqueness import uniqueness
+from .uniqueness import trilaterable, uniqueness
 
 __all__ = [
     "DECISIVE_CHI2",
     "Verdict",
     "better_mirrors",
     "check_solution",
+    "held_by_own_links",
     "mirror_test",
     "mirror_twins",
     "mirror_twins_at",
@@ -193,6 +194,28 @@ def better_mirrors(
     return nodes[better]
 
 
+def held_by_own_links(
+    sub: NDArray[np.bool_], status: NDArray[np.str_], reason: NDArray[np.str_], main: NDArray[np.intp],
+    rng: np.random.Generator,
+) -> None:
+    """Keep localized only the main globally rigid body of the localized UAVs' own links
+    (``sub``: the (m, m) links among ``main``; ``status``/``reason`` (L,), changed in place).
+
+    The main part is globally rigid with every one of its UAVs; once some are set aside
+    (contradicted, misfitting, mirror twins, placed elsewhere by another fit), a UAV held
+    only through them is as doubtful as they are: a flat 8-links swarm's localized UAVs
+    sat 7-130 m off with a predicted std of 1-3 m, rigid only through 11 set-aside ones.
+    """
+    loc = status[main] == "unique"
+    if loc.all() or not loc.any() or trilaterable(sub[np.ix_(loc, loc)]):
+        return
+    adj = sub & loc[:, None] & loc[None, :]
+    comps, _ = rigid_components(adj, rng=rng)
+    lost = loc & (uniqueness(adj, comps, rng=rng).status != "unique")
+    status[main[lost]] = "ambiguous"
+    reason[main[lost]] = "the localized UAVs' own links do not determine it (held through UAVs set aside)"
+
+
 def _covariance(
     x: NDArray[np.float64], sub: NDArray[np.bool_], sigma: NDArray[np.float64], loc: NDArray[np.bool_],
     status: NDArray[np.str_], reason: NDArray[np.str_], main: NDArray[np.intp],
@@ -325,6 +348,7 @@ def check_solution(
             status[main[dep]] = "ambiguous"
             reason[main[dep]] = "another fit of the ranges, as good, places it elsewhere (a mirror or a fold)"
         mirror_amb, misfit = int(twin.sum()), int(flagged.sum())
+        held_by_own_links(sub, status, reason, main, rng)
         loc = status[main] == "unique"
         t2 = time.perf_counter()
         length = np.linalg.norm(x[i] - x[j], axis=1)

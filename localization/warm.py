@@ -99,7 +99,13 @@ from .refine import (
 from .rigidity import rigid_components
 from .sync import contradicted, place_leftovers
 from .uniqueness import uniqueness
-from .verify import DECISIVE_CHI2, MAX_OUTLIER_FRACTION, WEAK_STD_FRACTION, mirror_test
+from .verify import (
+    DECISIVE_CHI2,
+    MAX_OUTLIER_FRACTION,
+    WEAK_STD_FRACTION,
+    held_by_own_links,
+    mirror_test,
+)
 
 __all__ = ["CovarianceService", "WarmCache", "WarmFallback", "link_covariance", "warm_localize"]
 
@@ -1057,6 +1063,9 @@ def warm_localize(
         near = np.isfinite(lk.dense()[0][against]).any(axis=0) & (v.status == "unique")
         v.status[near] = "ambiguous"
         v.reason[near] = "links of a UAV that could not be placed contradict its neighbourhood"
+    adj = np.zeros((fitted.size, fitted.size), dtype=bool)  # as the cold checks: what stays held by its own links
+    adj[i[fit.keep], j[fit.keep]] = adj[j[fit.keep], i[fit.keep]] = True
+    held_by_own_links(adj, v.status, v.reason, fitted, rng)
     timings["checks"] = time.perf_counter() - t2
     t3 = time.perf_counter()
     a, b = fitted[i[fit.keep]], fitted[j[fit.keep]]

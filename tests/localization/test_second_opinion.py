@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import localization.pipeline as pipeline
+import localization.verify as verify
 from localization import localize
 from localization.metrics import localized_errors, silent_errors
 from localization.pipeline import _neighbourhood, _second_opinion
@@ -87,7 +88,11 @@ def test_a_fold_the_patch_start_grows_is_caught_by_the_second_opinion(monkeypatc
     assert res.localized.any() and silent(res) == 0
     monkeypatch.setattr(pipeline, "_second_opinion", lambda sub, *a, **k: np.full((sub.shape[0], 3), np.nan))
     blind = localize(ranges, range_sigma=1.0, random_state=6)
-    assert silent(blind) > 0
+    # without it the check that the claimed UAVs hold by their own links catches the fold too
+    assert silent(blind) == 0
+    monkeypatch.setattr(verify, "held_by_own_links", lambda *a: None)
+    blinder = localize(ranges, range_sigma=1.0, random_state=6)
+    assert silent(blinder) > 0
 
 
 def test_a_few_uavs_left_out_ask_a_local_second_opinion() -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from localization import LocalizationResult, localize
@@ -130,3 +132,53 @@ def test_sparse_flat_swarm_claims_no_badly_conditioned_uav() -> None:
     assert silent_errors(localized_errors(res.positions, truth, loc), res.position_std_m) == 0
     weak = res.info["status_reason"] == "std over 5 % of its link lengths: the linear error bound does not hold"
     assert weak.any() and not loc[weak].any()
+
+
+def test_uavs_held_only_through_set_aside_ones_are_not_localized() -> None:
+    """Two 6-cliques joined only through a 4-UAV hub: globally rigid together, but once the
+    hub is set aside the smaller side is held by nothing localized."""
+    from localization.verify import held_by_own_links
+
+    a, hub, b = np.arange(6), np.arange(6, 10), np.arange(10, 15)
+    adj = np.zeros((15, 15), dtype=bool)
+    for block in (a, b, hub):
+        adj[np.ix_(block, block)] = True
+    adj[np.ix_(hub, np.r_[a, b])] = adj[np.ix_(np.r_[a, b], hub)] = True
+    np.fill_diagonal(adj, False)
+    main = np.arange(15)
+    status = np.full(15, "unique", dtype="<U9")
+    reason = np.full(15, "globally rigid", dtype="<U80")
+    held_by_own_links(adj, status, reason, main, np.random.default_rng(0))
+    assert (status == "unique").all()  # nothing set aside: nothing changes
+    status[hub] = "ambiguous"
+    held_by_own_links(adj, status, reason, main, np.random.default_rng(0))
+    assert (status[a] == "unique").all()
+    assert (status[b] == "ambiguous").all()
+    assert all("own links do not determine it" in r for r in reason[b])
+
+
+def test_a_flat_sparse_map_claims_nothing_held_through_set_aside_uavs(monkeypatch) -> None:
+    """A flat 8-links swarm (geobench's baro trial, seed 3) as `check_solution` receives
+    it: 32 UAVs passed every check but were rigid only through 11 set aside, and sat
+    7-130 m off with a predicted std of 1-3 m."""
+    import localization.verify as verify
+
+    z = np.load(Path(__file__).parent / "data" / "flat8-held-through-set-aside.npz")
+    n = len(z["positions"])
+    d = np.full((n, n), np.inf)
+    np.fill_diagonal(d, 0.0)
+    d[z["i"], z["j"]] = d[z["j"], z["i"]] = z["r"]
+    sigma = np.ones((n, n))
+    kwargs = dict(robust=False, refined=True, dependent=z["dependent"], alternative=z["alternative"])
+
+    def wrong(verdict) -> int:
+        loc = verdict.status == "unique"
+        std = np.sqrt(np.trace(np.nan_to_num(verdict.position_cov), axis1=1, axis2=2))
+        return silent_errors(localized_errors(z["positions"], z["truth"], loc), std)
+
+    v = verify.check_solution(d, sigma, z["positions"], rng=np.random.default_rng(0), **kwargs)
+    assert (v.status == "unique").sum() >= 20
+    assert wrong(v) == 0
+    monkeypatch.setattr(verify, "held_by_own_links", lambda *a: None)  # the check before it
+    old = verify.check_solution(d, sigma, z["positions"], rng=np.random.default_rng(0), **kwargs)
+    assert wrong(old) >= 10

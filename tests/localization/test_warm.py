@@ -174,7 +174,15 @@ def test_nlos_links_are_trimmed_as_on_the_cold_path(rng: np.random.Generator) ->
     # warm cuts every link beyond OUTLIER_Z σ of its Huber fit and takes back those that
     # fit the Gaussian one), so the kept links may differ: warm must not be worse
     assert warm.localized.sum() >= cold.localized.sum() - 1
-    assert _rmse(warm, p) <= 1.05 * _rmse(cold, p)
+    # on the UAVs both claim (the cold checks may claim fewer: the NLoS links leave UAVs
+    # unplaced whose links contradict their neighbourhood)
+    both = warm.localized & cold.localized
+    assert both.sum() >= 10
+
+    def rmse(res) -> float:
+        return float(np.sqrt(np.mean(localized_errors(res.positions, p, both)[both] ** 2)))
+
+    assert rmse(warm) <= 1.05 * rmse(cold)
     assert _rmse(warm, p) < 2 * SIGMA
 
 
