@@ -16,6 +16,7 @@ from swarmloc.errors import ConfigError, RangeMatrixError, describe
 __all__ = [
     "as_range_matrix",
     "contradicting_reporters",
+    "directed_links",
     "edge_list",
     "link_sigma",
     "measured_mask",
@@ -128,6 +129,7 @@ def ranges_at_epoch(
     sigma: float | ArrayLike,
     *,
     velocity_std_mps: float | ArrayLike = 0.0,
+    links: tuple[NDArray[np.intp], NDArray[np.intp]] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Bring every directed range to the round's epoch, from predicted motion.
 
@@ -152,10 +154,14 @@ def ranges_at_epoch(
         Std of each directed range as measured.
     velocity_std_mps : float or array_like, shape (L,)
         Per-axis std of each predicted velocity.
+    links : (rx, tx) int arrays, optional
+        The measured links (:func:`directed_links` of ``ranges``, made once a round by
+        a caller that needs them more than once); default: found here.
 
     Returns
     -------
     ranges, sigma : ndarray, shape (L, L)
+        New arrays; only the measured links' entries differ from the inputs'.
     """
     d = np.asarray(ranges, dtype=np.float64)
     n = d.shape[0]
@@ -168,9 +174,8 @@ def ranges_at_epoch(
             f"got {describe(slot_s)}, {describe(positions)}, {describe(velocities)}"
         )
     sv = np.broadcast_to(np.asarray(velocity_std_mps, dtype=np.float64), (n,))
-    seen = np.isfinite(d)
-    np.fill_diagonal(seen, False)
-    rx, tx = np.nonzero(seen)  # the measured links only: a 1000-UAV round has ~2 % of the pairs
+    # the measured links only: a 1000-UAV round has ~1.4 % of the pairs
+    rx, tx = directed_links(d) if links is None else links
     dp = p[rx] - p[tx]
     dist = np.linalg.norm(dp, axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -179,13 +184,20 @@ def ranges_at_epoch(
     ok = np.isfinite(rate) & (dist > 0)
     out = d.copy()
     out[rx[ok], tx[ok]] = d[rx[ok], tx[ok]] - rate[ok] * dt[ok]
-    sig = np.array(np.broadcast_to(np.asarray(sigma, dtype=np.float64), d.shape))
+    s = np.asarray(sigma, dtype=np.float64)
+    sig = np.full(d.shape, float(s)) if s.ndim == 0 else np.array(np.broadcast_to(s, d.shape))
     sig[rx, tx] = np.sqrt(sig[rx, tx] ** 2 + (sv[rx] ** 2 + sv[tx] ** 2) * dt**2)
     return out, sig
 
 
 def contradicting_reporters(
-    ranges: ArrayLike, sigma: float | ArrayLike, *, k_sigma: float = 8.0, slack_m: float = 1.0, min_pairs: int = 3
+    ranges: ArrayLike,
+    sigma: float | ArrayLike,
+    *,
+    k_sigma: float = 8.0,
+    slack_m: float = 1.0,
+    min_pairs: int = 3,
+    links: tuple[NDArray[np.intp], NDArray[np.intp]] | None = None,
 ) -> NDArray[np.intp]:
     """Receivers whose ranges most of their two-way peers contradict.
 
@@ -198,15 +210,45 @@ def contradicting_reporters(
     Returned: the UAVs with at least ``min_pairs`` two-way pairs of which more than
     half disagree — their rows should not be used; their peers' measurements of them
     (the columns) still are.
+
+    Works on the measured links only (O(links), not O(L²)): ``links`` are candidate
+    ``(rx, tx)`` pairs, e.g. :func:`directed_links` of the round as it arrived (an
+    entry of ``ranges`` that is no longer finite there is skipped); default: the
+    measured links of ``ranges``.
     """
     d = np.asarray(ranges, dtype=np.float64)
-    sig = np.broadcast_to(np.asarray(sigma, dtype=np.float64), d.shape)
-    both = np.isfinite(d) & np.isfinite(d.T)
-    np.fill_diagonal(both, False)
+    n = d.shape[0]
+    rx, tx = directed_links(d) if links is None else links
+    fwd, back = d[rx, tx], d[tx, rx]
+    two = np.isfinite(fwd) & np.isfinite(back) & (rx != tx)
+    rx, tx, fwd, back = rx[two], tx[two], fwd[two], back[two]
+    s = np.asarray(sigma, dtype=np.float64)
+    if s.ndim == 0:
+        var = 2.0 * float(s) ** 2
+    else:
+        s = np.broadcast_to(s, d.shape)
+        var = s[rx, tx] ** 2 + s[tx, rx] ** 2
     with np.errstate(invalid="ignore"):
-        bad = both & (np.abs(d - d.T) > k_sigma * np.sqrt(sig**2 + sig.T**2) + slack_m)
-    pairs = both.sum(axis=1)
-    return np.flatnonzero((pairs >= min_pairs) & (bad.sum(axis=1) > 0.5 * pairs))
+        bad = np.abs(fwd - back) > k_sigma * np.sqrt(var) + slack_m
+    pairs = np.bincount(rx, minlength=n)
+    disagree = np.bincount(rx[bad], minlength=n)
+    return np.flatnonzero((pairs >= min_pairs) & (disagree > 0.5 * pairs))
+
+
+def directed_links(ranges: ArrayLike) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """The measured directed links of an ``(L, L)`` range matrix: finite, off the diagonal.
+
+    Returns
+    -------
+    rx, tx : ndarray of int, shape (E,)
+        Row-major order (as ``np.nonzero`` gives them), so ``ranges[rx, tx]`` are the
+        measured ranges.
+    """
+    d = np.asarray(ranges)
+    n = d.shape[0]
+    flat = np.flatnonzero(np.isfinite(d))
+    flat = flat[flat % (n + 1) != 0]  # the diagonal's flat indices are the multiples of L + 1
+    return np.divmod(flat, n)
 
 
 def measured_mask(ranges: NDArray[np.float64]) -> NDArray[np.bool_]:
