@@ -415,7 +415,10 @@ class RoundProcessor:
             )
         if now_s is not None:
             out.latency_s["assembly_wait"] = max(0.0, now_s - rnd.last_seen_s)
-        silent = set(self._silent_nodes(rnd).tolist())
+        from localization.ranges import directed_links
+
+        links = directed_links(rnd.ranges)  # the round's measured links, found once (issue 18: O(links))
+        silent = set(self._silent_nodes(rnd.num_uavs, links).tolist())
         # Said when it changes, not every round: a UAV off for 1000 rounds is two events.
         went, back = sorted(silent - self._silent), sorted(self._silent - silent)
         if went:
@@ -429,7 +432,7 @@ class RoundProcessor:
             if rnd.num_uavs < 4:
                 raise ConfigError(f"round {rnd.round}: num_uavs must be >= 4 to localize; got {rnd.num_uavs}")
             ranges, sigma = self._epoch = self._drop_contradicted(
-                rnd, *self._clocks_removed(out, rnd, sim_time, *self._at_epoch(rnd, sim_time))
+                rnd, *self._clocks_removed(out, rnd, sim_time, *self._at_epoch(rnd, sim_time, links)), links=links
             )
             res = self._localize(out, rnd, sim_time, ranges, sigma)
             if not len(res.components):
@@ -554,8 +557,9 @@ class RoundProcessor:
             self.prior_speed * (t - self.tracker.t_s) <= WARM_REACH_M
         )
 
-    def _at_epoch(self, rnd: AssembledRound, t: float) -> tuple[np.ndarray, Any]:
-        """The round's ranges at its start and their σ (issue 17).
+    def _at_epoch(self, rnd: AssembledRound, t: float, links: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, Any]:
+        """The round's ranges at its start and their σ (issue 17); ``links`` are the
+        round's measured ones (:func:`localization.ranges.directed_links`).
 
         With timed links, each is brought to the round's start by the tracks' predicted
         motion, its σ widened by their velocity uncertainty; a UAV without a track
@@ -583,7 +587,7 @@ class RoundProcessor:
                 ids = self.anchors.ids[keep]
                 pos[ids], vel[ids], vstd[ids] = self.anchors.positions[keep], 0.0, 0.0
         slots = slot_times(rnd.round, n, self.frame_s)
-        return ranges_at_epoch(rnd.ranges, slots, pos, vel, self.range_sigma, velocity_std_mps=vstd)
+        return ranges_at_epoch(rnd.ranges, slots, pos, vel, self.range_sigma, velocity_std_mps=vstd, links=links)
 
     @staticmethod
     def _clock_tracker(scenario: Any) -> Any:
@@ -676,12 +680,16 @@ class RoundProcessor:
             out.range_rate_rmse_mps = float(np.sqrt(np.mean((out.range_rate_mps - true_rate)[ok] ** 2)))
             out.range_rate_rmse_raw_mps = float(np.sqrt(np.mean((raw - true_rate)[ok] ** 2)))
 
-    def _drop_contradicted(self, rnd: AssembledRound, ranges: np.ndarray, sigma: Any) -> tuple[np.ndarray, Any]:
+    def _drop_contradicted(
+        self, rnd: AssembledRound, ranges: np.ndarray, sigma: Any, *, links: tuple[np.ndarray, np.ndarray]
+    ) -> tuple[np.ndarray, Any]:
         """The round without the reports of UAVs that most of their two-way peers
-        contradict (their rows); what the others measured of them stays. Said as an event."""
+        contradict (their rows); what the others measured of them stays. Said as an event.
+        ``links``: the round's measured links as it arrived (the corrections before keep
+        a measured range measured; one that is not is skipped)."""
         from localization.ranges import contradicting_reporters
 
-        liars = contradicting_reporters(ranges, sigma)
+        liars = contradicting_reporters(ranges, sigma, links=links)
         if not liars.size:
             return ranges, sigma
         self.event(
@@ -830,10 +838,10 @@ class RoundProcessor:
         return done[1] if done is not None and done[0] == rnd.round else rnd.ranges
 
     @staticmethod
-    def _silent_nodes(rnd: AssembledRound) -> np.ndarray:
-        heard = np.isfinite(rnd.ranges)
-        np.fill_diagonal(heard, False)
-        return np.flatnonzero(~heard.any(axis=0) & ~heard.any(axis=1))
+    def _silent_nodes(n: int, links: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """The nodes in no measured link ``(rx, tx)``, of ``n``."""
+        rx, tx = links
+        return np.flatnonzero((np.bincount(rx, minlength=n) == 0) & (np.bincount(tx, minlength=n) == 0))
 
     def _score(self, out: RoundOutcome, rnd: AssembledRound, res: Any) -> None:
         """Scores against the simulation-only truth, if it arrived."""
@@ -1020,7 +1028,7 @@ class RoundProcessor:
             public_nodes=nodes(res.public_nodes) if res is not None else None,
             truth=rows(truth),
             tracks=rows(tracks),
-            ranges=self._clock_free(rnd)[np.ix_(uav, uav)],
+            ranges=self._uav_block(self._clock_free(rnd), uav),
             metrics=metrics,
             status=rows(res.status) if res is not None else None,
             status_positions=rows(where),
@@ -1035,6 +1043,13 @@ class RoundProcessor:
                 offset_error_ns=out.clock_offset_error_ns, skew_error_ppm=out.clock_skew_error_ppm,
             )
         self._record_events(out, rnd, res, link_stats)
+
+    @staticmethod
+    def _uav_block(ranges: np.ndarray, uav: np.ndarray) -> np.ndarray:
+        """The UAVs' rows and columns of a round's (L, L) ranges: the matrix itself when
+        every node is a UAV (an L × L copy costs ~4 ms at L = 1000; nothing here writes
+        to a round's ranges after it was recorded)."""
+        return ranges if uav.all() else ranges[np.ix_(uav, uav)]
 
     def _record_events(self, out: RoundOutcome, rnd: AssembledRound, res: Any, link_stats: dict[str, Any]) -> None:
         """The round in one line, and the packets rejected since the last round, to the recording only."""
