@@ -756,8 +756,8 @@ class RoundProcessor:
                     )
             if res.frame == "ned":  # anchored: no alignment, the map's covariance is R
                 update = tracker.update(t, measured, covariances=res.position_cov, in_frame=True)
-            else:
-                update = tracker.update(t, measured, components=res.components)
+            else:  # R is each UAV's covariance in the map (rotated into the tracks' frame by the fit)
+                update = tracker.update(t, measured, components=res.components, covariances=res.position_cov)
         except SwarmlocError as exc:
             self.event(rnd.round, f"tracker: {exc}")
             return None
