@@ -119,6 +119,9 @@ class RoundOutcome:
     ``lag_s`` is how far behind the swarm's schedule the station finished the round
     (wall time since the first round minus sim time since it), ``rss_mb`` the station's
     resident memory then (the soak, issue 18).
+    ``latency_s``: seconds per stage, wall clock (``total`` = the whole :meth:`RoundProcessor.process`),
+    and ``cpu``, the station process's CPU time in it (all its threads; its worker processes
+    not counted): on a shared machine ``total`` includes the time spent waiting for a core.
     """
 
     round: int
@@ -383,7 +386,7 @@ class RoundProcessor:
         ``now_s`` (the assembler's clock when the round was handed out) gives
         ``latency_s["assembly_wait"]``: how long after its last packet the round closed.
         """
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         sim_time = self._sim_time(rnd)
         expected = rnd.reports_expected
         loss = (
@@ -489,6 +492,7 @@ class RoundProcessor:
             self.event(rnd.round, f"not recorded: {exc}")
         out.latency_s["record"] = time.perf_counter() - t_rec
         out.latency_s["total"] = time.perf_counter() - t0
+        out.latency_s["cpu"] = time.process_time() - c0  # waiting for a core is in total, not here
         if self.recorder is not None:  # known only now, after the round was recorded
             self.recorder.log_metrics(
                 rnd.round, {f"latency/{k}_ms": 1e3 * out.latency_s[k] for k in ("record", "total")}

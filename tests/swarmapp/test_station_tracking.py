@@ -39,6 +39,7 @@ def test_a_flat_swarms_tracks_carry_each_uavs_map_noise(rng: np.random.Generator
         ranges = measured_ranges(truth, graph, sigma_m=SIGMA, rng=rng)
         out = proc.process(AssembledRound.from_ranges(r, ranges, truth_positions=truth, sim_time_s=float(r)))
         assert out.status == "ok" and out.localized == n
+        assert out.latency_s["cpu"] > 0.0  # the round's CPU time beside its wall-clock total
         gated.append(sum(t.rejected > 0 for t in proc.tracker._tracks.values()))
         last = out
     # honest noise: a good map's measurements pass the 4-sigma gate (~0.1 % each fails)
