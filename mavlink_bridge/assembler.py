@@ -40,6 +40,14 @@ __all__ = ["AssembledRound", "RoundAssembler"]
 log = logging.getLogger(__name__)
 
 
+_NOT_A_ROUNDS = (messages.Heartbeat, messages.NavEstimate, messages.ClockEstimate)
+_REPORTS = (messages.RangeReport, messages.CompactReport)
+_ID_CHUNKS = (messages.Truth, messages.Baro, messages.ClockTruth)
+_SIZED = (messages.RoundEnd, messages.Poll)
+"""Message kinds :meth:`RoundAssembler.add` tells apart (tuples: a ``A | B`` union is built anew
+at every call)."""
+
+
 @dataclass(frozen=True, eq=False)
 class AssembledRound:
     """One polling round as the ground station saw it.
@@ -261,7 +269,7 @@ class RoundAssembler:
         Heartbeats and uplink estimates are ignored; a :class:`~mavlink_bridge.messages.Poll` only records the
         round's ``num_uavs``.
         """
-        if isinstance(msg, messages.Heartbeat | messages.NavEstimate | messages.ClockEstimate):  # the uplink is not a round's
+        if isinstance(msg, _NOT_A_ROUNDS):  # the uplink is not a round's
             return []
         r = msg.round
         if r in self._done:
@@ -272,13 +280,14 @@ class RoundAssembler:
             if r > self._newest + self.max_round_jump:
                 return self._reject("round_too_far_ahead")
         top = -1
-        if isinstance(msg, messages.RangeReport | messages.CompactReport):
+        report = isinstance(msg, _REPORTS)
+        if report:
             top = max(msg.rx, int(msg.tx.max()))
-        elif isinstance(msg, messages.Truth | messages.Baro | messages.ClockTruth):
+        elif isinstance(msg, _ID_CHUNKS):
             top = int(msg.ids.max())
         if top >= self.max_uavs:
             return self._reject("uav_id_out_of_range")
-        if isinstance(msg, messages.RoundEnd | messages.Poll):
+        if isinstance(msg, _SIZED):
             if msg.num_uavs > self.max_uavs:
                 return self._reject("uav_id_out_of_range")
         st = self._open.get(r)
@@ -292,7 +301,7 @@ class RoundAssembler:
             self._newest = r if self._newest is None else max(self._newest, r)
         st.last_seen_s = max(st.last_seen_s, now_s)
         store: dict | None = None  # a chunked message's place in the round, and its key
-        if isinstance(msg, messages.RangeReport | messages.CompactReport):
+        if report:
             store, key = st.reports, (isinstance(msg, messages.CompactReport), msg.rx, msg.chunk)
         elif isinstance(msg, messages.Truth):
             store, key = st.truth, msg.chunk
@@ -348,8 +357,8 @@ class RoundAssembler:
 
     def _supersede(self, now_s: float) -> None:
         """Close the incomplete rounds older than a started one, once they are quiet."""
-        if self._newest_started is None:
-            return
+        if self._newest_started is None or not self._open or min(self._open) >= self._newest_started:
+            return  # (every message calls this: ~1000 a round at L = 1000)
         for r in sorted(self._open):
             if r >= self._newest_started:
                 break
@@ -359,6 +368,8 @@ class RoundAssembler:
 
     def _release(self) -> list[AssembledRound]:
         """Closed rounds that no open round is older than, in round order."""
+        if not self._held:
+            return []
         oldest_open = min(self._open, default=None)
         ready = sorted(r for r in self._held if oldest_open is None or r < oldest_open)
         return [self._held.pop(r) for r in ready]
