@@ -261,7 +261,9 @@ class SwarmTracker:
         Standard deviation of the white acceleration noise per axis (> 0); sets Q
         (filterpy's ``Q_discrete_white_noise``, piecewise-constant acceleration).
     meas_std_m : float
-        Per-axis standard deviation of a node's position in a round's map (> 0); R.
+        Per-axis standard deviation of a node's position in a round's map (> 0): R for
+        the nodes whose map gives no covariance (:meth:`update`'s ``covariances``; the
+        station passes the map's own, so a flat swarm's weakly placed nodes are not gated).
     gate_sigma : float
         Innovation gate: a measurement with Mahalanobis distance above this is
         rejected (> 0). 4 rejects ~0.1 % of good 3-D measurements.
