@@ -495,7 +495,7 @@ class RoundProcessor:
         out.latency_s["cpu"] = time.process_time() - c0  # waiting for a core is in total, not here
         if self.recorder is not None:  # known only now, after the round was recorded
             self.recorder.log_metrics(
-                rnd.round, {f"latency/{k}_ms": 1e3 * out.latency_s[k] for k in ("record", "total")}
+                rnd.round, {f"latency/{k}_ms": 1e3 * out.latency_s[k] for k in ("record", "total", "cpu")}
             )
         if out.path:
             self.summary.count_path(out.path)
