@@ -121,7 +121,9 @@ class RoundOutcome:
     resident memory then (the soak, issue 18).
     ``latency_s``: seconds per stage, wall clock (``total`` = the whole :meth:`RoundProcessor.process`),
     and ``cpu``, the station process's CPU time in it (all its threads; its worker processes
-    not counted): on a shared machine ``total`` includes the time spent waiting for a core.
+    not counted), ``cpu_localize`` / ``cpu_track`` / ``cpu_record`` that of the stages (the
+    first from the round's start, as ``localize``; ``cpu_record`` to its end): on a shared
+    machine the wall-clock times include waiting for a core.
     """
 
     round: int
@@ -446,7 +448,7 @@ class RoundProcessor:
             res = None
             out.status, out.error = "failed", str(exc)
             self.event(rnd.round, f"not localized: {exc}")
-        t_loc = time.perf_counter()
+        t_loc, c_loc = time.perf_counter(), time.process_time()
         if res is not None and rnd.sim_time_s is not None and (
             self._time_ref is None or rnd.round > self._time_ref[0]
         ):
@@ -476,6 +478,7 @@ class RoundProcessor:
                 )
         update = self._track(out, rnd, res) if self.tracker is not None else None
         out.latency_s["track"] = time.perf_counter() - t_loc
+        c_track = time.process_time()
         if self.on_uplink is not None and self.tracker is not None:
             self._uplink(out, rnd, res, update)
         if self.on_uplink is not None and out.clocks is not None and out.clock_pairs:
@@ -485,14 +488,17 @@ class RoundProcessor:
             self._score(out, rnd, res)
         except SwarmlocError as exc:
             self.event(rnd.round, f"not scored: {exc}")
-        t_rec = time.perf_counter()
+        t_rec, c_rec = time.perf_counter(), time.process_time()
         try:
             self._record(out, rnd, res, update, link_stats or {})
         except SwarmlocError as exc:
             self.event(rnd.round, f"not recorded: {exc}")
         out.latency_s["record"] = time.perf_counter() - t_rec
         out.latency_s["total"] = time.perf_counter() - t0
-        out.latency_s["cpu"] = time.process_time() - c0  # waiting for a core is in total, not here
+        c_end = time.process_time()
+        out.latency_s["cpu"] = c_end - c0  # waiting for a core is in total, not here
+        # the main stages' CPU too (set after the recording: not plotted per round)
+        out.latency_s |= {"cpu_localize": c_loc - c0, "cpu_track": c_track - c_loc, "cpu_record": c_end - c_rec}
         if self.recorder is not None:  # known only now, after the round was recorded
             self.recorder.log_metrics(
                 rnd.round, {f"latency/{k}_ms": 1e3 * out.latency_s[k] for k in ("record", "total", "cpu")}

@@ -39,7 +39,9 @@ def test_a_flat_swarms_tracks_carry_each_uavs_map_noise(rng: np.random.Generator
         ranges = measured_ranges(truth, graph, sigma_m=SIGMA, rng=rng)
         out = proc.process(AssembledRound.from_ranges(r, ranges, truth_positions=truth, sim_time_s=float(r)))
         assert out.status == "ok" and out.localized == n
-        assert out.latency_s["cpu"] > 0.0  # the round's CPU time beside its wall-clock total
+        lat = out.latency_s  # the round's CPU time beside its wall-clock total, and its stages'
+        assert lat["cpu"] > 0.0 and lat["cpu_localize"] > 0.0
+        assert lat["cpu_localize"] + lat["cpu_track"] + lat["cpu_record"] <= lat["cpu"] + 1e-9
         gated.append(sum(t.rejected > 0 for t in proc.tracker._tracks.values()))
         last = out
     # honest noise: a good map's measurements pass the 4-sigma gate (~0.1 % each fails)
