@@ -119,6 +119,11 @@ class RoundOutcome:
     ``lag_s`` is how far behind the swarm's schedule the station finished the round
     (wall time since the first round minus sim time since it), ``rss_mb`` the station's
     resident memory then (the soak, issue 18).
+    ``latency_s``: seconds per stage, wall clock (``total`` = the whole :meth:`RoundProcessor.process`),
+    and ``cpu``, the station process's CPU time in it (all its threads; its worker processes
+    not counted), ``cpu_localize`` / ``cpu_track`` / ``cpu_record`` that of the stages (the
+    first from the round's start, as ``localize``; ``cpu_record`` to its end): on a shared
+    machine the wall-clock times include waiting for a core.
     """
 
     round: int
@@ -383,7 +388,7 @@ class RoundProcessor:
         ``now_s`` (the assembler's clock when the round was handed out) gives
         ``latency_s["assembly_wait"]``: how long after its last packet the round closed.
         """
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         sim_time = self._sim_time(rnd)
         expected = rnd.reports_expected
         loss = (
@@ -415,7 +420,10 @@ class RoundProcessor:
             )
         if now_s is not None:
             out.latency_s["assembly_wait"] = max(0.0, now_s - rnd.last_seen_s)
-        silent = set(self._silent_nodes(rnd).tolist())
+        from localization.ranges import directed_links
+
+        links = directed_links(rnd.ranges)  # the round's measured links, found once (issue 18: O(links))
+        silent = set(self._silent_nodes(rnd.num_uavs, links).tolist())
         # Said when it changes, not every round: a UAV off for 1000 rounds is two events.
         went, back = sorted(silent - self._silent), sorted(self._silent - silent)
         if went:
@@ -429,7 +437,7 @@ class RoundProcessor:
             if rnd.num_uavs < 4:
                 raise ConfigError(f"round {rnd.round}: num_uavs must be >= 4 to localize; got {rnd.num_uavs}")
             ranges, sigma = self._epoch = self._drop_contradicted(
-                rnd, *self._clocks_removed(out, rnd, sim_time, *self._at_epoch(rnd, sim_time))
+                rnd, *self._clocks_removed(out, rnd, sim_time, *self._at_epoch(rnd, sim_time, links)), links=links
             )
             res = self._localize(out, rnd, sim_time, ranges, sigma)
             if not len(res.components):
@@ -440,7 +448,7 @@ class RoundProcessor:
             res = None
             out.status, out.error = "failed", str(exc)
             self.event(rnd.round, f"not localized: {exc}")
-        t_loc = time.perf_counter()
+        t_loc, c_loc = time.perf_counter(), time.process_time()
         if res is not None and rnd.sim_time_s is not None and (
             self._time_ref is None or rnd.round > self._time_ref[0]
         ):
@@ -470,6 +478,7 @@ class RoundProcessor:
                 )
         update = self._track(out, rnd, res) if self.tracker is not None else None
         out.latency_s["track"] = time.perf_counter() - t_loc
+        c_track = time.process_time()
         if self.on_uplink is not None and self.tracker is not None:
             self._uplink(out, rnd, res, update)
         if self.on_uplink is not None and out.clocks is not None and out.clock_pairs:
@@ -479,16 +488,20 @@ class RoundProcessor:
             self._score(out, rnd, res)
         except SwarmlocError as exc:
             self.event(rnd.round, f"not scored: {exc}")
-        t_rec = time.perf_counter()
+        t_rec, c_rec = time.perf_counter(), time.process_time()
         try:
             self._record(out, rnd, res, update, link_stats or {})
         except SwarmlocError as exc:
             self.event(rnd.round, f"not recorded: {exc}")
         out.latency_s["record"] = time.perf_counter() - t_rec
         out.latency_s["total"] = time.perf_counter() - t0
+        c_end = time.process_time()
+        out.latency_s["cpu"] = c_end - c0  # waiting for a core is in total, not here
+        # the main stages' CPU too (set after the recording: not plotted per round)
+        out.latency_s |= {"cpu_localize": c_loc - c0, "cpu_track": c_track - c_loc, "cpu_record": c_end - c_rec}
         if self.recorder is not None:  # known only now, after the round was recorded
             self.recorder.log_metrics(
-                rnd.round, {f"latency/{k}_ms": 1e3 * out.latency_s[k] for k in ("record", "total")}
+                rnd.round, {f"latency/{k}_ms": 1e3 * out.latency_s[k] for k in ("record", "total", "cpu")}
             )
         if out.path:
             self.summary.count_path(out.path)
@@ -554,8 +567,9 @@ class RoundProcessor:
             self.prior_speed * (t - self.tracker.t_s) <= WARM_REACH_M
         )
 
-    def _at_epoch(self, rnd: AssembledRound, t: float) -> tuple[np.ndarray, Any]:
-        """The round's ranges at its start and their σ (issue 17).
+    def _at_epoch(self, rnd: AssembledRound, t: float, links: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, Any]:
+        """The round's ranges at its start and their σ (issue 17); ``links`` are the
+        round's measured ones (:func:`localization.ranges.directed_links`).
 
         With timed links, each is brought to the round's start by the tracks' predicted
         motion, its σ widened by their velocity uncertainty; a UAV without a track
@@ -583,7 +597,7 @@ class RoundProcessor:
                 ids = self.anchors.ids[keep]
                 pos[ids], vel[ids], vstd[ids] = self.anchors.positions[keep], 0.0, 0.0
         slots = slot_times(rnd.round, n, self.frame_s)
-        return ranges_at_epoch(rnd.ranges, slots, pos, vel, self.range_sigma, velocity_std_mps=vstd)
+        return ranges_at_epoch(rnd.ranges, slots, pos, vel, self.range_sigma, velocity_std_mps=vstd, links=links)
 
     @staticmethod
     def _clock_tracker(scenario: Any) -> Any:
@@ -676,12 +690,16 @@ class RoundProcessor:
             out.range_rate_rmse_mps = float(np.sqrt(np.mean((out.range_rate_mps - true_rate)[ok] ** 2)))
             out.range_rate_rmse_raw_mps = float(np.sqrt(np.mean((raw - true_rate)[ok] ** 2)))
 
-    def _drop_contradicted(self, rnd: AssembledRound, ranges: np.ndarray, sigma: Any) -> tuple[np.ndarray, Any]:
+    def _drop_contradicted(
+        self, rnd: AssembledRound, ranges: np.ndarray, sigma: Any, *, links: tuple[np.ndarray, np.ndarray]
+    ) -> tuple[np.ndarray, Any]:
         """The round without the reports of UAVs that most of their two-way peers
-        contradict (their rows); what the others measured of them stays. Said as an event."""
+        contradict (their rows); what the others measured of them stays. Said as an event.
+        ``links``: the round's measured links as it arrived (the corrections before keep
+        a measured range measured; one that is not is skipped)."""
         from localization.ranges import contradicting_reporters
 
-        liars = contradicting_reporters(ranges, sigma)
+        liars = contradicting_reporters(ranges, sigma, links=links)
         if not liars.size:
             return ranges, sigma
         self.event(
@@ -748,8 +766,8 @@ class RoundProcessor:
                     )
             if res.frame == "ned":  # anchored: no alignment, the map's covariance is R
                 update = tracker.update(t, measured, covariances=res.position_cov, in_frame=True)
-            else:
-                update = tracker.update(t, measured, components=res.components)
+            else:  # R is each UAV's covariance in the map (rotated into the tracks' frame by the fit)
+                update = tracker.update(t, measured, components=res.components, covariances=res.position_cov)
         except SwarmlocError as exc:
             self.event(rnd.round, f"tracker: {exc}")
             return None
@@ -830,10 +848,10 @@ class RoundProcessor:
         return done[1] if done is not None and done[0] == rnd.round else rnd.ranges
 
     @staticmethod
-    def _silent_nodes(rnd: AssembledRound) -> np.ndarray:
-        heard = np.isfinite(rnd.ranges)
-        np.fill_diagonal(heard, False)
-        return np.flatnonzero(~heard.any(axis=0) & ~heard.any(axis=1))
+    def _silent_nodes(n: int, links: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """The nodes in no measured link ``(rx, tx)``, of ``n``."""
+        rx, tx = links
+        return np.flatnonzero((np.bincount(rx, minlength=n) == 0) & (np.bincount(tx, minlength=n) == 0))
 
     def _score(self, out: RoundOutcome, rnd: AssembledRound, res: Any) -> None:
         """Scores against the simulation-only truth, if it arrived."""
@@ -1020,7 +1038,7 @@ class RoundProcessor:
             public_nodes=nodes(res.public_nodes) if res is not None else None,
             truth=rows(truth),
             tracks=rows(tracks),
-            ranges=self._clock_free(rnd)[np.ix_(uav, uav)],
+            ranges=self._uav_block(self._clock_free(rnd), uav),
             metrics=metrics,
             status=rows(res.status) if res is not None else None,
             status_positions=rows(where),
@@ -1035,6 +1053,13 @@ class RoundProcessor:
                 offset_error_ns=out.clock_offset_error_ns, skew_error_ppm=out.clock_skew_error_ppm,
             )
         self._record_events(out, rnd, res, link_stats)
+
+    @staticmethod
+    def _uav_block(ranges: np.ndarray, uav: np.ndarray) -> np.ndarray:
+        """The UAVs' rows and columns of a round's (L, L) ranges: the matrix itself when
+        every node is a UAV (an L × L copy costs ~4 ms at L = 1000; nothing here writes
+        to a round's ranges after it was recorded)."""
+        return ranges if uav.all() else ranges[np.ix_(uav, uav)]
 
     def _record_events(self, out: RoundOutcome, rnd: AssembledRound, res: Any, link_stats: dict[str, Any]) -> None:
         """The round in one line, and the packets rejected since the last round, to the recording only."""
