@@ -21,6 +21,10 @@ from swarmloc.errors import ConfigError, SwarmlocError
 
 log = logging.getLogger(__name__)
 
+POLL_PEER_TIMEOUT_S = 300.0
+"""``swarmloc run --poll``'s least ``--peer-timeout`` (mirrors :data:`swarmapp.run.runner.POLL_PEER_TIMEOUT_S`,
+which ``--help`` does not import)."""
+
 
 def _viewer(args: argparse.Namespace) -> ViewerOptions:
     if args.web_port is not None and not args.serve:
@@ -37,7 +41,7 @@ def _run(args: argparse.Namespace) -> int:
 
     return run(RunOptions(
         scenario=args.scenario, rounds=args.rounds, tlog=args.tlog, summary=args.summary,
-        viewer=_viewer(args), period_s=args.period,
+        viewer=_viewer(args), period_s=args.period, poll=args.poll, peer_timeout_s=args.peer_timeout,
     ))
 
 
@@ -186,6 +190,16 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--period", type=float, default=None, metavar="S",
                     help="override the round period [rounds].period_s (e.g. a soak: --rounds 2000 --period 0.15)")
     sp.add_argument("--summary", metavar="FILE.json", help="also keep the station's per-round JSON")
+    sp.add_argument(
+        "--poll", action="store_true",
+        help="the station polls each round (SWARM_POLL) once it is done with the previous one, instead of a "
+        "free-running swarm: for a station slower than the period (e.g. swarm-1000 on a small machine)",
+    )
+    sp.add_argument(
+        "--peer-timeout", type=float, default=None, metavar="S",
+        help="each process stops when the other is silent this long (default: 3 periods + 2 s, at least 5 s; "
+        f"with --poll at least {POLL_PEER_TIMEOUT_S:g} s, since a polled swarm waits while the station works)",
+    )
     live_options(sp)
 
     sp = sub.add_parser("ground-station", help="receive, localize, track and record")

@@ -43,11 +43,15 @@ from swarmapp.run.soak import SOAK_MIN_ROUNDS, link_totals, soak_verdict, soak_w
 from swarmapp.station.outputs import ViewerOptions, check_writable
 from swarmloc.validate import check_int, check_real
 
-__all__ = ["RunOptions", "RunPaths", "print_summary", "run", "start_processes"]
+__all__ = ["POLL_PEER_TIMEOUT_S", "RunOptions", "RunPaths", "peer_timeout", "print_summary", "run", "start_processes"]
 
 log = logging.getLogger(__name__)
 
 OUT_DIR = Path("swarmloc-out")
+
+POLL_PEER_TIMEOUT_S = 300.0
+"""``--poll``'s least peer timeout: a polled swarm is silent while the station works on a round
+(a cold round 0 of swarm-1000 takes 2-35 s on a loaded 2-core machine, docs/clocks.md)."""
 
 
 class RunPaths:
@@ -303,12 +307,27 @@ class RunOptions:
     viewer: ViewerOptions = field(default_factory=ViewerOptions)
     period_s: float | None = None
     """Overrides the scenario's ``[rounds].period_s`` (both processes get the changed scenario)."""
+    poll: bool = False
+    """The station polls each round (``SWARM_POLL``) when it is done with the previous one."""
+    peer_timeout_s: float | None = None
+    """Each process stops when the other is silent this long (None: :func:`peer_timeout`)."""
 
     def __post_init__(self) -> None:
         if self.rounds is not None:
             check_int("--rounds", self.rounds, lo=1)
         if self.period_s is not None:
             check_real("--period", self.period_s, lo=0, lo_open=True)
+        if self.peer_timeout_s is not None:
+            check_real("--peer-timeout", self.peer_timeout_s, lo=0, lo_open=True)
+
+
+def peer_timeout(opts: RunOptions, period_s: float) -> float:
+    """How long either process waits for a silent other one: ``--peer-timeout``, else 3 periods
+    + 2 s (at least 5 s), and with ``--poll`` at least :data:`POLL_PEER_TIMEOUT_S`."""
+    if opts.peer_timeout_s is not None:
+        return float(opts.peer_timeout_s)
+    silence = max(5.0, 3.0 * period_s + 2.0)
+    return max(silence, POLL_PEER_TIMEOUT_S) if opts.poll else silence
 
 
 def run(opts: RunOptions) -> int:
@@ -335,12 +354,14 @@ def run(opts: RunOptions) -> int:
         scenario_arg = str(paths.scenario)
     else:
         shutil.copyfile(scenario_arg, paths.scenario)
-    silence = max(5.0, 3.0 * scenario.rounds.period_s + 2.0)
+    silence = peer_timeout(opts, scenario.rounds.period_s)
     t0 = time.monotonic()
     print(
         f"swarmloc run: scenario {scenario.name!r} — {scenario.description}\n"
         f"  {scenario.size} UAVs, {opts.rounds or scenario.rounds.count} rounds every "
-        f"{scenario.rounds.period_s:g} s, signing {'on, a key per UAV' if paths.keys else 'off'}",
+        f"{scenario.rounds.period_s:g} s"
+        f"{' (polled: each round once the station is done with the last)' if opts.poll else ''}, "
+        f"signing {'on, a key per UAV' if paths.keys else 'off'}",
         flush=True,
     )
     interrupted = served = False
@@ -350,8 +371,8 @@ def run(opts: RunOptions) -> int:
         try:
             gs, swarm, _ = start_processes(
                 scenario_arg, paths=paths, rounds=opts.rounds, exit_on_silence_s=silence,
-                spawn=opts.viewer.spawn, serve=opts.viewer.serve, stdout=sys.stdout, children=children,
-                viewer_args=_port_args(opts.viewer),
+                spawn=opts.viewer.spawn, serve=opts.viewer.serve, poll=opts.poll, stdout=sys.stdout,
+                children=children, viewer_args=_port_args(opts.viewer),
             )
             swarm_out, _ = swarm.communicate()
             if opts.viewer.serve:  # the station keeps the web viewer up: show the summary meanwhile
