@@ -23,9 +23,14 @@ The relay measures every link in radio range (:class:`scenarios.air.RoundMeasure
     3. every other measured pair;
     4. the second direction of the pairs taken.
 
-    With the nodes' own clocks (``[clocks]`` not ideal) a pair measured both ways is
-    taken with both directions or not at all: the clocks show only in the difference of
-    a pair's two directions, so one-way pairs would leave the station blind to them.
+    With the nodes' own clocks (``[clocks]`` not ideal) the clocks show only in the
+    difference of a pair's two directions, so a set of *clock pairs* goes first, both
+    directions together (:func:`clock_pairs`): a spanning tree of the pairs measured both
+    ways (every node's clock tied to every other's) and each UAV's ``two_way_pairs`` best
+    of them (a well-conditioned graph, not a chain of long paths). Every other pair then
+    follows the tiers above one way, as with ideal clocks: the station corrects it with the
+    clock estimate of the two-way pairs (``swarmapp/station/processor.py``), so it buys
+    geometry at half the bytes of a two-way pair.
 
     A link is taken if its bytes still fit: one link costs ``per_link`` bytes in a
     receiver's open packet, a new packet's overhead when it opens one. A pair's direction
@@ -66,9 +71,11 @@ __all__ = [
     "POLICIES",
     "REPORT_FORMATS",
     "SIGNATURE_BYTES",
+    "TWO_WAY_PAIRS",
     "GraphStats",
     "LinkReporter",
     "ReportFormat",
+    "clock_pairs",
     "graph_stats",
     "report_bytes",
     "select_budget",
@@ -82,6 +89,9 @@ BY = ("range", "snr")
 MESSAGES = ("full", "compact")
 #: Distinct neighbours a UAV needs in a generically rigid 3-D graph.
 MIN_RIGID_DEGREE = 4
+#: ``[reporting] two_way_pairs``' default: each UAV's best pairs reported both ways for the clocks
+#: (besides the spanning tree) when ``[clocks]`` is not ideal (docs/clocks.md, "L = 1000, live").
+TWO_WAY_PAIRS = 3
 #: MAVLink 2 header (10) and CRC (2) of every packet; the signature adds 13.
 FRAMING_BYTES = 12
 SIGNATURE_BYTES = 13
@@ -284,23 +294,65 @@ def select_nearest(ranges: np.ndarray, snr_db: np.ndarray, *, k: int, by: str = 
 def _pair_order(avail: np.ndarray, key: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Pairs (i < j) of the measured graph in budget order (module docstring, tiers 0-3)."""
     pair_avail = avail | avail.T
-    # A pair's key is the mean of its measured directions: the better of two noisy ranges
-    # would prefer, at every tier's margin, the pairs whose noise happens to be negative.
-    both = avail & avail.T
-    pkey = np.where(both, 0.5 * (np.where(both, key, 0.0) + np.where(both, key.T, 0.0)), np.minimum(key, key.T))
-    tree_w = pkey - np.nanmin(np.where(pair_avail, pkey, np.inf)) + 1.0  # > 0 for csgraph
-    tree = minimum_spanning_tree(coo_matrix(np.where(pair_avail, tree_w, 0.0))).tocoo()
+    pkey = _pair_keys(avail, key)
+    tree_row, tree_col = _tree(pair_avail, pkey)
     tier = np.full(key.shape, 4, dtype=np.int8)
     tier[pair_avail] = 3
     best_k = _best_k(np.where(pair_avail, pkey, np.inf), k)
     tier[best_k | best_k.T] = 2
     best_4 = _best_k(np.where(pair_avail, pkey, np.inf), MIN_RIGID_DEGREE)
     tier[best_4 | best_4.T] = 1
-    tier[tree.row, tree.col] = 0
-    tier[tree.col, tree.row] = 0
+    tier[tree_row, tree_col] = 0
+    tier[tree_col, tree_row] = 0
     i, j = np.nonzero(np.triu(pair_avail, 1))
     order = np.lexsort((pkey[i, j], tier[i, j]))
     return i[order], j[order]
+
+
+def _pair_keys(avail: np.ndarray, key: np.ndarray) -> np.ndarray:
+    """Each pair's key, (L, L) symmetric: the mean of its measured directions (the better of
+    two noisy ranges would prefer, at every tier's margin, the pairs whose noise is negative)."""
+    both = avail & avail.T
+    return np.where(both, 0.5 * (np.where(both, key, 0.0) + np.where(both, key.T, 0.0)), np.minimum(key, key.T))
+
+
+def _tree(mask: np.ndarray, pkey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(row, col) of a minimum spanning forest of the pairs ``mask`` weighted by ``pkey``."""
+    w = pkey - np.nanmin(np.where(mask, pkey, np.inf)) + 1.0  # > 0 for csgraph
+    tree = minimum_spanning_tree(coo_matrix(np.where(mask, w, 0.0))).tocoo()
+    return tree.row, tree.col
+
+
+def clock_pairs(ranges: np.ndarray, snr_db: np.ndarray, *, per_uav: int, by: str = "range") -> np.ndarray:
+    """The pairs the budget reports both ways for the clocks ((L, L) bool, symmetric).
+
+    Of the pairs measured both ways: a minimum spanning forest (by the pair's key, as
+    :func:`select_budget`'s tier 0), so every clock is tied to every other of its
+    component, and each node's ``per_uav`` best pairs, so that the clock differences
+    are not read along long chains of pairs (a tree alone is a random walk of the pairs'
+    noise from node to node).
+
+    Parameters
+    ----------
+    ranges, snr_db : ndarray, shape (L, L)
+        The round's measured (pseudo-)ranges [m] (``inf`` = not measured) and SNR [dB].
+    per_uav : int
+        Best pairs per node besides the forest, >= 0.
+    by : {"range", "snr"}
+        What "best" means.
+    """
+    avail, key = _keys(ranges, snr_db, by)
+    both = avail & avail.T
+    out = np.zeros(both.shape, dtype=bool)
+    if not both.any():
+        return out
+    pkey = np.where(both, _pair_keys(avail, key), np.inf)
+    row, col = _tree(both, pkey)
+    out[row, col] = out[col, row] = True
+    if per_uav > 0:
+        best = _best_k(pkey, per_uav)
+        out |= best | best.T
+    return out & both
 
 
 def select_budget(
@@ -313,6 +365,7 @@ def select_budget(
     k: int,
     by: str = "range",
     two_way: bool = False,
+    two_way_pairs: int = TWO_WAY_PAIRS,
 ) -> np.ndarray:
     """The links that fit ``budget_bytes`` of report packets, rigid first (module docstring).
 
@@ -331,10 +384,11 @@ def select_budget(
     by : {"range", "snr"}
         What "best" means.
     two_way : bool
-        Take both directions of a pair measured both ways together (tiers 0-3), never one
-        alone: the nodes' own clocks (``[clocks]`` not ideal) are seen only in the
-        difference of a pair's two directions (docs/clocks.md), so a one-way pair would
-        leave them unobservable. Pairs measured one way only are still taken.
+        The nodes' own clocks (``[clocks]`` not ideal): the :func:`clock_pairs` first, both
+        directions of each together; they are seen only in the difference of a pair's
+        two directions (docs/clocks.md). The other pairs follow one way, as without.
+    two_way_pairs : int
+        ``two_way`` only: each node's best pairs in the clock pairs, besides the tree.
 
     Returns
     -------
@@ -348,6 +402,12 @@ def select_budget(
     if not avail.any():
         return chosen
     pi, pj = _pair_order(avail, key, k)
+    clock = np.zeros((L, L), dtype=bool)
+    if two_way:  # the clock pairs first, in budget order
+        clock = clock_pairs(ranges, snr_db, per_uav=two_way_pairs, by=by)
+        first = clock[pi, pj]
+        pi, pj = np.concatenate([pi[first], pi[~first]]), np.concatenate([pj[first], pj[~first]])
+    clock_l = clock.tolist()
     cap, per, fixed = fmt.links_per_packet, fmt.per_link_bytes, fmt.fixed_bytes
     if two_way and fmt.based_fixed_bytes:  # clocks: pseudo-ranges travel in based compact reports
         cap, fixed = fmt.based_links_per_packet, fmt.based_fixed_bytes
@@ -364,7 +424,7 @@ def select_budget(
         if left < per:
             break
         ij, ji = avail_l[i][j], avail_l[j][i]  # (rx = i, tx = j) and (rx = j, tx = i)
-        if two_way and ij and ji:  # both directions or neither
+        if clock_l[i][j]:  # a clock pair: both directions or neither
             both = cost(i) + cost(j)  # two receivers: each its own packet
             if both <= left:
                 chosen[i, j] = chosen[j, i] = True
@@ -441,28 +501,32 @@ class LinkReporter:
     signed : bool
         Whether the packets are signed (13 bytes each, counted in the budget).
     two_way : bool
-        ``budget`` only: both directions of a pair together (:func:`select_budget`); the
+        ``budget`` only: the clock pairs both ways first (:func:`select_budget`); the
         scenario's reporter sets it when its clocks are not ideal.
+    two_way_pairs : int
+        ``two_way`` only: each node's best pairs among them, besides the spanning tree.
     """
 
     def __init__(
         self, *, policy: str, k: int, by: str, budget_bytes: int, message: str, signed: bool, two_way: bool = False,
+        two_way_pairs: int = TWO_WAY_PAIRS,
     ) -> None:
         self.policy, self.k, self.by = policy, int(k), by
         self.budget_bytes, self.message, self.signed = int(budget_bytes), message, bool(signed)
-        self.two_way = bool(two_way)
+        self.two_way, self.two_way_pairs = bool(two_way), int(two_way_pairs)
         self.fmt = REPORT_FORMATS[message]
         self.warned = False
 
     @classmethod
     def from_scenario(cls, scenario: object) -> LinkReporter:
-        """The reporter of ``scenario.reporting``, signed as ``scenario.network.signing``, both
-        directions of a pair together when ``scenario.clocks`` are not ideal."""
+        """The reporter of ``scenario.reporting``, signed as ``scenario.network.signing``, with
+        clock pairs both ways when ``scenario.clocks`` are not ideal."""
         spec = scenario.reporting  # type: ignore[attr-defined]
         return cls(
             policy=spec.policy, k=spec.k, by=spec.by, budget_bytes=spec.budget_bytes,
             message=spec.report_message, signed=scenario.network.signing,  # type: ignore[attr-defined]
             two_way=scenario.clocks.model != "ideal",  # type: ignore[attr-defined]
+            two_way_pairs=spec.two_way_pairs,
         )
 
     def select(self, ranges: np.ndarray, snr_db: np.ndarray) -> np.ndarray | None:
@@ -474,7 +538,7 @@ class LinkReporter:
         else:
             mask = select_budget(
                 ranges, snr_db, budget_bytes=self.budget_bytes, fmt=self.fmt, signed=self.signed,
-                k=self.k, by=self.by, two_way=self.two_way,
+                k=self.k, by=self.by, two_way=self.two_way, two_way_pairs=self.two_way_pairs,
             )
         if not self.warned:
             self._check_rigid(ranges, mask)
