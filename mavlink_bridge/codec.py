@@ -18,7 +18,10 @@ Quantization (the XML descriptions say the same):
   of its smallest range (an ideal-clock round sends the packets of before). A link: tx uint16; range uint16 in steps of
   ``COMPACT_RANGE_STEP_M`` = 3 cm above the base, round to nearest (error <= 1.5 cm)
   over 0 .. ``COMPACT_RANGE_SPAN_M`` (1966 m), 65534 = beyond the span (decoded
-  ``inf``), 65535 = missing (``inf``); SNR int8 half-decibels as above.
+  ``inf``), 65535 = missing (``inf``); SNR int8 half-decibels as above. A compact report
+  of residuals (``CompactReport.clock_age`` >= 1: the clocks' predicted term removed,
+  issue 15) travels as ``SWARM_RANGE_COMPACT_CLOCKED`` (49 links from 0, and its uint8
+  ``clock_age``).
 - clocks (``SWARM_CLOCK_TRUTH_SIM_ONLY``, ``SWARM_CLOCK_ESTIMATE``): offsets int64
   picoseconds (round to nearest, within +-1e12); skews float32 ppm; σ float32 (offset
   in s, skew in ppm), NaN = unknown.
@@ -80,6 +83,7 @@ __all__ = [
     "ID_POLL",
     "ID_RANGE_COMPACT",
     "ID_RANGE_COMPACT_BASED",
+    "ID_RANGE_COMPACT_CLOCKED",
     "ID_RANGE_REPORT",
     "ID_ROUND_END",
     "ID_TRUTH",
@@ -101,6 +105,7 @@ ID_RANGE_COMPACT = 61006
 ID_CLOCK_TRUTH = 61007
 ID_CLOCK_ESTIMATE = 61008
 ID_RANGE_COMPACT_BASED = 61009
+ID_RANGE_COMPACT_CLOCKED = 61010
 ID_HEARTBEAT = 0
 
 _RANGE_MISSING = 2**32 - 1
@@ -291,6 +296,8 @@ def _fill_compact(rec: np.ndarray, objs: Sequence[CompactReport]) -> None:
     base = _bases_mm(range_m, rec["count"].astype(np.int64), COMPACT_RANGE_SPAN_M)
     if "range_base" in rec.dtype.names:  # SWARM_RANGE_COMPACT_BASED (pack_payloads sorted them)
         rec["range_base"] = base
+    if "clock_age" in rec.dtype.names:  # SWARM_RANGE_COMPACT_CLOCKED: residuals, base 0
+        rec["clock_age"] = [o.clock_age for o in objs]
     links["range"][rows, cols] = _compact_range_code(range_m, base[rows])
     links["snr"][rows, cols] = _saturating_code(
         np.concatenate([o.snr_db for o in objs]), 2.0, _SNR_UNKNOWN, _SNR_SAT, np.int8
@@ -392,6 +399,7 @@ def _fill_scalars(rec: np.ndarray, objs: Sequence[Poll | RoundEnd]) -> None:
 
 
 _BASED = "compact_based"  # the pack_payloads group of SWARM_RANGE_COMPACT_BASED
+_CLOCKED = "compact_clocked"  # and of SWARM_RANGE_COMPACT_CLOCKED
 _FILLERS: dict[Any, tuple[int, Any]] = {
     RangeReport: (ID_RANGE_REPORT, _fill_reports),
     CompactReport: (ID_RANGE_COMPACT, _fill_compact),
@@ -399,6 +407,7 @@ _FILLERS: dict[Any, tuple[int, Any]] = {
     Baro: (ID_BARO, _fill_baro),
     NavEstimate: (ID_NAV, _fill_nav),
     _BASED: (ID_RANGE_COMPACT_BASED, _fill_compact),
+    _CLOCKED: (ID_RANGE_COMPACT_CLOCKED, _fill_compact),
     ClockTruth: (ID_CLOCK_TRUTH, _fill_clock_truth),
     ClockEstimate: (ID_CLOCK_ESTIMATE, _fill_clock_estimate),
     Poll: (ID_POLL, _fill_scalars),
@@ -443,8 +452,10 @@ def pack_payloads(objs: Sequence[Poll | RangeReport | RoundEnd | Truth]) -> list
         groups.setdefault(type(o), []).append(i)
     if CompactReport in groups:  # the ones whose ranges need a base: SWARM_RANGE_COMPACT_BASED
         idx = groups.pop(CompactReport)
-        based = _compact_needs_base([objs[i] for i in idx])
-        for key, pick in ((CompactReport, ~based), (_BASED, based)):
+        reps = [objs[i] for i in idx]
+        clocked = np.fromiter((getattr(o, "clock_age", 0) > 0 for o in reps), dtype=bool, count=len(reps))
+        based = _compact_needs_base(reps) & ~clocked  # a clocked one's residuals lie in the span (CompactReport)
+        for key, pick in ((CompactReport, ~based & ~clocked), (_BASED, based), (_CLOCKED, clocked)):
             if pick.any():
                 groups[key] = [i for i, b in zip(idx, pick.tolist(), strict=True) if b]
     out: list[tuple[int, bytes]] = [(0, b"")] * len(objs)
@@ -528,10 +539,11 @@ def _decode_reports(rec: np.ndarray) -> list[RangeReport | ProtocolError]:
     return out
 
 
-def _decode_compact(rec: np.ndarray, *, based: bool = False) -> list[CompactReport | ProtocolError]:
-    """``SWARM_RANGE_COMPACT`` (49 links from 0) or, ``based``, ``SWARM_RANGE_COMPACT_BASED``."""
+def _decode_compact(rec: np.ndarray, *, based: bool = False, clocked: bool = False) -> list[CompactReport | ProtocolError]:
+    """``SWARM_RANGE_COMPACT`` (49 links from 0) or, ``based``, ``SWARM_RANGE_COMPACT_BASED``,
+    or, ``clocked``, ``SWARM_RANGE_COMPACT_CLOCKED`` (49 residuals from 0 and a clock_age >= 1)."""
     name, width = ("SWARM_RANGE_COMPACT_BASED", LINKS_PER_COMPACT_BASED) if based else (
-        "SWARM_RANGE_COMPACT", LINKS_PER_COMPACT
+        "SWARM_RANGE_COMPACT_CLOCKED" if clocked else "SWARM_RANGE_COMPACT", LINKS_PER_COMPACT
     )
     n = rec.shape[0]
     count = rec["count"].astype(np.int64)
@@ -539,6 +551,9 @@ def _decode_compact(rec: np.ndarray, *, based: bool = False) -> list[CompactRepo
     links = np.ascontiguousarray(rec["links"]).view(COMPACT_LINK)  # (n, width)
     checks = _link_checks(count, rx, links["tx"].astype(np.int64), width)
     bad_header = checks["count"] | checks["rx"] | checks["tx"] | checks["self"] | checks["dup"]
+    age = rec["clock_age"].astype(np.int64) if clocked else np.zeros(n, dtype=np.int64)
+    bad_age = (age < 1) if clocked else np.zeros(n, dtype=bool)
+    bad_header = bad_header | bad_age
     base = rec["range_base"].astype(np.int64) if based else np.zeros(n, dtype=np.int64)
     bad_base = np.abs(base) > _RANGE_MAX_MM
     code = links["range"]
@@ -558,7 +573,8 @@ def _decode_compact(rec: np.ndarray, *, based: bool = False) -> list[CompactRepo
     for i in range(n):
         if bad_list[i]:
             out.append(
-                _report_error(name, width, i, counts, rxs, flat_tx, checks)
+                _error(name, "clock_age", f"must be an int in [1, 255] (the clock estimate's age); got {int(age[i])}")
+                if bad_age[i] else _report_error(name, width, i, counts, rxs, flat_tx, checks)
                 if bad_header[i] else _base_error(name, int(base[i]))
                 if bad_base[i] else _error(
                     name, "links",
@@ -572,7 +588,7 @@ def _decode_compact(rec: np.ndarray, *, based: bool = False) -> list[CompactRepo
         obj = new(CompactReport)
         set_dict(obj, "__dict__", {
             "round": rounds[i], "rx": rxs[i], "tx": flat_tx[lo:hi], "range_m": flat_range[lo:hi],
-            "snr_db": flat_snr[lo:hi], "chunk": chunks[i],
+            "snr_db": flat_snr[lo:hi], "chunk": chunks[i], **({"clock_age": int(age[i])} if clocked else {}),
         })
         out.append(obj)
     return out
@@ -757,6 +773,7 @@ _DECODERS = {
     ID_RANGE_REPORT: _decode_reports,
     ID_RANGE_COMPACT: _decode_compact,
     ID_RANGE_COMPACT_BASED: functools.partial(_decode_compact, based=True),
+    ID_RANGE_COMPACT_CLOCKED: functools.partial(_decode_compact, clocked=True),
     ID_TRUTH: _decode_truth,
     ID_BARO: _decode_baro,
     ID_NAV: _decode_nav,

@@ -55,7 +55,8 @@ def _rx_offsets() -> dict[int, int]:
     """Payload offset of ``rx`` in the messages signed by their receiver's key (a key per UAV)."""
     return {
         i: codec.wire_dtype(i).fields["rx"][1]
-        for i in (codec.ID_RANGE_REPORT, codec.ID_RANGE_COMPACT, codec.ID_RANGE_COMPACT_BASED)
+        for i in (codec.ID_RANGE_REPORT, codec.ID_RANGE_COMPACT, codec.ID_RANGE_COMPACT_BASED,
+                  codec.ID_RANGE_COMPACT_CLOCKED)
     }
 
 

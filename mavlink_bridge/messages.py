@@ -10,8 +10,10 @@ class                     MAVLink message           fields
                                                     doppler_hz (n,), snr_db (n,), quality (n,),
                                                     chunk; 1 <= n <= 24
 :class:`CompactReport`    ``SWARM_RANGE_COMPACT``   round, rx, tx (n,), range_m (n,), snr_db (n,),
-                          (``_BASED`` for           chunk; 1 <= n <= 49 (3 cm, 0 .. 1966 m; based:
-                          pseudo-ranges)            n <= 48, 1966 m above the message's base)
+                          (``_BASED`` for           chunk, clock_age; 1 <= n <= 49 (3 cm, 0 .. 1966 m;
+                          pseudo-ranges,            based: n <= 48, 1966 m above the message's base;
+                          ``_CLOCKED`` for          clocked, clock_age >= 1: ranges minus the clocks'
+                          residuals)                predicted term, 0 .. 1966 m)
 :class:`RoundEnd`         ``SWARM_ROUND_END``       round, num_uavs, reports_sent, links_sent,
                                                     truth_sent, sim_time_s
 :class:`Truth`            ``SWARM_TRUTH_SIM_ONLY``  round, ids (n,), positions (n, 3),
@@ -67,6 +69,7 @@ __all__ = [
     "LINKS_PER_REPORT",
     "MAV_STATE_ACTIVE",
     "MAV_STATE_POWEROFF",
+    "MAX_CLOCK_AGE",
     "MAX_RANGE_M",
     "MAX_ROUND",
     "MAX_UAV_ID",
@@ -109,6 +112,9 @@ LINKS_PER_COMPACT = 49
 #: Links carried by one SWARM_RANGE_COMPACT_BASED (240 bytes of links beside its 4-byte
 #: ``range_base``): the compact report of pseudo-ranges.
 LINKS_PER_COMPACT_BASED = 48
+#: Largest ``CompactReport.clock_age`` (uint8): rounds back to the clock estimate a
+#: ``SWARM_RANGE_COMPACT_CLOCKED`` names.
+MAX_CLOCK_AGE = 255
 #: Range step of SWARM_RANGE_COMPACT [m]: the quantization error is at most half of it.
 COMPACT_RANGE_STEP_M = 0.03
 #: Ranges up to this [m] above the message's base fit SWARM_RANGE_COMPACT (codes 0 .. 65533,
@@ -360,6 +366,11 @@ class CompactReport:
         Post-detection SNR [dB]; NaN = unknown, +-inf = beyond +-63.25 dB.
     chunk : int
         Index of this report among receiver ``rx``'s compact reports of the round (uint16).
+    clock_age : int
+        0 (default): ``range_m`` are the measured (pseudo-)ranges. 1 .. 255: they are the
+        residuals after the clocks' term predicted from the station's clock estimate of
+        round ``round - clock_age`` was removed (``SWARM_RANGE_COMPACT_CLOCKED``, issue 15);
+        finite ones must then lie in ``[0, COMPACT_RANGE_SPAN_M)``.
     """
 
     round: int
@@ -368,6 +379,7 @@ class CompactReport:
     range_m: np.ndarray
     snr_db: np.ndarray
     chunk: int = 0
+    clock_age: int = 0
 
     def __post_init__(self) -> None:
         o = "CompactReport"
@@ -377,6 +389,13 @@ class CompactReport:
         set_(self, "tx", tx)
         set_(self, "range_m", rng)
         set_(self, "snr_db", _check_float_array(o, "snr_db", self.snr_db, (n,)))
+        set_(self, "clock_age", _check_int(o, "clock_age", self.clock_age, 0, MAX_CLOCK_AGE))
+        fin = rng[np.isfinite(rng)]
+        if self.clock_age and fin.size and (fin.min() < 0.0 or fin.max() >= COMPACT_RANGE_SPAN_M):
+            raise ProtocolError(
+                f"{o}.range_m with clock_age {self.clock_age} (residuals) must lie in [0, {COMPACT_RANGE_SPAN_M:g}) m "
+                f"or be inf; got {describe(rng)}"
+            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -713,6 +732,7 @@ def encode_round(
     quality: np.ndarray | None = None,
     *,
     message: str = "full",
+    clock_age: int = 0,
 ) -> list[Report]:
     """Split one round's measurements into :class:`RangeReport` (or :class:`CompactReport`) chunks.
 
@@ -731,6 +751,11 @@ def encode_round(
     message : {"full", "compact"}
         ``"full"``: :class:`RangeReport`, 24 links each. ``"compact"``:
         :class:`CompactReport`, 49 links each (48 based); Doppler and quality are not carried.
+    clock_age : int
+        Compact only: 0 (default), or 1 .. 255 when ``ranges`` are residuals after the
+        clocks' term predicted from the clock estimate of round ``round - clock_age``
+        (every finite one in ``[0, COMPACT_RANGE_SPAN_M)``): every report carries it
+        (``SWARM_RANGE_COMPACT_CLOCKED``, 49 links, in transmitter order).
 
     Returns
     -------
@@ -748,6 +773,7 @@ def encode_round(
     if message not in REPORT_KINDS:
         raise ProtocolError(f"encode_round: message must be one of {', '.join(REPORT_KINDS)}; got {message!r}")
     r = _check_int("encode_round", "round", round, 0, MAX_ROUND)
+    age = _check_int("encode_round", "clock_age", clock_age, 0, MAX_CLOCK_AGE if message == "compact" else 0)
     rng = _check_matrix("ranges", ranges, None)
     L = rng.shape[0]
     if L - 1 > MAX_UAV_ID:
@@ -770,6 +796,12 @@ def encode_round(
             f"got {rng[i, j]!r}"
         )
     measured = offdiag & np.isfinite(rng)
+    if age and np.any(measured & ((rng < 0.0) | (rng >= COMPACT_RANGE_SPAN_M))):
+        i, j = np.argwhere(measured & ((rng < 0.0) | (rng >= COMPACT_RANGE_SPAN_M)))[0]
+        raise ProtocolError(
+            f"encode_round: with clock_age {age} ranges[{i}, {j}] (a residual) must be in "
+            f"[0, {COMPACT_RANGE_SPAN_M:g}) m or inf; got {rng[i, j]!r}"
+        )
     rx_idx, tx_idx = np.nonzero(measured)  # row-major: receivers in order, tx sorted
     counts = np.bincount(rx_idx, minlength=L)
     tx_all = tx_idx.astype(np.uint16)
@@ -794,7 +826,7 @@ def encode_round(
             if compact:
                 rep: Report = make_unchecked(
                     CompactReport, round=r, rx=rx, chunk=chunk, tx=tx_all[lo:hi], range_m=rng_all[lo:hi],
-                    snr_db=snr_all[lo:hi],
+                    snr_db=snr_all[lo:hi], **({"clock_age": age} if age else {}),
                 )
             else:
                 rep = make_unchecked(

@@ -1,7 +1,7 @@
 """The swarm_ranging MAVLink dialect: XML and its generated pymavlink module.
 
 ``swarm_ranging.xml`` (beside this file) includes pymavlink's ``common.xml`` and adds
-ten messages, ids in the otherwise unused block 61000-61999:
+eleven messages, ids in the otherwise unused block 61000-61999:
 
 ======  =======================  ==========================  ===============
 id      name                     direction                   max payload [B]
@@ -19,6 +19,8 @@ id      name                     direction                   max payload [B]
 61008   ``SWARM_CLOCK_ESTIMATE`` ground station -> swarm     235 (10 nodes)
 61009   ``SWARM_RANGE_COMPACT_   relay -> ground station     253 (48 links)
         BASED``
+61010   ``SWARM_RANGE_COMPACT_   relay -> ground station     255 (49 links)
+        CLOCKED``
 ======  =======================  ==========================  ===============
 
 Units and quantization are in the XML descriptions; :mod:`mavlink_bridge.messages`
@@ -83,6 +85,7 @@ CUSTOM_MESSAGES = {
     "SWARM_CLOCK_TRUTH_SIM_ONLY": 61007,
     "SWARM_CLOCK_ESTIMATE": 61008,
     "SWARM_RANGE_COMPACT_BASED": 61009,
+    "SWARM_RANGE_COMPACT_CLOCKED": 61010,
 }
 #: MAVLink's payload limit; mavgen itself does not enforce it.
 MAX_PAYLOAD_LEN = 255
