@@ -57,10 +57,12 @@ __all__ = [
     "SPEED_OF_LIGHT",
     "ClockEstimate",
     "ClockTracker",
+    "clock_bias_m",
     "correct_doppler",
     "correct_ranges",
     "doppler_range_rate",
     "gauge_free_rms",
+    "predicted_clock_bias_m",
     "propagate",
     "two_way_pairs",
 ]
@@ -523,6 +525,35 @@ def _fill_upper(a: np.ndarray, block: int = 256) -> None:
         sub[iu] = sub.T[iu]
 
 
+def clock_bias_m(slot_s: ArrayLike, offsets_s: ArrayLike, skews: ArrayLike, *, what: str = "clock_bias_m") -> NDArray[np.float64]:
+    """The clocks' term of every directed range, (N, N) ``[rx, tx]`` metres:
+    c·(θ_rx − θ_tx + (s_rx − s_tx)·t_tx), θ at the round's start, t_tx the transmitter's slot."""
+    t = np.asarray(slot_s, dtype=np.float64)
+    th, s = np.asarray(offsets_s, dtype=np.float64), np.asarray(skews, dtype=np.float64)
+    n = t.shape[0] if t.ndim == 1 else -1
+    if t.ndim != 1 or th.shape != (n,) or s.shape != (n,):
+        raise ConfigError(
+            f"{what} needs slot_s, offsets_s, skews of one shape (N,); "
+            f"got {describe(slot_s)}, {describe(offsets_s)}, {describe(skews)}"
+        )
+    at_tx = th[:, None] + s[:, None] * t[None, :]
+    return SPEED_OF_LIGHT * (at_tx - np.diag(at_tx)[None, :])
+
+
+def predicted_clock_bias_m(
+    t_s: float, slot_s: ArrayLike, estimate_t_s: float, offsets_s: ArrayLike, skews: ArrayLike
+) -> NDArray[np.float64]:
+    """:func:`clock_bias_m` of a clock estimate made at ``estimate_t_s``, carried to the round
+    starting at ``t_s`` with its skews (θ + s·(t_s − estimate_t_s)).
+
+    The relay removes it from its pseudo-ranges before coding them and the station adds it
+    back (``SWARM_RANGE_COMPACT_CLOCKED``, docs/clocks.md): both call this with the same
+    decoded numbers, so both get the same floats, bit for bit.
+    """
+    th, s = np.asarray(offsets_s, dtype=np.float64), np.asarray(skews, dtype=np.float64)
+    return clock_bias_m(slot_s, th + s * (float(t_s) - float(estimate_t_s)), s, what="predicted_clock_bias_m")
+
+
 def correct_ranges(
     ranges: ArrayLike, slot_s: ArrayLike, offsets_s: ArrayLike, skews: ArrayLike
 ) -> NDArray[np.float64]:
@@ -539,8 +570,7 @@ def correct_ranges(
             f"correct_ranges needs slot_s, offsets_s, skews of shape ({n},); "
             f"got {describe(slot_s)}, {describe(offsets_s)}, {describe(skews)}"
         )
-    at_tx = th[:, None] + s[:, None] * t[None, :]
-    bias = SPEED_OF_LIGHT * (at_tx - np.diag(at_tx)[None, :])
+    bias = clock_bias_m(t, th, s)
     seen = np.isfinite(d)
     np.fill_diagonal(seen, False)
     d[seen] = np.maximum(d[seen] - bias[seen], 0.0)

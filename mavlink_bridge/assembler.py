@@ -91,6 +91,12 @@ class AssembledRound:
         SIMULATION ONLY (``SWARM_CLOCK_TRUTH_SIM_ONLY``, issue 15): every node's true clock
         offset [s] and skew at the round's start, NaN where none arrived; ``None`` if the
         round carried no clock truth (ideal clocks).
+    clock_age : ndarray of uint8, shape (L, L), or None
+        ``[rx, tx]``: the ``clock_age`` of the compact report that carried the link
+        (``SWARM_RANGE_COMPACT_CLOCKED``, issue 15): its ``ranges`` entry is a residual, the
+        clocks' term predicted from the station's clock estimate of round ``round - age``
+        still to be added back (the station's processor does); 0 = a (pseudo-)range as
+        measured. ``None`` if no report of the round carried one.
     """
 
     round: int
@@ -117,6 +123,7 @@ class AssembledRound:
     baro_altitude_m: np.ndarray | None = None
     truth_clock_offsets_s: np.ndarray | None = None
     truth_clock_skews: np.ndarray | None = None
+    clock_age: np.ndarray | None = None
 
     @classmethod
     def from_ranges(
@@ -433,5 +440,16 @@ class RoundAssembler:
             truth_received=len(st.truth) + len(st.clock_truth), sim_time_s=sim_time,
             first_seen_s=st.first_seen_s, last_seen_s=st.last_seen_s,
             superseded=superseded and not complete, baro_altitude_m=baro,
-            truth_clock_offsets_s=clock_off, truth_clock_skews=clock_skew,
+            truth_clock_offsets_s=clock_off, truth_clock_skews=clock_skew, clock_age=_clock_ages(reports, L),
         )
+
+
+def _clock_ages(reports: list[messages.Report], L: int) -> np.ndarray | None:
+    """(L, L) ``[rx, tx]`` clock_age of each link's report (:class:`AssembledRound`), or None
+    when no report carried one (every round of ideal clocks)."""
+    if not any(getattr(r, "clock_age", 0) for r in reports):
+        return None
+    age = np.zeros((L, L), dtype=np.uint8)
+    for r in reports:  # in messages.assemble's order: a link listed twice keeps its last report's age
+        age[r.rx, r.tx.astype(np.int64)] = getattr(r, "clock_age", 0)
+    return age

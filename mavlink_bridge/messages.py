@@ -94,6 +94,7 @@ __all__ = [
     "RoundEnd",
     "Truth",
     "assemble",
+    "clock_estimate_arrays",
     "encode_baro",
     "encode_clock_estimate",
     "encode_clock_truth",
@@ -980,6 +981,22 @@ def encode_clock_truth(
         ClockTruth(round=round, ids=id_arr[lo : lo + k], offsets_s=off[lo : lo + k], skews=skew[lo : lo + k], chunk=c)
         for c, lo in enumerate(range(0, off.shape[0], k))
     ]
+
+
+def clock_estimate_arrays(chunks: Iterable[ClockEstimate], num_nodes: int) -> tuple[float, np.ndarray, np.ndarray] | None:
+    """One round's :class:`ClockEstimate` chunks put back together: ``(time_s, offsets_s,
+    skews)``, shape (num_nodes,) each, or None unless every node ``0 .. num_nodes - 1`` is
+    in them (all chunks of one round; ids beyond are ignored). Values as decoded, copied."""
+    off, skew = np.full(num_nodes, np.nan), np.full(num_nodes, np.nan)
+    time_s = math.nan
+    for c in chunks:
+        keep = c.ids < num_nodes
+        ids = c.ids[keep].astype(np.int64)
+        off[ids], skew[ids] = c.offsets_s[keep], c.skews[keep]
+        time_s = c.time_s
+    if not (np.isfinite(off).all() and np.isfinite(skew).all()):
+        return None
+    return time_s, off, skew
 
 
 def encode_clock_estimate(

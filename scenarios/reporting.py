@@ -65,6 +65,7 @@ from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
 
 __all__ = [
     "BY",
+    "CLOCKED_FORMAT",
     "FRAMING_BYTES",
     "MESSAGES",
     "MIN_RIGID_DEGREE",
@@ -146,6 +147,12 @@ REPORT_FORMATS = {
     "compact": ReportFormat(links_per_packet=49, fixed_bytes=9, per_link_bytes=5, span_m=65533.5 * 0.03,
                             step_m=0.03, based_fixed_bytes=13, based_links_per_packet=48),
 }
+
+
+#: ``SWARM_RANGE_COMPACT_CLOCKED``: ``SWARM_RANGE_COMPACT`` and a u8 clock_age before the links (49
+#: links from 0): a receiver's residuals after the clocks' predicted term, which the relay
+#: keeps within the span (docs/clocks.md).
+CLOCKED_FORMAT = ReportFormat(links_per_packet=49, fixed_bytes=10, per_link_bytes=5, span_m=65533.5 * 0.03, step_m=0.03)
 
 
 def _message_links(sorted_m: np.ndarray, fmt: ReportFormat) -> list[tuple[int, bool]]:
@@ -529,15 +536,19 @@ class LinkReporter:
             two_way_pairs=spec.two_way_pairs,
         )
 
-    def select(self, ranges: np.ndarray, snr_db: np.ndarray) -> np.ndarray | None:
-        """The links to report this round ((L, L) bool, ``[rx, tx]``); ``None`` = all measured."""
+    def select(self, ranges: np.ndarray, snr_db: np.ndarray, *, clocked: bool = False) -> np.ndarray | None:
+        """The links to report this round ((L, L) bool, ``[rx, tx]``); ``None`` = all measured.
+
+        ``clocked``: compact ``ranges`` are residuals after the clocks' predicted term (all
+        in the span), sent as ``SWARM_RANGE_COMPACT_CLOCKED`` (:data:`CLOCKED_FORMAT`)."""
         if self.policy == "all":
             return None
         if self.policy == "nearest":
             mask = select_nearest(ranges, snr_db, k=self.k, by=self.by)
         else:
+            fmt = CLOCKED_FORMAT if clocked and self.message == "compact" else self.fmt
             mask = select_budget(
-                ranges, snr_db, budget_bytes=self.budget_bytes, fmt=self.fmt, signed=self.signed,
+                ranges, snr_db, budget_bytes=self.budget_bytes, fmt=fmt, signed=self.signed,
                 k=self.k, by=self.by, two_way=self.two_way, two_way_pairs=self.two_way_pairs,
             )
         if not self.warned:

@@ -342,6 +342,7 @@ class RoundProcessor:
         self._epoch: tuple[np.ndarray, Any] | None = None  # this round's (ranges, σ) as localized
         self._corrected: tuple[int, np.ndarray] | None = None  # (round, its clock-corrected ranges)
         self.clocks = self._clock_tracker(scenario)
+        self._clocks_sent: dict[int, tuple[float, np.ndarray, np.ndarray]] = {}  # round -> the uplinked estimate, decoded
         self.carrier_hz = float(scenario.otfs.carrier_hz)
         self.clock_truth: Callable[[AssembledRound], tuple[np.ndarray, np.ndarray] | None] | None = None
         """The simulation's (offsets_s, skews) of a round, for scoring the clock estimate, when
@@ -384,6 +385,7 @@ class RoundProcessor:
         ``latency_s["assembly_wait"]``: how long after its last packet the round closed.
         """
         t0 = time.perf_counter()
+        rnd = self._clock_prediction_added(rnd)
         sim_time = self._sim_time(rnd)
         expected = rnd.reports_expected
         loss = (
@@ -472,7 +474,7 @@ class RoundProcessor:
         out.latency_s["track"] = time.perf_counter() - t_loc
         if self.on_uplink is not None and self.tracker is not None:
             self._uplink(out, rnd, res, update)
-        if self.on_uplink is not None and out.clocks is not None and out.clock_pairs:
+        if out.clocks is not None and out.clock_pairs:
             self._uplink_clocks(out, rnd)
         # Scoring and recording use the truth, which a peer sends too: never fatal.
         try:
@@ -781,7 +783,9 @@ class RoundProcessor:
 
     def _uplink_clocks(self, out: RoundOutcome, rnd: AssembledRound) -> None:
         """Send the round's clock estimate to the swarm (``SWARM_CLOCK_ESTIMATE``): its shared
-        time base, in either frame (issue 15)."""
+        time base, in either frame (issue 15). Kept as the swarm decodes it (the real codec,
+        there and back), uplinked or not (a replay), for :meth:`_clock_prediction_added`."""
+        from mavlink_bridge import codec, messages
         from swarmapp.station.uplink import clock_estimates
 
         try:
@@ -789,7 +793,41 @@ class RoundProcessor:
         except SwarmlocError as exc:
             self.event(rnd.round, f"clock uplink: {exc}")
             return
-        self.on_uplink(msgs)
+        decoded = codec.decode_payloads(codec.ID_CLOCK_ESTIMATE, [p for _, p in codec.pack_payloads(msgs)])
+        kept = messages.clock_estimate_arrays([m for m in decoded if not isinstance(m, Exception)], rnd.num_uavs)
+        if kept is not None:
+            self._clocks_sent[rnd.round] = kept
+            for old in [r for r in self._clocks_sent if r < rnd.round - messages.MAX_CLOCK_AGE]:
+                del self._clocks_sent[old]
+        if self.on_uplink is not None:
+            self.on_uplink(msgs)
+
+    def _clock_prediction_added(self, rnd: AssembledRound) -> AssembledRound:
+        """``rnd`` with the relay's residuals turned back into pseudo-ranges (issue 15,
+        ``SWARM_RANGE_COMPACT_CLOCKED``): each link of ``clock_age`` a gets the clocks' term
+        predicted from the estimate this station sent for round ``round - a``, as the relay
+        decoded it (:func:`localization.clocks.predicted_clock_bias_m`, the same floats as the
+        relay's). A link naming an estimate the station does not hold is dropped (an event)."""
+        if rnd.clock_age is None:
+            return rnd
+        from dataclasses import replace
+
+        from localization.clocks import predicted_clock_bias_m
+        from scenarios.air import slot_times
+
+        n = rnd.num_uavs
+        ranges = rnd.ranges.copy()
+        slots = slot_times(rnd.round, n, self.frame_s) if self._timed else np.zeros(n)
+        for age in np.unique(rnd.clock_age[rnd.clock_age > 0]).tolist():
+            sel = rnd.clock_age == age
+            kept = self._clocks_sent.get(rnd.round - age)
+            if kept is None or kept[1].shape != (n,):
+                ranges[sel] = np.inf
+                self.event(rnd.round, f"{int(np.count_nonzero(sel))} links dropped: coded against the clock estimate "
+                                      f"of round {rnd.round - age}, which this station does not hold")
+                continue
+            ranges[sel] += predicted_clock_bias_m(rnd.round * self.period_s, slots, *kept)[sel]
+        return replace(rnd, ranges=ranges)
 
     def _resolve(self, res: Any, rnd: AssembledRound, t: float) -> tuple[np.ndarray, np.ndarray] | None:
         """The map with mirror-ambiguous UAVs settled by the predicted tracks, and which."""

@@ -55,7 +55,7 @@ from swarmapp.lifecycle import stop_on_signals
 from swarmloc.errors import ConfigError
 from swarmloc.validate import check_int
 
-__all__ = ["RoundLink", "SwarmFaults", "SwarmNode", "SwarmOptions", "link_summary", "run_node", "run_swarm"]
+__all__ = ["RelayClocks", "RoundLink", "SwarmFaults", "SwarmNode", "SwarmOptions", "link_summary", "run_node", "run_swarm"]
 
 log = logging.getLogger(__name__)
 
@@ -147,6 +147,10 @@ class SwarmNode:
         self.reporter = LinkReporter.from_scenario(scenario)  # [reporting]: which links are sent
         # [clocks]: every node's own clock (issue 15); None with ideal clocks (nothing changes)
         self.clocks = ClockModel.from_scenario(scenario)
+        # compact reports with own clocks: the station's broadcast estimates, to code residuals
+        self.clock_table = (
+            RelayClocks(scenario.nodes) if self.clocks is not None and self.reporter.message == "compact" else None
+        )
         self.period_s = float(scenario.rounds.period_s)
         self._cache: dict[int, SentRound] = {}
         self.flight = flight  # scenarios.autopilot.FlightSim: the UAVs' autopilots (None: none)
@@ -189,12 +193,16 @@ class SwarmNode:
         )
         ranging_s = time.perf_counter() - t0
         ranges = meas.ranges
-        chosen = self.reporter.select(ranges, meas.snr_db)  # None: every measured link
+        age = 0
+        if self.clock_table is not None:  # compact reports of residuals (SWARM_RANGE_COMPACT_CLOCKED)
+            slots = slot_times(round_idx, len(pos), frame_seconds(self.scenario)) if timed else np.zeros(len(pos))
+            age, ranges = self.clock_table.residuals(round_idx, t_round, slots, ranges)
+        chosen = self.reporter.select(ranges, meas.snr_db, clocked=age > 0)  # None: every measured link
         if chosen is not None:
             ranges = np.where(chosen, ranges, np.inf)
         reports = messages.encode_round(
             round_idx, ranges, meas.doppler_hz, meas.snr_db, meas.quality.astype(np.uint8),
-            message=self.reporter.message,
+            message=self.reporter.message, **({"clock_age": age} if age else {}),
         )
         truth: list[Any] = messages.encode_truth(round_idx, pos, vel, t_round)
         if self.clocks is not None:  # the true clocks at the round's start, for scoring only
@@ -208,6 +216,74 @@ class SwarmNode:
         out = SentRound(round_idx, kept, int(lost.sum()), sum(len(r.tx) for r in reports), ranging_s)
         self._cache = {round_idx: out}  # only the latest round can be re-polled
         return out
+
+
+class RelayClocks:
+    """The station's clock estimates as the relay received them, to code residuals (issue 15).
+
+    Free-running clocks drift apart (0.5 ppm: 150 m of pseudo-range a second), so after a
+    few seconds a receiver's pseudo-ranges span kilometres and its compact reports split by
+    their 1966 m span. The relay hears every node's estimate (``SWARM_CLOCK_ESTIMATE`` is a
+    broadcast): :meth:`residuals` removes the clocks' term predicted from the latest
+    complete one (:func:`localization.clocks.predicted_clock_bias_m`, the decoded values),
+    and the reports name its age (``SWARM_RANGE_COMPACT_CLOCKED``); the station adds back
+    the same prediction from the same decoded values. The residual is the distance plus the
+    estimate's error (ns: decimetres), so it stays within the span.
+
+    Parameters
+    ----------
+    nodes : int
+        Nodes (UAVs, then beacons) an estimate must cover to be used.
+    """
+
+    #: At most this share of a round's links may fall outside the span as residuals (each is
+    #: then not reported); more means the estimate does not fit the clocks: the round is sent
+    #: as measured (based reports).
+    MAX_OUTSIDE = 0.01
+
+    def __init__(self, nodes: int) -> None:
+        self.nodes = int(nodes)
+        self._chunks: dict[int, list[Any]] = {}
+        self.latest: tuple[int, float, np.ndarray, np.ndarray] | None = None  # (round, time_s, offsets_s, skews)
+        self.outside = 0  # links not reported: their residual fell outside the span
+
+    def take(self, msg: Any) -> None:
+        """Keep one ``SWARM_CLOCK_ESTIMATE`` chunk; a round whose chunks cover every node becomes
+        the latest (if newer)."""
+        if self.latest is not None and msg.round <= self.latest[0]:
+            return
+        chunks = self._chunks.setdefault(msg.round, [])
+        chunks.append(msg)
+        done = messages.clock_estimate_arrays(chunks, self.nodes)
+        if done is not None:
+            self.latest = (msg.round, *done)
+            self._chunks = {r: c for r, c in self._chunks.items() if r > msg.round}
+
+    def residuals(self, round_idx: int, t_s: float, slot_s: np.ndarray, ranges: np.ndarray) -> tuple[int, np.ndarray]:
+        """``(clock_age, ranges)``: the round's pseudo-ranges minus the latest estimate's
+        predicted clock term, links outside ``[0, COMPACT_RANGE_SPAN_M)`` as residuals not
+        reported (``inf``); ``(0, ranges)`` unchanged without an estimate of age 1 .. 255, or
+        when more than :data:`MAX_OUTSIDE` of the links would fall outside."""
+        from localization.clocks import predicted_clock_bias_m
+
+        if self.latest is None or not 1 <= round_idx - self.latest[0] <= messages.MAX_CLOCK_AGE:
+            return 0, ranges
+        est_round, est_t, off, skew = self.latest
+        if ranges.shape != (self.nodes, self.nodes):
+            return 0, ranges
+        resid = ranges - predicted_clock_bias_m(t_s, slot_s, est_t, off, skew)
+        measured = np.isfinite(ranges)
+        np.fill_diagonal(measured, False)
+        inside = measured & (resid >= 0.0) & (resid < messages.COMPACT_RANGE_SPAN_M)
+        outside = int(np.count_nonzero(measured & ~inside))
+        if outside > self.MAX_OUTSIDE * max(int(np.count_nonzero(measured)), 1):
+            log.warning("swarm: round %d: %d links outside the span as residuals of the clock estimate of round %d; "
+                        "sent as measured", round_idx, outside, est_round)
+            return 0, ranges
+        self.outside += outside
+        out = np.where(inside, resid, np.inf)
+        np.fill_diagonal(out, np.diag(ranges))
+        return round_idx - est_round, out
 
 
 nodes_run: list[SwarmNode] = []
@@ -357,7 +433,11 @@ def run_swarm(
                 # the swarm clock: the latest round's sim time, run on by the wall clock
                 # up to the next round's (a swarm running late does not outrun its rounds)
                 on_uplink(msg, node.motion.t_s + min(node.period_s, time.monotonic() - round_wall))
-            elif isinstance(msg, messages.ClockEstimate) and on_clock is not None:
+            elif isinstance(msg, messages.ClockEstimate):
+                if node.clock_table is not None:  # the relay codes residuals with it
+                    node.clock_table.take(msg)
+                if on_clock is None:
+                    continue
                 now_s = node.motion.t_s + min(node.period_s, time.monotonic() - round_wall)
                 clocks = node.clocks
                 on_clock(msg, now_s, None if clocks is None else clocks.offsets_at(now_s - clocks.t_s))
