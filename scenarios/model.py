@@ -449,9 +449,11 @@ class ReportingSpec(Section):
         ``"compact"`` (``SWARM_RANGE_COMPACT``, 49 links, 3 cm, no Doppler) or ``"auto"``
         (default: full for ``all``, so today's scenarios are unchanged; compact otherwise).
     two_way_pairs : int
-        ``budget`` with ``[clocks]`` not ideal: each UAV's best pairs reported both ways
-        for the clock estimate, besides a spanning tree of such pairs; every other pair one
-        way (:func:`scenarios.reporting.clock_pairs`). >= 0 (0: the tree only); default 3.
+        ``budget`` with ``[clocks]`` not ideal and compact reports: in the rounds the relay
+        codes residuals of the station's clock estimate, each UAV's best pairs reported both
+        ways for the clock estimate, besides a spanning tree of such pairs; every other pair
+        one way (:func:`scenarios.reporting.clock_pairs`). A round without an estimate
+        (round 0) sends every pair both ways. >= 0 (0: the tree only); default 3.
     """
 
     SECTION: ClassVar[str] = "reporting"

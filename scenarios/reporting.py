@@ -511,7 +511,8 @@ class LinkReporter:
         ``budget`` only: the clock pairs both ways first (:func:`select_budget`); the
         scenario's reporter sets it when its clocks are not ideal.
     two_way_pairs : int
-        ``two_way`` only: each node's best pairs among them, besides the spanning tree.
+        ``two_way`` only: each node's best pairs among them, besides the spanning tree, in
+        the rounds the relay codes residuals of a clock estimate (:meth:`select`).
     """
 
     def __init__(
@@ -540,7 +541,10 @@ class LinkReporter:
         """The links to report this round ((L, L) bool, ``[rx, tx]``); ``None`` = all measured.
 
         ``clocked``: compact ``ranges`` are residuals after the clocks' predicted term (all
-        in the span), sent as ``SWARM_RANGE_COMPACT_CLOCKED`` (:data:`CLOCKED_FORMAT`)."""
+        in the span), sent as ``SWARM_RANGE_COMPACT_CLOCKED`` (:data:`CLOCKED_FORMAT`); only
+        then does the budget send just the clock pairs both ways (``two_way_pairs``). A
+        round of pseudo-ranges as measured (the relay holds no usable estimate: round 0)
+        sends every pair both ways, since the station must solve its clocks from it alone."""
         if self.policy == "all":
             return None
         if self.policy == "nearest":
@@ -549,7 +553,10 @@ class LinkReporter:
             fmt = CLOCKED_FORMAT if clocked and self.message == "compact" else self.fmt
             mask = select_budget(
                 ranges, snr_db, budget_bytes=self.budget_bytes, fmt=fmt, signed=self.signed,
-                k=self.k, by=self.by, two_way=self.two_way, two_way_pairs=self.two_way_pairs,
+                k=self.k, by=self.by, two_way=self.two_way,
+                # without an estimate to code residuals with (round 0, or one too poor to predict
+                # this round), the station solves the clocks from this round alone: every pair both ways
+                two_way_pairs=self.two_way_pairs if clocked else ranges.shape[0],
             )
         if not self.warned:
             self._check_rigid(ranges, mask)
