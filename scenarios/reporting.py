@@ -330,7 +330,13 @@ def _tree(mask: np.ndarray, pkey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return tree.row, tree.col
 
 
-def clock_pairs(ranges: np.ndarray, snr_db: np.ndarray, *, per_uav: int, by: str = "range") -> np.ndarray:
+#: ``clock_pairs(..., rotate=round)``: the keys' jitter, in standard deviations of the keys.
+ROTATION_JITTER = 0.5
+
+
+def clock_pairs(
+    ranges: np.ndarray, snr_db: np.ndarray, *, per_uav: int, by: str = "range", rotate: int | None = None,
+) -> np.ndarray:
     """The pairs the budget reports both ways for the clocks ((L, L) bool, symmetric).
 
     Of the pairs measured both ways: a minimum spanning forest (by the pair's key, as
@@ -347,6 +353,12 @@ def clock_pairs(ranges: np.ndarray, snr_db: np.ndarray, *, per_uav: int, by: str
         Best pairs per node besides the forest, >= 0.
     by : {"range", "snr"}
         What "best" means.
+    rotate : int, optional
+        A round number: the keys get a jitter of :data:`ROTATION_JITTER` of their spread,
+        drawn from a generator seeded with it, so that each round picks another forest
+        and other best pairs among the good ones. The clock filter accumulates rounds: the
+        union of many forests is a well-conditioned graph where one repeated forest stays
+        a chain of long paths. None (default): no jitter.
     """
     avail, key = _keys(ranges, snr_db, by)
     both = avail & avail.T
@@ -354,6 +366,10 @@ def clock_pairs(ranges: np.ndarray, snr_db: np.ndarray, *, per_uav: int, by: str
     if not both.any():
         return out
     pkey = np.where(both, _pair_keys(avail, key), np.inf)
+    if rotate is not None:
+        spread = float(np.std(pkey[both])) or 1.0
+        noise = np.triu(np.random.default_rng(int(rotate)).standard_normal(pkey.shape), 1)
+        pkey = np.where(both, pkey + ROTATION_JITTER * spread * (noise + noise.T), np.inf)  # symmetric
     row, col = _tree(both, pkey)
     out[row, col] = out[col, row] = True
     if per_uav > 0:
@@ -373,6 +389,7 @@ def select_budget(
     by: str = "range",
     two_way: bool = False,
     two_way_pairs: int = TWO_WAY_PAIRS,
+    rotate: int | None = None,
 ) -> np.ndarray:
     """The links that fit ``budget_bytes`` of report packets, rigid first (module docstring).
 
@@ -396,6 +413,8 @@ def select_budget(
         two directions (docs/clocks.md). The other pairs follow one way, as without.
     two_way_pairs : int
         ``two_way`` only: each node's best pairs in the clock pairs, besides the tree.
+    rotate : int, optional
+        ``two_way`` only: :func:`clock_pairs`' rotation (the round number).
 
     Returns
     -------
@@ -411,7 +430,7 @@ def select_budget(
     pi, pj = _pair_order(avail, key, k)
     clock = np.zeros((L, L), dtype=bool)
     if two_way:  # the clock pairs first, in budget order
-        clock = clock_pairs(ranges, snr_db, per_uav=two_way_pairs, by=by)
+        clock = clock_pairs(ranges, snr_db, per_uav=two_way_pairs, by=by, rotate=rotate)
         first = clock[pi, pj]
         pi, pj = np.concatenate([pi[first], pi[~first]]), np.concatenate([pj[first], pj[~first]])
     clock_l = clock.tolist()
@@ -537,14 +556,17 @@ class LinkReporter:
             two_way_pairs=spec.two_way_pairs,
         )
 
-    def select(self, ranges: np.ndarray, snr_db: np.ndarray, *, clocked: bool = False) -> np.ndarray | None:
+    def select(
+        self, ranges: np.ndarray, snr_db: np.ndarray, *, clocked: bool = False, round_idx: int | None = None,
+    ) -> np.ndarray | None:
         """The links to report this round ((L, L) bool, ``[rx, tx]``); ``None`` = all measured.
 
         ``clocked``: compact ``ranges`` are residuals after the clocks' predicted term (all
         in the span), sent as ``SWARM_RANGE_COMPACT_CLOCKED`` (:data:`CLOCKED_FORMAT`); only
         then does the budget send just the clock pairs both ways (``two_way_pairs``). A
         round of pseudo-ranges as measured (the relay holds no usable estimate: round 0)
-        sends every pair both ways, since the station must solve its clocks from it alone."""
+        sends every pair both ways, since the station must solve its clocks from it alone.
+        ``round_idx`` rotates the clock pairs from round to round (:func:`clock_pairs`)."""
         if self.policy == "all":
             return None
         if self.policy == "nearest":
@@ -556,7 +578,7 @@ class LinkReporter:
                 k=self.k, by=self.by, two_way=self.two_way,
                 # without an estimate to code residuals with (round 0, or one too poor to predict
                 # this round), the station solves the clocks from this round alone: every pair both ways
-                two_way_pairs=self.two_way_pairs if clocked else ranges.shape[0],
+                two_way_pairs=self.two_way_pairs if clocked else ranges.shape[0], rotate=round_idx,
             )
         if not self.warned:
             self._check_rigid(ranges, mask)

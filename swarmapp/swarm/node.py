@@ -197,7 +197,7 @@ class SwarmNode:
         if self.clock_table is not None:  # compact reports of residuals (SWARM_RANGE_COMPACT_CLOCKED)
             slots = slot_times(round_idx, len(pos), frame_seconds(self.scenario)) if timed else np.zeros(len(pos))
             age, ranges = self.clock_table.residuals(round_idx, t_round, slots, ranges)
-        chosen = self.reporter.select(ranges, meas.snr_db, clocked=age > 0)  # None: every measured link
+        chosen = self.reporter.select(ranges, meas.snr_db, clocked=age > 0, round_idx=round_idx)  # None: all measured
         if chosen is not None:
             ranges = np.where(chosen, ranges, np.inf)
         reports = messages.encode_round(
