@@ -528,6 +528,13 @@ def _fill_upper(a: np.ndarray, block: int = 256) -> None:
 def clock_bias_m(slot_s: ArrayLike, offsets_s: ArrayLike, skews: ArrayLike, *, what: str = "clock_bias_m") -> NDArray[np.float64]:
     """The clocks' term of every directed range, (N, N) ``[rx, tx]`` metres:
     c·(θ_rx − θ_tx + (s_rx − s_tx)·t_tx), θ at the round's start, t_tx the transmitter's slot."""
+    t, th, s = _clock_arrays(slot_s, offsets_s, skews, what)
+    at_tx = th[:, None] + s[:, None] * t[None, :]
+    return SPEED_OF_LIGHT * (at_tx - np.diag(at_tx)[None, :])
+
+
+def _clock_arrays(slot_s: ArrayLike, offsets_s: ArrayLike, skews: ArrayLike, what: str) -> tuple[np.ndarray, ...]:
+    """slot_s, offsets_s, skews as float64 arrays of one shape (N,), or a ConfigError naming ``what``."""
     t = np.asarray(slot_s, dtype=np.float64)
     th, s = np.asarray(offsets_s, dtype=np.float64), np.asarray(skews, dtype=np.float64)
     n = t.shape[0] if t.ndim == 1 else -1
@@ -536,8 +543,7 @@ def clock_bias_m(slot_s: ArrayLike, offsets_s: ArrayLike, skews: ArrayLike, *, w
             f"{what} needs slot_s, offsets_s, skews of one shape (N,); "
             f"got {describe(slot_s)}, {describe(offsets_s)}, {describe(skews)}"
         )
-    at_tx = th[:, None] + s[:, None] * t[None, :]
-    return SPEED_OF_LIGHT * (at_tx - np.diag(at_tx)[None, :])
+    return t, th, s
 
 
 def predicted_clock_bias_m(
@@ -550,8 +556,8 @@ def predicted_clock_bias_m(
     back (``SWARM_RANGE_COMPACT_CLOCKED``, docs/clocks.md): both call this with the same
     decoded numbers, so both get the same floats, bit for bit.
     """
-    th, s = np.asarray(offsets_s, dtype=np.float64), np.asarray(skews, dtype=np.float64)
-    return clock_bias_m(slot_s, th + s * (float(t_s) - float(estimate_t_s)), s, what="predicted_clock_bias_m")
+    t, th, s = _clock_arrays(slot_s, offsets_s, skews, "predicted_clock_bias_m")
+    return clock_bias_m(t, th + s * (float(t_s) - float(estimate_t_s)), s, what="predicted_clock_bias_m")
 
 
 def correct_ranges(

@@ -199,3 +199,27 @@ def test_the_cholesky_filter_is_the_dense_one(fault, monkeypatch) -> None:
     assert rejected[:3] == [0, 0, 0] and rejected[4] == 0
     assert (rejected[3] > 0) == (fault != "none")
     assert len(solves) == 5 + (fault == "a liar")  # the downdate refactors nothing
+
+
+def test_the_predicted_clock_term_is_the_carried_estimates_and_correct_ranges_removes_it(rng) -> None:
+    from localization.clocks import SPEED_OF_LIGHT, clock_bias_m, predicted_clock_bias_m
+
+    n = 7
+    theta, skew = rng.normal(0.0, 1e-6, n), rng.normal(0.0, 0.5e-6, n)
+    slots = np.arange(n) * 57.9e-6
+    bias = clock_bias_m(slots, theta, skew)
+    i, j = 3, 5  # rx, tx: c·(θ_rx − θ_tx + (s_rx − s_tx)·t_tx)
+    assert bias[i, j] == pytest.approx(SPEED_OF_LIGHT * (theta[i] - theta[j] + (skew[i] - skew[j]) * slots[j]), rel=1e-12)
+    assert np.all(np.diag(bias) == 0.0)
+    # an estimate made at t = 2 s carried to t = 3.5 s: the offsets moved by skew × 1.5 s
+    pred = predicted_clock_bias_m(3.5, slots, 2.0, theta, skew)
+    np.testing.assert_allclose(pred, clock_bias_m(slots, theta + 1.5 * skew, skew), rtol=0, atol=1e-9)
+    # the same numbers give the same floats (the relay's and the station's)
+    assert np.array_equal(pred, predicted_clock_bias_m(3.5, slots.copy(), 2.0, theta.copy(), skew.copy()))
+    d = rng.uniform(10.0, 400.0, (n, n))
+    np.fill_diagonal(d, 0.0)
+    back = correct_ranges(d + pred, slots, theta + 1.5 * skew, skew)
+    off = ~np.eye(n, dtype=bool)
+    np.testing.assert_allclose(back[off], d[off], rtol=0, atol=1e-6)
+    with pytest.raises(ConfigError, match="predicted_clock_bias_m needs slot_s, offsets_s, skews of one shape"):
+        predicted_clock_bias_m(1.0, slots, 0.0, theta[:3], skew)
