@@ -134,3 +134,11 @@ def test_a_live_polled_run_with_drifting_clocks_sends_residuals_and_localizes(tm
     ids = _msgids([p for _, p in iter_tlog(tlog)])
     assert ids.count(codec.ID_RANGE_COMPACT_CLOCKED) > 0
     assert "does not hold" not in proc.stdout + proc.stderr
+    # the replay rebuilds the estimates the station sent from the log, so it adds back the same predictions
+    replayed = tmp_path / "replay.json"
+    again = subprocess.run([sys.executable, "-m", "swarmapp", "replay", str(tlog), "--summary", str(replayed)],
+                           capture_output=True, text=True, timeout=240)
+    assert again.returncode == 0, again.stderr
+    for a, b in zip(rounds, json.loads(replayed.read_text())["rounds"], strict=True):
+        np.testing.assert_allclose(np.array(b["positions"]), np.array(a["positions"]), atol=1e-9)
+        assert b["clock_offset_error_ns"] == a["clock_offset_error_ns"]
