@@ -450,6 +450,10 @@ def _clock_ages(reports: list[messages.Report], L: int) -> np.ndarray | None:
     if not any(getattr(r, "clock_age", 0) for r in reports):
         return None
     age = np.zeros((L, L), dtype=np.uint8)
+    for r in reports:  # a pair link's reverse first, as in messages.assemble
+        back = getattr(r, "back_m", None)
+        if back is not None:
+            age[r.tx[~np.isnan(back)].astype(np.int64), r.rx] = r.clock_age
     for r in reports:  # in messages.assemble's order: a link listed twice keeps its last report's age
         age[r.rx, r.tx.astype(np.int64)] = getattr(r, "clock_age", 0)
     return age

@@ -50,8 +50,10 @@ from mavlink_bridge.messages import (
     COMPACT_RANGE_STEP_M,
     LINKS_PER_COMPACT,
     LINKS_PER_COMPACT_BASED,
+    LINKS_PER_COMPACT_CLOCKED,
     LINKS_PER_REPORT,
     MAX_UAV_ID,
+    PAIR_BACK_STEP_M,
     UAVS_PER_BARO,
     UAVS_PER_CLOCK_ESTIMATE,
     UAVS_PER_CLOCK_TRUTH,
@@ -296,12 +298,18 @@ def _fill_compact(rec: np.ndarray, objs: Sequence[CompactReport]) -> None:
     base = _bases_mm(range_m, rec["count"].astype(np.int64), COMPACT_RANGE_SPAN_M)
     if "range_base" in rec.dtype.names:  # SWARM_RANGE_COMPACT_BASED (pack_payloads sorted them)
         rec["range_base"] = base
-    if "clock_age" in rec.dtype.names:  # SWARM_RANGE_COMPACT_CLOCKED: residuals, base 0
-        rec["clock_age"] = [o.clock_age for o in objs]
     links["range"][rows, cols] = _compact_range_code(range_m, base[rows])
     links["snr"][rows, cols] = _saturating_code(
         np.concatenate([o.snr_db for o in objs]), 2.0, _SNR_UNKNOWN, _SNR_SAT, np.int8
     )
+    if "clock_age" in rec.dtype.names:  # SWARM_RANGE_COMPACT_CLOCKED: residuals, base 0; pair links first
+        rec["clock_age"] = [o.clock_age for o in objs]
+        for i, o in enumerate(objs):
+            back = getattr(o, "back_m", None)
+            p = 0 if back is None else int(np.count_nonzero(~np.isnan(back)))
+            rec["pairs"][i] = p
+            if p:
+                links["snr"][i, :p] = np.rint(back[:p] / PAIR_BACK_STEP_M).astype(np.int8)
 
 
 def _fill_chunk_head(rec: np.ndarray, i: int, o: Any) -> int:
@@ -541,9 +549,9 @@ def _decode_reports(rec: np.ndarray) -> list[RangeReport | ProtocolError]:
 
 def _decode_compact(rec: np.ndarray, *, based: bool = False, clocked: bool = False) -> list[CompactReport | ProtocolError]:
     """``SWARM_RANGE_COMPACT`` (49 links from 0) or, ``based``, ``SWARM_RANGE_COMPACT_BASED``,
-    or, ``clocked``, ``SWARM_RANGE_COMPACT_CLOCKED`` (49 residuals from 0 and a clock_age >= 1)."""
+    or, ``clocked``, ``SWARM_RANGE_COMPACT_CLOCKED`` (48 residuals from 0, a clock_age >= 1, the pair links first)."""
     name, width = ("SWARM_RANGE_COMPACT_BASED", LINKS_PER_COMPACT_BASED) if based else (
-        "SWARM_RANGE_COMPACT_CLOCKED" if clocked else "SWARM_RANGE_COMPACT", LINKS_PER_COMPACT
+        ("SWARM_RANGE_COMPACT_CLOCKED", LINKS_PER_COMPACT_CLOCKED) if clocked else ("SWARM_RANGE_COMPACT", LINKS_PER_COMPACT)
     )
     n = rec.shape[0]
     count = rec["count"].astype(np.int64)
@@ -552,7 +560,8 @@ def _decode_compact(rec: np.ndarray, *, based: bool = False, clocked: bool = Fal
     checks = _link_checks(count, rx, links["tx"].astype(np.int64), width)
     bad_header = checks["count"] | checks["rx"] | checks["tx"] | checks["self"] | checks["dup"]
     age = rec["clock_age"].astype(np.int64) if clocked else np.zeros(n, dtype=np.int64)
-    bad_age = (age < 1) if clocked else np.zeros(n, dtype=bool)
+    pairs = rec["pairs"].astype(np.int64) if clocked else np.zeros(n, dtype=np.int64)
+    bad_age = ((age < 1) | (pairs > count)) if clocked else np.zeros(n, dtype=bool)
     bad_header = bad_header | bad_age
     base = rec["range_base"].astype(np.int64) if based else np.zeros(n, dtype=np.int64)
     bad_base = np.abs(base) > _RANGE_MAX_MM
@@ -564,6 +573,13 @@ def _decode_compact(rec: np.ndarray, *, based: bool = False, clocked: bool = Fal
     bad = bad_header | bad_base | bad_range
     range_m = np.where(code >= _COMPACT_BEYOND, np.inf, value)
     snr = _code_to_saturating(links["snr"], 0.5, _SNR_UNKNOWN, _SNR_SAT)
+    back = None
+    if clocked:  # the first `pairs` links carry the reverse's back in their SNR byte
+        is_pair = np.arange(width)[None, :] < pairs[:, None]
+        code_b = links["snr"].astype(np.int64)
+        back = np.where(is_pair & (code_b != -128), code_b * PAIR_BACK_STEP_M, np.nan)
+        snr = np.where(is_pair, np.nan, snr)
+        flat_back = back.ravel()
     flat_tx = np.array(links["tx"]).ravel()
     flat_range, flat_snr = range_m.ravel(), snr.ravel()
     bad_list = bad.tolist()
@@ -573,7 +589,8 @@ def _decode_compact(rec: np.ndarray, *, based: bool = False, clocked: bool = Fal
     for i in range(n):
         if bad_list[i]:
             out.append(
-                _error(name, "clock_age", f"must be an int in [1, 255] (the clock estimate's age); got {int(age[i])}")
+                (_error(name, "clock_age", f"must be an int in [1, 255] (the clock estimate's age); got {int(age[i])}")
+                 if age[i] < 1 else _error(name, "pairs", f"must be <= count {counts[i]}; got {int(pairs[i])}"))
                 if bad_age[i] else _report_error(name, width, i, counts, rxs, flat_tx, checks)
                 if bad_header[i] else _base_error(name, int(base[i]))
                 if bad_base[i] else _error(
@@ -588,7 +605,8 @@ def _decode_compact(rec: np.ndarray, *, based: bool = False, clocked: bool = Fal
         obj = new(CompactReport)
         set_dict(obj, "__dict__", {
             "round": rounds[i], "rx": rxs[i], "tx": flat_tx[lo:hi], "range_m": flat_range[lo:hi],
-            "snr_db": flat_snr[lo:hi], "chunk": chunks[i], **({"clock_age": int(age[i])} if clocked else {}),
+            "snr_db": flat_snr[lo:hi], "chunk": chunks[i],
+            **({"clock_age": int(age[i]), "back_m": flat_back[lo:hi] if pairs[i] else None} if clocked else {}),
         })
         out.append(obj)
     return out

@@ -66,6 +66,7 @@ __all__ = [
     "CUSTOM_TYPES",
     "LINKS_PER_COMPACT",
     "LINKS_PER_COMPACT_BASED",
+    "LINKS_PER_COMPACT_CLOCKED",
     "LINKS_PER_REPORT",
     "MAV_STATE_ACTIVE",
     "MAV_STATE_POWEROFF",
@@ -75,6 +76,8 @@ __all__ = [
     "MAX_UAV_ID",
     "NAV_STATUS",
     "NO_UAV",
+    "PAIR_BACK_MAX_M",
+    "PAIR_BACK_STEP_M",
     "REPORT_KINDS",
     "UAVS_PER_BARO",
     "UAVS_PER_CLOCK_ESTIMATE",
@@ -116,6 +119,12 @@ LINKS_PER_COMPACT_BASED = 48
 #: Largest ``CompactReport.clock_age`` (uint8): rounds back to the clock estimate a
 #: ``SWARM_RANGE_COMPACT_CLOCKED`` names.
 MAX_CLOCK_AGE = 255
+#: Links carried by one SWARM_RANGE_COMPACT_CLOCKED (240 bytes of links beside its clock_age and pairs).
+LINKS_PER_COMPACT_CLOCKED = 48
+#: Step [m] of a pair link's ``back`` (int8, -127 .. 127; SWARM_RANGE_COMPACT_CLOCKED).
+PAIR_BACK_STEP_M = 0.05
+#: Largest |back| a pair link carries [m].
+PAIR_BACK_MAX_M = 127 * PAIR_BACK_STEP_M
 #: Range step of SWARM_RANGE_COMPACT [m]: the quantization error is at most half of it.
 COMPACT_RANGE_STEP_M = 0.03
 #: Ranges up to this [m] above the message's base fit SWARM_RANGE_COMPACT (codes 0 .. 65533,
@@ -371,7 +380,12 @@ class CompactReport:
         0 (default): ``range_m`` are the measured (pseudo-)ranges. 1 .. 255: they are the
         residuals after the clocks' term predicted from the station's clock estimate of
         round ``round - clock_age`` was removed (``SWARM_RANGE_COMPACT_CLOCKED``, issue 15);
-        finite ones must then lie in ``[0, COMPACT_RANGE_SPAN_M)``.
+        finite ones must then lie in ``[0, COMPACT_RANGE_SPAN_M)``; at most 48 links.
+    back_m : ndarray of float64, shape (n,), or None
+        ``clock_age`` >= 1 only: per link, the reverse link's residual minus this one's [m]
+        (a *pair link*: the reverse tx <- rx is ``range_m + back_m``), NaN = none; the pair
+        links come first, |back| <= ``PAIR_BACK_MAX_M``, and their SNR is not carried.
+        None (default): none.
     """
 
     round: int
@@ -381,6 +395,7 @@ class CompactReport:
     snr_db: np.ndarray
     chunk: int = 0
     clock_age: int = 0
+    back_m: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         o = "CompactReport"
@@ -397,6 +412,17 @@ class CompactReport:
                 f"{o}.range_m with clock_age {self.clock_age} (residuals) must lie in [0, {COMPACT_RANGE_SPAN_M:g}) m "
                 f"or be inf; got {describe(rng)}"
             )
+        if self.clock_age and n > LINKS_PER_COMPACT_CLOCKED:
+            raise ProtocolError(f"{o}.tx with clock_age must hold at most {LINKS_PER_COMPACT_CLOCKED} links; got {n}")
+        if self.back_m is not None:
+            back = _check_float_array(o, "back_m", self.back_m, (n,))
+            has = ~np.isnan(back)
+            if not self.clock_age or np.any(has[1:] & ~has[:-1]) or np.any(np.abs(back[has]) > PAIR_BACK_MAX_M + 1e-9):
+                raise ProtocolError(
+                    f"{o}.back_m must be NaN or within +-{PAIR_BACK_MAX_M:g} m, the pair links first, and only with "
+                    f"clock_age >= 1; got {describe(back)} with clock_age {self.clock_age}"
+                )
+            set_(self, "back_m", back)
 
 
 @dataclass(frozen=True, eq=False)
@@ -734,6 +760,7 @@ def encode_round(
     *,
     message: str = "full",
     clock_age: int = 0,
+    back_m: np.ndarray | None = None,
 ) -> list[Report]:
     """Split one round's measurements into :class:`RangeReport` (or :class:`CompactReport`) chunks.
 
@@ -756,7 +783,11 @@ def encode_round(
         Compact only: 0 (default), or 1 .. 255 when ``ranges`` are residuals after the
         clocks' term predicted from the clock estimate of round ``round - clock_age``
         (every finite one in ``[0, COMPACT_RANGE_SPAN_M)``): every report carries it
-        (``SWARM_RANGE_COMPACT_CLOCKED``, 49 links, in transmitter order).
+        (``SWARM_RANGE_COMPACT_CLOCKED``, 48 links, in transmitter order).
+    back_m : ndarray, shape (L, L), optional
+        With ``clock_age``: ``back_m[rx, tx]`` makes link rx <- tx a pair link carrying the
+        reverse tx <- rx as ``ranges[rx, tx] + back_m[rx, tx]`` (NaN = none); a receiver's
+        pair links come first. The reverse itself must not be in ``ranges``.
 
     Returns
     -------
@@ -804,12 +835,20 @@ def encode_round(
             f"[0, {COMPACT_RANGE_SPAN_M:g}) m or inf; got {rng[i, j]!r}"
         )
     rx_idx, tx_idx = np.nonzero(measured)  # row-major: receivers in order, tx sorted
+    back_all = None
+    if back_m is not None:
+        if not age:
+            raise ProtocolError("encode_round: back_m (pair links) needs clock_age >= 1")
+        back = _check_matrix("back_m", back_m, (L, L))
+        back_all = back[rx_idx, tx_idx]
+        order = np.lexsort((tx_idx, np.isnan(back_all), rx_idx))  # per receiver: the pair links first
+        rx_idx, tx_idx, back_all = rx_idx[order], tx_idx[order], back_all[order]
     counts = np.bincount(rx_idx, minlength=L)
     tx_all = tx_idx.astype(np.uint16)
     rng_all, dop_all = rng[rx_idx, tx_idx], dop[rx_idx, tx_idx]
     snr_all, q_all = snr[rx_idx, tx_idx], qual[rx_idx, tx_idx]
     compact = message == "compact"
-    width = LINKS_PER_COMPACT if compact else LINKS_PER_REPORT
+    width = (LINKS_PER_COMPACT_CLOCKED if age else LINKS_PER_COMPACT) if compact else LINKS_PER_REPORT
     reports: list[Report] = []
     sorted_rows = _rows_to_sort(rng_all, counts, message).tolist()
     start = 0
@@ -828,6 +867,7 @@ def encode_round(
                 rep: Report = make_unchecked(
                     CompactReport, round=r, rx=rx, chunk=chunk, tx=tx_all[lo:hi], range_m=rng_all[lo:hi],
                     snr_db=snr_all[lo:hi], **({"clock_age": age} if age else {}),
+                    **({"back_m": back_all[lo:hi]} if back_all is not None else {}),
                 )
             else:
                 rep = make_unchecked(
@@ -1113,6 +1153,14 @@ def assemble(
         if rx.max() >= L or tx.max() >= L:
             bad = int(max(rx.max(), tx.max()))
             raise ProtocolError(f"assemble: UAV ids must be < num_uavs={L}; got id {bad}")
+        pair = [r for r in reports if getattr(r, "back_m", None) is not None]
+        if pair:  # pair links (SWARM_RANGE_COMPACT_CLOCKED): the reverse tx <- rx, before the direct links
+            for r in pair:
+                has = ~np.isnan(r.back_m)
+                back_tx = r.tx[has].astype(np.int64)
+                if back_tx.size and back_tx.max() >= L:
+                    raise ProtocolError(f"assemble: UAV ids must be < num_uavs={L}; got id {int(back_tx.max())}")
+                ranges[back_tx, r.rx] = r.range_m[has] + r.back_m[has]
         ranges[rx, tx] = np.concatenate([r.range_m for r in reports])
         snr[rx, tx] = np.concatenate([r.snr_db for r in reports])
         # compact reports carry no Doppler and no quality: NaN and 0, as for a missing link

@@ -22,7 +22,7 @@ Schema (section → keys; see the section classes for units, ranges and defaults
                     noise_figure_db, bandwidth_hz      (optional: present = on)
     [network]       packet_loss, burst_length, signing, assembly_timeout_s, link_rate_bps,
                     mtu_bytes, datagram_overhead_bytes, overflow
-    [reporting]     policy, k, by, budget_bytes, message, two_way_pairs
+    [reporting]     policy, k, by, budget_bytes, message
     [rounds]        count, period_s
     [localization]  method, refine, loss, clusters, min_cluster_size, completion,
                     range_sigma_m
@@ -84,7 +84,7 @@ from scenarios.fields import (
 from scenarios.reporting import BY as REPORTING_BY
 from scenarios.reporting import MESSAGES as REPORT_MESSAGES
 from scenarios.reporting import POLICIES as REPORTING_POLICIES
-from scenarios.reporting import REPORT_FORMATS, TWO_WAY_PAIRS
+from scenarios.reporting import REPORT_FORMATS
 from swarmloc.errors import ScenarioError, SwarmlocError, describe
 
 if TYPE_CHECKING:
@@ -448,12 +448,6 @@ class ReportingSpec(Section):
         The report message: ``"full"`` (``SWARM_RANGE_REPORT``, 24 links, 1 mm, Doppler),
         ``"compact"`` (``SWARM_RANGE_COMPACT``, 49 links, 3 cm, no Doppler) or ``"auto"``
         (default: full for ``all``, so today's scenarios are unchanged; compact otherwise).
-    two_way_pairs : int
-        ``budget`` with ``[clocks]`` not ideal and compact reports: in the rounds the relay
-        codes residuals of the station's clock estimate, each UAV's best pairs reported both
-        ways for the clock estimate, besides a spanning tree of such pairs; every other pair
-        one way (:func:`scenarios.reporting.clock_pairs`). A round without an estimate
-        (round 0) sends every pair both ways. >= 0 (0: the tree only); default 3.
     """
 
     SECTION: ClassVar[str] = "reporting"
@@ -462,7 +456,6 @@ class ReportingSpec(Section):
     by: str = one_of("range", REPORTING_BY)
     budget_bytes: int = int_field(100_000, lo=1)
     message: str = one_of("auto", ("auto", *REPORT_MESSAGES))
-    two_way_pairs: int = int_field(TWO_WAY_PAIRS, lo=0)
 
     def _validate(self) -> None:
         fmt = REPORT_FORMATS[self.report_message]

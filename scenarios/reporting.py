@@ -23,14 +23,13 @@ The relay measures every link in radio range (:class:`scenarios.air.RoundMeasure
     3. every other measured pair;
     4. the second direction of the pairs taken.
 
-    With the nodes' own clocks (``[clocks]`` not ideal) the clocks show only in the
-    difference of a pair's two directions, so a set of *clock pairs* goes first, both
-    directions together (:func:`clock_pairs`): a spanning tree of the pairs measured both
-    ways (every node's clock tied to every other's) and each UAV's ``two_way_pairs`` best
-    of them (a well-conditioned graph, not a chain of long paths). Every other pair then
-    follows the tiers above one way, as with ideal clocks: the station corrects it with the
-    clock estimate of the two-way pairs (``swarmapp/station/processor.py``), so it buys
-    geometry at half the bytes of a two-way pair.
+    With the nodes' own clocks (``[clocks]`` not ideal) and pseudo-ranges as measured
+    (round 0: the relay holds no clock estimate yet), a pair measured both ways is taken
+    with both directions or not at all: the clocks show only in the difference of a pair's
+    two directions, and the station must solve them from that round alone. Once the relay
+    codes residuals of the station's estimate (``SWARM_RANGE_COMPACT_CLOCKED``,
+    :data:`CLOCKED_FORMAT`), every pair is taken one way as with ideal clocks, and a link's
+    reverse rides in it at no cost (a *pair link*, ``swarmapp.swarm.node``).
 
     A link is taken if its bytes still fit: one link costs ``per_link`` bytes in a
     receiver's open packet, a new packet's overhead when it opens one. A pair's direction
@@ -72,11 +71,9 @@ __all__ = [
     "POLICIES",
     "REPORT_FORMATS",
     "SIGNATURE_BYTES",
-    "TWO_WAY_PAIRS",
     "GraphStats",
     "LinkReporter",
     "ReportFormat",
-    "clock_pairs",
     "graph_stats",
     "report_bytes",
     "select_budget",
@@ -90,9 +87,6 @@ BY = ("range", "snr")
 MESSAGES = ("full", "compact")
 #: Distinct neighbours a UAV needs in a generically rigid 3-D graph.
 MIN_RIGID_DEGREE = 4
-#: ``[reporting] two_way_pairs``' default: each UAV's best pairs reported both ways for the clocks
-#: (besides the spanning tree) when ``[clocks]`` is not ideal (docs/clocks.md, "L = 1000, live").
-TWO_WAY_PAIRS = 3
 #: MAVLink 2 header (10) and CRC (2) of every packet; the signature adds 13.
 FRAMING_BYTES = 12
 SIGNATURE_BYTES = 13
@@ -149,10 +143,11 @@ REPORT_FORMATS = {
 }
 
 
-#: ``SWARM_RANGE_COMPACT_CLOCKED``: ``SWARM_RANGE_COMPACT`` and a u8 clock_age before the links (49
-#: links from 0): a receiver's residuals after the clocks' predicted term, which the relay
-#: keeps within the span (docs/clocks.md).
-CLOCKED_FORMAT = ReportFormat(links_per_packet=49, fixed_bytes=10, per_link_bytes=5, span_m=65533.5 * 0.03, step_m=0.03)
+#: ``SWARM_RANGE_COMPACT_CLOCKED``: ``SWARM_RANGE_COMPACT`` and a u8 clock_age and a u8 pairs before
+#: the links (48 links from 0): a receiver's residuals after the clocks' predicted term, which
+#: the relay keeps within the span; a pair link carries its reverse in its SNR byte, free
+#: (docs/clocks.md).
+CLOCKED_FORMAT = ReportFormat(links_per_packet=48, fixed_bytes=11, per_link_bytes=5, span_m=65533.5 * 0.03, step_m=0.03)
 
 
 def _message_links(sorted_m: np.ndarray, fmt: ReportFormat) -> list[tuple[int, bool]]:
@@ -330,54 +325,6 @@ def _tree(mask: np.ndarray, pkey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return tree.row, tree.col
 
 
-#: ``clock_pairs(..., rotate=round)``: the keys' jitter, in standard deviations of the keys.
-ROTATION_JITTER = 0.5
-
-
-def clock_pairs(
-    ranges: np.ndarray, snr_db: np.ndarray, *, per_uav: int, by: str = "range", rotate: int | None = None,
-) -> np.ndarray:
-    """The pairs the budget reports both ways for the clocks ((L, L) bool, symmetric).
-
-    Of the pairs measured both ways: a minimum spanning forest (by the pair's key, as
-    :func:`select_budget`'s tier 0), so every clock is tied to every other of its
-    component, and each node's ``per_uav`` best pairs, so that the clock differences
-    are not read along long chains of pairs (a tree alone is a random walk of the pairs'
-    noise from node to node).
-
-    Parameters
-    ----------
-    ranges, snr_db : ndarray, shape (L, L)
-        The round's measured (pseudo-)ranges [m] (``inf`` = not measured) and SNR [dB].
-    per_uav : int
-        Best pairs per node besides the forest, >= 0.
-    by : {"range", "snr"}
-        What "best" means.
-    rotate : int, optional
-        A round number: the keys get a jitter of :data:`ROTATION_JITTER` of their spread,
-        drawn from a generator seeded with it, so that each round picks another forest
-        and other best pairs among the good ones. The clock filter accumulates rounds: the
-        union of many forests is a well-conditioned graph where one repeated forest stays
-        a chain of long paths. None (default): no jitter.
-    """
-    avail, key = _keys(ranges, snr_db, by)
-    both = avail & avail.T
-    out = np.zeros(both.shape, dtype=bool)
-    if not both.any():
-        return out
-    pkey = np.where(both, _pair_keys(avail, key), np.inf)
-    if rotate is not None:
-        spread = float(np.std(pkey[both])) or 1.0
-        noise = np.triu(np.random.default_rng(int(rotate)).standard_normal(pkey.shape), 1)
-        pkey = np.where(both, pkey + ROTATION_JITTER * spread * (noise + noise.T), np.inf)  # symmetric
-    row, col = _tree(both, pkey)
-    out[row, col] = out[col, row] = True
-    if per_uav > 0:
-        best = _best_k(pkey, per_uav)
-        out |= best | best.T
-    return out & both
-
-
 def select_budget(
     ranges: np.ndarray,
     snr_db: np.ndarray,
@@ -388,8 +335,6 @@ def select_budget(
     k: int,
     by: str = "range",
     two_way: bool = False,
-    two_way_pairs: int = TWO_WAY_PAIRS,
-    rotate: int | None = None,
 ) -> np.ndarray:
     """The links that fit ``budget_bytes`` of report packets, rigid first (module docstring).
 
@@ -408,13 +353,10 @@ def select_budget(
     by : {"range", "snr"}
         What "best" means.
     two_way : bool
-        The nodes' own clocks (``[clocks]`` not ideal): the :func:`clock_pairs` first, both
-        directions of each together; they are seen only in the difference of a pair's
-        two directions (docs/clocks.md). The other pairs follow one way, as without.
-    two_way_pairs : int
-        ``two_way`` only: each node's best pairs in the clock pairs, besides the tree.
-    rotate : int, optional
-        ``two_way`` only: :func:`clock_pairs`' rotation (the round number).
+        Take both directions of a pair measured both ways together (tiers 0-3), never one
+        alone: the nodes' own clocks (``[clocks]`` not ideal) with pseudo-ranges as
+        measured, seen only in the difference of a pair's two directions (docs/clocks.md).
+        Pairs measured one way only are still taken.
 
     Returns
     -------
@@ -428,12 +370,6 @@ def select_budget(
     if not avail.any():
         return chosen
     pi, pj = _pair_order(avail, key, k)
-    clock = np.zeros((L, L), dtype=bool)
-    if two_way:  # the clock pairs first, in budget order
-        clock = clock_pairs(ranges, snr_db, per_uav=two_way_pairs, by=by, rotate=rotate)
-        first = clock[pi, pj]
-        pi, pj = np.concatenate([pi[first], pi[~first]]), np.concatenate([pj[first], pj[~first]])
-    clock_l = clock.tolist()
     cap, per, fixed = fmt.links_per_packet, fmt.per_link_bytes, fmt.fixed_bytes
     if two_way and fmt.based_fixed_bytes:  # clocks: pseudo-ranges travel in based compact reports
         cap, fixed = fmt.based_links_per_packet, fmt.based_fixed_bytes
@@ -450,7 +386,7 @@ def select_budget(
         if left < per:
             break
         ij, ji = avail_l[i][j], avail_l[j][i]  # (rx = i, tx = j) and (rx = j, tx = i)
-        if clock_l[i][j]:  # a clock pair: both directions or neither
+        if two_way and ij and ji:  # both directions or neither
             both = cost(i) + cost(j)  # two receivers: each its own packet
             if both <= left:
                 chosen[i, j] = chosen[j, i] = True
@@ -527,58 +463,52 @@ class LinkReporter:
     signed : bool
         Whether the packets are signed (13 bytes each, counted in the budget).
     two_way : bool
-        ``budget`` only: the clock pairs both ways first (:func:`select_budget`); the
-        scenario's reporter sets it when its clocks are not ideal.
-    two_way_pairs : int
-        ``two_way`` only: each node's best pairs among them, besides the spanning tree, in
-        the rounds the relay codes residuals of a clock estimate (:meth:`select`).
+        ``budget`` only: both directions of a pair together in a round of pseudo-ranges as
+        measured (:meth:`select`, :func:`select_budget`); the scenario's reporter sets it
+        when its clocks are not ideal.
     """
 
     def __init__(
         self, *, policy: str, k: int, by: str, budget_bytes: int, message: str, signed: bool, two_way: bool = False,
-        two_way_pairs: int = TWO_WAY_PAIRS,
     ) -> None:
         self.policy, self.k, self.by = policy, int(k), by
         self.budget_bytes, self.message, self.signed = int(budget_bytes), message, bool(signed)
-        self.two_way, self.two_way_pairs = bool(two_way), int(two_way_pairs)
+        self.two_way = bool(two_way)
         self.fmt = REPORT_FORMATS[message]
         self.warned = False
 
     @classmethod
     def from_scenario(cls, scenario: object) -> LinkReporter:
-        """The reporter of ``scenario.reporting``, signed as ``scenario.network.signing``, with
-        clock pairs both ways when ``scenario.clocks`` are not ideal."""
+        """The reporter of ``scenario.reporting``, signed as ``scenario.network.signing``, both
+        directions of a pair together when ``scenario.clocks`` are not ideal (and the round's
+        pseudo-ranges are as measured)."""
         spec = scenario.reporting  # type: ignore[attr-defined]
         return cls(
             policy=spec.policy, k=spec.k, by=spec.by, budget_bytes=spec.budget_bytes,
             message=spec.report_message, signed=scenario.network.signing,  # type: ignore[attr-defined]
             two_way=scenario.clocks.model != "ideal",  # type: ignore[attr-defined]
-            two_way_pairs=spec.two_way_pairs,
         )
 
-    def select(
-        self, ranges: np.ndarray, snr_db: np.ndarray, *, clocked: bool = False, round_idx: int | None = None,
-    ) -> np.ndarray | None:
+    def select(self, ranges: np.ndarray, snr_db: np.ndarray, *, clocked: bool = False) -> np.ndarray | None:
         """The links to report this round ((L, L) bool, ``[rx, tx]``); ``None`` = all measured.
 
         ``clocked``: compact ``ranges`` are residuals after the clocks' predicted term (all
-        in the span), sent as ``SWARM_RANGE_COMPACT_CLOCKED`` (:data:`CLOCKED_FORMAT`); only
-        then does the budget send just the clock pairs both ways (``two_way_pairs``). A
-        round of pseudo-ranges as measured (the relay holds no usable estimate: round 0)
-        sends every pair both ways, since the station must solve its clocks from it alone.
-        ``round_idx`` rotates the clock pairs from round to round (:func:`clock_pairs`)."""
+        in the span), sent as ``SWARM_RANGE_COMPACT_CLOCKED`` (:data:`CLOCKED_FORMAT`): every
+        pair is taken one way, as with ideal clocks, and the relay adds each one's reverse
+        as a pair link at no cost (``swarmapp.swarm.node``). A round of pseudo-ranges as
+        measured (the relay holds no usable estimate: round 0) sends every pair both ways,
+        since the station must solve its clocks from it alone."""
         if self.policy == "all":
             return None
         if self.policy == "nearest":
             mask = select_nearest(ranges, snr_db, k=self.k, by=self.by)
         else:
-            fmt = CLOCKED_FORMAT if clocked and self.message == "compact" else self.fmt
+            clocked = clocked and self.message == "compact"
+            fmt = CLOCKED_FORMAT if clocked else self.fmt
             mask = select_budget(
                 ranges, snr_db, budget_bytes=self.budget_bytes, fmt=fmt, signed=self.signed,
-                k=self.k, by=self.by, two_way=self.two_way,
-                # without an estimate to code residuals with (round 0, or one too poor to predict
-                # this round), the station solves the clocks from this round alone: every pair both ways
-                two_way_pairs=self.two_way_pairs if clocked else ranges.shape[0], rotate=round_idx,
+                # clocked: a pair's reverse rides free in its link (a pair link), so every pair one way
+                k=self.k, by=self.by, two_way=self.two_way and not clocked,
             )
         if not self.warned:
             self._check_rigid(ranges, mask)

@@ -19,7 +19,7 @@ id      name                     direction                   max payload [B]
 61008   ``SWARM_CLOCK_ESTIMATE`` ground station -> swarm     235 (10 nodes)
 61009   ``SWARM_RANGE_COMPACT_   relay -> ground station     253 (48 links)
         BASED``
-61010   ``SWARM_RANGE_COMPACT_   relay -> ground station     255 (49 links)
+61010   ``SWARM_RANGE_COMPACT_   relay -> ground station     251 (48 links)
         CLOCKED``
 ======  =======================  ==========================  ===============
 

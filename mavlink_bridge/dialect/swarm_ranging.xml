@@ -9,8 +9,8 @@
   UAV ids are uint16 payload fields, independent of the MAVLink system id, so a swarm
   may have up to 65535 members (id 65535 is reserved as "no UAV").
 
-  Every custom payload is at most 255 bytes (the limit; 254 but for SWARM_RANGE_COMPACT_CLOCKED),
-  so a signed packet is at most 10 (header) + 255 + 2 (CRC) + 13 (signature) = 280 bytes.
+  Every custom payload is at most 254 bytes (limit 255), so a signed packet is at most
+  10 (header) + 254 + 2 (CRC) + 13 (signature) = 279 bytes.
 
   Ranges are one-way pseudo-ranges: without a common clock (issue 15) a range is the
   distance plus c (offset_rx - offset_tx), negative or far beyond the distance (1 us =
@@ -136,13 +136,14 @@
       <field type="uint8_t[240]" name="links">count packed links of 5 bytes each, little-endian, link k at bytes 5k .. 5k+4: tx (uint16: id of the transmitting UAV, != rx, unique within the message); range (uint16 code_k: one-way range above range_base in steps of 0.03 m, round to nearest, so codes 0 .. 65533 span range_base + 0 .. 1965.99 m with an error of at most 0.015 m; 65534: beyond the span, 1966.005 m or more above the base (saturated: the receiver decodes it as missing); 65535: link heard but no valid range (missing)); snr (int8: post-detection SNR in steps of 0.5 dB, as in SWARM_RANGE_REPORT: -128 unknown, +127 / -127 out of range). A byte array rather than three arrays so that MAVLink 2 trims the unused tail: a message of n links has a payload of at most 13 + 5 n bytes.</field>
     </message>
     <message id="61010" name="SWARM_RANGE_COMPACT_CLOCKED">
-      <description>Relay to ground station: SWARM_RANGE_COMPACT whose ranges are one-way pseudo-ranges minus the clocks' term predicted from the station's SWARM_CLOCK_ESTIMATE of round (round - clock_age), every node's offset carried with its skew from that estimate's time_usec to this round's start (round times [rounds].period_s): link k's pseudo-range is 0.03 code_k + c (a_rx - a_tx + (skew_rx - skew_tx) t_tx) m, a = offset + skew (t_round - t_estimate), t_tx the transmitter's slot in the round, with the estimate's values as decoded from the wire (issue 15: free-running clocks drift apart by 150 m of pseudo-range a second, which would split SWARM_RANGE_COMPACT_BASED reports; the residual is the distance plus the estimate's error). The station adds back the same prediction. Up to 49 links; chunks numbered with the receiver's other compact reports (one numbering).</description>
+      <description>Relay to ground station: SWARM_RANGE_COMPACT whose ranges are one-way pseudo-ranges minus the clocks' term predicted from the station's SWARM_CLOCK_ESTIMATE of round (round - clock_age), every node's offset carried with its skew from that estimate's time_usec to this round's start (round times [rounds].period_s): link k's pseudo-range is 0.03 code_k + c (a_rx - a_tx + (skew_rx - skew_tx) t_tx) m, a = offset + skew (t_round - t_estimate), t_tx the transmitter's slot in the round, with the estimate's values as decoded from the wire (issue 15: free-running clocks drift apart by 150 m of pseudo-range a second, which would split SWARM_RANGE_COMPACT_BASED reports; the residual is the distance plus the estimate's error). The station adds back the same prediction. Up to 48 links; chunks numbered with the receiver's other compact reports (one numbering).</description>
       <field type="uint32_t" name="round">Polling round number.</field>
       <field type="uint16_t" name="rx">Id of the receiving UAV.</field>
       <field type="uint16_t" name="chunk">Index of this message among the compact reports of receiver rx in this round (0-based).</field>
       <field type="uint8_t" name="count">Number of valid links in "links" (1 .. 49).</field>
       <field type="uint8_t" name="clock_age">Rounds between the SWARM_CLOCK_ESTIMATE whose prediction was removed and this round (1 .. 255; 0 is invalid: a receiver without an estimate sends SWARM_RANGE_COMPACT or SWARM_RANGE_COMPACT_BASED).</field>
-      <field type="uint8_t[245]" name="links">count packed links of 5 bytes each, little-endian, as in SWARM_RANGE_COMPACT: tx (uint16); range (uint16 code_k: the residual in steps of 0.03 m over 0 .. 1965.99 m, 65534 beyond the span (decoded as missing), 65535 missing); snr (int8, 0.5 dB steps). A message of n links has a payload of at most 10 + 5 n bytes.</field>
+      <field type="uint8_t" name="pairs">The first "pairs" links (0 .. count) are pair links: the pair was measured both ways, and the reverse link (tx hearing rx) rides in this one's last byte instead of the SNR (so it costs no bytes and the station sees the pair's two-way difference, which carries the clocks).</field>
+      <field type="uint8_t[240]" name="links">count packed links of 5 bytes each, little-endian, as in SWARM_RANGE_COMPACT: tx (uint16); range (uint16 code_k: the residual in steps of 0.03 m over 0 .. 1965.99 m, 65534 beyond the span (decoded as missing), 65535 missing); then, for the first "pairs" links, back (int8: the reverse link's residual minus this link's in steps of 0.05 m, -127 .. 127, so the reverse is range + 0.05 back; -128: none), else snr (int8, 0.5 dB steps). A message of n links has a payload of at most 11 + 5 n bytes.</field>
     </message>
   </messages>
 </mavlink>

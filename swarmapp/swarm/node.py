@@ -197,12 +197,13 @@ class SwarmNode:
         if self.clock_table is not None:  # compact reports of residuals (SWARM_RANGE_COMPACT_CLOCKED)
             slots = slot_times(round_idx, len(pos), frame_seconds(self.scenario)) if timed else np.zeros(len(pos))
             age, ranges = self.clock_table.residuals(round_idx, t_round, slots, ranges)
-        chosen = self.reporter.select(ranges, meas.snr_db, clocked=age > 0, round_idx=round_idx)  # None: all measured
+        chosen = self.reporter.select(ranges, meas.snr_db, clocked=age > 0)  # None: every measured link
+        back = _pair_backs(ranges, chosen) if age else None  # residuals: each chosen link's reverse, free
         if chosen is not None:
             ranges = np.where(chosen, ranges, np.inf)
         reports = messages.encode_round(
             round_idx, ranges, meas.doppler_hz, meas.snr_db, meas.quality.astype(np.uint8),
-            message=self.reporter.message, **({"clock_age": age} if age else {}),
+            message=self.reporter.message, **({"clock_age": age, "back_m": back} if age else {}),
         )
         truth: list[Any] = messages.encode_truth(round_idx, pos, vel, t_round)
         if self.clocks is not None:  # the true clocks at the round's start, for scoring only
@@ -284,6 +285,21 @@ class RelayClocks:
         out = np.where(inside, resid, np.inf)
         np.fill_diagonal(out, np.diag(ranges))
         return round_idx - est_round, out
+
+
+def _pair_backs(residuals: np.ndarray, chosen: np.ndarray | None) -> np.ndarray:
+    """(L, L) ``[rx, tx]``: for each chosen link whose reverse was measured and not chosen, the
+    reverse's residual minus its own (NaN: none), within what a pair link carries
+    (``messages.PAIR_BACK_MAX_M``; a larger one, the estimate or the motion off by metres, is
+    not carried). The station then has the pair both ways: its two-way difference shows the
+    clocks, and the pair's mean halves the noise."""
+    sel = np.isfinite(residuals) if chosen is None else chosen & np.isfinite(residuals)
+    np.fill_diagonal(sel, False)
+    rev = residuals.T
+    with np.errstate(invalid="ignore"):
+        back = rev - residuals
+        ok = sel & ~sel.T & np.isfinite(rev) & (np.abs(back) <= messages.PAIR_BACK_MAX_M)
+    return np.where(ok, back, np.nan)
 
 
 nodes_run: list[SwarmNode] = []

@@ -25,9 +25,9 @@ def test_clocked_reports_round_trip_through_ours_and_pymavlink(rng, mavmod, key)
     r = _residuals(rng)
     reps = messages.encode_round(9, r, None, np.full(r.shape, 12.0), message="compact", clock_age=3)
     assert all(rep.clock_age == 3 for rep in reps)
-    assert max(len(rep.tx) for rep in reps) <= messages.LINKS_PER_COMPACT  # 49 a message, from 0: no split
+    assert max(len(rep.tx) for rep in reps) <= messages.LINKS_PER_COMPACT_CLOCKED  # 48 a message, from 0: no split
     packets = framing.PacketEncoder(system_id=1, component_id=191, key=key).encode(reps)
-    assert max(len(p) for p in packets) <= 10 + 255 + 2 + 13
+    assert max(len(p) for p in packets) <= 10 + 251 + 2 + 13
     ours = framing.PacketDecoder(key=key).feed_many(packets)
     parser = mavmod.MAVLink(None)
     theirs = [codec.from_mavlink(m) for p in packets for m in parser.parse_buffer(p) or []]
@@ -43,6 +43,47 @@ def test_clocked_reports_round_trip_through_ours_and_pymavlink(rng, mavmod, key)
 
     age = _clock_ages(ours, r.shape[0])
     assert age is not None and np.array_equal(age > 0, np.isfinite(asm) & ~np.eye(r.shape[0], dtype=bool))
+
+
+def _pairs(rng, L=40):
+    """Residuals measured both ways, each pair sent one way with its reverse as a pair link."""
+    r = _residuals(rng, L)
+    r = np.where(np.isfinite(r) & np.isfinite(r.T), r, np.inf)
+    upper = np.triu(np.isfinite(r), 1)
+    back = np.full(r.shape, np.nan)
+    diff = rng.uniform(-6.3, 6.3, r.shape)
+    r.T[upper] = r[upper] + diff[upper]  # the reverse: within what a pair link carries
+    back[upper] = diff[upper]
+    sent = np.where(upper | np.eye(L, dtype=bool), r, np.inf)
+    return r, sent, back
+
+
+def test_pair_links_carry_the_reverse_in_the_snr_byte(rng, mavmod, key):
+    full, sent, back = _pairs(rng)
+    reps = messages.encode_round(9, sent, None, np.full(sent.shape, 12.0), message="compact", clock_age=2, back_m=back)
+    for rep in reps:  # the pair links first
+        has = ~np.isnan(rep.back_m)
+        assert has.any() and not np.any(has[1:] & ~has[:-1])
+    packets = framing.PacketEncoder(system_id=1, component_id=191, key=key).encode(reps)
+    parser = mavmod.MAVLink(None)
+    theirs = [codec.from_mavlink(m) for p in packets for m in parser.parse_buffer(p) or []]
+    ours = framing.PacketDecoder(key=key).feed_many(packets)
+    for back_msgs in (ours, theirs):
+        L = sent.shape[0]
+        ranges = messages.assemble(back_msgs, L)[0]
+        fin = np.isfinite(full) & ~np.eye(L, dtype=bool)
+        assert np.array_equal(np.isfinite(ranges) & ~np.eye(L, dtype=bool), fin)  # both directions arrived
+        # the direct link to 1.5 cm, its reverse to 1.5 cm + 2.5 cm (the back's 5 cm step)
+        assert np.abs(ranges[fin] - full[fin]).max() <= messages.COMPACT_RANGE_STEP_M / 2 + messages.PAIR_BACK_STEP_M / 2 + 1e-9
+        assert all(np.isnan(m.snr_db[~np.isnan(m.back_m)]).all() for m in back_msgs if m.back_m is not None)
+    with pytest.raises(ProtocolError, match="back_m"):
+        messages.CompactReport(round=1, rx=0, tx=np.array([1, 2]), range_m=np.array([5.0, 6.0]), snr_db=np.zeros(2),
+                               clock_age=1, back_m=np.array([np.nan, 1.0]))  # a pair link after a single one
+    with pytest.raises(ProtocolError, match="back_m"):
+        messages.CompactReport(round=1, rx=0, tx=np.array([1]), range_m=np.array([5.0]), snr_db=np.zeros(1),
+                               clock_age=1, back_m=np.array([7.0]))  # beyond the int8's 6.35 m
+    with pytest.raises(ProtocolError, match="back_m"):
+        messages.encode_round(1, sent, message="compact", back_m=back)  # pair links need clock_age
 
 
 def test_without_clock_age_the_compact_packets_are_unchanged(rng, key):
@@ -110,10 +151,10 @@ int main(void) {
         if (msg.msgid != MAVLINK_MSG_ID_SWARM_RANGE_COMPACT_CLOCKED) continue;
         mavlink_swarm_range_compact_clocked_t c;
         mavlink_msg_swarm_range_compact_clocked_decode(&msg, &c);
-        printf("K %u %u %u %u", c.rx, c.chunk, c.count, c.clock_age);
+        printf("K %u %u %u %u %u", c.rx, c.chunk, c.count, c.clock_age, c.pairs);
         for (int k = 0; k < c.count; k++) {
             const uint8_t *l = c.links + 5 * k;
-            printf(" %u:%u", l[0] | (l[1] << 8), l[2] | (l[3] << 8));
+            printf(" %u:%u:%d", l[0] | (l[1] << 8), l[2] | (l[3] << 8), (int)(int8_t)l[4]);
         }
         printf("\n");
         mavlink_msg_swarm_range_compact_clocked_encode(7, 3, &out, &c);
@@ -132,7 +173,8 @@ int main(void) {
 @pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
 def test_the_c_library_reads_and_writes_clocked_reports(c_program, rng, key):
     prog = c_program(C_PROGRAM)
-    reps = messages.encode_round(5, _residuals(rng, 40), message="compact", clock_age=7)[:4]
+    _, sent, back = _pairs(rng)
+    reps = messages.encode_round(5, sent, message="compact", clock_age=7, back_m=back)[:4]
     packets = framing.PacketEncoder(system_id=1, component_id=191, key=key).encode(reps)
     run = subprocess.run([str(prog)], input=b"".join(packets), capture_output=True, timeout=30)
     assert run.returncode == 0, run.stderr
@@ -141,11 +183,15 @@ def test_the_c_library_reads_and_writes_clocked_reports(c_program, rng, key):
     back = [bytes.fromhex(ln[2:]) for ln in lines if ln.startswith("P ")]
     assert len(fields) == len(back) == len(reps)
     for f, rep in zip(fields, reps, strict=True):
-        assert (int(f[1]), int(f[2]), int(f[3]), int(f[4])) == (rep.rx, rep.chunk, len(rep.tx), 7)
-        links = np.array([[int(v) for v in x.split(":")] for x in f[5:]])
+        pairs = int(np.count_nonzero(~np.isnan(rep.back_m)))
+        assert (int(f[1]), int(f[2]), int(f[3]), int(f[4]), int(f[5])) == (rep.rx, rep.chunk, len(rep.tx), 7, pairs)
+        links = np.array([[int(v) for v in x.split(":")] for x in f[6:]])
         assert links[:, 0].tolist() == rep.tx.tolist()
         np.testing.assert_allclose(links[:, 1] * STEP, rep.range_m, atol=STEP / 2 + 1e-9, rtol=0)
+        np.testing.assert_allclose(links[:pairs, 2] * messages.PAIR_BACK_STEP_M, rep.back_m[:pairs],
+                                   atol=messages.PAIR_BACK_STEP_M / 2 + 1e-9, rtol=0)
     ours = framing.PacketDecoder().feed_many(back)
     for a, b in zip(ours, reps, strict=True):
         assert a.clock_age == 7 and np.array_equal(a.tx, b.tx)
         assert np.abs(a.range_m - b.range_m).max() <= STEP / 2 + 1e-9
+        assert np.array_equal(np.isnan(a.back_m), np.isnan(b.back_m))

@@ -222,13 +222,12 @@ def test_the_budget_fits_the_real_packets_of_pseudo_ranges(rng, key):
         assert budget - 60 < sum(len(p) for p in packets) <= budget
 
 
-def test_with_clocks_and_no_estimate_the_budget_takes_every_pair_both_ways(rng):
+def test_with_clocks_and_no_estimate_the_budget_takes_pairs_both_ways(rng):
     pseudo, snr = _pseudo_round(rng, L=120)
     measured = np.isfinite(pseudo) & ~np.eye(len(pseudo), dtype=bool)
     fmt = REPORT_FORMATS["compact"]
     one = reporting.select_budget(pseudo, snr, budget_bytes=7_000, fmt=fmt, signed=True, k=8)
-    two = reporting.select_budget(pseudo, snr, budget_bytes=7_000, fmt=fmt, signed=True, k=8, two_way=True,
-                                  two_way_pairs=len(pseudo))
+    two = reporting.select_budget(pseudo, snr, budget_bytes=7_000, fmt=fmt, signed=True, k=8, two_way=True)
     both_measured = measured & measured.T
     assert (one & one.T).sum() < 0.1 * one.sum()  # without clocks: one direction first
     assert np.array_equal(two[both_measured], two.T[both_measured])  # with them: both, or neither
@@ -237,39 +236,20 @@ def test_with_clocks_and_no_estimate_the_budget_takes_every_pair_both_ways(rng):
     assert graph_stats(two).components == 1
     sc = scenario_from_dict({"reporting": {"policy": "budget"}, "clocks": {"model": "tcxo"}})
     assert LinkReporter.from_scenario(sc).two_way and not LinkReporter.from_scenario(scenario_from_dict({})).two_way
-    # the relay without an estimate (clocked=False) selects exactly this; with one, the clock pairs only
+    # the relay without an estimate selects exactly this
     rep = LinkReporter.from_scenario(sc)
     assert np.array_equal(rep.select(pseudo, snr), reporting.select_budget(
-        pseudo, snr, budget_bytes=rep.budget_bytes, fmt=fmt, signed=True, k=8, two_way=True, two_way_pairs=len(pseudo)))
+        pseudo, snr, budget_bytes=rep.budget_bytes, fmt=fmt, signed=True, k=8, two_way=True))
 
 
-@pytest.mark.parametrize("per_uav", [0, 3])
-def test_with_an_estimate_only_the_clock_pairs_go_both_ways(per_uav, rng):
-    ranges, snr = _radio_round(rng, L=120)
-    measured = np.isfinite(ranges) & ~np.eye(len(ranges), dtype=bool)
+def test_with_an_estimate_every_pair_goes_one_way_in_clocked_packets(rng, key):
+    ranges, snr = _radio_round(rng, L=120)  # residuals: about the distances, all in the span
+    sc = scenario_from_dict({"reporting": {"policy": "budget", "budget_bytes": 9_000}, "clocks": {"model": "tcxo"}})
+    rep = LinkReporter.from_scenario(sc)
     fmt = reporting.CLOCKED_FORMAT
-    clock = reporting.clock_pairs(ranges, snr, per_uav=per_uav)
-    assert np.array_equal(clock, clock.T) and not (clock & ~(measured & measured.T)).any()
-    assert graph_stats(clock).components == graph_stats(measured & measured.T).components == 1  # spans the swarm
-    deg = clock.sum(axis=1)
-    assert deg.min() >= min(per_uav, 1) and (per_uav == 0 or deg.min() >= per_uav)
-    if per_uav == 0:
-        assert clock.sum() // 2 == len(ranges) - 1  # the spanning tree alone
-    budget = 9_000  # tight: the one-way pairs of tiers 1-3 do not all fit, so tier 4 is not reached
-    mask = reporting.select_budget(ranges, snr, budget_bytes=budget, fmt=fmt, signed=True, k=8, two_way=True,
-                                   two_way_pairs=per_uav)
-    assert report_bytes(mask, fmt, signed=True, ranges=ranges) <= budget
-    assert np.array_equal(mask & mask.T, clock)  # both ways: the clock pairs, every one of them
-    ideal = reporting.select_budget(ranges, snr, budget_bytes=budget, fmt=fmt, signed=True, k=8)
-    # the rest one way: about as many distinct pairs as the ideal budget's, less the clock pairs' second
-    # directions (a few % more or less: which receivers open a packet changes with the order)
-    pairs, pairs_ideal = graph_stats(mask).pairs, graph_stats(ideal).pairs
-    assert pairs_ideal - clock.sum() // 2 - 0.03 * pairs_ideal <= pairs < pairs_ideal
-    assert graph_stats(mask).min_degree >= reporting.MIN_RIGID_DEGREE
-
-
-def test_two_way_pairs_is_checked_with_one_line():
-    with pytest.raises(ScenarioError, match=r"\[reporting\]\.two_way_pairs must be an int >= 0; got -1") as info:
-        scenario_from_dict({"reporting": {"two_way_pairs": -1}})
-    assert "\n" not in str(info.value)
-    assert scenario_from_dict({}).reporting.two_way_pairs == reporting.TWO_WAY_PAIRS
+    mask = rep.select(ranges, snr, clocked=True)
+    assert np.array_equal(mask, reporting.select_budget(ranges, snr, budget_bytes=9_000, fmt=fmt, signed=True, k=8))
+    assert (mask & mask.T).sum() < 0.1 * mask.sum()  # one direction: the reverse rides free as a pair link
+    reps = messages.encode_round(3, np.where(mask, ranges, np.inf), None, snr, message="compact", clock_age=1)
+    packets = framing.PacketEncoder(system_id=1, component_id=1, key=key).encode(reps)
+    assert report_bytes(mask, fmt, signed=True) == sum(len(p) for p in packets) <= 9_000
