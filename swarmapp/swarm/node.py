@@ -198,7 +198,16 @@ class SwarmNode:
             slots = slot_times(round_idx, len(pos), frame_seconds(self.scenario)) if timed else np.zeros(len(pos))
             age, ranges = self.clock_table.residuals(round_idx, t_round, slots, ranges)
         chosen = self.reporter.select(ranges, meas.snr_db, clocked=age > 0)  # None: every measured link
-        back = _pair_backs(ranges, chosen) if age else None  # residuals: each chosen link's reverse, free
+        back = None
+        if age:  # residuals: each chosen link's reverse rides in it, free (a pair link)
+            back, too_far = _pair_backs(ranges, chosen)
+            if too_far > RelayClocks.MAX_OUTSIDE * max(int(np.count_nonzero(~np.isnan(back))) + too_far, 1):
+                # the estimate is too far off for the pair links (round 1 after round 0's skews, 0.1 ppm:
+                # 30 m a second): dropping those reverses would bias the clock solve toward the estimate
+                log.info("swarm: round %d: %d pair links beyond their %g m; sent as measured", round_idx, too_far,
+                         messages.PAIR_BACK_MAX_M)
+                age, back, ranges = 0, None, meas.ranges
+                chosen = self.reporter.select(ranges, meas.snr_db)
         if chosen is not None:
             ranges = np.where(chosen, ranges, np.inf)
         reports = messages.encode_round(
@@ -287,19 +296,20 @@ class RelayClocks:
         return round_idx - est_round, out
 
 
-def _pair_backs(residuals: np.ndarray, chosen: np.ndarray | None) -> np.ndarray:
-    """(L, L) ``[rx, tx]``: for each chosen link whose reverse was measured and not chosen, the
-    reverse's residual minus its own (NaN: none), within what a pair link carries
-    (``messages.PAIR_BACK_MAX_M``; a larger one, the estimate or the motion off by metres, is
-    not carried). The station then has the pair both ways: its two-way difference shows the
-    clocks, and the pair's mean halves the noise."""
+def _pair_backs(residuals: np.ndarray, chosen: np.ndarray | None) -> tuple[np.ndarray, int]:
+    """``(back, too_far)``: (L, L) ``[rx, tx]``, for each chosen link whose reverse was measured
+    and not chosen, the reverse's residual minus its own (NaN: none), within what a pair link
+    carries (``messages.PAIR_BACK_MAX_M``); and how many reverses lay beyond it (the estimate
+    or the motion off by metres: not carried). The station then has the pair both ways: its
+    two-way difference shows the clocks, and the pair's mean halves the noise."""
     sel = np.isfinite(residuals) if chosen is None else chosen & np.isfinite(residuals)
     np.fill_diagonal(sel, False)
     rev = residuals.T
     with np.errstate(invalid="ignore"):
         back = rev - residuals
-        ok = sel & ~sel.T & np.isfinite(rev) & (np.abs(back) <= messages.PAIR_BACK_MAX_M)
-    return np.where(ok, back, np.nan)
+        has = sel & ~sel.T & np.isfinite(rev)
+        ok = has & (np.abs(back) <= messages.PAIR_BACK_MAX_M)
+    return np.where(ok, back, np.nan), int(np.count_nonzero(has & ~ok))
 
 
 nodes_run: list[SwarmNode] = []

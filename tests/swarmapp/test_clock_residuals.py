@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from localization.clocks import predicted_clock_bias_m
 from mavlink_bridge import codec, framing, messages
@@ -142,3 +143,15 @@ def test_a_live_polled_run_with_drifting_clocks_sends_residuals_and_localizes(tm
     for a, b in zip(rounds, json.loads(replayed.read_text())["rounds"], strict=True):
         np.testing.assert_allclose(np.array(b["positions"]), np.array(a["positions"]), atol=1e-9)
         assert b["clock_offset_error_ns"] == a["clock_offset_error_ns"]
+
+
+def test_pair_links_carry_the_reverses_within_their_reach_and_count_the_rest():
+    from swarmapp.swarm.node import _pair_backs
+
+    r = np.array([[0.0, 100.0, 50.0], [103.0, 0.0, np.inf], [80.0, 20.0, 0.0]])
+    chosen = np.array([[False, True, True], [False, False, False], [False, True, False]])
+    back, too_far = _pair_backs(r, chosen)
+    assert back[0, 1] == pytest.approx(3.0)  # 1 <- 0 rides in 0 <- 1
+    assert np.isnan(back[0, 2]) and too_far == 1  # 2 <- 0 is 30 m off 0 <- 2: beyond the int8's 6.35 m
+    assert np.isnan(back[2, 1])  # 1 <- 2 was not measured
+    assert np.isnan(back[1]).all() and np.isnan(np.diag(back)).all()
