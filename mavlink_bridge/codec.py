@@ -561,7 +561,10 @@ def _decode_compact(rec: np.ndarray, *, based: bool = False, clocked: bool = Fal
     bad_header = checks["count"] | checks["rx"] | checks["tx"] | checks["self"] | checks["dup"]
     age = rec["clock_age"].astype(np.int64) if clocked else np.zeros(n, dtype=np.int64)
     pairs = rec["pairs"].astype(np.int64) if clocked else np.zeros(n, dtype=np.int64)
-    bad_age = ((age < 1) | (pairs > count)) if clocked else np.zeros(n, dtype=bool)
+    bad_age = np.zeros(n, dtype=bool)
+    if clocked:  # the first `pairs` links carry a back code in -127 .. 127 (-128 is invalid)
+        in_pairs = np.arange(width)[None, :] < pairs[:, None]
+        bad_age = (age < 1) | (pairs > count) | np.any(in_pairs & (links["snr"] == -128), axis=1)
     bad_header = bad_header | bad_age
     base = rec["range_base"].astype(np.int64) if based else np.zeros(n, dtype=np.int64)
     bad_base = np.abs(base) > _RANGE_MAX_MM
@@ -577,7 +580,7 @@ def _decode_compact(rec: np.ndarray, *, based: bool = False, clocked: bool = Fal
     if clocked:  # the first `pairs` links carry the reverse's back in their SNR byte
         is_pair = np.arange(width)[None, :] < pairs[:, None]
         code_b = links["snr"].astype(np.int64)
-        back = np.where(is_pair & (code_b != -128), code_b * PAIR_BACK_STEP_M, np.nan)
+        back = np.where(is_pair, code_b * PAIR_BACK_STEP_M, np.nan)
         snr = np.where(is_pair, np.nan, snr)
         flat_back = back.ravel()
     flat_tx = np.array(links["tx"]).ravel()
@@ -590,7 +593,9 @@ def _decode_compact(rec: np.ndarray, *, based: bool = False, clocked: bool = Fal
         if bad_list[i]:
             out.append(
                 (_error(name, "clock_age", f"must be an int in [1, 255] (the clock estimate's age); got {int(age[i])}")
-                 if age[i] < 1 else _error(name, "pairs", f"must be <= count {counts[i]}; got {int(pairs[i])}"))
+                 if age[i] < 1 else _error(name, "pairs", f"must be <= count {counts[i]}; got {int(pairs[i])}")
+                 if pairs[i] > counts[i] else _error(
+                     name, "links", f"pair links' back codes must be in [-127, 127]; got -128 in the first {int(pairs[i])}"))
                 if bad_age[i] else _report_error(name, width, i, counts, rxs, flat_tx, checks)
                 if bad_header[i] else _base_error(name, int(base[i]))
                 if bad_base[i] else _error(

@@ -296,33 +296,23 @@ def select_nearest(ranges: np.ndarray, snr_db: np.ndarray, *, k: int, by: str = 
 def _pair_order(avail: np.ndarray, key: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Pairs (i < j) of the measured graph in budget order (module docstring, tiers 0-3)."""
     pair_avail = avail | avail.T
-    pkey = _pair_keys(avail, key)
-    tree_row, tree_col = _tree(pair_avail, pkey)
+    # A pair's key is the mean of its measured directions: the better of two noisy ranges
+    # would prefer, at every tier's margin, the pairs whose noise happens to be negative.
+    both = avail & avail.T
+    pkey = np.where(both, 0.5 * (np.where(both, key, 0.0) + np.where(both, key.T, 0.0)), np.minimum(key, key.T))
+    tree_w = pkey - np.nanmin(np.where(pair_avail, pkey, np.inf)) + 1.0  # > 0 for csgraph
+    tree = minimum_spanning_tree(coo_matrix(np.where(pair_avail, tree_w, 0.0))).tocoo()
     tier = np.full(key.shape, 4, dtype=np.int8)
     tier[pair_avail] = 3
     best_k = _best_k(np.where(pair_avail, pkey, np.inf), k)
     tier[best_k | best_k.T] = 2
     best_4 = _best_k(np.where(pair_avail, pkey, np.inf), MIN_RIGID_DEGREE)
     tier[best_4 | best_4.T] = 1
-    tier[tree_row, tree_col] = 0
-    tier[tree_col, tree_row] = 0
+    tier[tree.row, tree.col] = 0
+    tier[tree.col, tree.row] = 0
     i, j = np.nonzero(np.triu(pair_avail, 1))
     order = np.lexsort((pkey[i, j], tier[i, j]))
     return i[order], j[order]
-
-
-def _pair_keys(avail: np.ndarray, key: np.ndarray) -> np.ndarray:
-    """Each pair's key, (L, L) symmetric: the mean of its measured directions (the better of
-    two noisy ranges would prefer, at every tier's margin, the pairs whose noise is negative)."""
-    both = avail & avail.T
-    return np.where(both, 0.5 * (np.where(both, key, 0.0) + np.where(both, key.T, 0.0)), np.minimum(key, key.T))
-
-
-def _tree(mask: np.ndarray, pkey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(row, col) of a minimum spanning forest of the pairs ``mask`` weighted by ``pkey``."""
-    w = pkey - np.nanmin(np.where(mask, pkey, np.inf)) + 1.0  # > 0 for csgraph
-    tree = minimum_spanning_tree(coo_matrix(np.where(mask, w, 0.0))).tocoo()
-    return tree.row, tree.col
 
 
 def select_budget(
