@@ -10,8 +10,10 @@ class                     MAVLink message           fields
                                                     doppler_hz (n,), snr_db (n,), quality (n,),
                                                     chunk; 1 <= n <= 24
 :class:`CompactReport`    ``SWARM_RANGE_COMPACT``   round, rx, tx (n,), range_m (n,), snr_db (n,),
-                          (``_BASED`` for           chunk; 1 <= n <= 49 (3 cm, 0 .. 1966 m; based:
-                          pseudo-ranges)            n <= 48, 1966 m above the message's base)
+                          (``_BASED`` for           chunk, clock_age; 1 <= n <= 49 (3 cm, 0 .. 1966 m;
+                          pseudo-ranges,            based: n <= 48, 1966 m above the message's base;
+                          ``_CLOCKED`` for          clocked, clock_age >= 1: ranges minus the clocks'
+                          residuals)                predicted term, 0 .. 1966 m)
 :class:`RoundEnd`         ``SWARM_ROUND_END``       round, num_uavs, reports_sent, links_sent,
                                                     truth_sent, sim_time_s
 :class:`Truth`            ``SWARM_TRUTH_SIM_ONLY``  round, ids (n,), positions (n, 3),
@@ -64,14 +66,18 @@ __all__ = [
     "CUSTOM_TYPES",
     "LINKS_PER_COMPACT",
     "LINKS_PER_COMPACT_BASED",
+    "LINKS_PER_COMPACT_CLOCKED",
     "LINKS_PER_REPORT",
     "MAV_STATE_ACTIVE",
     "MAV_STATE_POWEROFF",
+    "MAX_CLOCK_AGE",
     "MAX_RANGE_M",
     "MAX_ROUND",
     "MAX_UAV_ID",
     "NAV_STATUS",
     "NO_UAV",
+    "PAIR_BACK_MAX_M",
+    "PAIR_BACK_STEP_M",
     "REPORT_KINDS",
     "UAVS_PER_BARO",
     "UAVS_PER_CLOCK_ESTIMATE",
@@ -91,6 +97,7 @@ __all__ = [
     "RoundEnd",
     "Truth",
     "assemble",
+    "clock_estimate_arrays",
     "encode_baro",
     "encode_clock_estimate",
     "encode_clock_truth",
@@ -109,6 +116,15 @@ LINKS_PER_COMPACT = 49
 #: Links carried by one SWARM_RANGE_COMPACT_BASED (240 bytes of links beside its 4-byte
 #: ``range_base``): the compact report of pseudo-ranges.
 LINKS_PER_COMPACT_BASED = 48
+#: Largest ``CompactReport.clock_age`` (uint8): rounds back to the clock estimate a
+#: ``SWARM_RANGE_COMPACT_CLOCKED`` names.
+MAX_CLOCK_AGE = 255
+#: Links carried by one SWARM_RANGE_COMPACT_CLOCKED (240 bytes of links beside its clock_age and pairs).
+LINKS_PER_COMPACT_CLOCKED = 48
+#: Step [m] of a pair link's ``back`` (int8, -127 .. 127; SWARM_RANGE_COMPACT_CLOCKED).
+PAIR_BACK_STEP_M = 0.05
+#: Largest |back| a pair link carries [m].
+PAIR_BACK_MAX_M = 127 * PAIR_BACK_STEP_M
 #: Range step of SWARM_RANGE_COMPACT [m]: the quantization error is at most half of it.
 COMPACT_RANGE_STEP_M = 0.03
 #: Ranges up to this [m] above the message's base fit SWARM_RANGE_COMPACT (codes 0 .. 65533,
@@ -360,6 +376,16 @@ class CompactReport:
         Post-detection SNR [dB]; NaN = unknown, +-inf = beyond +-63.25 dB.
     chunk : int
         Index of this report among receiver ``rx``'s compact reports of the round (uint16).
+    clock_age : int
+        0 (default): ``range_m`` are the measured (pseudo-)ranges. 1 .. 255: they are the
+        residuals after the clocks' term predicted from the station's clock estimate of
+        round ``round - clock_age`` was removed (``SWARM_RANGE_COMPACT_CLOCKED``, issue 15);
+        finite ones must then lie in ``[0, COMPACT_RANGE_SPAN_M)``; at most 48 links.
+    back_m : ndarray of float64, shape (n,), or None
+        ``clock_age`` >= 1 only: per link, the reverse link's residual minus this one's [m]
+        (a *pair link*: the reverse tx <- rx is ``range_m + back_m``), NaN = none; the pair
+        links come first, |back| <= ``PAIR_BACK_MAX_M``, and their SNR is not carried.
+        None (default): none.
     """
 
     round: int
@@ -368,6 +394,8 @@ class CompactReport:
     range_m: np.ndarray
     snr_db: np.ndarray
     chunk: int = 0
+    clock_age: int = 0
+    back_m: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         o = "CompactReport"
@@ -377,6 +405,24 @@ class CompactReport:
         set_(self, "tx", tx)
         set_(self, "range_m", rng)
         set_(self, "snr_db", _check_float_array(o, "snr_db", self.snr_db, (n,)))
+        set_(self, "clock_age", _check_int(o, "clock_age", self.clock_age, 0, MAX_CLOCK_AGE))
+        fin = rng[np.isfinite(rng)]
+        if self.clock_age and fin.size and (fin.min() < 0.0 or fin.max() >= COMPACT_RANGE_SPAN_M):
+            raise ProtocolError(
+                f"{o}.range_m with clock_age {self.clock_age} (residuals) must lie in [0, {COMPACT_RANGE_SPAN_M:g}) m "
+                f"or be inf; got {describe(rng)}"
+            )
+        if self.clock_age and n > LINKS_PER_COMPACT_CLOCKED:
+            raise ProtocolError(f"{o}.tx with clock_age must hold at most {LINKS_PER_COMPACT_CLOCKED} links; got {n}")
+        if self.back_m is not None:
+            back = _check_float_array(o, "back_m", self.back_m, (n,))
+            has = ~np.isnan(back)
+            if not self.clock_age or np.any(has[1:] & ~has[:-1]) or np.any(np.abs(back[has]) > PAIR_BACK_MAX_M + 1e-9):
+                raise ProtocolError(
+                    f"{o}.back_m must be NaN or within +-{PAIR_BACK_MAX_M:g} m, the pair links first, and only with "
+                    f"clock_age >= 1; got {describe(back)} with clock_age {self.clock_age}"
+                )
+            set_(self, "back_m", back)
 
 
 @dataclass(frozen=True, eq=False)
@@ -713,6 +759,8 @@ def encode_round(
     quality: np.ndarray | None = None,
     *,
     message: str = "full",
+    clock_age: int = 0,
+    back_m: np.ndarray | None = None,
 ) -> list[Report]:
     """Split one round's measurements into :class:`RangeReport` (or :class:`CompactReport`) chunks.
 
@@ -731,6 +779,15 @@ def encode_round(
     message : {"full", "compact"}
         ``"full"``: :class:`RangeReport`, 24 links each. ``"compact"``:
         :class:`CompactReport`, 49 links each (48 based); Doppler and quality are not carried.
+    clock_age : int
+        Compact only: 0 (default), or 1 .. 255 when ``ranges`` are residuals after the
+        clocks' term predicted from the clock estimate of round ``round - clock_age``
+        (every finite one in ``[0, COMPACT_RANGE_SPAN_M)``): every report carries it
+        (``SWARM_RANGE_COMPACT_CLOCKED``, 48 links, in transmitter order).
+    back_m : ndarray, shape (L, L), optional
+        With ``clock_age``: ``back_m[rx, tx]`` makes link rx <- tx a pair link carrying the
+        reverse tx <- rx as ``ranges[rx, tx] + back_m[rx, tx]`` (NaN = none); a receiver's
+        pair links come first. The reverse itself must not be in ``ranges``.
 
     Returns
     -------
@@ -748,6 +805,7 @@ def encode_round(
     if message not in REPORT_KINDS:
         raise ProtocolError(f"encode_round: message must be one of {', '.join(REPORT_KINDS)}; got {message!r}")
     r = _check_int("encode_round", "round", round, 0, MAX_ROUND)
+    age = _check_int("encode_round", "clock_age", clock_age, 0, MAX_CLOCK_AGE if message == "compact" else 0)
     rng = _check_matrix("ranges", ranges, None)
     L = rng.shape[0]
     if L - 1 > MAX_UAV_ID:
@@ -770,13 +828,27 @@ def encode_round(
             f"got {rng[i, j]!r}"
         )
     measured = offdiag & np.isfinite(rng)
+    if age and np.any(measured & ((rng < 0.0) | (rng >= COMPACT_RANGE_SPAN_M))):
+        i, j = np.argwhere(measured & ((rng < 0.0) | (rng >= COMPACT_RANGE_SPAN_M)))[0]
+        raise ProtocolError(
+            f"encode_round: with clock_age {age} ranges[{i}, {j}] (a residual) must be in "
+            f"[0, {COMPACT_RANGE_SPAN_M:g}) m or inf; got {rng[i, j]!r}"
+        )
     rx_idx, tx_idx = np.nonzero(measured)  # row-major: receivers in order, tx sorted
+    back_all = None
+    if back_m is not None:
+        if not age:
+            raise ProtocolError("encode_round: back_m (pair links) needs clock_age >= 1")
+        back = _check_matrix("back_m", back_m, (L, L))
+        back_all = back[rx_idx, tx_idx]
+        order = np.lexsort((tx_idx, np.isnan(back_all), rx_idx))  # per receiver: the pair links first
+        rx_idx, tx_idx, back_all = rx_idx[order], tx_idx[order], back_all[order]
     counts = np.bincount(rx_idx, minlength=L)
     tx_all = tx_idx.astype(np.uint16)
     rng_all, dop_all = rng[rx_idx, tx_idx], dop[rx_idx, tx_idx]
     snr_all, q_all = snr[rx_idx, tx_idx], qual[rx_idx, tx_idx]
     compact = message == "compact"
-    width = LINKS_PER_COMPACT if compact else LINKS_PER_REPORT
+    width = (LINKS_PER_COMPACT_CLOCKED if age else LINKS_PER_COMPACT) if compact else LINKS_PER_REPORT
     reports: list[Report] = []
     sorted_rows = _rows_to_sort(rng_all, counts, message).tolist()
     start = 0
@@ -794,7 +866,8 @@ def encode_round(
             if compact:
                 rep: Report = make_unchecked(
                     CompactReport, round=r, rx=rx, chunk=chunk, tx=tx_all[lo:hi], range_m=rng_all[lo:hi],
-                    snr_db=snr_all[lo:hi],
+                    snr_db=snr_all[lo:hi], **({"clock_age": age} if age else {}),
+                    **({"back_m": back_all[lo:hi]} if back_all is not None else {}),
                 )
             else:
                 rep = make_unchecked(
@@ -950,6 +1023,22 @@ def encode_clock_truth(
     ]
 
 
+def clock_estimate_arrays(chunks: Iterable[ClockEstimate], num_nodes: int) -> tuple[float, np.ndarray, np.ndarray] | None:
+    """One round's :class:`ClockEstimate` chunks put back together: ``(time_s, offsets_s,
+    skews)``, shape (num_nodes,) each, or None unless every node ``0 .. num_nodes - 1`` is
+    in them (all chunks of one round; ids beyond are ignored). Values as decoded, copied."""
+    off, skew = np.full(num_nodes, np.nan), np.full(num_nodes, np.nan)
+    time_s = math.nan
+    for c in chunks:
+        keep = c.ids < num_nodes
+        ids = c.ids[keep].astype(np.int64)
+        off[ids], skew[ids] = c.offsets_s[keep], c.skews[keep]
+        time_s = c.time_s
+    if not (np.isfinite(off).all() and np.isfinite(skew).all()):
+        return None
+    return time_s, off, skew
+
+
 def encode_clock_estimate(
     round: int,
     time_s: float,
@@ -1064,6 +1153,14 @@ def assemble(
         if rx.max() >= L or tx.max() >= L:
             bad = int(max(rx.max(), tx.max()))
             raise ProtocolError(f"assemble: UAV ids must be < num_uavs={L}; got id {bad}")
+        pair = [r for r in reports if getattr(r, "back_m", None) is not None]
+        if pair:  # pair links (SWARM_RANGE_COMPACT_CLOCKED): the reverse tx <- rx, before the direct links
+            for r in pair:
+                has = ~np.isnan(r.back_m)
+                back_tx = r.tx[has].astype(np.int64)
+                if back_tx.size and back_tx.max() >= L:
+                    raise ProtocolError(f"assemble: UAV ids must be < num_uavs={L}; got id {int(back_tx.max())}")
+                ranges[back_tx, r.rx] = r.range_m[has] + r.back_m[has]
         ranges[rx, tx] = np.concatenate([r.range_m for r in reports])
         snr[rx, tx] = np.concatenate([r.snr_db for r in reports])
         # compact reports carry no Doppler and no quality: NaN and 0, as for a missing link

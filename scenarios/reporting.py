@@ -23,9 +23,13 @@ The relay measures every link in radio range (:class:`scenarios.air.RoundMeasure
     3. every other measured pair;
     4. the second direction of the pairs taken.
 
-    With the nodes' own clocks (``[clocks]`` not ideal) a pair measured both ways is
-    taken with both directions or not at all: the clocks show only in the difference of
-    a pair's two directions, so one-way pairs would leave the station blind to them.
+    With the nodes' own clocks (``[clocks]`` not ideal) and pseudo-ranges as measured
+    (round 0: the relay holds no clock estimate yet), a pair measured both ways is taken
+    with both directions or not at all: the clocks show only in the difference of a pair's
+    two directions, and the station must solve them from that round alone. Once the relay
+    codes residuals of the station's estimate (``SWARM_RANGE_COMPACT_CLOCKED``,
+    :data:`CLOCKED_FORMAT`), every pair is taken one way as with ideal clocks, and a link's
+    reverse rides in it at no cost (a *pair link*, ``swarmapp.swarm.node``).
 
     A link is taken if its bytes still fit: one link costs ``per_link`` bytes in a
     receiver's open packet, a new packet's overhead when it opens one. A pair's direction
@@ -60,6 +64,7 @@ from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
 
 __all__ = [
     "BY",
+    "CLOCKED_FORMAT",
     "FRAMING_BYTES",
     "MESSAGES",
     "MIN_RIGID_DEGREE",
@@ -136,6 +141,13 @@ REPORT_FORMATS = {
     "compact": ReportFormat(links_per_packet=49, fixed_bytes=9, per_link_bytes=5, span_m=65533.5 * 0.03,
                             step_m=0.03, based_fixed_bytes=13, based_links_per_packet=48),
 }
+
+
+#: ``SWARM_RANGE_COMPACT_CLOCKED``: ``SWARM_RANGE_COMPACT`` and a u8 clock_age and a u8 pairs before
+#: the links (48 links from 0): a receiver's residuals after the clocks' predicted term, which
+#: the relay keeps within the span; a pair link carries its reverse in its SNR byte, free
+#: (docs/clocks.md).
+CLOCKED_FORMAT = ReportFormat(links_per_packet=48, fixed_bytes=11, per_link_bytes=5, span_m=65533.5 * 0.03, step_m=0.03)
 
 
 def _message_links(sorted_m: np.ndarray, fmt: ReportFormat) -> list[tuple[int, bool]]:
@@ -332,9 +344,9 @@ def select_budget(
         What "best" means.
     two_way : bool
         Take both directions of a pair measured both ways together (tiers 0-3), never one
-        alone: the nodes' own clocks (``[clocks]`` not ideal) are seen only in the
-        difference of a pair's two directions (docs/clocks.md), so a one-way pair would
-        leave them unobservable. Pairs measured one way only are still taken.
+        alone: the nodes' own clocks (``[clocks]`` not ideal) with pseudo-ranges as
+        measured, seen only in the difference of a pair's two directions (docs/clocks.md).
+        Pairs measured one way only are still taken.
 
     Returns
     -------
@@ -441,8 +453,9 @@ class LinkReporter:
     signed : bool
         Whether the packets are signed (13 bytes each, counted in the budget).
     two_way : bool
-        ``budget`` only: both directions of a pair together (:func:`select_budget`); the
-        scenario's reporter sets it when its clocks are not ideal.
+        ``budget`` only: both directions of a pair together in a round of pseudo-ranges as
+        measured (:meth:`select`, :func:`select_budget`); the scenario's reporter sets it
+        when its clocks are not ideal.
     """
 
     def __init__(
@@ -457,7 +470,8 @@ class LinkReporter:
     @classmethod
     def from_scenario(cls, scenario: object) -> LinkReporter:
         """The reporter of ``scenario.reporting``, signed as ``scenario.network.signing``, both
-        directions of a pair together when ``scenario.clocks`` are not ideal."""
+        directions of a pair together when ``scenario.clocks`` are not ideal (and the round's
+        pseudo-ranges are as measured)."""
         spec = scenario.reporting  # type: ignore[attr-defined]
         return cls(
             policy=spec.policy, k=spec.k, by=spec.by, budget_bytes=spec.budget_bytes,
@@ -465,16 +479,26 @@ class LinkReporter:
             two_way=scenario.clocks.model != "ideal",  # type: ignore[attr-defined]
         )
 
-    def select(self, ranges: np.ndarray, snr_db: np.ndarray) -> np.ndarray | None:
-        """The links to report this round ((L, L) bool, ``[rx, tx]``); ``None`` = all measured."""
+    def select(self, ranges: np.ndarray, snr_db: np.ndarray, *, clocked: bool = False) -> np.ndarray | None:
+        """The links to report this round ((L, L) bool, ``[rx, tx]``); ``None`` = all measured.
+
+        ``clocked``: compact ``ranges`` are residuals after the clocks' predicted term (all
+        in the span), sent as ``SWARM_RANGE_COMPACT_CLOCKED`` (:data:`CLOCKED_FORMAT`): every
+        pair is taken one way, as with ideal clocks, and the relay adds each one's reverse
+        as a pair link at no cost (``swarmapp.swarm.node``). A round of pseudo-ranges as
+        measured (the relay holds no usable estimate: round 0) sends every pair both ways,
+        since the station must solve its clocks from it alone."""
         if self.policy == "all":
             return None
         if self.policy == "nearest":
             mask = select_nearest(ranges, snr_db, k=self.k, by=self.by)
         else:
+            clocked = clocked and self.message == "compact"
+            fmt = CLOCKED_FORMAT if clocked else self.fmt
             mask = select_budget(
-                ranges, snr_db, budget_bytes=self.budget_bytes, fmt=self.fmt, signed=self.signed,
-                k=self.k, by=self.by, two_way=self.two_way,
+                ranges, snr_db, budget_bytes=self.budget_bytes, fmt=fmt, signed=self.signed,
+                # clocked: a pair's reverse rides free in its link (a pair link), so every pair one way
+                k=self.k, by=self.by, two_way=self.two_way and not clocked,
             )
         if not self.warned:
             self._check_rigid(ranges, mask)

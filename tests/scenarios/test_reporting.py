@@ -222,7 +222,7 @@ def test_the_budget_fits_the_real_packets_of_pseudo_ranges(rng, key):
         assert budget - 60 < sum(len(p) for p in packets) <= budget
 
 
-def test_with_clocks_the_budget_takes_pairs_both_ways(rng):
+def test_with_clocks_and_no_estimate_the_budget_takes_pairs_both_ways(rng):
     pseudo, snr = _pseudo_round(rng, L=120)
     measured = np.isfinite(pseudo) & ~np.eye(len(pseudo), dtype=bool)
     fmt = REPORT_FORMATS["compact"]
@@ -236,3 +236,20 @@ def test_with_clocks_the_budget_takes_pairs_both_ways(rng):
     assert graph_stats(two).components == 1
     sc = scenario_from_dict({"reporting": {"policy": "budget"}, "clocks": {"model": "tcxo"}})
     assert LinkReporter.from_scenario(sc).two_way and not LinkReporter.from_scenario(scenario_from_dict({})).two_way
+    # the relay without an estimate selects exactly this
+    rep = LinkReporter.from_scenario(sc)
+    assert np.array_equal(rep.select(pseudo, snr), reporting.select_budget(
+        pseudo, snr, budget_bytes=rep.budget_bytes, fmt=fmt, signed=True, k=8, two_way=True))
+
+
+def test_with_an_estimate_every_pair_goes_one_way_in_clocked_packets(rng, key):
+    ranges, snr = _radio_round(rng, L=120)  # residuals: about the distances, all in the span
+    sc = scenario_from_dict({"reporting": {"policy": "budget", "budget_bytes": 9_000}, "clocks": {"model": "tcxo"}})
+    rep = LinkReporter.from_scenario(sc)
+    fmt = reporting.CLOCKED_FORMAT
+    mask = rep.select(ranges, snr, clocked=True)
+    assert np.array_equal(mask, reporting.select_budget(ranges, snr, budget_bytes=9_000, fmt=fmt, signed=True, k=8))
+    assert (mask & mask.T).sum() < 0.1 * mask.sum()  # one direction: the reverse rides free as a pair link
+    reps = messages.encode_round(3, np.where(mask, ranges, np.inf), None, snr, message="compact", clock_age=1)
+    packets = framing.PacketEncoder(system_id=1, component_id=1, key=key).encode(reps)
+    assert report_bytes(mask, fmt, signed=True) == sum(len(p) for p in packets) <= 9_000
