@@ -270,8 +270,14 @@ def lm_direct(
     parts = (blk(a3, a3, fi), blk(b3, b3, fj), blk(a3, b3, both), blk(b3, a3, both))
     rows = np.concatenate([p[0] for p in parts])
     cols = np.concatenate([p[1] for p in parts])
+    # the gradient's flat slots: the moving ends' coordinates, i-ends then j-ends (a
+    # bincount sums each slot in this order, as np.add.at did, at a fraction of its cost)
+    g_slot = np.concatenate([a3[fi].ravel(), b3[fj].ravel()])
     w = inv**2
     dense = 3 * nv <= DENSE_LM_VARS
+    if dense:  # loop-invariant: each block entry's flat index in JᵀJ, and LAPACK's Cholesky
+        flat = rows * (3 * nv) + cols
+        potrf, potrs = scipy.linalg.get_lapack_funcs(("potrf", "potrs"), (w,))
 
     def evaluate(xx: NDArray) -> tuple[NDArray, NDArray, float]:
         diff = xx[i] - xx[j]
@@ -285,13 +291,11 @@ def lm_direct(
         uu = (w[:, None, None] * u[:, :, None] * u[:, None, :]).reshape(-1, 9)
         vals = np.concatenate([uu[fi].ravel(), uu[fj].ravel(), -uu[both].ravel(), -uu[both].ravel()])
         if dense:
-            h = np.bincount(rows * (3 * nv) + cols, weights=vals, minlength=(3 * nv) ** 2).reshape(3 * nv, 3 * nv)
+            h = np.bincount(flat, weights=vals, minlength=(3 * nv) ** 2).reshape(3 * nv, 3 * nv)
         else:
             h = scipy.sparse.csc_matrix((vals, (rows, cols)), shape=(3 * nv, 3 * nv))
         ge = (r * inv)[:, None] * u
-        g = np.zeros((nv, 3))
-        np.add.at(g, var[i[fi]], ge[fi])
-        np.add.at(g, var[j[fj]], -ge[fj])
+        g = np.bincount(g_slot, weights=np.concatenate([ge[fi].ravel(), -ge[fj].ravel()]), minlength=3 * nv)
         diag = h.diagonal().copy()
         # the gauge (rigid motions) has no curvature: a floor of 1e-6 of the mean
         # curvature keeps the damped system well conditioned (rcond ~1e-20 with 1e-9)
@@ -299,8 +303,13 @@ def lm_direct(
         while True:
             try:
                 if dense:
-                    damped = h + np.diag(lam * diag + floor)
-                    step = scipy.linalg.cho_solve(scipy.linalg.cho_factor(damped, check_finite=False), -g.ravel())
+                    # what cho_factor / cho_solve call, without their per-call checks
+                    damped = h.copy()
+                    damped.flat[:: 3 * nv + 1] += lam * diag + floor
+                    c, info = potrf(damped, lower=False, overwrite_a=True, clean=False)
+                    if info > 0:
+                        raise np.linalg.LinAlgError("JᵀJ + damping is not positive definite")
+                    step, _ = potrs(c, -g.ravel(), lower=False)
                 else:
                     damped = h + scipy.sparse.diags(lam * diag + floor)
                     step = scipy.sparse.linalg.splu(
