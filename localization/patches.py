@@ -189,8 +189,12 @@ def _batched_lm(
     def blocks(r: NDArray, c: NDArray) -> NDArray:
         return (r[..., :, None] * dim + c[..., None, :]).reshape(p_, -1)
 
+    # each problem's slots in the stacked (P, 3M, 3M) / (P, 3M) arrays; a batch of the
+    # running problems k = 0..K-1 shifts problem act[k]'s slots down by (act[k] - k) blocks
     loc_h = np.concatenate([blocks(a3, a3), blocks(b3, b3), blocks(a3, b3), blocks(b3, a3)], axis=1)
+    loc_h += (np.arange(p_) * dim * dim)[:, None]
     loc_g = np.concatenate([a3.reshape(p_, -1), b3.reshape(p_, -1)], axis=1)
+    loc_g += (np.arange(p_) * dim)[:, None]
 
     def resid(xx: NDArray, sel: NDArray) -> tuple[NDArray, NDArray]:
         b = np.arange(sel.size)[:, None]
@@ -203,7 +207,6 @@ def _batched_lm(
     cost = (r**2).sum(axis=1)
     lam = np.full(p_, 1e-3)
     running = np.ones(p_, dtype=bool)
-    eye = np.eye(dim)
     for _ in range(iters):
         act = np.flatnonzero(running)
         if act.size == 0:
@@ -212,12 +215,16 @@ def _batched_lm(
         ra, ua, wa = r[act], u[act], w[act]
         uu = (wa[..., None, None] * ua[..., :, None] * ua[..., None, :]).reshape(k, e * 9)
         vals = np.concatenate([uu, uu, -uu, -uu], axis=1)
-        off = (np.arange(k) * dim * dim)[:, None]
-        h = np.bincount((loc_h[act] + off).ravel(), weights=vals.ravel(), minlength=k * dim * dim)
+        shift = (act - np.arange(k))[:, None]
+        h = np.bincount(
+            (loc_h[act] if k == p_ else loc_h[act] - shift * (dim * dim)).ravel(),
+            weights=vals.ravel(),
+            minlength=k * dim * dim,
+        )
         h = h.reshape(k, dim, dim)
         g_e = ((ra * sw[act])[..., None] * ua).reshape(k, -1)  # ∂(½r²)/∂x_i = r·(u/σ)
         g = np.bincount(
-            (loc_g[act] + (np.arange(k) * dim)[:, None]).ravel(),
+            (loc_g[act] if k == p_ else loc_g[act] - shift * dim).ravel(),
             weights=np.concatenate([g_e, -g_e], axis=1).ravel(),
             minlength=k * dim,
         ).reshape(k, dim)
@@ -227,10 +234,11 @@ def _batched_lm(
         # however small the damping has become
         floor = 1e-9 * diag.mean(axis=1, keepdims=True)
         damp = lam[act, None] * diag + np.maximum(lam[act, None], 1e-3) * floor + (diag == 0)
+        h.reshape(k, dim * dim)[:, :: dim + 1] += damp  # h + diag(damp), in place
         try:
-            step = np.linalg.solve(h + damp[..., None] * eye, -g[..., None])[..., 0]
+            step = np.linalg.solve(h, -g[..., None])[..., 0]
         except np.linalg.LinAlgError:  # one problem still singular: least squares for all
-            step = np.stack([np.linalg.lstsq(a, -b, rcond=None)[0] for a, b in zip(h + damp[..., None] * eye, g, strict=True)])
+            step = np.stack([np.linalg.lstsq(a, -b, rcond=None)[0] for a, b in zip(h, g, strict=True)])
         trial = x[act] + step.reshape(k, m, 3)
         r_t, u_t = resid(trial, act)
         cost_t = (r_t**2).sum(axis=1)
