@@ -269,6 +269,7 @@ def patch_sync_map(
     weak: list[NDArray[np.intp]] = []
     refit_at = int(np.isfinite(pos[:, 0]).sum())
     late: NDArray[np.bool_] | None = None  # the nodes not placed when the growth first got stuck
+    tried: dict[bytes, list[tuple[NDArray[np.float64], float]]] = {}  # trilaterations, by their inputs
     for rounds in range(1, _GROW_ROUNDS + 1):  # noqa: B007
         before = np.isfinite(pos[:, 0])
         still = []
@@ -297,7 +298,7 @@ def patch_sync_map(
                 rejected += 1
             still.append((other, context))
         pending = still
-        grown = place_leftovers(pos, d, sigma)
+        grown = place_leftovers(pos, d, sigma, memo=tried)
         placed = np.isfinite(pos[:, 0])
         for _ in range(3):  # drop the new nodes whose links do not fit, and try again
             if not (np.isfinite(grown[:, 0]) & ~placed).any():

@@ -236,8 +236,9 @@ def _complete(
     which the checks call ambiguous) and refit."""
     sig = np.broadcast_to(sigma, sub.shape)
     taken_out = np.zeros(sub.shape[0], dtype=bool)  # each UAV is taken out at most once
+    tried: dict[bytes, list[tuple[NDArray[np.float64], float]]] = {}  # trilaterations, by their inputs
     for _ in range(5):  # place, refit, and again while the refit lets more be placed
-        out = _complete_once(x, sub, sig, loss, huber_scale, idx, taken_out)
+        out = _complete_once(x, sub, sig, loss, huber_scale, idx, taken_out, tried)
         if out is None:
             break
         x, xs, idx, rinfo, outliers, rr = out
@@ -252,13 +253,14 @@ def _complete_once(
     huber_scale: float,
     idx: NDArray[np.intp],
     taken_out: NDArray[np.bool_],
+    tried: dict[bytes, list[tuple[NDArray[np.float64], float]]],
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.intp], RefineInfo, int, NDArray[np.float64]] | None:
     grown = x.copy()
     outliers = 0
     degree = np.isfinite(sub).sum(axis=1) - 1
     # Unplaced UAVs whose many links no position fits point at a wrong UAV of the map:
     # the one most of them link to is taken out and placed again with them.
-    bad = contradicted(grown, sub, sig)
+    bad = contradicted(grown, sub, sig, memo=tried)
     adj = np.isfinite(sub) & ~np.eye(sub.shape[0], dtype=bool)
     removed = False
     if bad.size >= 2:
@@ -269,11 +271,14 @@ def _complete_once(
             taken_out[suspects] = True
             removed = True
     for _ in range(sub.shape[0]):
-        nxt = place_leftovers(grown, sub, sig)
+        nxt = place_leftovers(grown, sub, sig, memo=tried)
         if np.isfinite(nxt[:, 0]).sum() == np.isfinite(grown[:, 0]).sum():
             # only UAVs on exactly 3 links in all get a mirror guess; a UAV with more
             # links but 3 placed neighbours waits: a wrong guess would fold around it
-            nxt = place_leftovers(grown, np.where((degree <= 3)[:, None] | (degree <= 3)[None, :], sub, np.inf), sig, min_links=3, decisive=False)
+            nxt = place_leftovers(
+                grown, np.where((degree <= 3)[:, None] | (degree <= 3)[None, :], sub, np.inf), sig,
+                min_links=3, decisive=False, memo=tried,
+            )
             if np.isfinite(nxt[:, 0]).sum() == np.isfinite(grown[:, 0]).sum():
                 break
         grown = nxt

@@ -244,6 +244,7 @@ def place_leftovers(
     *,
     min_links: int = 4,
     decisive: bool = True,
+    memo: dict[bytes, list[tuple[NDArray[np.float64], float]]] | None = None,
 ) -> NDArray[np.float64]:
     """One pass of trilateration: every unplaced node with >= ``min_links`` links to the
     nodes placed *before the pass* (so that no error is built on a fresh guess).
@@ -254,6 +255,10 @@ def place_leftovers(
     largest-residual test or one fits clearly better (Δχ² >= ``DECISIVE_CHI2``): with
     nearly coplanar neighbours both fit, and a wrong pick is a fold that refinement
     cannot undo — such nodes wait for more placed neighbours.
+
+    ``memo`` (a dict the caller keeps over repeated passes): each node's fits by its
+    neighbours' positions, ranges and σ — a node whose neighbourhood has not changed
+    since the last pass is not fitted again.
     """
     adj = np.isfinite(d)
     np.fill_diagonal(adj, False)
@@ -262,10 +267,9 @@ def place_leftovers(
     out = pos.copy()
     for v in np.flatnonzero(~placed & (links >= min_links)):
         nb = np.flatnonzero(adj[v] & placed)
-        fits = _trilaterate(pos[nb], d[v, nb], sigma[v, nb])
+        fits = sorted(_trilaterate_memo(memo, pos[nb], d[v, nb], sigma[v, nb]), key=lambda f: f[1])
         if not fits:
             continue
-        fits.sort(key=lambda f: f[1])
         if decisive and len(fits) > 1 and fits[1][1] - fits[0][1] < DECISIVE_CHI2:
             continue
         out[v] = fits[0][0]
@@ -276,19 +280,41 @@ DECISIVE_CHI2 = 25.0
 
 
 def contradicted(
-    pos: NDArray[np.float64], d: NDArray[np.float64], sigma: NDArray[np.float64], *, min_links: int = 4
+    pos: NDArray[np.float64],
+    d: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    *,
+    min_links: int = 4,
+    memo: dict[bytes, list[tuple[NDArray[np.float64], float]]] | None = None,
 ) -> NDArray[np.intp]:
     """Unplaced nodes with >= ``min_links`` links to the map for which no position fits
-    them (largest residual > MAX_Z): evidence that the map is wrong around them."""
+    them (largest residual > MAX_Z): evidence that the map is wrong around them.
+    ``memo`` as in :func:`place_leftovers`."""
     adj = np.isfinite(d)
     np.fill_diagonal(adj, False)
     placed = np.isfinite(pos[:, 0])
     out = []
     for v in np.flatnonzero(~placed & ((adj & placed[None, :]).sum(axis=1) >= min_links)):
         nb = np.flatnonzero(adj[v] & placed)
-        if not _trilaterate(pos[nb], d[v, nb], sigma[v, nb]):
+        if not _trilaterate_memo(memo, pos[nb], d[v, nb], sigma[v, nb]):
             out.append(v)
     return np.asarray(out, dtype=np.intp)
+
+
+def _trilaterate_memo(
+    memo: dict[bytes, list[tuple[NDArray[np.float64], float]]] | None,
+    p: NDArray[np.float64],
+    r: NDArray[np.float64],
+    s: NDArray[np.float64],
+) -> list[tuple[NDArray[np.float64], float]]:
+    """:func:`_trilaterate`, looked up in ``memo`` by its inputs first (it is a pure
+    function of them, so a hit is the same result)."""
+    if memo is None:
+        return _trilaterate(p, r, s)
+    key = b"".join((np.ascontiguousarray(p).tobytes(), r.tobytes(), s.tobytes()))  # k × 40 bytes
+    if key not in memo:
+        memo[key] = _trilaterate(p, r, s)
+    return memo[key]
 
 
 def _trilaterate(
