@@ -223,6 +223,49 @@ DENSE_LM_VARS = 450
 building a sparse matrix and its LU costs more than the solve."""
 
 
+class _CscPattern:
+    """The CSC structure ``scipy.sparse.csc_matrix((vals, (rows, cols)))`` builds for one
+    fixed set of (row, col) entries, and where it sums each entry: ``matrix(vals)`` gives
+    that matrix's values to the bit (the same order of summation) without sorting and
+    merging the entries again at every step of a fit whose pattern does not change."""
+
+    def __init__(self, rows: NDArray[np.intp], cols: NDArray[np.intp], size: int) -> None:
+        # coo → csc scatters the entries by column, stably; sort_indices then orders each
+        # column's row indices (its permutation depends on the indices only); duplicates
+        # are then summed in that order. Probing with the entries' own positions as values
+        # gives the order.
+        counts = np.bincount(cols, minlength=size)
+        indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+        order = np.argsort(cols, kind="stable")
+        probe = scipy.sparse.csc_matrix(
+            (order.astype(np.float64), rows[order].astype(np.int32), indptr), shape=(size, size)
+        )
+        probe.has_sorted_indices = False
+        probe.sort_indices()
+        self.perm = probe.data.astype(np.intp)
+        col_of = np.repeat(np.arange(size), counts)
+        first = np.ones(rows.size, dtype=bool)
+        first[1:] = (probe.indices[1:] != probe.indices[:-1]) | (col_of[1:] != col_of[:-1])
+        self.group = np.cumsum(first) - 1
+        self.indices = probe.indices[first]
+        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(col_of[first], minlength=size))]).astype(np.int32)
+        self.diag = np.flatnonzero(self.indices == np.repeat(np.arange(size), np.diff(self.indptr)))
+        self.size = size
+
+    def matrix(self, vals: NDArray[np.float64]) -> scipy.sparse.csc_matrix:
+        data = np.bincount(self.group, weights=vals[self.perm], minlength=self.indices.size)
+        return scipy.sparse.csc_matrix((data, self.indices, self.indptr), shape=(self.size, self.size))
+
+    def plus_diagonal(self, h: scipy.sparse.csc_matrix, add: NDArray[np.float64]) -> scipy.sparse.csc_matrix | None:
+        """``h + diags(add)`` as scipy computes it, or None where that would drop an
+        entry of ``h`` that is exactly 0 (the caller then lets scipy do it)."""
+        if self.diag.size != self.size or not h.data.all():
+            return None
+        data = h.data.copy()
+        data[self.diag] += add
+        return scipy.sparse.csc_matrix((data, self.indices, self.indptr), shape=(self.size, self.size))
+
+
 def lm_direct(
     x0: NDArray[np.float64],
     i: NDArray[np.intp],
@@ -278,6 +321,8 @@ def lm_direct(
     if dense:  # loop-invariant: each block entry's flat index in JᵀJ, and LAPACK's Cholesky
         flat = rows * (3 * nv) + cols
         potrf, potrs = scipy.linalg.get_lapack_funcs(("potrf", "potrs"), (w,))
+    else:
+        pattern = _CscPattern(rows, cols, 3 * nv)
 
     def evaluate(xx: NDArray) -> tuple[NDArray, NDArray, float]:
         diff = xx[i] - xx[j]
@@ -293,7 +338,7 @@ def lm_direct(
         if dense:
             h = np.bincount(flat, weights=vals, minlength=(3 * nv) ** 2).reshape(3 * nv, 3 * nv)
         else:
-            h = scipy.sparse.csc_matrix((vals, (rows, cols)), shape=(3 * nv, 3 * nv))
+            h = pattern.matrix(vals)
         ge = (r * inv)[:, None] * u
         g = np.bincount(g_slot, weights=np.concatenate([ge[fi].ravel(), -ge[fj].ravel()]), minlength=3 * nv)
         diag = h.diagonal().copy()
@@ -311,7 +356,9 @@ def lm_direct(
                         raise np.linalg.LinAlgError("JᵀJ + damping is not positive definite")
                     step, _ = potrs(c, -g.ravel(), lower=False)
                 else:
-                    damped = h + scipy.sparse.diags(lam * diag + floor)
+                    damped = pattern.plus_diagonal(h, lam * diag + floor)
+                    if damped is None:
+                        damped = h + scipy.sparse.diags(lam * diag + floor)
                     step = scipy.sparse.linalg.splu(
                         damped.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True}
                     ).solve(-g.ravel())
