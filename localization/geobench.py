@@ -24,10 +24,13 @@ from __future__ import annotations
 import logging
 import time
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TextIO
 
 import numpy as np
+
+from swarmloc.validate import check_choice
 
 from .crlb import localized_bound
 from .metrics import localized_errors, silent_errors
@@ -148,13 +151,21 @@ def _table(trials: list[Trial]) -> str:
     return "\n".join(lines)
 
 
-def run(*, quick: bool, out: TextIO, seeds: int | None = None) -> list[Trial]:
-    """Measure and print the table (``quick``: the L <= 300 cases, 2 seeds each)."""
-    cases = [c for c in CASES if quick is False or not any(s in c for s in ("500", "1000"))]
+def run(
+    *, quick: bool, out: TextIO, seeds: int | None = None, cases: Sequence[str] | None = None
+) -> list[Trial]:
+    """Measure and print the table (``quick``: the L <= 300 cases, 2 seeds each).
+
+    ``cases`` (names from :data:`CASES`): only those, and not the baro table — to measure
+    one case's latency, e.g. ``swarmloc bench geometry --case flat-knn-200``.
+    """
+    for name in cases or ():
+        check_choice("geometry bench case", name, CASES)
+    picked = list(cases) if cases else [c for c in CASES if quick is False or not any(s in c for s in ("500", "1000"))]
     n_seeds = seeds if seeds is not None else (2 if quick else 10)
     t0 = time.perf_counter()
     trials = []
-    for name in cases:
+    for name in picked:
         for seed in range(n_seeds):
             trials.append(trial(name, seed))
         log.info("geometry bench %s done after %.1f s", name, time.perf_counter() - t0)
@@ -163,7 +174,8 @@ def run(*, quick: bool, out: TextIO, seeds: int | None = None) -> list[Trial]:
         "UAVs against the CRLB of the same UAVs on the links used\n\n"
     )
     out.write(_table(trials) + "\n\n")
-    run_baro(seeds=n_seeds, out=out)
+    if not cases:
+        run_baro(seeds=n_seeds, out=out)
     out.write(f"total bench time {time.perf_counter() - t0:.1f} s\n")
     return trials
 

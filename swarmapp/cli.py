@@ -117,7 +117,12 @@ def _bench(args: argparse.Namespace) -> int:
         from scenarios import clock_bench as bench
     else:
         from swarmapp.proving import bench
-    bench.run(quick=args.quick, out=sys.stdout)
+    if args.case and args.target != "geometry":
+        raise ConfigError(f"--case applies to bench geometry only; got --case with bench {args.target}")
+    if args.case:
+        bench.run(quick=args.quick, out=sys.stdout, cases=args.case)
+    else:
+        bench.run(quick=args.quick, out=sys.stdout)
     return 0
 
 
@@ -268,6 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser("bench", help="benchmarks (print tables)")
     sp.add_argument("target", choices=["localization", "geometry", "otfs", "mavlink", "viz", "station", "clocks"])
     sp.add_argument("--quick", action="store_true", help="a small, fast version")
+    sp.add_argument("--case", action="append", metavar="NAME",
+                    help="geometry only: run only this case (repeatable; no baro table), e.g. flat-knn-200")
 
     sp = sub.add_parser(
         "calibrate",
