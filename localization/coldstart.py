@@ -193,6 +193,7 @@ def _region_map(
     *,
     cover: int,
     max_size: int,
+    place_jointly: bool,
 ) -> NDArray[np.float64] | None:
     """A map (n, 3; NaN elsewhere) of every unplaced node with the placed nodes within
     two hops of them, from a cold start of that subgraph alone (its own patches)."""
@@ -201,7 +202,8 @@ def _region_map(
     ring |= placed & (adj & ring[None, :]).any(axis=1)
     nodes = np.flatnonzero(~placed | ring)
     sub, _ = patch_sync_map(
-        d[np.ix_(nodes, nodes)], sigma[np.ix_(nodes, nodes)], rng=rng, cover=cover, max_size=max_size, _nested=True
+        d[np.ix_(nodes, nodes)], sigma[np.ix_(nodes, nodes)], rng=rng, cover=cover, max_size=max_size,
+        place_jointly=place_jointly, _nested=True,
     )
     out = np.full_like(pos, np.nan)
     out[nodes] = sub
@@ -215,6 +217,7 @@ def patch_sync_map(
     rng: np.random.Generator,
     cover: int = 2,
     max_size: int = 20,
+    place_jointly: bool = True,
     _nested: bool = False,
 ) -> tuple[NDArray[np.float64], dict[str, Any]]:
     """Positions (n, 3) of a connected range graph from patches; NaN rows = not placed.
@@ -231,6 +234,12 @@ def patch_sync_map(
         Patches per node to aim for.
     max_size : int
         Largest patch.
+    place_jointly : bool
+        When the growth gets stuck, place the few UAVs that hang on by 1–3 links jointly
+        (:func:`_bridge`, eight random starts). Off for the refinement's second opinion
+        (:func:`localization.pipeline._second_opinion`): there they fitted in one of the
+        geometry bench's 100 trials (docs/geometry.md) and cost 55–230 ms each time they
+        did not.
 
     Returns
     -------
@@ -321,7 +330,7 @@ def patch_sync_map(
             placed = np.isfinite(pos[:, 0])
             loose = ~placed & (adj & placed[None, :]).any(axis=1)
             if int((loose | (~placed & (adj & loose[None, :]).any(axis=1))).sum()) <= BRIDGE_MAX:
-                bridge = _bridge(pos, d, sigma, adj, rng)
+                bridge = _bridge(pos, d, sigma, adj, rng) if place_jointly else None
                 if bridge is None:
                     break
                 pos = bridge
@@ -329,7 +338,9 @@ def patch_sync_map(
             elif _nested:
                 break
             else:
-                region = _region_map(pos, d, sigma, adj, rng, cover=cover, max_size=max_size)
+                region = _region_map(
+                    pos, d, sigma, adj, rng, cover=cover, max_size=max_size, place_jointly=place_jointly
+                )
                 if region is None:
                     break
                 pending.append((region, -1))

@@ -73,3 +73,23 @@ def test_flat_knn_and_corridor_swarms_localize_at_the_bound(case: str) -> None:
     err = localized_errors(res.positions, truth, loc)
     assert silent_errors(err, res.position_std_m) == 0
     assert np.sqrt(np.nanmean(err[loc] ** 2)) < 1.5 * relative_rmse_bound(truth, d, 1.0)
+
+
+def test_place_jointly_off_leaves_the_loosely_held_uavs_unplaced() -> None:
+    # the bench's flat-knn-200 seed 2: the growth gets stuck with 11 UAVs hanging on by
+    # 1-3 links each, which only the joint multi-start placement (_bridge) places
+    from localization.geobench import _case
+    from localization.ranges import as_range_matrix
+
+    truth, ranges = _case("flat-knn-200", 2)
+    d = as_range_matrix(ranges)
+    sigma = np.ones_like(d)
+    joint, info = patch_sync_map(d, sigma, rng=np.random.default_rng(1))
+    alone, info_alone = patch_sync_map(d, sigma, rng=np.random.default_rng(1), place_jointly=False)
+    assert info.get("bridges") == 1 and "bridges" not in info_alone
+    late = np.isfinite(joint[:, 0]) & ~np.isfinite(alone[:, 0])
+    assert late.sum() == 11 and np.isfinite(alone[:, 0]).sum() == 189
+    # placed right: as close to the truth (after the best rigid fit) as the cold start's
+    # other UAVs (median ~5 m before the refinement; a wrong joint placement is off by 50+ m)
+    err = localized_errors(joint, truth, np.isfinite(joint[:, 0]))
+    assert err[late].max() < 20.0 and np.median(err[late]) < 2.0 * np.median(err[~late])
