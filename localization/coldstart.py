@@ -236,10 +236,9 @@ def patch_sync_map(
         Largest patch.
     place_jointly : bool
         When the growth gets stuck, place the few UAVs that hang on by 1–3 links jointly
-        (:func:`_bridge`, eight random starts). Off for the refinement's second opinion
-        (:func:`localization.pipeline._second_opinion`): there they fitted in one of the
-        geometry bench's 100 trials (docs/geometry.md) and cost 55–230 ms each time they
-        did not.
+        (:func:`_bridge`, eight random starts). Off, the growth stops there instead:
+        what the refinement's second opinion would save (55–230 ms on flat-knn-200,
+        where its bridges never fit) and what it would change is in docs/geometry.md.
 
     Returns
     -------

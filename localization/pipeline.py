@@ -319,7 +319,7 @@ def _second_opinion(
     huber_cost: Callable[..., float],
 ) -> NDArray[np.float64]:
     """A second cold start of the subgraph on ``nodes`` (other patches: cover 3, at
-    most 16 UAVs; no joint placement of loosely held UAVs), refined on its links and put in the frame of the refined map ``x``
+    most 16 UAVs), refined on its links and put in the frame of the refined map ``x``
     (n, 3). Returns (n, 3): NaN where it placed nothing, inf where it is plausible but
     shares no frame with ``x``; all NaN when it fits the links both place clearly worse
     than ``x`` (a local minimum of its own, not another realization) or is implausible.
@@ -330,7 +330,7 @@ def _second_opinion(
     s_full = np.broadcast_to(sigma, sub.shape)
     x2 = np.full((n, 3), np.nan)
     x2[nodes], _ = patch_sync_map(
-        d2, s_full[np.ix_(nodes, nodes)], rng=np.random.default_rng(n + 1), cover=3, max_size=16, place_jointly=False
+        d2, s_full[np.ix_(nodes, nodes)], rng=np.random.default_rng(n + 1), cover=3, max_size=16
     )
     ok2 = np.isfinite(x2[:, 0])
     if ok2.sum() < 4:
