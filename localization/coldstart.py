@@ -193,6 +193,7 @@ def _region_map(
     *,
     cover: int,
     max_size: int,
+    place_jointly: bool,
 ) -> NDArray[np.float64] | None:
     """A map (n, 3; NaN elsewhere) of every unplaced node with the placed nodes within
     two hops of them, from a cold start of that subgraph alone (its own patches)."""
@@ -201,7 +202,8 @@ def _region_map(
     ring |= placed & (adj & ring[None, :]).any(axis=1)
     nodes = np.flatnonzero(~placed | ring)
     sub, _ = patch_sync_map(
-        d[np.ix_(nodes, nodes)], sigma[np.ix_(nodes, nodes)], rng=rng, cover=cover, max_size=max_size, _nested=True
+        d[np.ix_(nodes, nodes)], sigma[np.ix_(nodes, nodes)], rng=rng, cover=cover, max_size=max_size,
+        place_jointly=place_jointly, _nested=True,
     )
     out = np.full_like(pos, np.nan)
     out[nodes] = sub
@@ -215,6 +217,7 @@ def patch_sync_map(
     rng: np.random.Generator,
     cover: int = 2,
     max_size: int = 20,
+    place_jointly: bool = True,
     _nested: bool = False,
 ) -> tuple[NDArray[np.float64], dict[str, Any]]:
     """Positions (n, 3) of a connected range graph from patches; NaN rows = not placed.
@@ -231,6 +234,11 @@ def patch_sync_map(
         Patches per node to aim for.
     max_size : int
         Largest patch.
+    place_jointly : bool
+        When the growth gets stuck, place the few UAVs that hang on by 1–3 links jointly
+        (:func:`_bridge`, eight random starts). Off, the growth stops there instead:
+        what the refinement's second opinion would save (55–230 ms on flat-knn-200,
+        where its bridges never fit) and what it would change is in docs/geometry.md.
 
     Returns
     -------
@@ -269,6 +277,7 @@ def patch_sync_map(
     weak: list[NDArray[np.intp]] = []
     refit_at = int(np.isfinite(pos[:, 0]).sum())
     late: NDArray[np.bool_] | None = None  # the nodes not placed when the growth first got stuck
+    tried: dict[bytes, list[tuple[NDArray[np.float64], float]]] = {}  # trilaterations, by their inputs
     for rounds in range(1, _GROW_ROUNDS + 1):  # noqa: B007
         before = np.isfinite(pos[:, 0])
         still = []
@@ -297,7 +306,7 @@ def patch_sync_map(
                 rejected += 1
             still.append((other, context))
         pending = still
-        grown = place_leftovers(pos, d, sigma)
+        grown = place_leftovers(pos, d, sigma, memo=tried)
         placed = np.isfinite(pos[:, 0])
         for _ in range(3):  # drop the new nodes whose links do not fit, and try again
             if not (np.isfinite(grown[:, 0]) & ~placed).any():
@@ -320,7 +329,7 @@ def patch_sync_map(
             placed = np.isfinite(pos[:, 0])
             loose = ~placed & (adj & placed[None, :]).any(axis=1)
             if int((loose | (~placed & (adj & loose[None, :]).any(axis=1))).sum()) <= BRIDGE_MAX:
-                bridge = _bridge(pos, d, sigma, adj, rng)
+                bridge = _bridge(pos, d, sigma, adj, rng) if place_jointly else None
                 if bridge is None:
                     break
                 pos = bridge
@@ -328,7 +337,9 @@ def patch_sync_map(
             elif _nested:
                 break
             else:
-                region = _region_map(pos, d, sigma, adj, rng, cover=cover, max_size=max_size)
+                region = _region_map(
+                    pos, d, sigma, adj, rng, cover=cover, max_size=max_size, place_jointly=place_jointly
+                )
                 if region is None:
                     break
                 pending.append((region, -1))
