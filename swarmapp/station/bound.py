@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Any
 
@@ -23,6 +24,20 @@ from swarmapp.station.workers import exit_with_parent
 __all__ = ["BoundWorker"]
 
 log = logging.getLogger(__name__)
+
+
+NICE = 19
+"""The worker's niceness increment. It runs a bound whenever the last one is done (0.2–0.3 s
+of CPU each at L = 1000), so at the station's priority it held a core for good, and a
+round whose refit met the swarm's next round on the other core waited half its time
+(wall 661 ms for 334 ms of CPU, measured). A score may be late; a round may not."""
+
+
+def _lower_priority() -> None:
+    """The worker's initializer: end with the station, then yield the cores to it."""
+    exit_with_parent()
+    if hasattr(os, "nice"):
+        os.nice(NICE)
 
 
 def _bound(
@@ -73,7 +88,7 @@ class BoundWorker:
             if self._pool is None:
                 # spawn, not fork: the station has threads (the recorder's) a fork would copy mid-state
                 self._pool = ProcessPoolExecutor(
-                    max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=exit_with_parent
+                    max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=_lower_priority
                 )
             fut = self._pool.submit(
                 _bound, np.asarray(truth, dtype=np.float64), i, j, s_ij, placed, np.asarray(loc, dtype=bool)

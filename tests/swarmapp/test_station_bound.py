@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from types import SimpleNamespace
 
 import numpy as np
@@ -9,7 +10,7 @@ import pytest
 
 from localization.crlb import localized_bound
 from localization.synthetic import box_swarm, knn_graph, measured_ranges
-from swarmapp.station.bound import BoundWorker
+from swarmapp.station.bound import NICE, BoundWorker
 
 
 def test_the_worker_computes_the_inline_bound_and_fills_its_round(rng: np.random.Generator) -> None:
@@ -29,6 +30,8 @@ def test_the_worker_computes_the_inline_bound_and_fills_its_round(rng: np.random
         assert worker.busy
         assert not worker.submit(SimpleNamespace(), (4, 80, 0), truth, measured, positions, loc, sigma)  # one at a time
         key, value = worker.harvest(wait=True)
+        if hasattr(os, "nice"):  # the worker yields the cores to the station
+            assert worker._pool.submit(os.nice, 0).result(timeout=60) >= os.nice(0) + min(NICE, 19 - os.nice(0))
     finally:
         worker.close()
     assert key == (3, 80, int(loc.sum())) and not worker.busy
