@@ -137,6 +137,7 @@ def measure_case(case: StationCase, *, rounds: int, workdir: Path) -> CaseResult
             paths.append("failed" if out.status != "ok" else out.path.split(":")[0])
             localized.append(int(out.localized))
             outcomes.append(out)
+            processor.wait_for_score()  # outside the timed stages: every round scored against its own bound
     finally:
         processor.finish()
         recorder.close()

@@ -949,6 +949,14 @@ class RoundProcessor:
             (r, n, nloc), value = done
             self._crlb_last = (r, n, nloc, value)
 
+    def wait_for_score(self) -> None:
+        """Wait for the score's CRLB being computed beside the station (a benchmark's
+        rounds come back to back: a bound at nice +19 would otherwise rarely finish)."""
+        done = self._bounds.harvest(wait=True)
+        if done is not None:
+            (r, n, nloc), value = done
+            self._crlb_last = (r, n, nloc, value)
+
     def finish(self) -> None:
         """End of the run: the score's CRLB still being computed is waited for (it fills
         its round's outcome in the summary), and its worker stopped; so are the warm
