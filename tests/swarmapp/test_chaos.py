@@ -117,3 +117,21 @@ def test_a_captured_uav_key_forges_nothing_and_its_own_lies_are_named(campaign: 
         assert r.measured["attack_accepted"] == r.measured["attack_sent"] > 0  # its own id: its key is enough
         # its lies are caught by the two-way check: the map stays within 2x
         assert r.measured["attacked_rmse_ratio_max"] <= 2.0, r.notes
+
+
+def test_a_peer_case_is_compared_with_the_clean_rounds_it_ran() -> None:
+    """The full campaign's clean run has 20 rounds, a peer case 16: only the rounds both
+    ran are compared, and each of the case's must be there."""
+    from swarmapp.proving.chaos.peers import _same_as_clean
+    from swarmapp.proving.chaos.scoring import Family
+
+    def outcome(r: int, shift: float = 0.0) -> dict:
+        return {"round": r, "status": "ok", "positions": [[r + shift, 0.0, 0.0]], "tracks": None}
+
+    family = Family(scenario=None, silence_s=4.0, hostile_after_round=3, clean={r: outcome(r) for r in range(20)})
+    case = {r: outcome(r) for r in range(16)}
+    assert _same_as_clean(case, family, 16)
+    assert not _same_as_clean({**case, 7: outcome(7, 1e-6)}, family, 16)  # the attack moved a map
+    assert not _same_as_clean({r: c for r, c in case.items() if r != 12}, family, 16)  # a round lost
+    short = Family(scenario=None, silence_s=3.0, hostile_after_round=2, clean={r: outcome(r) for r in range(8)})
+    assert _same_as_clean(case, short, 16)  # the quick campaign's clean run is the shorter one

@@ -229,9 +229,13 @@ def _first_genuine_after(tlog: Path, keys: Any, unix_s: float, count: int) -> in
     return None
 
 
-def _same_as_clean(rounds: dict[int, dict[str, Any]], family: Family) -> bool:
-    """Maps and tracks of the rounds the clean run also has equal its (the attack changed nothing)."""
-    return bool(family.clean) and all(same_round(rounds.get(r), c) for r, c in family.clean.items())
+def _same_as_clean(rounds: dict[int, dict[str, Any]], family: Family, count: int) -> bool:
+    """Maps and tracks of the case's ``count`` rounds that the clean run also has equal its
+    (the attack changed nothing); each of them must have reached the station. The full
+    campaign's clean run has more rounds (20 against the peer cases' 16): comparing all of
+    its rounds failed on the four the case never ran."""
+    both = [r for r in range(count) if r in family.clean]
+    return bool(both) and all(same_round(rounds.get(r), family.clean[r]) for r in both)
 
 
 def run_peer_case(case: Any, family: Family, root: Path) -> CaseResult:
@@ -340,7 +344,7 @@ def run_peer_case(case: Any, family: Family, root: Path) -> CaseResult:
     if case.name == "peer-forge":
         res.check(sent > 0 and accepted == 0 and res.rejected.get("wrong_uav_key", 0) == sent,
                   f"0 forged reports accepted ({accepted} of {sent}), each counted wrong_uav_key")
-        res.check(_same_as_clean(rounds, family), "genuine rounds identical to the clean run")
+        res.check(_same_as_clean(rounds, family, scenario.rounds.count), "genuine rounds identical to the clean run")
     elif case.name in ("peer-replay", "peer-absurd"):
         res.check(sent > 0 and accepted == sent, "the captured UAV's own reports pass the link (its key)")
         res.check(bool(attacked), "the attack reached the station ahead of the reports it aims at")
