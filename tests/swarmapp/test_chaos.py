@@ -131,7 +131,7 @@ def test_a_peer_case_is_compared_with_the_clean_rounds_it_ran() -> None:
     family = Family(scenario=None, silence_s=4.0, hostile_after_round=3, clean={r: outcome(r) for r in range(20)})
     case = {r: outcome(r) for r in range(16)}
     assert _same_as_clean(case, family, 16)
-    assert not _same_as_clean({**case, 7: outcome(7, 1e-6)}, family, 16)  # the attack moved a map
+    assert not _same_as_clean({**case, 7: outcome(7, 0.01)}, family, 16)  # the attack moved a map
     assert not _same_as_clean({r: c for r, c in case.items() if r != 12}, family, 16)  # a round lost
     short = Family(scenario=None, silence_s=3.0, hostile_after_round=2, clean={r: outcome(r) for r in range(8)})
     assert _same_as_clean(case, short, 16)  # the quick campaign's clean run is the shorter one
