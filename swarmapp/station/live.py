@@ -119,6 +119,10 @@ def serve(
         nonlocal done, next_poll_round, poll_sent_at
         for rnd in rounds:
             out = processor.process(rnd, link_stats=endpoint.stats.as_dict(), now_s=now)
+            if options.poll_message is not None:
+                # polled rounds come back to back: the score's bound (at nice +19) would
+                # never run; the next poll waits for it (sim-only scoring, not the round)
+                processor.wait_for_score()
             _account(out, endpoint, options, processor.period_s, first)
             done += 1
             if rnd.round >= next_poll_round:
