@@ -21,6 +21,39 @@ def mavmod():
 PYMAVLINK_V20 = Path(pymavlink.__file__).parent / "dialects" / "v20"
 
 
+C_ECHO = r"""
+#include <stdio.h>
+#include <inttypes.h>
+#include "swarm_ranging/mavlink.h"
+/* Decode the messages on stdin the test's part knows, print their fields, and send each
+   back re-encoded (unsigned) by the C library: "P" and the packet in hex, one a line. */
+static void send(mavlink_message_t *out) {
+    uint8_t wire[MAVLINK_MAX_PACKET_LEN];
+    uint16_t len = mavlink_msg_to_send_buffer(wire, out);
+    printf("P ");
+    for (int b = 0; b < len; b++) printf("%02x", wire[b]);
+    printf("\n");
+}
+int main(void) {
+    static unsigned char buf[1 << 16];
+    size_t n = fread(buf, 1, sizeof buf, stdin);
+    mavlink_message_t msg, out;
+    mavlink_status_t status;
+    int seen = 0;
+    for (size_t i = 0; i < n; i++) {
+        if (!mavlink_parse_char(MAVLINK_COMM_0, buf[i], &msg, &status)) continue;
+@BODY@
+        else continue;
+        send(&out);
+        seen++;
+    }
+    return seen ? 0 : 1;
+}
+"""
+"""A C test program's skeleton: ``C_ECHO.replace("@BODY@", ...)`` with an ``if (msg.msgid ==
+...) { decode; printf the fields; encode into out; } else if ...`` chain."""
+
+
 @pytest.fixture
 def c_program(tmp_path: Path) -> Callable[[str, Path], Path]:
     """``build(source, xml)``: mavgen's C library for ``xml`` (our dialect: with the
@@ -44,5 +77,15 @@ def c_program(tmp_path: Path) -> Callable[[str, Path], Path]:
                             capture_output=True, text=True, timeout=300)
         assert cc.returncode == 0, cc.stderr[-2000:]
         return tmp_path / "prog"
+
+    return build
+
+
+@pytest.fixture
+def c_echo(c_program: Callable[[str, Path], Path]) -> Callable[[str], Path]:
+    """``build(body)``: :data:`C_ECHO` around ``body``, compiled against our dialect."""
+
+    def build(body: str) -> Path:
+        return c_program(C_ECHO.replace("@BODY@", body))
 
     return build

@@ -135,44 +135,24 @@ def test_a_clock_age_of_zero_on_the_wire_is_rejected_and_counted(rng, mavmod):
     assert dec.stats.invalid == 1 and len(good) == len(reps) - 1
 
 
-C_PROGRAM = r"""
-#include <stdio.h>
-#include "swarm_ranging/mavlink.h"
-/* Decode every SWARM_RANGE_COMPACT_CLOCKED on stdin, print its fields, send it back
-   re-encoded (unsigned) by the C library, hex, one packet a line. */
-int main(void) {
-    static unsigned char buf[1 << 16];
-    size_t n = fread(buf, 1, sizeof buf, stdin);
-    mavlink_message_t msg, out;
-    mavlink_status_t status;
-    int seen = 0;
-    for (size_t i = 0; i < n; i++) {
-        if (!mavlink_parse_char(MAVLINK_COMM_0, buf[i], &msg, &status)) continue;
-        if (msg.msgid != MAVLINK_MSG_ID_SWARM_RANGE_COMPACT_CLOCKED) continue;
-        mavlink_swarm_range_compact_clocked_t c;
-        mavlink_msg_swarm_range_compact_clocked_decode(&msg, &c);
-        printf("K %u %u %u %u %u", c.rx, c.chunk, c.count, c.clock_age, c.pairs);
-        for (int k = 0; k < c.count; k++) {
-            const uint8_t *l = c.links + 5 * k;
-            printf(" %u:%u:%d", l[0] | (l[1] << 8), l[2] | (l[3] << 8), (int)(int8_t)l[4]);
+C_BODY = r"""
+        if (msg.msgid == MAVLINK_MSG_ID_SWARM_RANGE_COMPACT_CLOCKED) {
+            mavlink_swarm_range_compact_clocked_t c;
+            mavlink_msg_swarm_range_compact_clocked_decode(&msg, &c);
+            printf("K %u %u %u %u %u", c.rx, c.chunk, c.count, c.clock_age, c.pairs);
+            for (int k = 0; k < c.count; k++) {
+                const uint8_t *l = c.links + 5 * k;
+                printf(" %u:%u:%d", l[0] | (l[1] << 8), l[2] | (l[3] << 8), (int)(int8_t)l[4]);
+            }
+            printf("\n");
+            mavlink_msg_swarm_range_compact_clocked_encode(7, 3, &out, &c);
         }
-        printf("\n");
-        mavlink_msg_swarm_range_compact_clocked_encode(7, 3, &out, &c);
-        uint8_t wire[MAVLINK_MAX_PACKET_LEN];
-        uint16_t len = mavlink_msg_to_send_buffer(wire, &out);
-        printf("P ");
-        for (int b = 0; b < len; b++) printf("%02x", wire[b]);
-        printf("\n");
-        seen++;
-    }
-    return seen ? 0 : 1;
-}
 """
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
-def test_the_c_library_reads_and_writes_clocked_reports(c_program, rng, key):
-    prog = c_program(C_PROGRAM)
+def test_the_c_library_reads_and_writes_clocked_reports(c_echo, rng, key):
+    prog = c_echo(C_BODY)
     _, sent, back = _pairs(rng)
     reps = messages.encode_round(5, sent, message="compact", clock_age=7, back_m=back)[:4]
     packets = framing.PacketEncoder(system_id=1, component_id=191, key=key).encode(reps)

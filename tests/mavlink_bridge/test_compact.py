@@ -249,44 +249,25 @@ def test_a_lost_compact_report_leaves_the_round_incomplete(rng):
     assert not rnd.complete and rnd.reports_lost == 1 and np.all(np.isinf(rnd.ranges[0, 1:]))
 
 
-C_PROGRAM = r"""
-#include <stdio.h>
-#include "swarm_ranging/mavlink.h"
-/* Decode every SWARM_RANGE_COMPACT on stdin, print its fields, and send it back re-encoded
-   (unsigned) by the C library, hex, one packet a line. */
-int main(void) {
-    static unsigned char buf[1 << 16];
-    size_t n = fread(buf, 1, sizeof buf, stdin);
-    mavlink_message_t msg, out;
-    mavlink_status_t status;
-    int seen = 0;
-    for (size_t i = 0; i < n; i++) {
-        if (!mavlink_parse_char(MAVLINK_COMM_0, buf[i], &msg, &status) || msg.msgid != MAVLINK_MSG_ID_SWARM_RANGE_COMPACT)
-            continue;
-        mavlink_swarm_range_compact_t c;
-        mavlink_msg_swarm_range_compact_decode(&msg, &c);
-        printf("R %u %u %u %u", c.round, c.rx, c.chunk, c.count);
-        for (int k = 0; k < c.count; k++) {
-            const uint8_t *l = c.links + 5 * k;  /* tx u16, range u16, snr i8, little-endian */
-            printf(" %u:%u:%d", l[0] | (l[1] << 8), l[2] | (l[3] << 8), (int8_t)l[4]);
+C_BODY = r"""
+        /* SWARM_RANGE_COMPACT: links are tx u16, range u16, snr i8, little-endian */
+        if (msg.msgid == MAVLINK_MSG_ID_SWARM_RANGE_COMPACT) {
+            mavlink_swarm_range_compact_t c;
+            mavlink_msg_swarm_range_compact_decode(&msg, &c);
+            printf("R %u %u %u %u", c.round, c.rx, c.chunk, c.count);
+            for (int k = 0; k < c.count; k++) {
+                const uint8_t *l = c.links + 5 * k;
+                printf(" %u:%u:%d", l[0] | (l[1] << 8), l[2] | (l[3] << 8), (int8_t)l[4]);
+            }
+            printf("\n");
+            mavlink_msg_swarm_range_compact_encode(7, 3, &out, &c);
         }
-        printf("\n");
-        mavlink_msg_swarm_range_compact_encode(7, 3, &out, &c);
-        uint8_t wire[MAVLINK_MAX_PACKET_LEN];
-        uint16_t len = mavlink_msg_to_send_buffer(wire, &out);
-        printf("P ");
-        for (int b = 0; b < len; b++) printf("%02x", wire[b]);
-        printf("\n");
-        seen++;
-    }
-    return seen ? 0 : 1;
-}
 """
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
-def test_the_c_library_mavgen_makes_from_our_xml_reads_and_writes_compact_reports(c_program, rng, key):
-    prog = c_program(C_PROGRAM)
+def test_the_c_library_mavgen_makes_from_our_xml_reads_and_writes_compact_reports(c_echo, rng, key):
+    prog = c_echo(C_BODY)
     L = 60
     ranges = rng.uniform(0.0, 1900.0, (L, L))
     ranges[rng.random((L, L)) < 0.3] = np.inf

@@ -224,27 +224,7 @@ def test_a_clock_offset_beyond_a_second_on_the_wire_is_rejected(mavmod):
         codec.from_mavlink(msg)
 
 
-C_PROGRAM = r"""
-#include <stdio.h>
-#include <inttypes.h>
-#include "swarm_ranging/mavlink.h"
-/* Decode every SWARM_RANGE_REPORT and SWARM_CLOCK_TRUTH_SIM_ONLY on stdin, print their fields,
-   and send each back re-encoded (unsigned) by the C library, hex, one packet a line. */
-static void send(mavlink_message_t *out) {
-    uint8_t wire[MAVLINK_MAX_PACKET_LEN];
-    uint16_t len = mavlink_msg_to_send_buffer(wire, out);
-    printf("P ");
-    for (int b = 0; b < len; b++) printf("%02x", wire[b]);
-    printf("\n");
-}
-int main(void) {
-    static unsigned char buf[1 << 16];
-    size_t n = fread(buf, 1, sizeof buf, stdin);
-    mavlink_message_t msg, out;
-    mavlink_status_t status;
-    int seen = 0;
-    for (size_t i = 0; i < n; i++) {
-        if (!mavlink_parse_char(MAVLINK_COMM_0, buf[i], &msg, &status)) continue;
+C_BODY = r"""
         if (msg.msgid == MAVLINK_MSG_ID_SWARM_RANGE_REPORT) {
             mavlink_swarm_range_report_t r;
             mavlink_msg_swarm_range_report_decode(&msg, &r);
@@ -269,18 +249,13 @@ int main(void) {
             for (int k = 0; k < c.count; k++) printf(" %u:%" PRId64, c.ids[k], c.offset[k]);
             printf("\n");
             mavlink_msg_swarm_clock_truth_sim_only_encode(7, 3, &out, &c);
-        } else continue;
-        send(&out);
-        seen++;
-    }
-    return seen ? 0 : 1;
-}
+        }
 """
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
-def test_the_c_library_reads_and_writes_range_bases_and_clock_truth(c_program, rng, key):
-    prog = c_program(C_PROGRAM)
+def test_the_c_library_reads_and_writes_range_bases_and_clock_truth(c_echo, rng, key):
+    prog = c_echo(C_BODY)
     L = 30
     theta = rng.normal(0.0, 1e-6, L)
     pseudo = rng.uniform(0.0, 900.0, (L, L)) + C * (theta[:, None] - theta[None, :])
