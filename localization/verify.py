@@ -195,21 +195,27 @@ def better_mirrors(
 
 
 def held_by_own_links(
-    sub: NDArray[np.bool_], status: NDArray[np.str_], reason: NDArray[np.str_], main: NDArray[np.intp],
-    rng: np.random.Generator,
+    i: NDArray[np.intp], j: NDArray[np.intp], status: NDArray[np.str_], reason: NDArray[np.str_],
+    main: NDArray[np.intp], rng: np.random.Generator,
 ) -> None:
     """Keep localized only the main globally rigid body of the localized UAVs' own links
-    (``sub``: the (m, m) links among ``main``; ``status``/``reason`` (L,), changed in place).
+    (``i``–``j``: the links among ``main``, as indices into it; ``status``/``reason`` (L,),
+    changed in place).
 
     The main part is globally rigid with every one of its UAVs; once some are set aside
     (contradicted, misfitting, mirror twins, placed elsewhere by another fit), a UAV held
     only through them is as doubtful as they are: a flat 8-links swarm's localized UAVs
     sat 7-130 m off with a predicted std of 1-3 m, rigid only through 11 set-aside ones.
+    Nothing is built when nothing was set aside (the warm rounds' usual case).
     """
     loc = status[main] == "unique"
-    if loc.all() or not loc.any() or trilaterable(sub[np.ix_(loc, loc)]):
+    if loc.all() or not loc.any():
         return
-    adj = sub & loc[:, None] & loc[None, :]
+    adj = np.zeros((main.size, main.size), dtype=bool)
+    kept = loc[i] & loc[j]
+    adj[i[kept], j[kept]] = adj[j[kept], i[kept]] = True
+    if trilaterable(adj[np.ix_(loc, loc)]):
+        return
     comps, _ = rigid_components(adj, rng=rng)
     lost = loc & (uniqueness(adj, comps, rng=rng).status != "unique")
     status[main[lost]] = "ambiguous"
@@ -348,7 +354,7 @@ def check_solution(
             status[main[dep]] = "ambiguous"
             reason[main[dep]] = "another fit of the ranges, as good, places it elsewhere (a mirror or a fold)"
         mirror_amb, misfit = int(twin.sum()), int(flagged.sum())
-        held_by_own_links(sub, status, reason, main, rng)
+        held_by_own_links(i, j, status, reason, main, rng)
         loc = status[main] == "unique"
         t2 = time.perf_counter()
         length = np.linalg.norm(x[i] - x[j], axis=1)

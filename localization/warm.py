@@ -1063,9 +1063,7 @@ def warm_localize(
         near = np.isfinite(lk.dense()[0][against]).any(axis=0) & (v.status == "unique")
         v.status[near] = "ambiguous"
         v.reason[near] = "links of a UAV that could not be placed contradict its neighbourhood"
-    adj = np.zeros((fitted.size, fitted.size), dtype=bool)  # as the cold checks: what stays held by its own links
-    adj[i[fit.keep], j[fit.keep]] = adj[j[fit.keep], i[fit.keep]] = True
-    held_by_own_links(adj, v.status, v.reason, fitted, rng)
+    held_by_own_links(i[fit.keep], j[fit.keep], v.status, v.reason, fitted, rng)  # as the cold checks
     timings["checks"] = time.perf_counter() - t2
     t3 = time.perf_counter()
     a, b = fitted[i[fit.keep]], fitted[j[fit.keep]]

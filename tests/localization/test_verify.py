@@ -145,13 +145,14 @@ def test_uavs_held_only_through_set_aside_ones_are_not_localized() -> None:
         adj[np.ix_(block, block)] = True
     adj[np.ix_(hub, np.r_[a, b])] = adj[np.ix_(np.r_[a, b], hub)] = True
     np.fill_diagonal(adj, False)
+    edges = np.nonzero(np.triu(adj, 1))
     main = np.arange(15)
     status = np.full(15, "unique", dtype="<U9")
     reason = np.full(15, "globally rigid", dtype="<U80")
-    held_by_own_links(adj, status, reason, main, np.random.default_rng(0))
+    held_by_own_links(*edges, status, reason, main, np.random.default_rng(0))
     assert (status == "unique").all()  # nothing set aside: nothing changes
     status[hub] = "ambiguous"
-    held_by_own_links(adj, status, reason, main, np.random.default_rng(0))
+    held_by_own_links(*edges, status, reason, main, np.random.default_rng(0))
     assert (status[a] == "unique").all()
     assert (status[b] == "ambiguous").all()
     assert all("own links do not determine it" in r for r in reason[b])
