@@ -943,8 +943,10 @@ class RoundProcessor:
             self._score_ned(out, rnd, res, loc, known)
         out.latency_s["score"] = time.perf_counter() - t0
 
-    def _harvest_bound(self, *, wait: bool = False) -> None:
-        done = self._bounds.close() if wait else self._bounds.harvest()
+    def _harvest_bound(self, *, wait: bool = False, close: bool = False) -> None:
+        """Keep the score's CRLB finished beside the station as the latest; ``wait`` for
+        the one running, ``close`` the worker after it (the run's end)."""
+        done = self._bounds.close() if close else self._bounds.harvest(wait=wait)
         if done is not None:
             (r, n, nloc), value = done
             self._crlb_last = (r, n, nloc, value)
@@ -952,16 +954,13 @@ class RoundProcessor:
     def wait_for_score(self) -> None:
         """Wait for the score's CRLB being computed beside the station (a benchmark's
         rounds come back to back: a bound at nice +19 would otherwise rarely finish)."""
-        done = self._bounds.harvest(wait=True)
-        if done is not None:
-            (r, n, nloc), value = done
-            self._crlb_last = (r, n, nloc, value)
+        self._harvest_bound(wait=True)
 
     def finish(self) -> None:
         """End of the run: the score's CRLB still being computed is waited for (it fills
         its round's outcome in the summary), and its worker stopped; so are the warm
         covariance's and the clocks'."""
-        self._harvest_bound(wait=True)
+        self._harvest_bound(close=True)
         if self._warm_cache.background is not None:
             self._warm_cache.background.close()
         if self.clocks is not None:
