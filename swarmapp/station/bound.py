@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
-import os
 from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Any
 
 import numpy as np
 
-from swarmapp.station.workers import exit_with_parent
+from swarmapp.station.workers import exit_with_parent, yield_cores
 
 __all__ = ["BoundWorker"]
 
@@ -36,8 +35,7 @@ round whose refit met the swarm's next round on the other core waited half its t
 def _lower_priority() -> None:
     """The worker's initializer: end with the station, then yield the cores to it."""
     exit_with_parent()
-    if hasattr(os, "nice"):
-        os.nice(NICE)
+    yield_cores(NICE)
 
 
 def _bound(

@@ -14,13 +14,12 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
-import os
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
 
 import numpy as np
 
-from swarmapp.station.workers import exit_with_parent
+from swarmapp.station.workers import exit_with_parent, yield_cores
 
 __all__ = ["CovarianceWorker"]
 
@@ -41,8 +40,7 @@ def _lower_priority() -> None:
     exit_with_parent()
     import localization.warm  # noqa: F401
 
-    if hasattr(os, "nice"):
-        os.nice(NICE)
+    yield_cores(NICE)
 
 
 def _ready() -> bool:

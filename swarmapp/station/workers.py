@@ -14,7 +14,7 @@ import os
 import threading
 import time
 
-__all__ = ["PARENT_POLL_S", "exit_with_parent"]
+__all__ = ["PARENT_POLL_S", "exit_with_parent", "yield_cores"]
 
 PARENT_POLL_S = 1.0
 """How often a worker looks for its parent, seconds."""
@@ -32,3 +32,10 @@ def exit_with_parent(poll_s: float = PARENT_POLL_S) -> None:
                 os._exit(0)
 
     threading.Thread(target=watch, name="swarmloc-parent-watch", daemon=True).start()
+
+
+def yield_cores(increment: int) -> None:
+    """Lower this worker's priority by ``increment`` (POSIX ``nice``; nothing where there
+    is none): its work may wait, the station's round may not."""
+    if hasattr(os, "nice"):
+        os.nice(increment)
