@@ -82,10 +82,20 @@ def c_program(tmp_path: Path) -> Callable[[str, Path], Path]:
 
 
 @pytest.fixture
-def c_echo(c_program: Callable[[str, Path], Path]) -> Callable[[str], Path]:
-    """``build(body)``: :data:`C_ECHO` around ``body``, compiled against our dialect."""
+def c_echo(c_program: Callable[[str, Path], Path]) -> Callable[[str], Callable[[list[bytes]], tuple[list[str], list[bytes]]]]:
+    """``build(body)``: :data:`C_ECHO` around ``body``, compiled against our dialect; it
+    returns ``echo(packets)``, which feeds the packets to the program and gives back the
+    lines it printed (but the packets) and the packets it re-encoded."""
 
-    def build(body: str) -> Path:
-        return c_program(C_ECHO.replace("@BODY@", body))
+    def build(body: str) -> Callable[[list[bytes]], tuple[list[str], list[bytes]]]:
+        prog = c_program(C_ECHO.replace("@BODY@", body))
+
+        def echo(packets: list[bytes]) -> tuple[list[str], list[bytes]]:
+            run = subprocess.run([str(prog)], input=b"".join(packets), capture_output=True, timeout=30)
+            assert run.returncode == 0, run.stderr
+            lines = run.stdout.decode().splitlines()
+            return [ln for ln in lines if not ln.startswith("P ")], [bytes.fromhex(ln[2:]) for ln in lines if ln.startswith("P ")]
+
+        return echo
 
     return build

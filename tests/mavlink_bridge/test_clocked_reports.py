@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import shutil
-import subprocess
 
 import numpy as np
 import pytest
@@ -152,15 +151,11 @@ C_BODY = r"""
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
 def test_the_c_library_reads_and_writes_clocked_reports(c_echo, rng, key):
-    prog = c_echo(C_BODY)
+    echo = c_echo(C_BODY)
     _, sent, back = _pairs(rng)
     reps = messages.encode_round(5, sent, message="compact", clock_age=7, back_m=back)[:4]
-    packets = framing.PacketEncoder(system_id=1, component_id=191, key=key).encode(reps)
-    run = subprocess.run([str(prog)], input=b"".join(packets), capture_output=True, timeout=30)
-    assert run.returncode == 0, run.stderr
-    lines = run.stdout.decode().splitlines()
+    lines, back = echo(framing.PacketEncoder(system_id=1, component_id=191, key=key).encode(reps))
     fields = [ln.split() for ln in lines if ln.startswith("K ")]
-    back = [bytes.fromhex(ln[2:]) for ln in lines if ln.startswith("P ")]
     assert len(fields) == len(back) == len(reps)
     for f, rep in zip(fields, reps, strict=True):
         pairs = int(np.count_nonzero(~np.isnan(rep.back_m)))

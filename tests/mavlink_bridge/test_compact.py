@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
-import subprocess
 
 import numpy as np
 import pytest
@@ -267,7 +266,7 @@ C_BODY = r"""
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
 def test_the_c_library_mavgen_makes_from_our_xml_reads_and_writes_compact_reports(c_echo, rng, key):
-    prog = c_echo(C_BODY)
+    echo = c_echo(C_BODY)
     L = 60
     ranges = rng.uniform(0.0, 1900.0, (L, L))
     ranges[rng.random((L, L)) < 0.3] = np.inf
@@ -276,12 +275,8 @@ def test_the_c_library_mavgen_makes_from_our_xml_reads_and_writes_compact_report
     # missing, the span's last code, an ordinary range; SNR unknown, saturated, ordinary
     reps.append(messages.CompactReport(round=9, rx=3, tx=np.array([4, 5, 6]), range_m=np.array([np.inf, 65533 * STEP, 12.34]),
                                        snr_db=np.array([np.nan, 70.0, -3.0])))
-    packets = framing.PacketEncoder(system_id=1, component_id=191, key=key).encode(reps)
-    run = subprocess.run([str(prog)], input=b"".join(packets), capture_output=True, timeout=30)
-    assert run.returncode == 0, run.stderr
-    lines = run.stdout.decode().splitlines()
+    lines, back = echo(framing.PacketEncoder(system_id=1, component_id=191, key=key).encode(reps))
     decoded = [ln.split() for ln in lines if ln.startswith("R ")]
-    back = [bytes.fromhex(ln[2:]) for ln in lines if ln.startswith("P ")]
     assert len(decoded) == len(back) == len(reps)
     for fields, rep in zip(decoded, reps, strict=True):
         assert [int(x) for x in fields[1:5]] == [rep.round, rep.rx, rep.chunk, len(rep.tx)]

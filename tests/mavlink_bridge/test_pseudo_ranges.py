@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import itertools
 import shutil
-import subprocess
 
 import numpy as np
 import pytest
@@ -255,7 +254,7 @@ C_BODY = r"""
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
 def test_the_c_library_reads_and_writes_range_bases_and_clock_truth(c_echo, rng, key):
-    prog = c_echo(C_BODY)
+    echo = c_echo(C_BODY)
     L = 30
     theta = rng.normal(0.0, 1e-6, L)
     pseudo = rng.uniform(0.0, 900.0, (L, L)) + C * (theta[:, None] - theta[None, :])
@@ -263,13 +262,9 @@ def test_the_c_library_reads_and_writes_range_bases_and_clock_truth(c_echo, rng,
     reps.append(messages.encode_round(2, np.abs(pseudo))[1])  # ranges >= 0: base 0, the extension trimmed
     truth = messages.encode_clock_truth(2, theta, np.zeros(L))[:1]
     compact = [r for r in messages.encode_round(2, pseudo, None, None, message="compact") if r.rx == 3]
-    packets = framing.PacketEncoder(system_id=1, component_id=191, key=key).encode([*reps, *truth, *compact])
-    run = subprocess.run([str(prog)], input=b"".join(packets), capture_output=True, timeout=30)
-    assert run.returncode == 0, run.stderr
-    lines = run.stdout.decode().splitlines()
+    lines, back = echo(framing.PacketEncoder(system_id=1, component_id=191, key=key).encode([*reps, *truth, *compact]))
     decoded = [ln.split() for ln in lines if ln[0] in "RT"]
     based = [ln.split() for ln in lines if ln[0] == "C"]
-    back = [bytes.fromhex(ln[2:]) for ln in lines if ln.startswith("P ")]
     assert len(decoded) == len(reps) + 1 and len(based) == len(compact) and len(back) == len(decoded) + len(based)
     for fields, rep in zip(based, compact, strict=True):  # the based compact report, in C
         base = messages.compact_base_mm(rep.range_m)
