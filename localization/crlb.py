@@ -89,20 +89,22 @@ def _fisher_links(
 ) -> NDArray[np.float64]:
     """:func:`fisher_information` from the links ``i``–``j`` (each once) of weight 1/σ² ``w``."""
     n = p.shape[0]
+    size = 3 * n
     diff = p[i] - p[j]
     u = diff / np.sqrt(np.einsum("ij,ij->i", diff, diff))[:, None]
-    blocks = w[:, None, None] * u[:, :, None] * u[:, None, :]
-    jj = np.zeros((n, 3, n, 3))
-    # g gᵀ puts -uuᵀ on the (i,j) and (j,i) blocks (each pair once, i < j) and +uuᵀ
-    # on the diagonal blocks, which sum over a node's links (one bincount: np.add.at is
-    # ~10 × slower)
-    jj[i, :, j, :] = -blocks
-    jj[j, :, i, :] = -blocks
-    flat = (np.concatenate([i, j])[:, None] * 9 + np.arange(9)).ravel()
-    diag = np.bincount(flat, np.concatenate([blocks, blocks]).ravel(), 9 * n).reshape(n, 3, 3)
-    idx = np.arange(n)
-    jj[idx, :, idx, :] = diag
-    return jj.reshape(3 * n, 3 * n)
+    blocks = (w[:, None] * u)[:, :, None] * u[:, None, :]
+    # g gᵀ puts -uuᵀ on the (i,j) and (j,i) blocks (each pair once) and +uuᵀ on the
+    # diagonal blocks, which sum over a node's links (one bincount: np.add.at is ~10 ×
+    # slower); every block written at its entries' flat indices (node p's coordinate a
+    # is 3p + a): ~3 × faster than (L, 3, L, 3) fancy indexing at L = 50 (measured)
+    k9 = (np.arange(3)[:, None] * size + np.arange(3)).ravel()  # block entry (a, b) → a·size + b
+    out = np.zeros(size * size)
+    flat = blocks.reshape(-1, 9)
+    out[((3 * size) * i + 3 * j)[:, None] + k9] = -flat
+    out[((3 * size) * j + 3 * i)[:, None] + k9] = -flat
+    ends = (np.concatenate([i, j])[:, None] * 9 + np.arange(9)).ravel()
+    out[(3 * (size + 1) * np.arange(n))[:, None] + k9] = np.bincount(ends, np.concatenate([flat, flat]).ravel(), 9 * n).reshape(n, 9)
+    return out.reshape(size, size)
 
 
 def gauge_basis(positions: ArrayLike) -> NDArray[np.float64]:
