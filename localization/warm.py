@@ -454,15 +454,20 @@ class _DenseFactor:
     floor: float
 
 
-def _cholesky_solve(lower: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
-    """x = A⁻¹ b for A symmetric positive definite given by its lower triangle (the upper
-    one is not read): LAPACK ``potrf`` / ``potrs`` directly, without
-    :func:`scipy.linalg.cho_factor`'s checks and copies (a small fit's step: ~50 µs of
-    its ~200 at 150 unknowns, measured). Raises LinAlgError when A is not positive definite."""
+def _cholesky(lower: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The upper Cholesky factor U (UᵀU = A) of A symmetric positive definite given by its
+    lower triangle (the upper one is not read): LAPACK ``potrf`` directly, without
+    :func:`scipy.linalg.cho_factor`'s checks and copies (a small fit's step: ~50 µs of its
+    ~200 at 150 unknowns, measured). Raises LinAlgError when A is not positive definite."""
     # the transpose is Fortran-ordered (no copy); its upper triangle is ``lower``'s lower one
     c, info = scipy.linalg.lapack.dpotrf(lower.T, lower=0, clean=0, overwrite_a=1)
     if info != 0:
         raise np.linalg.LinAlgError(f"the normal matrix is not positive definite (potrf info {info})")
+    return c
+
+
+def _cholesky_solve(c: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """x = A⁻¹ b from :func:`_cholesky`'s factor of A (LAPACK ``potrs``)."""
     x, info = scipy.linalg.lapack.dpotrs(c, b, lower=0)
     if info != 0:
         raise np.linalg.LinAlgError(f"potrs failed (info {info})")
@@ -550,15 +555,16 @@ def _gauss_newton(
         return cost, z, w, diff
 
     if small:
-        # where each link's blocks land in the flat (3n)² normal matrix, its lower triangle
-        # only (LAPACK's Cholesky reads no more): the two diagonal blocks (whole) and the
-        # block (hi, lo); node p's coordinate a is 3p + a
+        # the dense (3n)² normal matrix, its lower triangle only (LAPACK's Cholesky reads no
+        # more; node p's coordinate a is 3p + a): each link's block (hi, lo) written where
+        # it lands (a pair is one link: no two write the same entry), the diagonal blocks
+        # summed over each node's links in a (n, 9) bincount and written whole — half the
+        # work of one bincount over the (3n)² entries (measured at 1000 links)
         size = 3 * n
-        ab = (np.arange(3)[:, None] * size + np.arange(3)).ravel()  # (a, b) → a·size + b
-        lo, hi = np.minimum(ik, jk)[:, None], np.maximum(ik, jk)[:, None]
-        where = np.concatenate(
-            [lo * (3 * size + 3) + ab, hi * (3 * size + 3) + ab, 3 * (hi * size + lo) + ab], axis=1
-        ).ravel()
+        k9 = (np.arange(3)[:, None] * size + np.arange(3)).ravel()  # block entry (a, b) → a·size + b
+        off = ((3 * size) * np.maximum(ik, jk) + 3 * np.minimum(ik, jk))[:, None] + k9
+        ends9 = (np.concatenate([ik, jk])[:, None] * 9 + np.arange(9)).ravel()
+        dblk = (3 * (size + 1) * np.arange(n))[:, None] + k9
         diag = np.arange(size) * (size + 1)
     cost, z, w, u = evaluate(x)
     for step_no in range(1, max_steps + 1):
@@ -567,11 +573,14 @@ def _gauss_newton(
             ge = (w * z)[:, None] * g  # Jᵀ W z, each link's ±ge at its two ends' coordinates
             grad = np.bincount(cols, np.concatenate([ge, -ge], axis=1).ravel(), size)
             blk = ((w * inv**2)[:, None, None] * u[:, :, None] * u[:, None, :]).reshape(m, 9)
-            h = np.bincount(where, np.concatenate([blk, blk, -blk], axis=1).ravel(), size * size)
+            h = np.zeros(size * size)
+            h[off] = -blk
+            h[dblk] = np.bincount(ends9, np.concatenate([blk, blk]).ravel(), 9 * n).reshape(n, 9)
             h[diag] += lu.floor
             # the gradient is orthogonal to this point's rigid motions (JᵀWJ's null space here):
             # no projection (the start's basis would put a part of it there, 1/floor-amplified)
-            step = -_cholesky_solve(h.reshape(size, size), grad)
+            chol = _cholesky(h.reshape(size, size))
+            step = -_cholesky_solve(chol, grad)
         else:
             vals = np.concatenate([g, -g], axis=1).ravel()
             jac.data[:] = vals
