@@ -11,7 +11,11 @@ should be. :func:`warm_localize` starts there:
    with ``loss="huber"`` a Huber fit, the links beyond ``OUTLIER_Z`` σ trimmed (never
    leaving a UAV under ``MIN_INLIER_DEGREE`` links), then the Gaussian ML fit on the
    rest (trimmed links that fit it are taken back); with ``loss="linear"`` the Gaussian
-   fit on every link. Solved by Gauss–Newton steps, each by conjugate gradients on JᵀWJ
+   fit on every link. A small fit with many links a UAV (mean leverage at most
+   ``GAUSSIAN_FIRST_LEVERAGE``) fits the Gaussian first: where every link's leverage
+   says the Huber stage would trim none (:func:`_huber_would_trim`), that stage's end,
+   the Gaussian fit from its point, is the minimum already found — 3 steps instead of 5
+   at L = 50; elsewhere the Huber stage runs as above, from the prediction. Solved by Gauss–Newton steps, each by conjugate gradients on JᵀWJ
    (3 × 3 blocks per link, scipy.sparse) preconditioned with a factor of the normal
    matrix at the start — banded Cholesky (LAPACK, in single precision: it only
    preconditions) with the UAVs in reverse Cuthill–McKee order, SuperLU where the band
@@ -125,6 +129,18 @@ HUBER_TOL = 0.05
 """The Huber stage only has to find the outliers: at most this many steps, or until no
 UAV moves by more than this fraction of the median σ (its IRLS converges slowly on a
 fixed factor)."""
+TRIM_MARGIN = 0.5
+"""A small fit's Huber stage is skipped when, at the Gaussian fit, every link's predicted
+Huber residual (from its leverage, :func:`_huber_would_trim`) is this many σ inside
+``OUTLIER_Z``: that stage would trim nothing, and the Gaussian fit from its point is the
+one already found. Measured on 1188 fits of captured warm rounds (L = 50 all pairs and
+L = 100 ten nearest) with 1–3 links made outliers of 3–50 σ: the same links trimmed as
+by the Huber stage in every one (with 0: 7 differ)."""
+GAUSSIAN_FIRST_LEVERAGE = 0.25
+"""…and only where the links' mean leverage (3L − 6)/links is at most this: with fewer
+links a UAV, leverages near 0.5 inflate the predicted residuals of ordinary links, the
+test fails in a third of clean rounds (L = 100, 12 links a UAV) and each of those pays
+for both fits (measured: 5 % slower than the Huber stage always)."""
 STEP_TOL = 1e-3
 """Converged when no UAV moves by more than this fraction of the median link σ."""
 PER_UAV_QUANTILE = 1e-4
@@ -518,11 +534,13 @@ class _Precond:
 def _gauss_newton(
     x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], r: NDArray[np.float64], s: NDArray[np.float64],
     keep: NDArray[np.bool_], factor: tuple, huber: float | None, tol: float, max_steps: int = MAX_STEPS,
+    factor_out: list | None = None,
 ) -> tuple[NDArray[np.float64], int, bool]:
     """Gauss–Newton steps on the kept links, each solved by conjugate gradients
     (scipy.sparse.linalg.cg) on JᵀWJ at the current point, preconditioned by the start's
     factor (:class:`_Precond`): a few CG iterations a step. ``huber`` = Huber scale in σ
-    (IRLS weights W), None = Gaussian (W = I). Returns x, steps, converged."""
+    (IRLS weights W), None = Gaussian (W = I). Returns x, steps, converged; a small
+    problem's last Cholesky factor of JᵀWJ + floor is left in ``factor_out`` (a list)."""
     n = x.shape[0]
     lu, basis = factor
     ik, jk, rk, inv = i[keep], j[keep], r[keep], 1.0 / s[keep]
@@ -581,6 +599,8 @@ def _gauss_newton(
             # no projection (the start's basis would put a part of it there, 1/floor-amplified)
             chol = _cholesky(h.reshape(size, size))
             step = -_cholesky_solve(chol, grad)
+            if factor_out is not None:
+                factor_out[:] = [chol]  # the last only (each step's kept alive cost page faults: ~0.3 ms a step)
         else:
             vals = np.concatenate([g, -g], axis=1).ravel()
             jac.data[:] = vals
@@ -659,6 +679,14 @@ def _fit(
     lu = factor
     keep = np.ones(i.size, dtype=bool)
     x, steps = x0, 0
+    if opts.loss == "huber" and isinstance(lu[0], _DenseFactor) and (3 * len(x0) - 6) <= GAUSSIAN_FIRST_LEVERAGE * i.size:
+        # small and many links a UAV: the Gaussian fit first; where the Huber stage would
+        # trim nothing it is the fit (that stage, then the Gaussian fit from its point: 5
+        # steps at L = 50, where this takes 3)
+        last: list = []
+        xg, steps, ok = _gauss_newton(x0, i, j, r, s, keep, lu, None, tol, factor_out=last)
+        if ok and not _huber_would_trim(xg, i, j, r, s, last[-1], opts.huber_scale):
+            return _Fit(x=xg, keep=keep, z=(np.linalg.norm(xg[i] - xg[j], axis=1) - r) / s, steps=steps)
     if opts.loss == "huber":
         x, k, _ = _gauss_newton(x, i, j, r, s, keep, lu, opts.huber_scale, HUBER_TOL * float(np.median(s)), HUBER_STEPS)
         steps += k
@@ -682,6 +710,40 @@ def _fit(
         raise WarmFallback(f"the warm fit did not converge ({steps} Gauss–Newton steps, then damped LM)")
     z = (np.linalg.norm(x[i] - x[j], axis=1) - r) / s
     return _Fit(x=x, keep=keep, z=z, steps=steps)
+
+
+def _huber_would_trim(
+    x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], r: NDArray[np.float64],
+    s: NDArray[np.float64], chol: NDArray[np.float64], huber: float,
+) -> bool:
+    """Whether the Huber stage might trim a link, judged at the Gaussian fit ``x``
+    (``chol``: the factor of its normal matrix JᵀJ + floor, :func:`_cholesky`).
+
+    Weighting one link by w moves its residual from z to z / (1 − (1 − w) h), h its
+    leverage gᵀ(JᵀJ)⁻¹g (Sherman–Morrison, the linear model); at the Huber fit
+    w = c/|z_H|, so |z_H| = (|z| − c·h)/(1 − h) for |z| > c (c = ``huber``). True when
+    that exceeds ``OUTLIER_Z`` − ``TRIM_MARGIN`` for any link — the margin for what the
+    one-link linear model leaves out (the other downweighted links, the curvature)."""
+    n = x.shape[0]
+    diff = x[i] - x[j]
+    dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+    z = np.abs(dist - r) / s
+    out = np.flatnonzero(z > huber)  # the links Huber downweights: the only ones it can move out
+    if not out.size:
+        return False
+    inv, info = scipy.linalg.lapack.dpotri(chol, lower=0)  # (JᵀJ + floor)⁻¹, its upper triangle
+    if info != 0:
+        return True
+    inv = np.triu(inv) + np.triu(inv, 1).T
+    blocks = inv.reshape(n, 3, n, 3)
+    a, b, z = i[out], j[out], z[out]
+    g = diff[out] / (dist[out] * s[out])[:, None]
+    hab = blocks[a, :, b, :]
+    core = blocks[a, :, a, :] + blocks[b, :, b, :] - hab - hab.transpose(0, 2, 1)
+    lev = np.einsum("ma,mab,mb->m", g, core, g)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pred = (z - huber * lev) / (1.0 - lev)
+    return bool(((lev >= 1.0) | ~(pred <= OUTLIER_Z - TRIM_MARGIN)).any())
 
 
 def _misfits(fit: _Fit, i: NDArray[np.intp], j: NDArray[np.intp], n: int, robust: bool) -> NDArray[np.intp]:

@@ -281,3 +281,79 @@ def test_a_cached_covariance_is_recomputed_when_the_links_sigma_changes(rng: np.
     both = first.localized & narrow.localized
     ratio = np.median(narrow.position_std_m[both] / first.position_std_m[both])
     assert ratio == pytest.approx(SIGMA / wide, rel=0.02)  # std scales with sigma: the new one is honest
+
+
+def _dense_round(rng: np.random.Generator, n: int = 40) -> tuple[np.ndarray, np.ndarray]:
+    """A compact swarm ranging every pair (mean leverage (3L − 6)/links ≈ 0.15: the small
+    fit takes the Gaussian fit first) and its measured ranges."""
+    p = box_swarm(n, size_m=(600.0, 600.0, 300.0), rng=rng)
+    return p, measured_ranges(p, np.ones((n, n), dtype=bool), sigma_m=SIGMA, rng=rng)
+
+
+def _huber_always(monkeypatch: pytest.MonkeyPatch) -> None:
+    from localization import warm
+
+    monkeypatch.setattr(warm, "GAUSSIAN_FIRST_LEVERAGE", 0.0)
+
+
+def test_a_clean_dense_round_skips_the_huber_stage_for_the_same_map(
+    rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    p, d = _dense_round(rng)
+    pred = _prediction(p, rng)
+    fast = warm_localize(d, pred, OPTS, range_sigma=SIGMA)
+    _huber_always(monkeypatch)
+    slow = warm_localize(d, pred, OPTS, range_sigma=SIGMA)
+    # the Huber stage (3 steps) and the Gaussian fit from its point (2) against the
+    # Gaussian fit alone: fewer steps, the same minimum to the steps' tolerance (1e-3 σ)
+    assert fast.info["warm"]["steps"] < slow.info["warm"]["steps"]
+    assert fast.info["warm"]["trimmed"] == slow.info["warm"]["trimmed"] == 0
+    assert np.abs(fast.positions - slow.positions).max() < 1e-2 * SIGMA
+    np.testing.assert_array_equal(fast.status, slow.status)
+
+
+@pytest.mark.parametrize("excess", [4.0, 6.0, 20.0])
+def test_outliers_in_a_dense_round_are_trimmed_as_by_the_huber_stage(
+    rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch, excess: float
+) -> None:
+    p, d = _dense_round(rng)
+    links = np.argwhere(np.triu(np.isfinite(d), 1))
+    for a, b in links[rng.choice(len(links), size=3, replace=False)]:
+        d[a, b] = d[b, a] = d[a, b] + excess * SIGMA
+    pred = _prediction(p, rng)
+    fast = warm_localize(d, pred, OPTS, range_sigma=SIGMA)
+    _huber_always(monkeypatch)
+    slow = warm_localize(d, pred, OPTS, range_sigma=SIGMA)
+    assert fast.info["warm"]["trimmed"] == slow.info["warm"]["trimmed"]
+    if excess >= 6.0:
+        assert slow.info["warm"]["trimmed"] >= 3  # the case the test is about
+    assert np.abs(fast.positions - slow.positions).max() < 1e-2 * SIGMA
+
+
+def test_the_leverage_predicts_the_huber_residual_of_one_outlier(
+    rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from localization import warm
+    from localization.warm import STEP_TOL, _DenseFactor, _gauss_newton, _huber_would_trim
+
+    p, _ = _dense_round(rng, n=12)
+    i, j = np.triu_indices(len(p), 1)
+    s = np.full(i.size, SIGMA)
+    r = np.linalg.norm(p[i] - p[j], axis=1) + SIGMA * rng.normal(size=i.size)
+    r[0] += 4.2 * SIGMA  # one outlier, in the band the prediction decides
+    keep = np.ones(i.size, dtype=bool)
+    factor = (_DenseFactor(1e-6 * 2.0 * i.size / SIGMA**2 / (3 * len(p))), None)
+    start = p + rng.normal(scale=0.3, size=p.shape)
+    last: list = []
+    xg, _, ok = _gauss_newton(start, i, j, r, s, keep, factor, None, STEP_TOL * SIGMA, factor_out=last)
+    xh, _, _ = _gauss_newton(start, i, j, r, s, keep, factor, 1.345, 1e-6, max_steps=200)
+    assert ok
+    z_g = abs(np.linalg.norm(xg[i[0]] - xg[j[0]]) - r[0]) / SIGMA
+    z_h = abs(np.linalg.norm(xh[i[0]] - xh[j[0]]) - r[0]) / SIGMA
+    assert z_h > z_g + 0.1  # the Huber fit leaves the outlier further out than the Gaussian one
+    # the leverage formula's prediction (what the screen tests) is within 0.2 σ of it: the
+    # screen says "may trim" for a trimming threshold just under it, not for one just above
+    monkeypatch.setattr(warm, "OUTLIER_Z", z_h + warm.TRIM_MARGIN - 0.2)
+    assert _huber_would_trim(xg, i, j, r, s, last[-1], 1.345)
+    monkeypatch.setattr(warm, "OUTLIER_Z", z_h + warm.TRIM_MARGIN + 0.2)
+    assert not _huber_would_trim(xg, i, j, r, s, last[-1], 1.345)
