@@ -734,12 +734,16 @@ def _huber_would_trim(
     inv, info = scipy.linalg.lapack.dpotri(chol, lower=0)  # (JᵀJ + floor)⁻¹, its upper triangle
     if info != 0:
         return True
-    inv = np.triu(inv) + np.triu(inv, 1).T
     blocks = inv.reshape(n, 3, n, 3)
-    a, b, z = i[out], j[out], z[out]
+    # the blocks read from the upper triangle only: (a, b) with a < b lies in it whole (the
+    # quadratic form is the same for either order of a link's ends), a diagonal block is
+    # mirrored from its own upper part
+    diag = blocks[np.arange(n), :, np.arange(n), :]
+    diag = np.triu(diag) + np.transpose(np.triu(diag, 1), (0, 2, 1))
+    a, b, z = np.minimum(i[out], j[out]), np.maximum(i[out], j[out]), z[out]
     g = diff[out] / (dist[out] * s[out])[:, None]
     hab = blocks[a, :, b, :]
-    core = blocks[a, :, a, :] + blocks[b, :, b, :] - hab - hab.transpose(0, 2, 1)
+    core = diag[a] + diag[b] - hab - hab.transpose(0, 2, 1)
     lev = np.einsum("ma,mab,mb->m", g, core, g)
     with np.errstate(divide="ignore", invalid="ignore"):
         pred = (z - huber * lev) / (1.0 - lev)
