@@ -28,9 +28,11 @@ __all__ = [
     "anchored_covariance",
     "fisher_information",
     "gauge_basis",
+    "gauge_free_inverse",
     "link_position_covariance",
     "localized_bound",
     "position_covariance",
+    "regularized_inverse_covariance",
     "relative_rmse_bound",
 ]
 
@@ -41,6 +43,9 @@ DENSE_TWO_THREADS = 500
 """Nodes from which the dense covariance factorizes with two BLAS threads."""
 # Relative Cholesky pivot below which a direction counts as unobservable (flexible).
 FLEX_TOL = 1e-10
+FLOOR_BIAS_MAX = 1e-4
+""":func:`regularized_inverse_covariance` declines where its first-order floor term is
+larger than this fraction of a node's variance (a weak or flexible mode)."""
 
 
 def _mask_and_weights(
@@ -277,14 +282,76 @@ def link_position_covariance(
     blocks = (rows @ rows.transpose(0, 2, 1) - nb @ nb.transpose(0, 2, 1)) / scale
     if g.all():
         return blocks
-    # K = (N_gᵀ N_g)⁻¹ N_gᵀ S_g (6 × 3L); Q M Qᵀ = M − N K M − (N K M)ᵀ + N (K M Kᵀ) Nᵀ
-    ng = np.where(np.repeat(g, 3)[:, None], basis, 0.0)
-    k = np.linalg.solve(ng.T @ ng, ng.T)
+    k = _gauge_projector(basis, g)
     km = ((k @ uinv) @ uinv.T - (k @ basis) @ basis.T) / scale  # K J⁺, (6, 3L)
+    return _in_gauge(blocks, km, k, basis)
+
+
+def _gauge_projector(basis: NDArray[np.float64], g: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """K = (N_gᵀ N_g)⁻¹ N_gᵀ S_g (6 × 3L): the rigid motion fitted to a displacement on the
+    gauge nodes ``g`` (S_g keeps their rows)."""
+    ng = np.where(np.repeat(g, 3)[:, None], basis, 0.0)
+    return np.linalg.solve(ng.T @ ng, ng.T)
+
+
+def _in_gauge(
+    blocks: NDArray[np.float64], km: NDArray[np.float64], k: NDArray[np.float64], basis: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """The diagonal blocks of Q M Qᵀ (Q = I − N K: the rigid fit on the gauge nodes taken
+    out) from M's diagonal blocks and K M: M − N K M − (N K M)ᵀ + N (K M Kᵀ) Nᵀ."""
+    n = blocks.shape[0]
+    nb = basis.reshape(n, 3, GAUGE_DIM)
     kmk = km @ k.T
     kmb = km.reshape(GAUGE_DIM, n, 3).transpose(1, 0, 2)  # (L, 6, 3): K M restricted to node i
     cross = nb @ kmb
     return blocks - cross - np.transpose(cross, (0, 2, 1)) + (nb @ kmk) @ nb.transpose(0, 2, 1)
+
+
+def gauge_free_inverse(
+    inverse: NDArray[np.float64], floor: float, positions: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """X = (JᵀWJ + f I)⁻¹ − N Nᵀ/f, whole and symmetric, and the gauge basis N at
+    ``positions`` — from the upper triangle of (JᵀWJ + f I)⁻¹ (as LAPACK's ``potri`` leaves
+    it) at those positions, what a small Gauss–Newton fit factored anyway.
+
+    The floor lifts the 6 gauge directions to 1/f; taken out with the gauge basis at the
+    same point, X = Σ vvᵀ/(λ + f) over the other modes: J⁺ = X + f X² + f² X³ + …
+    (:func:`regularized_inverse_covariance`), and gᵀXg = gᵀJ⁺g to first order for a link's
+    row g, which has no part along the gauge (a leverage)."""
+    basis = gauge_basis(positions)
+    x = np.triu(inverse)
+    x += np.triu(inverse, 1).T
+    x -= (basis / floor) @ basis.T
+    return x, basis
+
+
+def regularized_inverse_covariance(
+    x: NDArray[np.float64], floor: float, basis: NDArray[np.float64], gauge: NDArray[np.bool_]
+) -> NDArray[np.float64] | None:
+    """:func:`link_position_covariance` from :func:`gauge_free_inverse`'s X and N instead
+    of factoring the Fisher matrix again: J⁺ to first order in the floor, X + f X², with
+    the relative size of that term (f tr (X²)ᵢᵢ / tr Xᵢᵢ, each node) as the test — above
+    ``FLOOR_BIAS_MAX`` a mode is weak or flexible next to the floor: then None, and the
+    exact route must be taken. Measured on captured L = 50 warm rounds (X from the fit's
+    last factor, a step of < 1e-3 σ before its end): blocks within 3e-6 (relative) of
+    :func:`link_position_covariance` at the end, whole gauge or part of it."""
+    n = basis.shape[0] // 3
+    rows = x.reshape(n, 3, 3 * n)
+    idx = np.arange(n)
+    xii = x.reshape(n, 3, n, 3)[idx, :, idx, :]
+    sq = rows @ rows.transpose(0, 2, 1)  # (X²)ᵢᵢ: X is symmetric
+    trace = np.trace(xii, axis1=1, axis2=2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bias = floor * np.trace(sq, axis1=1, axis2=2) / trace
+    if not (trace.min() > 0 and bias.max() <= FLOOR_BIAS_MAX):
+        return None
+    blocks = xii + floor * sq
+    g = np.asarray(gauge, dtype=bool)
+    if g.all():
+        return blocks
+    k = _gauge_projector(basis, g)
+    kx = k @ x
+    return _in_gauge(blocks, kx + floor * (kx @ x), k, basis)
 
 
 def anchored_covariance(

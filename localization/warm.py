@@ -62,7 +62,10 @@ should be. :func:`warm_localize` starts there:
    route costs a few ms); otherwise the cached blocks rotated into this map's frame
    (Σ' = R Σ Rᵀ, R from the rigid fit of the two maps on the localized UAVs). Measured on
    a moving L = 1000 k-nearest swarm: a 5-round-old covariance's RMS std within 2.2 % of
-   the fresh one, per UAV within 0.91–1.09 (5–95 %). With a :class:`CovarianceService`
+   the fresh one, per UAV within 0.91–1.09 (5–95 %). A computed covariance of a
+   Gaussian-first fit (step 2) comes from that fit's own last factor, inverted
+   (:func:`localization.crlb.regularized_inverse_covariance`: the floor taken out to first
+   order, within ~3e-6 of the exact blocks) — the leverage test needed the inverse anyway. With a :class:`CovarianceService`
    (the station's worker process) the recompute runs beside the round, which goes on with
    the cached one (:class:`WarmCache`). The UAVs whose std exceeds
    ``WEAK_STD_FRACTION`` of their link lengths are not localized, as on the cold path.
@@ -87,7 +90,12 @@ from scipy.special import chdtri
 
 from swarmloc.errors import ConfigError, GeometryError, SwarmlocError
 
-from .crlb import gauge_basis, link_position_covariance
+from .crlb import (
+    gauge_basis,
+    gauge_free_inverse,
+    link_position_covariance,
+    regularized_inverse_covariance,
+)
 from .options import LocalizeOptions
 from .pipeline import LocalizationResult
 from .procrustes import rigid_fit
@@ -295,6 +303,7 @@ class _Fit:
     keep: NDArray[np.bool_]
     z: NDArray[np.float64]
     steps: int
+    inverse: _NormalInverse | None = None  # a small Gaussian-first fit's, at its last factor
 
 
 def _unique(keys: NDArray[np.int64]) -> NDArray[np.int64]:
@@ -540,7 +549,8 @@ def _gauss_newton(
     (scipy.sparse.linalg.cg) on JᵀWJ at the current point, preconditioned by the start's
     factor (:class:`_Precond`): a few CG iterations a step. ``huber`` = Huber scale in σ
     (IRLS weights W), None = Gaussian (W = I). Returns x, steps, converged; a small
-    problem's last Cholesky factor of JᵀWJ + floor is left in ``factor_out`` (a list)."""
+    problem's last Cholesky factor of JᵀWJ + floor and the point it was made at are left
+    in ``factor_out`` (a list)."""
     n = x.shape[0]
     lu, basis = factor
     ik, jk, rk, inv = i[keep], j[keep], r[keep], 1.0 / s[keep]
@@ -600,7 +610,7 @@ def _gauss_newton(
             chol = _cholesky(h.reshape(size, size))
             step = -_cholesky_solve(chol, grad)
             if factor_out is not None:
-                factor_out[:] = [chol]  # the last only (each step's kept alive cost page faults: ~0.3 ms a step)
+                factor_out[:] = [chol, x]  # the last only, and where it was made (each step's kept alive cost page faults: ~0.3 ms a step)
         else:
             vals = np.concatenate([g, -g], axis=1).ravel()
             jac.data[:] = vals
@@ -685,8 +695,10 @@ def _fit(
         # steps at L = 50, where this takes 3)
         last: list = []
         xg, steps, ok = _gauss_newton(x0, i, j, r, s, keep, lu, None, tol, factor_out=last)
-        if ok and not _huber_would_trim(xg, i, j, r, s, last[-1], opts.huber_scale):
-            return _Fit(x=xg, keep=keep, z=(np.linalg.norm(xg[i] - xg[j], axis=1) - r) / s, steps=steps)
+        inverse = _NormalInverse.of(*last, lu[0].floor) if ok else None
+        if inverse is not None and not _huber_would_trim(xg, i, j, r, s, inverse, opts.huber_scale):
+            z = (np.linalg.norm(xg[i] - xg[j], axis=1) - r) / s
+            return _Fit(x=xg, keep=keep, z=z, steps=steps, inverse=inverse)
     if opts.loss == "huber":
         x, k, _ = _gauss_newton(x, i, j, r, s, keep, lu, opts.huber_scale, HUBER_TOL * float(np.median(s)), HUBER_STEPS)
         steps += k
@@ -712,15 +724,35 @@ def _fit(
     return _Fit(x=x, keep=keep, z=z, steps=steps)
 
 
+@dataclass(frozen=True)
+class _NormalInverse:
+    """A small Gaussian fit's (JᵀJ + floor)⁻¹ with the gauge taken out
+    (:func:`localization.crlb.gauge_free_inverse`: ``x``, the gauge ``basis``) at ``at``,
+    the point of its last factor: the links' leverages and the covariance come from it."""
+
+    x: NDArray[np.float64]
+    basis: NDArray[np.float64]
+    floor: float
+
+    @classmethod
+    def of(cls, chol: NDArray[np.float64], at: NDArray[np.float64], floor: float) -> _NormalInverse | None:
+        """From the factor :func:`_gauss_newton` left (None where LAPACK's ``potri`` fails)."""
+        inv, info = scipy.linalg.lapack.dpotri(chol, lower=0)  # its upper triangle
+        if info != 0:
+            return None
+        x, basis = gauge_free_inverse(inv, floor, at)
+        return cls(x=x, basis=basis, floor=floor)
+
+
 def _huber_would_trim(
     x: NDArray[np.float64], i: NDArray[np.intp], j: NDArray[np.intp], r: NDArray[np.float64],
-    s: NDArray[np.float64], chol: NDArray[np.float64], huber: float,
+    s: NDArray[np.float64], inverse: _NormalInverse, huber: float,
 ) -> bool:
-    """Whether the Huber stage might trim a link, judged at the Gaussian fit ``x``
-    (``chol``: the factor of its normal matrix JᵀJ + floor, :func:`_cholesky`).
+    """Whether the Huber stage might trim a link, judged at the Gaussian fit ``x`` from
+    its normal matrix's inverse.
 
     Weighting one link by w moves its residual from z to z / (1 − (1 − w) h), h its
-    leverage gᵀ(JᵀJ)⁻¹g (Sherman–Morrison, the linear model); at the Huber fit
+    leverage gᵀ(JᵀJ)⁺g (Sherman–Morrison, the linear model); at the Huber fit
     w = c/|z_H|, so |z_H| = (|z| − c·h)/(1 − h) for |z| > c (c = ``huber``). True when
     that exceeds ``OUTLIER_Z`` − ``TRIM_MARGIN`` for any link — the margin for what the
     one-link linear model leaves out (the other downweighted links, the curvature)."""
@@ -731,19 +763,11 @@ def _huber_would_trim(
     out = np.flatnonzero(z > huber)  # the links Huber downweights: the only ones it can move out
     if not out.size:
         return False
-    inv, info = scipy.linalg.lapack.dpotri(chol, lower=0)  # (JᵀJ + floor)⁻¹, its upper triangle
-    if info != 0:
-        return True
-    blocks = inv.reshape(n, 3, n, 3)
-    # the blocks read from the upper triangle only: (a, b) with a < b lies in it whole (the
-    # quadratic form is the same for either order of a link's ends), a diagonal block is
-    # mirrored from its own upper part
-    diag = blocks[np.arange(n), :, np.arange(n), :]
-    diag = np.triu(diag) + np.transpose(np.triu(diag, 1), (0, 2, 1))
-    a, b, z = np.minimum(i[out], j[out]), np.maximum(i[out], j[out]), z[out]
+    blocks = inverse.x.reshape(n, 3, n, 3)
+    a, b, z = i[out], j[out], z[out]
     g = diff[out] / (dist[out] * s[out])[:, None]
     hab = blocks[a, :, b, :]
-    core = diag[a] + diag[b] - hab - hab.transpose(0, 2, 1)
+    core = blocks[a, :, a, :] + blocks[b, :, b, :] - hab - hab.transpose(0, 2, 1)
     lev = np.einsum("ma,mab,mb->m", g, core, g)
     with np.errstate(divide="ignore", invalid="ignore"):
         pred = (z - huber * lev) / (1.0 - lev)
@@ -953,12 +977,14 @@ def _collect(cache: WarmCache, n: int) -> None:
 def _covariance(
     cache: WarmCache, positions: NDArray[np.float64], round_links: _Links,
     status: NDArray[np.str_], reason: NDArray[np.str_], links: NDArray[np.int64], i: NDArray[np.intp],
-    j: NDArray[np.intp],
+    j: NDArray[np.intp], inverse: _NormalInverse | None = None,
 ) -> tuple[NDArray[np.float64], str]:
     """(L, 3, 3) covariance of the localized UAVs, computed, reused, or reused while its
     recompute runs beside (module docstring, :class:`WarmCache`); ``status``/``reason``
     updated for the UAVs it does not determine or finds weak. ``links`` are this round's
-    as sorted keys a·L + b, ``i``, ``j`` its endpoints (L-indices)."""
+    as sorted keys a·L + b, ``i``, ``j`` its endpoints (L-indices); ``inverse``: the fit's
+    normal matrix inverse over every placed UAV and all their links, which a computed
+    covariance is taken from (:func:`localization.crlb.regularized_inverse_covariance`)."""
     n = len(positions)
     loc = status == "unique"
     cov = np.full((n, 3, 3), np.nan)
@@ -993,7 +1019,9 @@ def _covariance(
         cache.age += 1
         cache.reused += 1
     else:
-        cov = link_covariance(positions, *placed, loc)
+        cov = _from_inverse(inverse, positions, loc)
+        if cov is None:
+            cov = link_covariance(positions, *placed, loc)
         _install(cache, positions, cov.copy(), loc, links, i, j, 0, sigma)
         cache.pending = None  # a covariance still computed beside would be older than this one
         how = "computed"
@@ -1005,6 +1033,22 @@ def _covariance(
     reason[weak] = "std over 5 % of its link lengths: the linear error bound does not hold"
     cov[status != "unique"] = np.nan
     return cov, how
+
+
+def _from_inverse(
+    inverse: _NormalInverse | None, positions: NDArray[np.float64], gauge: NDArray[np.bool_]
+) -> NDArray[np.float64] | None:
+    """:func:`link_covariance` from the fit's normal matrix inverse (made over the placed
+    UAVs, in order, and all their links); None where there is none or it declines."""
+    idx = np.flatnonzero(np.isfinite(positions[:, 0]))
+    if inverse is None or inverse.basis.shape[0] != 3 * idx.size:
+        return None
+    part = regularized_inverse_covariance(inverse.x, inverse.floor, inverse.basis, gauge[idx])
+    if part is None:
+        return None
+    cov = np.full((len(positions), 3, 3), np.nan)
+    cov[idx] = part
+    return cov
 
 
 def _placed_links(
@@ -1143,7 +1187,10 @@ def warm_localize(
     t3 = time.perf_counter()
     a, b = fitted[i[fit.keep]], fitted[j[fit.keep]]
     links = np.sort(np.minimum(a, b).astype(np.int64) * n + np.maximum(a, b))
-    cov, cov_how = _covariance(cache, positions, lk, v.status, v.reason, links, fitted[i], fitted[j])
+    # the fit's inverse serves the covariance only where it was made over every placed UAV's
+    # every link: the Gaussian-first fit, nothing trimmed (its fit is the last attempt's)
+    inverse = fit.inverse if fit.keep.all() else None
+    cov, cov_how = _covariance(cache, positions, lk, v.status, v.reason, links, fitted[i], fitted[j], inverse)
     timings["covariance"] = time.perf_counter() - t3
     try:
         result = LocalizationResult(

@@ -105,3 +105,58 @@ def test_the_edge_list_covariance_is_the_masks_one(rng):
     np.testing.assert_allclose(link_position_covariance(p, i, j, np.full(i.size, 1 / 0.16), gauge), expected, rtol=1e-9, atol=1e-12)
     with pytest.raises(GeometryError, match="gauge must be a bool array of shape"):
         link_position_covariance(p, i, j, np.ones(i.size), gauge[:5])
+
+
+def _floored_inverse(p, i, j, w, floor):
+    """(JᵀWJ + floor I)⁻¹'s upper triangle, as LAPACK's potri leaves it."""
+    import scipy.linalg
+
+    from localization.crlb import _fisher_links
+
+    a = _fisher_links(p, i, j, w) + floor * np.eye(3 * len(p))
+    c, _ = scipy.linalg.lapack.dpotrf(a, lower=0)
+    inv, info = scipy.linalg.lapack.dpotri(c, lower=0)
+    assert info == 0
+    return inv
+
+
+@pytest.mark.parametrize("whole_gauge", [True, False])
+def test_the_floored_inverse_gives_the_edge_list_covariance(rng, whole_gauge):
+    from localization.crlb import (
+        gauge_free_inverse,
+        link_position_covariance,
+        regularized_inverse_covariance,
+    )
+
+    p = random_swarm(25, rng=rng)
+    i, j = np.triu_indices(25, 1)
+    keep = rng.uniform(size=i.size) < 0.6
+    i, j = i[keep], j[keep]
+    w = 1.0 / rng.uniform(0.3, 0.6, i.size) ** 2
+    gauge = np.ones(25, dtype=bool) if whole_gauge else rng.uniform(size=25) < 0.7
+    floor = 1e-6 * 2.0 * w.sum() / 75  # the warm fit's: a millionth of the mean curvature
+    x, basis = gauge_free_inverse(_floored_inverse(p, i, j, w, floor), floor, p)
+    got = regularized_inverse_covariance(x, floor, basis, gauge)
+    expected = link_position_covariance(p, i, j, w, gauge)
+    assert got is not None
+    # the 1/floor gauge part cancelled in double precision: ~1e-6 of the largest entry left
+    np.testing.assert_allclose(got, expected, rtol=1e-3, atol=1e-5 * np.abs(expected).max())
+
+
+def test_the_floored_inverse_declines_a_flexible_graph(rng):
+    from localization.crlb import (
+        gauge_free_inverse,
+        link_position_covariance,
+        regularized_inverse_covariance,
+    )
+
+    p = random_swarm(12, rng=rng)
+    i, j = np.triu_indices(12, 1)
+    on_two = (i == 11) | (j == 11)
+    keep = ~on_two | (np.cumsum(on_two) <= 2)  # UAV 11 keeps two links: it can swing
+    i, j = i[keep], j[keep]
+    w = np.ones(i.size)
+    floor = 1e-6 * 2.0 * w.sum() / 36
+    x, basis = gauge_free_inverse(_floored_inverse(p, i, j, w, floor), floor, p)
+    assert np.isinf(link_position_covariance(p, i, j, w, np.ones(12, dtype=bool))).all()
+    assert regularized_inverse_covariance(x, floor, basis, np.ones(12, dtype=bool)) is None

@@ -334,7 +334,13 @@ def test_the_leverage_predicts_the_huber_residual_of_one_outlier(
     rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from localization import warm
-    from localization.warm import STEP_TOL, _DenseFactor, _gauss_newton, _huber_would_trim
+    from localization.warm import (
+        STEP_TOL,
+        _DenseFactor,
+        _gauss_newton,
+        _huber_would_trim,
+        _NormalInverse,
+    )
 
     p, _ = _dense_round(rng, n=12)
     i, j = np.triu_indices(len(p), 1)
@@ -348,12 +354,13 @@ def test_the_leverage_predicts_the_huber_residual_of_one_outlier(
     xg, _, ok = _gauss_newton(start, i, j, r, s, keep, factor, None, STEP_TOL * SIGMA, factor_out=last)
     xh, _, _ = _gauss_newton(start, i, j, r, s, keep, factor, 1.345, 1e-6, max_steps=200)
     assert ok
+    inverse = _NormalInverse.of(*last, factor[0].floor)
     z_g = abs(np.linalg.norm(xg[i[0]] - xg[j[0]]) - r[0]) / SIGMA
     z_h = abs(np.linalg.norm(xh[i[0]] - xh[j[0]]) - r[0]) / SIGMA
     assert z_h > z_g + 0.1  # the Huber fit leaves the outlier further out than the Gaussian one
     # the leverage formula's prediction (what the screen tests) is within 0.2 σ of it: the
     # screen says "may trim" for a trimming threshold just under it, not for one just above
     monkeypatch.setattr(warm, "OUTLIER_Z", z_h + warm.TRIM_MARGIN - 0.2)
-    assert _huber_would_trim(xg, i, j, r, s, last[-1], 1.345)
+    assert _huber_would_trim(xg, i, j, r, s, inverse, 1.345)
     monkeypatch.setattr(warm, "OUTLIER_Z", z_h + warm.TRIM_MARGIN + 0.2)
-    assert not _huber_would_trim(xg, i, j, r, s, last[-1], 1.345)
+    assert not _huber_would_trim(xg, i, j, r, s, inverse, 1.345)
