@@ -10,7 +10,7 @@ embedding:
    one map per connected group of overlapping patches;
 3. grown: the largest map is refined on its links, the other groups' maps are fitted
    onto it where they overlap, and nodes with >= 4 links into it are trilaterated —
-   repeated until nothing more can be placed.
+   repeated until nothing more can be placed, even after a refit of the whole map.
 
 Nodes it cannot place stay NaN.
 """
@@ -31,7 +31,11 @@ __all__ = ["patch_sync_map"]
 _GROW_ROUNDS = 30
 _MAX_BRIDGES = 3
 GLOBAL_REFIT_GROWTH = 1.5
-"""The whole map is refitted each time it has grown by this factor."""
+"""The whole map is refitted each time it has grown by this factor, and when the growth
+stalls with UAVs of >= 4 links to it waiting (if it grew since its last refit): on the
+bench's k-nearest swarms such a stall was the local settles' bends in 17 of 30 graphs
+(no position of the waiting UAV fitted its links until the map was refitted), and the
+UAVs it held back went to bridges, region maps, retries and a second cold start."""
 WEAK_JOIN_SHARED = 4
 """A group joined on fewer shared UAVs than this hangs on cross links: its mirror
 placement is tried at the solution (:func:`localization.pipeline._mirror_alternative`)."""
@@ -194,6 +198,7 @@ def _region_map(
     cover: int,
     max_size: int,
     place_jointly: bool,
+    refit_stalls: bool,
 ) -> NDArray[np.float64] | None:
     """A map (n, 3; NaN elsewhere) of every unplaced node with the placed nodes within
     two hops of them, from a cold start of that subgraph alone (its own patches)."""
@@ -203,7 +208,7 @@ def _region_map(
     nodes = np.flatnonzero(~placed | ring)
     sub, _ = patch_sync_map(
         d[np.ix_(nodes, nodes)], sigma[np.ix_(nodes, nodes)], rng=rng, cover=cover, max_size=max_size,
-        place_jointly=place_jointly, _nested=True,
+        place_jointly=place_jointly, refit_stalls=refit_stalls, _nested=True,
     )
     out = np.full_like(pos, np.nan)
     out[nodes] = sub
@@ -218,6 +223,7 @@ def patch_sync_map(
     cover: int = 2,
     max_size: int = 20,
     place_jointly: bool = True,
+    refit_stalls: bool = True,
     _nested: bool = False,
 ) -> tuple[NDArray[np.float64], dict[str, Any]]:
     """Positions (n, 3) of a connected range graph from patches; NaN rows = not placed.
@@ -239,14 +245,20 @@ def patch_sync_map(
         (:func:`_bridge`, eight random starts). Off, the growth stops there instead:
         what the refinement's second opinion would save (55–230 ms on flat-knn-200,
         where its bridges never fit) and what it would change is in docs/geometry.md.
+    refit_stalls : bool
+        When the growth stalls with UAVs of >= 4 links to the map waiting, refit the
+        whole map and try again before calling it stuck (:data:`GLOBAL_REFIT_GROWTH`).
+        The refinement's second opinion turns it off: it stays the check it was measured
+        as (docs/geometry.md, "2026-12-18 (stop 24)").
 
     Returns
     -------
     positions : ndarray, shape (n, 3)
     info : dict
         Patch and stitch counts, grow rounds; ``late`` (bool, (n,)): the nodes not
-        placed when the growth first got stuck (placed by bridges, region maps or what
-        grew from them, or not at all).
+        placed when the growth first got stuck — nothing placeable, the whole map refitted
+        since it last grew — (placed by bridges, region maps or what grew from them, or
+        not at all).
     """
     n = d.shape[0]
     sigma_m = float(np.median(sigma[np.isfinite(d) & ~np.eye(n, dtype=bool)]))
@@ -318,6 +330,14 @@ def patch_sync_map(
             rejected += int(bad.size)
             grown[bad] = np.nan
         if np.isfinite(pos[:, 0]).sum() == before.sum():
+            n_placed = int(before.sum())
+            if refit_stalls and n_placed > refit_at and ((adj & before[None, :]).sum(axis=1)[~before] >= 4).any():
+                # UAVs with >= 4 links to the map that no position fits may only see the
+                # local settles' bends: refit the whole map before calling it stuck
+                # (GLOBAL_REFIT_GROWTH)
+                pos = _refine_placed(pos, d, sigma, links=links)
+                refit_at = n_placed
+                continue
             if late is None:
                 late = ~np.isfinite(pos[:, 0])
             if bridges >= _MAX_BRIDGES:
@@ -338,7 +358,8 @@ def patch_sync_map(
                 break
             else:
                 region = _region_map(
-                    pos, d, sigma, adj, rng, cover=cover, max_size=max_size, place_jointly=place_jointly
+                    pos, d, sigma, adj, rng, cover=cover, max_size=max_size, place_jointly=place_jointly,
+                    refit_stalls=refit_stalls,
                 )
                 if region is None:
                     break

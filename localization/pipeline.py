@@ -62,7 +62,9 @@ COLDSTART_RETRIES = 2
 """A patch cold start that placed fewer than ``ENOUGH_PLACED`` of its component is run
 again with other random draws, up to this many times, and the one that placed most
 kept. Measured on a station round of `flat-knn` (200 UAVs, the motion-corrected ranges
-of round 2): 2 of 6 seeds placed 53 UAVs and stalled, the others all 200."""
+of round 2): 2 of 6 seeds placed 53 UAVs and stalled, the others all 200 (none of 12
+stall since the growth refits the whole map before calling itself stuck; the bench's
+flat-knn-200 seed 35 still does with random_state 1)."""
 SMALL_SWARM = 100
 """Up to this many UAVs the EDM start is tried before the patch start (it is cheaper)."""
 SPARSE_DENSITY = 0.2
@@ -329,8 +331,11 @@ def _second_opinion(
     d2 = sub[np.ix_(nodes, nodes)]
     s_full = np.broadcast_to(sigma, sub.shape)
     x2 = np.full((n, 3), np.nan)
+    # the second opinion's growth stays the one it was measured as a check (no refit of
+    # a stalled growth: with it, one baro-table graph's second map placed 16 UAVs fewer
+    # and doubted 16 right ones; docs/geometry.md, stop 24)
     x2[nodes], _ = patch_sync_map(
-        d2, s_full[np.ix_(nodes, nodes)], rng=np.random.default_rng(n + 1), cover=3, max_size=16
+        d2, s_full[np.ix_(nodes, nodes)], rng=np.random.default_rng(n + 1), cover=3, max_size=16, refit_stalls=False
     )
     ok2 = np.isfinite(x2[:, 0])
     if ok2.sum() < 4:

@@ -76,20 +76,38 @@ def test_flat_knn_and_corridor_swarms_localize_at_the_bound(case: str) -> None:
 
 
 def test_place_jointly_off_leaves_the_loosely_held_uavs_unplaced() -> None:
-    # the bench's flat-knn-200 seed 2: the growth gets stuck with 11 UAVs hanging on by
-    # 1-3 links each, which only the joint multi-start placement (_bridge) places
+    # flat-knn-200 seed 47 (the bench's draw): the growth gets stuck with 6 UAVs hanging
+    # on by 1-3 links each, which only the joint multi-start placement (_bridge) places
     from localization.geobench import _case
     from localization.ranges import as_range_matrix
 
-    truth, ranges = _case("flat-knn-200", 2)
+    truth, ranges = _case("flat-knn-200", 47)
     d = as_range_matrix(ranges)
     sigma = np.ones_like(d)
     joint, info = patch_sync_map(d, sigma, rng=np.random.default_rng(1))
     alone, info_alone = patch_sync_map(d, sigma, rng=np.random.default_rng(1), place_jointly=False)
     assert info.get("bridges") == 1 and "bridges" not in info_alone
     late = np.isfinite(joint[:, 0]) & ~np.isfinite(alone[:, 0])
-    assert late.sum() == 11 and np.isfinite(alone[:, 0]).sum() == 189
+    assert late.sum() == 6 and np.isfinite(alone[:, 0]).sum() == 194
     # placed right: as close to the truth (after the best rigid fit) as the cold start's
     # other UAVs (median ~5 m before the refinement; a wrong joint placement is off by 50+ m)
     err = localized_errors(joint, truth, np.isfinite(joint[:, 0]))
     assert err[late].max() < 20.0 and np.median(err[late]) < 2.0 * np.median(err[~late])
+
+
+def test_a_stall_the_whole_map_refit_resolves_is_not_a_stall() -> None:
+    # the bench's flat-knn-200 seed 6: the growth stalled with one UAV (99) whose 10
+    # links to the map no position fitted (the local settles had bent the map since its
+    # last global refit) and left it to the refinement and a second cold start; refitted
+    # as a whole, the map lets it be trilaterated decisively: nothing is left late
+    from localization.geobench import _case
+    from localization.ranges import as_range_matrix
+
+    truth, ranges = _case("flat-knn-200", 6)
+    d = as_range_matrix(ranges)
+    pos, info = patch_sync_map(d, np.ones_like(d), rng=np.random.default_rng(6))
+    assert info["placed"] == 200 and not info["late"].any() and "bridges" not in info
+    err = localized_errors(pos, truth, np.ones(200, dtype=bool))
+    assert err[99] < 3.0 * np.median(err) and err.max() < 20.0  # the cold start's map, before the refinement
+    res = localize(ranges, range_sigma=1.0, random_state=6)
+    assert res.info["refine"][0]["second_opinion_nodes"] == 0 and res.localized.all()

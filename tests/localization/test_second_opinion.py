@@ -96,11 +96,11 @@ def test_a_fold_the_patch_start_grows_is_caught_by_the_second_opinion(monkeypatc
 
 
 def test_a_few_uavs_left_out_ask_a_local_second_opinion() -> None:
-    # k-nearest flat swarm where the patch start leaves a UAV or two it cannot
-    # trilaterate decisively (no bridges, no regions): the second cold start is asked
-    # about their neighbourhood only, and the result stays right and complete.
-    truth, ranges = geometry_case("flat-knn-200", sigma_m=1.0, rng=np.random.default_rng([zlib.crc32(b"flat-knn-200"), 6]))
-    res = localize(ranges, range_sigma=1.0, random_state=6)
+    # k-nearest flat swarm whose patch start gets stuck with six UAVs that only a bridge
+    # (a joint placement, no region map) places: the second cold start is asked about
+    # their neighbourhood only, and the result stays right and complete.
+    truth, ranges = geometry_case("flat-knn-200", sigma_m=1.0, rng=np.random.default_rng([zlib.crc32(b"flat-knn-200"), 47]))
+    res = localize(ranges, range_sigma=1.0, random_state=47)
     asked = res.info["refine"][0]["second_opinion_nodes"]
     assert 4 <= asked < 100
     loc = res.localized
