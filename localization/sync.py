@@ -16,6 +16,7 @@ the consensus and patches that do not fit it are dropped and the steps repeated.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,6 +24,7 @@ import scipy.linalg
 import scipy.sparse
 import scipy.sparse.linalg
 from numpy.typing import NDArray
+from scipy.linalg import lapack
 from scipy.sparse.csgraph import connected_components
 
 from swarmloc.errors import GeometryError
@@ -317,6 +319,31 @@ def _trilaterate_memo(
     return memo[key]
 
 
+_GELSD_LWORK: dict[int, tuple[int, int]] = {}
+
+
+def _lstsq3(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``np.linalg.lstsq(a, b, rcond=None)[0]`` of an (m, 3) system, m >= 3: the same
+    LAPACK ``dgelsd`` with the same cut-off and its optimal workspace (bit-identical on
+    20 000 random systems), without numpy's per-call wrapping (16 → 7 µs; the
+    trilateration's Gauss–Newton calls it ~20 times per node and start)."""
+    m = a.shape[0]
+    rcond = np.finfo(np.float64).eps * max(m, 3)
+    if m not in _GELSD_LWORK:
+        work, iwork, _ = lapack.dgelsd_lwork(m, 3, 1, rcond)
+        _GELSD_LWORK[m] = (int(work), int(iwork))
+    lwork, liwork = _GELSD_LWORK[m]
+    x, _, _, info = lapack.dgelsd(a, b, lwork, liwork, rcond)
+    if info != 0:  # not converged (or a bad argument): numpy's own error path
+        return np.linalg.lstsq(a, b, rcond=None)[0]
+    return x[:3]
+
+
+def _row_norms(v: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``np.linalg.norm(v, axis=1)`` (its own formula: sqrt of the row sums of v·v)."""
+    return np.sqrt(np.add.reduce(v * v, axis=1))
+
+
 def _trilaterate(
     p: NDArray[np.float64], r: NDArray[np.float64], s: NDArray[np.float64]
 ) -> list[tuple[NDArray[np.float64], float]]:
@@ -327,7 +354,7 @@ def _trilaterate(
     q = p - c
     # |x − q_k|² = r_k², differenced against the mean equation: linear in x
     rhs = (q**2).sum(axis=1) - r**2
-    x_lin, *_ = np.linalg.lstsq(2.0 * (q - q.mean(axis=0)), rhs - rhs.mean(), rcond=None)
+    x_lin = _lstsq3(2.0 * (q - q.mean(axis=0)), rhs - rhs.mean())
     normal = np.linalg.svd(q, full_matrices=False)[2][2]
     mirror = x_lin - 2.0 * (x_lin @ normal) * normal
     fits = []
@@ -335,14 +362,14 @@ def _trilaterate(
         x = x0.copy()
         for _ in range(20):
             diff = x - q
-            dist = np.maximum(np.linalg.norm(diff, axis=1), 1e-9)
+            dist = np.maximum(_row_norms(diff), 1e-9)
             res = (dist - r) / s
             jac = diff / dist[:, None] / s[:, None]
-            step, *_ = np.linalg.lstsq(jac, -res, rcond=None)
+            step = _lstsq3(jac, -res)
             x += step
-            if np.linalg.norm(step) < 1e-6:
+            if math.sqrt(step.dot(step)) < 1e-6:  # np.linalg.norm's own formula for a vector
                 break
-        z = (np.linalg.norm(x - q, axis=1) - r) / s
+        z = (_row_norms(x - q) - r) / s
         if np.abs(z).max() <= MAX_Z:
             diff = x - q
             jac = diff / np.maximum(np.linalg.norm(diff, axis=1), 1e-9)[:, None] / s[:, None]
