@@ -111,3 +111,16 @@ def test_a_stall_the_whole_map_refit_resolves_is_not_a_stall() -> None:
     assert err[99] < 3.0 * np.median(err) and err.max() < 20.0  # the cold start's map, before the refinement
     res = localize(ranges, range_sigma=1.0, random_state=6)
     assert res.info["refine"][0]["second_opinion_nodes"] == 0 and res.localized.all()
+
+
+def test_the_trilateration_least_squares_is_numpys_to_the_bit(rng: np.random.Generator) -> None:
+    from localization.sync import _lstsq3, _row_norms
+
+    for _ in range(300):
+        m = int(rng.integers(3, 25))
+        a = rng.standard_normal((m, 3)) * rng.uniform(1e-3, 1e3)
+        b = rng.standard_normal(m)
+        assert np.array_equal(_lstsq3(a, b), np.linalg.lstsq(a, b, rcond=None)[0])
+        assert np.array_equal(_row_norms(a), np.linalg.norm(a, axis=1))
+    flat = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0], [2.0, 1.0, 0.0]])  # rank 2
+    assert np.array_equal(_lstsq3(flat, np.ones(4)), np.linalg.lstsq(flat, np.ones(4), rcond=None)[0])
