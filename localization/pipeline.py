@@ -575,19 +575,30 @@ def _refit(
     return x, float(cost)
 
 
-def _local_refit(
-    positions: NDArray[np.float64], d: NDArray[np.float64], sigma: NDArray[np.float64], ok: NDArray[np.intp],
-    nodes: NDArray[np.intp], opts: LocalizeOptions, hops: int = 2, reject_above: float | None = None,
-) -> tuple[NDArray[np.intp], NDArray[np.float64], float]:
-    """Refit the neighbourhood of ``nodes`` (within ``hops`` links, inside ``ok``) with
-    the ring of UAVs around it held fixed: what an alternative placement of ``nodes``
-    changes, at the cost of a small fit instead of the whole component's.
+@dataclass(frozen=True)
+class _LocalProblem:
+    """The neighbourhood fit of :func:`_local_refit`: the UAVs in it (``idx``, L-indices),
+    which of them move (``free``), and the links touching those (indices into ``idx``)."""
 
-    Returns the freed UAVs, their refitted positions and the χ² of every link touching
-    them (the Huber cost, for the robust loss). With ``reject_above`` (a χ², Gaussian
-    loss only) the caller asks only whether the χ² ends below it: a fit that cannot get
-    there in its remaining iterations stops early (its χ² is then still above it).
-    """
+    idx: NDArray[np.intp]
+    free: NDArray[np.bool_]
+    i: NDArray[np.intp]
+    j: NDArray[np.intp]
+    r: NDArray[np.float64]
+    s: NDArray[np.float64]
+
+    def chi2(self, x: NDArray[np.float64], opts: LocalizeOptions) -> float:
+        """χ² of its links at ``x`` (positions of ``idx``; the Huber cost for the robust loss)."""
+        z = np.abs(scaled_residuals(x, self.i, self.j, self.r, self.s))
+        c = opts.huber_scale
+        return float(np.where(z <= c, z**2, 2 * c * z - c**2).sum() if opts.loss == "huber" else (z**2).sum())
+
+
+def _local_problem(
+    d: NDArray[np.float64], sigma: NDArray[np.float64], ok: NDArray[np.intp], nodes: NDArray[np.intp], hops: int = 2
+) -> _LocalProblem:
+    """The neighbourhood of ``nodes`` (within ``hops`` links, inside ``ok``) freed, the
+    ring of UAVs around it held fixed, and the links touching the freed UAVs."""
     links = np.isfinite(d[np.ix_(ok, ok)])
     np.fill_diagonal(links, False)
     region = np.isin(ok, nodes)
@@ -600,13 +611,28 @@ def _local_refit(
     i, j, r = edge_list(d[np.ix_(idx, idx)])
     touch = free[i] | free[j]
     i, j, r = i[touch], j[touch], r[touch]
-    s = sigma[np.ix_(idx, idx)][i, j]
+    return _LocalProblem(idx, free, i, j, r, sigma[np.ix_(idx, idx)][i, j])
+
+
+def _local_refit(
+    positions: NDArray[np.float64], d: NDArray[np.float64], sigma: NDArray[np.float64], ok: NDArray[np.intp],
+    nodes: NDArray[np.intp], opts: LocalizeOptions, hops: int = 2, reject_above: float | None = None,
+    problem: _LocalProblem | None = None,
+) -> tuple[NDArray[np.intp], NDArray[np.float64], float]:
+    """Refit the neighbourhood of ``nodes`` (within ``hops`` links, inside ``ok``) with
+    the ring of UAVs around it held fixed: what an alternative placement of ``nodes``
+    changes, at the cost of a small fit instead of the whole component's.
+
+    Returns the freed UAVs, their refitted positions and the χ² of every link touching
+    them (the Huber cost, for the robust loss). With ``reject_above`` (a χ², Gaussian
+    loss only) the caller asks only whether the χ² ends below it: a fit that cannot get
+    there in its remaining iterations stops early (its χ² is then still above it).
+    ``problem``: :func:`_local_problem` of the same arguments, when the caller has it.
+    """
+    pb = _local_problem(d, sigma, ok, nodes, hops) if problem is None else problem
     give_up = None if reject_above is None or opts.loss == "huber" else 0.5 * reject_above
-    x, _, _, _ = lm_direct(positions[idx], i, j, r, 1.0 / s, free=free, ftol=1e-6, give_up_above=give_up)
-    z = np.abs(scaled_residuals(x, i, j, r, s))
-    c = opts.huber_scale
-    cost = np.where(z <= c, z**2, 2 * c * z - c**2).sum() if opts.loss == "huber" else (z**2).sum()
-    return idx[free], x[free], float(cost)
+    x, _, _, _ = lm_direct(positions[pb.idx], pb.i, pb.j, pb.r, 1.0 / pb.s, free=pb.free, ftol=1e-6, give_up_above=give_up)
+    return pb.idx[pb.free], x[pb.free], pb.chi2(x, opts)
 
 
 def _mirror_alternative(
@@ -661,8 +687,20 @@ def _mirror_alternative(
             if not np.isin(nodes, comp).any():
                 continue
             ok = comp[np.isfinite(positions[comp, 0])]
-            freed, xa, cost_a = _local_refit(positions, d, sigma, ok, nodes, opts)
-            _, xb, cost_b = _local_refit(alt, d, sigma, ok, nodes, opts, reject_above=cost_a + DECISIVE_CHI2)
+            pb = _local_problem(d, sigma, ok, nodes)
+            if opts.loss != "huber":
+                # the refit of the map as it is can only lower its χ² (LM takes only steps
+                # that do): an alternative that ends above the χ² now + 25 is rejected
+                # without it — the same decision, the same fit of the alternative up to
+                # where that one would have given up (the margin covers rounding)
+                now = pb.chi2(positions[pb.idx], opts) * (1.0 + 1e-9) + 1e-9
+                _, _, cost_b = _local_refit(alt, d, sigma, ok, nodes, opts, reject_above=now + DECISIVE_CHI2, problem=pb)
+                if cost_b > now + DECISIVE_CHI2:
+                    continue  # the ranges reject the alternative
+            freed, xa, cost_a = _local_refit(positions, d, sigma, ok, nodes, opts, problem=pb)
+            _, xb, cost_b = _local_refit(
+                alt, d, sigma, ok, nodes, opts, reject_above=cost_a + DECISIVE_CHI2, problem=pb
+            )
             if cost_b < cost_a - DECISIVE_CHI2 and not doubt:
                 positions[freed] = xb
                 kept += int(np.isin(nodes, ok).sum())

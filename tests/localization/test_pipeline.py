@@ -240,3 +240,34 @@ def test_options_object_and_overrides_agree() -> None:
         localize(d, opts, sigmaa=3.0)
     with pytest.raises(ConfigError, match="options must be a LocalizeOptions"):
         localize(d, {"method": "mds-map"})
+
+
+def test_a_rejected_alternative_is_rejected_without_the_refit_of_the_map_as_it_is() -> None:
+    # _mirror_alternative skips the refit of the current map when the alternative ends
+    # above the current χ² + 25: that relies on the neighbourhood refit never ending above
+    # the χ² it starts from, and must reach the decision the full comparison reaches
+    from localization.geobench import _case
+    from localization.options import LocalizeOptions
+    from localization.pipeline import _local_problem, _local_refit
+    from localization.ranges import as_range_matrix
+    from localization.verify import DECISIVE_CHI2
+
+    _, ranges = _case("flat-knn-200", 4)
+    d = as_range_matrix(ranges)
+    sig = np.ones_like(d)
+    x = localize(ranges, range_sigma=1.0, random_state=4).positions
+    ok, opts = np.arange(200), LocalizeOptions()
+    for v in (3, 50, 120):
+        nodes = np.array([v])
+        pb = _local_problem(d, sig, ok, nodes)
+        for start in (x, x + np.random.default_rng(v).normal(0.0, 2.0, x.shape)):
+            assert _local_refit(start, d, sig, ok, nodes, opts, problem=pb)[2] <= pb.chi2(start[pb.idx], opts)
+        alt = x.copy()
+        alt[pb.idx[pb.free]] = x[pb.idx[pb.free]][:, [1, 0, 2]]  # the freed UAVs reflected through x = y: the ring rejects it
+        now = pb.chi2(x[pb.idx], opts) * (1.0 + 1e-9) + 1e-9
+        quick = _local_refit(alt, d, sig, ok, nodes, opts, reject_above=now + DECISIVE_CHI2, problem=pb)[2]
+        cost_a = _local_refit(x, d, sig, ok, nodes, opts, problem=pb)[2]
+        full = _local_refit(alt, d, sig, ok, nodes, opts, reject_above=cost_a + DECISIVE_CHI2, problem=pb)[2]
+        assert quick > now + DECISIVE_CHI2 and full > cost_a + DECISIVE_CHI2
+        # and the shared problem is the one _local_refit builds on its own
+        assert _local_refit(alt, d, sig, ok, nodes, opts)[2] == _local_refit(alt, d, sig, ok, nodes, opts, problem=pb)[2]
