@@ -68,12 +68,14 @@ class PatchMaps:
 
 def _peel(adj: NDArray[np.bool_], nodes: NDArray[np.intp]) -> NDArray[np.intp]:
     """Drop members with fewer than MIN_INNER_DEGREE links inside, repeatedly."""
-    while nodes.size:
-        bad = adj[np.ix_(nodes, nodes)].sum(axis=1) < MIN_INNER_DEGREE
+    inner = adj[nodes][:, nodes]
+    keep = np.arange(nodes.size)
+    while keep.size:
+        bad = inner.sum(axis=1) < MIN_INNER_DEGREE
         if not bad.any():
             break
-        nodes = nodes[~bad]
-    return nodes
+        keep, inner = keep[~bad], inner[~bad][:, ~bad]
+    return nodes[keep]
 
 
 def choose_patches(
@@ -101,11 +103,13 @@ def choose_patches(
     adj = np.isfinite(d)
     np.fill_diagonal(adj, False)
     deg = adj.sum(axis=1)
-    order_d = np.where(adj, d, np.inf)
+    # each row's measured neighbours, nearest first (ties by index: a stable sort of the
+    # row puts the unmeasured, at inf, last), as a stable sort of the neighbours alone
+    near = np.argsort(np.where(adj, d, np.inf), axis=1, kind="stable")
+    neighbours = [np.flatnonzero(row) for row in adj]
 
     def patch_of(c: int) -> NDArray[np.intp]:
-        nb = np.flatnonzero(adj[c])
-        nb = nb[np.argsort(order_d[c, nb], kind="stable")][: max_size - 1]
+        nb = near[c, : min(int(deg[c]), max_size - 1)]
         nodes = np.concatenate([[c], nb])
         if nodes.size < min_size:
             inside = np.zeros(n, dtype=bool)
@@ -127,7 +131,7 @@ def choose_patches(
         if need.size == 0:
             break
         v = int(need[np.argmax(deg[need])])
-        cands = np.concatenate([[v], np.flatnonzero(adj[v])])
+        cands = np.concatenate([[v], neighbours[v]])
         cands = cands[~is_centre[cands]]
         best, gain = -1, 0
         for c in cands:
