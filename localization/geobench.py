@@ -251,7 +251,8 @@ def run_baro(*, seeds: int, out: TextIO) -> list[tuple[int, int, dict[str, dict[
 if __name__ == "__main__":  # python -m localization.geobench --baro SEEDS
     import sys
 
-    from swarmloc.entry import limit_blas_threads
+    from swarmloc.entry import limit_blas_threads, tune_allocator
 
     limit_blas_threads(1)
+    tune_allocator()
     run_baro(seeds=int(sys.argv[2]) if len(sys.argv) > 2 else 10, out=sys.stdout)

@@ -16,7 +16,12 @@ import sys
 from collections.abc import Callable, Sequence
 
 from swarmapp.station.outputs import ViewerOptions
-from swarmloc.entry import limit_blas_threads, quiet_rerun_footer_notice, restore_default_sigint
+from swarmloc.entry import (
+    limit_blas_threads,
+    quiet_rerun_footer_notice,
+    restore_default_sigint,
+    tune_allocator,
+)
 from swarmloc.errors import ConfigError, SwarmlocError
 
 log = logging.getLogger(__name__)
@@ -335,8 +340,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     # One BLAS thread for every command: the work is many small dense problems, run
-    # beside other processes (station and swarm, trials); see swarmloc.entry.
+    # beside other processes (station and swarm, trials); and the C heap keeps its freed
+    # blocks for the next arrays. See swarmloc.entry.
     limit_blas_threads(1)
+    tune_allocator()
     try:
         return int(COMMANDS[args.command](args) or 0)
     except SwarmlocError as exc:
