@@ -407,14 +407,27 @@ def _cube_rotations() -> NDArray[np.float64]:
 _CUBE = _cube_rotations()
 
 
+_EYE3 = np.eye(3)
+_EYE6 = np.eye(6)
+
+
 def _rodrigues(w: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Rotation matrices (..., 3, 3) of rotation vectors (..., 3)."""
-    th = np.linalg.norm(w, axis=-1)[..., None, None]
-    k = np.zeros((*w.shape[:-1], 3, 3))
-    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
-    k = k - np.swapaxes(k, -1, -2)
+    """Rotation matrices (..., 3, 3) of rotation vectors (..., 3).
+
+    The cross-product matrix [w]× is written entry by entry as the difference of its
+    upper triangle and that triangle's transpose would give it (``-w₂ - 0``,
+    ``0 - (-w₂)``, …: the same values, signed zeros included), and |w| is
+    ``np.linalg.norm``'s own formula (:func:`_row_norms`): the same rotations to the
+    bit as building [w]× by that subtraction, without the per-call temporaries.
+    """
+    th = np.sqrt(np.add.reduce(w * w, axis=-1))[..., None, None]
+    up01, up02, up12 = -w[..., 2], w[..., 1], -w[..., 0]
+    zero = np.zeros_like(up01)
+    k = np.stack(
+        [zero, up01 - 0.0, up02 - 0.0, 0.0 - up01, zero, up12 - 0.0, 0.0 - up02, 0.0 - up12, zero], axis=-1
+    ).reshape(*w.shape[:-1], 3, 3)
     safe = np.where(th > 1e-12, th, 1.0)
-    return np.eye(3) + np.sin(safe) / safe * k + (1 - np.cos(safe)) / safe**2 * (k @ k)
+    return _EYE3 + np.sin(safe) / safe * k + (1 - np.cos(safe)) / safe**2 * (k @ k)
 
 
 def _local_cost(
@@ -569,7 +582,7 @@ def merge_maps(
             h = np.swapaxes(jk, 1, 2) @ jk
             g = np.einsum("sek,se->sk", jk, rk)
             damp = lam[ks, None] * (np.einsum("skk->sk", h) + 1e-9)
-            step = -np.linalg.solve(h + damp[:, :, None] * np.eye(6), g[..., None])[..., 0]
+            step = -np.linalg.solve(h + damp[:, :, None] * _EYE6, g[..., None])[..., 0]
             rot_t = _rodrigues(step[:, :3]) @ rot[ks]
             t_t = t[ks] + step[:, 3:]
             res_t, jac_t = evaluate(ks, rot_t, t_t)
