@@ -67,15 +67,20 @@ class PatchMaps:
 
 
 def _peel(adj: NDArray[np.bool_], nodes: NDArray[np.intp]) -> NDArray[np.intp]:
-    """Drop members with fewer than MIN_INNER_DEGREE links inside, repeatedly."""
+    """Drop members with fewer than MIN_INNER_DEGREE links inside, repeatedly.
+
+    The inner degrees are counted once and lowered by the links of each round's dropped
+    members (integer counts: the same members as recounting the shrunk patch)."""
     inner = adj[nodes][:, nodes]
-    keep = np.arange(nodes.size)
-    while keep.size:
-        bad = inner.sum(axis=1) < MIN_INNER_DEGREE
+    deg = inner.sum(axis=1)
+    alive = np.ones(nodes.size, dtype=bool)
+    while True:
+        bad = alive & (deg < MIN_INNER_DEGREE)
         if not bad.any():
             break
-        keep, inner = keep[~bad], inner[~bad][:, ~bad]
-    return nodes[keep]
+        alive &= ~bad
+        deg -= inner[:, bad].sum(axis=1)
+    return nodes[alive]
 
 
 def choose_patches(
