@@ -178,11 +178,13 @@ def trilaterable(adjacency: NDArray[np.bool_], seeds: int = 3) -> bool:
             continue
         body = np.zeros(adj.shape[0], dtype=bool)
         body[k4] = True
+        links = adj[:, body].sum(axis=1)  # links into the body, raised as it grows
         while True:
-            add = ~body & (adj[:, body].sum(axis=1) >= 4)
+            add = ~body & (links >= 4)
             if not add.any():
                 break
             body |= add
+            links += adj[:, add].sum(axis=1)
         if body.all():
             return True
     return False
