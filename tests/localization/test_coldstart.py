@@ -124,3 +124,49 @@ def test_the_trilateration_least_squares_is_numpys_to_the_bit(rng: np.random.Gen
         assert np.array_equal(_row_norms(a), np.linalg.norm(a, axis=1))
     flat = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0], [2.0, 1.0, 0.0]])  # rank 2
     assert np.array_equal(_lstsq3(flat, np.ones(4)), np.linalg.lstsq(flat, np.ones(4), rcond=None)[0])
+
+
+def _rodrigues_by_subtraction(w: np.ndarray) -> np.ndarray:
+    """The rotation formula as it was: [w]× built as its upper triangle minus that transposed."""
+    th = np.linalg.norm(w, axis=-1)[..., None, None]
+    k = np.zeros((*w.shape[:-1], 3, 3))
+    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    k = k - np.swapaxes(k, -1, -2)
+    safe = np.where(th > 1e-12, th, 1.0)
+    return np.eye(3) + np.sin(safe) / safe * k + (1 - np.cos(safe)) / safe**2 * (k @ k)
+
+
+def test_the_merge_rotation_update_is_the_subtraction_formula_to_the_bit(rng: np.random.Generator) -> None:
+    w = rng.standard_normal((500, 3)) * 10.0 ** rng.uniform(-14, 1, size=(500, 1))
+    w[:5] = 0.0  # zero steps (and signed zeros) keep the identity
+    w[5:10] = -0.0
+    w[10:20, 1] = 0.0
+    got, want = _rodrigues(w), _rodrigues_by_subtraction(w)
+    assert got.shape == (500, 3, 3)
+    assert np.array_equal(got, want) and np.array_equal(np.signbit(got), np.signbit(want))
+    assert np.array_equal(_rodrigues(w[3]), _rodrigues_by_subtraction(w[3]))  # a single vector
+
+
+def test_peeling_counts_the_same_members_as_recounting(rng: np.random.Generator) -> None:
+    from localization.patches import MIN_INNER_DEGREE, _peel
+
+    def recounted(adj: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+        inner, keep = adj[nodes][:, nodes], np.arange(nodes.size)
+        while keep.size:
+            bad = inner.sum(axis=1) < MIN_INNER_DEGREE
+            if not bad.any():
+                break
+            keep, inner = keep[~bad], inner[~bad][:, ~bad]
+        return nodes[keep]
+
+    peeled = 0
+    for _ in range(200):
+        n = int(rng.integers(5, 40))
+        adj = rng.random((n, n)) < rng.uniform(0.05, 0.6)
+        adj = np.triu(adj, 1)
+        adj = adj | adj.T
+        nodes = rng.permutation(n)[: int(rng.integers(1, n + 1))]
+        got = _peel(adj, nodes)
+        assert np.array_equal(got, recounted(adj, nodes))
+        peeled += got.size < nodes.size
+    assert 20 < peeled < 200  # both outcomes exercised

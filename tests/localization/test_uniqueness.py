@@ -82,3 +82,33 @@ def test_verdict_does_not_depend_on_the_random_placement() -> None:
     adj = _graph(13, [*_clique(range(8)), *_clique(range(5, 13))])
     seen = {tuple(sorted(b.size for b in globally_rigid_bodies(adj, rng=np.random.default_rng(s)))) for s in range(5)}
     assert seen == {(5, 8)}
+
+
+def test_trilaterable_grows_as_a_recount_would(rng: np.random.Generator) -> None:
+    from localization.uniqueness import _k4_with, trilaterable
+
+    def recounted(adj: np.ndarray, seeds: int = 3) -> bool:
+        deg = adj.sum(axis=1)
+        for v in np.argsort(-deg, kind="stable")[:seeds]:
+            k4 = _k4_with(adj, int(v))
+            if k4 is None:
+                continue
+            body = np.zeros(adj.shape[0], dtype=bool)
+            body[k4] = True
+            while True:
+                add = ~body & (adj[:, body].sum(axis=1) >= 4)
+                if not add.any():
+                    break
+                body |= add
+            if body.all():
+                return True
+        return False
+
+    verdicts = []
+    for _ in range(200):
+        n = int(rng.integers(5, 30))
+        adj = np.triu(rng.random((n, n)) < rng.uniform(0.2, 0.8), 1)
+        adj = adj | adj.T
+        verdicts.append(trilaterable(adj))
+        assert verdicts[-1] == recounted(adj)
+    assert 10 < sum(verdicts) < 190  # both verdicts exercised
