@@ -511,6 +511,7 @@ def merge_maps(
     k_sh = np.searchsorted(use, shared)
     k_io = np.searchsorted(use, io)
     yo = other[use]
+    base_sh, base_ib = base[shared], base[ib]
     centre = yo.mean(axis=0)
     target = base[np.concatenate([shared, ib])].mean(axis=0)
     def attempt(with_cube: bool) -> NDArray[np.float64] | None:
@@ -541,14 +542,16 @@ def merge_maps(
             their Jacobian in (δω, δt), for a motion updated as R ← exp([δω]×) R, t ← t + δt."""
             m = ks.size
             ry = ys[ks] @ np.swapaxes(rr, 1, 2)  # (m, nodes, 3): R y
-            moved_ = ry + tt[:, None, :]
-            ps = (moved_[:, k_sh] - base[shared]) / tol_m
-            diff = moved_[:, k_io] - base[ib]
-            dl = np.sqrt((diff**2).sum(axis=2))
+            # R y + t at the shared nodes and at the linked ones (gathered first: the
+            # same sums as moving every node, on the nodes that enter a residual)
+            ry_sh, a = ry[:, k_sh], ry[:, k_io]
+            ps = (ry_sh + tt[:, None, :] - base_sh) / tol_m
+            diff = a + tt[:, None, :] - base_ib
+            dl = np.sqrt(np.add.reduce(diff * diff, axis=2))  # (diff**2).sum(axis=2)
             res_ = np.concatenate([ps.reshape(m, -1), (dl - d_link) / s_link], axis=1)
             jac_ = np.empty((*res_.shape, 6))
             # shared: ∂(R y + t)/∂δω = −[R y]×, ∂/∂δt = I
-            q = ry[:, k_sh] / tol_m
+            q = ry_sh / tol_m
             js = jac_[:, :n_sh].reshape(m, shared.size, 3, 6)
             js[..., 3:] = eye_sh
             js[:, :, 0, 0] = js[:, :, 1, 1] = js[:, :, 2, 2] = 0.0
@@ -557,7 +560,6 @@ def merge_maps(
             js[:, :, 2, 0], js[:, :, 2, 1] = q[..., 1], -q[..., 0]
             # links: ∂|p − x|/∂δω = (R y × u), ∂/∂δt = u
             u = diff / (np.maximum(dl, 1e-9) * s_link)[..., None]
-            a = ry[:, k_io]
             jl = jac_[:, n_sh:]
             jl[..., 0] = a[..., 1] * u[..., 2] - a[..., 2] * u[..., 1]
             jl[..., 1] = a[..., 2] * u[..., 0] - a[..., 0] * u[..., 2]
