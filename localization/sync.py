@@ -106,33 +106,45 @@ def _pairs(
     return out
 
 
+def _sync_matrix(
+    n_patches: int, pairs: list[tuple[int, int, NDArray[np.float64], float]]
+) -> tuple[scipy.sparse.csr_matrix, NDArray[np.float64]]:
+    """H (3P × 3P, sparse: block (a, b) = w R_ab, block (b, a) = w R_abᵀ) and the block
+    degrees D (P,), from every pair's blocks in pair order (as a loop over the pairs
+    would list them)."""
+    a = np.array([p[0] for p in pairs], dtype=np.intp)
+    b = np.array([p[1] for p in pairs], dtype=np.intp)
+    r = np.array([p[2] for p in pairs], dtype=np.float64)
+    w = np.array([p[3] for p in pairs], dtype=np.float64)
+    blocks = np.stack([r, np.swapaxes(r, 1, 2)], axis=1) * w[:, None, None, None]  # (E, 2, 3, 3)
+    row_block = np.stack([a, b], axis=1)[:, :, None, None]
+    col_block = np.stack([b, a], axis=1)[:, :, None, None]
+    three = np.arange(3)
+    rows = np.broadcast_to(3 * row_block + three[:, None], blocks.shape).ravel()
+    cols = np.broadcast_to(3 * col_block + three[None, :], blocks.shape).ravel()
+    h = scipy.sparse.csr_matrix((blocks.ravel(), (rows, cols)), shape=(3 * n_patches, 3 * n_patches))
+    # each degree summed in pair order, from 0, as deg[a] += w; deg[b] += w would
+    deg = np.bincount(np.stack([a, b], axis=1).ravel(), weights=np.repeat(w, 2), minlength=n_patches)
+    return h, deg.astype(np.float64)
+
+
 def synchronize(
     n_patches: int, pairs: list[tuple[int, int, NDArray[np.float64], float]], *, iters: int = 10
 ) -> NDArray[np.float64]:
     """Orientations O_a, shape (P, 3, 3), with R_ab ≈ O_aᵀ O_b (one connected patch graph)."""
-    rows, cols, vals = [], [], []
-    deg = np.zeros(n_patches)
-    for a, b, r, w in pairs:
-        for (x, y, m) in ((a, b, r), (b, a, r.T)):
-            rr, cc = np.meshgrid(3 * x + np.arange(3), 3 * y + np.arange(3), indexing="ij")
-            rows.append(rr.ravel())
-            cols.append(cc.ravel())
-            vals.append((w * m).ravel())
-        deg[a] += w
-        deg[b] += w
-    h = scipy.sparse.csr_matrix(
-        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-        shape=(3 * n_patches, 3 * n_patches),
-    )
+    h, deg = _sync_matrix(n_patches, pairs)
     dm = np.repeat(deg, 3)
-    s = scipy.sparse.diags(1.0 / np.sqrt(dm))
-    a_norm = s @ h @ s
+    scale = 1.0 / np.sqrt(dm)
     if 3 * n_patches <= DENSE_EIG_MAX:
         size = 3 * n_patches
-        _, z = scipy.linalg.eigh(a_norm.toarray(), subset_by_index=[size - 3, size - 1], driver="evr")
+        # D^{-1/2} H D^{-1/2} entry by entry, (s_i h_ij) s_j: the products the sparse
+        # s @ h @ s forms (+ 0.0: its sums start at +0, so no entry is a negative zero)
+        a_dense = (scale[:, None] * h.toarray()) * scale[None, :] + 0.0
+        _, z = scipy.linalg.eigh(a_dense, subset_by_index=[size - 3, size - 1], driver="evr")
     else:
+        s = scipy.sparse.diags(scale)
         v0 = np.random.default_rng(0).standard_normal(3 * n_patches)
-        _lam, z = scipy.sparse.linalg.eigsh(a_norm, k=3, which="LA", v0=v0)
+        _lam, z = scipy.sparse.linalg.eigsh(s @ h @ s, k=3, which="LA", v0=v0)
     v = polar((z / np.sqrt(dm)[:, None]).reshape(n_patches, 3, 3))
     for _ in range(iters):  # projected power iterations: V ← polar(D⁻¹ H V)
         v = polar((h @ v.reshape(3 * n_patches, 3)).reshape(n_patches, 3, 3))
