@@ -170,3 +170,40 @@ def test_peeling_counts_the_same_members_as_recounting(rng: np.random.Generator)
         assert np.array_equal(got, recounted(adj, nodes))
         peeled += got.size < nodes.size
     assert 20 < peeled < 200  # both outcomes exercised
+
+
+def test_the_synchronization_matrix_is_the_pairwise_loops_to_the_bit(rng: np.random.Generator) -> None:
+    import scipy.sparse
+
+    from localization.sync import _sync_matrix
+
+    for _ in range(30):
+        n = int(rng.integers(2, 40))
+        # a connected patch graph (as stitch's components are): a chain, then more pairs
+        cand = [(a, b) for a in range(n) for b in range(a + 2, n)]
+        pick = [cand[k] for k in rng.permutation(len(cand))[: int(rng.integers(0, len(cand) + 1))]]
+        joined = [(a, a + 1) for a in range(n - 1)] + pick
+        pairs = [(a, b, polar(rng.standard_normal((3, 3))), float(rng.integers(5, 20))) for a, b in joined]
+        rows, cols, vals = [], [], []
+        deg = np.zeros(n)
+        for a, b, r, w in pairs:  # the loop synchronize used to build H with
+            for x, y, m in ((a, b, r), (b, a, r.T)):
+                rr, cc = np.meshgrid(3 * x + np.arange(3), 3 * y + np.arange(3), indexing="ij")
+                rows.append(rr.ravel())
+                cols.append(cc.ravel())
+                vals.append((w * m).ravel())
+            deg[a] += w
+            deg[b] += w
+        want = scipy.sparse.csr_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(3 * n, 3 * n)
+        )
+        h, d = _sync_matrix(n, pairs)
+        assert np.array_equal(d, deg)
+        assert np.array_equal(h.indptr, want.indptr) and np.array_equal(h.indices, want.indices)
+        assert np.array_equal(h.data, want.data)
+        scale = 1.0 / np.sqrt(np.repeat(deg, 3))
+        s = scipy.sparse.diags(scale)
+        sparse_norm = (s @ want @ s).toarray()
+        dense_norm = (scale[:, None] * h.toarray()) * scale[None, :] + 0.0  # as synchronize forms it
+        assert np.array_equal(dense_norm, sparse_norm)
+        assert np.array_equal(np.signbit(dense_norm), np.signbit(sparse_norm))
