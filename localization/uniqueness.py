@@ -77,24 +77,65 @@ def _random_stress(
     coordinates of three nodes, which leaves R's column space unchanged for generic q.
     """
     n = q.shape[0]
-    r = _incidence(i, j, q, n)
     y = rng.standard_normal(i.size)
-    pinned = np.array([0, 1, 2, 4, 5, 8])  # node 0: x y z, node 1: y z, node 2: z
-    keep = np.setdiff1d(np.arange(3 * n), pinned)
+    if 3 * n - _PINNED.size <= DENSE_STRESS_COLUMNS:
+        return _random_stress_dense(i, j, q, y)
+    r = _incidence(i, j, q, n)
+    keep = np.setdiff1d(np.arange(3 * n), _PINNED)
     rr = r[:, keep].tocsc()
     try:
-        if rr.shape[1] <= 120:
-            dense = rr.toarray()
-            x, _, rank, _ = scipy.linalg.lstsq(dense, y, check_finite=False)
-            if rank < dense.shape[1]:
-                return None
-        else:
-            lu = scipy.sparse.linalg.splu((rr.T @ rr).tocsc())
-            x = lu.solve(rr.T @ y)
+        lu = scipy.sparse.linalg.splu((rr.T @ rr).tocsc())
+        x = lu.solve(rr.T @ y)
     except (RuntimeError, np.linalg.LinAlgError):
         return None
     w = y - rr @ x
     if np.abs(r.T @ w).max() > 1e-6 * max(np.abs(w).max(), 1e-300):
+        return None  # not an equilibrium: R was singular after pinning (flexible)
+    return w
+
+
+_PINNED = np.array([0, 1, 2, 4, 5, 8])
+"""The gauge's pinned coordinates: node 0: x y z, node 1: y z, node 2: z."""
+DENSE_STRESS_COLUMNS = 120
+"""Up to this many free coordinates the stress is solved densely (SVD least squares)."""
+
+
+def _random_stress_dense(
+    i: NDArray[np.intp], j: NDArray[np.intp], q: NDArray[np.float64], y: NDArray[np.float64]
+) -> NDArray[np.float64] | None:
+    """:func:`_random_stress` of a small graph, without building R as a sparse matrix.
+
+    The same numbers as the sparse formulation: R without the pinned columns as a
+    dense array (its entries ±(q_i − q_j)), the same SVD least squares, and the two
+    products accumulated as scipy's CSC products accumulate them — R x per row over
+    the row's stored entries in column order, Rᵀω per coordinate over the links in
+    order, each sum from +0 (bincount), one product per term.
+    """
+    n, e = q.shape[0], i.size
+    u = q[i] - q[j]
+    cols = np.concatenate([3 * i[:, None] + np.arange(3), 3 * j[:, None] + np.arange(3)], axis=1)  # (e, 6)
+    vals = np.concatenate([u, -u], axis=1)
+    free = np.ones(3 * n, dtype=bool)
+    free[_PINNED] = False
+    col_of = np.cumsum(free) - 1  # a free coordinate's column in the pinned matrix
+    dense = np.zeros((e, 3 * n))
+    dense[np.arange(e)[:, None], cols] = vals
+    dense = dense[:, free]
+    try:
+        x, _, rank, _ = scipy.linalg.lstsq(dense, y, check_finite=False)
+    except np.linalg.LinAlgError:
+        return None
+    if rank < dense.shape[1]:
+        return None
+    # R x: i < j, so a row's stored entries in column order are (i's three, j's three)
+    stored = free[cols]
+    acc = np.zeros(e)
+    for k in range(6):
+        term = vals[:, k] * x[np.where(stored[:, k], col_of[cols[:, k]], 0)]
+        acc = np.where(stored[:, k], acc + term, acc)
+    w = y - acc
+    rtw = np.bincount(cols.ravel(), weights=(vals * w[:, None]).ravel(), minlength=3 * n)
+    if np.abs(rtw).max() > 1e-6 * max(np.abs(w).max(), 1e-300):
         return None  # not an equilibrium: R was singular after pinning (flexible)
     return w
 
