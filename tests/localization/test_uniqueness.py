@@ -112,3 +112,34 @@ def test_trilaterable_grows_as_a_recount_would(rng: np.random.Generator) -> None
         verdicts.append(trilaterable(adj))
         assert verdicts[-1] == recounted(adj)
     assert 10 < sum(verdicts) < 190  # both verdicts exercised
+
+
+def test_the_dense_stress_is_the_sparse_formulations_to_the_bit(rng: np.random.Generator) -> None:
+    import scipy.linalg
+
+    from localization.uniqueness import _incidence, _random_stress
+
+    def sparse_formulation(i: np.ndarray, j: np.ndarray, q: np.ndarray, y: np.ndarray) -> np.ndarray | None:
+        r = _incidence(i, j, q, q.shape[0])
+        keep = np.setdiff1d(np.arange(3 * q.shape[0]), [0, 1, 2, 4, 5, 8])
+        rr = r[:, keep].tocsc()
+        x, _, rank, _ = scipy.linalg.lstsq(rr.toarray(), y, check_finite=False)
+        if rank < rr.shape[1]:
+            return None
+        w = y - rr @ x
+        return None if np.abs(r.T @ w).max() > 1e-6 * max(np.abs(w).max(), 1e-300) else w
+
+    outcomes = []
+    for _ in range(150):
+        n = int(rng.integers(5, 40))
+        adj = np.triu(rng.random((n, n)) < rng.uniform(0.15, 0.9), 1)
+        i, j = np.nonzero(adj)
+        q = rng.standard_normal((n, 3))
+        seed = int(rng.integers(1 << 30))
+        got = _random_stress(i, j, q, np.random.default_rng(seed))
+        want = sparse_formulation(i, j, q, np.random.default_rng(seed).standard_normal(i.size))
+        assert (got is None) == (want is None)
+        if got is not None:
+            assert np.array_equal(got, want)
+        outcomes.append(got is not None)
+    assert 10 < sum(outcomes) < 140  # stressed and flexible graphs both met
