@@ -526,14 +526,18 @@ def merge_maps(
     base_sh, base_ib = base[shared], base[ib]
     centre = yo.mean(axis=0)
     target = base[np.concatenate([shared, ib])].mean(axis=0)
+    # the Kabsch start of each handedness on the shared nodes (both attempts take them)
+    kabsch = {
+        flip: _kabsch((yo[k_sh] - centre) @ np.diag([1.0, 1.0, flip]).T, base_sh - target)[0]
+        for flip in ((1.0, -1.0) if shared.size >= 3 else ())
+    }
+
     def attempt(with_cube: bool) -> NDArray[np.float64] | None:
         """Positions of other's new nodes under the best motion; None if not decided."""
         starts_r, starts_f = [], []
         for flip in (1.0, -1.0):
-            f = np.diag([1.0, 1.0, flip])
             if shared.size >= 3:
-                rot, _ = _kabsch((yo[k_sh] - centre) @ f.T, base[shared] - target)
-                starts_r.append(rot)
+                starts_r.append(kabsch[flip])
                 starts_f.append(flip)
             for rot in _CUBE if with_cube else ():
                 starts_r.append(rot)
