@@ -130,6 +130,7 @@ def choose_patches(
     is_centre = np.zeros(n, dtype=bool)
     hopeless = np.zeros(n, dtype=bool)
     cache: dict[int, NDArray[np.intp]] = {}
+    members: dict[int, set[int]] = {}  # each cached patch's members, for the membership test
     patches: list[NDArray[np.intp]] = []
     while True:
         need = np.flatnonzero((coverage < cover) & ~hopeless)
@@ -139,13 +140,14 @@ def choose_patches(
         cands = np.concatenate([[v], neighbours[v]])
         cands = cands[~is_centre[cands]]
         best, gain = -1, 0
-        for c in cands:
-            if int(c) not in cache:
-                cache[int(c)] = patch_of(int(c))
-            p = cache[int(c)]
-            if v not in p:
+        for c in cands.tolist():
+            if c not in cache:
+                cache[c] = patch_of(c)
+                members[c] = set(cache[c].tolist())
+            if v not in members[c]:
                 continue
-            g = int((coverage[p] < cover).sum())
+            p = cache[c]
+            g = int(np.count_nonzero(coverage[p] < cover))
             if g > gain:
                 best, gain = int(c), g
         if best < 0:
@@ -309,7 +311,7 @@ def map_patches(
                 continue
             # a member the patch's own links hold only weakly (e.g. near the plane of
             # its neighbours, where a flip costs little) is left to other patches
-            firm = s <= MAX_STD_SIGMAS * float(np.median(sigma[np.ix_(p, p)][np.isfinite(d[np.ix_(p, p)])]))
+            firm = s <= MAX_STD_SIGMAS * _median(sigma[np.ix_(p, p)][np.isfinite(d[np.ix_(p, p)])])
             if firm.sum() >= MIN_PATCH:
                 members.append(p[firm])
                 coords.append(x[firm])
@@ -328,6 +330,14 @@ def map_patches(
         rejected_fit=len(pending),
         rejected_weak=weak,
     )
+
+
+def _median(values: NDArray[np.float64]) -> float:
+    """``float(np.median(values))`` of finite values: the middle order statistic, or the
+    two middle ones' sum over 2 (what np.median's mean of them computes), from a sort."""
+    srt = np.sort(values)
+    h = srt.size // 2
+    return float(srt[h]) if srt.size % 2 else float((srt[h - 1] + srt[h]) / 2.0)
 
 
 def _starts(
