@@ -207,3 +207,12 @@ def test_the_synchronization_matrix_is_the_pairwise_loops_to_the_bit(rng: np.ran
         dense_norm = (scale[:, None] * h.toarray()) * scale[None, :] + 0.0  # as synchronize forms it
         assert np.array_equal(dense_norm, sparse_norm)
         assert np.array_equal(np.signbit(dense_norm), np.signbit(sparse_norm))
+
+
+def test_the_patch_median_is_numpys_to_the_bit(rng: np.random.Generator) -> None:
+    from localization.patches import _median
+
+    for size in range(1, 60):
+        for values in (rng.uniform(0.1, 5.0, size), rng.choice([0.5, 1.0, 1.5], size), np.full(size, 0.3)):
+            assert _median(values) == float(np.median(values))
+    assert _median(np.array([0.1, 0.2])) == float(np.median([0.1, 0.2]))  # (a + b) / 2 rounding
