@@ -207,14 +207,29 @@ def _batched_lm(
     loc_g = np.concatenate([a3.reshape(p_, -1), b3.reshape(p_, -1)], axis=1)
     loc_g += (np.arange(p_) * dim)[:, None]
 
-    def resid(xx: NDArray, sel: NDArray) -> tuple[NDArray, NDArray]:
-        b = np.arange(sel.size)[:, None]
-        diff = xx[b, ei[sel]] - xx[b, ej[sel]]
-        dd = np.sqrt((diff**2).sum(axis=-1))
-        return (dd - dist[sel]) * sw[sel], diff / np.maximum(dd, 1e-9)[..., None]
+    gathered: dict[int, tuple[NDArray, ...]] = {}
 
-    everyone = np.arange(p_)
-    r, u = resid(x, everyone)
+    def rows_of(act: NDArray) -> tuple[NDArray, ...]:
+        """The running problems' slots (shifted for their batch) and links, gathered once
+        per running set (problems only ever stop, so its size names it)."""
+        k = act.size
+        if k not in gathered:
+            gathered.clear()
+            shift = (act - np.arange(k))[:, None]
+            gathered[k] = (
+                (loc_h[act] if k == p_ else loc_h[act] - shift * (dim * dim)).ravel(),
+                (loc_g[act] if k == p_ else loc_g[act] - shift * dim).ravel(),
+                ei[act], ej[act], dist[act], sw[act], w[act], np.arange(k)[:, None],
+            )
+        return gathered[k]
+
+    def resid(xx: NDArray, rows: tuple[NDArray, ...]) -> tuple[NDArray, NDArray]:
+        _, _, ei_a, ej_a, dist_a, sw_a, _, b = rows
+        diff = xx[b, ei_a] - xx[b, ej_a]
+        dd = np.sqrt((diff**2).sum(axis=-1))
+        return (dd - dist_a) * sw_a, diff / np.maximum(dd, 1e-9)[..., None]
+
+    r, u = resid(x, rows_of(np.arange(p_)))
     cost = (r**2).sum(axis=1)
     lam = np.full(p_, 1e-3)
     running = np.ones(p_, dtype=bool)
@@ -223,21 +238,16 @@ def _batched_lm(
         if act.size == 0:
             break
         k = act.size
-        ra, ua, wa = r[act], u[act], w[act]
+        rows = rows_of(act)
+        idx_h, idx_g, _, _, _, swa, wa, _ = rows
+        ra, ua = r[act], u[act]
         uu = (wa[..., None, None] * ua[..., :, None] * ua[..., None, :]).reshape(k, e * 9)
         vals = np.concatenate([uu, uu, -uu, -uu], axis=1)
-        shift = (act - np.arange(k))[:, None]
-        h = np.bincount(
-            (loc_h[act] if k == p_ else loc_h[act] - shift * (dim * dim)).ravel(),
-            weights=vals.ravel(),
-            minlength=k * dim * dim,
-        )
+        h = np.bincount(idx_h, weights=vals.ravel(), minlength=k * dim * dim)
         h = h.reshape(k, dim, dim)
-        g_e = ((ra * sw[act])[..., None] * ua).reshape(k, -1)  # ∂(½r²)/∂x_i = r·(u/σ)
+        g_e = ((ra * swa)[..., None] * ua).reshape(k, -1)  # ∂(½r²)/∂x_i = r·(u/σ)
         g = np.bincount(
-            (loc_g[act] if k == p_ else loc_g[act] - shift * dim).ravel(),
-            weights=np.concatenate([g_e, -g_e], axis=1).ravel(),
-            minlength=k * dim,
+            idx_g, weights=np.concatenate([g_e, -g_e], axis=1).ravel(), minlength=k * dim
         ).reshape(k, dim)
         diag = np.einsum("pii->pi", h)
         # padded nodes have no links: a unit diagonal keeps their (zero) step defined;
@@ -251,7 +261,7 @@ def _batched_lm(
         except np.linalg.LinAlgError:  # one problem still singular: least squares for all
             step = np.stack([np.linalg.lstsq(a, -b, rcond=None)[0] for a, b in zip(h, g, strict=True)])
         trial = x[act] + step.reshape(k, m, 3)
-        r_t, u_t = resid(trial, act)
+        r_t, u_t = resid(trial, rows)
         cost_t = (r_t**2).sum(axis=1)
         better = cost_t < cost[act]
         win = act[better]
