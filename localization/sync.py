@@ -463,6 +463,14 @@ def _local_cost(
 _MERGE_ITERS = 30
 
 
+_UPPER = ~np.tri(64, dtype=bool)
+
+
+def _upper(k: int) -> NDArray[np.bool_]:
+    """The strictly upper triangle of a k × k boolean matrix (np.triu's mask for k=1)."""
+    return _UPPER[:k, :k] if k <= _UPPER.shape[0] else ~np.tri(k, dtype=bool)
+
+
 def _drop_duplicates(
     rot: NDArray[np.float64],
     t: NDArray[np.float64],
@@ -480,15 +488,21 @@ def _drop_duplicates(
     if ks.size < 2:
         return
     ks = ks[np.argsort(cost[ks])]
-    r = rot[ks].reshape(ks.size, 9)
-    close = (
-        (np.linalg.norm(r[:, None] - r[None], axis=2) < 1e-3)
-        & (np.linalg.norm(t[ks][:, None] - t[ks][None], axis=2) < 0.01 * tol_m)
-        & (flips[ks][:, None] == flips[ks][None])
-    )
-    dup = np.triu(close, k=1).any(axis=0)  # a later (costlier) start close to an earlier one
-    running[ks[dup]] = False
-    alive[ks[dup]] = False
+    # only starts of one handedness can be close: compare within each (in the cost order)
+    for flip in (1.0, -1.0):
+        kf = ks[flips[ks] == flip]
+        if kf.size < 2:
+            continue
+        r, tf = rot[kf].reshape(kf.size, 9), t[kf]
+        dr, dt = r[:, None] - r[None], tf[:, None] - tf[None]
+        # Frobenius / Euclidean distances by np.linalg.norm's own formula
+        close = (np.sqrt(np.add.reduce(dr * dr, axis=2)) < 1e-3) & (
+            np.sqrt(np.add.reduce(dt * dt, axis=2)) < 0.01 * tol_m
+        )
+        # a later (costlier) start close to an earlier one: np.triu(close, k=1).any(axis=0)
+        dup = (close & _upper(kf.size)).any(axis=0)
+        running[kf[dup]] = False
+        alive[kf[dup]] = False
 
 
 def merge_maps(
