@@ -216,3 +216,38 @@ def test_the_patch_median_is_numpys_to_the_bit(rng: np.random.Generator) -> None
         for values in (rng.uniform(0.1, 5.0, size), rng.choice([0.5, 1.0, 1.5], size), np.full(size, 0.3)):
             assert _median(values) == float(np.median(values))
     assert _median(np.array([0.1, 0.2])) == float(np.median([0.1, 0.2]))  # (a + b) / 2 rounding
+
+
+def test_dropping_duplicate_starts_is_the_all_pairs_test(rng: np.random.Generator) -> None:
+    from localization.sync import _CUBE, _drop_duplicates
+
+    def all_pairs(rot, t, flips, cost, running, alive, tol_m):  # the version it replaced
+        ks = np.flatnonzero(alive)
+        if ks.size < 2:
+            return
+        ks = ks[np.argsort(cost[ks])]
+        r = rot[ks].reshape(ks.size, 9)
+        close = (
+            (np.linalg.norm(r[:, None] - r[None], axis=2) < 1e-3)
+            & (np.linalg.norm(t[ks][:, None] - t[ks][None], axis=2) < 0.01 * tol_m)
+            & (flips[ks][:, None] == flips[ks][None])
+        )
+        dup = np.triu(close, k=1).any(axis=0)
+        running[ks[dup]] = False
+        alive[ks[dup]] = False
+
+    dropped = 0
+    for _ in range(200):
+        ns = int(rng.integers(1, 51))
+        rot = _CUBE[rng.integers(0, 24, ns)] + rng.normal(0, 10.0 ** rng.uniform(-5, -2), (ns, 3, 3))
+        t = rng.normal(0, 10.0 ** rng.uniform(-2, 1), (ns, 3))
+        flips = rng.choice([1.0, -1.0], ns)
+        cost = rng.random(ns)
+        alive = rng.random(ns) < 0.9
+        running = alive & (rng.random(ns) < 0.8)
+        want_r, want_a, alive_before = running.copy(), alive.copy(), alive.copy()
+        all_pairs(rot, t, flips, cost, want_r, want_a, 10.0)
+        _drop_duplicates(rot, t, flips, cost, running, alive, 10.0)
+        assert np.array_equal(running, want_r) and np.array_equal(alive, want_a)
+        dropped += int((alive_before & ~want_a).sum())
+    assert dropped > 50  # duplicates were met
