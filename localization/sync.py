@@ -106,33 +106,45 @@ def _pairs(
     return out
 
 
+def _sync_matrix(
+    n_patches: int, pairs: list[tuple[int, int, NDArray[np.float64], float]]
+) -> tuple[scipy.sparse.csr_matrix, NDArray[np.float64]]:
+    """H (3P × 3P, sparse: block (a, b) = w R_ab, block (b, a) = w R_abᵀ) and the block
+    degrees D (P,), from every pair's blocks in pair order (as a loop over the pairs
+    would list them)."""
+    a = np.array([p[0] for p in pairs], dtype=np.intp)
+    b = np.array([p[1] for p in pairs], dtype=np.intp)
+    r = np.array([p[2] for p in pairs], dtype=np.float64)
+    w = np.array([p[3] for p in pairs], dtype=np.float64)
+    blocks = np.stack([r, np.swapaxes(r, 1, 2)], axis=1) * w[:, None, None, None]  # (E, 2, 3, 3)
+    row_block = np.stack([a, b], axis=1)[:, :, None, None]
+    col_block = np.stack([b, a], axis=1)[:, :, None, None]
+    three = np.arange(3)
+    rows = np.broadcast_to(3 * row_block + three[:, None], blocks.shape).ravel()
+    cols = np.broadcast_to(3 * col_block + three[None, :], blocks.shape).ravel()
+    h = scipy.sparse.csr_matrix((blocks.ravel(), (rows, cols)), shape=(3 * n_patches, 3 * n_patches))
+    # each degree summed in pair order, from 0, as deg[a] += w; deg[b] += w would
+    deg = np.bincount(np.stack([a, b], axis=1).ravel(), weights=np.repeat(w, 2), minlength=n_patches)
+    return h, deg.astype(np.float64)
+
+
 def synchronize(
     n_patches: int, pairs: list[tuple[int, int, NDArray[np.float64], float]], *, iters: int = 10
 ) -> NDArray[np.float64]:
     """Orientations O_a, shape (P, 3, 3), with R_ab ≈ O_aᵀ O_b (one connected patch graph)."""
-    rows, cols, vals = [], [], []
-    deg = np.zeros(n_patches)
-    for a, b, r, w in pairs:
-        for (x, y, m) in ((a, b, r), (b, a, r.T)):
-            rr, cc = np.meshgrid(3 * x + np.arange(3), 3 * y + np.arange(3), indexing="ij")
-            rows.append(rr.ravel())
-            cols.append(cc.ravel())
-            vals.append((w * m).ravel())
-        deg[a] += w
-        deg[b] += w
-    h = scipy.sparse.csr_matrix(
-        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-        shape=(3 * n_patches, 3 * n_patches),
-    )
+    h, deg = _sync_matrix(n_patches, pairs)
     dm = np.repeat(deg, 3)
-    s = scipy.sparse.diags(1.0 / np.sqrt(dm))
-    a_norm = s @ h @ s
+    scale = 1.0 / np.sqrt(dm)
     if 3 * n_patches <= DENSE_EIG_MAX:
         size = 3 * n_patches
-        _, z = scipy.linalg.eigh(a_norm.toarray(), subset_by_index=[size - 3, size - 1], driver="evr")
+        # D^{-1/2} H D^{-1/2} entry by entry, (s_i h_ij) s_j: the products the sparse
+        # s @ h @ s forms (+ 0.0: its sums start at +0, so no entry is a negative zero)
+        a_dense = (scale[:, None] * h.toarray()) * scale[None, :] + 0.0
+        _, z = scipy.linalg.eigh(a_dense, subset_by_index=[size - 3, size - 1], driver="evr")
     else:
+        s = scipy.sparse.diags(scale)
         v0 = np.random.default_rng(0).standard_normal(3 * n_patches)
-        _lam, z = scipy.sparse.linalg.eigsh(a_norm, k=3, which="LA", v0=v0)
+        _lam, z = scipy.sparse.linalg.eigsh(s @ h @ s, k=3, which="LA", v0=v0)
     v = polar((z / np.sqrt(dm)[:, None]).reshape(n_patches, 3, 3))
     for _ in range(iters):  # projected power iterations: V ← polar(D⁻¹ H V)
         v = polar((h @ v.reshape(3 * n_patches, 3)).reshape(n_patches, 3, 3))
@@ -407,14 +419,27 @@ def _cube_rotations() -> NDArray[np.float64]:
 _CUBE = _cube_rotations()
 
 
+_EYE3 = np.eye(3)
+_EYE6 = np.eye(6)
+
+
 def _rodrigues(w: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Rotation matrices (..., 3, 3) of rotation vectors (..., 3)."""
-    th = np.linalg.norm(w, axis=-1)[..., None, None]
-    k = np.zeros((*w.shape[:-1], 3, 3))
-    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
-    k = k - np.swapaxes(k, -1, -2)
+    """Rotation matrices (..., 3, 3) of rotation vectors (..., 3).
+
+    The cross-product matrix [w]× is written entry by entry as the difference of its
+    upper triangle and that triangle's transpose would give it (``-w₂ - 0``,
+    ``0 - (-w₂)``, …: the same values, signed zeros included), and |w| is
+    ``np.linalg.norm``'s own formula (:func:`_row_norms`): the same rotations to the
+    bit as building [w]× by that subtraction, without the per-call temporaries.
+    """
+    th = np.sqrt(np.add.reduce(w * w, axis=-1))[..., None, None]
+    up01, up02, up12 = -w[..., 2], w[..., 1], -w[..., 0]
+    zero = np.zeros_like(up01)
+    k = np.stack(
+        [zero, up01 - 0.0, up02 - 0.0, 0.0 - up01, zero, up12 - 0.0, 0.0 - up02, 0.0 - up12, zero], axis=-1
+    ).reshape(*w.shape[:-1], 3, 3)
     safe = np.where(th > 1e-12, th, 1.0)
-    return np.eye(3) + np.sin(safe) / safe * k + (1 - np.cos(safe)) / safe**2 * (k @ k)
+    return _EYE3 + np.sin(safe) / safe * k + (1 - np.cos(safe)) / safe**2 * (k @ k)
 
 
 def _local_cost(
@@ -438,6 +463,14 @@ def _local_cost(
 _MERGE_ITERS = 30
 
 
+_UPPER = ~np.tri(64, dtype=bool)
+
+
+def _upper(k: int) -> NDArray[np.bool_]:
+    """The strictly upper triangle of a k × k boolean matrix (np.triu's mask for k=1)."""
+    return _UPPER[:k, :k] if k <= _UPPER.shape[0] else ~np.tri(k, dtype=bool)
+
+
 def _drop_duplicates(
     rot: NDArray[np.float64],
     t: NDArray[np.float64],
@@ -455,15 +488,21 @@ def _drop_duplicates(
     if ks.size < 2:
         return
     ks = ks[np.argsort(cost[ks])]
-    r = rot[ks].reshape(ks.size, 9)
-    close = (
-        (np.linalg.norm(r[:, None] - r[None], axis=2) < 1e-3)
-        & (np.linalg.norm(t[ks][:, None] - t[ks][None], axis=2) < 0.01 * tol_m)
-        & (flips[ks][:, None] == flips[ks][None])
-    )
-    dup = np.triu(close, k=1).any(axis=0)  # a later (costlier) start close to an earlier one
-    running[ks[dup]] = False
-    alive[ks[dup]] = False
+    # only starts of one handedness can be close: compare within each (in the cost order)
+    for flip in (1.0, -1.0):
+        kf = ks[flips[ks] == flip]
+        if kf.size < 2:
+            continue
+        r, tf = rot[kf].reshape(kf.size, 9), t[kf]
+        dr, dt = r[:, None] - r[None], tf[:, None] - tf[None]
+        # Frobenius / Euclidean distances by np.linalg.norm's own formula
+        close = (np.sqrt(np.add.reduce(dr * dr, axis=2)) < 1e-3) & (
+            np.sqrt(np.add.reduce(dt * dt, axis=2)) < 0.01 * tol_m
+        )
+        # a later (costlier) start close to an earlier one: np.triu(close, k=1).any(axis=0)
+        dup = (close & _upper(kf.size)).any(axis=0)
+        running[kf[dup]] = False
+        alive[kf[dup]] = False
 
 
 def merge_maps(
@@ -498,16 +537,21 @@ def merge_maps(
     k_sh = np.searchsorted(use, shared)
     k_io = np.searchsorted(use, io)
     yo = other[use]
+    base_sh, base_ib = base[shared], base[ib]
     centre = yo.mean(axis=0)
     target = base[np.concatenate([shared, ib])].mean(axis=0)
+    # the Kabsch start of each handedness on the shared nodes (both attempts take them)
+    kabsch = {
+        flip: _kabsch((yo[k_sh] - centre) @ np.diag([1.0, 1.0, flip]).T, base_sh - target)[0]
+        for flip in ((1.0, -1.0) if shared.size >= 3 else ())
+    }
+
     def attempt(with_cube: bool) -> NDArray[np.float64] | None:
         """Positions of other's new nodes under the best motion; None if not decided."""
         starts_r, starts_f = [], []
         for flip in (1.0, -1.0):
-            f = np.diag([1.0, 1.0, flip])
             if shared.size >= 3:
-                rot, _ = _kabsch((yo[k_sh] - centre) @ f.T, base[shared] - target)
-                starts_r.append(rot)
+                starts_r.append(kabsch[flip])
                 starts_f.append(flip)
             for rot in _CUBE if with_cube else ():
                 starts_r.append(rot)
@@ -528,14 +572,16 @@ def merge_maps(
             their Jacobian in (δω, δt), for a motion updated as R ← exp([δω]×) R, t ← t + δt."""
             m = ks.size
             ry = ys[ks] @ np.swapaxes(rr, 1, 2)  # (m, nodes, 3): R y
-            moved_ = ry + tt[:, None, :]
-            ps = (moved_[:, k_sh] - base[shared]) / tol_m
-            diff = moved_[:, k_io] - base[ib]
-            dl = np.sqrt((diff**2).sum(axis=2))
+            # R y + t at the shared nodes and at the linked ones (gathered first: the
+            # same sums as moving every node, on the nodes that enter a residual)
+            ry_sh, a = ry[:, k_sh], ry[:, k_io]
+            ps = (ry_sh + tt[:, None, :] - base_sh) / tol_m
+            diff = a + tt[:, None, :] - base_ib
+            dl = np.sqrt(np.add.reduce(diff * diff, axis=2))  # (diff**2).sum(axis=2)
             res_ = np.concatenate([ps.reshape(m, -1), (dl - d_link) / s_link], axis=1)
             jac_ = np.empty((*res_.shape, 6))
             # shared: ∂(R y + t)/∂δω = −[R y]×, ∂/∂δt = I
-            q = ry[:, k_sh] / tol_m
+            q = ry_sh / tol_m
             js = jac_[:, :n_sh].reshape(m, shared.size, 3, 6)
             js[..., 3:] = eye_sh
             js[:, :, 0, 0] = js[:, :, 1, 1] = js[:, :, 2, 2] = 0.0
@@ -544,7 +590,6 @@ def merge_maps(
             js[:, :, 2, 0], js[:, :, 2, 1] = q[..., 1], -q[..., 0]
             # links: ∂|p − x|/∂δω = (R y × u), ∂/∂δt = u
             u = diff / (np.maximum(dl, 1e-9) * s_link)[..., None]
-            a = ry[:, k_io]
             jl = jac_[:, n_sh:]
             jl[..., 0] = a[..., 1] * u[..., 2] - a[..., 2] * u[..., 1]
             jl[..., 1] = a[..., 2] * u[..., 0] - a[..., 0] * u[..., 2]
@@ -569,7 +614,7 @@ def merge_maps(
             h = np.swapaxes(jk, 1, 2) @ jk
             g = np.einsum("sek,se->sk", jk, rk)
             damp = lam[ks, None] * (np.einsum("skk->sk", h) + 1e-9)
-            step = -np.linalg.solve(h + damp[:, :, None] * np.eye(6), g[..., None])[..., 0]
+            step = -np.linalg.solve(h + damp[:, :, None] * _EYE6, g[..., None])[..., 0]
             rot_t = _rodrigues(step[:, :3]) @ rot[ks]
             t_t = t[ks] + step[:, 3:]
             res_t, jac_t = evaluate(ks, rot_t, t_t)

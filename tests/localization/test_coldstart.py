@@ -124,3 +124,130 @@ def test_the_trilateration_least_squares_is_numpys_to_the_bit(rng: np.random.Gen
         assert np.array_equal(_row_norms(a), np.linalg.norm(a, axis=1))
     flat = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0], [2.0, 1.0, 0.0]])  # rank 2
     assert np.array_equal(_lstsq3(flat, np.ones(4)), np.linalg.lstsq(flat, np.ones(4), rcond=None)[0])
+
+
+def _rodrigues_by_subtraction(w: np.ndarray) -> np.ndarray:
+    """The rotation formula as it was: [w]× built as its upper triangle minus that transposed."""
+    th = np.linalg.norm(w, axis=-1)[..., None, None]
+    k = np.zeros((*w.shape[:-1], 3, 3))
+    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    k = k - np.swapaxes(k, -1, -2)
+    safe = np.where(th > 1e-12, th, 1.0)
+    return np.eye(3) + np.sin(safe) / safe * k + (1 - np.cos(safe)) / safe**2 * (k @ k)
+
+
+def test_the_merge_rotation_update_is_the_subtraction_formula_to_the_bit(rng: np.random.Generator) -> None:
+    w = rng.standard_normal((500, 3)) * 10.0 ** rng.uniform(-14, 1, size=(500, 1))
+    w[:5] = 0.0  # zero steps (and signed zeros) keep the identity
+    w[5:10] = -0.0
+    w[10:20, 1] = 0.0
+    got, want = _rodrigues(w), _rodrigues_by_subtraction(w)
+    assert got.shape == (500, 3, 3)
+    assert np.array_equal(got, want) and np.array_equal(np.signbit(got), np.signbit(want))
+    assert np.array_equal(_rodrigues(w[3]), _rodrigues_by_subtraction(w[3]))  # a single vector
+
+
+def test_peeling_counts_the_same_members_as_recounting(rng: np.random.Generator) -> None:
+    from localization.patches import MIN_INNER_DEGREE, _peel
+
+    def recounted(adj: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+        inner, keep = adj[nodes][:, nodes], np.arange(nodes.size)
+        while keep.size:
+            bad = inner.sum(axis=1) < MIN_INNER_DEGREE
+            if not bad.any():
+                break
+            keep, inner = keep[~bad], inner[~bad][:, ~bad]
+        return nodes[keep]
+
+    peeled = 0
+    for _ in range(200):
+        n = int(rng.integers(5, 40))
+        adj = rng.random((n, n)) < rng.uniform(0.05, 0.6)
+        adj = np.triu(adj, 1)
+        adj = adj | adj.T
+        nodes = rng.permutation(n)[: int(rng.integers(1, n + 1))]
+        got = _peel(adj, nodes)
+        assert np.array_equal(got, recounted(adj, nodes))
+        peeled += got.size < nodes.size
+    assert 20 < peeled < 200  # both outcomes exercised
+
+
+def test_the_synchronization_matrix_is_the_pairwise_loops_to_the_bit(rng: np.random.Generator) -> None:
+    import scipy.sparse
+
+    from localization.sync import _sync_matrix
+
+    for _ in range(30):
+        n = int(rng.integers(2, 40))
+        # a connected patch graph (as stitch's components are): a chain, then more pairs
+        cand = [(a, b) for a in range(n) for b in range(a + 2, n)]
+        pick = [cand[k] for k in rng.permutation(len(cand))[: int(rng.integers(0, len(cand) + 1))]]
+        joined = [(a, a + 1) for a in range(n - 1)] + pick
+        pairs = [(a, b, polar(rng.standard_normal((3, 3))), float(rng.integers(5, 20))) for a, b in joined]
+        rows, cols, vals = [], [], []
+        deg = np.zeros(n)
+        for a, b, r, w in pairs:  # the loop synchronize used to build H with
+            for x, y, m in ((a, b, r), (b, a, r.T)):
+                rr, cc = np.meshgrid(3 * x + np.arange(3), 3 * y + np.arange(3), indexing="ij")
+                rows.append(rr.ravel())
+                cols.append(cc.ravel())
+                vals.append((w * m).ravel())
+            deg[a] += w
+            deg[b] += w
+        want = scipy.sparse.csr_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(3 * n, 3 * n)
+        )
+        h, d = _sync_matrix(n, pairs)
+        assert np.array_equal(d, deg)
+        assert np.array_equal(h.indptr, want.indptr) and np.array_equal(h.indices, want.indices)
+        assert np.array_equal(h.data, want.data)
+        scale = 1.0 / np.sqrt(np.repeat(deg, 3))
+        s = scipy.sparse.diags(scale)
+        sparse_norm = (s @ want @ s).toarray()
+        dense_norm = (scale[:, None] * h.toarray()) * scale[None, :] + 0.0  # as synchronize forms it
+        assert np.array_equal(dense_norm, sparse_norm)
+        assert np.array_equal(np.signbit(dense_norm), np.signbit(sparse_norm))
+
+
+def test_the_patch_median_is_numpys_to_the_bit(rng: np.random.Generator) -> None:
+    from localization.patches import _median
+
+    for size in range(1, 60):
+        for values in (rng.uniform(0.1, 5.0, size), rng.choice([0.5, 1.0, 1.5], size), np.full(size, 0.3)):
+            assert _median(values) == float(np.median(values))
+    assert _median(np.array([0.1, 0.2])) == float(np.median([0.1, 0.2]))  # (a + b) / 2 rounding
+
+
+def test_dropping_duplicate_starts_is_the_all_pairs_test(rng: np.random.Generator) -> None:
+    from localization.sync import _CUBE, _drop_duplicates
+
+    def all_pairs(rot, t, flips, cost, running, alive, tol_m):  # the version it replaced
+        ks = np.flatnonzero(alive)
+        if ks.size < 2:
+            return
+        ks = ks[np.argsort(cost[ks])]
+        r = rot[ks].reshape(ks.size, 9)
+        close = (
+            (np.linalg.norm(r[:, None] - r[None], axis=2) < 1e-3)
+            & (np.linalg.norm(t[ks][:, None] - t[ks][None], axis=2) < 0.01 * tol_m)
+            & (flips[ks][:, None] == flips[ks][None])
+        )
+        dup = np.triu(close, k=1).any(axis=0)
+        running[ks[dup]] = False
+        alive[ks[dup]] = False
+
+    dropped = 0
+    for _ in range(200):
+        ns = int(rng.integers(1, 51))
+        rot = _CUBE[rng.integers(0, 24, ns)] + rng.normal(0, 10.0 ** rng.uniform(-5, -2), (ns, 3, 3))
+        t = rng.normal(0, 10.0 ** rng.uniform(-2, 1), (ns, 3))
+        flips = rng.choice([1.0, -1.0], ns)
+        cost = rng.random(ns)
+        alive = rng.random(ns) < 0.9
+        running = alive & (rng.random(ns) < 0.8)
+        want_r, want_a, alive_before = running.copy(), alive.copy(), alive.copy()
+        all_pairs(rot, t, flips, cost, want_r, want_a, 10.0)
+        _drop_duplicates(rot, t, flips, cost, running, alive, 10.0)
+        assert np.array_equal(running, want_r) and np.array_equal(alive, want_a)
+        dropped += int((alive_before & ~want_a).sum())
+    assert dropped > 50  # duplicates were met
