@@ -48,7 +48,7 @@ from .rigidity import rigid_components
 from .sync import contradicted, place_leftovers
 from .tracking import robust_rigid_fit
 from .uniqueness import STATUSES
-from .verify import DECISIVE_CHI2, better_mirrors, check_solution, mirror_twins_at
+from .verify import DECISIVE_CHI2, MirrorScan, better_mirrors, check_solution, mirror_twins_at
 
 __all__ = ["METHODS", "LocalizationResult", "LocalizeOptions", "localize"]
 
@@ -542,14 +542,16 @@ def _repair_mirrors(
     comps: list[NDArray[np.intp]],
     opts: LocalizeOptions,
     passes: int = 3,
-) -> int:
+) -> tuple[int, MirrorScan | None]:
     """Take the mirror of every UAV whose mirror fits its links clearly better, and refit
-    the components it belongs to; repeat while that finds any. Returns how many."""
+    the components it belongs to; repeat while that finds any. Returns how many, and the
+    mirror scan of the positions left (None when the last pass still moved some)."""
     total = 0
+    scans: list[MirrorScan] = []
     for _ in range(passes):
-        moved = better_mirrors(positions, d, sigma)
+        moved = better_mirrors(positions, d, sigma, scans=scans)
         if not moved.size:
-            break
+            return total, scans[-1]
         total += int(moved.size)
         for comp in comps:
             if not np.isin(moved, comp).any():
@@ -557,7 +559,7 @@ def _repair_mirrors(
             ok = comp[np.isfinite(positions[comp, 0])]
             x, _ = _refit(positions, d, sigma, ok, opts)
             positions[ok] = x
-    return total
+    return total, None
 
 
 def _refit(
@@ -642,6 +644,7 @@ def _mirror_alternative(
     comps: list[NDArray[np.intp]],
     opts: LocalizeOptions,
     weak_groups: list[NDArray[np.intp]],
+    scan: MirrorScan | None = None,
 ) -> tuple[NDArray[np.bool_] | None, int]:
     """The other realization, when UAVs or groups have a second placement that fits.
 
@@ -655,7 +658,7 @@ def _mirror_alternative(
     ``dependent``. A weakly held UAV's second minimum (:mod:`localization.alternatives`)
     is only ever a doubt: as good or better, the UAVs it moves are dependent.
     """
-    twins, mirror = mirror_twins_at(positions, d, sigma)
+    twins, mirror = mirror_twins_at(positions, d, sigma, scan=scan)  # ``scan``: of these positions
     alternatives: list[tuple[NDArray[np.intp], NDArray[np.float64]]] = []
     doubts: list[tuple[NDArray[np.intp], NDArray[np.float64]]] = []
     if twins.size:
@@ -943,8 +946,8 @@ def localize(
         dependent = None
         if opts.refine:
             with clock("checks"):
-                repaired = _repair_mirrors(positions, d, sig_full, comps, opts)
-                dependent, flips = _mirror_alternative(positions, d, sig_full, comps, opts, weak_groups)
+                repaired, scan = _repair_mirrors(positions, d, sig_full, comps, opts)
+                dependent, flips = _mirror_alternative(positions, d, sig_full, comps, opts, weak_groups, scan)
             info["mirror_repairs"] = repaired + flips
         verdict = check_solution(
             d, sig_full, positions, robust=opts.loss == "huber", rng=rng, refined=opts.refine,

@@ -34,10 +34,12 @@ from .uniqueness import trilaterable, uniqueness
 
 __all__ = [
     "DECISIVE_CHI2",
+    "MirrorScan",
     "Verdict",
     "better_mirrors",
     "check_solution",
     "held_by_own_links",
+    "mirror_scan",
     "mirror_test",
     "mirror_twins",
     "mirror_twins_at",
@@ -158,40 +160,60 @@ def mirror_test(
     return here, there, y
 
 
-def mirror_twins_at(
-    positions: NDArray[np.float64], d: NDArray[np.float64], sigma: NDArray[np.float64]
-) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
-    """Placed nodes (>= 4 links) with a second position that fits their links about as
-    well (Δχ² < ``DECISIVE_CHI2``), and those positions."""
+@dataclass(frozen=True)
+class MirrorScan:
+    """:func:`mirror_test` of every placed node with >= 4 links to placed nodes, at one set
+    of positions: the nodes, their χ² here and at the mirror, the mirror positions."""
+
+    nodes: NDArray[np.intp]
+    here: NDArray[np.float64]
+    there: NDArray[np.float64]
+    mirror: NDArray[np.float64]
+
+
+def mirror_scan(positions: NDArray[np.float64], d: NDArray[np.float64], sigma: NDArray[np.float64]) -> MirrorScan:
+    """The mirror test of every placed node with >= 4 links to placed nodes."""
     placed = np.isfinite(positions[:, 0])
     adj = np.isfinite(d) & placed[:, None] & placed[None, :]
     np.fill_diagonal(adj, False)
     i, j = np.nonzero(np.triu(adj, k=1))
     nodes = np.flatnonzero(adj.sum(axis=1) >= 4)
     if not nodes.size:
-        return nodes, np.zeros((0, 3))
+        return MirrorScan(nodes, np.zeros(0), np.zeros(0), np.zeros((0, 3)))
     here, there, mirror = mirror_test(positions, i, j, d[i, j], sigma[i, j], nodes)
-    twin = np.abs(there - here) < DECISIVE_CHI2
-    return nodes[twin], mirror[twin]
+    return MirrorScan(nodes, here, there, mirror)
+
+
+def mirror_twins_at(
+    positions: NDArray[np.float64], d: NDArray[np.float64], sigma: NDArray[np.float64], *,
+    scan: MirrorScan | None = None,
+) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
+    """Placed nodes (>= 4 links) with a second position that fits their links about as
+    well (Δχ² < ``DECISIVE_CHI2``), and those positions. ``scan``: :func:`mirror_scan` of
+    these very positions, made already (:func:`better_mirrors` leaves it)."""
+    sc = scan if scan is not None else mirror_scan(positions, d, sigma)
+    if not sc.nodes.size:
+        return sc.nodes, np.zeros((0, 3))
+    twin = np.abs(sc.there - sc.here) < DECISIVE_CHI2
+    return sc.nodes[twin], sc.mirror[twin]
 
 
 def better_mirrors(
-    positions: NDArray[np.float64], d: NDArray[np.float64], sigma: NDArray[np.float64]
+    positions: NDArray[np.float64], d: NDArray[np.float64], sigma: NDArray[np.float64], *,
+    scans: list[MirrorScan] | None = None,
 ) -> NDArray[np.intp]:
     """Placed nodes (>= 4 links to placed nodes) whose mirror position fits their links
     better by at least ``DECISIVE_CHI2``: the refinement stopped in a local minimum there.
-    ``positions`` is updated in place with those mirrors; their indices are returned."""
-    placed = np.isfinite(positions[:, 0])
-    adj = np.isfinite(d) & placed[:, None] & placed[None, :]
-    np.fill_diagonal(adj, False)
-    i, j = np.nonzero(np.triu(adj, k=1))
-    nodes = np.flatnonzero(adj.sum(axis=1) >= 4)
-    if not nodes.size:
-        return nodes
-    here, there, mirror = mirror_test(positions, i, j, d[i, j], sigma[i, j], nodes)
-    better = there < here - DECISIVE_CHI2
-    positions[nodes[better]] = mirror[better]
-    return nodes[better]
+    ``positions`` is updated in place with those mirrors; their indices are returned. The
+    scan is appended to ``scans``: where nothing moved, it is the scan of ``positions``."""
+    sc = mirror_scan(positions, d, sigma)
+    if scans is not None:
+        scans.append(sc)
+    if not sc.nodes.size:
+        return sc.nodes
+    better = sc.there < sc.here - DECISIVE_CHI2
+    positions[sc.nodes[better]] = sc.mirror[better]
+    return sc.nodes[better]
 
 
 def held_by_own_links(

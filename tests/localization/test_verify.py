@@ -183,3 +183,26 @@ def test_a_flat_sparse_map_claims_nothing_held_through_set_aside_uavs(monkeypatc
     monkeypatch.setattr(verify, "held_by_own_links", lambda *a: None)  # the check before it
     old = verify.check_solution(d, sigma, z["positions"], rng=np.random.default_rng(0), **kwargs)
     assert wrong(old) >= 10
+
+
+def test_the_repair_pass_hands_its_mirror_scan_to_the_twin_search(rng: np.random.Generator) -> None:
+    from localization import pipeline
+    from localization.options import LocalizeOptions
+    from localization.verify import mirror_scan, mirror_twins_at
+
+    p = random_swarm(24, rng=rng)
+    p[:, 2] *= 0.02  # nearly flat: some UAVs have mirror twins
+    d = noisy_ranges(p, sigma_m=0.5, retention=0.45, rng=rng)
+    d = np.minimum(d, d.T)
+    sigma = np.full(d.shape, 0.5)
+    positions = localize(d, range_sigma=0.5).positions.copy()
+    comps = [np.arange(len(p))]
+    moved, scan = pipeline._repair_mirrors(positions, d, sigma, comps, LocalizeOptions())
+    assert scan is not None  # its last pass moved nothing: the scan is of these positions
+    fresh = mirror_scan(positions, d, sigma)
+    for field in ("nodes", "here", "there", "mirror"):
+        np.testing.assert_array_equal(getattr(scan, field), getattr(fresh, field))
+    got, expected = mirror_twins_at(positions, d, sigma, scan=scan), mirror_twins_at(positions, d, sigma)
+    np.testing.assert_array_equal(got[0], expected[0])
+    np.testing.assert_array_equal(got[1], expected[1])
+    assert fresh.nodes.size > 0
