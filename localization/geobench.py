@@ -157,13 +157,17 @@ def run(
     """Measure and print the table (``quick``: the L <= 300 cases, 2 seeds each).
 
     ``cases`` (names from :data:`CASES`): only those, and not the baro table — to measure
-    one case's latency, e.g. ``swarmloc bench geometry --case flat-knn-200``.
+    one case's latency, e.g. ``swarmloc bench geometry --case flat-knn-200``. The first
+    case's first trial is localized once untimed before the trials (the process's warm-up).
     """
     for name in cases or ():
         check_choice("geometry bench case", name, CASES)
     picked = list(cases) if cases else [c for c in CASES if quick is False or not any(s in c for s in ("500", "1000"))]
     n_seeds = seeds if seeds is not None else (2 if quick else 10)
     t0 = time.perf_counter()
+    # one untimed call first: a process's first localize pays its imports and first calls
+    # (~0.4 s; a station pays them once, at its first round), which no trial should carry
+    localize(_case(picked[0], 0)[1], range_sigma=SIGMA_M, random_state=0)
     trials = []
     for name in picked:
         for seed in range(n_seeds):
