@@ -197,7 +197,7 @@ def test_the_repair_pass_hands_its_mirror_scan_to_the_twin_search(rng: np.random
     sigma = np.full(d.shape, 0.5)
     positions = localize(d, range_sigma=0.5).positions.copy()
     comps = [np.arange(len(p))]
-    moved, scan = pipeline._repair_mirrors(positions, d, sigma, comps, LocalizeOptions())
+    _, scan = pipeline._repair_mirrors(positions, d, sigma, comps, LocalizeOptions())
     assert scan is not None  # its last pass moved nothing: the scan is of these positions
     fresh = mirror_scan(positions, d, sigma)
     for field in ("nodes", "here", "there", "mirror"):
