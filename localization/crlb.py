@@ -97,19 +97,26 @@ def _fisher_links(
     size = 3 * n
     diff = p[i] - p[j]
     u = diff / np.sqrt(np.einsum("ij,ij->i", diff, diff))[:, None]
-    blocks = (w[:, None] * u)[:, :, None] * u[:, None, :]
+    flat = ((w[:, None] * u)[:, :, None] * u[:, None, :]).reshape(-1, 9)
     # g gᵀ puts -uuᵀ on the (i,j) and (j,i) blocks (each pair once) and +uuᵀ on the
     # diagonal blocks, which sum over a node's links (one bincount: np.add.at is ~10 ×
-    # slower); every block written at its entries' flat indices (node p's coordinate a
-    # is 3p + a): ~3 × faster than (L, 3, L, 3) fancy indexing at L = 50 (measured)
-    k9 = (np.arange(3)[:, None] * size + np.arange(3)).ravel()  # block entry (a, b) → a·size + b
+    # slower); every block written at its entries' flat indices (0.31 → 0.26 ms at L = 50
+    # against (L, 3, L, 3) fancy indexing, measured)
     out = np.zeros(size * size)
-    flat = blocks.reshape(-1, 9)
-    out[((3 * size) * i + 3 * j)[:, None] + k9] = -flat
-    out[((3 * size) * j + 3 * i)[:, None] + k9] = -flat
+    out[block_slots(n, i, j)] = -flat
+    out[block_slots(n, j, i)] = -flat
     ends = (np.concatenate([i, j])[:, None] * 9 + np.arange(9)).ravel()
-    out[(3 * (size + 1) * np.arange(n))[:, None] + k9] = np.bincount(ends, np.concatenate([flat, flat]).ravel(), 9 * n).reshape(n, 9)
+    nodes = np.arange(n)
+    out[block_slots(n, nodes, nodes)] = np.bincount(ends, np.concatenate([flat, flat]).ravel(), 9 * n).reshape(n, 9)
     return out.reshape(size, size)
+
+
+def block_slots(n: int, a: ArrayLike, b: ArrayLike) -> NDArray[np.intp]:
+    """Where the 3 × 3 blocks (a, b) of a flat (3n × 3n) matrix lie (node p's coordinate c
+    is 3p + c): one row of 9 flat indices per pair, block entry (r, c) at 3r + c."""
+    size = 3 * n
+    k9 = (np.arange(3)[:, None] * size + np.arange(3)).ravel()
+    return ((3 * size) * np.asarray(a) + 3 * np.asarray(b))[:, None] + k9
 
 
 def gauge_basis(positions: ArrayLike) -> NDArray[np.float64]:

@@ -91,6 +91,7 @@ from scipy.special import chdtri
 from swarmloc.errors import ConfigError, GeometryError, SwarmlocError
 
 from .crlb import (
+    block_slots,
     gauge_basis,
     gauge_free_inverse,
     link_position_covariance,
@@ -589,10 +590,9 @@ def _gauss_newton(
         # summed over each node's links in a (n, 9) bincount and written whole — half the
         # work of one bincount over the (3n)² entries (measured at 1000 links)
         size = 3 * n
-        k9 = (np.arange(3)[:, None] * size + np.arange(3)).ravel()  # block entry (a, b) → a·size + b
-        off = ((3 * size) * np.maximum(ik, jk) + 3 * np.minimum(ik, jk))[:, None] + k9
+        off = block_slots(n, np.maximum(ik, jk), np.minimum(ik, jk))
         ends9 = (np.concatenate([ik, jk])[:, None] * 9 + np.arange(9)).ravel()
-        dblk = (3 * (size + 1) * np.arange(n))[:, None] + k9
+        dblk = block_slots(n, np.arange(n), np.arange(n))
         diag = np.arange(size) * (size + 1)
     cost, z, w, u = evaluate(x)
     for step_no in range(1, max_steps + 1):
