@@ -15,7 +15,8 @@ should be. :func:`warm_localize` starts there:
    ``GAUSSIAN_FIRST_LEVERAGE``) fits the Gaussian first: where every link's leverage
    says the Huber stage would trim none (:func:`_huber_would_trim`), that stage's end,
    the Gaussian fit from its point, is the minimum already found — 3 steps instead of 5
-   at L = 50; elsewhere the Huber stage runs as above, from the prediction. Solved by Gauss–Newton steps, each by conjugate gradients on JᵀWJ
+   at L = 50; elsewhere the Huber stage runs as above, from the prediction. Solved by
+   Gauss–Newton steps, each by conjugate gradients on JᵀWJ
    (3 × 3 blocks per link, scipy.sparse) preconditioned with a factor of the normal
    matrix at the start — banded Cholesky (LAPACK, in single precision: it only
    preconditions) with the UAVs in reverse Cuthill–McKee order, SuperLU where the band
@@ -65,7 +66,8 @@ should be. :func:`warm_localize` starts there:
    the fresh one, per UAV within 0.91–1.09 (5–95 %). A computed covariance of a
    Gaussian-first fit (step 2) comes from that fit's own last factor, inverted
    (:func:`localization.crlb.regularized_inverse_covariance`: the floor taken out to first
-   order, within ~3e-6 of the exact blocks) — the leverage test needed the inverse anyway. With a :class:`CovarianceService`
+   order, within ~3e-6 of the exact blocks) — the leverage test needed the inverse anyway.
+   With a :class:`CovarianceService`
    (the station's worker process) the recompute runs beside the round, which goes on with
    the cached one (:class:`WarmCache`). The UAVs whose std exceeds
    ``WEAK_STD_FRACTION`` of their link lengths are not localized, as on the cold path.
@@ -304,7 +306,8 @@ class _Fit:
     keep: NDArray[np.bool_]
     z: NDArray[np.float64]
     steps: int
-    inverse: _NormalInverse | None = None  # a small Gaussian-first fit's, at its last factor
+    # a Gaussian-first fit's (nothing trimmed: every link of every fitted UAV), else None
+    inverse: _NormalInverse | None = None
 
 
 def _unique(keys: NDArray[np.int64]) -> NDArray[np.int64]:
@@ -727,8 +730,8 @@ def _fit(
 @dataclass(frozen=True)
 class _NormalInverse:
     """A small Gaussian fit's (JᵀJ + floor)⁻¹ with the gauge taken out
-    (:func:`localization.crlb.gauge_free_inverse`: ``x``, the gauge ``basis``) at ``at``,
-    the point of its last factor: the links' leverages and the covariance come from it."""
+    (:func:`localization.crlb.gauge_free_inverse`: ``x``, and the gauge ``basis``), at the
+    point of its last factor: the links' leverages and the covariance come from it."""
 
     x: NDArray[np.float64]
     basis: NDArray[np.float64]
@@ -1187,10 +1190,7 @@ def warm_localize(
     t3 = time.perf_counter()
     a, b = fitted[i[fit.keep]], fitted[j[fit.keep]]
     links = np.sort(np.minimum(a, b).astype(np.int64) * n + np.maximum(a, b))
-    # the fit's inverse serves the covariance only where it was made over every placed UAV's
-    # every link: the Gaussian-first fit, nothing trimmed (its fit is the last attempt's)
-    inverse = fit.inverse if fit.keep.all() else None
-    cov, cov_how = _covariance(cache, positions, lk, v.status, v.reason, links, fitted[i], fitted[j], inverse)
+    cov, cov_how = _covariance(cache, positions, lk, v.status, v.reason, links, fitted[i], fitted[j], fit.inverse)
     timings["covariance"] = time.perf_counter() - t3
     try:
         result = LocalizationResult(
